@@ -1,0 +1,70 @@
+"""Input makers shared by the tests and the benchmarks (one definition of a workload).
+
+``msra_like_batch`` makes ragged batches of MSRA-like crops: a hand-sized blob of
+6,000-12,000 pixels in a roughly 100 x 100 box, smooth whole-millimetre depths at
+250-450 mm, zeros around it, as the data set stores pre-segmented hands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .spec import MSRA_INTRINSICS, Intrinsics
+
+
+@dataclass
+class RaggedBatch:
+    """N crops as one flat depth array plus offsets, with boxes and reference points."""
+
+    depth: np.ndarray     # (P,) float32 or uint16, all crops row-major, concatenated
+    boxes: np.ndarray     # (N, 4) int64 (left, top, right, bottom)
+    offsets: np.ndarray   # (N + 1,) int64
+    refs: np.ndarray      # (N, 3) float64, centre of the blob in mm
+
+    @property
+    def n(self) -> int:
+        return self.boxes.shape[0]
+
+    def crop(self, i: int) -> np.ndarray:
+        left, top, right, bottom = self.boxes[i]
+        return self.depth[self.offsets[i]:self.offsets[i + 1]].reshape(bottom - top, right - left)
+
+
+def msra_like_crop(rng: np.random.Generator, intrinsics: Intrinsics = MSRA_INTRINSICS):
+    """One crop, its box and the 3D centre (mm) of the blob."""
+    h = int(rng.integers(100, 130))
+    w = int(rng.integers(100, 130))
+    left = int(rng.integers(0, intrinsics.width - w))
+    top = int(rng.integers(0, intrinsics.height - h))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    cy, cx = (h - 1) / 2, (w - 1) / 2
+    fill = rng.uniform(0.85, 0.98)
+    ry, rx = h / 2 * fill, w / 2 * fill
+    r2 = ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2
+    # Lumpy outline: a few angular harmonics, so silhouettes are not perfect ellipses.
+    ang = np.arctan2(yy - cy, xx - cx)
+    wobble = 1 + 0.12 * np.sin(3 * ang + rng.uniform(0, 6.3)) + 0.08 * np.sin(5 * ang + rng.uniform(0, 6.3))
+    mask = r2 < wobble ** 2
+    centre = rng.uniform(250.0, 450.0)
+    bump = 30.0 * np.sqrt(np.clip(1 - r2, 0, None))  # nearer in the middle, like a palm
+    tilt = rng.uniform(-0.3, 0.3, size=2)
+    depth = centre - bump + tilt[0] * (xx - cx) + tilt[1] * (yy - cy)
+    depth = np.where(mask, np.round(depth), 0.0).astype(np.float32)
+    box = np.array([left, top, left + w, top + h], dtype=np.int64)
+    u, v = left + cx, top + cy
+    ref = np.array([(u - intrinsics.cx) * centre / intrinsics.fx, (intrinsics.cy - v) * centre / intrinsics.fy,
+                    centre - 15.0])
+    return depth, box, ref
+
+
+def msra_like_batch(n: int, seed: int = 0, dtype=np.float32, intrinsics: Intrinsics = MSRA_INTRINSICS) -> RaggedBatch:
+    """``n`` MSRA-like frames as a :class:`RaggedBatch` (depth dtype float32 or uint16)."""
+    rng = np.random.default_rng(seed)
+    crops, boxes, refs = zip(*(msra_like_crop(rng, intrinsics) for _ in range(n))) if n else ((), (), ())
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([c.size for c in crops])
+    depth = np.concatenate([c.reshape(-1) for c in crops]) if n else np.zeros(0, np.float32)
+    return RaggedBatch(depth=depth.astype(dtype), boxes=np.array(boxes, dtype=np.int64).reshape(n, 4),
+                       offsets=offsets, refs=np.array(refs, dtype=np.float64).reshape(n, 3))
