@@ -15,6 +15,7 @@ COMMANDS = {
     "synth": ("fastv2c.data.synth_cli", "write a synthetic MSRA-format data set"),
     "preprocess": ("fastv2c.data.preprocess", "pack an MSRA-format tree into a memory-mappable store"),
     "voxelize": ("fastv2c.data.voxelize_store", "write a store's voxel grids to disk (compact or dense)"),
+    "localize": ("fastv2c.localization", "train LocalizationNet for one fold and store its reference points"),
     "train": ("fastv2c.train", "train FastV2CNet on a store (leave-one-subject-out)"),
     "evaluate": ("fastv2c.evaluate", "mean joint error, per-joint error and success-frame curves"),
     "predict": ("fastv2c.predict", "predict 21 joints (mm) for depth files"),

@@ -1,0 +1,139 @@
+"""LocalizationNet: architecture, the input crop, training that shrinks the reference-point error, storage."""
+
+import numpy as np
+import pytest
+import torch
+
+from fastv2c import localization as L
+from fastv2c.reference import reference_points
+from fastv2c.testing import msra_like_batch
+
+torch.set_num_threads(2)
+
+
+def _ragged(crops, boxes):
+    offsets = np.zeros(len(crops) + 1, np.int64)
+    offsets[1:] = np.cumsum([c.size for c in crops])
+    return np.concatenate([c.reshape(-1) for c in crops]).astype(np.float32), np.asarray(boxes, np.int64), offsets
+
+
+def test_architecture_is_fig2():
+    net = L.LocalizationNet(64)
+    convs = [m for m in net.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.out_channels, c.kernel_size) for c in convs] == [(8, (5, 5)), (8, (3, 3)), (8, (3, 3))]
+    pools = [m.kernel_size for m in net.modules() if isinstance(m, torch.nn.MaxPool2d)]
+    assert pools == [4, 2]
+    fcs = [(m.in_features, m.out_features) for m in net.modules() if isinstance(m, torch.nn.Linear)]
+    assert fcs == [(8 * 8 * 8, 1024), (1024, 1024), (1024, 3)]
+    drops = [m.p for m in net.modules() if isinstance(m, torch.nn.Dropout)]
+    assert drops == [0.3, 0.3]
+    out = net(torch.zeros(2, 1, 64, 64))
+    assert out.shape == (2, 3)
+    assert torch.all(out == 0)  # starts at "no correction" of the centre of mass
+
+
+def test_bad_network_arguments():
+    with pytest.raises(ValueError, match="multiple of 8"):
+        L.LocalizationNet(60)
+    with pytest.raises(ValueError, match=r"\(N, 1, 32, 32\)"):
+        L.LocalizationNet(32)(torch.zeros(1, 1, 64, 64))
+
+
+def test_crop_of_a_flat_wall():
+    """A wall at 350 mm filling the image, centre at 300 mm: every crop pixel reads (350 - 300) / 100."""
+    img = np.full((240, 320), 350.0, np.float32)
+    depth, boxes, offsets = _ragged([img], [(0, 0, 320, 240)])
+    crops = L.localization_crops(depth, boxes, offsets, [[0.0, 0.0, 300.0]], size=16)
+    assert crops.shape == (1, 1, 16, 16) and crops.dtype == np.float32
+    np.testing.assert_allclose(crops, 0.5)
+    far = L.localization_crops(depth * 3, boxes, offsets, [[0.0, 0.0, 300.0]], size=16)
+    np.testing.assert_allclose(far, 1.0)  # clipped at the back of the cube
+
+
+def test_crop_places_a_pixel_where_the_cube_projects_it():
+    """One pixel at the centre's projection lands in the middle of the crop; the rest is background (+1)."""
+    centre = np.array([20.0, -10.0, 300.0])
+    fx, cx, cy = 241.42, 160.0, 120.0
+    u = int(round(centre[0] * fx / centre[2] + cx))
+    v = int(round(cy - centre[1] * fx / centre[2]))
+    img = np.zeros((240, 320), np.float32)
+    img[v, u] = 280.0
+    box = (u - 30, v - 30, u + 31, v + 31)
+    crop_img = img[box[1]:box[3], box[0]:box[2]]
+    depth, boxes, offsets = _ragged([crop_img], [box])
+    size = 161  # about one output pixel per image pixel at 300 mm (200 mm * fx / 300 = 161 px)
+    crops = L.localization_crops(depth, boxes, offsets, [centre], size=size)[0, 0]
+    hit = np.argwhere(crops < 1.0)
+    assert hit.shape[0] >= 1
+    assert np.all(np.abs(hit - size // 2) <= 1)
+    np.testing.assert_allclose(crops[tuple(hit[0])], (280.0 - 300.0) / 100.0, rtol=1e-6)
+    assert np.sum(crops < 1.0) <= 4
+
+
+def test_crop_input_errors():
+    b = msra_like_batch(2, seed=0)
+    with pytest.raises(ValueError, match="centres"):
+        L.localization_crops(b.depth, b.boxes, b.offsets, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="in front of the camera"):
+        L.localization_crops(b.depth, b.boxes, b.offsets, np.zeros((2, 3)))
+    bad = b.depth.copy()
+    bad[int(np.flatnonzero(bad)[0])] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        L.localization_crops(bad, b.boxes, b.offsets, b.refs)
+    with pytest.raises(ValueError, match="centres must be finite"):
+        L.localization_crops(b.depth, b.boxes, b.offsets, b.refs * np.nan)
+
+
+def test_joint_box_centre_target():
+    joints = np.array([[[0.0, 0.0, 300.0], [10.0, 40.0, 320.0], [-30.0, 10.0, 310.0]]])
+    np.testing.assert_allclose(L.joint_box_centres(joints), [[-10.0, 20.0, 310.0]])
+    np.testing.assert_allclose(L.offsets_to_refs([[0, 0, 300.0]], [[0.1, -0.2, 0.0]]), [[10.0, -20.0, 300.0]])
+
+
+def _tiny_set(n, seed):
+    """MSRA-like blobs whose joints' box centre sits at a fixed offset from the blob centre."""
+    b = msra_like_batch(n, seed=seed)
+    com = reference_points(b.depth, b.boxes, b.offsets)
+    pattern = np.random.default_rng(7).normal(size=(21, 3)) * 30
+    pattern -= (pattern.min(0) + pattern.max(0)) / 2
+    joints = b.refs[:, None, :] + pattern + np.array([0.0, 25.0, 10.0])
+    return b, com, joints
+
+
+def test_training_reduces_the_reference_point_error():
+    b, com, joints = _tiny_set(64, seed=1)
+    model, losses = L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=32, epochs=25, batch_size=16,
+                                    jitter_mm=10.0, progress=False)
+    assert losses[-1] < 0.5 * losses[0]
+    # Held-out frames, with centres misplaced by up to 10 mm per axis: the net must look at the image.
+    t, t_com, t_joints = _tiny_set(32, seed=2)
+    start = t_com + np.random.default_rng(3).uniform(-10, 10, size=t_com.shape)
+    target = L.joint_box_centres(t_joints)
+    before = np.linalg.norm(start - target, axis=1).mean()
+    refs = L.refine_refs(model, t.depth, t.boxes, t.offsets, start)
+    after = np.linalg.norm(refs - target, axis=1).mean()
+    print(f"held-out |ref - joint-box centre|: start {before:.1f} mm -> LocalizationNet {after:.1f} mm")
+    assert after < 0.5 * before
+
+
+def test_save_and_load_roundtrip(tmp_path):
+    b, com, joints = _tiny_set(8, seed=4)
+    model, _ = L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=1, batch_size=8, progress=False)
+    path = L.save_localizer(tmp_path / "loc.safetensors", model, {"cube_mm": 200.0, "test_subject": 3})
+    loaded, meta = L.load_localizer(path)
+    assert meta["crop"] == 16 and meta["test_subject"] == 3
+    np.testing.assert_array_equal(L.refine_refs(loaded, b.depth, b.boxes, b.offsets, com),
+                                  L.refine_refs(model, b.depth, b.boxes, b.offsets, com))
+    with pytest.raises(FileNotFoundError, match="localizer"):
+        L.load_localizer(tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a file")
+    with pytest.raises(ValueError, match="junk.safetensors"):
+        L.load_localizer(tmp_path / "junk.safetensors")
+
+
+def test_fit_argument_errors():
+    b, com, joints = _tiny_set(2, seed=5)
+    with pytest.raises(ValueError, match="one row per frame"):
+        L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints[:1], crop=16, epochs=1, progress=False)
+    with pytest.raises(ValueError, match="epochs"):
+        L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=0, progress=False)
