@@ -1,0 +1,45 @@
+#pragma once
+// Plain data shared by the kernels: the camera constants, a frame's box, a bad-pixel report.
+#include <cstdint>
+
+namespace fastv2c {
+
+// Float32 pixel constants of the spec: cx, cy, ifx = float32(1/fx), ify = float32(1/fy).
+struct Camera {
+  float cx, cy, ifx, ify;
+};
+
+// Half-open crop box in image pixels, MSRA layout.
+struct Box {
+  std::int64_t left, top, right, bottom;
+  std::int64_t width() const { return right - left; }
+  std::int64_t height() const { return bottom - top; }
+};
+
+// First invalid depth (NaN, inf, negative) of a batch; frame < 0 means none.
+struct BadPixel {
+  std::int64_t frame = -1;
+  std::int64_t pixel = -1;
+  double value = 0.0;
+  bool found() const { return frame >= 0; }
+};
+
+// A ragged batch of crops: depth[offsets[i] .. offsets[i+1]) is frame i, row-major in boxes[i].
+template <class D>
+struct RaggedBatch {
+  const D* depth;
+  std::int64_t size;           // total number of depth values
+  const std::int64_t* boxes;   // (n, 4) left, top, right, bottom
+  const std::int64_t* offsets; // (n + 1)
+  std::int64_t n;
+  Box box(std::int64_t i) const { return {boxes[4 * i], boxes[4 * i + 1], boxes[4 * i + 2], boxes[4 * i + 3]}; }
+};
+
+// Throws std::invalid_argument unless boxes and offsets describe `size` values exactly.
+void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64_t* offsets, std::int64_t n);
+
+// True for a depth the kernels refuse: NaN, +-inf or negative (-0 is fine: it means no data).
+inline bool invalid_depth(float d) { return !(d >= 0.0f && d <= 3.4028234663852886e38f); }
+inline bool invalid_depth(std::uint16_t) { return false; }
+
+}  // namespace fastv2c

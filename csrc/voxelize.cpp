@@ -1,0 +1,197 @@
+#include "voxelize.hpp"
+
+#include <algorithm>
+#include <cstring>
+#include <stdexcept>
+
+#include "threads.hpp"
+
+namespace fastv2c {
+namespace {
+
+void check_grid(int grid) {
+  if (grid < 1 || grid > 1024) throw std::invalid_argument("grid must be in [1, 1024]");
+}
+
+// Frame-invariant data of one frame's map, hoisted out of the pixel loop.
+struct FrameMap {
+  float a[3][3], b[3], g;
+  std::int32_t G, sentinel;
+  explicit FrameMap(const float* m, int grid) {
+    for (int k = 0; k < 3; ++k) {
+      for (int j = 0; j < 3; ++j) a[k][j] = m[4 * k + j];
+      b[k] = m[4 * k + 3];
+    }
+    g = static_cast<float>(grid);
+    G = grid;
+    sentinel = grid * grid * grid;  // "no voxel": one past the last index
+  }
+};
+
+// One row of a crop -> linear voxel index per pixel, `map.sentinel` where the pixel is empty or
+// falls outside the grid. Branch-free so the compiler vectorises it. The float32 order is the
+// spec's: x = colx * d with colx = (u - cx) * ifx precomputed per column, y = rowy * d.
+// Returns true when the row holds an invalid depth.
+template <class D>
+bool row_indices(const D* __restrict row, std::int64_t w, const float* __restrict colx, float rowy,
+                 const FrameMap& map, std::int32_t* __restrict idx) {
+  const float a00 = map.a[0][0], a01 = map.a[0][1], a02 = map.a[0][2], b0 = map.b[0];
+  const float a10 = map.a[1][0], a11 = map.a[1][1], a12 = map.a[1][2], b1 = map.b[1];
+  const float a20 = map.a[2][0], a21 = map.a[2][1], a22 = map.a[2][2], b2 = map.b[2];
+  const float g = map.g;
+  const std::int32_t G = map.G, sentinel = map.sentinel;
+  int bad = 0;
+  for (std::int64_t c = 0; c < w; ++c) {
+    const float d = static_cast<float>(row[c]);
+    bad |= invalid_depth(row[c]);
+    const float x = colx[c] * d;
+    const float y = rowy * d;
+    const float z = d;
+    const float w0 = ((a00 * x + a01 * y) + a02 * z) + b0;
+    const float w1 = ((a10 * x + a11 * y) + a12 * z) + b1;
+    const float w2 = ((a20 * x + a21 * y) + a22 * z) + b2;
+    // 0 <= floor(w) < G  <=>  0 <= w < G, and then floor(w) == int(w); NaN fails both.
+    const bool ok = (d > 0.0f) & (w0 >= 0.0f) & (w0 < g) & (w1 >= 0.0f) & (w1 < g) & (w2 >= 0.0f) & (w2 < g);
+    const std::int32_t i0 = static_cast<std::int32_t>(ok ? w0 : 0.0f);
+    const std::int32_t i1 = static_cast<std::int32_t>(ok ? w1 : 0.0f);
+    const std::int32_t i2 = static_cast<std::int32_t>(ok ? w2 : 0.0f);
+    idx[c] = ok ? (i2 * G + i1) * G + i0 : sentinel;
+  }
+  return bad != 0;
+}
+
+template <class D>
+std::int64_t first_invalid(const D* p, std::int64_t n) {
+  for (std::int64_t i = 0; i < n; ++i)
+    if (invalid_depth(p[i])) return i;
+  return -1;
+}
+
+// Per-worker scratch: per-column x constants and one row of indices.
+struct Scratch {
+  std::vector<float> colx;
+  std::vector<std::int32_t> idx;
+};
+
+// Visits every occupied voxel of frame i (with repeats) as emit(linear index);
+// returns the first invalid pixel of the frame or -1.
+template <class D, class Emit>
+std::int64_t for_each_voxel(const RaggedBatch<D>& batch, std::int64_t i, const float* affine, int grid,
+                            const Camera& cam, Scratch& s, Emit&& emit) {
+  const Box box = batch.box(i);
+  const std::int64_t w = box.width(), h = box.height();
+  const D* crop = batch.depth + batch.offsets[i];
+  const FrameMap map(affine + kAffineStride * i, grid);
+  s.colx.resize(static_cast<std::size_t>(w));
+  s.idx.resize(static_cast<std::size_t>(w));
+  for (std::int64_t c = 0; c < w; ++c) s.colx[c] = (static_cast<float>(box.left + c) - cam.cx) * cam.ifx;
+  for (std::int64_t r = 0; r < h; ++r) {
+    const D* row = crop + r * w;
+    const float rowy = (cam.cy - static_cast<float>(box.top + r)) * cam.ify;
+    if (row_indices(row, w, s.colx.data(), rowy, map, s.idx.data())) return r * w + first_invalid(row, w);
+    const std::int32_t* idx = s.idx.data();
+    for (std::int64_t c = 0; c < w; ++c)
+      if (idx[c] != map.sentinel) emit(idx[c]);
+  }
+  return -1;
+}
+
+// Keeps the first bad pixel of the whole batch: slices are ordered, so the lowest worker wins.
+BadPixel first_of(const std::vector<BadPixel>& per_worker) {
+  for (const BadPixel& b : per_worker)
+    if (b.found()) return b;
+  return {};
+}
+
+template <class D>
+BadPixel make_bad(const RaggedBatch<D>& batch, std::int64_t frame, std::int64_t pixel) {
+  BadPixel b;
+  b.frame = frame;
+  b.pixel = pixel;
+  b.value = static_cast<double>(batch.depth[batch.offsets[frame] + pixel]);
+  return b;
+}
+
+}  // namespace
+
+template <class D, class O>
+BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam, O* out,
+                        unsigned threads) {
+  check_grid(grid);
+  check_ragged(batch.size, batch.boxes, batch.offsets, batch.n);
+  const std::size_t voxels = static_cast<std::size_t>(grid) * grid * grid;
+  std::vector<BadPixel> bad(std::max(1u, threads));
+  parallel_slices(static_cast<std::size_t>(batch.n), threads, [&](std::size_t begin, std::size_t end, unsigned t) {
+    Scratch s;
+    for (std::size_t i = begin; i < end; ++i) {
+      O* frame = out + i * voxels;
+      // Zero then fill while the frame's lines are still in cache.
+      std::memset(frame, 0, voxels * sizeof(O));
+      const std::int64_t p = for_each_voxel(batch, static_cast<std::int64_t>(i), affine, grid, cam, s,
+                                            [frame](std::int32_t k) { frame[k] = O(1); });
+      if (p >= 0) {
+        bad[t] = make_bad(batch, static_cast<std::int64_t>(i), p);
+        return;
+      }
+    }
+  });
+  return first_of(bad);
+}
+
+template <class D>
+BadPixel occupied_indices_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam,
+                                std::vector<std::vector<std::int32_t>>& indices, unsigned threads) {
+  check_grid(grid);
+  check_ragged(batch.size, batch.boxes, batch.offsets, batch.n);
+  const std::int64_t voxels = static_cast<std::int64_t>(grid) * grid * grid;
+  const std::size_t words = static_cast<std::size_t>(voxels / 64 + 1);
+  indices.assign(static_cast<std::size_t>(batch.n), {});
+  std::vector<BadPixel> bad(std::max(1u, threads));
+  parallel_slices(static_cast<std::size_t>(batch.n), threads, [&](std::size_t begin, std::size_t end, unsigned t) {
+    Scratch s;
+    // One bit per voxel: marking is a cheap OR, and scanning the words in order yields the
+    // indices sorted and unique without a sort.
+    std::vector<std::uint64_t> bits(words, 0);
+    for (std::size_t i = begin; i < end; ++i) {
+      std::size_t lo = words, hi = 0;
+      std::uint64_t* b = bits.data();
+      const std::int64_t p = for_each_voxel(batch, static_cast<std::int64_t>(i), affine, grid, cam, s,
+                                            [b, &lo, &hi](std::int32_t k) {
+                                              const std::size_t wd = static_cast<std::size_t>(k) >> 6;
+                                              b[wd] |= std::uint64_t(1) << (k & 63);
+                                              lo = std::min(lo, wd);
+                                              hi = std::max(hi, wd);
+                                            });
+      if (p >= 0) {
+        bad[t] = make_bad(batch, static_cast<std::int64_t>(i), p);
+        return;
+      }
+      std::vector<std::int32_t>& list = indices[i];
+      for (std::size_t wd = lo; wd <= hi && lo < words; ++wd) {
+        std::uint64_t word = b[wd];
+        b[wd] = 0;
+        while (word) {
+          list.push_back(static_cast<std::int32_t>(wd * 64 + static_cast<std::size_t>(__builtin_ctzll(word))));
+          word &= word - 1;
+        }
+      }
+    }
+  });
+  return first_of(bad);
+}
+
+template BadPixel voxelize_batch<float, std::uint8_t>(const RaggedBatch<float>&, const float*, int, const Camera&,
+                                                       std::uint8_t*, unsigned);
+template BadPixel voxelize_batch<float, float>(const RaggedBatch<float>&, const float*, int, const Camera&, float*,
+                                               unsigned);
+template BadPixel voxelize_batch<std::uint16_t, std::uint8_t>(const RaggedBatch<std::uint16_t>&, const float*, int,
+                                                               const Camera&, std::uint8_t*, unsigned);
+template BadPixel voxelize_batch<std::uint16_t, float>(const RaggedBatch<std::uint16_t>&, const float*, int,
+                                                       const Camera&, float*, unsigned);
+template BadPixel occupied_indices_batch<float>(const RaggedBatch<float>&, const float*, int, const Camera&,
+                                                std::vector<std::vector<std::int32_t>>&, unsigned);
+template BadPixel occupied_indices_batch<std::uint16_t>(const RaggedBatch<std::uint16_t>&, const float*, int,
+                                                        const Camera&, std::vector<std::vector<std::int32_t>>&,
+                                                        unsigned);
+
+}  // namespace fastv2c

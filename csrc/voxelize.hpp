@@ -1,0 +1,26 @@
+#pragma once
+// Fused voxelization (NOTES §3): depth crop -> augmented occupancy grid in one pass per frame,
+// and the compact form (sorted unique linear indices of the occupied voxels).
+#include <cstdint>
+#include <vector>
+
+#include "types.hpp"
+
+namespace fastv2c {
+
+// Per-frame affine map packed as 12 float32: A00 A01 A02 b0 A10 A11 A12 b1 A20 A21 A22 b2.
+constexpr int kAffineStride = 12;
+
+// Zeroes out[i] (grid^3 values each) and marks every voxel a valid pixel of frame i lands in,
+// for all frames, on `threads` threads. Stops at and returns the first invalid depth (then the
+// grids of that frame and later frames of its slice are not filled).
+template <class D, class O>
+BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam,
+                        O* out, unsigned threads);
+
+// Compact form: per frame the sorted unique int32 linear indices (iz*G + iy)*G + ix.
+template <class D>
+BadPixel occupied_indices_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam,
+                                std::vector<std::vector<std::int32_t>>& indices, unsigned threads);
+
+}  // namespace fastv2c
