@@ -178,3 +178,20 @@ def check_batch(depth, boxes, offsets, refs, aug, intrinsics: Intrinsics):
     refs = check_refs(refs, n)
     aug = check_aug(aug, n)
     return depth, boxes, offsets, refs, aug
+
+
+def check_tensor(name: str, t, *, device=None, dtypes=None, shape: tuple | None = None):
+    """Metadata checks of a torch tensor, none of which syncs a GPU: device, dtype, shape, contiguity.
+
+    ``shape`` entries of ``None`` match any size; ``dtypes`` is a tuple of torch dtypes.
+    """
+    if device is not None and t.device != device:
+        raise ValueError(f"{name} is on {t.device} but the batch is on {device}; put all inputs on one device")
+    if dtypes is not None and t.dtype not in dtypes:
+        raise TypeError(f"{name} must have dtype {' or '.join(str(d).replace('torch.', '') for d in dtypes)}, got {t.dtype}")
+    if shape is not None and (t.dim() != len(shape) or any(s is not None and s != a for s, a in zip(shape, t.shape))):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
+    if not t.is_contiguous():
+        raise ValueError(f"{name} must be contiguous (got strides {t.stride()}); call .contiguous() first")
+    return t

@@ -1,0 +1,456 @@
+"""``backend="warp"``: the voxel transform as NVIDIA Warp kernels on torch tensors, CUDA or CPU.
+
+Same functions and arguments as :mod:`fastv2c.reference`; inputs may be torch tensors (all on
+one device: the device of ``depth``) or NumPy arrays (moved to a torch CPU tensor, or, for the
+small per-frame arrays, to ``depth``'s device). Results are torch tensors on that device.
+Tensors are shared with Warp without copies and kernels run on torch's current CUDA stream,
+so the calls compose with torch code; the grid is written straight into ``out``.
+
+Warp is imported and initialised on the first call, not when :mod:`fastv2c` is imported, with
+its kernel cache in ``$FASTV2C_CACHE/warp`` (default ``~/.cache/fastv2c/warp``). The first call
+on a machine compiles the kernels (on Warp's CPU device through its bundled Clang: about
+a minute here, see docs; on CUDA through NVRTC); later runs load them from the cache.
+
+``check_values=True`` (the default) checks the values of the inputs: boxes and offsets are
+checked on the host before the launch, depth NaN/inf/negative by a flag that the kernel sets,
+read back after it. Both sync a GPU. Pass ``check_values=False`` inside CUDA graph capture or
+``torch.compile``: then only metadata (device, dtype, shape, contiguity) is checked; kernels
+still never read or write outside their arrays, but results for invalid values are undefined.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import _validate as check
+from .spec import (DEFAULT_GRID, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM, Intrinsics, VoxelGrid,
+                   affine_maps, identity_augmentation, pack_affine)
+
+#: Output dtypes the kernels write (bfloat16 through an int16 view of its bits).
+OUT_DTYPES = (torch.uint8, torch.float32, torch.bfloat16)
+DEPTH_DTYPES = (torch.float32, torch.uint16)
+_INT32_MAX = 2**31 - 1
+#: Pixels per thread of the reference-point reduction (fixed, so the summation order is too).
+REFINE_CHUNK = 256
+
+_lock = threading.Lock()
+_kernels = None
+_streams: dict = {}
+
+
+def cache_dir() -> Path:
+    """Where Warp keeps compiled kernels: ``$FASTV2C_CACHE/warp`` or ``~/.cache/fastv2c/warp``."""
+    root = os.environ.get("FASTV2C_CACHE")
+    if root:
+        return Path(root).expanduser() / "warp"
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "fastv2c" / "warp"
+
+
+def kernels():
+    """The kernel module, importing and initialising Warp on first use (cache dir set before ``wp.init``)."""
+    global _kernels
+    if _kernels is None:
+        with _lock:
+            if _kernels is None:
+                import warp as wp
+                if wp.config.kernel_cache_dir is None:  # respect a cache folder the user chose
+                    wp.config.kernel_cache_dir = str(cache_dir())
+                if wp.config.log_level == wp.LOG_INFO:  # no banner or per-module load lines
+                    wp.config.log_level = wp.LOG_WARNING
+                wp.init()
+                from . import _warp_kernels
+                _kernels = _warp_kernels
+    return _kernels
+
+
+def _wp_device_and_stream(device: torch.device):
+    """Warp device for a torch device, and for CUDA the Warp view of torch's current stream."""
+    import warp as wp
+    if device.type == "cpu":
+        return "cpu", None
+    if device.type != "cuda":
+        raise ValueError(f"backend='warp' runs on CPU or CUDA tensors, got device {device}")
+    ts = torch.cuda.current_stream(device)
+    key = (device.index, ts.cuda_stream)
+    stream = _streams.get(key)
+    if stream is None:
+        stream = _streams[key] = wp.stream_from_torch(ts)
+    return stream.device, stream
+
+
+def _wp(t: torch.Tensor, dtype=None):
+    import warp as wp
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+# ---------------------------------------------------------------------------------------- inputs
+
+def _depth_tensor(depth, ndim: int) -> torch.Tensor:
+    """``depth`` as a float32 torch tensor (uint16 widened exactly), dtype/shape/contiguity checked."""
+    if not isinstance(depth, torch.Tensor):
+        arr = check.check_depth("depth", depth)
+        if arr.ndim != ndim:
+            raise ValueError(_depth_shape_message(ndim, arr.shape))
+        return torch.from_numpy(arr.astype(np.float32, copy=False))
+    check.check_tensor("depth", depth, dtypes=DEPTH_DTYPES)
+    if depth.dim() != ndim:
+        raise ValueError(_depth_shape_message(ndim, tuple(depth.shape)))
+    return depth if depth.dtype == torch.float32 else depth.to(torch.float32)
+
+
+def _depth_shape_message(ndim: int, shape) -> str:
+    if ndim == 1:
+        return (f"depth must be the flat concatenation of the crops (1-D), got shape {shape}; "
+                "use voxelize_depth_padded for an (N, H, W) batch")
+    return f"depth must have shape (N, H, W), got {shape}"
+
+
+def _host(name: str, value, device: torch.device):
+    """A per-frame argument as a NumPy array for the host checks; tensors must be on ``device``."""
+    if isinstance(value, torch.Tensor):
+        if value.device != device:
+            raise ValueError(f"{name} is on {value.device} but depth is on {device}; put all inputs on one device")
+        return value.detach().cpu().numpy()
+    return value
+
+
+def _on_device(value, device, dtype) -> torch.Tensor:
+    """Small per-frame array -> contiguous tensor of ``dtype`` on ``device``."""
+    if isinstance(value, torch.Tensor):
+        return value.to(device=device, dtype=dtype).contiguous()
+    return torch.as_tensor(np.ascontiguousarray(value), dtype=dtype).to(device)
+
+
+def _metadata(name: str, value, device, shape) -> None:
+    """The checks that need no values (for ``check_values=False`` on GPU tensors)."""
+    if isinstance(value, torch.Tensor):
+        check.check_tensor(name, value, device=device, shape=shape)
+        if value.dtype == torch.bool or value.is_complex():
+            raise TypeError(f"{name} must be a real numeric tensor, got dtype {value.dtype}")
+    else:
+        check.as_array(name, value, shape=shape)
+
+
+def _affine(refs, aug, n: int, grid: VoxelGrid, device) -> torch.Tensor:
+    """``(N, 12)`` float32 packed maps on ``device``.
+
+    Host arrays go through :func:`spec.affine_maps` (the reference's exact float32 maps); tensors
+    already on a GPU are mapped there by :func:`fastv2c.torch_ops.affine_maps_torch` (same float64
+    formula, no host round trip).
+    """
+    on_gpu = any(isinstance(v, torch.Tensor) and v.device.type != "cpu" for v in (refs, aug))
+    if on_gpu:
+        from .torch_ops import affine_maps_torch, pack_affine_torch
+        refs_t = _on_device(refs, device, torch.float64)
+        aug_t = None if aug is None else _on_device(aug, device, torch.float64)
+        return pack_affine_torch(*affine_maps_torch(refs_t, aug_t, grid))
+    refs = check.as_array("refs", _host("refs", refs, device), dtype=np.float64)
+    aug = identity_augmentation(n) if aug is None else check.as_array("aug", _host("aug", aug, device), dtype=np.float64)
+    return torch.from_numpy(pack_affine(*affine_maps(refs, aug, grid))).to(device)
+
+
+def _per_frame(depth_t, boxes, offsets, refs, aug, check_values: bool, intrinsics: Intrinsics):
+    """Checked boxes (int32), offsets (int32, or None) on the depth's device, and the frame count.
+
+    ``offsets`` and ``refs`` may be ``None`` (padded batches; reference points) and are then skipped.
+    """
+    device = depth_t.device
+    if check_values or device.type == "cpu":
+        boxes_h = check.check_boxes(_host("boxes", boxes, device), None, intrinsics)
+        n = boxes_h.shape[0]
+        offsets_h = None
+        if offsets is not None:
+            offsets_h = check.check_offsets(_host("offsets", offsets, device), boxes_h, depth_t.numel())
+        if refs is not None:
+            check.check_refs(_host("refs", refs, device), n)
+            check.check_aug(_host("aug", aug, device), n)
+        boxes_t = torch.from_numpy(boxes_h.astype(np.int32)).to(device)
+        offsets_t = None if offsets_h is None else torch.from_numpy(offsets_h.astype(np.int32)).to(device)
+        return boxes_t, offsets_t, n
+    _metadata("boxes", boxes, device, (None, 4))
+    n = int((boxes.shape if isinstance(boxes, torch.Tensor) else np.shape(boxes))[0])
+    if offsets is not None:
+        _metadata("offsets", offsets, device, (n + 1,))
+    if refs is not None:
+        _metadata("refs", refs, device, (n, 3))
+    if aug is not None:
+        _metadata("aug", aug, device, (n, 5))
+    boxes_t = _on_device(boxes, device, torch.int32)
+    offsets_t = None if offsets is None else _on_device(offsets, device, torch.int32)
+    return boxes_t, offsets_t, n
+
+
+def _out_dtype(dtype) -> torch.dtype:
+    if isinstance(dtype, torch.dtype):
+        t = dtype
+    elif isinstance(dtype, str) and dtype in ("bfloat16", "bf16"):
+        t = torch.bfloat16
+    else:
+        try:
+            t = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float32): torch.float32}.get(np.dtype(dtype))
+        except TypeError:
+            t = None
+    if t not in OUT_DTYPES:
+        raise TypeError(f"dtype must be uint8, float32 or bfloat16, got {dtype!r}")
+    return t
+
+
+def _out_tensor(out, n: int, grid: VoxelGrid, dtype, device):
+    """``(out tensor, value to return)``: a caller's grid (tensor or NumPy array) checked, or a new one."""
+    g = grid.grid
+    if n * g ** 3 > _INT32_MAX:
+        raise ValueError(f"{n} frames of {g}^3 voxels exceed the 2**31 - 1 cells one launch can address; split the batch")
+    if out is None:
+        t = torch.empty((n, 1, g, g, g), dtype=_out_dtype(dtype), device=device)
+        return t, t
+    given = out
+    if isinstance(out, np.ndarray):
+        if device.type != "cpu":
+            raise ValueError(f"out is a NumPy array but depth is on {device}; pass a tensor on {device}")
+        if not out.flags.writeable:
+            raise ValueError("out must be writeable (it is filled in place)")
+        out = torch.from_numpy(out)
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"out must be a torch.Tensor or numpy.ndarray, got {type(out).__name__}")
+    check.check_tensor("out", out, device=device, dtypes=OUT_DTYPES)
+    if tuple(out.shape) not in ((n, 1, g, g, g), (n, g, g, g)):
+        raise ValueError(f"out must have shape ({n}, 1, {g}, {g}, {g}) or ({n}, {g}, {g}, {g}), got {tuple(out.shape)}")
+    return out, given
+
+
+def _target(out: torch.Tensor):
+    """Flat Warp view of ``out`` and the value of an occupied voxel, per dtype."""
+    import warp as wp
+    flat = out.view(-1)
+    if out.dtype == torch.bfloat16:
+        return _wp(flat.view(torch.int16)), wp.int16(0x3F80), wp.int16
+    if out.dtype == torch.float32:
+        return _wp(flat), wp.float32(1.0), wp.float32
+    return _wp(flat), wp.uint8(1), wp.uint8
+
+
+def _cam(intrinsics: Intrinsics):
+    import warp as wp
+    return wp.vec4(*(float(c) for c in intrinsics.pixel_constants()))
+
+
+def _bad_flag(device) -> torch.Tensor:
+    return torch.full((1,), _INT32_MAX, dtype=torch.int32, device=device)
+
+
+def _raise_bad_depth(flag: torch.Tensor, depth_flat: torch.Tensor, offsets_t) -> None:
+    """Read the kernel's flag (a sync on GPU) and raise the same message as :func:`check_depth_values`."""
+    first = int(flag.item())
+    if first == _INT32_MAX:
+        return
+    where = f"flat index {first}"
+    if offsets_t is not None:
+        offs = offsets_t.cpu().numpy()
+        frame = int(np.searchsorted(offs, first, side="right") - 1)
+        where = f"frame {frame}, pixel {first - int(offs[frame])}"
+    value = float(depth_flat[first].item())
+    raise ValueError(f"depth must hold finite, non-negative depths (0 = no data); found {value} at {where}")
+
+
+# ------------------------------------------------------------------------------------ voxelizers
+
+def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, intrinsics: Intrinsics, flag) -> None:
+    """Zero ``out`` and launch the ragged kernel on checked device tensors (no sync; graph-capturable)."""
+    import warp as wp
+    k = kernels()
+    out.zero_()
+    if depth_t.numel() == 0:
+        return
+    device, stream = _wp_device_and_stream(depth_t.device)
+    target, one, wtype = _target(out)
+    wp.launch(k.RAGGED[wtype], dim=depth_t.numel(), device=device, stream=stream,
+              inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _wp(affine_t), _cam(intrinsics),
+                      boxes_t.shape[0], grid, one, target, _wp(flag)])
+
+
+def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, intrinsics: Intrinsics, flag) -> None:
+    """Zero ``out`` and launch the padded ``(N, H, W)`` kernel (no sync; graph-capturable)."""
+    import warp as wp
+    k = kernels()
+    out.zero_()
+    if depth_t.numel() == 0:
+        return
+    device, stream = _wp_device_and_stream(depth_t.device)
+    target, one, wtype = _target(out)
+    wp.launch(k.PADDED[wtype], dim=tuple(depth_t.shape), device=device, stream=stream,
+              inputs=[_wp(depth_t), _wp(boxes_t), _wp(affine_t), _cam(intrinsics), grid, one, target, _wp(flag)])
+
+
+def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                   intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, check_values: bool = True):
+    """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)`` on ``depth``'s device.
+
+    Args:
+        depth: ``(P,)`` float32 or uint16 tensor/array, the crops row-major and concatenated.
+        boxes: ``(N, 4)`` integer ``(left, top, right, bottom)``; offsets: ``(N + 1,)`` integer.
+        refs: ``(N, 3)`` mm; aug: ``(N, 5)`` ``(scale, theta_rad, tx, ty, tz)`` or ``None``.
+        out: optional ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` uint8/float32/bfloat16 tensor on the
+            same device (or a NumPy array for CPU input), zeroed and filled in place.
+        dtype: dtype of a new ``out``: ``np.uint8``/``np.float32``, or torch uint8/float32/bfloat16.
+        check_values: check values (syncs a GPU); see the module docstring.
+
+    Returns:
+        ``out`` (a new torch tensor when ``out`` is ``None``).
+    """
+    depth_t = _depth_tensor(depth, 1)
+    device = depth_t.device
+    boxes_t, offsets_t, n = _per_frame(depth_t, boxes, offsets, refs, aug, check_values, intrinsics)
+    affine_t = _affine(refs, aug, n, grid, device)
+    out_t, result = _out_tensor(out, n, grid, dtype, device)
+    flag = _bad_flag(device)
+    launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
+    if check_values:
+        _raise_bad_depth(flag, depth_t, offsets_t)
+    return result
+
+
+def _check_padded_boxes(boxes_t: torch.Tensor, shape) -> None:
+    boxes = boxes_t.cpu().numpy()
+    h, w = boxes[:, 3] - boxes[:, 1], boxes[:, 2] - boxes[:, 0]
+    bad = (h > shape[1]) | (w > shape[2])
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"boxes[{i}] = {tuple(int(x) for x in boxes[i])} needs a {h[i]} x {w[i]} crop, "
+                         f"which does not fit the padded depth of shape {tuple(shape[1:])}")
+
+
+def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                          intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, check_values: bool = True):
+    """:func:`voxelize_depth` for a fixed-shape ``(N, H, W)`` batch: crop i is ``depth[i, :h_i, :w_i]``.
+
+    The form for CUDA graphs and ``torch.compile`` (shapes do not depend on the crops); values
+    outside each crop are padding and never read as depth.
+    """
+    depth_t = _depth_tensor(depth, 3)
+    device = depth_t.device
+    boxes_t, _, n = _per_frame(depth_t, boxes, None, refs, aug, check_values, intrinsics)
+    if n != depth_t.shape[0]:
+        raise ValueError(f"boxes must have shape ({depth_t.shape[0]}, 4) for depth of shape {tuple(depth_t.shape)}, "
+                         f"got {tuple(boxes_t.shape)}")
+    if check_values or device.type == "cpu":
+        _check_padded_boxes(boxes_t, depth_t.shape)
+    affine_t = _affine(refs, aug, n, grid, device)
+    out_t, result = _out_tensor(out, n, grid, dtype, device)
+    flag = _bad_flag(device)
+    launch_padded(depth_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
+    if check_values:
+        _raise_bad_depth(flag, depth_t.view(-1), None)
+    return result
+
+
+def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                     intrinsics: Intrinsics = MSRA_INTRINSICS, check_values: bool = True):
+    """Compact grids: per frame the sorted unique int32 linear voxel indices, and int64 offsets ``(N + 1,)``.
+
+    Voxelizes into a uint8 grid on the device and compacts it there (one sync, for the count).
+    """
+    grids = voxelize_depth(depth, boxes, offsets, refs, aug, grid=grid, intrinsics=intrinsics,
+                           dtype=torch.uint8, check_values=check_values)
+    flat = grids.view(grids.shape[0], -1)
+    frame, index = torch.nonzero(flat, as_tuple=True)  # row-major: sorted by frame, then index
+    counts = torch.bincount(frame, minlength=flat.shape[0])
+    index_offsets = torch.zeros(flat.shape[0] + 1, dtype=torch.int64, device=flat.device)
+    index_offsets[1:] = torch.cumsum(counts, 0)
+    return index.to(torch.int32), index_offsets
+
+
+# ----------------------------------------------------------------------------- reference points
+
+def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                     cube_mm: float = DEFAULT_GRID.cube_mm, check_values: bool = True) -> torch.Tensor:
+    """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 tensor, mm.
+
+    Float64 and a fixed reduction (each thread sums ``REFINE_CHUNK`` pixels of one frame in
+    order, then one thread per frame sums its chunks in order), so the result is deterministic.
+    All 1 + ``REFINE_ITERATIONS`` passes are launched; converged frames skip their work.
+    Raises ``ValueError`` naming the frame when a crop has no valid pixel (with
+    ``check_values=False`` that frame's point is NaN instead).
+    """
+    import warp as wp
+    k = kernels()
+    depth_t = _depth_tensor(depth, 1)
+    device = depth_t.device
+    boxes_t, offsets_t, n = _per_frame(depth_t, boxes, offsets, None, None, check_values, intrinsics)
+    if not (np.isfinite(cube_mm) and cube_mm > 0):
+        raise ValueError(f"cube_mm must be a positive finite number, got {cube_mm!r}")
+    refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
+    if n == 0:
+        return refs
+    wdev, stream = _wp_device_and_stream(device)
+    flag = _bad_flag(device)
+    if check_values:
+        wp.launch(k.scan_depth, dim=depth_t.numel(), device=wdev, stream=stream, inputs=[_wp(depth_t), _wp(flag)])
+    sizes = (offsets_t[1:] - offsets_t[:-1]).clamp_min(0)
+    chunk_offsets = torch.zeros(n + 1, dtype=torch.int32, device=device)
+    chunk_offsets[1:] = torch.cumsum((sizes + REFINE_CHUNK - 1) // REFINE_CHUNK, 0)
+    slots = depth_t.numel() // REFINE_CHUNK + n + 1  # an upper bound on the chunks, known without a sync
+    part_sum = torch.empty((slots, 3), dtype=torch.float64, device=device)
+    part_count = torch.empty(slots, dtype=torch.int32, device=device)
+    done = torch.zeros(n, dtype=torch.int32, device=device)
+    empty = _bad_flag(device)
+    refs_w, done_w = _wp(refs, dtype=wp.vec3d), _wp(done)
+    sums_w, counts_w, chunks_w = _wp(part_sum, dtype=wp.vec3d), _wp(part_count), _wp(chunk_offsets)
+    common = [_wp(depth_t), _wp(offsets_t), _wp(boxes_t), chunks_w, _cam(intrinsics), n, REFINE_CHUNK,
+              wp.float64(cube_mm / 2.0)]
+    for step in range(REFINE_ITERATIONS + 1):
+        first = int(step == 0)
+        wp.launch(k.refine_partial, dim=slots, device=wdev, stream=stream,
+                  inputs=common + [first, refs_w, done_w, sums_w, counts_w])
+        wp.launch(k.refine_finish, dim=n, device=wdev, stream=stream,
+                  inputs=[chunks_w, sums_w, counts_w, first, wp.float64(REFINE_TOLERANCE_MM), refs_w, done_w,
+                          _wp(empty)])
+    if check_values:
+        _raise_bad_depth(flag, depth_t, offsets_t)
+        frame = int(empty.item())
+        if frame != _INT32_MAX:
+            raise ValueError(f"reference_points: frame {frame} has no valid (non-zero) depth pixels")
+    return refs
+
+
+# ------------------------------------------------------------------------------- joint transform
+
+def _joint_transform(kernel_name: str, name: str, values, refs, aug, grid: VoxelGrid, check_values: bool):
+    import warp as wp
+    k = kernels()
+    vals = values if isinstance(values, torch.Tensor) else torch.from_numpy(check.as_array(name, values, dtype=np.float64))
+    if vals.dim() != 3 or vals.shape[2] != 3:
+        raise ValueError(f"{name} must have shape (N, J, 3), got {tuple(vals.shape)}")
+    if not vals.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {vals.dtype}")
+    device, n = vals.device, vals.shape[0]
+    vals = vals.detach().to(torch.float64).contiguous()
+    if check_values or device.type == "cpu":
+        if not bool(torch.isfinite(vals).all()):
+            bad = tuple(int(i) for i in torch.nonzero(~torch.isfinite(vals))[0])
+            raise ValueError(f"{name} must be finite; found {float(vals[bad])} at index {bad}")
+        check.check_refs(_host("refs", refs, device), n)
+        check.check_aug(_host("aug", aug, device), n)
+    affine_t = _affine(refs, aug, n, grid, device)
+    result = torch.empty_like(vals)
+    if vals.numel():
+        wdev, stream = _wp_device_and_stream(device)
+        wp.launch(getattr(k, kernel_name), dim=(n, vals.shape[1]), device=wdev, stream=stream,
+                  inputs=[_wp(vals, dtype=wp.vec3d), _wp(affine_t), wp.float64(grid.grid / 2.0),
+                          _wp(result, dtype=wp.vec3d)])
+    return result
+
+
+def joints_to_target(joints, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID, check_values: bool = True):
+    """World joints ``(N, J, 3)`` mm -> normalised targets ``(w - G/2) / (G/2)``, float64 tensor."""
+    return _joint_transform("joints_to_target", "joints", joints, refs, aug, grid, check_values)
+
+
+def target_to_joints(target, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID, check_values: bool = True):
+    """Exact inverse of :func:`joints_to_target`: normalised ``(N, J, 3)`` -> world mm, float64 tensor."""
+    return _joint_transform("target_to_joints", "target", target, refs, aug, grid, check_values)
