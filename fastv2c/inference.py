@@ -1,0 +1,105 @@
+"""The fast inference path of FastV2CNet: BatchNorm folded into the convs, bf16, channels_last_3d,
+``torch.compile`` and CUDA graphs, each optional so the benchmarks can measure every step.
+
+None of these change what the network computes beyond rounding: ``tests/test_inference.py``
+checks the fast path against the eager fp32 model in mm.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """A copy of ``model`` (eval mode) with every Conv3d/ConvTranspose3d -> BatchNorm3d pair fused.
+
+    Works on ``nn.Sequential`` children anywhere in the module tree (FastV2CNet's layout);
+    the folded BatchNorm is replaced by ``nn.Identity``.
+    """
+    model = copy.deepcopy(model).eval()
+    for module in model.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = list(module._modules.keys())
+        for a, b in zip(names, names[1:]):
+            conv, bn = module._modules[a], module._modules[b]
+            if isinstance(bn, nn.BatchNorm3d) and isinstance(conv, (nn.Conv3d, nn.ConvTranspose3d)):
+                module._modules[a] = fuse_conv_bn_eval(conv, bn, transpose=isinstance(conv, nn.ConvTranspose3d))
+                module._modules[b] = nn.Identity()
+    return model
+
+
+class FastPredictor:
+    """Wraps a trained FastV2CNet for fast batched inference.
+
+    Args:
+        model: a FastV2CNet (any mode; a folded copy is made, the original is untouched).
+        device: where to run.
+        dtype: ``torch.float32`` or ``torch.bfloat16`` (weights and activations).
+        channels_last: use ``torch.channels_last_3d`` memory format.
+        fold_bn: fold BatchNorm into the convolutions.
+        compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"``.
+        cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
+
+    ``predictor(x)`` takes ``(N, 1, G, G, G)`` occupancy on ``device`` (any float/uint8 dtype)
+    and returns float32 ``(N, F, 3)`` normalised coordinates.
+    """
+
+    def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
+                 fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False):
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        self.device = torch.device(device)
+        if cuda_graph and self.device.type != "cuda":
+            raise ValueError("cuda_graph=True needs a CUDA device")
+        net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
+        self.grid = getattr(model, "grid", None)
+        self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
+        self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
+        self.dtype = dtype
+        self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
+        self.cuda_graph = cuda_graph
+        self._graphs: dict[tuple, tuple] = {}
+
+    def _prepare(self, x: torch.Tensor) -> torch.Tensor:
+        return x.to(self.device, dtype=self.dtype, non_blocking=True).contiguous(memory_format=self.memory_format)
+
+    @torch.inference_mode()
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.cuda_graph:
+            return self.forward(self._prepare(x)).float()
+        key = tuple(x.shape)
+        if key not in self._graphs:
+            self._graphs[key] = self._capture(x)
+        graph, static_in, static_out = self._graphs[key]
+        static_in.copy_(self._prepare(x))
+        graph.replay()
+        return static_out.float().clone()
+
+    def _capture(self, x: torch.Tensor):
+        static_in = self._prepare(x).clone()
+        stream = torch.cuda.Stream(self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(stream):
+            for _ in range(3):  # warm-up: cuDNN picks its algorithms outside the capture
+                self.forward(static_in)
+        torch.cuda.current_stream(self.device).wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            static_out = self.forward(static_in)
+        return graph, static_in, static_out
+
+
+def flops_per_frame(model: nn.Module, grid: int | None = None) -> int:
+    """Forward FLOPs of one frame, counted by torch's FLOP counter on the CPU (2 per MAC)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    grid = grid or model.grid
+    net = copy.deepcopy(model).cpu().eval()
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        net(torch.zeros(1, 1, grid, grid, grid))
+    return int(counter.get_total_flops())
