@@ -1,0 +1,157 @@
+"""FastV2CNet forward time per frame: the eager fp32 baseline, then each inference step added.
+
+Rows (each measured in the same run against the eager baseline of the same batch):
+eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + CUDA graph; and
+``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time.
+
+    python bench/bench_inference.py --out DIR            # on the GPU machine
+    python bench/bench_inference.py --quick --device cpu  # smoke run here
+
+Inputs are real voxelized MSRA-like frames (several sets, rotated, so no run hits a cached input).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from fastv2c import spec  # noqa: E402
+from fastv2c.inference import FastPredictor, flops_per_frame  # noqa: E402
+from fastv2c.model import FastV2CNet  # noqa: E402
+from fastv2c.testing import msra_like_batch  # noqa: E402
+
+#: Dense peak rates of the cards this project is lent (TFLOP/s, SXM datasheets).
+PEAK_TFLOPS = {"H100": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0},
+               "H200": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0}}
+
+
+def card_name(device: torch.device) -> str:
+    if device.type != "cuda":
+        return platform.processor() or "cpu"
+    return torch.cuda.get_device_name(device)
+
+
+def peak_for(card: str, precision: str) -> float | None:
+    for key, rates in PEAK_TFLOPS.items():
+        if key in card:
+            return rates[precision]
+    return None
+
+
+def real_inputs(batch: int, grid: int, sets: int, device) -> list[torch.Tensor]:
+    """``sets`` different batches of voxelized MSRA-like frames (C++ voxelizer if built, else NumPy)."""
+    from fastv2c.voxelize import voxelize_depth
+    try:
+        import fastv2c._cpp  # noqa: F401
+        backend = "cpp"
+    except ImportError:
+        backend = "numpy"
+    g = spec.VoxelGrid(grid=grid)
+    frames = msra_like_batch(batch * sets, seed=7)
+    aug = spec.augmentation_params(0, 0, np.arange(frames.n))
+    grids = voxelize_depth(frames.depth, frames.boxes, frames.offsets, frames.refs, aug, grid=g,
+                           dtype=np.float32, backend=backend)
+    t = torch.from_numpy(grids).to(device)
+    return [t[i * batch:(i + 1) * batch] for i in range(sets)]
+
+
+def time_per_batch(fn, inputs, device, warmup: int, repeats: int) -> float:
+    """Median seconds of ``fn(x)`` over rotating inputs, synchronised (CUDA events on GPU)."""
+    for i in range(warmup):
+        fn(inputs[i % len(inputs)])
+    times = []
+    for i in range(repeats):
+        x = inputs[i % len(inputs)]
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn(x)
+            end.record()
+            end.synchronize()
+            times.append(start.elapsed_time(end) / 1e3)
+        else:
+            t0 = time.perf_counter()
+            fn(x)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=None, help="folder for inference.json")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--batches", default="1,4,64,256")
+    ap.add_argument("--grid", type=int, default=88)
+    ap.add_argument("--quick", action="store_true", help="tiny smoke run (small grid, batches 1,4)")
+    ap.add_argument("--no-compile", action="store_true")
+    args = ap.parse_args()
+    device = torch.device(args.device)
+    if args.quick:
+        args.grid, args.batches = min(args.grid, 24), "1,4"
+    batches = [int(b) for b in args.batches.split(",")]
+    warmup, repeats = (2, 5) if args.quick else (10, 50)
+    torch.manual_seed(0)
+    model = FastV2CNet(grid=args.grid).eval()
+    flops = flops_per_frame(model)
+    card = card_name(device)
+    steps = [
+        ("eager fp32", dict(fold_bn=False)),
+        ("+ folded BN", dict(fold_bn=True)),
+        ("+ bf16", dict(fold_bn=True, dtype=torch.bfloat16)),
+        ("+ channels_last_3d", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True)),
+    ]
+    if device.type == "cuda":
+        steps.append(("+ CUDA graph", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cuda_graph=True)))
+    rows = []
+    for batch in batches:
+        inputs = real_inputs(batch, args.grid, 3, device)
+        base = None
+        variants = list(steps)
+        if batch == 64 and not args.no_compile and device.type == "cuda":
+            variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16,
+                                                                 channels_last=True, compile_mode="max-autotune")))
+        for name, opts in variants:
+            pred = FastPredictor(model, device=device, **opts)
+            t0 = time.perf_counter()
+            pred(inputs[0])
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            first_call = time.perf_counter() - t0
+            sec = time_per_batch(pred, inputs, device, warmup, repeats)
+            base = sec if base is None else base
+            precision = "bf16" if opts.get("dtype") == torch.bfloat16 else (
+                "tf32" if device.type == "cuda" and torch.backends.cudnn.allow_tf32 else "fp32")
+            tflops = flops * batch / sec / 1e12
+            peak = peak_for(card, precision)
+            row = dict(batch=batch, variant=name, precision=precision, ms_per_batch=sec * 1e3,
+                       ms_per_frame=sec * 1e3 / batch, speedup_vs_eager=base / sec, tflops=tflops,
+                       peak_fraction=(tflops / peak) if peak else None)
+            if "compile" in name:
+                row["compile_s"] = first_call
+            rows.append(row)
+            print(f"batch {batch:4d}  {name:28s} {row['ms_per_frame']:9.4f} ms/frame  x{row['speedup_vs_eager']:5.2f}"
+                  f"  {tflops:7.1f} TFLOP/s" + (f"  {100 * row['peak_fraction']:5.1f}% of {precision} peak" if peak else "")
+                  + (f"  (compile {first_call:.0f} s)" if "compile" in name else ""), flush=True)
+            del pred
+    result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
+                  cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
+                  repeats=repeats, rows=rows)
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "inference.json"), "w") as f:
+            json.dump(result, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
