@@ -1,0 +1,307 @@
+"""``fastv2c preprocess DATA_DIR STORE``: pack an MSRA-format tree into a :mod:`~fastv2c.data.store`.
+
+Two phases, both resumable:
+
+1. Worker processes (one sequence each, all cores) read and check every frame once, compute
+   its centre-of-mass reference point, and write a chunk folder ``STORE.partial/chunks/S_GG``
+   (built under a temp name, then renamed: a chunk is either complete or absent).
+2. The main process joins the chunks in the data set's order into the store's arrays, writes
+   the manifest last, drops the chunks and renames ``STORE.partial`` to ``STORE``.
+
+Killed at any point, a rerun skips the finished chunks and redoes the rest; the result is
+byte-identical to an uninterrupted run (the manifest's ``created`` time is the first start's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
+from . import msra
+from .msra_format import GESTURES, NUM_JOINTS, SUBJECTS
+from .store import FORMAT, MANIFEST, VERSION, partial_path, save_npy_atomic, write_json_atomic
+
+JOB = "job.json"
+CHUNKS = "chunks"
+_CHUNK_ARRAYS = ("depth", "boxes", "joints", "frame", "refs_com")
+
+
+def resolve_backend(backend: str) -> str:
+    """``"auto"`` -> ``"cpp"`` when the C++ core is built, else ``"numpy"``."""
+    if backend not in ("auto", "cpp", "numpy"):
+        raise ValueError(f"backend must be 'auto', 'cpp' or 'numpy', got {backend!r}")
+    if backend != "auto":
+        return backend
+    try:
+        import fastv2c._cpp  # noqa: F401
+        return "cpp"
+    except ImportError:
+        return "numpy"
+
+
+def as_store_depth(depth: np.ndarray) -> np.ndarray:
+    """uint16 when every depth is a whole millimetre in [0, 65535] (exact), else float32 unchanged."""
+    if depth.size == 0 or (np.all(depth == np.floor(depth)) and float(depth.max()) <= 65535.0):
+        return depth.astype(np.uint16)
+    return depth.astype(np.float32)
+
+
+def _chunk_name(seq: msra.Sequence) -> str:
+    return f"{seq.subject}_{seq.gesture:02d}"
+
+
+def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backend: str,
+                     intrinsics: Intrinsics, cube_mm: float) -> dict:
+    """Phase 1 for one sequence: read, check, reference points, write the chunk. Returns its meta."""
+    from ..voxelize import reference_points
+
+    data = msra.read_sequence(seq, skip_bad, intrinsics)
+    depth = data.depth
+    bad = list(data.bad)
+    keep = np.ones(len(data), dtype=bool)
+    if len(data):
+        hand = np.add.reduceat((depth > 0).astype(np.int64), data.offsets[:-1])
+        keep = hand > 0
+        if not keep.all():
+            empty = [str(seq.path / f"{int(data.frame[i]):06d}_depth.bin") for i in np.flatnonzero(~keep)]
+            if not skip_bad:
+                raise ValueError(f"{empty[0]}: the crop has no hand pixels (every depth is 0)")
+            bad += [f"{p}: the crop has no hand pixels (every depth is 0)" for p in empty]
+    if not keep.all():
+        sizes = np.diff(data.offsets)[keep]
+        pieces = [depth[data.offsets[i]:data.offsets[i + 1]] for i in np.flatnonzero(keep)]
+        depth = np.concatenate(pieces) if pieces else np.zeros(0, np.float32)
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    else:
+        offsets = data.offsets
+    boxes, joints, frame = data.boxes[keep], data.joints[keep], data.frame[keep]
+    stored = as_store_depth(depth)
+    if boxes.shape[0]:
+        # One thread per worker process: the processes already use every core.
+        refs = reference_points(stored, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=backend,
+                                threads=1)
+    else:
+        refs = np.zeros((0, 3), np.float64)
+    meta = {"name": _chunk_name(seq), "subject": seq.subject, "gesture": seq.gesture, "frames": int(boxes.shape[0]),
+            "count": data.count, "pixels": int(stored.size), "depth_dtype": stored.dtype.name, "bad": bad,
+            "raw_bytes": int(boxes.shape[0] * 24 + 4 * stored.size)}
+    final = Path(chunk_root) / meta["name"]
+    tmp = Path(chunk_root) / f"{meta['name']}.tmp{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for name, arr in zip(_CHUNK_ARRAYS, (stored, boxes, joints, frame, refs)):
+        np.save(tmp / f"{name}.npy", np.ascontiguousarray(arr), allow_pickle=False)
+    (tmp / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
+    if final.exists():  # a racing duplicate: keep one
+        shutil.rmtree(tmp)
+    else:
+        os.rename(tmp, final)
+    return meta
+
+
+def _job_spec(data_dir: Path, centers, skip_bad: bool, backend: str, intrinsics: Intrinsics, cube_mm: float) -> dict:
+    return {"format": FORMAT, "version": VERSION, "source": str(data_dir.resolve()),
+            "centers": None if centers is None else str(Path(centers).resolve()), "skip_bad": bool(skip_bad),
+            "ref_backend": backend, "intrinsics": asdict(intrinsics), "cube_mm": float(cube_mm)}
+
+
+def _start_job(partial: Path, spec: dict) -> dict:
+    """Create or resume ``STORE.partial``; a partial store of a different job is an error."""
+    job_path = partial / JOB
+    if job_path.is_file():
+        job = json.loads(job_path.read_text(encoding="utf-8"))
+        if job.get("spec") != spec:
+            raise ValueError(f"{partial} holds an unfinished run with different settings "
+                             f"({job.get('spec')}); delete it or rerun with the same arguments")
+        return job
+    partial.mkdir(parents=True, exist_ok=True)
+    job = {"spec": spec, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "fastv2c": __version__}
+    write_json_atomic(job_path, job)
+    return job
+
+
+def _workers(workers) -> int:
+    if workers is None:
+        return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    return workers
+
+
+def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, progress: bool) -> dict:
+    """Phase 2: chunks -> store arrays, manifest last."""
+    from tqdm import tqdm
+
+    chunk_root = partial / CHUNKS
+    metas = [json.loads((chunk_root / _chunk_name(s) / "meta.json").read_text(encoding="utf-8")) for s in seqs]
+    n = sum(m["frames"] for m in metas)
+    p = sum(m["pixels"] for m in metas)
+    dtype = np.uint16 if all(m["depth_dtype"] == "uint16" for m in metas) else np.float32
+    depth = np.lib.format.open_memmap(partial / "depth.npy", mode="w+", dtype=dtype, shape=(p,))
+    parts = {k: [] for k in ("boxes", "joints", "frame", "refs_com")}
+    sizes = []
+    pos = 0
+    for meta in tqdm(metas, desc="assemble", unit="seq", disable=not progress, file=sys.stderr):
+        folder = chunk_root / meta["name"]
+        chunk = np.load(folder / "depth.npy", mmap_mode="r")
+        depth[pos:pos + chunk.size] = chunk  # uint16 -> float32 is exact
+        pos += chunk.size
+        boxes = np.load(folder / "boxes.npy")
+        sizes.append((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))
+        for k in parts:
+            parts[k].append(np.load(folder / f"{k}.npy"))
+        parts["boxes"][-1] = boxes
+    depth.flush()
+    del depth
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.concatenate(sizes) if sizes else np.zeros(0, np.int64), out=offsets[1:])
+    counts = [m["frames"] for m in metas]
+    arrays = {
+        "offsets": offsets,
+        "boxes": np.concatenate(parts["boxes"]).astype(np.int64).reshape(n, 4),
+        "joints": np.concatenate(parts["joints"]).astype(np.float32).reshape(n, NUM_JOINTS, 3),
+        "subject": np.repeat(np.array([m["subject"] for m in metas], np.int16), counts),
+        "gesture": np.repeat(np.array([m["gesture"] for m in metas], np.int16), counts),
+        "frame": np.concatenate(parts["frame"]).astype(np.int32),
+        "refs_com": np.concatenate(parts["refs_com"]).astype(np.float64).reshape(n, 3),
+    }
+    sources = {"com": {"file": "refs_com.npy", "invalid": 0,
+                       "note": f"centre of mass refined in the cube (NOTES §3), backend {job['spec']['ref_backend']}"}}
+    if centers is not None:
+        full, folds = centers
+        seq_counts = np.array([m["count"] for m in metas], np.int64)
+        starts = np.concatenate([[0], np.cumsum(seq_counts)[:-1]])
+        rows = np.concatenate([starts[i] + parts["frame"][i].astype(np.int64) for i in range(len(metas))]) \
+            if metas else np.zeros(0, np.int64)
+        for name, arr in [("centers", full)] + [(f"centers_fold{k}", f) for k, f in sorted(folds.items())]:
+            arrays[f"refs_{name}"] = np.ascontiguousarray(arr[rows])
+            sources[name] = {"file": f"refs_{name}.npy", "invalid": int(np.isnan(arr[rows]).any(axis=1).sum()),
+                             "note": f"center files from {job['spec']['centers']}"
+                                     + (f" (fold {name[12:]}: train + test files)" if name != "centers" else "")}
+    for name, arr in arrays.items():
+        np.save(partial / f"{name}.npy", arr, allow_pickle=False)
+    bad = [msg for m in metas for msg in m["bad"]]
+    files = {name: {"shape": list(arr.shape), "dtype": arr.dtype.name} for name, arr in arrays.items()}
+    files["depth"] = {"shape": [p], "dtype": np.dtype(dtype).name}
+    return {
+        "format": FORMAT, "version": VERSION, "fastv2c": job["fastv2c"], "created": job["created"],
+        "frames": n, "pixels": p, "depth_dtype": np.dtype(dtype).name,
+        "intrinsics": job["spec"]["intrinsics"], "cube_mm": job["spec"]["cube_mm"],
+        "ref_sources": sources, "source": job["spec"]["source"], "skip_bad": job["spec"]["skip_bad"],
+        "subjects": list(SUBJECTS), "gestures": list(GESTURES),
+        "frames_per_subject": [int(x) for x in np.bincount(arrays["subject"], minlength=len(SUBJECTS))],
+        "skipped": len(bad), "skipped_items": bad[:1000], "raw_bin_bytes": sum(m["raw_bytes"] for m in metas),
+        "files": files,
+    }
+
+
+def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers: int | None = None,
+               backend: str = "auto", overwrite: bool = False, max_sequences: int | None = None,
+               progress: bool = True, intrinsics: Intrinsics = MSRA_INTRINSICS, cube_mm: float = CUBE_MM):
+    """Build the store ``store`` from the MSRA tree ``data_dir``; returns its path.
+
+    ``max_sequences`` stops after that many sequences of phase 1 and returns ``None`` (the
+    partial store stays; a rerun resumes): a hook for tests and for splitting long jobs.
+    """
+    from tqdm import tqdm
+
+    data_dir, store = Path(data_dir), Path(store)
+    if (store / MANIFEST).is_file():
+        if not overwrite:
+            raise FileExistsError(f"store {store} already exists; pass --overwrite to rebuild it")
+        shutil.rmtree(store)
+    elif store.exists():
+        raise FileExistsError(f"{store} exists and is not a store; remove it or pick another STORE path")
+    backend = resolve_backend(backend)
+    n_workers = _workers(workers)
+    seqs = msra.sequences(data_dir)
+    counts = np.array([msra.joint_count(s) for s in seqs], dtype=np.int64)
+    center_data = None
+    if centers is not None:
+        center_data = msra.read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
+    partial = partial_path(store)
+    job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm))
+    if (partial / MANIFEST).is_file():  # killed between the manifest and the rename
+        shutil.rmtree(partial / CHUNKS, ignore_errors=True)
+        os.rename(partial, store)
+        return store
+    chunk_root = partial / CHUNKS
+    chunk_root.mkdir(exist_ok=True)
+    todo = [(s, int(c)) for s, c in zip(seqs, counts) if not (chunk_root / _chunk_name(s)).is_dir()]
+    stop = max_sequences is not None and max_sequences < len(todo)
+    if max_sequences is not None:
+        todo = todo[:max(0, int(max_sequences))]
+    bar = tqdm(total=sum(c for _, c in todo), desc="preprocess", unit="frame", disable=not progress,
+               file=sys.stderr, smoothing=0.1)
+    args = (str(chunk_root), skip_bad, backend, intrinsics, cube_mm)
+    if n_workers == 1 or len(todo) <= 1:
+        for seq, c in todo:
+            process_sequence(seq, *args)
+            bar.update(c)
+    else:
+        with ProcessPoolExecutor(max_workers=min(n_workers, len(todo))) as pool:
+            futures = {pool.submit(process_sequence, seq, *args): c for seq, c in todo}
+            try:
+                for fut in as_completed(futures):
+                    fut.result()
+                    bar.update(futures[fut])
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+    bar.close()
+    if stop:
+        return None
+    manifest = _assemble(partial, seqs, job, center_data, progress)
+    write_json_atomic(partial / MANIFEST, manifest)
+    shutil.rmtree(chunk_root)
+    os.replace(partial / JOB, partial / "job.done.json")
+    os.rename(partial, store)
+    return store
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data_dir", metavar="DATA_DIR", help="MSRA-format tree (P0..P8/<gesture>/)")
+    parser.add_argument("store", metavar="STORE", help="output store folder (built in STORE.partial, then renamed)")
+    parser.add_argument("--centers", metavar="PATH", default=None,
+                        help="V2V-PoseNet-style center files: a folder with center_test_{k}_refined.txt "
+                             "(and optionally center_train_{k}_refined.txt), or one file with a line per frame")
+    parser.add_argument("--skip-bad", action="store_true", help="log and skip bad frames instead of stopping")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    parser.add_argument("--backend", choices=("auto", "cpp", "numpy"), default="auto",
+                        help="reference-point back end (default: cpp when built)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    parser.add_argument("--max-sequences", type=int, default=None,
+                        help="stop after this many sequences (the partial store resumes on the next run)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    start = time.perf_counter()
+    try:
+        out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
+                         workers=args.workers, backend=args.backend, overwrite=args.overwrite,
+                         max_sequences=args.max_sequences, progress=not args.quiet)
+    except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
+        print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
+        return 2
+    if out is None:
+        print(f"stopped after --max-sequences {args.max_sequences}; rerun to continue "
+              f"({partial_path(args.store)})", file=sys.stderr)
+        return 3
+    manifest = json.loads((Path(out) / MANIFEST).read_text(encoding="utf-8"))
+    print(f"wrote {out}: {manifest['frames']} frames, {manifest['pixels']} pixels ({manifest['depth_dtype']}), "
+          f"{manifest['skipped']} skipped, {time.perf_counter() - start:.1f} s")
+    return 0

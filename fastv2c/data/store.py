@@ -1,0 +1,254 @@
+"""The packed, memory-mappable frame store that ``fastv2c preprocess`` writes.
+
+Layout: a folder of ``.npy`` files plus ``manifest.json`` (written last)::
+
+    depth.npy     (P,)       uint16 mm when every depth is a whole millimetre, else float32
+    offsets.npy   (N + 1,)   int64, crop i is depth[offsets[i]:offsets[i + 1]]
+    boxes.npy     (N, 4)     int64 (left, top, right, bottom), half-open
+    joints.npy    (N, 21, 3) float32 mm, camera coordinates, z positive
+    subject.npy   (N,)       int16 0..8
+    gesture.npy   (N,)       int16 index into GESTURES
+    frame.npy     (N,)       int32 frame number within its sequence
+    refs_<name>.npy (N, 3)   float64 mm, one file per reference source ("com", "centers", ...);
+                             NaN rows mark frames a source calls invalid
+
+Frames are in the data set's order (subject, gesture, frame number). A store is written to
+``STORE.partial/`` and renamed to ``STORE`` at the end, so a folder without a manifest is never
+taken for a complete store. Opening maps the files read-only: reading a frame copies nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..spec import Intrinsics
+from .msra_format import GESTURES, NUM_JOINTS, SUBJECTS
+
+FORMAT = "fastv2c-store"
+VERSION = 1
+MANIFEST = "manifest.json"
+ARRAYS = ("depth", "offsets", "boxes", "joints", "subject", "gesture", "frame")
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def partial_path(path) -> Path:
+    """Where a store is built before its final rename."""
+    path = Path(path)
+    return path.with_name(path.name + ".partial")
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """Write JSON to a temp file, fsync, rename over ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(obj, f, indent=1, sort_keys=True)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_npy_atomic(path: Path, array: np.ndarray) -> None:
+    """``np.save`` to a temp name, then rename (a reader never sees half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, np.ascontiguousarray(array), allow_pickle=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def refs_file(name: str) -> str:
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise ValueError(f"reference source name must be 1-64 characters of letters, digits, '_', '-', '.', "
+                         f"starting with a letter or digit; got {name!r}")
+    return f"refs_{name}.npy"
+
+
+def _load(path: Path, name: str, shape: tuple, dtype) -> np.ndarray:
+    file = path / f"{name}.npy" if not name.endswith(".npy") else path / name
+    if not file.is_file():
+        raise FileNotFoundError(f"store {path}: missing {file.name} (the manifest lists it)")
+    try:
+        arr = np.load(file, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"store {path}: {file.name} is unreadable or truncated: {exc}") from None
+    if arr.shape != tuple(shape) or arr.dtype != np.dtype(dtype):
+        raise ValueError(f"store {path}: {file.name} has shape {arr.shape} dtype {arr.dtype}, "
+                         f"the manifest says {tuple(shape)} {np.dtype(dtype)}")
+    return arr
+
+
+class FrameStore:
+    """Read-only, memory-mapped view of a preprocessed store. Open with :meth:`open`.
+
+    Attributes: ``depth`` (P,) uint16 or float32, ``offsets`` (N+1,) int64, ``boxes`` (N, 4) int64,
+    ``joints`` (N, 21, 3) float32, ``refs`` (N, 3) float64 (the chosen ``ref_source``),
+    ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32, ``intrinsics``, ``cube_mm``,
+    ``manifest`` (dict), ``path``.
+    """
+
+    def __init__(self, path: Path, manifest: dict, refs: str):
+        self.path = path
+        self.manifest = manifest
+        n, p = int(manifest["frames"]), int(manifest["pixels"])
+        shapes = {"depth": ((p,), manifest["depth_dtype"]), "offsets": ((n + 1,), np.int64),
+                  "boxes": ((n, 4), np.int64), "joints": ((n, NUM_JOINTS, 3), np.float32),
+                  "subject": ((n,), np.int16), "gesture": ((n,), np.int16), "frame": ((n,), np.int32)}
+        for name, (shape, dtype) in shapes.items():
+            setattr(self, name, _load(path, name, shape, dtype))
+        if self.offsets[0] != 0 or self.offsets[-1] != p:
+            raise ValueError(f"store {path}: offsets.npy must run from 0 to {p} (the pixel count), "
+                             f"got {int(self.offsets[0])} .. {int(self.offsets[-1])}")
+        self.intrinsics = Intrinsics(**manifest["intrinsics"])
+        self.cube_mm = float(manifest["cube_mm"])
+        sources = manifest["ref_sources"]
+        if refs not in sources:
+            raise ValueError(f"store {path} has no reference source {refs!r}; it has {sorted(sources)}")
+        self.ref_source = refs
+        self.refs = _load(path, sources[refs]["file"], (n, 3), np.float64)
+
+    @classmethod
+    def open(cls, path, refs: str = "com") -> "FrameStore":
+        """Open a complete store; FileNotFoundError/ValueError say what is missing or wrong."""
+        path = Path(path)
+        manifest_path = path / MANIFEST
+        if not manifest_path.is_file():
+            hint = ""
+            if partial_path(path).exists():
+                hint = f"; {partial_path(path)} is an unfinished run: rerun `fastv2c preprocess` to finish it"
+            if path.is_dir():
+                raise FileNotFoundError(f"{path} is not a complete store: no {MANIFEST}{hint}")
+            raise FileNotFoundError(f"store {path} not found{hint}")
+        try:
+            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{manifest_path}: not valid JSON: {exc}") from None
+        if manifest.get("format") != FORMAT:
+            raise ValueError(f"{manifest_path}: not a fastv2c store (format {manifest.get('format')!r})")
+        if manifest.get("version") != VERSION:
+            raise ValueError(f"{manifest_path}: store format version {manifest.get('version')!r}, this fastv2c "
+                             f"reads version {VERSION}; rerun `fastv2c preprocess`")
+        return cls(path, manifest, refs)
+
+    # Pickled (e.g. into DataLoader workers) as a path, re-mapped on the other side.
+    def __getstate__(self):
+        return {"path": str(self.path), "refs": self.ref_source}
+
+    def __setstate__(self, state):
+        other = FrameStore.open(state["path"], refs=state["refs"])
+        self.__dict__.update(other.__dict__)
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+    def __repr__(self) -> str:
+        return (f"FrameStore({str(self.path)!r}, frames={len(self)}, depth={self.depth.dtype}, "
+                f"refs={self.ref_source!r})")
+
+    @property
+    def ref_sources(self) -> list[str]:
+        return sorted(self.manifest["ref_sources"])
+
+    def with_refs(self, refs: str) -> "FrameStore":
+        """The same store with another reference source."""
+        return FrameStore(self.path, self.manifest, refs)
+
+    def crop(self, i: int) -> np.ndarray:
+        """Frame ``i``'s depth crop, ``(bottom - top, right - left)``: a read-only view, no copy."""
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"frame index {i} out of range for a store of {n} frames")
+        i = int(i) % n
+        left, top, right, bottom = self.boxes[i]
+        return self.depth[self.offsets[i]:self.offsets[i + 1]].reshape(bottom - top, right - left)
+
+    def check_indices(self, indices) -> np.ndarray:
+        idx = np.asarray(indices)
+        if idx.ndim != 1 or not (np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
+            raise TypeError(f"indices must be a 1-D integer array, got shape {idx.shape} dtype {idx.dtype}")
+        idx = idx.astype(np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"indices must lie in [0, {len(self)}), got {int(idx.min())} .. {int(idx.max())}")
+        return idx
+
+    def gather(self, indices) -> dict:
+        """A ragged batch of frames ``indices`` (copied out of the map, in the given order).
+
+        Returns numpy arrays: ``index`` (B,) int64, ``depth`` (P_b,) store dtype (crops concatenated),
+        ``offsets`` (B + 1,) int64, ``boxes`` (B, 4) int64, ``refs`` (B, 3) float64, ``joints``
+        (B, 21, 3) float32.
+        """
+        idx = self.check_indices(indices)
+        starts, ends = self.offsets[idx], self.offsets[idx + 1]
+        offsets = np.zeros(idx.size + 1, dtype=np.int64)
+        np.cumsum(ends - starts, out=offsets[1:])
+        depth = np.empty(int(offsets[-1]), dtype=self.depth.dtype)
+        for k in range(idx.size):  # one memcpy per frame, never per pixel
+            depth[offsets[k]:offsets[k + 1]] = self.depth[starts[k]:ends[k]]
+        return {"index": idx, "depth": depth, "offsets": offsets, "boxes": np.array(self.boxes[idx]),
+                "refs": np.array(self.refs[idx]), "joints": np.array(self.joints[idx])}
+
+    def split(self, test_subject: int) -> tuple[np.ndarray, np.ndarray]:
+        """Leave-one-subject-out: ``(train_indices, test_indices)`` int64, each in store order."""
+        return splits(self, test_subject=test_subject)
+
+    def valid(self) -> np.ndarray:
+        """(N,) bool: frames whose reference point (of this source) is not NaN ('invalid')."""
+        return np.all(np.isfinite(self.refs), axis=1)
+
+    def save_refs(self, name: str, refs, note: str = "") -> None:
+        """Store an alternative reference-point array (e.g. LocalizationNet refs of one fold).
+
+        ``refs`` (N, 3) float64 mm, NaN rows allowed (invalid frames). Written atomically (temp +
+        rename), the manifest updated last, so a reader sees the old or the new state, never half.
+        """
+        file = refs_file(name)
+        arr = np.asarray(refs, dtype=np.float64)
+        if arr.shape != (len(self), 3):
+            raise ValueError(f"refs must have shape ({len(self)}, 3), got {arr.shape}")
+        rows_nan = np.isnan(arr).any(axis=1)
+        if np.any(np.isnan(arr[rows_nan]).sum(axis=1) != 3) or np.any(np.isinf(arr)):
+            raise ValueError("refs must be finite (a frame may be all NaN to mark it invalid)")
+        save_npy_atomic(self.path / file, arr)
+        manifest = json.loads((self.path / MANIFEST).read_text(encoding="utf-8"))
+        manifest["ref_sources"][name] = {"file": file, "note": str(note), "invalid": int(rows_nan.sum())}
+        write_json_atomic(self.path / MANIFEST, manifest)
+        self.manifest = manifest
+
+
+def splits(store_or_n_subjects, test_subject: int | None = None, valid_only: bool = False):
+    """Leave-one-subject-out splits.
+
+    Given a :class:`FrameStore`: ``(train_indices, test_indices)`` int64 arrays for ``test_subject``
+    (``valid_only`` drops frames whose reference point is NaN). Given a number of subjects:
+    ``(train_subjects, [test_subject])``. With ``test_subject=None``: the list of all folds.
+    """
+    if isinstance(store_or_n_subjects, (int, np.integer)) and not isinstance(store_or_n_subjects, bool):
+        n = int(store_or_n_subjects)
+        if n < 2:
+            raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {n}")
+        subjects = np.arange(n)
+        keep = None
+    elif isinstance(store_or_n_subjects, FrameStore):
+        n = len(SUBJECTS)
+        subjects = np.asarray(store_or_n_subjects.subject)
+        keep = store_or_n_subjects.valid() if valid_only else None
+    else:
+        raise TypeError(f"splits takes a FrameStore or a number of subjects, got {type(store_or_n_subjects).__name__}")
+    if test_subject is None:
+        return [splits(store_or_n_subjects, k, valid_only) for k in range(n)]
+    if isinstance(test_subject, bool) or not isinstance(test_subject, (int, np.integer)) or not 0 <= test_subject < n:
+        raise ValueError(f"test_subject must be an integer in [0, {n}), got {test_subject!r}")
+    is_test = subjects == test_subject
+    if keep is None:
+        keep = np.ones(subjects.shape, dtype=bool)
+    return np.flatnonzero(~is_test & keep).astype(np.int64), np.flatnonzero(is_test & keep).astype(np.int64)
+
+
+__all__ = ["FrameStore", "splits", "partial_path", "GESTURES", "SUBJECTS", "FORMAT", "VERSION"]

@@ -1,0 +1,156 @@
+"""`fastv2c preprocess`: what it stores, that it resumes byte for byte after a stop or a SIGKILL, its errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fastv2c.cli import main
+from fastv2c.data.msra import read_msra
+from fastv2c.data.preprocess import CHUNKS, preprocess
+from fastv2c.data.store import FrameStore, partial_path
+from fastv2c.reference import reference_points
+from test_msra_reader import write_tree
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    return write_tree(tmp_path_factory.mktemp("pre") / "MSRA", frames=3, seed=11)
+
+
+@pytest.fixture(scope="module")
+def baseline(tree, tmp_path_factory):
+    """An uninterrupted run with two worker processes."""
+    return preprocess(tree, tmp_path_factory.mktemp("base") / "store", workers=2, progress=False)
+
+
+def assert_same_store(a: Path, b: Path):
+    names = sorted(p.name for p in a.iterdir())
+    assert names == sorted(p.name for p in b.iterdir())
+    for name in names:
+        if name.endswith(".npy"):
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    ma, mb = (json.loads((p / "manifest.json").read_text()) for p in (a, b))
+    for m in (ma, mb):
+        m.pop("created")
+        m.pop("source")
+        for src in m["ref_sources"].values():
+            src.pop("note", None)
+    assert ma == mb
+
+
+def test_contents(tree, baseline):
+    data = read_msra(tree)
+    s = FrameStore.open(baseline)
+    np.testing.assert_array_equal(s.depth, data.depth)
+    np.testing.assert_array_equal(s.offsets, data.offsets)
+    np.testing.assert_array_equal(s.boxes, data.boxes)
+    np.testing.assert_array_equal(s.gesture, data.gesture)
+    ref = reference_points(data.depth, data.boxes, data.offsets)
+    np.testing.assert_allclose(s.refs, ref, rtol=0, atol=1e-9)
+    assert s.manifest["raw_bin_bytes"] == sum(p.stat().st_size for p in tree.rglob("*_depth.bin"))
+    assert not partial_path(baseline).exists()
+    assert s.manifest["skipped"] == 0 and s.manifest["frames_per_subject"] == [51] * 9
+
+
+def test_stop_and_resume_is_byte_identical(tree, baseline, tmp_path):
+    out = tmp_path / "store"
+    assert preprocess(tree, out, workers=2, max_sequences=40, progress=False) is None
+    assert not out.exists() and len(list((partial_path(out) / CHUNKS).iterdir())) == 40
+    with pytest.raises(FileNotFoundError, match="unfinished run"):
+        FrameStore.open(out)
+    assert preprocess(tree, out, workers=1, max_sequences=70, progress=False) is None
+    assert preprocess(tree, out, workers=2, progress=False) == out
+    assert_same_store(out, baseline)
+
+
+def test_sigkill_then_resume_is_byte_identical(tree, baseline, tmp_path):
+    out = tmp_path / "store"
+    # A child that sleeps 20 ms a sequence, so the kill lands partway through phase 1.
+    code = ("import sys, time; import fastv2c.data.preprocess as p; f = p.process_sequence;"
+            "p.process_sequence = lambda *a: (time.sleep(0.02), f(*a))[1];"
+            f"p.preprocess({str(tree)!r}, {str(out)!r}, workers=1, progress=False)")
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=REPO)
+    chunks = partial_path(out) / CHUNKS
+    deadline = time.time() + 60
+    while time.time() < deadline and child.poll() is None:
+        if chunks.is_dir() and len([c for c in chunks.iterdir() if "tmp" not in c.name]) >= 30:
+            break
+        time.sleep(0.01)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    assert child.returncode == -signal.SIGKILL
+    assert not out.exists() and partial_path(out).is_dir()
+    done = len([c for c in chunks.iterdir() if "tmp" not in c.name])
+    assert 30 <= done < 153
+    assert preprocess(tree, out, progress=False) == out
+    assert_same_store(out, baseline)
+
+
+def test_numpy_backend_gives_the_same_refs(tree, baseline, tmp_path):
+    s = FrameStore.open(preprocess(tree, tmp_path / "store", workers=1, backend="numpy", progress=False))
+    np.testing.assert_allclose(s.refs, FrameStore.open(baseline).refs, rtol=0, atol=1e-9)
+
+
+def test_existing_store_and_other_job(tree, baseline, tmp_path):
+    with pytest.raises(FileExistsError, match="already exists"):
+        preprocess(tree, baseline, progress=False)
+    out = tmp_path / "store"
+    preprocess(tree, out, max_sequences=2, progress=False)
+    with pytest.raises(ValueError, match="different settings"):
+        preprocess(tree, out, skip_bad=True, progress=False)
+
+
+def test_bad_frame_error_and_skip(tmp_path):
+    root = write_tree(tmp_path / "MSRA", frames=2, seed=2)
+    path = root / "P6" / "RP" / "000001_depth.bin"
+    path.write_bytes(path.read_bytes()[:-8])
+    with pytest.raises(ValueError, match=r"P6[/\\]RP[/\\]000001_depth.bin: truncated"):
+        preprocess(root, tmp_path / "a", workers=2, progress=False)
+    s = FrameStore.open(preprocess(root, tmp_path / "b", skip_bad=True, workers=2, progress=False))
+    assert len(s) == 9 * 17 * 2 - 1 and s.manifest["skipped"] == 1 and "000001_depth.bin" in s.manifest["skipped_items"][0]
+    # an all-zero crop is refused too (it has no reference point)
+    empty = root / "P0" / "1" / "000000_depth.bin"
+    raw = bytearray(empty.read_bytes())
+    raw[24:] = bytes(len(raw) - 24)
+    empty.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="no hand pixels"):
+        preprocess(root, tmp_path / "c", workers=1, progress=False)
+
+
+def test_centers(tree, tmp_path):
+    data = read_msra(tree)
+    counts = np.bincount(data.subject, minlength=9)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    refs = reference_points(data.depth, data.boxes, data.offsets) + 2.0
+    folder = tmp_path / "center"
+    folder.mkdir()
+    for k in range(9):
+        lines = [f"{x!r} {y!r} {z!r}" for x, y, z in refs[starts[k]:starts[k + 1]].tolist()]
+        if k == 1:
+            lines[0] = "invalid"
+        (folder / f"center_test_{k}_refined.txt").write_text("\n".join(lines) + "\n")
+    rc = main(["preprocess", str(tree), str(tmp_path / "store"), "--centers", str(folder), "--quiet"])
+    assert rc == 0
+    s = FrameStore.open(tmp_path / "store", refs="centers")
+    expect = refs.copy()
+    expect[starts[1]] = np.nan
+    np.testing.assert_array_equal(s.refs, expect)
+    assert s.manifest["ref_sources"]["centers"]["invalid"] == 1
+    (folder / "center_test_8_refined.txt").write_text("1 2 300\n")
+    rc = main(["preprocess", str(tree), str(tmp_path / "store2"), "--centers", str(folder), "--quiet"])
+    assert rc == 2  # count mismatch, reported before any work starts
+    assert not partial_path(tmp_path / "store2").exists()
+
+
+def test_cli_missing_folder(tmp_path, capsys):
+    assert main(["preprocess", str(tmp_path / "nope"), str(tmp_path / "store"), "--quiet"]) == 2
+    assert "not a folder" in capsys.readouterr().err
