@@ -1,0 +1,127 @@
+"""FastV2CNet: the architecture of NOTES §1 (parameter count, shapes, init, shared dense head) and the integral head."""
+
+import numpy as np
+import pytest
+import torch
+
+from fastv2c.model import FastV2CNet, parameter_count, soft_argmax3d
+
+torch.set_num_threads(2)
+
+
+def test_parameter_count_at_88_is_the_papers():
+    model = FastV2CNet(88)
+    count = parameter_count(model)
+    print(f"FastV2CNet(88, dense) parameters: {count:,}; integral head: {parameter_count(FastV2CNet(88, head='integral')):,}")
+    # Counted by hand from NOTES §1: convs/BN 512,453 + dense (10648*44+44) + (44*11+11) + (11*3+3).
+    assert count == 512_453 + 468_556 + 495 + 36 == 981_540
+    dense = [m for m in model.head if isinstance(m, torch.nn.Linear)]
+    assert [tuple(m.weight.shape) for m in dense] == [(44, 10648), (11, 44), (3, 11)]
+    assert sum(isinstance(m, torch.nn.Conv3d) and m.kernel_size in ((3, 3, 3),) for m in model.modules()) == 10
+    assert 4.0e6 > count * 4 > 3.8e6  # about 4 MB in float32, not the paper's 42 MB
+
+
+@pytest.mark.parametrize("grid,head", [(16, "dense"), (24, "dense"), (24, "integral"), (32, "integral")])
+def test_output_shape(grid, head):
+    model = FastV2CNet(grid, head=head).eval()
+    x = (torch.rand(3, 1, grid, grid, grid) > 0.97).float()
+    with torch.no_grad():
+        y = model(x)
+    assert y.shape == (3, 21, 3) and y.dtype == torch.float32 and torch.isfinite(y).all()
+
+
+def test_init_is_normal_0005_with_zero_biases():
+    torch.manual_seed(0)
+    model = FastV2CNet(24)
+    weights = torch.cat([m.weight.reshape(-1) for m in model.modules()
+                         if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear))])
+    assert abs(weights.std().item() - 0.005) < 2e-4 and abs(weights.mean().item()) < 1e-4
+    for m in model.modules():
+        if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear)):
+            assert torch.count_nonzero(m.bias) == 0
+        if isinstance(m, torch.nn.BatchNorm3d):
+            assert torch.all(m.weight == 1) and torch.all(m.bias == 0)
+
+
+def test_dense_head_weights_are_shared_across_joints():
+    model = FastV2CNet(16).eval()
+    for p in model.head.parameters():  # make the head non-trivial
+        torch.nn.init.normal_(p, 0, 0.3)
+    v = torch.randn(1, 1, 64).expand(1, 21, 64).contiguous()
+    out = model.head(v)
+    assert torch.allclose(out, out[:, :1].expand_as(out))
+    # and permuting the joints' feature maps permutes the outputs the same way
+    v = torch.randn(2, 21, 64)
+    perm = torch.randperm(21)
+    assert torch.allclose(model.head(v)[:, perm], model.head(v[:, perm]), atol=1e-6)
+
+
+def test_integral_head_axis_order_and_coordinates():
+    g = 32
+    side = g // 4
+    coords = ((torch.arange(side) + 0.5) * 4 - g / 2) / (g / 2)
+    vol = torch.full((1, 2, side, side, side), -60.0)
+    vol[0, 0, 1, 5, 7] = 60.0  # (iz, iy, ix) = (1, 5, 7)
+    vol[0, 1, 6, 0, 2] = 60.0
+    out = soft_argmax3d(vol, coords)
+    expect = torch.tensor([[coords[7], coords[5], coords[1]], [coords[2], coords[0], coords[6]]])
+    assert torch.allclose(out[0], expect, atol=1e-5)
+    # a uniform volume averages to the grid centre
+    assert torch.allclose(soft_argmax3d(torch.zeros(1, 1, side, side, side), coords), torch.zeros(1, 1, 3), atol=1e-6)
+
+
+def test_integral_head_cell_centre_matches_the_target_of_that_cell():
+    # the (G/4)-map voxel c covers G-grid coordinates [4c, 4c + 4); its centre's target is the head's coordinate
+    from fastv2c.reference import joints_to_target, target_to_joints
+    from fastv2c.spec import VoxelGrid
+    g = VoxelGrid(grid=24)
+    model = FastV2CNet(24, head="integral")
+    refs = np.array([[10.0, -20.0, 300.0]])
+    for c in (0, 3, 5):
+        y = np.full((1, 1, 3), model.coords[c].item())
+        mm = target_to_joints(y, refs, grid=g)
+        w = joints_to_target(mm, refs, grid=g)[0, 0] * 12 + 12
+        assert np.allclose(w, (c + 0.5) * 4, atol=1e-4)
+
+
+def test_channels_last_matches_contiguous():
+    torch.manual_seed(1)
+    model = FastV2CNet(16).eval()
+    x = (torch.rand(2, 1, 16, 16, 16) > 0.9).float()
+    with torch.no_grad():
+        a = model(x)
+        b = model.to(memory_format=torch.channels_last_3d)(x.contiguous(memory_format=torch.channels_last_3d))
+    assert torch.allclose(a, b, atol=1e-6, rtol=1e-4)
+
+
+def test_dropout_only_in_train_mode():
+    model = FastV2CNet(16)
+    x = (torch.rand(2, 1, 16, 16, 16) > 0.9).float()
+    model.eval()
+    with torch.no_grad():
+        assert torch.equal(model(x), model(x))
+    model.train()
+    for p in model.head.parameters():
+        torch.nn.init.normal_(p, 0, 0.3)
+    torch.manual_seed(0)
+    a = model(x)
+    b = model(x)
+    assert not torch.equal(a, b)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(grid=20), "multiple of 8"), (dict(grid=0), "multiple of 8"), (dict(grid=24.0), "multiple of 8"),
+    (dict(grid=24, head="mlp"), "head must be one of"), (dict(grid=24, joints=0), "joints"),
+    (dict(grid=24, dropout=1.0), "dropout"),
+])
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        FastV2CNet(**kwargs)
+
+
+def test_wrong_input_shape_names_the_expected_shape():
+    model = FastV2CNet(16)
+    with pytest.raises(ValueError, match=r"\(N, 1, 16, 16, 16\)"):
+        model(torch.zeros(1, 1, 24, 24, 24))
+    with pytest.raises(ValueError, match="expects input"):
+        model(torch.zeros(1, 16, 16, 16))
