@@ -235,9 +235,12 @@ def _target(out: torch.Tensor):
     return _wp(flat), wp.uint8(1), wp.uint8
 
 
-def _cam(intrinsics: Intrinsics):
+def _cam(cam):
+    """``vec4(cx, cy, ifx, ify)`` from an :class:`Intrinsics` or its four float32 pixel constants."""
     import warp as wp
-    return wp.vec4(*(float(c) for c in intrinsics.pixel_constants()))
+    if isinstance(cam, Intrinsics):
+        cam = cam.pixel_constants()
+    return wp.vec4(*(float(c) for c in cam))
 
 
 def _bad_flag(device) -> torch.Tensor:
@@ -260,8 +263,13 @@ def _raise_bad_depth(flag: torch.Tensor, depth_flat: torch.Tensor, offsets_t) ->
 
 # ------------------------------------------------------------------------------------ voxelizers
 
-def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, intrinsics: Intrinsics, flag) -> None:
-    """Zero ``out`` and launch the ragged kernel on checked device tensors (no sync; graph-capturable)."""
+def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
+    """Zero ``out`` and launch the ragged kernel on checked device tensors (no sync; graph-capturable).
+
+    ``depth_t`` float32 ``(P,)``, ``offsets_t`` int32 ``(N + 1,)``, ``boxes_t`` int32 ``(N, 4)``,
+    ``affine_t`` float32 ``(N, 12)``, ``cam`` the four floats of :meth:`Intrinsics.pixel_constants`,
+    ``flag`` int32 ``(1,)`` preset to ``2**31 - 1`` (lowered to the first bad pixel's index).
+    """
     import warp as wp
     k = kernels()
     out.zero_()
@@ -270,12 +278,12 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, intrins
     device, stream = _wp_device_and_stream(depth_t.device)
     target, one, wtype = _target(out)
     wp.launch(k.RAGGED[wtype], dim=depth_t.numel(), device=device, stream=stream,
-              inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _wp(affine_t), _cam(intrinsics),
+              inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _wp(affine_t), _cam(cam),
                       boxes_t.shape[0], grid, one, target, _wp(flag)])
 
 
-def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, intrinsics: Intrinsics, flag) -> None:
-    """Zero ``out`` and launch the padded ``(N, H, W)`` kernel (no sync; graph-capturable)."""
+def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
+    """Zero ``out`` and launch the padded kernel, ``depth_t`` float32 ``(N, H, W)`` (no sync; graph-capturable)."""
     import warp as wp
     k = kernels()
     out.zero_()
@@ -284,7 +292,7 @@ def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, intrinsics: Intrin
     device, stream = _wp_device_and_stream(depth_t.device)
     target, one, wtype = _target(out)
     wp.launch(k.PADDED[wtype], dim=tuple(depth_t.shape), device=device, stream=stream,
-              inputs=[_wp(depth_t), _wp(boxes_t), _wp(affine_t), _cam(intrinsics), grid, one, target, _wp(flag)])
+              inputs=[_wp(depth_t), _wp(boxes_t), _wp(affine_t), _cam(cam), grid, one, target, _wp(flag)])
 
 
 def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,

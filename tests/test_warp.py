@@ -1,0 +1,361 @@
+"""backend="warp" against the NumPy reference, on Warp's CPU device always and on CUDA when present."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import assert_grids_near
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fastv2c import _warp, reference
+from fastv2c import voxelize as dispatcher
+from fastv2c.spec import VoxelGrid, augmentation_params
+from fastv2c.testing import msra_like_batch
+
+G88 = VoxelGrid()
+SMALL = VoxelGrid(cube_mm=200.0, grid=16, margin=2)
+
+
+def _cuda_reason():
+    if not torch.cuda.is_available():
+        return "torch.cuda.is_available() is False (no CUDA device or a CPU-only torch)"
+    import warp as wp
+    _warp.kernels()
+    if not wp.is_cuda_available():
+        return "torch sees CUDA but Warp does not (no driver for Warp)"
+    return None
+
+
+@pytest.fixture(params=["cpu", "cuda"], scope="module")
+def device(request):
+    if request.param == "cuda":
+        reason = _cuda_reason()
+        if reason:
+            print(f"skipping warp-cuda: {reason}")
+            pytest.skip(f"warp-cuda: {reason}")
+    return torch.device(request.param)
+
+
+def _grid_np(out):
+    return out.float().cpu().numpy() if isinstance(out, torch.Tensor) else np.asarray(out, np.float32)
+
+
+def _run(batch, aug, grid, device, dtype=torch.uint8, **kw):
+    depth = torch.from_numpy(batch.depth).to(device)
+    return _warp.voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, aug, grid=grid, dtype=dtype, **kw)
+
+
+def _check(out, batch, aug, grid, **kw):
+    expected = reference.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=grid)
+    assert_grids_near(_grid_np(out), expected, batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid, **kw)
+    return expected
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return msra_like_batch(5, seed=3)
+
+
+@pytest.fixture(scope="module")
+def aug(batch):
+    return augmentation_params(7, 1, np.arange(batch.n))
+
+
+# ------------------------------------------------------------------------------------- voxelizer
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.float32, torch.bfloat16])
+def test_msra_like_augmented_matches_reference(device, batch, aug, dtype):
+    out = _run(batch, aug, G88, device, dtype)
+    assert out.shape == (batch.n, 1, 88, 88, 88) and out.dtype == dtype and out.device.type == device.type
+    expected = _check(out, batch, aug, G88)
+    assert expected.sum() > 10_000  # the batch really occupies voxels
+    values = torch.unique(out.float()).cpu().tolist()
+    assert values == [0.0, 1.0]
+
+
+def test_identity_and_uint16_depth(device, batch):
+    b16 = msra_like_batch(3, seed=9, dtype=np.uint16)
+    out = _warp.voxelize_depth(torch.from_numpy(b16.depth.astype(np.int32)).to(torch.uint16).to(device),
+                               b16.boxes, b16.offsets, b16.refs, None, grid=G88)
+    _check(out, b16, None, G88)
+
+
+def test_padded_equals_ragged(device, batch, aug):
+    hmax = int((batch.boxes[:, 3] - batch.boxes[:, 1]).max())
+    wmax = int((batch.boxes[:, 2] - batch.boxes[:, 0]).max())
+    padded = np.full((batch.n, hmax, wmax), np.nan, np.float32)  # NaN padding must never be read
+    for i in range(batch.n):
+        crop = batch.crop(i)
+        padded[i, :crop.shape[0], :crop.shape[1]] = crop
+    out = _warp.voxelize_depth_padded(torch.from_numpy(padded).to(device), torch.from_numpy(batch.boxes).to(device),
+                                      torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device),
+                                      grid=G88, dtype=torch.float32)
+    ragged = _run(batch, aug, G88, device, torch.float32)
+    if device.type == "cpu":
+        assert torch.equal(out, ragged)
+    _check(out, batch, aug, G88)
+
+
+def test_out_reused_and_numpy_out(batch, aug):
+    out = np.full((batch.n, 88, 88, 88), 7, np.uint8)  # stale values must be cleared
+    got = _warp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, out, grid=G88)
+    assert got is out
+    _check(out, batch, aug, G88)
+
+
+def test_dispatcher_routes_to_warp(batch, aug):
+    out = dispatcher.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88, backend="warp")
+    assert isinstance(out, torch.Tensor)
+    _check(out, batch, aug, G88)
+    idx, offs = dispatcher.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88,
+                                            backend="warp")
+    ridx, roffs = reference.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88)
+    assert idx.dtype == torch.int32 and offs.dtype == torch.int64
+    np.testing.assert_array_equal(offs.numpy(), roffs)
+    np.testing.assert_array_equal(idx.numpy(), ridx)
+
+
+def _face_frame():
+    """One 6 x 8 crop whose pixels land on and around voxel faces and the grid's edges (grid 8)."""
+    depth = np.array([
+        [300, 300, 0, 250, 350, 300.5, 299.5, 1e-3],
+        [100, 400, 500, 300, 300, 0, 1e6, 3e38],
+        [225, 275, 325, 375, 200, 300, 300, 300],
+        [300.0001, 299.9999, 312.5, 287.5, 300, 300, 300, 300],
+        [0, 0, 0, 0, 0, 0, 0, 1],
+        [300, 300, 300, 300, 300, 300, 300, 300],
+    ], dtype=np.float32)
+    box = np.array([[156, 117, 164, 123]], dtype=np.int64)  # around the principal point
+    return depth, box
+
+
+@pytest.mark.parametrize("aug_row", [(1, 0, 0, 0, 0), (1, 0, 0.5, -0.5, 0.25), (1.25, np.pi / 2, 0, 0, 0), (0.5, 0.3, 3, -3, 1)])
+def test_faces_and_edges(device, aug_row):
+    depth, box = _face_frame()
+    grid = VoxelGrid(cube_mm=200.0, grid=8, margin=0)
+    refs = np.array([[0.0, 0.0, 300.0]])
+    aug = np.array([aug_row], dtype=np.float64)
+    flat = depth.reshape(-1)
+    offsets = np.array([0, flat.size])
+    out = _warp.voxelize_depth(torch.from_numpy(flat).to(device), box, offsets, refs, aug, grid=grid)
+    expected = reference.voxelize_depth(flat, box, offsets, refs, aug, grid=grid)
+    assert_grids_near(_grid_np(out), expected, flat, box, offsets, refs, aug, grid, max_fraction=None)
+
+
+def test_empty_frames_and_empty_batch(device):
+    depth = np.zeros(12, np.float32)
+    boxes = np.array([[0, 0, 3, 2], [10, 10, 12, 13]])
+    out = _warp.voxelize_depth(torch.from_numpy(depth).to(device), boxes, [0, 6, 12], np.zeros((2, 3)), grid=SMALL)
+    assert out.shape == (2, 1, 16, 16, 16) and int(out.sum()) == 0
+    none = _warp.voxelize_depth(torch.zeros(0, device=device), np.zeros((0, 4), np.int64), [0], np.zeros((0, 3)),
+                                grid=SMALL)
+    assert none.shape == (0, 1, 16, 16, 16)
+
+
+@st.composite
+def ragged_batches(draw):
+    n = draw(st.integers(1, 4))
+    g = draw(st.integers(1, 12))
+    crops, boxes = [], []
+    for _ in range(n):
+        h, w = draw(st.integers(1, 9)), draw(st.integers(1, 9))
+        left, top = draw(st.integers(0, 320 - w)), draw(st.integers(0, 240 - h))
+        values = draw(st.lists(st.one_of(st.just(0.0), st.floats(150, 600, width=32), st.integers(150, 600).map(float)),
+                               min_size=h * w, max_size=h * w))
+        crops.append(np.array(values, np.float32))
+        boxes.append([left, top, left + w, top + h])
+    depth = np.concatenate(crops)
+    offsets = np.concatenate([[0], np.cumsum([c.size for c in crops])])
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    refs = np.stack([rng.uniform(-150, 150, n), rng.uniform(-150, 150, n), rng.uniform(200, 500, n)], axis=1)
+    aug = np.stack([rng.uniform(0.5, 1.5, n), rng.uniform(-np.pi, np.pi, n), *rng.uniform(-3, 3, (3, n))], axis=1)
+    cube = draw(st.sampled_from([100.0, 200.0, 400.0]))
+    return depth, np.array(boxes, np.int64), offsets, refs, aug, VoxelGrid(cube_mm=cube, grid=g, margin=2)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ragged_batches())
+def test_hypothesis_small_grids(device, case):
+    depth, boxes, offsets, refs, aug, grid = case
+    out = _warp.voxelize_depth(torch.from_numpy(depth).to(device), boxes, offsets, refs, aug, grid=grid)
+    expected = reference.voxelize_depth(depth, boxes, offsets, refs, aug, grid=grid)
+    assert_grids_near(_grid_np(out), expected, depth, boxes, offsets, refs, aug, grid, max_fraction=None)
+
+
+# ----------------------------------------------------------------------------- reference points
+
+def test_reference_points_match_reference(device, batch):
+    depth = torch.from_numpy(batch.depth).to(device)
+    got = _warp.reference_points(depth, batch.boxes, batch.offsets)
+    expected = reference.reference_points(batch.depth, batch.boxes, batch.offsets)
+    assert got.dtype == torch.float64 and got.shape == (batch.n, 3)
+    np.testing.assert_allclose(got.cpu().numpy(), expected, rtol=0, atol=1e-3)
+    again = _warp.reference_points(depth, batch.boxes, batch.offsets)
+    assert torch.equal(got, again)  # a fixed reduction order: bit-identical runs
+
+
+def test_reference_points_cube_refinement(device):
+    """A far outlier moves the plain mean; the cube iterations must drop it as the reference does."""
+    depth = np.full((10, 10), 300.0, np.float32)
+    depth[0, 0] = 900.0
+    depth[9, 9] = 0.0
+    boxes = np.array([[100, 100, 110, 110]])
+    offsets = [0, 100]
+    got = _warp.reference_points(torch.from_numpy(depth.reshape(-1)).to(device), boxes, offsets, cube_mm=150.0)
+    expected = reference.reference_points(depth.reshape(-1), boxes, offsets, cube_mm=150.0)
+    np.testing.assert_allclose(got.cpu().numpy(), expected, atol=1e-3)
+    assert abs(expected[0, 2] - 300.0) < 1e-6  # the outlier really was dropped
+
+
+def test_reference_points_empty_frame_raises(device):
+    depth = torch.zeros(8, device=device)
+    depth[:4] = 300.0
+    with pytest.raises(ValueError, match="frame 1 has no valid"):
+        _warp.reference_points(depth, [[0, 0, 2, 2], [5, 5, 7, 7]], [0, 4, 8])
+    unchecked = _warp.reference_points(depth, [[0, 0, 2, 2], [5, 5, 7, 7]], [0, 4, 8], check_values=False)
+    assert torch.isnan(unchecked[1]).all() and torch.isfinite(unchecked[0]).all()
+
+
+# ------------------------------------------------------------------------------ joint transform
+
+def test_joint_transform_and_inverse(device, batch, aug):
+    rng = np.random.default_rng(5)
+    joints = batch.refs[:, None, :] + rng.normal(0, 40, (batch.n, 21, 3))
+    target = _warp.joints_to_target(torch.from_numpy(joints).to(device), batch.refs, aug)
+    np.testing.assert_allclose(target.cpu().numpy(), reference.joints_to_target(joints, batch.refs, aug), atol=1e-4, rtol=0)
+    back = _warp.target_to_joints(target, batch.refs, aug)
+    np.testing.assert_allclose(back.cpu().numpy(), joints, atol=1e-6, rtol=0)
+
+
+# ------------------------------------------------------------------------------------ bad input
+
+def test_bad_depth_values_name_the_pixel(device, batch):
+    depth = torch.from_numpy(batch.depth.copy()).to(device)
+    bad = int(batch.offsets[2]) + 17
+    for value in (float("nan"), float("inf"), -1.0):
+        d = depth.clone()
+        d[bad] = value
+        with pytest.raises(ValueError, match=r"frame 2, pixel 17"):
+            _warp.voxelize_depth(d, batch.boxes, batch.offsets, batch.refs, grid=SMALL)
+        with pytest.raises(ValueError, match=r"frame 2, pixel 17"):
+            _warp.reference_points(d, batch.boxes, batch.offsets)
+
+
+def test_check_values_false_skips_bad_pixels(device, batch):
+    depth = batch.depth.copy()
+    depth[5] = np.nan
+    out = _warp.voxelize_depth(torch.from_numpy(depth).to(device), batch.boxes, batch.offsets, batch.refs, grid=SMALL,
+                               check_values=False)
+    depth[5] = 0
+    expected = reference.voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL)
+    assert_grids_near(_grid_np(out), expected, depth, batch.boxes, batch.offsets, batch.refs, None, SMALL)
+
+
+def test_bad_arguments(batch):
+    d = torch.from_numpy(batch.depth)
+    args = (batch.boxes, batch.offsets, batch.refs)
+    with pytest.raises(TypeError, match="depth must"):
+        _warp.voxelize_depth(d.to(torch.int32), *args)
+    with pytest.raises(TypeError, match="depth must"):
+        _warp.voxelize_depth(batch.depth.astype(np.int64), *args)
+    with pytest.raises(ValueError, match="flat concatenation"):
+        _warp.voxelize_depth(d[None], *args)
+    with pytest.raises(ValueError, match="contiguous"):
+        _warp.voxelize_depth(torch.stack([d, d], 1)[:, 0], *args)
+    with pytest.raises(ValueError, match="put all inputs on one device"):
+        _warp.voxelize_depth(d, torch.from_numpy(batch.boxes).to("meta"), batch.offsets, batch.refs)
+    with pytest.raises(ValueError, match="offsets"):
+        _warp.voxelize_depth(d, batch.boxes, batch.offsets + 1, batch.refs)
+    with pytest.raises(ValueError, match="offsets"):
+        _warp.voxelize_depth(d, batch.boxes, batch.offsets[:-1], batch.refs)
+    with pytest.raises(ValueError, match="boxes"):
+        _warp.voxelize_depth(d, batch.boxes[:, :3], batch.offsets, batch.refs)
+    refs = batch.refs.copy()
+    refs[1, 2] = np.nan
+    with pytest.raises(ValueError, match="refs must be finite"):
+        _warp.voxelize_depth(d, batch.boxes, batch.offsets, refs)
+    with pytest.raises(ValueError, match="aug"):
+        _warp.voxelize_depth(d, *args, np.ones((batch.n, 4)))
+    with pytest.raises(TypeError, match="dtype must be"):
+        _warp.voxelize_depth(d, *args, dtype=np.int64)
+    with pytest.raises(TypeError, match="out must"):
+        _warp.voxelize_depth(d, *args, out=torch.zeros((batch.n, 1, 16, 16, 16), dtype=torch.int64), grid=SMALL)
+    with pytest.raises(ValueError, match="out must have shape"):
+        _warp.voxelize_depth(d, *args, out=torch.zeros((batch.n, 1, 8, 16, 16), dtype=torch.uint8), grid=SMALL)
+    with pytest.raises(ValueError, match="does not fit the padded depth"):
+        _warp.voxelize_depth_padded(torch.zeros((batch.n, 10, 10)), batch.boxes, batch.refs, grid=SMALL)
+    with pytest.raises(ValueError, match="joints must have shape"):
+        _warp.joints_to_target(np.zeros((batch.n, 21)), batch.refs)
+    with pytest.raises(ValueError, match="joints must be finite"):
+        _warp.joints_to_target(np.full((batch.n, 2, 3), np.nan), batch.refs)
+
+
+# --------------------------------------------------------------------------------- import / GPU
+
+def test_import_does_not_load_warp():
+    code = ("import sys, fastv2c, fastv2c.voxelize, fastv2c.torch_ops; "
+            "assert 'warp' not in sys.modules, 'warp imported eagerly'")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_cache_dir_follows_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("FASTV2C_CACHE", str(tmp_path))
+    assert _warp.cache_dir() == tmp_path / "warp"
+
+
+def _cuda_only(device):
+    if device.type != "cuda":
+        pytest.skip("CUDA-only behaviour (streams, graphs, unchecked garbage on the GPU)")
+
+
+def test_cuda_side_stream_and_graph_capture(device, batch, aug):
+    _cuda_only(device)
+    hmax = int((batch.boxes[:, 3] - batch.boxes[:, 1]).max())
+    wmax = int((batch.boxes[:, 2] - batch.boxes[:, 0]).max())
+    padded = torch.zeros((batch.n, hmax, wmax), device=device)
+    for i in range(batch.n):
+        crop = torch.from_numpy(batch.crop(i))
+        padded[i, :crop.shape[0], :crop.shape[1]] = crop
+    boxes = torch.from_numpy(batch.boxes).to(device)
+    refs, augt = torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device)
+    expected = _run(batch, aug, G88, device, torch.float32)
+    out = torch.empty((batch.n, 1, 88, 88, 88), device=device)
+    side = torch.cuda.Stream()
+    with torch.cuda.stream(side):
+        _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)
+    torch.cuda.current_stream().wait_stream(side)
+    assert torch.equal(out, expected)
+    out.fill_(5)
+    graph = torch.cuda.CUDAGraph()
+    _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)  # warm-up
+    with torch.cuda.graph(graph):
+        _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)
+    out.fill_(5)
+    graph.replay()
+    torch.cuda.synchronize()
+    assert torch.equal(out, expected)
+
+
+def test_cuda_unchecked_garbage_does_not_crash(device, batch):
+    _cuda_only(device)
+    depth = torch.from_numpy(batch.depth).to(device)
+    boxes = torch.from_numpy(batch.boxes).to(device)
+    boxes[1] = torch.tensor([300, 200, 5, 7])  # inverted box
+    offsets = torch.from_numpy(batch.offsets).to(device)
+    offsets[2] = 10**9  # far past the end
+    refs = torch.from_numpy(batch.refs).to(device)
+    _warp.voxelize_depth(depth, boxes, offsets, refs, grid=G88, check_values=False)
+    _warp.reference_points(depth, boxes, offsets, check_values=False)
+    torch.cuda.synchronize()  # an out-of-bounds access would surface here
+
+
+def test_near_face_check_catches_a_wrong_voxel(batch, aug):
+    """The tolerance of assert_grids_near is narrow: one voxel flipped far from any face fails it."""
+    expected = reference.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88)
+    wrong = expected.copy()
+    wrong[0, 0, 0, 0, 0] ^= 1
+    with pytest.raises(AssertionError, match="no pixel lies within"):
+        assert_grids_near(wrong, expected, batch.depth, batch.boxes, batch.offsets, batch.refs, aug, G88)
