@@ -1,0 +1,191 @@
+"""Training batches from a :class:`~fastv2c.data.store.FrameStore`: a torch IterableDataset of whole batches.
+
+The frame order of an epoch is a pure function of ``(seed, epoch)``: a permutation of the given
+indices, cut to a multiple of ``world_size * batch_size`` (``drop_last``) or padded by wrapping
+to a multiple of ``world_size`` (otherwise), then dealt to the ranks as ``order[rank::world_size]``
+and cut into batches. So DDP ranks see disjoint frames that together cover the epoch, every rank
+gets the same number of batches, and the order never depends on worker count.
+
+Each batch holds what the voxelizer needs (ragged crops, boxes, refs), the spec's augmentation
+rows for ``(seed, epoch, frame index)``, the normalised targets under exactly that augmentation,
+and, with ``voxelize="cpu"``, the occupancy grids made in the loader worker by the C++ core.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from ..reference import joints_to_target
+from ..spec import DEFAULT_GRID, PAPER_AUGMENTATION, AugmentRanges, VoxelGrid, augmentation_params
+from .store import FrameStore
+
+log = logging.getLogger(__name__)
+
+_TORCH_DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.float16): torch.float16,
+                 np.dtype(np.uint8): torch.uint8}
+
+
+def _torch_dtype(dtype) -> torch.dtype:
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    try:
+        return _TORCH_DTYPES[np.dtype(dtype)]
+    except (TypeError, KeyError):
+        raise TypeError(f"dtype must be a torch dtype (e.g. torch.float32) or float32/float16/uint8, got {dtype!r}") from None
+
+
+def _key(x: int) -> int:
+    return int(x) & 0xFFFFFFFFFFFFFFFF
+
+
+def epoch_order(indices: np.ndarray, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
+    """The frames of one epoch in order (before sharding): a pure function of (seed, epoch)."""
+    if not shuffle:
+        return indices.copy()
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([_key(seed), _key(epoch), 0x53746F72])))
+    return indices[rng.permutation(indices.size)]
+
+
+class StoreBatches(IterableDataset):
+    """Batches of frames ``indices`` of ``store`` for one rank; iterate once per epoch.
+
+    Args:
+        store: a :class:`FrameStore` (or its path, opened with ``refs="com"``).
+        indices: frame indices (e.g. ``store.split(k)[0]``); frames whose reference point is NaN
+            ('invalid' in a center file) are left out, with a logged warning.
+        batch_size: frames per batch on this rank.
+        seed: seeds the order and the augmentation.
+        augment: :class:`~fastv2c.spec.AugmentRanges`, or ``None`` for identity.
+        grid: voxel grid (cube, side, margin) of the targets and voxels.
+        voxelize: ``"cpu"`` adds ``"voxels"`` (B, 1, G, G, G) made in the worker by the C++ core;
+            ``"none"`` leaves voxelization to the training step (e.g. Warp on the GPU).
+        dtype: torch dtype of ``"voxels"`` (float32, float16, bfloat16 or uint8).
+        shuffle, drop_last: as for a DataLoader; DDP needs ``drop_last=True`` or the wrap padding.
+        rank, world_size: this process's shard.
+        threads: C++ threads per batch (default: 1 inside a loader worker, all cores otherwise).
+
+    A batch is a dict of tensors: ``index`` (B,) int64, ``depth`` (P,) int32 when the store holds
+    uint16 mm, else float32, ``offsets`` (B+1,) int64, ``boxes`` (B, 4) int64, ``refs`` (B, 3)
+    float64, ``aug`` (B, 5) float64, ``joints`` (B, 21, 3) float32 mm, ``target`` (B, 21, 3)
+    float32, and ``voxels`` when ``voxelize="cpu"``.
+    """
+
+    def __init__(self, store, indices, batch_size: int, *, seed: int = 0,
+                 augment: AugmentRanges | None = PAPER_AUGMENTATION, grid: VoxelGrid = DEFAULT_GRID,
+                 voxelize: str = "cpu", dtype=torch.float32, shuffle: bool = True, drop_last: bool = True,
+                 rank: int = 0, world_size: int = 1, threads: int | None = None):
+        super().__init__()
+        if not isinstance(store, FrameStore):
+            store = FrameStore.open(store)
+        self.store = store
+        idx = store.check_indices(indices)
+        valid = store.valid()[idx]
+        if not valid.all():
+            log.warning("StoreBatches: leaving out %d frame(s) whose %r reference point is invalid (NaN)",
+                        int((~valid).sum()), store.ref_source)
+        self.indices = idx[valid]
+        self.dropped = int((~valid).sum())
+        for name, value, low in (("batch_size", batch_size, 1), ("world_size", world_size, 1), ("rank", rank, 0)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        if rank >= world_size:
+            raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
+        if voxelize not in ("cpu", "none"):
+            raise ValueError(f"voxelize must be 'cpu' or 'none', got {voxelize!r}")
+        if augment is not None and not isinstance(augment, AugmentRanges):
+            raise TypeError(f"augment must be an AugmentRanges or None, got {type(augment).__name__}")
+        if not isinstance(grid, VoxelGrid):
+            raise TypeError(f"grid must be a VoxelGrid, got {type(grid).__name__}")
+        self.batch_size, self.rank, self.world_size = int(batch_size), int(rank), int(world_size)
+        self.seed, self.augment, self.grid, self.voxelize = int(seed), augment, grid, voxelize
+        self.dtype = _torch_dtype(dtype)
+        self.shuffle, self.drop_last, self.threads = bool(shuffle), bool(drop_last), threads
+        self.epoch, self.start_batch = 0, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Choose the epoch (its order and augmentation); also resets the start batch to 0."""
+        self.epoch, self.start_batch = int(epoch), 0
+
+    def set_start_batch(self, k: int) -> None:
+        """Begin the next iteration at batch ``k`` of this epoch (exact mid-epoch resume)."""
+        if not 0 <= int(k) <= len(self):
+            raise ValueError(f"start batch must be in [0, {len(self)}], got {k!r}")
+        self.start_batch = int(k)
+
+    def shard(self, epoch: int | None = None) -> np.ndarray:
+        """This rank's frames of the epoch, in order."""
+        order = epoch_order(self.indices, self.seed, self.epoch if epoch is None else epoch, self.shuffle)
+        w, b = self.world_size, self.batch_size
+        if self.drop_last:
+            order = order[:(order.size // (w * b)) * w * b]
+        elif order.size % w:
+            order = np.resize(order, order.size + (-order.size) % w)  # wrap-around padding
+        return order[self.rank::w]
+
+    def __len__(self) -> int:
+        n = self.indices.size
+        w, b = self.world_size, self.batch_size
+        if self.drop_last:
+            return n // (w * b)
+        per_rank = -(-n // w)
+        return -(-per_rank // b)
+
+    def batch_indices(self, k: int, epoch: int | None = None) -> np.ndarray:
+        """Global frame indices of batch ``k`` of this rank."""
+        mine = self.shard(epoch)
+        return mine[k * self.batch_size:(k + 1) * self.batch_size]
+
+    def make_batch(self, idx: np.ndarray, epoch: int | None = None) -> dict:
+        """The batch dict of frames ``idx`` (see the class docstring)."""
+        epoch = self.epoch if epoch is None else epoch
+        b = self.store.gather(idx)
+        aug = augmentation_params(self.seed, epoch, b["index"], self.augment)
+        target = joints_to_target(b["joints"], b["refs"], aug, grid=self.grid).astype(np.float32)
+        depth = b["depth"].astype(np.int32) if b["depth"].dtype == np.uint16 else b["depth"]
+        out = {"index": torch.from_numpy(b["index"]), "depth": torch.from_numpy(depth),
+               "offsets": torch.from_numpy(b["offsets"]), "boxes": torch.from_numpy(b["boxes"]),
+               "refs": torch.from_numpy(b["refs"]), "aug": torch.from_numpy(aug),
+               "joints": torch.from_numpy(b["joints"]), "target": torch.from_numpy(target)}
+        if self.voxelize == "cpu":
+            out["voxels"] = self._voxels(b, aug)
+        return out
+
+    def _voxels(self, b: dict, aug: np.ndarray) -> torch.Tensor:
+        from ..voxelize import voxelize_depth
+        threads = self.threads
+        if threads is None and get_worker_info() is not None:
+            threads = 1  # the loader's worker processes already share the cores
+        np_dtype = np.uint8 if self.dtype == torch.uint8 else np.float32
+        grids = voxelize_depth(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, grid=self.grid,
+                               intrinsics=self.store.intrinsics, dtype=np_dtype, backend="cpp", threads=threads)
+        t = torch.from_numpy(grids)
+        return t if t.dtype == self.dtype else t.to(self.dtype)
+
+    def __iter__(self):
+        info = get_worker_info()
+        wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
+        mine = self.shard()
+        b = self.batch_size
+        # Worker w makes batches start + w, start + w + nw, ...; the DataLoader takes them round-robin.
+        for k in range(self.start_batch + wid, len(self), nw):
+            yield self.make_batch(mine[k * b:(k + 1) * b])
+
+
+def make_loader(batches: StoreBatches, num_workers: int = 0, pin_memory: bool = False, **kwargs) -> DataLoader:
+    """A DataLoader over ``batches`` (``batch_size=None``): worker w makes every num_workers-th batch.
+
+    The output order is identical to ``num_workers=0``. Workers are not persistent, so
+    :meth:`StoreBatches.set_epoch` / ``set_start_batch`` before each ``iter(loader)`` take effect.
+    """
+    if not isinstance(batches, StoreBatches):
+        raise TypeError(f"make_loader needs a StoreBatches, got {type(batches).__name__}")
+    if isinstance(num_workers, bool) or not isinstance(num_workers, (int, np.integer)) or num_workers < 0:
+        raise ValueError(f"num_workers must be a non-negative integer, got {num_workers!r}")
+    if num_workers:
+        kwargs.setdefault("prefetch_factor", 2)
+    return DataLoader(batches, batch_size=None, num_workers=int(num_workers), pin_memory=bool(pin_memory),
+                      persistent_workers=False, **kwargs)
