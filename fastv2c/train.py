@@ -128,10 +128,11 @@ def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float) -> di
     """The JSON config stored with the weights (what :func:`fastv2c.checkpoint.load_model` returns)."""
     aug = None if cfg.augment is None else dataclasses.asdict(cfg.augment)
     train = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("augment", "store", "out")}
-    return dict(grid=cfg.grid, cube_mm=float(cube_mm), margin=cfg.margin, joints=JOINTS, head=cfg.head,
-                dropout=cfg.dropout, intrinsics=dataclasses.asdict(intrinsics), ref_source=cfg.ref_source,
-                test_subject=int(cfg.test_subject), augment=aug, seed=int(cfg.seed), store=str(cfg.store),
-                train=train)
+    config = dict(grid=cfg.grid, cube_mm=float(cube_mm), margin=cfg.margin, joints=JOINTS, head=cfg.head,
+                  dropout=cfg.dropout, intrinsics=dataclasses.asdict(intrinsics), ref_source=cfg.ref_source,
+                  test_subject=int(cfg.test_subject), augment=aug, seed=int(cfg.seed), store=str(cfg.store),
+                  train=train)
+    return json.loads(json.dumps(config))  # plain JSON types, so .pt and .safetensors give the same dict
 
 
 class StepRNG:
@@ -192,9 +193,13 @@ class StepVoxelizer:
         if self._out is None or self._out.shape[0] != n:
             self._out = torch.zeros((n, 1, g, g, g), dtype=torch.float32, device=self.device)
         if self.backend == "warp":
-            depth, boxes, offsets = (batch[k].to(self.device, non_blocking=True) for k in ("depth", "boxes", "offsets"))
-            voxelize_depth(depth, boxes, offsets, batch["refs"], batch["aug"], self._out, grid=self.grid,
-                           intrinsics=self.intrinsics, dtype=np.float32, backend="warp")
+            from . import _warp
+            # Only the depth pixels travel (pinned, async); the small per-frame arrays stay on the host,
+            # where the exact float32 maps are computed. The store's values were checked at preprocessing,
+            # so skip the value check that would sync the GPU every step.
+            depth = batch["depth"].to(self.device, non_blocking=True)
+            _warp.voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]), _np(batch["aug"]),
+                                 self._out, grid=self.grid, intrinsics=self.intrinsics, check_values=False)
             return self._out
         vox = voxelize_depth(_np(batch["depth"]), _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]),
                              _np(batch["aug"]), self._out.numpy(), grid=self.grid, intrinsics=self.intrinsics,

@@ -1,0 +1,203 @@
+"""Training: the loss falls and the mm error drops, exact resume, checkpoints, the target/voxel contract."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from fastv2c import checkpoint as ckpt
+from fastv2c import reference as ref
+from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params
+from fastv2c.train import StepVoxelizer, TrainConfig, Trainer, config_from_args, fast_profile
+from train_helpers import TinyBatches, TinyHands
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="module")
+def hands():
+    return TinyHands(40, seed=3)
+
+
+def make_trainer(tmp_path, hands, *, grid=16, train=range(24), test=range(24, 40), augment=PAPER_AUGMENTATION,
+                 voxelize="loader", **kw):
+    g = VoxelGrid(grid=grid)
+    mode = "none" if voxelize == "step" else "cpu"
+    tr = TinyBatches(hands, np.array(list(train)), kw.pop("batch_size", 4), seed=kw.get("seed", 0), augment=augment,
+                     grid=g, voxelize=mode)
+    ev = TinyBatches(hands, np.array(list(test)), 8, augment=None, grid=g, voxelize=mode, shuffle=False, drop_last=False)
+    cfg = TrainConfig(store="in-memory", test_subject=0, out=str(tmp_path), grid=grid, augment=augment,
+                      voxelize=voxelize, progress=False, **kw)
+    return Trainer(cfg, tr, ev)
+
+
+def test_loss_falls_and_mm_error_drops(tmp_path, hands):
+    trainer = make_trainer(tmp_path, hands, grid=24, augment=None, epochs=6, lr=1e-3, log_every=6)
+    result = trainer.run()
+    losses = np.array([l for _, l in result.losses])
+    assert result.steps == 36 and losses.size == 36
+    first, last = losses[:6].mean(), losses[-6:].mean()
+    mm = [m for _, m in result.eval_mm]
+    print(f"loss {first:.4f} -> {last:.4f}; held-out mean joint error by epoch (mm): {[round(m, 1) for m in mm]}")
+    assert last < 0.8 * first
+    assert len(mm) == 6 and mm[-1] < 0.85 * mm[0]
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in records if "loss" in r]
+    assert steps and all(r["frames_per_s"] > 0 and math.isfinite(r["loss"]) for r in steps)
+    assert [r["eval_mm"] for r in records if r.get("event") == "epoch_end"] == pytest.approx(mm)
+    assert records[-1]["event"] == "final" and records[-1]["ranks_agree"]
+
+
+def _state(trainer):
+    return {k: v.clone() for k, v in trainer.model.state_dict().items()}
+
+
+def test_resume_continues_exactly(tmp_path, hands):
+    # 12 training frames / batch 4 = 3 steps an epoch: the stop at step 4 is mid-epoch 1, with dropout active.
+    kw = dict(train=range(12), epochs=3, checkpoint_every=4, max_steps=8, lr=1e-3)
+    straight = make_trainer(tmp_path / "a", hands, **kw)
+    straight.run()
+    first = make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=4))
+    first.run()
+    pos = ckpt.load_checkpoint(tmp_path / "b" / "checkpoint.pt")["position"]
+    assert (pos["step"], pos["epoch"], pos["batch"]) == (4, 1, 1)
+    resumed = make_trainer(tmp_path / "b", hands, **dict(kw, resume=True))
+    assert resumed.step == 0  # a fresh model until run() restores the checkpoint
+    result = resumed.run()
+    assert result.steps == 8
+    a, b = _state(straight), _state(resumed)
+    for name in a:
+        assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
+    # Not trivially equal: the run moved the weights and the first half alone differs.
+    init = make_trainer(tmp_path / "c", hands, **kw).model.state_dict()
+    assert not torch.allclose(init["head.0.weight"], a["head.0.weight"])
+    assert not torch.allclose(first.model.state_dict()["head.0.weight"], a["head.0.weight"])
+    sa = straight.optimizer.state_dict()["state"]
+    sb = resumed.optimizer.state_dict()["state"]
+    assert all(torch.allclose(sa[k]["exp_avg"], sb[k]["exp_avg"], rtol=1e-6, atol=1e-9) for k in sa)
+    # the log holds each step once
+    steps = [json.loads(l).get("step") for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+             if "loss" in json.loads(l)]
+    assert steps == sorted(set(steps)) and steps[-1] == 8
+
+
+def test_resume_refuses_a_different_run(tmp_path, hands):
+    make_trainer(tmp_path, hands, train=range(8), epochs=1, max_steps=2, checkpoint_every=1).run()
+    with pytest.raises(ValueError, match="grid"):
+        make_trainer(tmp_path, hands, grid=24, train=range(8), epochs=1, resume=True).run()
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        make_trainer(tmp_path / "empty", hands, train=range(8), epochs=1, resume=True).run()
+
+
+def test_load_model_from_pt_and_safetensors(tmp_path, hands):
+    trainer = make_trainer(tmp_path, hands, train=range(8), epochs=1, head="integral", eval_frames=0)
+    trainer.run()
+    x = (torch.rand(2, 1, 16, 16, 16) > 0.9).float()
+    outs = []
+    for name in ("checkpoint.pt", "model.safetensors"):
+        model, config = ckpt.load_model(tmp_path / name)
+        assert not model.training and config["head"] == "integral" and config["grid"] == 16
+        for key in ckpt.CONFIG_KEYS:
+            assert key in config
+        assert config["intrinsics"]["fx"] == pytest.approx(241.42) and config["augment"]["scale"] == [0.7, 1.2]
+        with torch.no_grad():
+            outs.append(model(x))
+    trainer.model.eval()
+    with torch.no_grad():
+        assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], trainer.model(x))
+
+
+def test_bad_checkpoint_files(tmp_path, hands):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        ckpt.load_model(tmp_path / "missing.pt")
+    make_trainer(tmp_path, hands, train=range(8), epochs=1, eval_frames=0).run()
+    data = (tmp_path / "checkpoint.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        ckpt.load_model(tmp_path / "cut.pt")
+    st = (tmp_path / "model.safetensors").read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(st[: len(st) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        ckpt.load_model(tmp_path / "cut.safetensors")
+    torch.save({"hello": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a fastv2c checkpoint"):
+        ckpt.load_model(tmp_path / "other.pt")
+    assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files behind
+
+
+def test_target_and_voxel_transform_agree():
+    """A joint placed as a single depth pixel lands in the voxel its training target points into."""
+    rng = np.random.default_rng(7)
+    g = VoxelGrid(grid=24)
+    n = 64
+    u = rng.integers(60, 260, n)
+    v = rng.integers(40, 200, n)
+    d = rng.integers(250, 450, n).astype(np.float32)
+    boxes = np.stack([u, v, u + 1, v + 1], axis=1)
+    offsets = np.arange(n + 1, dtype=np.int64)
+    point = np.stack([ref.depth_to_points(d[i].reshape(1, 1), boxes[i]) for i in range(n)])  # (n, 1, 3)
+    refs = point[:, 0].astype(np.float64) + rng.uniform(-40, 40, (n, 3))
+    aug = augmentation_params(5, 0, np.arange(n), PAPER_AUGMENTATION)
+    vox = ref.voxelize_depth(d, boxes, offsets, refs, aug, grid=g)
+    target = ref.joints_to_target(point.astype(np.float64), refs, aug, grid=g)[:, 0]
+    cell = np.floor(target * 12 + 12).astype(int)
+    inside = np.all((cell >= 0) & (cell < 24), axis=1)
+    assert inside.sum() > 40
+    for i in range(n):
+        occupied = np.argwhere(vox[i, 0])
+        if inside[i]:
+            assert occupied.tolist() == [[cell[i, 2], cell[i, 1], cell[i, 0]]]  # (iz, iy, ix)
+        else:
+            assert occupied.size == 0
+
+
+def test_step_voxelizer_matches_the_loader_grids(hands):
+    g = VoxelGrid(grid=16)
+    cpu = TinyBatches(hands, np.arange(8), 4, seed=2, augment=PAPER_AUGMENTATION, grid=g, voxelize="cpu")
+    compact = TinyBatches(hands, np.arange(8), 4, seed=2, augment=PAPER_AUGMENTATION, grid=g, voxelize="none")
+    vox = StepVoxelizer(g, hands_intrinsics(), torch.device("cpu"))
+    for a, b in zip(cpu, compact):
+        assert "voxels" not in b
+        assert torch.equal(vox(b), a["voxels"])
+
+
+def hands_intrinsics():
+    from fastv2c.spec import MSRA_INTRINSICS
+    return MSRA_INTRINSICS
+
+
+def test_step_voxelization_trains_like_loader_voxelization(tmp_path, hands):
+    a = make_trainer(tmp_path / "a", hands, train=range(8), epochs=1, eval_frames=0)
+    b = make_trainer(tmp_path / "b", hands, train=range(8), epochs=1, eval_frames=0, voxelize="step")
+    a.run()
+    b.run()
+    for (name, x), y in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.allclose(x.float(), y.float(), rtol=1e-5, atol=1e-7), name
+
+
+def test_fast_profile_and_cli_config():
+    import argparse
+    from fastv2c.train import add_arguments
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    paper = config_from_args(parser.parse_args(["store", "--test-subject", "3"]))
+    assert (paper.batch_size, paper.lr, paper.epochs, paper.amp, paper.voxelize) == (4, 3e-4, 3, "none", "loader")
+    assert paper.out == "runs/fold3" and paper.augment == PAPER_AUGMENTATION
+    fast = config_from_args(parser.parse_args(["store", "--test-subject", "3", "--fast"]))
+    assert (fast.batch_size, fast.amp, fast.channels_last, fast.voxelize, fast.schedule) == (64, "bf16", True, "step", "cosine")
+    assert fast.lr == pytest.approx(3e-4 * 4) and fast.pin_memory
+    mixed = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--batch-size", "16",
+                                                "--no-channels-last", "--no-augment"]))
+    assert mixed.batch_size == 16 and mixed.lr == pytest.approx(6e-4) and not mixed.channels_last and mixed.augment is None
+    assert fast_profile(world_size=4)["lr"] == pytest.approx(3e-4 * 8)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(head="mlp"), "head"), (dict(amp="fp8"), "amp"), (dict(grid=20), "multiple of 8"),
+    (dict(batch_size=0), "batch_size"), (dict(lr=-1.0), "lr"), (dict(voxelize="gpu"), "voxelize"),
+])
+def test_bad_config(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(store="s", test_subject=0, **kwargs)
