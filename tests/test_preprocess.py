@@ -154,3 +154,48 @@ def test_centers(tree, tmp_path):
 def test_cli_missing_folder(tmp_path, capsys):
     assert main(["preprocess", str(tmp_path / "nope"), str(tmp_path / "store"), "--quiet"]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# `fastv2c voxelize STORE OUT`: grids on disk
+
+from fastv2c.data.voxelize_store import VoxelFile, voxelize_store  # noqa: E402
+from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params  # noqa: E402
+from fastv2c.reference import voxelize_depth  # noqa: E402
+
+SMALL = VoxelGrid(grid=24, margin=2)
+
+
+@pytest.mark.parametrize("fmt", ["compact", "dense"])
+def test_voxelize_matches_reference_and_resumes(baseline, tmp_path, fmt):
+    s = FrameStore.open(baseline)
+    full = voxelize_store(s, tmp_path / "full", fmt=fmt, grid=SMALL, augment=True, seed=4, epoch=2, chunk=64,
+                          progress=False)
+    out = tmp_path / "resumed"
+    assert voxelize_store(s, out, fmt=fmt, grid=SMALL, augment=True, seed=4, epoch=2, chunk=64, max_chunks=3,
+                          progress=False) is None
+    assert not out.exists()
+    with pytest.raises(ValueError, match="different settings"):
+        voxelize_store(s, out, fmt=fmt, grid=SMALL, augment=True, seed=5, epoch=2, chunk=64, progress=False)
+    assert voxelize_store(s, out, fmt=fmt, grid=SMALL, augment=True, seed=4, epoch=2, chunk=64, progress=False) == out
+    for name in sorted(p.name for p in full.iterdir() if p.suffix == ".npy"):
+        assert (full / name).read_bytes() == (out / name).read_bytes(), name
+    vf = VoxelFile(out)
+    assert len(vf) == len(s)
+    aug = augmentation_params(4, 2, np.arange(len(s)), PAPER_AUGMENTATION)
+    np.testing.assert_array_equal(vf.aug, aug)
+    pick = [0, 77, len(s) - 1]
+    g = s.gather(pick)
+    expect = voxelize_depth(g["depth"], g["boxes"], g["offsets"], g["refs"], aug[pick], grid=SMALL)
+    for k, i in enumerate(pick):
+        np.testing.assert_array_equal(vf.grid(i), expect[k])
+    with pytest.raises(FileExistsError):
+        voxelize_store(s, out, fmt=fmt, grid=SMALL, progress=False)
+
+
+def test_voxelize_cli(baseline, tmp_path):
+    assert main(["voxelize", str(baseline), str(tmp_path / "v"), "--grid", "16", "--margin", "2", "--quiet"]) == 0
+    vf = VoxelFile(tmp_path / "v")
+    assert vf.kind == "compact" and vf.indices.dtype == np.int32 and vf.offsets.dtype == np.int64
+    assert vf.offsets.shape == (len(FrameStore.open(baseline)) + 1,) and np.all(np.diff(vf.offsets) > 0)
+    assert main(["voxelize", str(tmp_path / "nostore"), str(tmp_path / "w"), "--quiet"]) == 2
