@@ -1,6 +1,7 @@
 #pragma once
 // Plain data shared by the kernels: the camera constants, a frame's box, a bad-pixel report.
 #include <cstdint>
+#include <cstring>
 
 namespace fastv2c {
 
@@ -39,7 +40,12 @@ struct RaggedBatch {
 void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64_t* offsets, std::int64_t n);
 
 // True for a depth the kernels refuse: NaN, +-inf or negative (-0 is fine: it means no data).
-inline bool invalid_depth(float d) { return !(d >= 0.0f && d <= 3.4028234663852886e38f); }
+// On the bits, with no branch, so the pixel loops stay vectorisable.
+inline bool invalid_depth(float d) {
+  std::uint32_t bits;
+  std::memcpy(&bits, &d, sizeof bits);
+  return ((bits & 0x7f800000u) == 0x7f800000u) | (bits > 0x80000000u);
+}
 inline bool invalid_depth(std::uint16_t) { return false; }
 
 }  // namespace fastv2c

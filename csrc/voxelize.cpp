@@ -1,6 +1,7 @@
 #include "voxelize.hpp"
 
 #include <algorithm>
+#include <cmath>
 #include <cstring>
 #include <stdexcept>
 
@@ -31,10 +32,12 @@ struct FrameMap {
 // One row of a crop -> linear voxel index per pixel, `map.sentinel` where the pixel is empty or
 // falls outside the grid. Branch-free so the compiler vectorises it. The float32 order is the
 // spec's: x = colx * d with colx = (u - cx) * ifx precomputed per column, y = rowy * d.
+// Planar: the map rotates about z only (A02 = A12 = A20 = A21 = 0) and x, y are finite; the
+// zero terms are then dropped, which changes at most the sign of a zero w, never a voxel.
 // Returns true when the row holds an invalid depth.
-template <class D>
-bool row_indices(const D* __restrict row, std::int64_t w, const float* __restrict colx, float rowy,
-                 const FrameMap& map, std::int32_t* __restrict idx) {
+template <bool Planar, class D>
+[[gnu::always_inline]] inline bool row_indices(const D* __restrict row, std::int64_t w, const float* __restrict colx,
+                                               float rowy, const FrameMap& map, std::int32_t* __restrict idx) {
   const float a00 = map.a[0][0], a01 = map.a[0][1], a02 = map.a[0][2], b0 = map.b[0];
   const float a10 = map.a[1][0], a11 = map.a[1][1], a12 = map.a[1][2], b1 = map.b[1];
   const float a20 = map.a[2][0], a21 = map.a[2][1], a22 = map.a[2][2], b2 = map.b[2];
@@ -47,9 +50,16 @@ bool row_indices(const D* __restrict row, std::int64_t w, const float* __restric
     const float x = colx[c] * d;
     const float y = rowy * d;
     const float z = d;
-    const float w0 = ((a00 * x + a01 * y) + a02 * z) + b0;
-    const float w1 = ((a10 * x + a11 * y) + a12 * z) + b1;
-    const float w2 = ((a20 * x + a21 * y) + a22 * z) + b2;
+    float w0, w1, w2;
+    if constexpr (Planar) {
+      w0 = (a00 * x + a01 * y) + b0;
+      w1 = (a10 * x + a11 * y) + b1;
+      w2 = a22 * z + b2;
+    } else {
+      w0 = ((a00 * x + a01 * y) + a02 * z) + b0;
+      w1 = ((a10 * x + a11 * y) + a12 * z) + b1;
+      w2 = ((a20 * x + a21 * y) + a22 * z) + b2;
+    }
     // 0 <= floor(w) < G  <=>  0 <= w < G, and then floor(w) == int(w); NaN fails both.
     const bool ok = (d > 0.0f) & (w0 >= 0.0f) & (w0 < g) & (w1 >= 0.0f) & (w1 < g) & (w2 >= 0.0f) & (w2 < g);
     const std::int32_t i0 = static_cast<std::int32_t>(ok ? w0 : 0.0f);
@@ -60,6 +70,30 @@ bool row_indices(const D* __restrict row, std::int64_t w, const float* __restric
   return bad != 0;
 }
 
+using RowFn = bool (*)(const void*, std::int64_t, const float*, float, const FrameMap&, std::int32_t*);
+
+// The same loop compiled for AVX2 (8 lanes, chosen at run time when the CPU has it) and for the
+// baseline ISA. Both are plain IEEE float32 with no FMA, so they agree bit for bit.
+template <bool Planar, class D>
+__attribute__((target("avx2"))) bool row_indices_avx2(const void* row, std::int64_t w, const float* colx, float rowy,
+                                                       const FrameMap& map, std::int32_t* idx) {
+  return row_indices<Planar>(static_cast<const D*>(row), w, colx, rowy, map, idx);
+}
+
+template <bool Planar, class D>
+bool row_indices_base(const void* row, std::int64_t w, const float* colx, float rowy, const FrameMap& map,
+                      std::int32_t* idx) {
+  return row_indices<Planar>(static_cast<const D*>(row), w, colx, rowy, map, idx);
+}
+
+const bool kHasAvx2 = __builtin_cpu_supports("avx2");
+
+template <class D>
+RowFn pick_row_fn(bool planar) {
+  if (kHasAvx2) return planar ? &row_indices_avx2<true, D> : &row_indices_avx2<false, D>;
+  return planar ? &row_indices_base<true, D> : &row_indices_base<false, D>;
+}
+
 template <class D>
 std::int64_t first_invalid(const D* p, std::int64_t n) {
   for (std::int64_t i = 0; i < n; ++i)
@@ -67,31 +101,38 @@ std::int64_t first_invalid(const D* p, std::int64_t n) {
   return -1;
 }
 
-// Per-worker scratch: per-column x constants and one row of indices.
+// Per-worker scratch: per-column x constants and the frame's voxel index per pixel.
 struct Scratch {
   std::vector<float> colx;
   std::vector<std::int32_t> idx;
 };
 
-// Visits every occupied voxel of frame i (with repeats) as emit(linear index);
-// returns the first invalid pixel of the frame or -1.
-template <class D, class Emit>
-std::int64_t for_each_voxel(const RaggedBatch<D>& batch, std::int64_t i, const float* affine, int grid,
-                            const Camera& cam, Scratch& s, Emit&& emit) {
+// Frame i -> s.idx[0 .. w*h): the linear voxel index of every pixel, sentinel (G^3) where none.
+// Calls after_row(r) after each row so a caller can interleave store-bound work (zeroing the
+// grid) with this ALU-bound loop. Returns the first invalid pixel of the frame or -1.
+template <class D, class AfterRow>
+std::int64_t frame_indices(const RaggedBatch<D>& batch, std::int64_t i, const float* affine, int grid,
+                           const Camera& cam, Scratch& s, AfterRow&& after_row) {
   const Box box = batch.box(i);
   const std::int64_t w = box.width(), h = box.height();
   const D* crop = batch.depth + batch.offsets[i];
   const FrameMap map(affine + kAffineStride * i, grid);
   s.colx.resize(static_cast<std::size_t>(w));
-  s.idx.resize(static_cast<std::size_t>(w));
+  s.idx.resize(static_cast<std::size_t>(w * h));
   for (std::int64_t c = 0; c < w; ++c) s.colx[c] = (static_cast<float>(box.left + c) - cam.cx) * cam.ifx;
+  // |colx|, |rowy| <= 1 keep x, y finite for every finite depth (a precondition of the planar form).
+  float span = std::fabs((cam.cy - static_cast<float>(box.top)) * cam.ify);
+  span = std::max(span, std::fabs((cam.cy - static_cast<float>(box.bottom - 1)) * cam.ify));
+  span = std::max(span, std::max(std::fabs(s.colx.front()), std::fabs(s.colx.back())));
+  const bool planar = map.a[0][2] == 0.0f && map.a[1][2] == 0.0f && map.a[2][0] == 0.0f && map.a[2][1] == 0.0f &&
+                      span <= 1.0f;
+  const RowFn row_indices_fn = pick_row_fn<D>(planar);
   for (std::int64_t r = 0; r < h; ++r) {
     const D* row = crop + r * w;
     const float rowy = (cam.cy - static_cast<float>(box.top + r)) * cam.ify;
-    if (row_indices(row, w, s.colx.data(), rowy, map, s.idx.data())) return r * w + first_invalid(row, w);
-    const std::int32_t* idx = s.idx.data();
-    for (std::int64_t c = 0; c < w; ++c)
-      if (idx[c] != map.sentinel) emit(idx[c]);
+    if (row_indices_fn(row, w, s.colx.data(), rowy, map, s.idx.data() + r * w))
+      return r * w + first_invalid(row, w);
+    after_row(r);
   }
   return -1;
 }
@@ -125,14 +166,23 @@ BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int gr
     Scratch s;
     for (std::size_t i = begin; i < end; ++i) {
       O* frame = out + i * voxels;
-      // Zero then fill while the frame's lines are still in cache.
-      std::memset(frame, 0, voxels * sizeof(O));
-      const std::int64_t p = for_each_voxel(batch, static_cast<std::int64_t>(i), affine, grid, cam, s,
-                                            [frame](std::int32_t k) { frame[k] = O(1); });
+      const Box box = batch.box(static_cast<std::int64_t>(i));
+      // Zero the grid a slice per row while the indices are computed, so stores and arithmetic
+      // overlap; then mark the voxels while the grid is still in cache.
+      const std::size_t chunk = (voxels + box.height() - 1) / box.height();
+      const std::int64_t p = frame_indices(batch, static_cast<std::int64_t>(i), affine, grid, cam, s,
+                                           [frame, chunk, voxels](std::int64_t r) {
+                                             const std::size_t start = std::min(voxels, chunk * r);
+                                             std::memset(frame + start, 0, (std::min(voxels, start + chunk) - start) * sizeof(O));
+                                           });
       if (p >= 0) {
+        std::memset(frame, 0, voxels * sizeof(O));
         bad[t] = make_bad(batch, static_cast<std::int64_t>(i), p);
         return;
       }
+      const auto sentinel = static_cast<std::int32_t>(voxels);
+      for (const std::int32_t k : s.idx)
+        if (k != sentinel) frame[k] = O(1);
     }
   });
   return first_of(bad);
@@ -153,18 +203,21 @@ BadPixel occupied_indices_batch(const RaggedBatch<D>& batch, const float* affine
     // indices sorted and unique without a sort.
     std::vector<std::uint64_t> bits(words, 0);
     for (std::size_t i = begin; i < end; ++i) {
-      std::size_t lo = words, hi = 0;
-      std::uint64_t* b = bits.data();
-      const std::int64_t p = for_each_voxel(batch, static_cast<std::int64_t>(i), affine, grid, cam, s,
-                                            [b, &lo, &hi](std::int32_t k) {
-                                              const std::size_t wd = static_cast<std::size_t>(k) >> 6;
-                                              b[wd] |= std::uint64_t(1) << (k & 63);
-                                              lo = std::min(lo, wd);
-                                              hi = std::max(hi, wd);
-                                            });
+      const std::int64_t p =
+          frame_indices(batch, static_cast<std::int64_t>(i), affine, grid, cam, s, [](std::int64_t) {});
       if (p >= 0) {
         bad[t] = make_bad(batch, static_cast<std::int64_t>(i), p);
         return;
+      }
+      std::size_t lo = words, hi = 0;
+      std::uint64_t* b = bits.data();
+      const auto sentinel = static_cast<std::int32_t>(voxels);
+      for (const std::int32_t k : s.idx) {
+        if (k == sentinel) continue;
+        const std::size_t wd = static_cast<std::size_t>(k) >> 6;
+        b[wd] |= std::uint64_t(1) << (k & 63);
+        lo = std::min(lo, wd);
+        hi = std::max(hi, wd);
       }
       std::vector<std::int32_t>& list = indices[i];
       for (std::size_t wd = lo; wd <= hi && lo < words; ++wd) {
