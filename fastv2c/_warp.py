@@ -8,8 +8,10 @@ so the calls compose with torch code; the grid is written straight into ``out``.
 
 Warp is imported and initialised on the first call, not when :mod:`fastv2c` is imported, with
 its kernel cache in ``$FASTV2C_CACHE/warp`` (default ``~/.cache/fastv2c/warp``). The first call
-on a machine compiles the kernels (on Warp's CPU device through its bundled Clang: about
-a minute here, see docs; on CUDA through NVRTC); later runs load them from the cache.
+on a machine compiles all kernels of :mod:`fastv2c._warp_kernels` at once (on Warp's CPU device
+through its bundled Clang: about 4-5 s on a loaded 2-core CPU; on CUDA through NVRTC); later
+runs load them from the cache in about 0.03 s. ``import warp`` + ``wp.init()`` add about 0.5 s.
+Under CUDA graph capture, make one call on the capture stream first so the module is loaded.
 
 ``check_values=True`` (the default) checks the values of the inputs: boxes and offsets are
 checked on the host before the launch, depth NaN/inf/negative by a flag that the kernel sets,

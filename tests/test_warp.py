@@ -321,19 +321,23 @@ def test_cuda_side_stream_and_graph_capture(device, batch, aug):
         padded[i, :crop.shape[0], :crop.shape[1]] = crop
     boxes = torch.from_numpy(batch.boxes).to(device)
     refs, augt = torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device)
-    expected = _run(batch, aug, G88, device, torch.float32)
     out = torch.empty((batch.n, 1, 88, 88, 88), device=device)
     side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(side):
         _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)
     torch.cuda.current_stream().wait_stream(side)
-    assert torch.equal(out, expected)
-    out.fill_(5)
+    _check(out, batch, aug, G88)
+    expected = out.clone()
+    # Graph capture: warm up on the capture stream (Warp loads its module there), then capture.
     graph = torch.cuda.CUDAGraph()
-    _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)  # warm-up
-    with torch.cuda.graph(graph):
+    with torch.cuda.stream(side):
+        _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)
+    torch.cuda.synchronize()
+    with torch.cuda.graph(graph, stream=side):
         _warp.voxelize_depth_padded(padded, boxes, refs, augt, out, grid=G88, check_values=False)
     out.fill_(5)
+    torch.cuda.synchronize()
     graph.replay()
     torch.cuda.synchronize()
     assert torch.equal(out, expected)
