@@ -21,8 +21,10 @@ from typing import Any
 
 import warp as wp
 
-# No gradients are ever needed; skipping the adjoints halves the first compile.
-wp.set_module_options({"enable_backward": False})
+# No gradients are ever needed: skipping the adjoints shortens the first compile. fuse_fp=False
+# turns off multiply-add contraction (clang -ffp-contract=off, NVRTC --fmad=false), which the spec
+# forbids: with it the kernels can agree with the NumPy reference bit for bit.
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 BAD_NONE = 2147483647
 

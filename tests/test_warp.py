@@ -76,6 +76,15 @@ def test_msra_like_augmented_matches_reference(device, batch, aug, dtype):
     assert values == [0.0, 1.0]
 
 
+def test_bit_exact_without_contraction(device, batch, aug):
+    """The kernels are built with fuse_fp=False (no FMA), so they should match the reference exactly;
+    the near-face tolerance of the other tests is the fallback the issue allows, this is the goal."""
+    out = _run(batch, aug, G88, device)
+    expected = reference.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88)
+    differ = int((out.cpu().numpy() != expected).sum())
+    assert differ == 0, f"{differ} voxels differ from the reference: FMA contraction is not off on {device}"
+
+
 def test_identity_and_uint16_depth(device, batch):
     b16 = msra_like_batch(3, seed=9, dtype=np.uint16)
     out = _warp.voxelize_depth(torch.from_numpy(b16.depth.astype(np.int32)).to(torch.uint16).to(device),
