@@ -179,9 +179,14 @@ def ragged_batches(draw):
     depth = np.concatenate(crops)
     offsets = np.concatenate([[0], np.cumsum([c.size for c in crops])])
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
-    refs = np.stack([rng.uniform(-150, 150, n), rng.uniform(-150, 150, n), rng.uniform(200, 500, n)], axis=1)
-    aug = np.stack([rng.uniform(0.5, 1.5, n), rng.uniform(-np.pi, np.pi, n), *rng.uniform(-3, 3, (3, n))], axis=1)
     cube = draw(st.sampled_from([100.0, 200.0, 400.0]))
+    # Centre each cube near its frame's points (most examples then occupy voxels), off by up to a quarter cube.
+    refs = np.empty((n, 3))
+    for i, (crop, box) in enumerate(zip(crops, boxes)):
+        pts = reference.depth_to_points(crop.reshape(box[3] - box[1], box[2] - box[0]), box)
+        centre = pts.mean(axis=0) if len(pts) else np.array([0.0, 0.0, 300.0])
+        refs[i] = centre + rng.uniform(-cube / 4, cube / 4, 3)
+    aug = np.stack([rng.uniform(0.5, 1.5, n), rng.uniform(-np.pi, np.pi, n), *rng.uniform(-3, 3, (3, n))], axis=1)
     return depth, np.array(boxes, np.int64), offsets, refs, aug, VoxelGrid(cube_mm=cube, grid=g, margin=2)
 
 
