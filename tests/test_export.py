@@ -57,3 +57,22 @@ def test_onnx_matches_torch(tmp_path, head):
 def test_bad_opset(tmp_path):
     with pytest.raises(ValueError, match="opset"):
         export_onnx(_random_model("dense"), tmp_path / "m.onnx", opset=13)
+
+
+def test_export_cli(tmp_path, capsys):
+    from fastv2c.checkpoint import save_safetensors
+    from fastv2c.cli import main
+    model = _random_model("dense")
+    config = dict(grid=16, cube_mm=200.0, margin=4, joints=21, head="dense",
+                  intrinsics=dict(fx=241.42, fy=241.42, cx=160.0, cy=120.0, width=320, height=240),
+                  ref_source="com", test_subject=0, augment=None, seed=0)
+    save_safetensors(tmp_path / "m.safetensors", model.state_dict(), config)
+    assert main(["export", str(tmp_path / "m.safetensors"), str(tmp_path / "m.onnx")]) == 0
+    assert "onnxruntime agrees" in capsys.readouterr().out
+    session = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    x = (np.random.default_rng(2).random((2, 1, 16, 16, 16)) < 0.1).astype(np.float32)
+    with torch.no_grad():
+        np.testing.assert_allclose(session.run(None, {"voxels": x})[0], model(torch.from_numpy(x)).numpy(),
+                                   rtol=1e-4, atol=1e-5)
+    with pytest.raises(FileNotFoundError):
+        main(["export", str(tmp_path / "missing.safetensors"), str(tmp_path / "x.onnx")])

@@ -137,3 +137,50 @@ def test_fit_argument_errors():
         L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints[:1], crop=16, epochs=1, progress=False)
     with pytest.raises(ValueError, match="epochs"):
         L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    from fastv2c.data.preprocess import preprocess
+    from test_msra_reader import write_tree
+    base = tmp_path_factory.mktemp("loc_store")
+    return preprocess(write_tree(base / "MSRA", frames=1, seed=5), base / "store", workers=1, progress=False)
+
+
+def test_train_localizer_on_a_store(tiny_store, tmp_path, monkeypatch):
+    """Trained on the training subjects only; refs of every frame stored under loc-fold{k} with a note."""
+    import shutil
+    from fastv2c.data.store import FrameStore
+    local = tmp_path / "store"
+    shutil.copytree(tiny_store, local)
+    seen = {}
+    real_fit = L.fit_localizer
+
+    def spy(depth, boxes, offsets, centres, joints, **kw):
+        seen["boxes"], seen["joints"] = np.array(boxes), np.array(joints)
+        return real_fit(depth, boxes, offsets, centres, joints, **kw)
+
+    monkeypatch.setattr(L, "fit_localizer", spy)
+    result = L.train_localizer(local, 4, crop=16, epochs=2, batch_size=32, progress=False)
+    store = FrameStore.open(local)
+    train_idx, test_idx = store.split(4)
+    np.testing.assert_array_equal(seen["boxes"], store.boxes[train_idx])  # subject 4 never seen
+    np.testing.assert_array_equal(seen["joints"], store.joints[train_idx])
+    assert result.source == "loc-fold4" and result.refs.shape == (len(store), 3)
+    again = FrameStore.open(local, refs="loc-fold4")
+    np.testing.assert_array_equal(again.refs, result.refs)
+    assert "LocalizationNet" in again.manifest["ref_sources"]["loc-fold4"]["note"]
+    assert result.weights_path == local / "loc-fold4.safetensors" and result.weights_path.is_file()
+    assert set(result.loc_error_mm) == {"train", "test"}
+    assert len(result.losses) == 2
+    with pytest.raises(ValueError, match="refs='com'"):
+        L.train_localizer(again, 4, epochs=1, progress=False)
+
+
+def test_localize_cli(tiny_store, tmp_path, capsys):
+    import shutil
+    from fastv2c.cli import main
+    local = tmp_path / "store"
+    shutil.copytree(tiny_store, local)
+    assert main(["localize", str(local), "--test-subject", "0", "--epochs", "1", "--crop", "16"]) == 0
+    assert "loc-fold0" in capsys.readouterr().out
