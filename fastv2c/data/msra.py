@@ -17,13 +17,15 @@ from __future__ import annotations
 import logging
 import os
 import re
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..spec import MSRA_INTRINSICS, Intrinsics
-from .msra_format import GESTURES, JOINT_FILE, NUM_JOINTS, SUBJECTS, decode_depth_bin, depth_bin_name, parse_joint_txt
+from .msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, NUM_JOINTS, SUBJECTS, decode_depth_bin,
+                          depth_bin_name, parse_joint_txt)
 
 log = logging.getLogger(__name__)
 
@@ -182,18 +184,71 @@ def read_sequence(seq: Sequence, skip_bad: bool = False, intrinsics: Intrinsics 
                             np.zeros((0, NUM_JOINTS, 3), np.float32), np.zeros(0, np.int32), 0, bad)
     count = joints.shape[0]
     bad = bad + _check_bin_files(seq, count, skip_bad)
-    crops, boxes, frames = [], [], []
+    joints_ok = np.isfinite(joints).all(axis=(1, 2))
+    fast = _read_bins_fast(seq, count, intrinsics) if joints_ok.all() else None
+    if fast is not None:
+        depth, boxes = fast
+        frames = list(range(count))
+    else:  # something is off: the frame-by-frame path names it (or skips it)
+        depth, boxes, frames = _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, bad)
+    for msg in bad:
+        log.warning("skipped: %s", msg)
+    keep = np.asarray(frames, dtype=np.int64)
+    boxes = np.asarray(boxes, np.int64).reshape(-1, 4)
+    offsets = np.zeros(boxes.shape[0] + 1, dtype=np.int64)
+    np.cumsum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), out=offsets[1:])
+    return SequenceData(seq, depth, offsets, boxes, np.ascontiguousarray(joints[keep]), keep.astype(np.int32),
+                        count, bad)
+
+
+_HEADER = struct.Struct("<6I")
+
+
+def _read_bins_fast(seq: Sequence, count: int, intrinsics: Intrinsics):
+    """All .bin files of a sequence, checked in bulk: ``(depth (P,) float32, boxes)`` or None.
+
+    Checks each header (image size, box inside it, file length) with ``struct`` and every depth
+    (finite, non-negative) once over the joined array; any doubt returns None so that the
+    frame-by-frame path (:func:`~fastv2c.data.msra_format.decode_depth_bin`) names the problem.
+    """
+    folder = str(seq.path)
+    pieces, boxes = [], []
+    width, height = intrinsics.width, intrinsics.height
     for k in range(count):
-        path = seq.path / depth_bin_name(k)
         try:
-            if not np.all(np.isfinite(joints[k])):
+            with open(os.path.join(folder, f"{k:06d}_depth.bin"), "rb") as f:
+                data = f.read()
+        except OSError:
+            return None
+        if len(data) < HEADER_BYTES:
+            return None
+        w, h, left, top, right, bottom = _HEADER.unpack_from(data)
+        if (w, h) != (width, height) or not (0 <= left < right <= w and 0 <= top < bottom <= h) \
+                or len(data) != HEADER_BYTES + 4 * (right - left) * (bottom - top):
+            return None
+        pieces.append(memoryview(data)[HEADER_BYTES:])
+        boxes.append((left, top, right, bottom))
+    depth = np.frombuffer(b"".join(pieces), dtype=DEPTH_DTYPE).astype(np.float32, copy=False)
+    if depth.size and not (np.isfinite(depth).all() and depth.min() >= 0):
+        return None
+    return depth, boxes
+
+
+def _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, bad):
+    """Frame by frame with named errors; with ``skip_bad`` a bad frame is logged in ``bad`` and left out."""
+    crops, boxes, frames = [], [], []
+    folder = str(seq.path)
+    for k in range(count):
+        path = os.path.join(folder, f"{k:06d}_depth.bin")
+        try:
+            if not joints_ok[k]:
                 raise ValueError(f"{seq.path / JOINT_FILE}: frame {k} has no valid joints")
             try:
                 with open(path, "rb") as f:
                     data = f.read()
             except FileNotFoundError:
                 raise FileNotFoundError(f"{path}: missing depth file (joint.txt lists {count} frames)") from None
-            crop, box, size = decode_depth_bin(data, str(path))
+            crop, box, size = decode_depth_bin(data, path)
             if size != (intrinsics.width, intrinsics.height):
                 raise ValueError(f"{path}: header gives a {size[0]} x {size[1]} image, expected "
                                  f"{intrinsics.width} x {intrinsics.height}")
@@ -205,14 +260,8 @@ def read_sequence(seq: Sequence, skip_bad: bool = False, intrinsics: Intrinsics 
         crops.append(crop.reshape(-1))
         boxes.append(box)
         frames.append(k)
-    for msg in bad:
-        log.warning("skipped: %s", msg)
-    keep = np.asarray(frames, dtype=np.int64)
-    offsets = np.zeros(len(crops) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([c.size for c in crops])
     depth = np.concatenate(crops) if crops else np.zeros(0, np.float32)
-    return SequenceData(seq, depth, offsets, np.asarray(boxes, np.int64).reshape(-1, 4),
-                        np.ascontiguousarray(joints[keep]), keep.astype(np.int32), count, bad)
+    return depth, boxes, frames
 
 
 @dataclass

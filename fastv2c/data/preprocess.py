@@ -71,8 +71,7 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
     bad = list(data.bad)
     keep = np.ones(len(data), dtype=bool)
     if len(data):
-        hand = np.add.reduceat((depth > 0).astype(np.int64), data.offsets[:-1])
-        keep = hand > 0
+        keep = np.logical_or.reduceat(depth > 0, data.offsets[:-1])  # any hand pixel per frame
         if not keep.all():
             empty = [str(seq.path / f"{int(data.frame[i]):06d}_depth.bin") for i in np.flatnonzero(~keep)]
             if not skip_bad:
