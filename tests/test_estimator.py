@@ -165,3 +165,22 @@ def test_predict_cli(ckpt, frames, tmp_path, capsys):
     assert "plot:" in capsys.readouterr().out
     with pytest.raises(FileNotFoundError, match="nope.bin"):
         main(["predict", str(ckpt), str(tmp_path / "nope.bin"), "--out", str(out)])
+
+
+def test_warp_voxelizer_path_agrees(ckpt, frames):
+    """backend="warp" (the CUDA path's voxelizer, here on Warp's CPU device) gives the C++ path's joints."""
+    b, images = frames
+    warp = HandPoseEstimator.from_checkpoint(ckpt, device="cpu", backend="warp")
+    cpp = HandPoseEstimator.from_checkpoint(ckpt, device="cpu", backend="cpp")
+    np.testing.assert_allclose(warp.predict(images), cpp.predict(images), atol=1e-3)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_matches_cpu(ckpt, frames):
+    b, images = frames
+    gpu = HandPoseEstimator.from_checkpoint(ckpt, device="cuda")
+    assert gpu.backend == "warp"
+    cpu = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
+    # TF32 convolutions and FMA in the Warp kernel: agreement to a fraction of a millimetre.
+    np.testing.assert_allclose(gpu.predict(images), cpu.predict(images), atol=0.5)
