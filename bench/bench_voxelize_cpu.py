@@ -1,0 +1,241 @@
+"""CPU voxelization, per frame, side by side in one run, into uint8 88^3 grids.
+
+    (a) the V2V-PoseNet way in NumPy: full 320x240 image -> points -> chain of steps -> floor -> assign
+    (b) the best vectorised NumPy we could write: the whole batch in a handful of array ops
+    (c) numba, the same fused loop as ours (@njit, warmed up first)
+    (d) our C++ fused path through the public function, 1 thread and all threads
+        (and the bare native call, without the Python argument checks)
+    (e) the floor: out.fill(0) on the same out buffer
+
+Frames come from fastv2c.testing.msra_like_batch. Batches of 64 (out = 43 MB, memory bound)
+and 8 (in cache). Every method's grid is checked against the NumPy reference first.
+
+    .venv/bin/python bench/bench_voxelize_cpu.py [--quick] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fastv2c import _core, _cpp, reference
+from fastv2c._validate import check_threads
+from fastv2c.compact import compact_nbytes
+from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, affine_maps, augmentation_params, pack_affine)
+from fastv2c.testing import msra_like_batch
+
+G, C, M = DEFAULT_GRID.grid, DEFAULT_GRID.cube_mm, DEFAULT_GRID.margin
+INTR = MSRA_INTRINSICS
+
+
+# ---- (a) the V2V-PoseNet way: a full image, one step at a time ----------------------------------
+
+def full_images(batch):
+    """Each crop pasted into a zero 320x240 image, as V2V-PoseNet's loader sees a frame."""
+    images = np.zeros((batch.n, INTR.height, INTR.width), np.float32)
+    for i in range(batch.n):
+        l, t, r, b = batch.boxes[i]
+        images[i, t:b, l:r] = batch.crop(i)
+    return images
+
+
+def v2v_numpy(images, refs, aug, out):
+    rows, cols = np.mgrid[0:INTR.height, 0:INTR.width]
+    flat = out.reshape(out.shape[0], -1)
+    q = (G + 2 * M) / 2
+    for i in range(images.shape[0]):
+        d = images[i]
+        keep = d > 0
+        z = d[keep]
+        x = (cols[keep] - INTR.cx) * z / INTR.fx
+        y = (INTR.cy - rows[keep]) * z / INTR.fy
+        p = np.stack([x, y, z], axis=1)
+        c = (p - refs[i]) / (C / 2)
+        v = (c + 1) * G / 2 + M
+        s, th = aug[i, 0], aug[i, 1]
+        rot = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+        v = (s * (v - q)) @ rot.T + q
+        w = np.floor(v + aug[i, 2:5] - M).astype(np.int64)
+        ok = np.all((w >= 0) & (w < G), axis=1)
+        w = w[ok]
+        grid = np.zeros((G, G, G), np.uint8)
+        grid[w[:, 2], w[:, 1], w[:, 0]] = 1
+        flat[i] = grid.reshape(-1)
+    return out
+
+
+# ---- (b) the best NumPy we found: per frame, float32 in the spec's order, in-place ops ------------
+
+def numpy_vectorised(batch, A, b, out):
+    """Per-frame nonzero + in-place float32 math (faster than one whole-batch pass, whose int
+    division to recover (row, col) costs more than the per-frame call overhead)."""
+    cx, cy, ifx, ify = INTR.pixel_constants()
+    flat = out.reshape(batch.n, -1)
+    flat.fill(0)
+    gf = np.float32(G)
+    for i in range(batch.n):
+        left, top, right, bottom = batch.boxes[i]
+        crop = batch.depth[batch.offsets[i]:batch.offsets[i + 1]].reshape(bottom - top, right - left)
+        rows, cols = np.nonzero(crop)
+        z = crop[rows, cols]
+        colx = (np.arange(left, right, dtype=np.float32) - cx) * ifx   # per column, as the kernels
+        rowy = (cy - np.arange(top, bottom, dtype=np.float32)) * ify   # per row
+        x = colx[cols] * z
+        y = rowy[rows] * z
+        a, t = A[i], b[i]
+        w0 = a[0, 0] * x; w0 += a[0, 1] * y; w0 += a[0, 2] * z; w0 += t[0]
+        w1 = a[1, 0] * x; w1 += a[1, 1] * y; w1 += a[1, 2] * z; w1 += t[1]
+        w2 = a[2, 0] * x; w2 += a[2, 1] * y; w2 += a[2, 2] * z; w2 += t[2]
+        ok = (w0 >= 0) & (w0 < gf) & (w1 >= 0) & (w1 < gf) & (w2 >= 0) & (w2 < gf)
+        idx = (w2[ok].astype(np.int32) * G + w1[ok].astype(np.int32)) * G + w0[ok].astype(np.int32)
+        flat[i, idx] = 1
+    return out
+
+
+# ---- (c) numba: the same fused loop as the C++ core -----------------------------------------------
+
+def make_numba():
+    try:
+        import numba
+    except ImportError:
+        return None
+
+    @numba.njit(cache=False, nogil=True)
+    def kernel(depth, boxes, offsets, affine, g, cx, cy, ifx, ify, out):
+        n = boxes.shape[0]
+        gf = np.float32(g)
+        zero = np.float32(0.0)
+        for i in range(n):
+            frame = out[i]
+            frame[:] = 0
+            left, top, right, bottom = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
+            w = right - left
+            m = affine[i]
+            base = offsets[i]
+            for r in range(bottom - top):
+                rowy = (cy - np.float32(top + r)) * ify
+                for c in range(w):
+                    d = np.float32(depth[base + r * w + c])
+                    if d > zero:
+                        x = ((np.float32(left + c) - cx) * ifx) * d
+                        y = rowy * d
+                        w0 = ((m[0] * x + m[1] * y) + m[2] * d) + m[3]
+                        w1 = ((m[4] * x + m[5] * y) + m[6] * d) + m[7]
+                        w2 = ((m[8] * x + m[9] * y) + m[10] * d) + m[11]
+                        if w0 >= zero and w0 < gf and w1 >= zero and w1 < gf and w2 >= zero and w2 < gf:
+                            frame[(int(w2) * g + int(w1)) * g + int(w0)] = 1
+        return out
+
+    return kernel
+
+
+# ---- harness --------------------------------------------------------------------------------------
+
+def time_methods(methods, reps):
+    """Round-robin over methods, `reps` rounds, each timed once per round; median seconds per method."""
+    times = {name: [] for name in methods}
+    for _ in range(reps):
+        for name, fn in methods.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(ts)) for name, ts in times.items()}
+
+
+def run_case(n, reps, numba_kernel, threads_all):
+    batch = msra_like_batch(n, seed=2024)
+    aug = augmentation_params(0, 0, np.arange(n))
+    A, b = affine_maps(batch.refs, aug, DEFAULT_GRID)
+    packed = pack_affine(A, b)
+    camera = tuple(float(c) for c in INTR.pixel_constants())
+    images = full_images(batch)
+    out = np.zeros((n, 1, G, G, G), np.uint8)
+    want = reference.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug)
+    cx, cy, ifx, ify = INTR.pixel_constants()
+
+    methods = {
+        "a_v2v_numpy": lambda: v2v_numpy(images, batch.refs, aug, out),
+        "b_numpy_vectorised": lambda: numpy_vectorised(batch, A, b, out),
+        "d_cpp_1t": lambda: _cpp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, out, threads=1),
+        "d_cpp_all": lambda: _cpp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, out,
+                                                 threads=threads_all),
+        "d_cpp_core_1t": lambda: _core.voxelize(batch.depth, batch.boxes, batch.offsets, packed, out, G, camera, 1),
+        "d_cpp_core_all": lambda: _core.voxelize(batch.depth, batch.boxes, batch.offsets, packed, out, G, camera,
+                                                 threads_all),
+        "e_fill_floor": lambda: out.fill(0),
+    }
+    if numba_kernel is not None:
+        flat_out = out.reshape(n, -1)
+        methods["c_numba"] = lambda: numba_kernel(batch.depth, batch.boxes, batch.offsets, packed, G, cx, cy, ifx, ify,
+                                                  flat_out)
+    # Correctness first (also warms numba up). V2V's float64 chain is not the spec's float32 order:
+    # report its disagreement instead of asserting equality.
+    exact = {}
+    for name, fn in methods.items():
+        fn()
+        if name == "e_fill_floor":
+            continue
+        exact[name] = int(np.count_nonzero(out != want))
+    for name, diff in exact.items():
+        if name != "a_v2v_numpy" and diff:
+            raise AssertionError(f"{name} differs from the reference in {diff} voxels")
+
+    per_frame_us = {k: v / n * 1e6 for k, v in time_methods(methods, reps).items()}
+    idx, off = _cpp.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug)
+    return per_frame_us, exact, compact_nbytes(idx, off)
+
+
+def ratios(t):
+    r = {
+        "cpp_1t_over_floor": t["d_cpp_1t"] / t["e_fill_floor"],
+        "cpp_core_1t_over_floor": t["d_cpp_core_1t"] / t["e_fill_floor"],
+        "v2v_over_cpp_1t": t["a_v2v_numpy"] / t["d_cpp_1t"],
+        "numpy_vec_over_cpp_1t": t["b_numpy_vectorised"] / t["d_cpp_1t"],
+        "cpp_1t_over_all": t["d_cpp_1t"] / t["d_cpp_all"],
+        "cpp_core_1t_over_all": t["d_cpp_core_1t"] / t["d_cpp_core_all"],
+    }
+    if "c_numba" in t:
+        r["numba_over_cpp_1t"] = t["c_numba"] / t["d_cpp_1t"]
+        r["numba_over_cpp_core_1t"] = t["c_numba"] / t["d_cpp_core_1t"]
+    return r
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+    parser.add_argument("--out", type=Path, default=None, help="directory for bench_voxelize_cpu.json")
+    args = parser.parse_args(argv)
+    reps = 3 if args.quick else 15
+    threads_all = check_threads(None)
+    kernel = make_numba()
+    results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads_all": threads_all,
+                           "loadavg": os.getloadavg()}, "cases": {}}
+    for n in (64, 8):
+        t, exact, nbytes = run_case(n, reps if n == 64 else reps * 4, kernel, threads_all)
+        r = ratios(t)
+        results["cases"][f"batch{n}"] = {"us_per_frame": t, "ratios": r, "voxels_differing_from_reference": exact,
+                                         "compact_bytes_per_frame": nbytes, "dense_bytes_per_frame": G ** 3}
+        print(f"\nbatch {n}  (us per frame, median; threads_all = {threads_all})")
+        for k, v in sorted(t.items()):
+            print(f"  {k:22s} {v:10.1f}")
+        for k, v in r.items():
+            print(f"  {k:26s} {v:8.2f}x")
+        print(f"  compact bytes/frame      {nbytes:10.0f}  (dense {G ** 3})")
+        print(f"  V2V float64 chain: {exact['a_v2v_numpy']} voxels differ from the float32 spec")
+    results["machine"]["loadavg_end"] = os.getloadavg()
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        tmp = args.out / "bench_voxelize_cpu.json.tmp"
+        tmp.write_text(json.dumps(results, indent=2))
+        tmp.replace(args.out / "bench_voxelize_cpu.json")
+    return results
+
+
+if __name__ == "__main__":
+    main()
