@@ -126,8 +126,8 @@ class HandPoseEstimator:
         """Load a trained network (``.pt`` or ``.safetensors``; see :func:`fastv2c.checkpoint.load_model`).
 
         ``localizer``: a LocalizationNet weights file, ``None`` (centre of mass), or ``"auto"``: when
-        the network was trained with ``"loc-fold{k}"`` refs, look for ``loc-fold{k}.safetensors`` (or
-        the config's ``localizer`` path) beside the checkpoint.
+        the network was trained with ``"loc-fold{k}"`` refs, look for ``loc-fold{k}.safetensors`` at the
+        config's ``localizer`` path, beside the checkpoint, or in the training store's folder.
         """
         from .checkpoint import load_model
         from .localization import load_localizer
@@ -137,7 +137,10 @@ class HandPoseEstimator:
         if localizer == "auto":
             source = str(config.get("ref_source", "com"))
             if source.startswith("loc-"):
+                # Where `fastv2c evaluate --train --localize` and `fastv2c localize` put the weights.
                 candidates = [Path(p) for p in [config.get("localizer")] if p] + [Path(path).parent / f"{source}.safetensors"]
+                if config.get("store"):
+                    candidates.append(Path(config["store"]) / f"{source}.safetensors")
                 found = next((p for p in candidates if p.is_file()), None)
                 if found is not None:
                     loc, _ = load_localizer(found)
@@ -154,7 +157,7 @@ class HandPoseEstimator:
                              f"got shape {images.shape[1:] if images.shape[0] > 1 else images.shape[1:]}")
         for i in range(images.shape[0]):
             self._check_frame(f"depth[{i}]" if images.shape[0] > 1 else "depth", images[i])
-        if self.backend == "cpp":
+        if default_backend() == "cpp":  # the native segmentation even when Warp voxelizes
             from ._cpp import segment_hands
             return segment_hands(images, self.grid.cube_mm)
         from .reference import segment_hand
