@@ -20,6 +20,7 @@ taken for a complete store. Opening maps the files read-only: reading a frame co
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import re
 from pathlib import Path
@@ -112,6 +113,26 @@ class FrameStore:
             raise ValueError(f"store {path} has no reference source {refs!r}; it has {sorted(sources)}")
         self.ref_source = refs
         self.refs = _load(path, sources[refs]["file"], (n, 3), np.float64)
+        # The depth map's mmap and where the array starts in it, for per-frame WILLNEED hints.
+        self._mm = getattr(self.depth, "_mmap", None)
+        if self._mm is not None and not hasattr(self._mm, "madvise"):
+            self._mm = None
+        self._base = int(getattr(self.depth, "offset", 0)) % mmap.ALLOCATIONGRANULARITY
+
+    def _prefetch(self, starts, ends) -> None:
+        """Ask the kernel for exactly these frames' pages in one go (no copy).
+
+        Without it a cold page fault reads around the fault by the device's readahead window
+        (8 MB on some disks) and a random frame costs milliseconds instead of one small read.
+        """
+        if self._mm is None:
+            return
+        size = self.depth.itemsize
+        for a, b in zip(np.asarray(starts).tolist(), np.asarray(ends).tolist()):
+            if b > a:
+                lo = self._base + a * size
+                lo -= lo % mmap.PAGESIZE
+                self._mm.madvise(mmap.MADV_WILLNEED, lo, self._base + b * size - lo)
 
     @classmethod
     def open(cls, path, refs: str = "com") -> "FrameStore":
@@ -166,7 +187,9 @@ class FrameStore:
             raise IndexError(f"frame index {i} out of range for a store of {n} frames")
         i = int(i) % n
         left, top, right, bottom = self.boxes[i]
-        return self.depth[self.offsets[i]:self.offsets[i + 1]].reshape(bottom - top, right - left)
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        self._prefetch((a,), (b,))
+        return self.depth[a:b].reshape(bottom - top, right - left)
 
     def check_indices(self, indices) -> np.ndarray:
         idx = np.asarray(indices)
@@ -189,6 +212,7 @@ class FrameStore:
         offsets = np.zeros(idx.size + 1, dtype=np.int64)
         np.cumsum(ends - starts, out=offsets[1:])
         depth = np.empty(int(offsets[-1]), dtype=self.depth.dtype)
+        self._prefetch(starts, ends)
         for k in range(idx.size):  # one memcpy per frame, never per pixel
             depth[offsets[k]:offsets[k + 1]] = self.depth[starts[k]:ends[k]]
         return {"index": idx, "depth": depth, "offsets": offsets, "boxes": np.array(self.boxes[idx]),
