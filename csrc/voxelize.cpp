@@ -7,6 +7,10 @@
 
 #include "threads.hpp"
 
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
+
 namespace fastv2c {
 namespace {
 
@@ -153,6 +157,35 @@ BadPixel make_bad(const RaggedBatch<D>& batch, std::int64_t frame, std::int64_t 
   return b;
 }
 
+// Copies n bytes with non-temporal stores where the CPU has them: a batch's grids much larger
+// than the caches then go to memory without the read-for-ownership a normal store costs.
+void stream_copy(void* dst, const void* src, std::size_t n) {
+#if defined(__SSE2__)
+  auto* d = static_cast<char*>(dst);
+  const auto* s = static_cast<const char*>(src);
+  const std::size_t head = std::min(n, (16 - reinterpret_cast<std::uintptr_t>(d) % 16) % 16);
+  std::memcpy(d, s, head);
+  std::size_t i = head;
+  for (; i + 64 <= n; i += 64) {
+    const __m128i a = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s + i));
+    const __m128i b = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s + i + 16));
+    const __m128i c = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s + i + 32));
+    const __m128i e = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s + i + 48));
+    _mm_stream_si128(reinterpret_cast<__m128i*>(d + i), a);
+    _mm_stream_si128(reinterpret_cast<__m128i*>(d + i + 16), b);
+    _mm_stream_si128(reinterpret_cast<__m128i*>(d + i + 32), c);
+    _mm_stream_si128(reinterpret_cast<__m128i*>(d + i + 48), e);
+  }
+  std::memcpy(d + i, s + i, n - i);
+  _mm_sfence();
+#else
+  std::memcpy(dst, src, n);
+#endif
+}
+
+// Batches whose grids exceed this many bytes are built in a cached scratch grid and streamed out.
+constexpr std::size_t kStreamBytes = std::size_t(16) << 20;
+
 }  // namespace
 
 template <class D, class O>
@@ -161,9 +194,32 @@ BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int gr
   check_grid(grid);
   check_ragged(batch.size, batch.boxes, batch.offsets, batch.n);
   const std::size_t voxels = static_cast<std::size_t>(grid) * grid * grid;
+  const bool stream = static_cast<std::size_t>(batch.n) * voxels * sizeof(O) > kStreamBytes;
   std::vector<BadPixel> bad(std::max(1u, threads));
   parallel_slices(static_cast<std::size_t>(batch.n), threads, [&](std::size_t begin, std::size_t end, unsigned t) {
     Scratch s;
+    const auto sentinel = static_cast<std::int32_t>(voxels);
+    if (stream) {
+      // Large batch (memory bound): mark in a scratch grid that stays in cache, stream it to out,
+      // then clear exactly the voxels just marked (the scratch holds nothing else).
+      std::vector<O> grid_cache(voxels, O(0));
+      for (std::size_t i = begin; i < end; ++i) {
+        O* frame = out + i * voxels;
+        const std::int64_t p =
+            frame_indices(batch, static_cast<std::int64_t>(i), affine, grid, cam, s, [](std::int64_t) {});
+        if (p >= 0) {
+          std::memset(frame, 0, voxels * sizeof(O));
+          bad[t] = make_bad(batch, static_cast<std::int64_t>(i), p);
+          return;
+        }
+        for (const std::int32_t k : s.idx)
+          if (k != sentinel) grid_cache[k] = O(1);
+        stream_copy(frame, grid_cache.data(), voxels * sizeof(O));
+        for (const std::int32_t k : s.idx)
+          if (k != sentinel) grid_cache[k] = O(0);
+      }
+      return;
+    }
     for (std::size_t i = begin; i < end; ++i) {
       O* frame = out + i * voxels;
       const Box box = batch.box(static_cast<std::int64_t>(i));
@@ -180,7 +236,6 @@ BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int gr
         bad[t] = make_bad(batch, static_cast<std::int64_t>(i), p);
         return;
       }
-      const auto sentinel = static_cast<std::int32_t>(voxels);
       for (const std::int32_t k : s.idx)
         if (k != sentinel) frame[k] = O(1);
     }

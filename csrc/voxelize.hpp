@@ -12,6 +12,7 @@ namespace fastv2c {
 constexpr int kAffineStride = 12;
 
 // Zeroes out[i] (grid^3 values each) and marks every voxel a valid pixel of frame i lands in,
+// (batches over 16 MB: built in a cached per-thread grid, streamed out with non-temporal stores),
 // for all frames, on `threads` threads. Stops at and returns the first invalid depth (then the
 // grids of that frame and later frames of its slice are not filled).
 template <class D, class O>

@@ -379,3 +379,17 @@ def test_joint_transform_matches_reference_and_inverts(small_batch):
     back = _cpp.target_to_joints(y, b.refs, aug)
     assert np.abs(back - joints).max() < 1e-3
     assert np.abs(reference.target_to_joints(y, b.refs, aug) - back).max() < 1e-6
+
+
+@pytest.mark.parametrize("n,dtype", [(26, np.uint8), (7, np.float32)])
+def test_large_batch_streamed_path(n, dtype):
+    """Batches over 16 MB of grids take the scratch-grid + streaming-store path: still bit-exact."""
+    b = msra_like_batch(n, seed=n)
+    aug = augmentation_params(5, 1, np.arange(n))
+    want = both(b.depth, b.boxes, b.offsets, b.refs, aug, VoxelGrid(), dtype=dtype, threads=3)
+    out = np.full((n, 1, 88, 88, 88), 5, dtype)
+    assert_grids_equal(_cpp.voxelize_depth(b.depth, b.boxes, b.offsets, b.refs, aug, out, threads=1), want)
+    depth = b.depth.copy()
+    depth[b.offsets[n - 2] + 9] = np.nan
+    with pytest.raises(ValueError, match=f"frame {n - 2}, pixel 9"):
+        _cpp.voxelize_depth(depth, b.boxes, b.offsets, b.refs, aug, out, threads=2)
