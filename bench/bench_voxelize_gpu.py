@@ -10,6 +10,8 @@ float32, bfloat16 and uint8 grids (all measured side by side in one run):
 (a) torch        the same arithmetic in torch ops: per-pixel frame ids, ``index_put_`` into the grid
 (a) torch.compile  (a) through inductor (GPU only; ``--no-compile`` skips it)
 (b) cpp e2e      C++ ``occupied_indices`` on the host CPUs + pinned host-to-device copy + GPU scatter
+                 (the bench's ``index_put_``); ``cpp_e2e_compact`` the same with
+                 ``fastv2c.compact.scatter_occupancy``, which also validates the indices on the host
 
 Each is checked against the NumPy reference (voxel differences reported). Also one FastV2CNet
 training step (forward, backward, Adam) per frame, when :mod:`fastv2c.model` exists.
@@ -115,16 +117,13 @@ def scatter_compact(indices, index_offsets, out):
     return out
 
 
-def find_scatter():
-    """fastv2c.compact.scatter_occupancy when it exists and takes (indices, offsets, out); else ours."""
+def compact_scatter():
+    """fastv2c.compact.scatter_occupancy (it validates the indices on the host first), or None."""
     try:
         from fastv2c.compact import scatter_occupancy
     except ImportError:
-        return scatter_compact, "bench's own index_put_ scatter (fastv2c.compact missing)"
-
-    def call(indices, index_offsets, out):
-        return scatter_occupancy(indices, index_offsets, out=out)
-    return call, "fastv2c.compact.scatter_occupancy"
+        return None
+    return scatter_occupancy
 
 
 # --------------------------------------------------------------------------------------- main
@@ -168,6 +167,19 @@ def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatt
     flag = torch.full((1,), 2**31 - 1, dtype=torch.int32, device=device)
     occupied = int(expected.sum())
     result = {"frames": n, "pixels": int(frames.depth.size), "occupied_voxels": occupied, "rows": {}}
+    hw = (int((frames.boxes[:, 3] - frames.boxes[:, 1]).max()), int((frames.boxes[:, 2] - frames.boxes[:, 0]).max()))
+    padded = torch.zeros((n, *hw))
+    for i in range(n):
+        crop = torch.from_numpy(frames.crop(i))
+        padded[i, :crop.shape[0], :crop.shape[1]] = crop
+    padded = padded.to(device)
+
+    def refpoints():
+        return _warp.reference_points(depth, frames.boxes, frames.offsets, check_values=False)
+    got = refpoints().cpu().numpy()
+    err = float(np.abs(got - reference.reference_points(frames.depth, frames.boxes, frames.offsets)).max())
+    t = timeit(refpoints, device, reps, warmup, host=True)
+    result["reference_points"] = {"s": t, "per_frame_us": t / n * 1e6, "max_err_mm": err}
 
     def diff(out) -> int:
         return int((out.reshape(n, -1).float().cpu().numpy() != expected.reshape(n, -1)).sum())
@@ -192,6 +204,11 @@ def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatt
             _warp.launch_ragged(depth, offsets32, boxes32, affine, out, g, cam, flag)
             return out
         rows["warp_kernel"] = {"s": timeit(warp_kernel, device, reps, warmup), "diff": diff(warp_kernel())}
+
+        def warp_padded():
+            _warp.launch_padded(padded, boxes32, affine, out, g, cam, flag)
+            return out
+        rows["warp_padded"] = {"s": timeit(warp_padded, device, reps, warmup), "diff": diff(warp_padded())}
 
         def warp_api(check=False):
             return _warp.voxelize_depth(depth, frames.boxes, frames.offsets, frames.refs, aug, out, grid=grid,
@@ -225,15 +242,18 @@ def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatt
             def cpp_host():
                 return cpp(frames.depth, frames.boxes, frames.offsets, frames.refs, aug, grid=grid, backend="cpp")
 
-            def cpp_e2e():
+            def cpp_e2e(scatter_fn=scatter_compact):
                 idx, offs = cpp_host()
                 idx_t, offs_t = torch.from_numpy(idx), torch.from_numpy(offs)
                 if pinned:
                     idx_t, offs_t = idx_t.pin_memory(), offs_t.pin_memory()
                 idx_d = idx_t.to(device, non_blocking=True)
                 offs_d = offs_t.to(device, non_blocking=True)
-                return scatter(idx_d, offs_d, out)
+                return scatter_fn(idx_d, offs_d, out)
             rows["cpp_e2e"] = {"s": timeit(cpp_e2e, device, reps, warmup, host=True), "diff": diff(cpp_e2e())}
+            if scatter is not None:
+                rows["cpp_e2e_compact"] = {"s": timeit(lambda: cpp_e2e(scatter), device, reps, warmup, host=True),
+                                           "diff": diff(cpp_e2e(scatter))}
             rows["cpp_host_only"] = {"s": timeit(cpp_host, device, reps, warmup, host=True)}
 
         base = rows["warp_kernel"]["s"]
@@ -273,7 +293,9 @@ def main(argv=None) -> int:
     first_call = time.perf_counter() - t0
 
     import warp as wp
-    scatter, scatter_name = find_scatter()
+    scatter = compact_scatter()
+    scatter_name = ("bench index_put_ scatter (cpp_e2e); fastv2c.compact.scatter_occupancy (cpp_e2e_compact)"
+                    if scatter else "bench index_put_ scatter only (fastv2c.compact missing)")
     report = {
         "device": str(device), "card": card(device), "torch": torch.__version__, "cuda": torch.version.cuda,
         "warp": wp.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),
@@ -294,6 +316,8 @@ def main(argv=None) -> int:
                 print(f"  {key:<15}{row['s'] * 1e3:>10.3f}{row['per_frame_us']:>11.2f}{row['vs_warp_kernel']:>9.2f}"
                       f"{row.get('diff', ''):>8}")
             print(f"  warp kernel / floor = {rows['warp_kernel']['vs_floor']:.2f}")
+        rp = res["reference_points"]
+        print(f"  reference points (warp): {rp['s'] * 1e3:.3f} ms, max error {rp['max_err_mm']:.2e} mm")
     train = report["training_step"] = training_step_per_frame(device, args.train_batch, max(3, args.reps // 5),
                                                               args.warmup)
     if "per_frame_s" in train:

@@ -31,7 +31,7 @@ import torch
 
 from . import _validate as check
 from .spec import (DEFAULT_GRID, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM, Intrinsics, VoxelGrid,
-                   affine_maps, identity_augmentation, pack_affine)
+                   affine_maps, pack_affine)
 
 #: Output dtypes the kernels write (bfloat16 through an int16 view of its bits).
 OUT_DTYPES = (torch.uint8, torch.float32, torch.bfloat16)
@@ -113,13 +113,9 @@ def _depth_shape_message(ndim: int, shape) -> str:
     return f"depth must have shape (N, H, W), got {shape}"
 
 
-def _host(name: str, value, device: torch.device):
-    """A per-frame argument as a NumPy array for the host checks; tensors must be on ``device``."""
-    if isinstance(value, torch.Tensor):
-        if value.device != device:
-            raise ValueError(f"{name} is on {value.device} but depth is on {device}; put all inputs on one device")
-        return value.detach().cpu().numpy()
-    return value
+def _numpy(value):
+    """A host copy (a sync for GPU tensors) of a per-frame argument, for the NumPy checks."""
+    return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else value
 
 
 def _on_device(value, device, dtype) -> torch.Tensor:
@@ -139,53 +135,104 @@ def _metadata(name: str, value, device, shape) -> None:
         check.as_array(name, value, shape=shape)
 
 
-def _affine(refs, aug, n: int, grid: VoxelGrid, device) -> torch.Tensor:
-    """``(N, 12)`` float32 packed maps on ``device``.
+def _upload(device, parts: list) -> list:
+    """NumPy arrays of 4-byte dtypes -> tensors on ``device``: on CUDA one pinned, asynchronous copy
+    (a pageable copy would wait for all queued GPU work, e.g. the previous training step)."""
+    if device.type == "cpu":
+        return [torch.from_numpy(np.ascontiguousarray(p)) for p in parts]
+    words = [np.ascontiguousarray(p).reshape(-1).view(np.int32) for p in parts]
+    staged = torch.empty(sum(w.size for w in words), dtype=torch.int32, pin_memory=True)
+    if staged.numel():
+        staged.numpy()[:] = np.concatenate(words)
+    on_device = staged.to(device, non_blocking=True)
+    out, at = [], 0
+    for p, w in zip(parts, words):
+        t = on_device[at:at + w.size]
+        at += w.size
+        out.append((t.view(torch.float32) if p.dtype == np.float32 else t).view(p.shape))
+    return out
 
-    Host arrays go through :func:`spec.affine_maps` (the reference's exact float32 maps); tensors
-    already on a GPU are mapped there by :func:`fastv2c.torch_ops.affine_maps_torch` (same float64
-    formula, no host round trip).
-    """
-    on_gpu = any(isinstance(v, torch.Tensor) and v.device.type != "cpu" for v in (refs, aug))
-    if on_gpu:
-        from .torch_ops import affine_maps_torch, pack_affine_torch
-        refs_t = _on_device(refs, device, torch.float64)
-        aug_t = None if aug is None else _on_device(aug, device, torch.float64)
-        return pack_affine_torch(*affine_maps_torch(refs_t, aug_t, grid))
-    refs = check.as_array("refs", _host("refs", refs, device), dtype=np.float64)
-    aug = identity_augmentation(n) if aug is None else check.as_array("aug", _host("aug", aug, device), dtype=np.float64)
-    return torch.from_numpy(pack_affine(*affine_maps(refs, aug, grid))).to(device)
 
+def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, intrinsics: Intrinsics,
+                  grid: VoxelGrid, padded_shape=None):
+    """Per-frame arguments checked and on ``depth``'s device: int32 boxes ``(N, 4)``, int32 offsets
+    ``(N + 1,)`` (``None`` without ``offsets``), float32 packed maps ``(N, 12)`` (``None`` without
+    ``refs``), and N.
 
-def _per_frame(depth_t, boxes, offsets, refs, aug, check_values: bool, intrinsics: Intrinsics):
-    """Checked boxes (int32), offsets (int32, or None) on the depth's device, and the frame count.
-
-    ``offsets`` and ``refs`` may be ``None`` (padded batches; reference points) and are then skipped.
+    Host arrays (NumPy, or all on a CPU device) are always checked (it costs no sync), the maps are
+    the exact :func:`spec.affine_maps`, and all go up in one copy. When any is a GPU tensor, the
+    work stays on the GPU: values are checked on a host copy only with ``check_values``, and the
+    maps come from :func:`fastv2c.torch_ops.affine_maps_torch` (same float64 formula).
     """
     device = depth_t.device
-    if check_values or device.type == "cpu":
-        boxes_h = check.check_boxes(_host("boxes", boxes, device), None, intrinsics)
+    given = {"boxes": boxes, "offsets": offsets, "refs": refs, "aug": aug}
+    for name, value in given.items():
+        if isinstance(value, torch.Tensor) and value.device != device:
+            raise ValueError(f"{name} is on {value.device} but depth is on {device}; put all inputs on one device")
+    on_host = device.type == "cpu" or not any(isinstance(v, torch.Tensor) for v in given.values())
+    if on_host or check_values:
+        boxes_h = check.check_boxes(_numpy(boxes), None, intrinsics)
         n = boxes_h.shape[0]
-        offsets_h = None
-        if offsets is not None:
-            offsets_h = check.check_offsets(_host("offsets", offsets, device), boxes_h, depth_t.numel())
+        offsets_h = None if offsets is None else check.check_offsets(_numpy(offsets), boxes_h, depth_t.numel())
         if refs is not None:
-            check.check_refs(_host("refs", refs, device), n)
-            check.check_aug(_host("aug", aug, device), n)
-        boxes_t = torch.from_numpy(boxes_h.astype(np.int32)).to(device)
-        offsets_t = None if offsets_h is None else torch.from_numpy(offsets_h.astype(np.int32)).to(device)
-        return boxes_t, offsets_t, n
-    _metadata("boxes", boxes, device, (None, 4))
-    n = int((boxes.shape if isinstance(boxes, torch.Tensor) else np.shape(boxes))[0])
-    if offsets is not None:
-        _metadata("offsets", offsets, device, (n + 1,))
-    if refs is not None:
-        _metadata("refs", refs, device, (n, 3))
-    if aug is not None:
-        _metadata("aug", aug, device, (n, 5))
+            refs_h, aug_h = check.check_refs(_numpy(refs), n), check.check_aug(_numpy(aug), n)
+        if padded_shape is not None:
+            _check_padded_boxes(boxes_h, padded_shape)
+    if on_host:
+        parts = [boxes_h.astype(np.int32)]
+        if offsets is not None:
+            parts.append(offsets_h.astype(np.int32))
+        if refs is not None:
+            parts.append(pack_affine(*affine_maps(refs_h, aug_h, grid)))
+        tensors = _upload(device, parts)
+        boxes_t = tensors.pop(0)
+        offsets_t = tensors.pop(0) if offsets is not None else None
+        affine_t = tensors.pop(0) if refs is not None else None
+        return boxes_t, offsets_t, affine_t, n
+    if not check_values:
+        _metadata("boxes", boxes, device, (None, 4))
+        n = int((boxes.shape if isinstance(boxes, torch.Tensor) else np.shape(boxes))[0])
+        if offsets is not None:
+            _metadata("offsets", offsets, device, (n + 1,))
+        if refs is not None:
+            _metadata("refs", refs, device, (n, 3))
+        if aug is not None:
+            _metadata("aug", aug, device, (n, 5))
     boxes_t = _on_device(boxes, device, torch.int32)
     offsets_t = None if offsets is None else _on_device(offsets, device, torch.int32)
-    return boxes_t, offsets_t, n
+    affine_t = None
+    if refs is not None:
+        from .torch_ops import affine_maps_torch, pack_affine_torch
+        aug_t = None if aug is None else _on_device(aug, device, torch.float64)
+        affine_t = pack_affine_torch(*affine_maps_torch(_on_device(refs, device, torch.float64), aug_t, grid))
+    return boxes_t, offsets_t, affine_t, n
+
+
+def _maps(refs, aug, n: int, device, *, check_values: bool, grid: VoxelGrid) -> torch.Tensor:
+    """Only the packed ``(N, 12)`` maps, with the rules of :func:`_frame_inputs`."""
+    for name, value in (("refs", refs), ("aug", aug)):
+        if isinstance(value, torch.Tensor) and value.device != device:
+            raise ValueError(f"{name} is on {value.device} but the batch is on {device}; put all inputs on one device")
+    on_host = device.type == "cpu" or not any(isinstance(v, torch.Tensor) for v in (refs, aug))
+    if on_host or check_values:
+        refs_h, aug_h = check.check_refs(_numpy(refs), n), check.check_aug(_numpy(aug), n)
+    if on_host:
+        return _upload(device, [pack_affine(*affine_maps(refs_h, aug_h, grid))])[0]
+    _metadata("refs", refs, device, (n, 3))
+    from .torch_ops import affine_maps_torch, pack_affine_torch
+    aug_t = None if aug is None else _on_device(aug, device, torch.float64)
+    return pack_affine_torch(*affine_maps_torch(_on_device(refs, device, torch.float64), aug_t, grid))
+
+
+def _check_padded_boxes(boxes: np.ndarray, shape) -> None:
+    h, w = boxes[:, 3] - boxes[:, 1], boxes[:, 2] - boxes[:, 0]
+    bad = (h > shape[1]) | (w > shape[2])
+    if boxes.shape[0] != shape[0]:
+        raise ValueError(f"boxes must have shape ({shape[0]}, 4) for depth of shape {tuple(shape)}, got {boxes.shape}")
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"boxes[{i}] = {tuple(int(x) for x in boxes[i])} needs a {h[i]} x {w[i]} crop, "
+                         f"which does not fit the padded depth of shape {tuple(shape[1:])}")
 
 
 def _out_dtype(dtype) -> torch.dtype:
@@ -315,24 +362,14 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     """
     depth_t = _depth_tensor(depth, 1)
     device = depth_t.device
-    boxes_t, offsets_t, n = _per_frame(depth_t, boxes, offsets, refs, aug, check_values, intrinsics)
-    affine_t = _affine(refs, aug, n, grid, device)
+    boxes_t, offsets_t, affine_t, n = _frame_inputs(depth_t, boxes, offsets, refs, aug, check_values=check_values,
+                                                    intrinsics=intrinsics, grid=grid)
     out_t, result = _out_tensor(out, n, grid, dtype, device)
     flag = _bad_flag(device)
     launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
     if check_values:
         _raise_bad_depth(flag, depth_t, offsets_t)
     return result
-
-
-def _check_padded_boxes(boxes_t: torch.Tensor, shape) -> None:
-    boxes = boxes_t.cpu().numpy()
-    h, w = boxes[:, 3] - boxes[:, 1], boxes[:, 2] - boxes[:, 0]
-    bad = (h > shape[1]) | (w > shape[2])
-    if np.any(bad):
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f"boxes[{i}] = {tuple(int(x) for x in boxes[i])} needs a {h[i]} x {w[i]} crop, "
-                         f"which does not fit the padded depth of shape {tuple(shape[1:])}")
 
 
 def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
@@ -344,13 +381,11 @@ def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: Voxel
     """
     depth_t = _depth_tensor(depth, 3)
     device = depth_t.device
-    boxes_t, _, n = _per_frame(depth_t, boxes, None, refs, aug, check_values, intrinsics)
+    boxes_t, _, affine_t, n = _frame_inputs(depth_t, boxes, None, refs, aug, check_values=check_values,
+                                            intrinsics=intrinsics, grid=grid, padded_shape=tuple(depth_t.shape))
     if n != depth_t.shape[0]:
         raise ValueError(f"boxes must have shape ({depth_t.shape[0]}, 4) for depth of shape {tuple(depth_t.shape)}, "
                          f"got {tuple(boxes_t.shape)}")
-    if check_values or device.type == "cpu":
-        _check_padded_boxes(boxes_t, depth_t.shape)
-    affine_t = _affine(refs, aug, n, grid, device)
     out_t, result = _out_tensor(out, n, grid, dtype, device)
     flag = _bad_flag(device)
     launch_padded(depth_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
@@ -391,7 +426,8 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
     k = kernels()
     depth_t = _depth_tensor(depth, 1)
     device = depth_t.device
-    boxes_t, offsets_t, n = _per_frame(depth_t, boxes, offsets, None, None, check_values, intrinsics)
+    boxes_t, offsets_t, _, n = _frame_inputs(depth_t, boxes, offsets, None, None, check_values=check_values,
+                                             intrinsics=intrinsics, grid=DEFAULT_GRID)
     if not (np.isfinite(cube_mm) and cube_mm > 0):
         raise ValueError(f"cube_mm must be a positive finite number, got {cube_mm!r}")
     refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
@@ -444,9 +480,7 @@ def _joint_transform(kernel_name: str, name: str, values, refs, aug, grid: Voxel
         if not bool(torch.isfinite(vals).all()):
             bad = tuple(int(i) for i in torch.nonzero(~torch.isfinite(vals))[0])
             raise ValueError(f"{name} must be finite; found {float(vals[bad])} at index {bad}")
-        check.check_refs(_host("refs", refs, device), n)
-        check.check_aug(_host("aug", aug, device), n)
-    affine_t = _affine(refs, aug, n, grid, device)
+    affine_t = _maps(refs, aug, n, device, check_values=check_values, grid=grid)
     result = torch.empty_like(vals)
     if vals.numel():
         wdev, stream = _wp_device_and_stream(device)
