@@ -199,3 +199,35 @@ def test_voxelize_cli(baseline, tmp_path):
     assert vf.kind == "compact" and vf.indices.dtype == np.int32 and vf.offsets.dtype == np.int64
     assert vf.offsets.shape == (len(FrameStore.open(baseline)) + 1,) and np.all(np.diff(vf.offsets) > 0)
     assert main(["voxelize", str(tmp_path / "nostore"), str(tmp_path / "w"), "--quiet"]) == 2
+
+
+def test_segment_full_frames(tmp_path):
+    """--segment: full 320 x 240 frames (hand + a far wall + a speck) -> the reference segmentation."""
+    from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
+    from fastv2c.reference import segment_hand
+
+    rng = np.random.default_rng(8)
+    root = tmp_path / "MSRA"
+    images = []
+    for subject in SUBJECTS:
+        for gesture in GESTURES:
+            folder = root / subject / gesture
+            folder.mkdir(parents=True)
+            image = np.full((240, 320), 700.0, np.float32)
+            image[rng.random((240, 320)) < 0.05] = 0
+            u, v = int(rng.integers(40, 260)), int(rng.integers(40, 180))
+            yy, xx = np.mgrid[0:240, 0:320]
+            hand = (yy - v) ** 2 / 400 + (xx - u) ** 2 / 250 < 1
+            image[hand] = np.round(300 + 0.2 * (xx[hand] - u))
+            image[5, 5] = 600.0  # inside the band only if the band were 300 mm deep
+            write_depth_bin(folder / "000000_depth.bin", image, np.array([0, 0, 320, 240]))
+            write_joint_txt(folder / "joint.txt", np.full((1, 21, 3), 300.0, np.float32))
+            images.append(image)
+    for backend in ("cpp", "numpy"):
+        s = FrameStore.open(preprocess(root, tmp_path / backend, segment=True, backend=backend, progress=False))
+        assert s.manifest["segmented"] and s.depth.dtype == np.uint16
+        for i in (0, 77, 152):
+            crop, box = segment_hand(images[i])
+            np.testing.assert_array_equal(s.boxes[i], box)
+            np.testing.assert_array_equal(s.crop(i), crop)
+        assert np.all(s.refs[:, 2] < 340)  # the wall does not pull the centre back

@@ -61,12 +61,44 @@ def _chunk_name(seq: msra.Sequence) -> str:
     return f"{seq.subject}_{seq.gesture:02d}"
 
 
+def segment_crops(depth: np.ndarray, boxes: np.ndarray, offsets: np.ndarray, intrinsics: Intrinsics,
+                  cube_mm: float, backend: str):
+    """Segment the hand out of each crop (NOTES §3: nearest depth + cube band, largest 8-connected part).
+
+    For trees of full 320 x 240 frames (or loose crops with background); returns the tight
+    ragged batch ``(depth, boxes, offsets)``. Crops whose every depth is 0 stay as they are.
+    """
+    out_depth, out_boxes = [], []
+    for i in range(boxes.shape[0]):
+        left, top, right, bottom = (int(x) for x in boxes[i])
+        crop = depth[offsets[i]:offsets[i + 1]].reshape(bottom - top, right - left)
+        if not np.any(crop > 0):
+            out_depth.append(crop.reshape(-1))
+            out_boxes.append(boxes[i])
+            continue
+        if backend == "cpp":
+            from .._cpp import segment_hand
+        else:
+            from ..reference import segment_hand
+        part, box = segment_hand(crop, cube_mm)
+        out_depth.append(np.ascontiguousarray(part).reshape(-1))
+        out_boxes.append(np.asarray(box, np.int64) + np.array([left, top, left, top]))
+    boxes = np.asarray(out_boxes, np.int64).reshape(-1, 4)
+    offsets = np.zeros(boxes.shape[0] + 1, np.int64)
+    np.cumsum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), out=offsets[1:])
+    return (np.concatenate(out_depth) if out_depth else depth[:0]), boxes, offsets
+
+
 def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backend: str,
-                     intrinsics: Intrinsics, cube_mm: float) -> dict:
+                     intrinsics: Intrinsics, cube_mm: float, segment: bool = False) -> dict:
     """Phase 1 for one sequence: read, check, reference points, write the chunk. Returns its meta."""
     from ..voxelize import reference_points
 
     data = msra.read_sequence(seq, skip_bad, intrinsics)
+    raw_bytes = int(len(data) * 24 + 4 * data.depth.size)
+    if segment and len(data):
+        data.depth, data.boxes, data.offsets = segment_crops(data.depth, data.boxes, data.offsets, intrinsics,
+                                                             cube_mm, backend)
     depth = data.depth
     bad = list(data.bad)
     keep = np.ones(len(data), dtype=bool)
@@ -94,7 +126,7 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
         refs = np.zeros((0, 3), np.float64)
     meta = {"name": _chunk_name(seq), "subject": seq.subject, "gesture": seq.gesture, "frames": int(boxes.shape[0]),
             "count": data.count, "pixels": int(stored.size), "depth_dtype": stored.dtype.name, "bad": bad,
-            "raw_bytes": int(boxes.shape[0] * 24 + 4 * stored.size)}
+            "raw_bytes": raw_bytes}
     final = Path(chunk_root) / meta["name"]
     tmp = Path(chunk_root) / f"{meta['name']}.tmp{os.getpid()}"
     if tmp.exists():
@@ -110,8 +142,9 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
     return meta
 
 
-def _job_spec(data_dir: Path, centers, skip_bad: bool, backend: str, intrinsics: Intrinsics, cube_mm: float) -> dict:
-    return {"format": FORMAT, "version": VERSION, "source": str(data_dir.resolve()),
+def _job_spec(data_dir: Path, centers, skip_bad: bool, backend: str, intrinsics: Intrinsics, cube_mm: float,
+              segment: bool) -> dict:
+    return {"format": FORMAT, "version": VERSION, "source": str(data_dir.resolve()), "segment": bool(segment),
             "centers": None if centers is None else str(Path(centers).resolve()), "skip_bad": bool(skip_bad),
             "ref_backend": backend, "intrinsics": asdict(intrinsics), "cube_mm": float(cube_mm)}
 
@@ -199,6 +232,7 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
         "frames": n, "pixels": p, "depth_dtype": np.dtype(dtype).name,
         "intrinsics": job["spec"]["intrinsics"], "cube_mm": job["spec"]["cube_mm"],
         "ref_sources": sources, "source": job["spec"]["source"], "skip_bad": job["spec"]["skip_bad"],
+        "segmented": job["spec"]["segment"],
         "subjects": list(SUBJECTS), "gestures": list(GESTURES),
         "frames_per_subject": [int(x) for x in np.bincount(arrays["subject"], minlength=len(SUBJECTS))],
         "skipped": len(bad), "skipped_items": bad[:1000], "raw_bin_bytes": sum(m["raw_bytes"] for m in metas),
@@ -208,8 +242,12 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
 
 def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers: int | None = None,
                backend: str = "auto", overwrite: bool = False, max_sequences: int | None = None,
-               progress: bool = True, intrinsics: Intrinsics = MSRA_INTRINSICS, cube_mm: float = CUBE_MM):
+               progress: bool = True, intrinsics: Intrinsics = MSRA_INTRINSICS, cube_mm: float = CUBE_MM,
+               segment: bool = False):
     """Build the store ``store`` from the MSRA tree ``data_dir``; returns its path.
+
+    ``segment`` cuts the hand out of each frame first (:func:`segment_crops`), for trees of full
+    320 x 240 frames with forearm and background; MSRA's own crops come segmented already.
 
     ``max_sequences`` stops after that many sequences of phase 1 and returns ``None`` (the
     partial store stays; a rerun resumes): a hook for tests and for splitting long jobs.
@@ -231,7 +269,7 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     if centers is not None:
         center_data = msra.read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
     partial = partial_path(store)
-    job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm))
+    job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment))
     if (partial / MANIFEST).is_file():  # killed between the manifest and the rename
         shutil.rmtree(partial / CHUNKS, ignore_errors=True)
         os.rename(partial, store)
@@ -244,7 +282,7 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
         todo = todo[:max(0, int(max_sequences))]
     bar = tqdm(total=sum(c for _, c in todo), desc="preprocess", unit="frame", disable=not progress,
                file=sys.stderr, smoothing=0.1)
-    args = (str(chunk_root), skip_bad, backend, intrinsics, cube_mm)
+    args = (str(chunk_root), skip_bad, backend, intrinsics, cube_mm, segment)
     if n_workers == 1 or len(todo) <= 1:
         for seq, c in todo:
             process_sequence(seq, *args)
@@ -278,6 +316,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="V2V-PoseNet-style center files: a folder with center_test_{k}_refined.txt "
                              "(and optionally center_train_{k}_refined.txt), or one file with a line per frame")
     parser.add_argument("--skip-bad", action="store_true", help="log and skip bad frames instead of stopping")
+    parser.add_argument("--segment", action="store_true",
+                        help="segment the hand out of each frame first (full 320x240 frames with background)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     parser.add_argument("--backend", choices=("auto", "cpp", "numpy"), default="auto",
                         help="reference-point back end (default: cpp when built)")
@@ -292,7 +332,7 @@ def run(args) -> int:
     try:
         out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
                          workers=args.workers, backend=args.backend, overwrite=args.overwrite,
-                         max_sequences=args.max_sequences, progress=not args.quiet)
+                         max_sequences=args.max_sequences, progress=not args.quiet, segment=args.segment)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
         print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
         return 2
