@@ -138,14 +138,18 @@ def make_numba():
 # ---- harness --------------------------------------------------------------------------------------
 
 def time_methods(methods, reps):
-    """Round-robin over methods, `reps` rounds, each timed once per round; median seconds per method."""
+    """Round-robin over methods, `reps` rounds, each run twice and timed the second time: (median, min) seconds.
+
+    The min is the better estimate on a machine others are loading; both are reported."""
     times = {name: [] for name in methods}
     for _ in range(reps):
         for name, fn in methods.items():
+            fn()  # untimed: each method is timed in its own steady state, not after another's cache traffic
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
-    return {name: float(np.median(ts)) for name, ts in times.items()}
+    return ({name: float(np.median(ts)) for name, ts in times.items()},
+            {name: float(np.min(ts)) for name, ts in times.items()})
 
 
 def run_case(n, reps, numba_kernel, threads_all):
@@ -186,9 +190,10 @@ def run_case(n, reps, numba_kernel, threads_all):
         if name != "a_v2v_numpy" and diff:
             raise AssertionError(f"{name} differs from the reference in {diff} voxels")
 
-    per_frame_us = {k: v / n * 1e6 for k, v in time_methods(methods, reps).items()}
+    median, best = time_methods(methods, reps)
+    per_frame = lambda d: {k: v / n * 1e6 for k, v in d.items()}  # noqa: E731
     idx, off = _cpp.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug)
-    return per_frame_us, exact, compact_nbytes(idx, off)
+    return per_frame(median), per_frame(best), exact, compact_nbytes(idx, off)
 
 
 def ratios(t):
@@ -217,15 +222,16 @@ def main(argv=None):
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads_all": threads_all,
                            "loadavg": os.getloadavg()}, "cases": {}}
     for n in (64, 8):
-        t, exact, nbytes = run_case(n, reps if n == 64 else reps * 4, kernel, threads_all)
-        r = ratios(t)
-        results["cases"][f"batch{n}"] = {"us_per_frame": t, "ratios": r, "voxels_differing_from_reference": exact,
+        t, tmin, exact, nbytes = run_case(n, reps if n == 64 else reps * 4, kernel, threads_all)
+        r, rmin = ratios(t), ratios(tmin)
+        results["cases"][f"batch{n}"] = {"us_per_frame_median": t, "us_per_frame_min": tmin, "ratios_median": r,
+                                         "ratios_min": rmin, "voxels_differing_from_reference": exact,
                                          "compact_bytes_per_frame": nbytes, "dense_bytes_per_frame": G ** 3}
-        print(f"\nbatch {n}  (us per frame, median; threads_all = {threads_all})")
-        for k, v in sorted(t.items()):
-            print(f"  {k:22s} {v:10.1f}")
-        for k, v in r.items():
-            print(f"  {k:26s} {v:8.2f}x")
+        print(f"\nbatch {n}  (us per frame: median, min; threads_all = {threads_all})")
+        for k in sorted(t):
+            print(f"  {k:22s} {t[k]:10.1f} {tmin[k]:10.1f}")
+        for k in r:
+            print(f"  {k:26s} {r[k]:8.2f}x {rmin[k]:8.2f}x")
         print(f"  compact bytes/frame      {nbytes:10.0f}  (dense {G ** 3})")
         print(f"  V2V float64 chain: {exact['a_v2v_numpy']} voxels differ from the float32 spec")
     results["machine"]["loadavg_end"] = os.getloadavg()
