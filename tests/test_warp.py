@@ -377,3 +377,13 @@ def test_near_face_check_catches_a_wrong_voxel(batch, aug):
     wrong[0, 0, 0, 0, 0] ^= 1
     with pytest.raises(AssertionError, match="no pixel lies within"):
         assert_grids_near(wrong, expected, batch.depth, batch.boxes, batch.offsets, batch.refs, aug, G88)
+
+
+def test_cuda_inputs_on_two_devices_are_refused(device, batch):
+    _cuda_only(device)
+    depth = torch.from_numpy(batch.depth).to(device)
+    with pytest.raises(ValueError, match="put all inputs on one device"):
+        _warp.voxelize_depth(depth, torch.from_numpy(batch.boxes), batch.offsets, batch.refs)
+    with pytest.raises(ValueError, match="put all inputs on one device"):
+        _warp.voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs,
+                             out=torch.zeros((batch.n, 1, 16, 16, 16), dtype=torch.uint8), grid=SMALL)
