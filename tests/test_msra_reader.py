@@ -199,3 +199,35 @@ def test_center_files(tree, tmp_path):
     bad.write_text("1 2 -300\n")
     with pytest.raises(ValueError, match="z must be > 0"):
         msra.read_centers(bad)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), special=st.sampled_from([None, np.nan, np.inf, -1.0, -0.0, 1e-42, 7e4]))
+def test_fast_path_agrees_with_the_checked_reader(tmp_path_factory, seed, special):
+    """The bulk reader gives the per-frame decoder's bytes, or declines so the decoder names the problem."""
+    rng = np.random.default_rng(seed)
+    folder = tmp_path_factory.mktemp("seq")
+    n = int(rng.integers(1, 4))
+    for k in range(n):
+        h, w = int(rng.integers(1, 9)), int(rng.integers(1, 9))
+        crop = rng.uniform(0, 600, (h, w)).astype(np.float32)
+        if special is not None and k == n - 1:
+            crop[rng.integers(0, h), rng.integers(0, w)] = special
+        left, top = int(rng.integers(0, 320 - w)), int(rng.integers(0, 240 - h))
+        box = np.array([left, top, left + w, top + h], np.int64)
+        header = np.array([320, 240, *box], "<u4").tobytes()
+        (folder / f"{k:06d}_depth.bin").write_bytes(header + crop.astype("<f4").tobytes())
+    seq = msra.Sequence(0, 0, folder)
+    fast = msra._read_bins_fast(seq, n, msra.MSRA_INTRINSICS)
+    bad = special is not None and (np.isnan(special) or np.isinf(special) or special < 0)
+    if bad:
+        assert fast is None
+        with pytest.raises(ValueError, match="depth at crop row"):
+            msra._read_bins_checked(seq, n, np.ones(n, bool), False, msra.MSRA_INTRINSICS, [])
+    else:
+        depth, boxes, frames = msra._read_bins_checked(seq, n, np.ones(n, bool), False, msra.MSRA_INTRINSICS, [])
+        assert fast is not None
+        assert fast[0].tobytes() == depth.tobytes() and np.array_equal(np.asarray(fast[1]), np.asarray(boxes))
