@@ -181,13 +181,19 @@ def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSI
     return depth, label
 
 
-def plane_depth(box, normal, offset: float, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
-    """Depth of the plane ``normal . p = offset`` over ``box``; inf where the ray misses or runs away."""
+#: Farthest depth the sensor reports (mm); beyond it a pixel has no data.
+MAX_RANGE_MM = 1500.0
+
+
+def plane_depth(box, normal, offset: float, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                max_range: float = MAX_RANGE_MM) -> np.ndarray:
+    """Depth of the plane ``normal . p = offset`` over ``box``; inf where the ray misses it or
+    meets it beyond ``max_range`` mm."""
     rays = RayGrid.for_box(box, intrinsics)
     nd = normal[0] * rays.X + normal[1] * rays.Y + normal[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         t = offset / nd
-    return np.where(np.isfinite(t) & (t > 0), t, np.inf)
+    return np.where(np.isfinite(t) & (t > 0) & (t <= max_range), t, np.inf)
 
 
 def sensor_effects(depth: np.ndarray, rng: np.random.Generator, intrinsics: Intrinsics = MSRA_INTRINSICS,

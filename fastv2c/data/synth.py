@@ -234,7 +234,9 @@ def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: i
     # Placed as a pre-segmented crop (hand + wrist stub) in both modes, so the depth statistics agree.
     hand = _crop_geometry(plan, i)
     T = _place(plan, i, hand, R, intrinsics)
-    geom = (hm.pose_hand(plan.shape, frame_pose(plan, i), forearm=True) if full_frame else hand).transformed(R, T)
+    geom = hand.transformed(R, T)
+    if full_frame:
+        geom.capsules.append(_forearm(plan, geom, R))
     prims = render.primitive_boxes(geom, intrinsics)
     rng = _rng(seed, subject, gesture, 2, i)
     if full_frame:
@@ -254,6 +256,19 @@ def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: i
         crop = np.ascontiguousarray(img[t:b, l:r])
         out_box = np.array([box[0] + l, box[1] + t, box[0] + r, box[1] + b], dtype=np.int64)
     return Frame(crop=crop, box=out_box, joints=geom.joints.astype(np.float32))
+
+
+def _forearm(plan: SequencePlan, geom: hm.HandGeometry, R: np.ndarray) -> hm.Capsule:
+    """The forearm from the wrist (camera frame): along the hand's axis but bent at the wrist to
+    recede from the camera, as an arm holding a hand out toward a sensor does, so the hand stays
+    the nearest thing in the image."""
+    axis = R @ np.array([0.0, -1.0, 0.0])
+    axis = axis + np.array([0.0, 0.0, max(0.0, 0.6 - axis[2])])  # at least ~30 deg away from the lens
+    axis /= np.linalg.norm(axis)
+    s, th = plan.shape.scale, plan.shape.thickness
+    wrist = geom.joints[0]
+    return hm.Capsule(wrist, wrist + axis * hm.FOREARM_LENGTH * s, hm.FOREARM_RADII[0] * s * th,
+                      hm.FOREARM_RADII[1] * s * th)
 
 
 def _background(plan: SequencePlan, geom: hm.HandGeometry, box, intrinsics: Intrinsics) -> np.ndarray:
