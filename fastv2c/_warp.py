@@ -103,6 +103,8 @@ def _depth_tensor(depth, ndim: int) -> torch.Tensor:
     check.check_tensor("depth", depth, dtypes=DEPTH_DTYPES)
     if depth.dim() != ndim:
         raise ValueError(_depth_shape_message(ndim, tuple(depth.shape)))
+    if depth.numel() > _INT32_MAX:  # kernels index pixels with int32
+        raise ValueError(f"depth has {depth.numel()} pixels, more than the 2**31 - 1 one launch can address; split the batch")
     return depth if depth.dtype == torch.float32 else depth.to(torch.float32)
 
 
