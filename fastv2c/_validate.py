@@ -19,6 +19,14 @@ def as_array(name: str, value, dtype=None, ndim: int | None = None, shape: tuple
     """``value`` as a C-contiguous ndarray, converted to ``dtype`` (a copy only when needed)."""
     if value is None:
         raise TypeError(f"{name} is required, got None")
+    if type(value) is np.ndarray and value.flags.c_contiguous and (dtype is None or value.dtype == dtype) \
+            and value.dtype != object:
+        arr = value  # the common case, kept cheap: batches of 8 frames pay this per call
+        if ndim is not None and arr.ndim != ndim:
+            raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
+        if shape is not None:
+            _check_shape(name, arr, shape)
+        return arr
     if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor
         value = value.detach().cpu().numpy()
     try:
@@ -40,10 +48,14 @@ def as_array(name: str, value, dtype=None, ndim: int | None = None, shape: tuple
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
     if shape is not None:
-        if len(shape) != arr.ndim or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
-            want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-            raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+        _check_shape(name, arr, shape)
     return np.ascontiguousarray(arr)
+
+
+def _check_shape(name: str, arr: np.ndarray, shape: tuple) -> None:
+    if len(shape) != arr.ndim or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
 
 
 def check_depth(name: str, depth) -> np.ndarray:
@@ -82,11 +94,26 @@ def check_depth_values(name: str, depth: np.ndarray, offsets: np.ndarray | None 
         raise ValueError(f"{name} must hold finite, non-negative depths (0 = no data); found {depth.reshape(-1)[flat]} at {where}")
 
 
+# Rows of a (4, 6) map whose products with (left, top, right, bottom) must all be >= 0 (after the
+# offsets below): left, top, W - right, H - bottom, right - left - 1, bottom - top - 1. One
+# matrix product and one min instead of a dozen small ufunc calls.
+_BOX_TERMS = np.array([[1, 0, 0, 0, -1, 0], [0, 1, 0, 0, 0, -1], [0, 0, -1, 0, 1, 0], [0, 0, 0, -1, 0, 1]],
+                      dtype=np.int64)
+
+
+def _boxes_inside(boxes: np.ndarray, intrinsics: Intrinsics) -> bool:
+    terms = boxes @ _BOX_TERMS
+    terms += (0, 0, intrinsics.width, intrinsics.height, -1, -1)
+    return bool(terms.min() >= 0)
+
+
 def check_boxes(boxes, n: int | None, intrinsics: Intrinsics) -> np.ndarray:
     """``(N, 4)`` int64 boxes ``(left, top, right, bottom)``, half-open, inside the image."""
     boxes = as_array("boxes", boxes, dtype=np.int64, ndim=2)
     if boxes.shape[1] != 4 or (n is not None and boxes.shape[0] != n):
         raise ValueError(f"boxes must have shape ({'N' if n is None else n}, 4) as (left, top, right, bottom), got {boxes.shape}")
+    if boxes.shape[0] and _boxes_inside(boxes, intrinsics):
+        return boxes
     left, top, right, bottom = boxes.T
     bad = (left < 0) | (top < 0) | (right > intrinsics.width) | (bottom > intrinsics.height) | (right <= left) | (bottom <= top)
     if np.any(bad):
@@ -103,6 +130,9 @@ def check_offsets(offsets, boxes: np.ndarray, total: int) -> np.ndarray:
     offsets = as_array("offsets", offsets, dtype=np.int64, ndim=1)
     if offsets.shape[0] != n + 1:
         raise ValueError(f"offsets must have shape (N + 1,) = ({n + 1},) for {n} boxes, got {offsets.shape}")
+    widths, heights = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
+    if offsets[0] == 0 and np.array_equal(offsets[1:] - offsets[:-1], widths * heights) and offsets[-1] == total:
+        return offsets  # boxes are valid (positive areas), so equal sizes also mean non-decreasing
     if offsets[0] != 0:
         raise ValueError(f"offsets[0] must be 0, got {int(offsets[0])}")
     if offsets[-1] != total:
