@@ -241,6 +241,19 @@ def test_written_tree_round_trips_exactly(tmp_path):
     assert not (tmp_path / "P1").exists()
 
 
+def test_the_data_set_reader_reads_the_generated_tree(tmp_path):
+    from fastv2c.data.msra import read_msra
+    synth.generate(tmp_path, synth.SynthOptions(seed=6, frames_per_sequence=1), workers=2, progress=False)
+    data = read_msra(tmp_path)
+    assert len(data) == 153 and list(data.counts) == [1] * 153
+    for i in (0, 40, 152):  # frame order: subject, then gesture, then frame number
+        s, g = divmod(i, 17)
+        assert (data.subject[i], data.gesture[i], data.frame[i]) == (s, g, 0)
+        f = next(synth.render_sequence(6, s, g, 1))
+        assert data.crop(i).tobytes() == f.crop.tobytes() and list(data.boxes[i]) == list(f.box)
+        assert data.joints[i].tobytes() == f.joints.tobytes()
+
+
 def test_same_seed_same_bytes_other_seed_differs_any_worker_count(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     synth.generate(a, synth.SynthOptions(seed=1, frames_per_sequence=2), workers=1, **SMALL)
