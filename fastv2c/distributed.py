@@ -109,8 +109,18 @@ def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
 
 def state_digest(module: torch.nn.Module) -> str:
     """SHA-256 over the state_dict's names and bytes: equal digests mean bit-identical weights."""
+    return tensor_digest(module.state_dict())
+
+
+def parameter_digest(module: torch.nn.Module) -> str:
+    """SHA-256 of the trainable parameters only (no BatchNorm running statistics)."""
+    return tensor_digest(dict(module.named_parameters()))
+
+
+def tensor_digest(tensors: dict) -> str:
+    """SHA-256 over sorted names and the raw bytes of each tensor."""
     h = hashlib.sha256()
-    for name, tensor in sorted(module.state_dict().items()):
+    for name, tensor in sorted(tensors.items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes()
                  if tensor.numel() else b"")

@@ -198,10 +198,15 @@ class StepVoxelizer:
             # where the exact float32 maps are computed. The store's values were checked at preprocessing,
             # so skip the value check that would sync the GPU every step.
             depth = batch["depth"].to(self.device, non_blocking=True)
+            if depth.dtype != torch.float32:
+                depth = depth.float()  # the store's whole-millimetre depths arrive as int32
             _warp.voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]), _np(batch["aug"]),
                                  self._out, grid=self.grid, intrinsics=self.intrinsics, check_values=False)
             return self._out
-        vox = voxelize_depth(_np(batch["depth"]), _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]),
+        depth = _np(batch["depth"])
+        if depth.dtype != np.float32:
+            depth = depth.astype(np.float32)  # int32 from a uint16 store: exact
+        vox = voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]),
                              _np(batch["aug"]), self._out.numpy(), grid=self.grid, intrinsics=self.intrinsics,
                              dtype=np.float32, backend=self.backend)
         return torch.from_numpy(vox)
@@ -454,13 +459,17 @@ class Trainer:
         dd.barrier()
 
     def _finish(self) -> TrainResult:
-        dd.broadcast_buffers(self.model)  # BatchNorm statistics are per rank under DDP; keep rank 0's
+        # Parameters agree across ranks by DDP's gradient averaging (checked here, before any copying);
+        # BatchNorm running statistics are per rank, so rank 0's are broadcast before saving.
+        param_digests = dd.all_gather_object(dd.parameter_digest(self.model))
+        dd.broadcast_buffers(self.model)
         digest = dd.state_digest(self.model)
         digests = dd.all_gather_object(digest)
         if self.info.is_main:
             ckpt.save_safetensors(self.weights_path, self.model.state_dict(), self.config)
             self.log({"event": "final", "step": self.step, "epoch": self.epoch, "digests": digests,
-                      "ranks_agree": len(set(digests)) == 1, "weights": str(self.weights_path)})
+                      "param_digests": param_digests, "ranks_agree": len(set(param_digests)) == 1,
+                      "weights": str(self.weights_path)})
             if self._tb is not None:
                 self._tb.close()
         dd.barrier()

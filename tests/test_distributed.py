@@ -1,0 +1,63 @@
+"""`fastv2c train` under torchrun: 2 CPU processes with gloo end with identical weights and resume exactly."""
+
+import json
+import os
+import subprocess
+import socket
+import sys
+
+import pytest
+import torch
+
+from fastv2c import checkpoint as ckpt
+from fastv2c import distributed as dd
+from fastv2c.model import build_model
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def torchrun(store, out, *extra, nproc=2):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "fastv2c", "train", str(store), "--test-subject", "2",
+           "--out", str(out), "--grid", "16", "--epochs", "1", "--batch-size", "2", "--threads", "1",
+           "--eval-frames", "0", "--no-progress", *extra]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_two_gloo_ranks_end_identical_and_resume_exactly(tmp_path, tiny_store):
+    log = torchrun(tiny_store, tmp_path / "straight", "--max-steps", "4")
+    start, final = log[0], log[-1]
+    assert start["world_size"] == 2 and final["event"] == "final" and final["step"] == 4
+    # Both processes computed their own digests: the parameters agree bit for bit (DDP averaged the gradients).
+    assert len(final["param_digests"]) == 2 and final["param_digests"][0] == final["param_digests"][1]
+    assert final["digests"][0] == final["digests"][1]
+    model, config = ckpt.load_model(tmp_path / "straight" / "model.safetensors")
+    assert dd.state_digest(model) == final["digests"][0]
+    assert config["test_subject"] == 2 and config["train"]["batch_size"] == 2
+    torch.manual_seed(config["seed"])
+    assert dd.parameter_digest(build_model(config)) != final["param_digests"][0]  # training moved the weights
+
+    # 2 steps, stop, resume for 2 more: the same weights as 4 straight (each rank's dropout RNG restored).
+    torchrun(tiny_store, tmp_path / "halves", "--max-steps", "2", "--checkpoint-every", "2")
+    log = torchrun(tiny_store, tmp_path / "halves", "--max-steps", "4", "--checkpoint-every", "2", "--resume")
+    assert log[-1]["step"] == 4
+    assert log[-1]["param_digests"] == final["param_digests"]
+    assert log[-1]["digests"] == final["digests"]
+
+
+def test_setup_outside_torchrun_is_one_process(monkeypatch):
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    info = dd.setup("cpu")
+    assert (info.rank, info.world_size, info.is_main, info.distributed) == (0, 1, True, False)
+    assert dd.all_gather_object(5) == [5]
+    dd.teardown()
+    monkeypatch.setenv("WORLD_SIZE", "two")
+    with pytest.raises(ValueError, match="WORLD_SIZE"):
+        dd.setup("cpu")
