@@ -12,6 +12,16 @@ def small_batch():
     return msra_like_batch(6, seed=123)
 
 
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory):
+    """A real preprocessed store of synthetic frames: 9 subjects x 17 gestures x 1 frame (about 15 s once)."""
+    from fastv2c.data.preprocess import preprocess
+    from fastv2c.data.synth import SynthOptions, generate
+    root = tmp_path_factory.mktemp("tiny_store")
+    generate(root / "msra", SynthOptions(seed=11, frames_per_sequence=1), workers=1, progress=False)
+    return preprocess(root / "msra", root / "store", workers=1, progress=False)
+
+
 def assert_grids_equal(actual, expected):
     """Bit-exact comparison of occupancy grids with a useful message."""
     actual, expected = np.asarray(actual), np.asarray(expected)
