@@ -585,8 +585,12 @@ def config_from_args(args) -> TrainConfig:
 
 
 def run(args) -> int:
-    cfg = config_from_args(args)
-    result = train(cfg)
+    try:
+        cfg = config_from_args(args)
+        result = train(cfg)
+    except (FileNotFoundError, ValueError, TypeError) as exc:
+        print(f"fastv2c train: error: {exc}", file=sys.stderr)
+        return 2
     if int(os.environ.get("RANK", "0")) == 0:
         last = result.losses[-1][1] if result.losses else float("nan")
         print(f"trained {result.steps} steps ({result.parameters:,} parameters), last loss {last:.5g}", file=sys.stderr)

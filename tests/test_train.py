@@ -201,3 +201,50 @@ def test_fast_profile_and_cli_config():
 def test_bad_config(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(store="s", test_subject=0, **kwargs)
+
+
+def test_cli_trains_on_a_real_store_with_step_voxelization(tmp_path, tiny_store, capsys):
+    from fastv2c.cli import main
+    out = tmp_path / "run"
+    rc = main(["train", str(tiny_store), "--test-subject", "1", "--out", str(out), "--grid", "16", "--epochs", "2",
+               "--batch-size", "4", "--max-steps", "6", "--voxelize", "step", "--eval-frames", "8", "--threads", "2",
+               "--checkpoint-every", "3", "--log-every", "2", "--no-progress"])
+    assert rc == 0
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert records[0]["event"] == "start" and records[0]["config"]["train"]["voxelize"] == "step"
+    assert [r["step"] for r in records if "loss" in r] == [2, 4, 6]
+    assert records[-1]["event"] == "final" and records[-1]["step"] == 6
+    model, config = ckpt.load_model(out / "model.safetensors")
+    assert config["test_subject"] == 1 and config["ref_source"] == "com" and config["grid"] == 16
+    assert "weights:" in capsys.readouterr().out
+
+
+def test_data_path_target_agrees_with_its_voxels(tiny_store):
+    """Through the real StoreBatches: each joint's target cell, projected to a depth pixel, is occupied nearby."""
+    from fastv2c.data.dataset import StoreBatches
+    from fastv2c.data.store import FrameStore
+    store = FrameStore.open(tiny_store)
+    g = VoxelGrid(grid=32)
+    batch = next(iter(StoreBatches(store, np.arange(8), 8, seed=4, grid=g, voxelize="cpu")))
+    mine = ref.joints_to_target(batch["joints"].numpy(), batch["refs"].numpy(), batch["aug"].numpy(), grid=g)
+    assert np.allclose(batch["target"].numpy(), mine, atol=1e-6)
+    # MSRA joints sit about one finger radius inside the surface, so a joint's cell has occupied voxels within 3 cells.
+    vox = batch["voxels"].numpy()[:, 0]
+    cells = np.floor(mine * 16 + 16).astype(int)
+    near = []
+    for i in range(8):
+        occ = np.argwhere(vox[i])[:, ::-1]  # (ix, iy, iz)
+        for c in cells[i]:
+            if np.all((c >= 0) & (c < 32)):
+                near.append(np.abs(occ - c).max(axis=1).min() <= 3)
+    assert len(near) > 100 and np.mean(near) > 0.9
+
+
+def test_cli_errors_are_named(tmp_path, tiny_store, capsys):
+    from fastv2c.cli import main
+    assert main(["train", str(tmp_path / "nope"), "--test-subject", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["train", str(tiny_store), "--test-subject", "12", "--out", str(tmp_path / "o"), "--grid", "16"]) == 2
+    assert "test_subject" in capsys.readouterr().err
+    assert main(["train", str(tiny_store), "--test-subject", "0", "--grid", "20", "--out", str(tmp_path / "o")]) == 2
+    assert "multiple of 8" in capsys.readouterr().err
