@@ -204,6 +204,37 @@ def read_sequence(seq: Sequence, skip_bad: bool = False, intrinsics: Intrinsics 
 _HEADER = struct.Struct("<6I")
 
 
+_WINDOW = 64
+
+
+def _read_files(paths):
+    """Yield each file's bytes (None if it cannot be read), asking the kernel for the next
+    ``_WINDOW`` files at once (POSIX_FADV_WILLNEED), so a cold disk serves many reads in parallel."""
+    advise = getattr(os, "posix_fadvise", None)
+    for start in range(0, len(paths), _WINDOW):
+        fds = []
+        for path in paths[start:start + _WINDOW]:
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except OSError:
+                fd = -1
+            if fd >= 0 and advise is not None:
+                advise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+            fds.append(fd)
+        try:
+            for i, fd in enumerate(fds):
+                if fd < 0:
+                    yield None
+                    continue
+                size = os.fstat(fd).st_size
+                data = os.read(fd, size + 1)  # one byte more: a file that grew is caught by the length check
+                yield data
+        finally:
+            for fd in fds:
+                if fd >= 0:
+                    os.close(fd)
+
+
 def _read_bins_fast(seq: Sequence, count: int, intrinsics: Intrinsics):
     """All .bin files of a sequence, checked in bulk: ``(depth (P,) float32, boxes)`` or None.
 
@@ -214,11 +245,8 @@ def _read_bins_fast(seq: Sequence, count: int, intrinsics: Intrinsics):
     folder = str(seq.path)
     pieces, boxes = [], []
     width, height = intrinsics.width, intrinsics.height
-    for k in range(count):
-        try:
-            with open(os.path.join(folder, f"{k:06d}_depth.bin"), "rb") as f:
-                data = f.read()
-        except OSError:
+    for data in _read_files([os.path.join(folder, f"{k:06d}_depth.bin") for k in range(count)]):
+        if data is None:
             return None
         if len(data) < HEADER_BYTES:
             return None

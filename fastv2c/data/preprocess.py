@@ -165,8 +165,8 @@ def _start_job(partial: Path, spec: dict) -> dict:
 
 
 def _workers(workers) -> int:
-    if workers is None:
-        return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+    if workers is None:  # two per core: while one waits on the disk the other computes
+        return 2 * max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     return workers
@@ -318,7 +318,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-bad", action="store_true", help="log and skip bad frames instead of stopping")
     parser.add_argument("--segment", action="store_true",
                         help="segment the hand out of each frame first (full 320x240 frames with background)")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: two per core)")
     parser.add_argument("--backend", choices=("auto", "cpp", "numpy"), default="auto",
                         help="reference-point back end (default: cpp when built)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
