@@ -173,7 +173,7 @@ def _lr_lambda(cfg: TrainConfig, total_steps: int):
 class StepVoxelizer:
     """Voxelizes a batch's compact depth crops on the training device (Warp on CUDA, C++/NumPy on CPU)."""
 
-    def __init__(self, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device):
+    def __init__(self, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device, dtype: torch.dtype = torch.float32):
         self.grid, self.intrinsics, self.device = grid, intrinsics, device
         if device.type == "cuda":
             self.backend = "warp"
@@ -184,6 +184,8 @@ class StepVoxelizer:
                 self.backend = "cpp"
             except ImportError:
                 self.backend = "numpy"
+        # bfloat16 grids (exact 0/1) halve the memory traffic under bf16 autocast; Warp writes them directly.
+        self.dtype = dtype if self.backend == "warp" else torch.float32
         self._out = None
 
     def __call__(self, batch: dict) -> torch.Tensor:
@@ -191,7 +193,7 @@ class StepVoxelizer:
         n = batch["boxes"].shape[0]
         g = self.grid.grid
         if self._out is None or self._out.shape[0] != n:
-            self._out = torch.zeros((n, 1, g, g, g), dtype=torch.float32, device=self.device)
+            self._out = torch.zeros((n, 1, g, g, g), dtype=self.dtype, device=self.device)
         if self.backend == "warp":
             from . import _warp
             # Only the depth pixels travel (pinned, async); the small per-frame arrays stay on the host,
@@ -261,7 +263,10 @@ class Trainer:
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.amp) if use_cuda_amp else None
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
         self.step_rng = StepRNG(cfg.seed * 1000003 + 7919 * self.info.rank + 1)
-        self.voxelizer = StepVoxelizer(self.grid, intrinsics, self.device) if cfg.voxelize == "step" else None
+        self.voxelizer = None
+        if cfg.voxelize == "step":
+            self.voxelizer = StepVoxelizer(self.grid, intrinsics, self.device,
+                                           torch.bfloat16 if self.amp_dtype is torch.bfloat16 else torch.float32)
         self.step, self.epoch, self.batch = 0, 0, 0
         self.result = TrainResult(out=self.out, checkpoint=self.ckpt_path, weights=self.weights_path, steps=0, epoch=0,
                                   parameters=parameter_count(model))
@@ -348,7 +353,8 @@ class Trainer:
             x = batch["voxels"].to(self.device, non_blocking=True)
         else:
             raise ValueError("batch has no 'voxels'; build the batches with voxelize='cpu' or train with voxelize='step'")
-        x = x.float()
+        if not (x.dtype == torch.bfloat16 and self.amp_dtype is torch.bfloat16):
+            x = x.float()
         if self.cfg.channels_last:
             x = x.contiguous(memory_format=torch.channels_last_3d)
         return x

@@ -1,0 +1,234 @@
+"""Training-step throughput: the real data path against the same step fed a pre-made input.
+
+Rows, all in one run on one device, each the ``--fast`` training step (Adam, MSE, bf16 autocast and
+channels_last_3d on CUDA) of :class:`fastv2c.train.Trainer`:
+
+* ``pipeline``: store -> loader workers (gather compact depth crops, augmentation rows, targets;
+  pinned memory) -> non-blocking copy -> voxelization with augmentation on the device (Warp on
+  CUDA) -> model -> optimizer. What ``fastv2c train --fast`` runs.
+* ``cpu_voxels``: the same, but dense grids made by the C++ voxelizer in the loader workers and
+  copied to the device (the data path without GPU voxelization).
+* ``premade``: the same step fed an input grid and targets already on the device (the ceiling).
+* ``premade_fp32``: ``premade`` in fp32 without channels_last (the paper's precision).
+
+``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
+inference per frame at batch 1, 4, 64, 256 with the input on the device.
+
+    python bench/bench_train.py --out DIR                   # GPU machine (makes a synthetic store first)
+    python bench/bench_train.py --quick --out /tmp/bt       # smoke run on this CPU (grid 16)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from fastv2c.data.dataset import StoreBatches, make_loader  # noqa: E402
+from fastv2c.data.store import FrameStore  # noqa: E402
+from fastv2c.model import FastV2CNet  # noqa: E402
+from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
+from fastv2c.train import TrainConfig, Trainer, fast_profile  # noqa: E402
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
+    """A synthetic store under ``work`` (reused when it is already there)."""
+    from fastv2c.data.preprocess import preprocess
+    from fastv2c.data.synth import SynthOptions, generate
+    store = work / f"store_f{frames_per_sequence}"
+    if (store / "manifest.json").is_file():
+        return store
+    print(f"making a synthetic store ({153 * frames_per_sequence} frames) in {work} ...", flush=True)
+    generate(work / f"msra_f{frames_per_sequence}", SynthOptions(seed=0, frames_per_sequence=frames_per_sequence),
+             workers=workers, progress=False)
+    return Path(preprocess(work / f"msra_f{frames_per_sequence}", store, workers=workers, progress=False))
+
+
+def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool) -> Trainer:
+    device = torch.device(args.device)
+    settings = fast_profile(1, args.batch)
+    settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
+                    pin_memory=device.type == "cuda", warmup_steps=0)
+    cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
+                      progress=False, eval_frames=0, **settings)
+    g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
+    train_idx, _ = store.split(0)
+    batches = StoreBatches(store, train_idx, args.batch, seed=0, augment=PAPER_AUGMENTATION, grid=g,
+                           voxelize="none" if voxelize == "step" else "cpu", shuffle=True, drop_last=True)
+    return Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
+
+
+def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
+    """Frames/s of ``steps`` training steps fed by the trainer's own loader, after ``warmup`` steps."""
+    device = trainer.device
+    batches = trainer.train_batches
+    need = warmup + steps
+    if len(batches) < need:
+        raise SystemExit(f"the store gives {len(batches)} batches of {trainer.cfg.batch_size}, need {need}; "
+                         "use a larger --frames-per-sequence or fewer --steps")
+    batches.set_epoch(0)
+    loader = make_loader(batches, trainer.cfg.num_workers, trainer.cfg.pin_memory)
+    it = iter(loader)
+    frames = 0
+    for k in range(need):
+        if k == warmup:
+            sync(device)
+            t0 = time.perf_counter()
+        batch = next(it)
+        loss, _ = trainer.train_step(batch)
+        if k >= warmup:
+            frames += int(batch["target"].shape[0])
+    float(loss)  # waits for the last step
+    sync(device)
+    dt = time.perf_counter() - t0
+    del it, loader
+    return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss)}
+
+
+def time_premade_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
+    """The same step with the voxel grid and targets already on the device (several sets, rotated)."""
+    device = trainer.device
+    batches = trainer.train_batches
+    batches.set_epoch(0)
+    sets = []
+    for k, batch in zip(range(4), batches):
+        x = trainer.inputs(batch).detach().clone()
+        sets.append({"voxels": x, "target": batch["target"].to(device)})
+    voxelizer, trainer.voxelizer = trainer.voxelizer, None
+    try:
+        for k in range(warmup + steps):
+            if k == warmup:
+                sync(device)
+                t0 = time.perf_counter()
+            loss, _ = trainer.train_step(sets[k % len(sets)])
+        float(loss)
+        sync(device)
+        dt = time.perf_counter() - t0
+    finally:
+        trainer.voxelizer = voxelizer
+    frames = steps * int(sets[0]["target"].shape[0])
+    return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss)}
+
+
+@torch.no_grad()
+def time_inference(grid: int, device: torch.device, batch_sizes, repeats: int) -> list[dict]:
+    """Eager fp32 forward time per frame with the input on the device."""
+    torch.manual_seed(0)
+    model = FastV2CNet(grid).to(device).eval()
+    rows = []
+    for b in batch_sizes:
+        x = (torch.rand(b, 1, grid, grid, grid, device=device) > 0.97).float()
+        try:
+            for _ in range(2):
+                model(x)
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(repeats):
+                model(x)
+            sync(device)
+        except torch.OutOfMemoryError:
+            rows.append({"batch": b, "error": "out of memory"})
+            continue
+        dt = (time.perf_counter() - t0) / repeats
+        rows.append({"batch": b, "ms_per_frame": 1e3 * dt / b, "frames_per_s": b / dt})
+        del x
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="folder for bench_train.json")
+    p.add_argument("--quick", action="store_true", help="tiny CPU smoke run (grid 16, batch 4, few steps)")
+    p.add_argument("--store", default=None, help="existing store (default: make a synthetic one under --work)")
+    p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "fastv2c_bench_train"))
+    p.add_argument("--frames-per-sequence", type=int, default=None, help="synthetic store size (153 x this)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--grid", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None, help="loader worker processes")
+    p.add_argument("--no-inference", action="store_true")
+    args = p.parse_args(argv)
+    q = args.quick
+    args.grid = args.grid or (16 if q else 88)
+    args.batch = args.batch or (4 if q else 64)
+    args.steps = args.steps or (6 if q else 30)
+    args.warmup = args.warmup if args.warmup is not None else (2 if q else 5)
+    args.workers = args.workers if args.workers is not None else (1 if q else min(8, max(1, (os.cpu_count() or 2) - 2)))
+    fps = args.frames_per_sequence or (1 if q else 20)
+    device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(max(1, min(torch.get_num_threads(), 2 if q else torch.get_num_threads())))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    store_path = Path(args.store) if args.store else make_store(work, fps, max(1, args.workers))
+    store = FrameStore.open(store_path)
+
+    on_cuda = device.type == "cuda"
+    amp = "bf16" if on_cuda else "none"
+    card = torch.cuda.get_device_name(device) if on_cuda else (platform.processor() or "cpu")
+    print(f"device {device} ({card}), grid {args.grid}, batch {args.batch}, {args.steps} timed steps after "
+          f"{args.warmup}, {args.workers} loader workers, store {store_path} ({len(store)} frames)", flush=True)
+    rows = {}
+    runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
+    specs = [("pipeline", "step", amp, on_cuda), ("cpu_voxels", "loader", amp, on_cuda)]
+    for name, vox, a, cl in specs:
+        trainer = trainer_for(args, store, Path(runs) / name, vox, a, cl)
+        rows[name] = time_loader_steps(trainer, args.warmup, args.steps)
+        rows[name]["voxelizer"] = trainer.voxelizer.backend if trainer.voxelizer else "cpp (loader workers)"
+        print(f"  {name:13s} {rows[name]['frames_per_s']:9.1f} frames/s  {rows[name]['ms_per_step']:8.1f} ms/step", flush=True)
+        if name == "pipeline":
+            rows["premade"] = time_premade_steps(trainer, args.warmup, args.steps)
+            print(f"  {'premade':13s} {rows['premade']['frames_per_s']:9.1f} frames/s  "
+                  f"{rows['premade']['ms_per_step']:8.1f} ms/step", flush=True)
+        del trainer
+    trainer = trainer_for(args, store, Path(runs) / "fp32", "step", "none", False)
+    rows["premade_fp32"] = time_premade_steps(trainer, args.warmup, args.steps)
+    print(f"  {'premade_fp32':13s} {rows['premade_fp32']['frames_per_s']:9.1f} frames/s  "
+          f"{rows['premade_fp32']['ms_per_step']:8.1f} ms/step", flush=True)
+    del trainer
+    ratios = {"pipeline_over_premade": rows["pipeline"]["frames_per_s"] / rows["premade"]["frames_per_s"],
+              "cpu_voxels_over_premade": rows["cpu_voxels"]["frames_per_s"] / rows["premade"]["frames_per_s"],
+              "premade_over_premade_fp32": rows["premade"]["frames_per_s"] / rows["premade_fp32"]["frames_per_s"]}
+    for k, v in ratios.items():
+        print(f"  {k}: {v:.3f}")
+    inference = []
+    if not args.no_inference:
+        sizes = (1, 4) if q else (1, 4, 64, 256)
+        inference = time_inference(args.grid, device, sizes, 3 if q else 10)
+        for r in inference:
+            print(f"  inference fp32 eager batch {r['batch']:4d}: " +
+                  (r["error"] if "error" in r else f"{r['ms_per_frame']:.3f} ms/frame"))
+    result = {"bench": "train", "device": str(device), "card": card, "torch": torch.__version__,
+              "cpu_threads": torch.get_num_threads(), "grid": args.grid, "batch": args.batch, "steps": args.steps,
+              "warmup": args.warmup, "loader_workers": args.workers, "store": str(store_path), "frames": len(store),
+              "amp": amp, "channels_last": on_cuda, "rows": rows, "ratios": ratios, "inference_fp32_eager": inference,
+              "quick": q, "time": time.time()}
+    path = out / "bench_train.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, path)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
