@@ -153,7 +153,7 @@ def main(argv=None) -> int:
               "load_average_start": os.getloadavg()}
 
     store_path = work / "store"
-    for p in (store_path, store_path.with_name("store.partial")):
+    for p in (store_path, store_path.with_name("store.partial"), work / "store_one"):
         if p.exists():
             shutil.rmtree(p)
     result["cache_drop"] = drop_cache([p.resolve() for p in bins])
@@ -161,7 +161,21 @@ def main(argv=None) -> int:
     preprocess(tree, store_path, workers=args.workers, progress=False)
     fast = time.perf_counter() - t
     result["preprocess_s"] = fast
-    result["preprocess_full_set_s"] = fast / n * FULL_FRAMES
+    result["preprocess_full_set_linear_s"] = fast / n * FULL_FRAMES
+    # Fixed costs (worker start-up, imports after the cache drop, assembly) from a 1-frame-a-sequence
+    # run, so a small --frames does not inflate the per-frame rate.
+    one = work / "one_per_sequence"
+    if one.exists():
+        shutil.rmtree(one)
+    n_one = subset_tree(tree, one, 1)
+    shutil.rmtree(work / "store_one", ignore_errors=True)
+    drop_cache([p.resolve() for p in one.rglob("*_depth.bin")])
+    t = time.perf_counter()
+    preprocess(one, work / "store_one", workers=args.workers, progress=False)
+    fixed = max(0.0, time.perf_counter() - t)
+    per_frame = max(0.0, (fast - fixed) / max(1, n - n_one))
+    result["fixed_s"] = fixed
+    result["preprocess_full_set_s"] = fixed + per_frame * FULL_FRAMES
     if not args.skip_naive:
         drop_cache([p.resolve() for p in bins])
         t = time.perf_counter()
@@ -180,7 +194,8 @@ def main(argv=None) -> int:
 
     print(f"frames: {n} ({raw_bytes / 1e6:.0f} MB of .bin), {result['cpu_cores']} cores, "
           f"load average at start {result['load_average_start'][0]:.1f} (other work on the machine slows both)")
-    print(f"preprocess: {fast:.2f} s -> {result['preprocess_full_set_s']:.1f} s for {FULL_FRAMES} frames (target <= 60)")
+    print(f"preprocess: {fast:.2f} s -> {result['preprocess_full_set_s']:.1f} s for {FULL_FRAMES} frames (target <= 60; "
+          f"fixed {fixed:.2f} s + per frame; plain linear: {result['preprocess_full_set_linear_s']:.1f} s)")
     if "naive_s" in result:
         print(f"NumPy loader: {result['naive_s']:.2f} s -> {result['naive_full_set_s']:.1f} s for {FULL_FRAMES} frames; "
               f"preprocess is {result['speedup']:.1f}x faster (refs agree to {result['max_ref_difference_mm']:.2g} mm)")
