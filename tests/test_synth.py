@@ -100,6 +100,21 @@ def test_capsule_hit_lies_on_the_hull_and_is_the_first_hit(ra, rb):
         assert _hull_distance(dirs[k][None] * ts[:, None], cap).min() > -0.03
 
 
+def test_cut_capsule_keeps_the_uncut_surface_up_to_the_cut():
+    a, b = np.array([0.0, -20.0, 300.0]), np.array([0.0, -120.0, 380.0])
+    whole, cut = hm.Capsule(a, b, 27.0, 33.0), hm.Capsule(a, b, 27.0, 33.0, cut=40.0)
+    box = render.project_boxes(*render.primitive_bounds(hm.HandGeometry(np.zeros((21, 3)), [whole], [])))[0]
+    rays = render.RayGrid.for_box(box)
+    tw = render.capsule_hit(rays.X, rays.Y, rays.DD, whole)
+    tc = render.capsule_hit(rays.X, rays.Y, rays.DD, cut)
+    e = (b - a) / np.linalg.norm(b - a)
+    t0 = np.where(np.isfinite(tw), tw, 0.0)
+    h = ((np.stack([rays.X, rays.Y, np.ones_like(rays.X)], axis=-1) * t0[..., None]) - a) @ e
+    keep = np.isfinite(tw) & (h <= 40.0)
+    np.testing.assert_array_equal(tc[keep], tw[keep])
+    assert np.all(np.isinf(tc[~keep])) and keep.sum() > 200 and (~keep & np.isfinite(tw)).sum() > 200
+
+
 def test_ellipsoid_hit_is_on_the_surface():
     R, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))
     e = hm.Ellipsoid(np.array([10.0, 20.0, 320.0]), R, np.array([40.0, 30.0, 14.0]))

@@ -116,7 +116,7 @@ class Capsule:
     b: np.ndarray
     ra: float
     rb: float
-    cut: float | None = None  # keep only the part within ``cut`` mm of ``a`` along the axis (a cut forearm)
+    cut: float | None = None  # keep only surface hits within ``cut`` mm of ``a`` along the axis (a cut forearm)
 
 
 @dataclass

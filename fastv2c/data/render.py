@@ -114,8 +114,6 @@ def capsule_hit(X, Y, DD, c: Capsule) -> np.ndarray:
     hit = disc >= 0
     sq = np.sqrt(np.where(hit, disc, 0.0))
     h_lo, h_hi = c.ra * sphi, L + c.rb * sphi
-    if c.cut is not None:
-        h_hi = min(h_hi, c.cut)
     with np.errstate(divide="ignore", invalid="ignore"):
         best = np.full(X.shape, np.inf)
         for t in ((-B - sq) / A, (-B + sq) / A):
@@ -123,8 +121,11 @@ def capsule_hit(X, Y, DD, c: Capsule) -> np.ndarray:
             ok = hit & (t > 0) & (h >= h_lo) & (h <= h_hi) & (t < best)
             best[ok] = t[ok]
     best = np.minimum(best, _sphere_hit(X, Y, DD, c.a, c.ra))
-    if c.cut is None or c.cut >= L:
-        best = np.minimum(best, _sphere_hit(X, Y, DD, c.b, c.rb))
+    best = np.minimum(best, _sphere_hit(X, Y, DD, c.b, c.rb))
+    if c.cut is not None:
+        # A segmented crop keeps the visible surface up to the cut and nothing behind it.
+        with np.errstate(invalid="ignore"):
+            best[we + best * de > c.cut] = np.inf
     return best
 
 
