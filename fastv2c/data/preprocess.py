@@ -30,7 +30,7 @@ from .. import __version__
 from ..spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 from . import msra
 from .msra_format import GESTURES, NUM_JOINTS, SUBJECTS
-from .store import FORMAT, MANIFEST, VERSION, partial_path, save_npy_atomic, write_json_atomic
+from .store import FORMAT, MANIFEST, VERSION, partial_path, write_json_atomic
 
 JOB = "job.json"
 CHUNKS = "chunks"
