@@ -173,9 +173,14 @@ def _lr_lambda(cfg: TrainConfig, total_steps: int):
 class StepVoxelizer:
     """Voxelizes a batch's compact depth crops on the training device (Warp on CUDA, C++/NumPy on CPU)."""
 
-    def __init__(self, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device, dtype: torch.dtype = torch.float32):
+    def __init__(self, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device, dtype: torch.dtype = torch.float32,
+                 backend: str | None = None):
         self.grid, self.intrinsics, self.device = grid, intrinsics, device
-        if device.type == "cuda":
+        if backend is not None:
+            if backend not in ("warp", "cpp", "numpy"):
+                raise ValueError(f"backend must be 'warp', 'cpp' or 'numpy', got {backend!r}")
+            self.backend = backend
+        elif device.type == "cuda":
             self.backend = "warp"
         else:
             try:

@@ -163,6 +163,16 @@ def test_step_voxelizer_matches_the_loader_grids(hands):
         assert torch.equal(vox(b), a["voxels"])
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_step_voxelizer_warp_path_on_cpu_matches(hands, dtype):
+    # The call the GPU step makes (depth tensor int32 from a uint16 store, host per-frame arrays), on Warp's CPU device.
+    g = VoxelGrid(grid=16)
+    batch = next(iter(TinyBatches(hands, np.arange(8), 8, seed=1, augment=PAPER_AUGMENTATION, grid=g, voxelize="cpu")))
+    compact = dict(batch, depth=batch["depth"].round().to(torch.int32))
+    x = StepVoxelizer(g, hands_intrinsics(), torch.device("cpu"), dtype, backend="warp")(compact)
+    assert x.dtype == dtype and torch.equal(x.float(), batch["voxels"])
+
+
 def hands_intrinsics():
     from fastv2c.spec import MSRA_INTRINSICS
     return MSRA_INTRINSICS
@@ -248,3 +258,28 @@ def test_cli_errors_are_named(tmp_path, tiny_store, capsys):
     assert "test_subject" in capsys.readouterr().err
     assert main(["train", str(tiny_store), "--test-subject", "0", "--grid", "20", "--out", str(tmp_path / "o")]) == 2
     assert "multiple of 8" in capsys.readouterr().err
+
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@pytest.mark.gpu
+@cuda
+def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
+    """--fast on the GPU: Warp voxels in the step equal the C++ loader voxels; a few bf16 steps; resume works."""
+    from fastv2c.data.dataset import StoreBatches
+    from fastv2c.data.store import FrameStore
+    from fastv2c.train import train
+    store = FrameStore.open(tiny_store)
+    g = VoxelGrid(grid=32)
+    batch = next(iter(StoreBatches(store, np.arange(16), 16, seed=3, grid=g, voxelize="cpu")))
+    vox = StepVoxelizer(g, store.intrinsics, torch.device("cuda"), torch.bfloat16)(batch)
+    assert vox.is_cuda and torch.equal(vox.float().cpu(), batch["voxels"])
+    kw = dict(store=str(tiny_store), test_subject=0, out=str(tmp_path), grid=32, epochs=1, progress=False,
+              eval_frames=16, checkpoint_every=2, **fast_profile(1, 8))
+    first = train(TrainConfig(**dict(kw, max_steps=2)))
+    assert first.steps == 2 and all(math.isfinite(l) for _, l in first.losses)
+    second = train(TrainConfig(**dict(kw, max_steps=4, resume=True)))
+    assert second.steps == 4
+    model, config = ckpt.load_model(tmp_path / "model.safetensors", device="cuda")
+    assert next(model.parameters()).is_cuda and config["train"]["amp"] == "bf16"
