@@ -231,3 +231,18 @@ def test_segment_full_frames(tmp_path):
             np.testing.assert_array_equal(s.boxes[i], box)
             np.testing.assert_array_equal(s.crop(i), crop)
         assert np.all(s.refs[:, 2] < 340)  # the wall does not pull the centre back
+
+
+def test_centers_follow_skipped_frames(tmp_path):
+    """With --skip-bad, each kept frame still gets its own line of the center file."""
+    root = write_tree(tmp_path / "MSRA", frames=2, seed=21)
+    (root / "P0" / "3" / "000000_depth.bin").unlink()
+    n = 9 * 17 * 2
+    lines = [f"{i}.5 -{i}.25 {300 + i}" for i in range(n)]
+    (tmp_path / "centers.txt").write_text("\n".join(lines) + "\n")
+    s = FrameStore.open(preprocess(root, tmp_path / "store", centers=tmp_path / "centers.txt", skip_bad=True,
+                                   workers=2, progress=False), refs="centers")
+    gone = 2 * 2  # P0, gesture "3" (third), frame 0
+    keep = np.delete(np.arange(n), gone)
+    np.testing.assert_array_equal(s.refs[:, 2], 300.0 + keep)
+    assert len(s) == n - 1 and s.manifest["skipped"] == 1
