@@ -283,3 +283,32 @@ def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
     assert second.steps == 4
     model, config = ckpt.load_model(tmp_path / "model.safetensors", device="cuda")
     assert next(model.parameters()).is_cuda and config["train"]["amp"] == "bf16"
+
+
+def test_sigkilled_cli_run_resumes_exactly(tmp_path, tiny_store):
+    """Kill `fastv2c train` with SIGKILL once a checkpoint exists; --resume ends where a straight run ends."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from fastv2c.cli import main
+    common = [str(tiny_store), "--test-subject", "4", "--grid", "16", "--epochs", "1", "--batch-size", "4",
+              "--max-steps", "10", "--checkpoint-every", "2", "--eval-frames", "0", "--threads", "2", "--no-progress"]
+    assert main(["train", *common, "--out", str(tmp_path / "straight")]) == 0
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "fastv2c", "train", *common, "--out", str(killed)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ, OMP_NUM_THREADS="2"))
+    deadline = time.time() + 120
+    while not (killed / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    step = ckpt.load_checkpoint(killed / "checkpoint.pt")["position"]["step"]
+    print(f"killed with the checkpoint at step {step}")
+    assert 2 <= step <= 10
+    assert main(["train", *common, "--out", str(killed), "--resume"]) == 0
+    a, _ = ckpt.load_model(tmp_path / "straight" / "model.safetensors")
+    b, _ = ckpt.load_model(killed / "model.safetensors")
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.allclose(x.float(), y.float(), rtol=1e-5, atol=1e-7), name
