@@ -248,6 +248,8 @@ class Trainer:
         self.log_path = self.out / "metrics.jsonl"
         self.config = model_config(cfg, intrinsics, cube_mm)
 
+        if self.device.type == "cuda" and cfg.profile == "fast":
+            torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick the fastest 3D conv
         torch.manual_seed(cfg.seed)  # identical init on every rank
         model = FastV2CNet(grid=cfg.grid, joints=JOINTS, head=cfg.head, dropout=cfg.dropout).to(self.device)
         if cfg.channels_last:
