@@ -102,6 +102,9 @@ class FastV2CNet(nn.Module):
         g = self.grid
         if x.dim() != 5 or x.shape[1:] != (1, g, g, g):
             raise ValueError(f"FastV2CNet(grid={g}) expects input of shape (N, 1, {g}, {g}, {g}), got {tuple(x.shape)}")
+        if not x.is_floating_point():
+            raise TypeError(f"FastV2CNet expects a floating-point occupancy grid (float32/bfloat16), got {x.dtype}; "
+                            "convert uint8 grids with .float()")
         volume = self.features(x)
         n = volume.shape[0]
         if self.head is not None:

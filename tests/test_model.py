@@ -125,3 +125,25 @@ def test_wrong_input_shape_names_the_expected_shape():
         model(torch.zeros(1, 1, 24, 24, 24))
     with pytest.raises(ValueError, match="expects input"):
         model(torch.zeros(1, 16, 16, 16))
+
+
+def test_integer_input_is_refused():
+    with pytest.raises(TypeError, match="floating-point"):
+        FastV2CNet(16)(torch.zeros(1, 1, 16, 16, 16, dtype=torch.uint8))
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float32, (2, 3, 4, 4, 4), elements=st.floats(-20, 20, width=32)))
+def test_soft_argmax_matches_numpy(logits):
+    coords = np.array([-0.75, -0.25, 0.25, 0.75])
+    out = soft_argmax3d(torch.from_numpy(logits), torch.from_numpy(coords).float()).numpy()
+    flat = logits.reshape(2, 3, -1).astype(np.float64)
+    p = np.exp(flat - flat.max(-1, keepdims=True))
+    p = (p / p.sum(-1, keepdims=True)).reshape(2, 3, 4, 4, 4)  # (iz, iy, ix)
+    iz, iy, ix = np.meshgrid(coords, coords, coords, indexing="ij")
+    expect = np.stack([(p * ix).sum((2, 3, 4)), (p * iy).sum((2, 3, 4)), (p * iz).sum((2, 3, 4))], axis=-1)
+    assert np.allclose(out, expect, atol=1e-5)
