@@ -95,6 +95,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
         if self.grid < 8 or self.grid % 8:
             raise ValueError(f"grid must be a positive multiple of 8, got {self.grid!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -545,6 +547,7 @@ def add_arguments(parser) -> None:
                              "voxelization on the GPU in the step")
     parser.add_argument("--grid", type=int, default=88, help="grid side G, a multiple of 8 (default 88)")
     parser.add_argument("--head", choices=HEADS, default="dense", help="dense (the paper's) or integral (soft-argmax)")
+    parser.add_argument("--dropout", type=float, default=0.5, help="dropout of the dense head (paper: 0.5)")
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=None, help="frames per process per step (paper: 4)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (paper: 3e-4)")
@@ -591,6 +594,7 @@ def config_from_args(args) -> TrainConfig:
                                                           translation_vox=tuple(args.translation_vox))
     return TrainConfig(store=args.store, test_subject=args.test_subject,
                        out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
+                       dropout=args.dropout,
                        epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
                        max_steps=args.max_steps, resume=args.resume, threads=args.threads,
