@@ -423,7 +423,8 @@ class Trainer:
         while self.epoch < cfg.epochs and not stop:
             self.train_batches.set_epoch(self.epoch)
             self.train_batches.set_start_batch(self.batch)
-            for batch in self.make_loader(self.train_batches, cfg.num_workers, cfg.pin_memory):
+            pin = cfg.pin_memory and self.device.type == "cuda"
+            for batch in self.make_loader(self.train_batches, cfg.num_workers, pin):
                 loss, pred = self.train_step(batch)
                 self.step += 1
                 self.batch += 1
