@@ -17,6 +17,7 @@ reading its own shard of every epoch's batches.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -291,13 +292,13 @@ class Trainer:
         """Checkpoint the run (rank 0 writes; every rank's RNG state is gathered into it)."""
         rngs = dd.all_gather_object(self._rng_state())
         if self.info.is_main:
-            dd_state = {
+            state = {
                 "config": self.config, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scaler": self.scaler.state_dict(), "scheduler": self.scheduler.state_dict(), "rng": rngs,
                 "position": {"epoch": self.epoch, "batch": self.batch, "step": self.step,
                              "world_size": self.info.world_size},
             }
-            ckpt.save_checkpoint(self.ckpt_path, dd_state)
+            ckpt.save_checkpoint(self.ckpt_path, state)
         dd.barrier()
 
     def restore(self) -> None:
@@ -555,7 +556,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--schedule", choices=("constant", "cosine"), default=None)
     parser.add_argument("--warmup-steps", type=int, default=None)
     parser.add_argument("--amp", choices=AMP_MODES, default=None, help="autocast on CUDA")
-    parser.add_argument("--channels-last", action=argparse_bool(), default=None)
+    parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
                         help="loader: dense grids built on the CPU; step: compact crops voxelized on the device")
     parser.add_argument("--workers", type=int, default=None, help="data loader worker processes")
@@ -574,11 +575,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
-
-
-def argparse_bool():
-    import argparse
-    return argparse.BooleanOptionalAction
 
 
 def config_from_args(args) -> TrainConfig:
