@@ -48,6 +48,8 @@ def test_loss_falls_and_mm_error_drops(tmp_path, hands):
     assert steps and all(r["frames_per_s"] > 0 and math.isfinite(r["loss"]) for r in steps)
     assert [r["eval_mm"] for r in records if r.get("event") == "epoch_end"] == pytest.approx(mm)
     assert records[-1]["event"] == "final" and records[-1]["ranks_agree"]
+    pos = ckpt.load_checkpoint(tmp_path / "checkpoint.pt")["position"]  # written at the last epoch end
+    assert (pos["step"], pos["epoch"], pos["batch"]) == (36, 6, 0)
 
 
 def _state(trainer):
@@ -61,8 +63,11 @@ def test_resume_continues_exactly(tmp_path, hands):
     straight.run()
     first = make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=4))
     first.run()
-    pos = ckpt.load_checkpoint(tmp_path / "b" / "checkpoint.pt")["position"]
+    state = ckpt.load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    pos = state["position"]
     assert (pos["step"], pos["epoch"], pos["batch"]) == (4, 1, 1)
+    assert {"model", "optimizer", "scaler", "scheduler", "rng", "config"} <= set(state)
+    assert {"torch", "cuda", "numpy", "python", "step"} <= set(state["rng"][0]) and len(state["optimizer"]["state"])
     resumed = make_trainer(tmp_path / "b", hands, **dict(kw, resume=True))
     assert resumed.step == 0  # a fresh model until run() restores the checkpoint
     result = resumed.run()
