@@ -1,0 +1,184 @@
+"""RealtimeEstimator agrees with HandPoseEstimator.predict on full synthetic frames (fp32 within 1e-3 mm,
+bf16 within 2 mm), its host kernels equal the library's, and bad input gets clear errors."""
+
+import numpy as np
+import pytest
+import torch
+
+from fastv2c import reference as R
+from fastv2c.checkpoint import save_safetensors
+from fastv2c.data import synth
+from fastv2c.estimator import HandPoseEstimator
+from fastv2c.localization import LocalizationNet, localization_crops
+from fastv2c.realtime import STAGES, RealtimeEstimator
+from test_evaluate import tiny_config, tiny_model
+from test_inference import trained_like
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="module")
+def images():
+    """Three full 320 x 240 synthetic frames: hand, forearm and a wall or table behind."""
+    out = []
+    for subject, gesture in ((0, 0), (3, 7), (8, 16)):
+        plan = synth.plan_sequence(5, subject, gesture, 10)
+        out.append(synth.render_frame(plan, 5, subject, gesture, 4, full_frame=True).crop)
+    return out
+
+
+@pytest.fixture(scope="module")
+def model_cfg():
+    return tiny_model(), tiny_config(0)
+
+
+def _spread(joints):
+    return float(np.linalg.norm(joints - joints.mean(0), axis=-1).mean())
+
+
+@pytest.mark.parametrize("voxelizer", ["cpp", "warp"])
+def test_fp32_matches_the_general_path(images, model_cfg, voxelizer):
+    model, cfg = model_cfg
+    general = HandPoseEstimator(model, cfg, device="cpu")
+    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, voxelizer=voxelizer)
+    for img in images:
+        want = general.predict(img)[0]
+        got = rt.predict(img)
+        assert got.shape == (21, 3) and got.dtype == np.float32
+        assert _spread(want) > 1.0, "the joints must differ, or the comparison says little"
+        assert np.abs(got - want).max() < 1e-3, np.abs(got - want).max()
+    # uint16 images go the same way (the depths are whole millimetres).
+    img16 = images[0].astype(np.uint16)
+    np.testing.assert_allclose(rt.predict(img16), general.predict(img16)[0], atol=1e-3)
+    assert rt.ref_source == "com"
+
+
+def test_bf16_within_stated_tolerance(images):
+    """bf16 network (8-bit mantissa) on a trained-like model: 2 mm max, 0.5 mm mean, as tests/test_inference.py."""
+    model = trained_like()
+    cfg = dict(tiny_config(0), grid=24)
+    general = HandPoseEstimator(model, cfg, device="cpu")
+    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.bfloat16)
+    errs = []
+    for img in images:
+        want = general.predict(img)[0]
+        assert _spread(want) > 1.0
+        errs.append(np.linalg.norm(rt.predict(img) - want, axis=-1))
+    errs = np.concatenate(errs)
+    assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())
+
+
+def test_localizer_refs_match(images, model_cfg):
+    model, _ = model_cfg
+    cfg = tiny_config(0, ref_source="loc-fold0")
+    loc = LocalizationNet(32)
+    with torch.no_grad():  # non-trivial weights and a known bias: the offset depends on the crop
+        for m in loc.modules():
+            if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+                m.weight.normal_(0.0, 0.5 / np.sqrt(m.weight[0].numel()))
+        loc.head[-1].bias.copy_(torch.tensor([0.1, -0.05, 0.2]))
+    general = HandPoseEstimator(model, cfg, device="cpu", localizer=loc)
+    rt = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp")
+    assert rt.ref_source == "loc-fold0"
+    with pytest.warns(UserWarning, match="localizer"):
+        plain = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32)
+    for img in images:
+        want = general.predict(img)[0]
+        assert np.abs(rt.predict(img) - want).max() < 1e-3
+        assert np.abs(plain.predict(img) - want).max() > 1.0, "the localizer must move the reference point"
+
+
+def test_localization_crop_is_the_library_one(images, model_cfg):
+    model, cfg = model_cfg
+    loc = LocalizationNet(48)
+    rt = RealtimeEstimator(model, cfg, localizer=loc, device="cpu")
+    for img in images:
+        for dtype in (np.float32, np.uint16):
+            flat, box = rt._segment(img.astype(dtype))
+            com = rt._centre(flat, box)
+            np.testing.assert_allclose(com, R.reference_points(flat, box[None], np.array([0, flat.size]))[0],
+                                       rtol=0, atol=1e-9)
+            com = com + np.array([7.3, -11.1, 4.0])  # off-centre, so the window leaves the box
+            rt._loc_crop(flat, box, com)
+            want = localization_crops(flat, box[None], np.array([0, flat.size]), com[None], size=48)[0, 0]
+            np.testing.assert_array_equal(rt._h_loc, want)
+
+
+def test_inverse_is_the_reference_formula(model_cfg):
+    model, cfg = model_cfg
+    rt = RealtimeEstimator(model, cfg, device="cpu")
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        y = rng.uniform(-1, 1, (21, 3))
+        ref = rng.uniform([-100, -100, 200], [100, 100, 600])
+        want = R.target_to_joints(y[None], ref[None], grid=rt.grid)[0]
+        np.testing.assert_allclose(rt._inverse(y, ref), want, rtol=0, atol=1e-9)
+
+
+def test_timings_and_checkpoint(images, model_cfg, tmp_path):
+    model, cfg = model_cfg
+    path = tmp_path / "m.safetensors"
+    save_safetensors(path, model.state_dict(), cfg)
+    rt = RealtimeEstimator.from_checkpoint(path, device="cpu", dtype=torch.float32)
+    t = {}
+    got = rt.predict(images[1], timings=t)
+    assert set(t) == set(STAGES) | {"total"}
+    assert all(v >= 0 for v in t.values())
+    assert sum(t[s] for s in STAGES) <= t["total"] * 1.01
+    np.testing.assert_allclose(got, HandPoseEstimator(model, cfg, device="cpu").predict(images[1])[0], atol=1e-3)
+
+
+def test_bad_input(images, model_cfg):
+    model, cfg = model_cfg
+    rt = RealtimeEstimator(model, cfg, device="cpu")
+    with pytest.raises(ValueError, match="240 x 320"):
+        rt.predict(images[0][:100])
+    with pytest.raises(ValueError, match="240 x 320"):
+        rt.predict(np.stack([images[0], images[1]]))
+    with pytest.raises(TypeError, match="float32 or uint16"):
+        rt.predict(images[0].astype(np.int32))
+    with pytest.raises(TypeError, match="float32"):
+        rt.predict(images[0].astype(np.float64) + 0.1)
+    bad = images[0].copy()
+    bad[17, 33] = np.nan
+    with pytest.raises(ValueError, match=r"finite.*row 17, column 33"):
+        rt.predict(bad)
+    bad[17, 33] = -5.0
+    with pytest.raises(ValueError, match="non-negative"):
+        rt.predict(bad)
+    with pytest.raises(ValueError, match="every pixel is 0"):
+        rt.predict(np.zeros((240, 320), np.float32))
+    with pytest.raises(ValueError, match="voxelizer"):
+        RealtimeEstimator(model, cfg, device="cpu", voxelizer="numpy")
+    with pytest.raises(ValueError, match="device"):
+        RealtimeEstimator(model, cfg, device="meta")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA"):
+            RealtimeEstimator(model, cfg, device="cuda")
+    # After errors the estimator still works (buffers were not left half-written).
+    np.testing.assert_allclose(rt.predict(images[0]), HandPoseEstimator(model, cfg, device="cpu").predict(images[0])[0],
+                               atol=1e-3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: CUDA-graph path not tested here")
+def test_cuda_graph_path_matches(images):
+    model = trained_like()
+    cfg = dict(tiny_config(0), grid=24)
+    general = HandPoseEstimator(model, cfg, device="cpu")
+    fast = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True)
+    eager = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=False)
+    assert fast.graphs, "the device stages must be captured in CUDA graphs"
+    errs = []
+    for img in images + images:  # twice: graph replays reuse the buffers
+        want = general.predict(img)[0]
+        t = {}
+        got = fast.predict(img, timings=t)
+        assert set(t) == set(STAGES) | {"total"}
+        np.testing.assert_allclose(got, eager.predict(img), atol=0.05)
+        errs.append(np.linalg.norm(got - want, axis=-1))
+    errs = np.concatenate(errs)
+    assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())
+    fp32 = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.float32, cuda_graph=True)
+    for img in images:  # cuDNN may use TF32 for float32 convolutions: a looser bound than on the CPU
+        assert np.abs(fp32.predict(img) - general.predict(img)[0]).max() < 0.5
+
