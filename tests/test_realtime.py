@@ -53,12 +53,17 @@ def test_fp32_matches_the_general_path(images, model_cfg, voxelizer):
     assert rt.ref_source == "com"
 
 
-def test_bf16_within_stated_tolerance(images):
-    """bf16 network (8-bit mantissa) on a trained-like model: 2 mm max, 0.5 mm mean, as tests/test_inference.py."""
+@pytest.mark.parametrize("voxelizer,channels_last", [("cpp", False), ("warp", True)])
+def test_bf16_within_stated_tolerance(images, voxelizer, channels_last):
+    """bf16 network (8-bit mantissa) on a trained-like model: 2 mm max, 0.5 mm mean, as tests/test_inference.py.
+    ``("warp", True)`` is the CUDA layout (a bf16 channels_last_3d grid written by Warp), on the CPU."""
     model = trained_like()
     cfg = dict(tiny_config(0), grid=24)
     general = HandPoseEstimator(model, cfg, device="cpu")
-    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.bfloat16)
+    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.bfloat16, voxelizer=voxelizer,
+                           channels_last=channels_last)
+    if voxelizer == "warp":
+        assert rt._vox.dtype == torch.bfloat16
     errs = []
     for img in images:
         want = general.predict(img)[0]
@@ -182,3 +187,20 @@ def test_cuda_graph_path_matches(images):
     for img in images:  # cuDNN may use TF32 for float32 convolutions: a looser bound than on the CPU
         assert np.abs(fp32.predict(img) - general.predict(img)[0]).max() < 0.5
 
+
+
+@pytest.mark.parametrize("voxelizer", ["cpp", "warp"])
+def test_grid_is_the_reference_grid_after_a_larger_frame(images, model_cfg, voxelizer):
+    """The device kernel runs over the whole staging area; a smaller frame after a larger one must
+    not see the larger frame's stale pixels (they belong to the empty dummy frame)."""
+    model, cfg = model_cfg
+    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, voxelizer=voxelizer)
+    sizes = [rt._segment(img)[0].size for img in images]
+    order = np.argsort(sizes)[::-1]  # largest first
+    assert sizes[order[0]] > sizes[order[-1]]
+    for i in order:
+        rt.predict(images[i])
+        flat, box = rt._segment(images[i])
+        want = R.voxelize_depth(flat, box[None], np.array([0, flat.size]), rt._refs.numpy(), grid=rt.grid,
+                                dtype=np.float32)
+        np.testing.assert_array_equal(rt._vox.float().numpy(), want)
