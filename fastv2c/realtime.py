@@ -23,6 +23,7 @@ frame passes through first, so the device stages need no value checks (and no sy
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 
@@ -102,7 +103,8 @@ class RealtimeEstimator:
             warnings.warn(f"the network was trained with reference points {trained!r} (LocalizationNet) but no "
                           "localizer was given: using the centre of mass, which may cost accuracy", stacklevel=2)
         self.ref_source = trained if (trained == "com" or localizer is not None) else "com"
-        self.localizer = None if localizer is None else localizer.eval().to(self.device, dtype=torch.float32)
+        # A private copy: the CUDA graphs hold its weights' addresses, which must not move.
+        self.localizer = None if localizer is None else copy.deepcopy(localizer).eval().to(self.device, torch.float32)
         self.crop = 0 if localizer is None else int(localizer.crop)
         if channels_last is None:
             channels_last = on_cuda
