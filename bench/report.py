@@ -1,0 +1,154 @@
+"""Regenerate the measured tables of docs/benchmarks.md and docs/benchmarks.png from the JSON results.
+
+    python bench/report.py [--results docs/results] [--doc docs/benchmarks.md]
+
+Each benchmark script writes a JSON (``--out DIR``); copies of those files live in
+``docs/results/<machine>/``. This script renders them between the markers
+``<!-- results:begin -->`` and ``<!-- results:end -->`` of the doc, so the numbers in the
+doc are always the ones the benchmarks printed. Hand-written text stays outside the markers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def _fmt(x, digits=3):
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}" if abs(x) < 1e4 else f"{x:,.0f}"
+    return str(x)
+
+
+def table(headers, rows) -> str:
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    out += ["| " + " | ".join(_fmt(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def render_inference(d: dict) -> str:
+    rows = [(r["batch"], r["variant"], r["precision"], r["ms_per_frame"], r["speedup_vs_eager"], r["tflops"],
+             None if r.get("peak_fraction") is None else 100 * r["peak_fraction"], r.get("compile_s"))
+            for r in d["rows"]]
+    head = (f"FastV2CNet forward, grid {d['grid']}, {d['flops_per_frame'] / 1e9:.1f} GFLOP/frame; {d['card']}, "
+            f"torch {d['torch']}, CUDA {d['cuda']}; median of {d['repeats']} after warm-up (CUDA events). "
+            f"'fp32' rows use cuDNN's TF32 convolutions (PyTorch default, allow_tf32={d['cudnn_tf32']}).")
+    return head + "\n\n" + table(["batch", "variant", "precision", "ms/frame", "x eager", "TFLOP/s", "% peak",
+                                  "compile s"], rows)
+
+
+def render_voxelize_gpu(d: dict) -> str:
+    parts = [f"Depth crops -> augmented occupancy grids on {d['card']} (torch {d['torch']}, CUDA {d['cuda']}, "
+             f"warp {d['warp']}); median of {d['reps']} after {d['warmup']} warm-up; 'diff' = voxels differing "
+             f"from the NumPy reference. First Warp call (module load/compile): {_fmt(d.get('first_warp_call_s'))} s."]
+    for batch, b in d["batches"].items():
+        for dtype, rows in b["rows"].items():
+            body = [(name, r["per_frame_us"], r.get("vs_warp_kernel"), r.get("vs_floor"), r.get("diff"))
+                    for name, r in rows.items()]
+            parts.append(f"**batch {batch}, {dtype}** ({b['pixels']:,} pixels, {b['occupied_voxels']:,} occupied voxels)\n\n"
+                         + table(["method", "us/frame", "time / warp kernel", "time / floor", "diff"], body))
+        if "reference_points" in b:
+            rp = b["reference_points"]
+            parts.append(f"Reference points (Warp, batch {batch}): {_fmt(rp.get('per_frame_us'))} us/frame, "
+                         f"max error {_fmt(rp.get('max_err_mm'))} mm vs NumPy.")
+    ts = d.get("training_step")
+    if ts:
+        parts.append(f"One FastV2CNet training step at batch {ts['batch']}: {_fmt(ts['per_frame_s'] * 1e3)} ms/frame; "
+                     f"voxelization / training step = {_fmt(ts['voxelize_over_step'])}.")
+    return "\n\n".join(parts)
+
+
+def render_voxelize_cpu(d: dict) -> str:
+    m = d["machine"]
+    parts = [f"CPU voxelizer, 88^3 uint8, MSRA-like frames; {m.get('threads_all')} threads available, "
+             f"load average at start {m.get('loadavg')}. us per frame (median, min); ratios from the medians."]
+    for case, c in d["cases"].items():
+        rows = [(k, c["us_per_frame_median"][k], c["us_per_frame_min"][k],
+                 c.get("voxels_differing_from_reference", {}).get(k)) for k in sorted(c["us_per_frame_median"])]
+        ratios = ", ".join(f"{k} {v:.2f}" for k, v in c["ratios_median"].items())
+        parts.append(f"**{case}**\n\n" + table(["method", "median us/frame", "min us/frame", "voxels differing"], rows)
+                     + f"\n\nRatios: {ratios}. Compact form: {c['compact_bytes_per_frame']:,.0f} bytes/frame "
+                       f"(dense {c['dense_bytes_per_frame']:,}).")
+    return "\n\n".join(parts)
+
+
+def render_generic(d, depth=0) -> str:
+    """Flat ``key: value`` lines for results without a dedicated renderer."""
+    lines = []
+    for k, v in d.items():
+        if isinstance(v, dict) and depth < 2:
+            lines.append(f"{'  ' * depth}- {k}:")
+            lines.append(render_generic(v, depth + 1))
+        elif not isinstance(v, (list, dict)):
+            lines.append(f"{'  ' * depth}- {k}: {_fmt(v)}")
+    return "\n".join(lines)
+
+
+RENDERERS = {"inference.json": render_inference, "bench_voxelize_gpu.json": render_voxelize_gpu,
+             "bench_voxelize_cpu.json": render_voxelize_cpu}
+
+
+def plot(results: Path, png: Path) -> bool:
+    """Inference ms/frame per variant and batch, one panel per machine folder that has inference.json."""
+    files = sorted(results.glob("*/inference.json"))
+    if not files:
+        return False
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(files), figsize=(7 * len(files), 4.5), squeeze=False)
+    for ax, f in zip(axes[0], files):
+        d = json.loads(f.read_text())
+        variants = list(dict.fromkeys(r["variant"] for r in d["rows"]))
+        for v in variants:
+            pts = [(r["batch"], r["ms_per_frame"]) for r in d["rows"] if r["variant"] == v]
+            ax.plot(*zip(*pts), marker="o", label=v)
+        ax.axhline(0.185, color="k", ls="--", lw=1, label="paper's claim 0.185 ms")
+        ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="ms per frame", title=f"{d['card']} ({f.parent.name})")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    tmp.replace(png)
+    return True
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--results", type=Path, default=Path("docs/results"))
+    ap.add_argument("--doc", type=Path, default=Path("docs/benchmarks.md"))
+    args = ap.parse_args()
+    sections = []
+    for folder in sorted(p for p in args.results.iterdir() if p.is_dir()):
+        note = (folder / "README.md").read_text().strip() if (folder / "README.md").is_file() else ""
+        sections.append(f"### {folder.name}\n\n{note}".rstrip())
+        for f in sorted(folder.glob("*.json")):
+            d = json.loads(f.read_text())
+            body = RENDERERS.get(f.name, render_generic)(d)
+            sections.append(f"#### {f.stem} (`{f.relative_to(args.doc.parent.parent)}`)\n\n{body}")
+    if plot(args.results, args.doc.parent / "benchmarks.png"):
+        sections.append("![inference per frame](benchmarks.png)")
+    generated = BEGIN + "\n<!-- generated by bench/report.py from docs/results; do not edit by hand -->\n\n" + \
+        "\n\n".join(sections) + "\n\n" + END
+    text = args.doc.read_text() if args.doc.is_file() else "# Benchmarks\n\n"
+    if BEGIN in text and END in text:
+        text = text[:text.index(BEGIN)] + generated + text[text.index(END) + len(END):]
+    else:
+        text = text.rstrip() + "\n\n" + generated + "\n"
+    tmp = args.doc.with_suffix(".md.tmp")
+    tmp.write_text(text)
+    tmp.replace(args.doc)
+    print(f"wrote {args.doc} ({len(sections)} sections)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
