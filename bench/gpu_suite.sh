@@ -40,6 +40,10 @@ case "$phase" in
     step bench_train 150 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference
     step bench_voxelize_cpu 90 python3 bench/bench_voxelize_cpu.py --out "$res"
     [ -f bench/bench_e2e.py ] && step bench_e2e 120 python3 bench/bench_e2e.py --out "$res"
+    # Issue 7 without a multi-GPU machine: the distributed path through torchrun with N = 1.
+    step torchrun_n1 120 python3 -m torch.distributed.run --standalone --nproc_per_node 1 -m fastv2c train \
+      /tmp/fastv2c-data/store --test-subject 3 --fast --max-steps 300 --eval-frames 0 --out /tmp/fastv2c-data/runs/ddp1 --no-progress
+    cp /tmp/fastv2c-data/runs/ddp1/metrics.jsonl "$res/ddp1_metrics.jsonl" 2>/dev/null
     ;;
   compile)
     step bench_compile 400 python3 bench/bench_inference.py --out "$res" --batches 64
