@@ -224,6 +224,8 @@ py::array_t<double> joints_map(const py::array& values, const py::array& affine,
 PYBIND11_MODULE(_core, m) {
   m.doc() = "fastv2c C++ core (call it through fastv2c._cpp, which validates the arguments)";
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");
+  m.def("pool_workers", &fastv2c::detail::pool_workers,
+        "Worker threads the persistent pool of this process holds (0 until a multi-threaded call)");
   m.def("voxelize", &voxelize, py::arg("depth"), py::arg("boxes"), py::arg("offsets"), py::arg("affine"),
         py::arg("out"), py::arg("grid"), py::arg("camera"), py::arg("threads"),
         "Fused depth -> grid into out (N*G^3 uint8/float32, C-contiguous). Returns None or the first "
