@@ -33,7 +33,7 @@ inline void cpu_relax() {
 
 // A worker spins this long for the next job before it sleeps: batched calls come back to back
 // in a loader loop, and a condition-variable wake-up costs about as much as a small job.
-constexpr auto kSpin = std::chrono::microseconds(50);
+constexpr auto kSpin = std::chrono::microseconds(300);
 
 template <class Ready>
 bool spin_until(Ready&& ready) {
