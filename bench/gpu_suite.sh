@@ -31,7 +31,7 @@ case "$phase" in
     ;;
   bench)
     step tests_gpu 200 python3 -m pytest -q -x -rs tests/test_warp.py tests/test_torch_ops.py tests/test_compact.py \
-      tests/test_inference.py tests/test_estimator.py tests/test_train.py -k "cuda or gpu or warp or compact or torch_ops"
+      tests/test_inference.py tests/test_estimator.py tests/test_train.py tests/test_realtime.py -k "cuda or gpu or warp or compact or torch_ops"
     step bench_voxelize_gpu 150 python3 bench/bench_voxelize_gpu.py --out "$res"
     step bench_inference 180 python3 bench/bench_inference.py --out "$res" --no-compile
     ;;
@@ -39,7 +39,8 @@ case "$phase" in
     step train_integral 330 bash bench/gpu_train.sh "$res" 3 integral
     step bench_train 150 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference
     step bench_voxelize_cpu 90 python3 bench/bench_voxelize_cpu.py --out "$res"
-    [ -f bench/bench_e2e.py ] && step bench_e2e 120 python3 bench/bench_e2e.py --out "$res"
+    ck=/tmp/fastv2c-data/runs/fold3-dense/model.safetensors; ckarg=""; [ -f "$ck" ] && ckarg="--checkpoint $ck"
+    step bench_e2e 150 python3 bench/bench_e2e.py --out "$res" $ckarg
     # Issue 7 without a multi-GPU machine: the distributed path through torchrun with N = 1.
     step torchrun_n1 120 python3 -m torch.distributed.run --standalone --nproc_per_node 1 -m fastv2c train \
       /tmp/fastv2c-data/store --test-subject 3 --fast --max-steps 300 --eval-frames 0 --out /tmp/fastv2c-data/runs/ddp1 --no-progress
