@@ -8,14 +8,16 @@
 set -uo pipefail
 phase=$1
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
-bash .device/install.sh finish >/dev/null || exit $?
+# "train-loader" needs no Warp (C++ voxelization in the loader), so it can share the stash call.
+if [ "$phase" != train-loader ]; then bash .device/install.sh finish >/dev/null || exit $?; fi
 if ! python3 -c "import fastv2c._core" 2>/dev/null; then
   python3 -m pip install -q --no-build-isolation --no-deps -e . 2>&1 | tail -3
 fi
 res=/tmp/fastv2c-results/$phase
 mkdir -p "$res"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$res/gpu.txt"
-python3 -c "import torch, warp; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'warp', warp.__version__)" | tee -a "$res/gpu.txt"
+python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$res/gpu.txt"
+python3 -c "import warp; print('warp', warp.__version__)" 2>/dev/null | tee -a "$res/gpu.txt"
 t0=$(date +%s)
 step() {  # step NAME SECONDS CMD...: time-boxed, logged, never stops the phase
   local name=$1 limit=$2; shift 2
@@ -24,7 +26,8 @@ step() {  # step NAME SECONDS CMD...: time-boxed, logged, never stops the phase
   tail -n 12 "$res/$name.log"; echo "=== $name rc=$rc"
 }
 case "$phase" in
-  train)
+  train|train-loader)
+    [ "$phase" = train-loader ] && export FASTV2C_VOXELIZE=loader
     step prepare 200 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
     step train_dense 420 bash bench/gpu_train.sh "$res" 3 dense

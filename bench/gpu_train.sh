@@ -13,12 +13,15 @@ if ! python3 -c "from fastv2c.data.store import FrameStore; FrameStore.open('$ro
   echo "localize_s $((SECONDS - t))" | tee -a "$out/localize.log"
 fi
 run=$root/runs/fold$k-$head
+# FASTV2C_VOXELIZE=loader: C++ voxelization in loader workers instead of Warp in the step.
+vox=""; evb=""
+if [ "${FASTV2C_VOXELIZE:-step}" = loader ]; then vox="--voxelize loader --workers 12"; evb="--backend cpp"; fi
 t=$SECONDS
 resume=""; [ -f "$run/checkpoint.pt" ] && resume="--resume"
 python3 -m fastv2c train "$root/store" --test-subject "$k" --fast --head "$head" --refs "loc-fold$k" --out "$run" \
-  --checkpoint-every 500 --no-progress $resume 2>&1 | tail -15 | tee "$out/train-$head.log"
+  --checkpoint-every 500 --no-progress $resume $vox 2>&1 | tail -15 | tee "$out/train-$head.log"
 echo "train_s $((SECONDS - t))" | tee -a "$out/train-$head.log"
-python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$head" --no-progress \
+python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$head" --no-progress $evb \
   2>&1 | tail -8 | tee "$out/eval-$head.log"
 cp "$run/model.safetensors" "$out/model-$head.safetensors"
 cp "$run"/*.jsonl "$out/" 2>/dev/null || true

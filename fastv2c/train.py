@@ -507,15 +507,16 @@ def open_data(cfg: TrainConfig, info: dd.DistInfo):
         raise ValueError(f"store {path}: no training frames when subject {cfg.test_subject} is held out")
     grid = VoxelGrid(cube_mm=_store_cube(store), grid=cfg.grid, margin=cfg.margin)
     mode = "none" if cfg.voxelize == "step" else "cpu"
+    # Loader grids travel as uint8 (a quarter of float32 through worker IPC and PCIe); inputs() casts on the device.
     train_batches = StoreBatches(store, train_idx, cfg.batch_size, seed=cfg.seed, augment=cfg.augment, grid=grid,
-                                 voxelize=mode, dtype=np.float32, shuffle=True, drop_last=True, rank=info.rank,
+                                 voxelize=mode, dtype=np.uint8, shuffle=True, drop_last=True, rank=info.rank,
                                  world_size=info.world_size)
     eval_batches = None
     if cfg.eval_frames and len(test_idx):
         # An evenly spaced subset, so a short evaluation still covers every gesture.
         pick = np.asarray(test_idx)[np.linspace(0, len(test_idx) - 1, min(cfg.eval_frames, len(test_idx))).astype(np.int64)]
         eval_batches = StoreBatches(store, np.unique(pick), max(cfg.batch_size, 8), seed=cfg.seed, augment=None, grid=grid,
-                                    voxelize=mode, dtype=np.float32, shuffle=False, drop_last=False, rank=0, world_size=1)
+                                    voxelize=mode, dtype=np.uint8, shuffle=False, drop_last=False, rank=0, world_size=1)
     return store, train_batches, eval_batches, make_loader
 
 
