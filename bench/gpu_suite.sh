@@ -30,7 +30,7 @@ case "$phase" in
     [ "$phase" = train-loader ] && export FASTV2C_VOXELIZE=loader
     step prepare 200 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
-    step train_dense 420 bash bench/gpu_train.sh "$res" 3 dense
+    step train_dense 470 bash bench/gpu_train.sh "$res" 3 dense
     ;;
   bench)
     step tests_gpu 200 python3 -m pytest -q -x -rs tests/test_warp.py tests/test_torch_ops.py tests/test_compact.py \
