@@ -26,7 +26,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="demo_out", help="output folder (default: %(default)s)")
     parser.add_argument("--frames", type=int, default=8, help="frames per sequence (default: %(default)s)")
     parser.add_argument("--grid", type=int, default=24, help="grid side of the demo training (default: %(default)s)")
-    parser.add_argument("--steps", type=int, default=200, help="training steps (default: %(default)s)")
+    parser.add_argument("--steps", type=int, default=600, help="training steps (default: %(default)s)")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--test-subject", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
