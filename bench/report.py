@@ -78,6 +78,18 @@ def render_voxelize_cpu(d: dict) -> str:
     return "\n\n".join(parts)
 
 
+def render_evaluation(d: dict) -> str:
+    """``fastv2c evaluate``'s fold JSON: the headline figures and the per-joint errors."""
+    head = (f"Subject {d['test_subject']} held out, {d['frames_evaluated']:,} of {d['frames_in_fold']:,} frames, "
+            f"{d['head']} head, grid {d['grid']}, reference points {d['ref_source']!r}: mean joint error "
+            f"**{d['mean_error_mm']:.2f} mm** (median {d['median_error_mm']:.2f}); mean of the per-frame maximum "
+            f"{d['max_joint_error_mm_mean']:.2f} mm; frames with every joint within 20 / 40 / 80 mm: "
+            + " / ".join(f"{100 * v:.1f}%" for v in d["success_at_mm"].values())
+            + f". Evaluation ran at {d['ms_per_frame']:.2f} ms/frame on {d['device']}.")
+    rows = [(name, err) for name, err in d["per_joint_error_mm"].items()]
+    return head + "\n\n" + table(["joint", "mean error mm"], rows)
+
+
 def render_generic(d, depth=0) -> str:
     """Flat ``key: value`` lines for results without a dedicated renderer."""
     lines = []
@@ -92,6 +104,12 @@ def render_generic(d, depth=0) -> str:
 
 RENDERERS = {"inference.json": render_inference, "bench_voxelize_gpu.json": render_voxelize_gpu,
              "bench_voxelize_cpu.json": render_voxelize_cpu}
+
+
+def renderer_for(name: str):
+    if name.startswith("eval_"):
+        return render_evaluation
+    return RENDERERS.get(name, render_generic)
 
 
 def plot(results: Path, png: Path) -> bool:
@@ -132,7 +150,7 @@ def main() -> int:
         sections.append(f"### {folder.name}\n\n{note}".rstrip())
         for f in sorted(folder.glob("*.json")):
             d = json.loads(f.read_text())
-            body = RENDERERS.get(f.name, render_generic)(d)
+            body = renderer_for(f.name)(d)
             sections.append(f"#### {f.stem} (`{f.relative_to(args.doc.parent.parent)}`)\n\n{body}")
     if plot(args.results, args.doc.parent / "benchmarks.png"):
         sections.append("![inference per frame](benchmarks.png)")
