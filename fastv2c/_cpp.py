@@ -151,21 +151,11 @@ def segment_hand(image, cube_mm: float = DEFAULT_GRID.cube_mm):
 
 def joints_to_target(joints, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarray:
     """World joints ``(N, J, 3)`` mm -> normalised targets, float64 (the C++ core's joint map)."""
-    joints = check.as_array("joints", joints, dtype=np.float64)
-    if joints.ndim != 3 or joints.shape[2] != 3:
-        raise ValueError(f"joints must have shape (N, J, 3), got {joints.shape}")
-    check.check_finite("joints", joints)
-    n = joints.shape[0]
-    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    joints, refs, aug = check.check_joint_batch("joints", joints, refs, aug)
     return _core.joints_to_target(joints, _affine(refs, aug, grid), grid.grid)
 
 
 def target_to_joints(target, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarray:
     """Exact inverse of :func:`joints_to_target`: normalised ``(N, J, 3)`` -> world mm, float64."""
-    target = check.as_array("target", target, dtype=np.float64)
-    if target.ndim != 3 or target.shape[2] != 3:
-        raise ValueError(f"target must have shape (N, J, 3), got {target.shape}")
-    check.check_finite("target", target)
-    n = target.shape[0]
-    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    target, refs, aug = check.check_joint_batch("target", target, refs, aug)
     return _core.target_to_joints(target, _affine(refs, aug, grid), grid.grid)

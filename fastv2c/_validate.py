@@ -167,6 +167,16 @@ def check_aug(aug, n: int) -> np.ndarray:
     return aug
 
 
+def check_joint_batch(name: str, points, refs, aug):
+    """``(N, J, 3)`` finite float64 joints (or targets) with their per-frame refs and augmentation."""
+    points = as_array(name, points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[2] != 3:
+        raise ValueError(f"{name} must have shape (N, J, 3), got {points.shape}")
+    check_finite(name, points)
+    n = points.shape[0]
+    return points, check_refs(refs, n), check_aug(aug, n)
+
+
 def check_out(out, n: int, grid: VoxelGrid, dtype=np.uint8) -> np.ndarray:
     """A caller-given ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` grid, or a new one when ``None``."""
     g = grid.grid

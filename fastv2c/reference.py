@@ -199,12 +199,7 @@ def joints_to_target(joints, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) 
     Uses the same float32-rounded map as the voxels, evaluated in float64, so a joint's
     target points into the voxel its depth point would occupy.
     """
-    joints = check.as_array("joints", joints, dtype=np.float64)
-    if joints.ndim != 3 or joints.shape[2] != 3:
-        raise ValueError(f"joints must have shape (N, J, 3), got {joints.shape}")
-    check.check_finite("joints", joints)
-    n = joints.shape[0]
-    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    joints, refs, aug = check.check_joint_batch("joints", joints, refs, aug)
     A, b = affine_maps(refs, aug, grid)
     w = np.einsum("nij,nkj->nki", A.astype(np.float64), joints) + b.astype(np.float64)[:, None, :]
     half = grid.grid / 2.0
@@ -213,12 +208,7 @@ def joints_to_target(joints, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) 
 
 def target_to_joints(target, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarray:
     """Exact inverse of :func:`joints_to_target`: normalised ``(N, J, 3)`` -> world mm, float64."""
-    y = check.as_array("target", target, dtype=np.float64)
-    if y.ndim != 3 or y.shape[2] != 3:
-        raise ValueError(f"target must have shape (N, J, 3), got {y.shape}")
-    check.check_finite("target", y)
-    n = y.shape[0]
-    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    y, refs, aug = check.check_joint_batch("target", target, refs, aug)
     A, b = affine_maps(refs, aug, grid)
     half = grid.grid / 2.0
     w = y * half + half - b.astype(np.float64)[:, None, :]
