@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: name -> (module, one-line help)
@@ -49,3 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError) as exc:
+        # Bad input gets one line naming the problem; FASTV2C_DEBUG=1 shows the traceback.
+        if os.environ.get("FASTV2C_DEBUG"):
+            raise
+        print(f"fastv2c {args.command}: error: {exc}", file=sys.stderr)
+        return 2
