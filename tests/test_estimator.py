@@ -163,8 +163,9 @@ def test_predict_cli(ckpt, frames, tmp_path, capsys):
     for name in ("000000_depth.png", "full.png"):
         assert (out.parent / name).stat().st_size > 1000
     assert "plot:" in capsys.readouterr().out
-    with pytest.raises(FileNotFoundError, match="nope.bin"):
-        main(["predict", str(ckpt), str(tmp_path / "nope.bin"), "--out", str(out)])
+    # The CLI turns the FileNotFoundError into one line naming the file, and exit code 2.
+    assert main(["predict", str(ckpt), str(tmp_path / "nope.bin"), "--out", str(out)]) == 2
+    assert "nope.bin" in capsys.readouterr().err
 
 
 def test_warp_voxelizer_path_agrees(ckpt, frames):

@@ -74,5 +74,6 @@ def test_export_cli(tmp_path, capsys):
     with torch.no_grad():
         np.testing.assert_allclose(session.run(None, {"voxels": x})[0], model(torch.from_numpy(x)).numpy(),
                                    rtol=1e-4, atol=1e-5)
-    with pytest.raises(FileNotFoundError):
-        main(["export", str(tmp_path / "missing.safetensors"), str(tmp_path / "x.onnx")])
+    assert main(["export", str(tmp_path / "missing.safetensors"), str(tmp_path / "x.onnx")]) == 2
+    assert not (tmp_path / "x.onnx").exists()
+    assert "missing.safetensors" in capsys.readouterr().err
