@@ -1,0 +1,41 @@
+"""The checkpoint that ships in the package loads and predicts hands it never saw (subject 3 held out)."""
+
+import numpy as np
+import pytest
+
+from fastv2c.demo import DEFAULT_CHECKPOINT, WEIGHTS_DIR
+
+
+def test_shipped_files_are_there():
+    assert DEFAULT_CHECKPOINT.is_file(), "fastv2c/weights/model.safetensors is missing from the package"
+    assert (WEIGHTS_DIR / "loc-fold3.safetensors").is_file()
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    from fastv2c.estimator import HandPoseEstimator
+    return HandPoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, device="cpu")
+
+
+def test_config_is_the_full_size_fold_3_network(estimator):
+    assert estimator.grid.grid == 88 and estimator.config["test_subject"] == 3
+    assert estimator.ref_source == "loc-fold3"  # its LocalizationNet was found beside it
+
+
+def test_predicts_held_out_frames_far_better_than_the_reference_point(estimator, tiny_store):
+    """On held-out subject 3 the network must beat 'every joint at the reference point' by a wide margin.
+
+    The GPU run measured 20.7 mm mean error on all 8,498 frames of subject 3; a broken loader, config
+    or transform gives errors of 40-100 mm (the reference-point baseline is about 49 mm).
+    """
+    from fastv2c.data.store import FrameStore
+    store = FrameStore.open(tiny_store)
+    idx = np.flatnonzero(np.asarray(store.subject) == 3)[:6]
+    crops = [np.asarray(store.crop(i)) for i in idx]
+    joints = estimator.predict(crops, np.asarray(store.boxes)[idx])
+    truth = np.asarray(store.joints)[idx]
+    err = np.linalg.norm(joints - truth, axis=-1).mean()
+    refs = np.asarray(estimator.reference_points(*estimator.to_crops(crops, np.asarray(store.boxes)[idx])))
+    baseline = np.linalg.norm(refs[:, None, :] - truth, axis=-1).mean()
+    assert joints.shape == (len(idx), 21, 3) and joints.dtype == np.float32
+    assert err < 35.0 and err < 0.75 * baseline, (err, baseline)
