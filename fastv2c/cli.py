@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError) as exc:
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError, ImportError) as exc:
         # Bad input gets one line naming the problem; FASTV2C_DEBUG=1 shows the traceback.
         if os.environ.get("FASTV2C_DEBUG"):
             raise

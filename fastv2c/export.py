@@ -22,6 +22,15 @@ INPUT_NAME = "voxels"
 OUTPUT_NAME = "target"
 
 
+def _require(module: str):
+    """Import an optional export dependency, or say how to install it."""
+    import importlib
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ImportError(f"fastv2c export needs {module}: pip install 'fastv2c[export]' (onnx and onnxruntime)") from None
+
+
 def export_onnx(model: torch.nn.Module, path, *, grid: int | None = None, opset: int = MIN_OPSET,
                 config: dict | None = None, verify: bool = True, atol: float = 1e-4) -> Path:
     """Write ``model`` (a FastV2CNet) to ``path`` as ONNX with a dynamic batch axis; returns the path.
@@ -32,7 +41,7 @@ def export_onnx(model: torch.nn.Module, path, *, grid: int | None = None, opset:
         config: JSON-able dict stored in the ONNX metadata (``fastv2c_config``).
         verify: run the file with onnxruntime on a batch of 2 and compare with torch (within ``atol``).
     """
-    import onnx
+    onnx = _require("onnx")
 
     if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
         raise ValueError(f"opset must be an integer >= {MIN_OPSET}, got {opset!r}")
@@ -65,7 +74,7 @@ def export_onnx(model: torch.nn.Module, path, *, grid: int | None = None, opset:
 
 def compare_with_torch(model: torch.nn.Module, onnx_path, batch: int = 2, seed: int = 0) -> float:
     """Max absolute difference between onnxruntime and torch on a random occupancy batch."""
-    import onnxruntime as ort
+    ort = _require("onnxruntime")
 
     g = int(model.grid)
     rng = np.random.default_rng(seed)

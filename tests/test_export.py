@@ -1,6 +1,7 @@
 """ONNX export: onnxruntime reproduces torch on several batch sizes (dynamic batch), both heads."""
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -77,3 +78,13 @@ def test_export_cli(tmp_path, capsys):
     assert main(["export", str(tmp_path / "missing.safetensors"), str(tmp_path / "x.onnx")]) == 2
     assert not (tmp_path / "x.onnx").exists()
     assert "missing.safetensors" in capsys.readouterr().err
+
+
+def test_missing_onnx_is_explained(tmp_path, capsys, monkeypatch):
+    """Without the optional export dependencies the command says what to install."""
+    from fastv2c.cli import main
+    from fastv2c.demo import DEFAULT_CHECKPOINT
+    monkeypatch.setitem(sys.modules, "onnx", None)  # makes `import onnx` raise ImportError
+    assert main(["export", str(DEFAULT_CHECKPOINT), str(tmp_path / "m.onnx")]) == 2
+    assert "fastv2c[export]" in capsys.readouterr().err
+    assert not (tmp_path / "m.onnx").exists()
