@@ -314,6 +314,16 @@ def _raise_bad_depth(flag: torch.Tensor, depth_flat: torch.Tensor, offsets_t) ->
 
 # ------------------------------------------------------------------------------------ voxelizers
 
+def _zero_and_prepare(depth_t, out):
+    """Zero ``out``; ``None`` for an empty batch, else the kernels, Warp device, stream and output view."""
+    k = kernels()
+    out.zero_()
+    if depth_t.numel() == 0:
+        return None
+    device, stream = _wp_device_and_stream(depth_t.device)
+    return (k, device, stream, *_target(out))
+
+
 def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
     """Zero ``out`` and launch the ragged kernel on checked device tensors (no sync; graph-capturable).
 
@@ -322,12 +332,10 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, fl
     ``flag`` int32 ``(1,)`` preset to ``2**31 - 1`` (lowered to the first bad pixel's index).
     """
     import warp as wp
-    k = kernels()
-    out.zero_()
-    if depth_t.numel() == 0:
+    launch = _zero_and_prepare(depth_t, out)
+    if launch is None:
         return
-    device, stream = _wp_device_and_stream(depth_t.device)
-    target, one, wtype = _target(out)
+    k, device, stream, target, one, wtype = launch
     wp.launch(k.RAGGED[wtype], dim=depth_t.numel(), device=device, stream=stream,
               inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _wp(affine_t), _cam(cam),
                       boxes_t.shape[0], grid, one, target, _wp(flag)])
@@ -336,12 +344,10 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, fl
 def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
     """Zero ``out`` and launch the padded kernel, ``depth_t`` float32 ``(N, H, W)`` (no sync; graph-capturable)."""
     import warp as wp
-    k = kernels()
-    out.zero_()
-    if depth_t.numel() == 0:
+    launch = _zero_and_prepare(depth_t, out)
+    if launch is None:
         return
-    device, stream = _wp_device_and_stream(depth_t.device)
-    target, one, wtype = _target(out)
+    k, device, stream, target, one, wtype = launch
     wp.launch(k.PADDED[wtype], dim=tuple(depth_t.shape), device=device, stream=stream,
               inputs=[_wp(depth_t), _wp(boxes_t), _wp(affine_t), _cam(cam), grid, one, target, _wp(flag)])
 
