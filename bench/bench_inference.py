@@ -1,7 +1,8 @@
 """FastV2CNet forward time per frame: the eager fp32 baseline, then each inference step added.
 
 Rows (each measured in the same run against the eager baseline of the same batch):
-eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + CUDA graph; and
+eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + cuDNN autotuning
+(``cudnn.benchmark``) -> + CUDA graph; and
 ``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time.
 
     python bench/bench_inference.py --out DIR            # on the GPU machine
@@ -94,10 +95,14 @@ def main() -> int:
     ap.add_argument("--grid", type=int, default=88)
     ap.add_argument("--quick", action="store_true", help="tiny smoke run (small grid, batches 1,4)")
     ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--only-compile", action="store_true",
+                    help="batch 64: the eager baseline, the best eager row and torch.compile; writes inference_compile.json")
     args = ap.parse_args()
     device = torch.device(args.device)
     if args.quick:
         args.grid, args.batches = min(args.grid, 24), "1,4"
+    if args.only_compile:
+        args.batches = "64"
     batches = [int(b) for b in args.batches.split(",")]
     warmup, repeats = (2, 5) if args.quick else (10, 50)
     torch.manual_seed(0)
@@ -111,15 +116,17 @@ def main() -> int:
         ("+ channels_last_3d", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True)),
     ]
     if device.type == "cuda":
-        steps.append(("+ CUDA graph", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cuda_graph=True)))
+        fast = dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True)
+        steps.append(("+ cudnn.benchmark", fast))
+        steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
     rows = []
     for batch in batches:
         inputs = real_inputs(batch, args.grid, 3, device)
         base = None
-        variants = list(steps)
+        variants = [steps[0], steps[-2]] if args.only_compile else list(steps)
         if batch == 64 and not args.no_compile and device.type == "cuda":
-            variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16,
-                                                                 channels_last=True, compile_mode="max-autotune")))
+            variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True,
+                                                                 cudnn_benchmark=True, compile_mode="max-autotune")))
         for name, opts in variants:
             pred = FastPredictor(model, device=device, **opts)
             t0 = time.perf_counter()
@@ -148,7 +155,8 @@ def main() -> int:
                   repeats=repeats, rows=rows)
     if args.out:
         os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "inference.json"), "w") as f:
+        name = "inference_compile.json" if args.only_compile else "inference.json"
+        with open(os.path.join(args.out, name), "w") as f:
             json.dump(result, f, indent=1)
     return 0
 

@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
 # The GPU machine's runs, one phase per device call (each well under the 10-minute limit).
 # Run from the repo root after `bash .device/install.sh stash` (see ../shared/device/README.md):
-#   bash bench/gpu_suite.sh train   # full synthetic set, LocalizationNet fold 3, FastV2CNet --fast, evaluation
-#   bash bench/gpu_suite.sh bench   # GPU tests, voxelizer and inference benchmarks
-#   bash bench/gpu_suite.sh more    # integral head, training-step throughput, CPU voxelizer on 16 cores, e2e
+#   bash bench/gpu_suite.sh train-integral  # full synthetic set, fold-3 refs, FastV2CNet --fast integral head, evaluation
+#   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
+#   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
+#   bash bench/gpu_suite.sh more            # torch.compile max-autotune at batch 64, CPU voxelizer on 16 cores
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
 set -uo pipefail
 phase=$1
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
-# "train-loader" needs no Warp (C++ voxelization in the loader), so it can share the stash call.
-if [ "$phase" != train-loader ]; then bash .device/install.sh finish >/dev/null || exit $?; fi
+# The train-integral phase needs no Warp (C++ voxelization in the loader), so it can share the stash call.
+if [ "$phase" != train-loader ] && [ "$phase" != train-integral ]; then bash .device/install.sh finish >/dev/null || exit $?; fi
 if ! python3 -c "import fastv2c._core" 2>/dev/null; then
+  # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
+  ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
   python3 -m pip install -q --no-build-isolation --no-deps -e . 2>&1 | tail -3
 fi
 res=/tmp/fastv2c-results/$phase
@@ -25,32 +28,39 @@ step() {  # step NAME SECONDS CMD...: time-boxed, logged, never stops the phase
   timeout "$limit" "$@" > "$res/$name.log" 2>&1; local rc=$?
   tail -n 12 "$res/$name.log"; echo "=== $name rc=$rc"
 }
+# Each call may run 600 s: a step gets what is left of the call's budget (CALL_START = the call's start).
+call_start=${CALL_START:-$t0}
+left() { echo $(( ${CALL_BUDGET:-585} - ($(date +%s) - call_start) - ${1:-0} )); }
 case "$phase" in
-  train|train-loader)
-    [ "$phase" = train-loader ] && export FASTV2C_VOXELIZE=loader
+  train-integral|train-loader)
+    # Needs no Warp (C++ voxelization in the loader), so it shares the stash call.
+    export FASTV2C_VOXELIZE=loader
     step prepare 200 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
-    step train_dense 470 bash bench/gpu_train.sh "$res" 3 dense
+    step train_integral "$(left 5)" bash bench/gpu_train.sh "$res" 3 integral integral
+    ;;
+  train-dense)
+    # The paper's head layers with dropout 0 (dropout 0.5 gave 20.7 mm in session 1); Warp in the
+    # step when the GPU tests of the bench phase passed on this machine, else the C++ loader.
+    [ -f /tmp/fastv2c-results/bench/warp_ok ] || export FASTV2C_VOXELIZE=loader
+    echo "voxelize: ${FASTV2C_VOXELIZE:-step}" | tee "$res/voxelize_mode.txt"
+    step train_dense_d0 "$(left 5)" bash bench/gpu_train.sh "$res" 3 dense dense-d0 --dropout 0
     ;;
   bench)
     step tests_gpu 200 python3 -m pytest -q -x -rs tests/test_warp.py tests/test_torch_ops.py tests/test_compact.py \
       tests/test_inference.py tests/test_estimator.py tests/test_train.py tests/test_realtime.py -k "cuda or gpu or warp or compact or torch_ops"
-    step bench_voxelize_gpu 150 python3 bench/bench_voxelize_gpu.py --out "$res"
-    step bench_inference 180 python3 bench/bench_inference.py --out "$res" --no-compile
+    grep -q "passed" "$res/tests_gpu.log" && ! grep -q "failed\|error" "$res/tests_gpu.log" && touch "$res/warp_ok"
+    step bench_voxelize_gpu 120 python3 bench/bench_voxelize_gpu.py --out "$res"
+    step profile_forward 90 python3 bench/profile_forward.py --out "$res"
+    step bench_inference 150 python3 bench/bench_inference.py --out "$res" --no-compile
+    ck=/tmp/fastv2c-data/runs/fold3-integral/model.safetensors; ckarg=""; [ -f "$ck" ] && ckarg="--checkpoint $ck"
+    step bench_e2e 90 python3 bench/bench_e2e.py --out "$res" $ckarg
+    [ -d /tmp/fastv2c-data/store ] || step prepare 200 bash bench/gpu_prepare.sh
+    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference
     ;;
   more)
-    step train_integral 330 bash bench/gpu_train.sh "$res" 3 integral
-    step bench_train 150 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference
+    step bench_compile "$(left 100)" python3 bench/bench_inference.py --out "$res" --only-compile
     step bench_voxelize_cpu 90 python3 bench/bench_voxelize_cpu.py --out "$res"
-    ck=/tmp/fastv2c-data/runs/fold3-dense/model.safetensors; ckarg=""; [ -f "$ck" ] && ckarg="--checkpoint $ck"
-    step bench_e2e 150 python3 bench/bench_e2e.py --out "$res" $ckarg
-    # Issue 7 without a multi-GPU machine: the distributed path through torchrun with N = 1.
-    step torchrun_n1 120 python3 -m torch.distributed.run --standalone --nproc_per_node 1 -m fastv2c train \
-      /tmp/fastv2c-data/store --test-subject 3 --fast --max-steps 300 --eval-frames 0 --out /tmp/fastv2c-data/runs/ddp1 --no-progress
-    cp /tmp/fastv2c-data/runs/ddp1/metrics.jsonl "$res/ddp1_metrics.jsonl" 2>/dev/null
-    ;;
-  compile)
-    step bench_compile 400 python3 bench/bench_inference.py --out "$res" --batches 64
     ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac

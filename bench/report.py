@@ -109,6 +109,8 @@ RENDERERS = {"inference.json": render_inference, "bench_voxelize_gpu.json": rend
 def renderer_for(name: str):
     if name.startswith("eval_"):
         return render_evaluation
+    if name.startswith("inference"):
+        return render_inference
     return RENDERERS.get(name, render_generic)
 
 

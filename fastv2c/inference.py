@@ -7,6 +7,7 @@ checks the fast path against the eager fp32 model in mm.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 
 import torch
@@ -33,6 +34,18 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     return model
 
 
+@contextlib.contextmanager
+def cudnn_autotune(enabled: bool = True):
+    """Within the block, cuDNN times its algorithms per conv shape (``cudnn.benchmark``); other flags kept."""
+    if not enabled:
+        yield
+        return
+    cudnn = torch.backends.cudnn
+    with cudnn.flags(enabled=cudnn.enabled, benchmark=True, deterministic=cudnn.deterministic,
+                     allow_tf32=cudnn.allow_tf32):
+        yield
+
+
 class FastPredictor:
     """Wraps a trained FastV2CNet for fast batched inference.
 
@@ -44,13 +57,16 @@ class FastPredictor:
         fold_bn: fold BatchNorm into the convolutions.
         compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"``.
         cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
+        cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
+            (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed).
 
     ``predictor(x)`` takes ``(N, 1, G, G, G)`` occupancy on ``device`` (any float/uint8 dtype)
     and returns float32 ``(N, F, 3)`` normalised coordinates.
     """
 
     def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
-                 fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False):
+                 fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
+                 cudnn_benchmark: bool = False):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self.device = torch.device(device)
@@ -63,13 +79,18 @@ class FastPredictor:
         self.dtype = dtype
         self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
         self.cuda_graph = cuda_graph
+        self.cudnn_benchmark = bool(cudnn_benchmark)
         self._graphs: dict[tuple, tuple] = {}
 
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
         return x.to(self.device, dtype=self.dtype, non_blocking=True).contiguous(memory_format=self.memory_format)
 
-    @torch.inference_mode()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        with cudnn_autotune(self.cudnn_benchmark):
+            return self._call(x)
+
+    @torch.inference_mode()
+    def _call(self, x: torch.Tensor) -> torch.Tensor:
         if not self.cuda_graph:
             return self.forward(self._prepare(x)).float()
         key = tuple(x.shape)

@@ -365,11 +365,50 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
     return result
 
 
+def apply_localizer(store, weights_path, *, test_subject: int | None = None, device=None) -> LocalizerResult:
+    """Refine and store every frame's ref with an already trained localizer (no training).
+
+    The refs are saved under the source name of the fold the weights were trained for
+    (``loc-fold{k}``, from the file's metadata), so training and testing use the same source.
+    A store whose frames differ from the ones the weights saw gives refs that are only as good
+    as the network generalises; the printed errors say how good.
+    """
+    model, meta = load_localizer(weights_path, device=device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if "test_subject" not in meta:
+        raise ValueError(f"{weights_path}: localizer metadata has no test_subject, so its fold is unknown")
+    if test_subject is not None and int(meta["test_subject"]) != int(test_subject):
+        raise ValueError(f"{weights_path} was trained for fold {meta['test_subject']} (subject "
+                         f"{meta['test_subject']} held out), not for test subject {test_subject}")
+    test_subject = int(meta["test_subject"])
+    store = _open_com_store(store)
+    cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
+    if abs(float(meta.get("cube_mm", cube_mm)) - cube_mm) > 1e-9:
+        raise ValueError(f"{weights_path} was trained with cube {meta['cube_mm']} mm, the store uses {cube_mm} mm")
+    intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
+    coms = np.asarray(store.refs, dtype=np.float64)
+    refs = refine_refs(model, store.depth, store.boxes, store.offsets, coms, cube_mm=cube_mm,
+                       intrinsics=intrinsics, device=next(model.parameters()).device)
+    source = ref_source_name(test_subject)
+    result = LocalizerResult(model=model, refs=refs, source=source, test_subject=test_subject,
+                             weights_path=Path(weights_path))
+    target = joint_box_centres(store.joints)
+    for split, idx in zip(("train", "test"), store.split(test_subject)):
+        idx = np.asarray(idx)
+        result.com_error_mm[split] = _mean_dist(coms[idx], target[idx])
+        result.loc_error_mm[split] = _mean_dist(refs[idx], target[idx])
+    store.save_refs(source, refs, f"LocalizationNet weights {Path(weights_path).name} (trained without subject "
+                                  f"{test_subject}) applied to this store; mean |ref - box centre| test "
+                                  f"{result.loc_error_mm['test']:.2f} mm")
+    return result
+
+
 # ---- the `fastv2c localize STORE --test-subject K` command ----
 
 def add_arguments(parser) -> None:
     parser.add_argument("store", help="preprocessed store folder (fastv2c preprocess)")
     parser.add_argument("--test-subject", type=int, required=True, help="held-out subject 0..8 (not trained on)")
+    parser.add_argument("--weights", default=None,
+                        help="apply these trained localizer weights instead of training (must be for this fold)")
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -380,9 +419,12 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    result = train_localizer(args.store, args.test_subject, crop=args.crop, epochs=args.epochs,
-                             batch_size=args.batch_size, lr=args.lr, jitter_mm=args.jitter_mm, seed=args.seed,
-                             device=args.device)
+    if args.weights is not None:
+        result = apply_localizer(args.store, args.weights, test_subject=args.test_subject, device=args.device)
+    else:
+        result = train_localizer(args.store, args.test_subject, crop=args.crop, epochs=args.epochs,
+                                 batch_size=args.batch_size, lr=args.lr, jitter_mm=args.jitter_mm, seed=args.seed,
+                                 device=args.device)
     print(f"reference source {result.source!r} written to {args.store} (all {len(result.refs)} frames)")
     for split in ("train", "test"):
         print(f"  {split}: mean |ref - joint-box centre| centre of mass {result.com_error_mm[split]:.2f} mm -> "

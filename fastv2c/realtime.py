@@ -32,6 +32,7 @@ import torch
 
 from . import _validate as check
 from .estimator import grid_from_config, intrinsics_from_config
+from .inference import cudnn_autotune
 from .spec import affine_maps, identity_augmentation
 
 __all__ = ["RealtimeEstimator", "STAGES"]
@@ -109,7 +110,7 @@ class RealtimeEstimator:
         if channels_last is None:
             channels_last = on_cuda
         self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
-                                       fold_bn=True)
+                                       fold_bn=True, cudnn_benchmark=on_cuda)
         self.joints = int(getattr(model, "joints", 21))
         self._allocate()
         self.graphs = False
@@ -195,7 +196,8 @@ class RealtimeEstimator:
 
     def _network(self) -> None:
         x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
-        y = self.predictor.forward(x)
+        with cudnn_autotune(self.predictor.cudnn_benchmark):
+            y = self.predictor.forward(x)
         self._result[:-3].copy_(y.reshape(-1))
         self._result[-3:].copy_(self._refs.reshape(-1))
 

@@ -184,3 +184,21 @@ def test_localize_cli(tiny_store, tmp_path, capsys):
     shutil.copytree(tiny_store, local)
     assert main(["localize", str(local), "--test-subject", "0", "--epochs", "1", "--crop", "16"]) == 0
     assert "loc-fold0" in capsys.readouterr().out
+
+
+def test_localize_cli_applies_existing_weights(tiny_store, tmp_path, capsys):
+    """--weights refines with a trained localizer (no training): same refs as the run that trained it."""
+    import shutil
+    from fastv2c.cli import main
+    from fastv2c.data.store import FrameStore
+    trained, applied = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(tiny_store, trained)
+    shutil.copytree(tiny_store, applied)
+    result = L.train_localizer(trained, 2, crop=16, epochs=1, batch_size=32, progress=False)
+    assert main(["localize", str(applied), "--test-subject", "2", "--weights", str(result.weights_path)]) == 0
+    assert "loc-fold2" in capsys.readouterr().out
+    np.testing.assert_allclose(FrameStore.open(applied, refs="loc-fold2").refs, result.refs, atol=1e-6)
+    # Weights of another fold are refused before anything is written.
+    assert main(["localize", str(applied), "--test-subject", "5", "--weights", str(result.weights_path)]) == 2
+    assert "fold 2" in capsys.readouterr().err
+    assert "loc-fold5" not in FrameStore.open(applied).manifest["ref_sources"]
