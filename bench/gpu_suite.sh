@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # The GPU machine's runs, one phase per device call (each well under the 10-minute limit).
 # Run from the repo root after `bash .device/install.sh stash` (see ../shared/device/README.md):
-#   bash bench/gpu_suite.sh torch           # (with the stash call) per-layer profile, inference benchmark
-#   bash bench/gpu_suite.sh train-integral  # full synthetic set, fold-3 refs, FastV2CNet --fast integral head, evaluation
-#   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, e2e latency, training step
+#   bash bench/gpu_suite.sh train-integral  # (with the stash call) full synthetic set, fold-3 refs, integral head, eval
+#   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
+#   bash bench/gpu_suite.sh torch           # just the layer profile and the inference benchmark (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
 #   bash bench/gpu_suite.sh more            # torch.compile max-autotune at batch 64, CPU voxelizer on 16 cores
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
 set -uo pipefail
 phase=$1
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
-# The torch phase needs neither Warp nor the C++ core (the repo + part00 fill the stash call's 64 MiB).
-if [ "$phase" != torch ]; then bash .device/install.sh finish >/dev/null || exit $?; fi
+# torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
+case "$phase" in torch|train-integral) ;; *) bash .device/install.sh finish >/dev/null || exit $? ;; esac
 if [ "$phase" != torch ] && ! python3 -c "import fastv2c._core" 2>/dev/null; then
   # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
   ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
@@ -56,6 +56,8 @@ case "$phase" in
       tests/test_inference.py tests/test_estimator.py tests/test_train.py tests/test_realtime.py -k "cuda or gpu or warp or compact or torch_ops"
     grep -q "passed" "$res/tests_gpu.log" && ! grep -q "failed\|error" "$res/tests_gpu.log" && touch "$res/warp_ok"
     step bench_voxelize_gpu 120 python3 bench/bench_voxelize_gpu.py --out "$res"
+    step profile_forward 100 python3 bench/profile_forward.py --out "$res"
+    step bench_inference 180 python3 bench/bench_inference.py --out "$res" --no-compile
     ck=/tmp/fastv2c-data/runs/fold3-integral/model.safetensors; ckarg=""; [ -f "$ck" ] && ckarg="--checkpoint $ck"
     step bench_e2e 90 python3 bench/bench_e2e.py --out "$res" $ckarg
     [ -d /tmp/fastv2c-data/store ] || step prepare 200 bash bench/gpu_prepare.sh

@@ -297,7 +297,8 @@ def load_localizer(path, device="cpu") -> tuple[LocalizationNet, dict]:
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path} is not a fastv2c localizer (format {meta.get('format')!r}, expected {FORMAT!r})")
     model = LocalizationNet(int(meta["crop"]))
-    model.load_state_dict(tensors)
+    # Files may store float16 (the shipped one does, to halve its size); the model computes in float32.
+    model.load_state_dict({k: v.float() for k, v in tensors.items()})
     return model.to(device).eval(), meta
 
 
