@@ -203,7 +203,8 @@ def refine_finish(chunk_offsets: wp.array(dtype=wp.int32), part_sum: wp.array(dt
         return
     s = wp.vec3d(0.0, 0.0, 0.0)
     c = int(0)
-    for k in range(chunk_offsets[n], chunk_offsets[n + 1]):
+    # Clamped: unchecked GPU offsets may point past the partial sums (never read outside them).
+    for k in range(wp.max(chunk_offsets[n], 0), wp.min(chunk_offsets[n + 1], part_sum.shape[0])):
         s = s + part_sum[k]
         c = c + part_count[k]
     if c == 0:

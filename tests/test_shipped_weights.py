@@ -25,8 +25,9 @@ def test_config_is_the_full_size_fold_3_network(estimator):
 def test_predicts_held_out_frames_far_better_than_the_reference_point(estimator, tiny_store):
     """On held-out subject 3 the network must beat 'every joint at the reference point' by a wide margin.
 
-    The GPU run measured 20.7 mm mean error on all 8,498 frames of subject 3; a broken loader, config
-    or transform gives errors of 40-100 mm (the reference-point baseline is about 49 mm).
+    The shipped network (integral head) measured 4.1 mm mean error on all 8,498 frames of subject 3 on
+    an H100, and about 8 mm on these six frames (one hard frame at 35 mm); a broken loader, config or
+    transform gives errors of 40-100 mm (the reference-point baseline is about 49 mm).
     """
     from fastv2c.data.store import FrameStore
     store = FrameStore.open(tiny_store)
@@ -38,4 +39,4 @@ def test_predicts_held_out_frames_far_better_than_the_reference_point(estimator,
     refs = np.asarray(estimator.reference_points(*estimator.to_crops(crops, np.asarray(store.boxes)[idx])))
     baseline = np.linalg.norm(refs[:, None, :] - truth, axis=-1).mean()
     assert joints.shape == (len(idx), 21, 3) and joints.dtype == np.float32
-    assert err < 35.0 and err < 0.75 * baseline, (err, baseline)
+    assert err < 15.0 and err < 0.3 * baseline, (err, baseline)
