@@ -90,6 +90,74 @@ def render_evaluation(d: dict) -> str:
     return head + "\n\n" + table(["joint", "mean error mm"], rows)
 
 
+def render_profile_forward(d: dict) -> str:
+    """``profile_forward.py``: us/frame per layer (rows) and configuration (columns)."""
+    res = d["results"]
+    cfgs = list(res)
+    fast = min(cfgs, key=lambda c: res[c]["total_ms_per_frame"])
+    rows = []
+    for i, lay in enumerate(res[fast]["layers"]):
+        us = [1e3 * res[c]["layers"][i]["ms_per_frame"] for c in cfgs]
+        ms, gmac = lay["ms_per_frame"], lay["gmac_per_frame"]
+        rows.append([lay["layer"], "x".join(map(str, lay["out_shape"])), *us, gmac or None,
+                     2 * gmac / ms if gmac and ms else None])
+    gmac = sum(r["gmac_per_frame"] for r in res[fast]["layers"])
+    rows.append(["sum of layers", "", *(1e3 * sum(r["ms_per_frame"] for r in res[c]["layers"]) for c in cfgs),
+                 None, None])
+    rows.append(["**whole forward**", "", *(1e3 * res[c]["total_ms_per_frame"] for c in cfgs), gmac,
+                 2 * gmac / res[fast]["total_ms_per_frame"]])
+    head = (f"FastV2CNet inference forward (BatchNorm folded, bf16) layer by layer on {d['card']}, torch {d['torch']}, "
+            f"batch {d['batch']}, grid {d['grid']}; us per frame, median of 20 (CUDA events), each layer on its "
+            f"recorded input. GMAC and TFLOP/s for the fastest configuration, `{fast}`.")
+    kern = d.get("kernels", "")
+    tail = (f"\n\nTop CUDA kernels of one whole forward (`{fast}`, batch {d['batch']}):\n\n```\n{kern.strip()}\n```"
+            if kern and len(kern) <= 1500 else
+            f"\n\nThe torch.profiler kernel table ({len(kern):,} characters) is omitted here; it is in the JSON."
+            if kern else "")
+    return head + "\n\n" + table(["layer", "out shape", *cfgs, "GMAC/frame", "TFLOP/s"],
+                                  rows) + tail
+
+
+def render_e2e(d: dict) -> str:
+    """``bench_e2e.py``: full depth frame on the host -> joints in mm, per method and per stage."""
+    head = (f"End to end, full frame in host memory -> 21 joints in mm on the host, {d['frames']:,} frames on "
+            f"{d['card']} (torch {d['torch']}, CUDA {d.get('cuda')}, warp {d.get('warp')}); grid {d['grid']}, "
+            f"{d['dtype']}, CUDA graphs {d['cuda_graphs']}, voxelizer {d['voxelizer']}, "
+            f"{'LocalizationNet' if d['localizer'] else 'centre of mass only (no LocalizationNet)'}, weights {'from ' + Path(d['checkpoint']).name if d.get('checkpoint') else 'random'}.")
+    rows = [("RealtimeEstimator.predict", d["realtime"]["median_ms"], d["realtime"]["p99_ms"]),
+            (f"HandPoseEstimator.predict ({d['general'].get('backend')})", d["general"]["median_ms"],
+             d["general"]["p99_ms"])]
+    rows += [(f"stage: {k}", s["median_ms"], s["p99_ms"]) for k, s in d["stages"].items()]
+    paper = "; ".join(f"{k} {_fmt(v)} ms" for k, v in d.get("paper_ms", {}).items())
+    notes = [f"Target <= {_fmt(d.get('target_ms', 3.0))} ms; realtime median "
+             f"{_fmt(d['realtime']['median_ms'])} ms, {_fmt(d['speedup_median'])}x the general path"
+             + (f"; for comparison: {paper}" if paper else "") + ".",
+             f"Stages are timed in a separate pass with CUDA events between device stages (which cost a little); "
+             f"max |realtime - general| {_fmt(d.get('max_abs_diff_mm_vs_general'))} mm; set-up "
+             f"{_fmt(d.get('setup_s'))} s."]
+    notes += [f"{k}: {v}" for k, v in d.items() if any(w in k for w in ("caveat", "note", "warning"))]
+    if d.get("quick"):
+        notes.append("**quick smoke run** (not a measurement).")
+    return head + "\n\n" + table(["method / stage", "median ms", "p99 ms"], rows) + "\n\n" + " ".join(notes)
+
+
+def render_train(d: dict) -> str:
+    """``bench_train.py``: training-step throughput with the real data path against pre-made inputs."""
+    head = (f"Training step (`--fast`: Adam, MSE, amp {d['amp']}, channels_last {d['channels_last']}) on {d['card']}, "
+            f"torch {d['torch']}; batch {d['batch']}, grid {d['grid']}, {d['loader_workers']} loader workers, "
+            f"{d['steps']} timed steps after {d['warmup']}, store of {d['frames']:,} frames"
+            + (" (**quick smoke run**)" if d.get("quick") else "") + ".")
+    rows = [(k, r["frames_per_s"], r["ms_per_step"], r.get("voxelizer"), r.get("loss")) for k, r in d["rows"].items()]
+    ratios = ", ".join(f"{k.replace('_over_', ' / ')} {v:.3f}" for k, v in d["ratios"].items())
+    out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "voxelizer", "loss"], rows) + f"\n\nRatios: {ratios}."
+    inf = d.get("inference_fp32_eager") or []
+    if inf:
+        out += "\n\nEager fp32 inference, input on the device:\n\n" + table(
+            ["batch", "ms/frame", "frames/s"], [(r["batch"], r.get("ms_per_frame", r.get("error")),
+                                                r.get("frames_per_s")) for r in inf])
+    return out
+
+
 def render_generic(d, depth=0) -> str:
     """Flat ``key: value`` lines for results without a dedicated renderer."""
     lines = []
@@ -103,7 +171,8 @@ def render_generic(d, depth=0) -> str:
 
 
 RENDERERS = {"inference.json": render_inference, "bench_voxelize_gpu.json": render_voxelize_gpu,
-             "bench_voxelize_cpu.json": render_voxelize_cpu}
+             "bench_voxelize_cpu.json": render_voxelize_cpu, "profile_forward.json": render_profile_forward,
+             "bench_e2e.json": render_e2e, "bench_train.json": render_train}
 
 
 def renderer_for(name: str):
