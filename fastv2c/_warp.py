@@ -37,6 +37,7 @@ from .spec import (DEFAULT_GRID, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLE
 OUT_DTYPES = (torch.uint8, torch.float32, torch.bfloat16)
 DEPTH_DTYPES = (torch.float32, torch.uint16)
 _INT32_MAX = 2**31 - 1
+_MAX_CELLS = _INT32_MAX  # kernels index the flat N * G**3 output grid with int32
 #: Pixels per thread of the reference-point reduction (fixed, so the summation order is too).
 REFINE_CHUNK = 256
 
@@ -255,8 +256,7 @@ def _out_dtype(dtype) -> torch.dtype:
 def _out_tensor(out, n: int, grid: VoxelGrid, dtype, device):
     """``(out tensor, value to return)``: a caller's grid (tensor or NumPy array) checked, or a new one."""
     g = grid.grid
-    if n * g ** 3 > _INT32_MAX:
-        raise ValueError(f"{n} frames of {g}^3 voxels exceed the 2**31 - 1 cells one launch can address; split the batch")
+    _check_cells(n, g)  # before allocating a new grid; the launches check again for a caller's ``out``
     if out is None:
         t = torch.empty((n, 1, g, g, g), dtype=_out_dtype(dtype), device=device)
         return t, t
@@ -314,8 +314,19 @@ def _raise_bad_depth(flag: torch.Tensor, depth_flat: torch.Tensor, offsets_t) ->
 
 # ------------------------------------------------------------------------------------ voxelizers
 
-def _zero_and_prepare(depth_t, out):
-    """Zero ``out``; ``None`` for an empty batch, else the kernels, Warp device, stream and output view."""
+def _check_cells(n: int, grid: int, out=None) -> None:
+    """Refuse a launch whose flat output (``n * grid**3`` cells, or ``out``'s size) int32 cannot index."""
+    cells = max(int(n) * int(grid) ** 3, 0 if out is None else out.numel())
+    if cells > _MAX_CELLS:
+        raise ValueError(f"{n} frames of {grid}^3 voxels ({cells} cells) exceeds 2**31-1 cells, the most one launch "
+                         f"can address with int32 indices; split the batch")
+
+
+def _zero_and_prepare(depth_t, out, n: int, grid: int):
+    """Check the cell count and zero ``out``; ``None`` for an empty batch, else the kernels, Warp device,
+    stream and output view. Every launch (checked calls, unchecked calls, the torch custom ops) goes
+    through here, so the int32 cell limit holds for a caller-provided ``out`` too."""
+    _check_cells(n, grid, out)
     k = kernels()
     out.zero_()
     if depth_t.numel() == 0:
@@ -332,7 +343,7 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, fl
     ``flag`` int32 ``(1,)`` preset to ``2**31 - 1`` (lowered to the first bad pixel's index).
     """
     import warp as wp
-    launch = _zero_and_prepare(depth_t, out)
+    launch = _zero_and_prepare(depth_t, out, boxes_t.shape[0], grid)
     if launch is None:
         return
     k, device, stream, target, one, wtype = launch
@@ -344,7 +355,7 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, fl
 def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
     """Zero ``out`` and launch the padded kernel, ``depth_t`` float32 ``(N, H, W)`` (no sync; graph-capturable)."""
     import warp as wp
-    launch = _zero_and_prepare(depth_t, out)
+    launch = _zero_and_prepare(depth_t, out, depth_t.shape[0], grid)
     if launch is None:
         return
     k, device, stream, target, one, wtype = launch

@@ -65,8 +65,9 @@ def voxel_of(affine: wp.array2d(dtype=float), n: int, p: wp.vec3, grid: int) -> 
     wx = wp.floor(((affine[n, 0] * p[0] + affine[n, 1] * p[1]) + affine[n, 2] * p[2]) + affine[n, 3])
     wy = wp.floor(((affine[n, 4] * p[0] + affine[n, 5] * p[1]) + affine[n, 6] * p[2]) + affine[n, 7])
     wz = wp.floor(((affine[n, 8] * p[0] + affine[n, 9] * p[1]) + affine[n, 10] * p[2]) + affine[n, 11])
-    # Compare as floats first: a far-away point must not overflow the int conversion.
-    if wx < 0.0 or wx >= g or wy < 0.0 or wy >= g or wz < 0.0 or wz >= g:
+    # Compare as floats first: a far-away point must not overflow the int conversion. Written as
+    # "not inside" so a NaN coordinate (every comparison false) is outside too, never int(NaN).
+    if not (wx >= 0.0 and wx < g and wy >= 0.0 and wy < g and wz >= 0.0 and wz < g):
         return -1
     return ((n * grid + int(wz)) * grid + int(wy)) * grid + int(wx)
 

@@ -307,6 +307,87 @@ def test_bad_arguments(batch):
         _warp.joints_to_target(np.full((batch.n, 2, 3), np.nan), batch.refs)
 
 
+
+def _padded(batch):
+    hmax = int((batch.boxes[:, 3] - batch.boxes[:, 1]).max())
+    wmax = int((batch.boxes[:, 2] - batch.boxes[:, 0]).max())
+    padded = np.zeros((batch.n, hmax, wmax), np.float32)
+    for i in range(batch.n):
+        crop = batch.crop(i)
+        padded[i, :crop.shape[0], :crop.shape[1]] = crop
+    return torch.from_numpy(padded)
+
+
+def test_every_launch_path_checks_the_cell_limit(monkeypatch, batch):
+    """The int32 cell limit is checked where the launches share their setup, not only when the
+    public functions build ``out``: a caller's ``out`` to launch_ragged / launch_padded and the torch
+    custom ops are refused too. The limit is lowered (monkeypatch) so a normal-size grid is over it."""
+    from fastv2c import torch_ops
+    from fastv2c.spec import MSRA_INTRINSICS
+    g = SMALL.grid
+    depth = torch.from_numpy(batch.depth)
+    padded = _padded(batch)
+    boxes_t, offsets_t, affine_t, n = _warp._frame_inputs(depth, batch.boxes, batch.offsets, batch.refs, None,
+                                                          check_values=True, intrinsics=MSRA_INTRINSICS, grid=SMALL)
+    cam = MSRA_INTRINSICS.pixel_constants()
+    out = torch.full((n, 1, g, g, g), 7, dtype=torch.uint8)
+    monkeypatch.setattr(_warp, "_MAX_CELLS", n * g ** 3)  # exactly at the limit: allowed
+    _warp.launch_ragged(depth, offsets_t, boxes_t, affine_t, out, g, cam, _warp._bad_flag(depth.device))
+    assert out.max() == 1
+    monkeypatch.setattr(_warp, "_MAX_CELLS", n * g ** 3 - 1)
+    message = r"cells\) exceeds 2\*\*31-1 .*; split the batch"
+    out.fill_(7)
+    with pytest.raises(ValueError, match=message):
+        _warp.launch_ragged(depth, offsets_t, boxes_t, affine_t, out, g, cam, _warp._bad_flag(depth.device))
+    with pytest.raises(ValueError, match=message):
+        _warp.launch_padded(padded, boxes_t, affine_t, out, g, cam, _warp._bad_flag(depth.device))
+    assert (out == 7).all()  # refused before anything was zeroed or written
+    with pytest.raises(ValueError, match=message):  # the torch custom ops allocate their own out
+        torch_ops.voxelize_padded(padded, torch.from_numpy(batch.boxes), torch.from_numpy(batch.refs), grid=SMALL)
+    with pytest.raises(ValueError, match=message):
+        torch.ops.fastv2c.voxelize_ragged(depth, offsets_t, boxes_t, affine_t, g, list(cam), torch.uint8)
+    with pytest.raises(ValueError, match=message):
+        _warp.voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, out=out, grid=SMALL, check_values=False)
+
+
+def test_nan_reference_point_gives_an_empty_frame(batch, aug):
+    """A NaN reference point (what unchecked reference_points gives an empty frame) must write no
+    voxel: every comparison with NaN is false, so voxel_of tests "inside" rather than "outside".
+
+    On Warp's CPU device the public functions always check values (a NaN ref is refused), so the
+    unchecked paths reached here are torch_ops.voxelize_padded (the custom op, never checked) and
+    launch_ragged with a hand-made map that is NaN on one axis only. CUDA converts NaN to 0 (a
+    spurious voxel); x86 converts it to INT_MIN, which for a NaN y or z wraps (INT_MIN * 88 = 0 in
+    int32) onto a real voxel, so the single-axis loop catches the old "outside" test on CPU too."""
+    from fastv2c import torch_ops
+    from fastv2c.spec import MSRA_INTRINSICS
+    k = 2
+    padded = _padded(batch)
+    checked = _warp.voxelize_depth_padded(padded, batch.boxes, batch.refs, aug, grid=G88)
+    assert checked[k].sum() > 1000
+    refs = torch.from_numpy(batch.refs.copy())
+    refs[k] = float("nan")
+    got = torch_ops.voxelize_padded(padded, torch.from_numpy(batch.boxes), refs, torch.from_numpy(aug),
+                                    grid=G88, dtype=torch.uint8)
+    assert got[k].sum() == 0
+    keep = [i for i in range(batch.n) if i != k]
+    assert torch.equal(got[keep], checked[keep])
+
+    depth = torch.from_numpy(batch.depth)
+    boxes_t, offsets_t, affine_t, n = _warp._frame_inputs(depth, batch.boxes, batch.offsets, batch.refs, aug,
+                                                          check_values=True, intrinsics=MSRA_INTRINSICS, grid=G88)
+    ragged = _warp.voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88)
+    assert torch.equal(ragged, checked)
+    for axis in range(3):  # one NaN coordinate, the other two inside the grid
+        bad = affine_t.clone()
+        bad[k, 4 * axis + 3] = float("nan")
+        out = torch.full_like(ragged, 7)
+        _warp.launch_ragged(depth, offsets_t, boxes_t, bad, out, G88.grid, MSRA_INTRINSICS,
+                            _warp._bad_flag(depth.device))
+        assert out[k].sum() == 0, f"axis {axis}"
+        assert torch.equal(out[keep], ragged[keep])
+
+
 # --------------------------------------------------------------------------------- import / GPU
 
 def test_import_does_not_load_warp():
