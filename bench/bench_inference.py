@@ -119,22 +119,30 @@ def main() -> int:
         fast = dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True)
         steps.append(("+ cudnn.benchmark", fast))
         steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
+        # The first block as Warp kernels that skip the empty grid (fastv2c.sparse_stem).
+        steps.append(("+ sparse stem (Warp)", dict(fast, sparse_stem=True)))
+        steps.append(("+ sparse stem + CUDA graph", dict(fast, sparse_stem=True, cuda_graph=True)))
     rows = []
     for batch in batches:
         inputs = real_inputs(batch, args.grid, 3, device)
         base = None
-        variants = [steps[0], steps[-2]] if args.only_compile else list(steps)
+        variants = [steps[0], steps[4 if len(steps) > 4 else -1]] if args.only_compile else list(steps)
         if batch == 64 and not args.no_compile and device.type == "cuda":
             variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True,
                                                                  cudnn_benchmark=True, compile_mode="max-autotune")))
         for name, opts in variants:
-            pred = FastPredictor(model, device=device, **opts)
-            t0 = time.perf_counter()
-            pred(inputs[0])
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            first_call = time.perf_counter() - t0
-            sec = time_per_batch(pred, inputs, device, warmup, repeats)
+            try:
+                pred = FastPredictor(model, device=device, **opts)
+                t0 = time.perf_counter()
+                pred(inputs[0])
+                if device.type == "cuda":
+                    torch.cuda.synchronize()
+                first_call = time.perf_counter() - t0
+                sec = time_per_batch(pred, inputs, device, warmup, repeats)
+            except Exception as exc:  # one failing variant must not lose the others' rows
+                print(f"batch {batch:4d}  {name:28s} FAILED: {type(exc).__name__}: {exc}", flush=True)
+                rows.append(dict(batch=batch, variant=name, error=f"{type(exc).__name__}: {exc}"))
+                continue
             base = sec if base is None else base
             precision = "bf16" if opts.get("dtype") == torch.bfloat16 else (
                 "tf32" if device.type == "cuda" and torch.backends.cudnn.allow_tf32 else "fp32")

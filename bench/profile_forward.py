@@ -100,6 +100,27 @@ def main() -> int:
                     print(f"  {r['layer']:32s} {str(r['out_shape']):20s} {r['ms_per_frame'] * 1e3:8.1f} us/frame"
                           f"  {r['gmac_per_frame']:6.3f} GMAC  {tf:6.1f} TFLOP/s")
                 rows.append(key)
+    # The sparse stem (fastv2c.sparse_stem) against the dense first block it replaces.
+    try:
+        from fastv2c.sparse_stem import SparseStem
+        convs = [m for m in list(net.features)[:7] if isinstance(m, torch.nn.Conv3d)]
+        stem = SparseStem(*convs, args.grid)
+        xs = x0.float().contiguous()
+        dense_block = torch.nn.Sequential(*list(net.features)[:7]).to(memory_format=torch.channels_last_3d)
+        xd = x0.contiguous(memory_format=torch.channels_last_3d)
+        with cudnn_autotune(True):
+            dense_ms = time_ms(lambda: dense_block(xd))
+        sparse_ms = time_ms(lambda: stem(xs))
+        occupied = float((x0 != 0).float().mean())
+        results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3,
+                               sparse_us_per_frame=sparse_ms / args.batch * 1e3,
+                               occupied_fraction=occupied)
+        print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame, "
+              f"sparse stem (Warp, float32) {sparse_ms / args.batch * 1e3:.1f} us/frame; "
+              f"{100 * occupied:.2f}% of voxels occupied")
+    except Exception as exc:
+        print(f"== sparse stem FAILED: {type(exc).__name__}: {exc}")
+        results["stem"] = dict(error=f"{type(exc).__name__}: {exc}")
     # The kernels of one whole forward in the fastest configuration (channels_last, autotuned).
     from torch.profiler import ProfilerActivity, profile
     activity, sort = ((ProfilerActivity.CUDA, "cuda_time_total") if dev.type == "cuda"

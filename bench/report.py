@@ -35,7 +35,9 @@ def table(headers, rows) -> str:
 def render_inference(d: dict) -> str:
     rows = [(r["batch"], r["variant"], r["precision"], r["ms_per_frame"], r["speedup_vs_eager"], r["tflops"],
              None if r.get("peak_fraction") is None else 100 * r["peak_fraction"], r.get("compile_s"))
-            for r in d["rows"]]
+            for r in d["rows"] if "error" not in r]
+    rows += [(r["batch"], r["variant"], "failed: " + r["error"][:80], None, None, None, None, None)
+             for r in d["rows"] if "error" in r]
     head = (f"FastV2CNet forward, grid {d['grid']}, {d['flops_per_frame'] / 1e9:.1f} GFLOP/frame; {d['card']}, "
             f"torch {d['torch']}, CUDA {d['cuda']}; median of {d['repeats']} after warm-up (CUDA events). "
             f"'fp32' rows use cuDNN's TF32 convolutions (PyTorch default, allow_tf32={d['cudnn_tf32']}).")
@@ -197,8 +199,9 @@ def plot(results: Path, png: Path) -> bool:
         d = json.loads(f.read_text())
         variants = list(dict.fromkeys(r["variant"] for r in d["rows"]))
         for v in variants:
-            pts = [(r["batch"], r["ms_per_frame"]) for r in d["rows"] if r["variant"] == v]
-            ax.plot(*zip(*pts), marker="o", label=v)
+            pts = [(r["batch"], r["ms_per_frame"]) for r in d["rows"] if r["variant"] == v and "error" not in r]
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=v)
         ax.axhline(0.185, color="k", ls="--", lw=1, label="paper's claim 0.185 ms")
         ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="ms per frame", title=f"{d['card']} ({f.parent.name})")
         ax.legend(fontsize=8)

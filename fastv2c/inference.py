@@ -57,6 +57,8 @@ class FastPredictor:
         fold_bn: fold BatchNorm into the convolutions.
         compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"``.
         cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
+        sparse_stem: run the first block (the 88^3 layers) as Warp kernels that skip the empty
+            grid (:mod:`fastv2c.sparse_stem`); needs ``fold_bn``; the rest runs as above.
         cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
             (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed).
 
@@ -66,15 +68,21 @@ class FastPredictor:
 
     def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
                  fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
-                 cudnn_benchmark: bool = False):
+                 cudnn_benchmark: bool = False, sparse_stem: bool = False):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self.device = torch.device(device)
         if cuda_graph and self.device.type != "cuda":
             raise ValueError("cuda_graph=True needs a CUDA device")
+        if sparse_stem and not fold_bn:
+            raise ValueError("sparse_stem=True needs fold_bn=True (the stem kernels take folded convolutions)")
         net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
         self.grid = getattr(model, "grid", None)
         self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
+        self.sparse_stem = bool(sparse_stem)
+        if self.sparse_stem:
+            from .sparse_stem import SparseStemNet
+            net = SparseStemNet(net)  # its stem keeps float32 weights; the tail follows dtype/format below
         self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
         self.dtype = dtype
         self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
@@ -83,6 +91,9 @@ class FastPredictor:
         self._graphs: dict[tuple, tuple] = {}
 
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
+        if self.sparse_stem:  # the stem reads uint8 or float32 occupancy as it is
+            x = x.to(self.device, non_blocking=True)
+            return (x if x.dtype in (torch.uint8, torch.float32) else x.float()).contiguous()
         return x.to(self.device, dtype=self.dtype, non_blocking=True).contiguous(memory_format=self.memory_format)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:

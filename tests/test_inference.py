@@ -102,3 +102,34 @@ def test_cuda_fast_paths_match_eager(compile_mode, graph, voxels_and_refs):
     got = to_mm(pred(x.cuda()).cpu(), refs)
     err = np.linalg.norm(got - expected, axis=-1)
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+
+
+@pytest.mark.parametrize("head", ["dense", "integral"])
+def test_sparse_stem_matches_eager_within_a_micron(head, voxels_and_refs):
+    """The Warp sparse first block (here on Warp's CPU device) changes nothing but float32 rounding."""
+    pytest.importorskip("warp")
+    x, refs = voxels_and_refs
+    model = trained_like(head)
+    with torch.no_grad():
+        expected = to_mm(model(x), refs)
+    got = to_mm(FastPredictor(model, sparse_stem=True)(x.to(torch.uint8)), refs)
+    assert np.abs(got - expected).max() < 1e-3
+    with pytest.raises(ValueError, match="fold_bn"):
+        FastPredictor(model, sparse_stem=True, fold_bn=False)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("graph", [False, True])
+def test_cuda_sparse_stem_matches_eager(graph, voxels_and_refs):
+    pytest.importorskip("warp")
+    x, refs = voxels_and_refs
+    model = trained_like()
+    with torch.no_grad():
+        expected = to_mm(model(x), refs)
+    pred = FastPredictor(model, device="cuda", dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                         sparse_stem=True, cuda_graph=graph)
+    got = to_mm(pred(x.cuda()).cpu(), refs)
+    err = np.linalg.norm(got - expected, axis=-1)
+    assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+    again = to_mm(pred(x.cuda()).cpu(), refs)  # a graph replay gives the same answer
+    np.testing.assert_array_equal(again, got)

@@ -1,0 +1,115 @@
+"""Warp kernels of the sparse stem (:mod:`fastv2c.sparse_stem`): FastV2CNet's first block
+``conv3(1->16) -> ReLU -> conv3(16->16) -> ReLU -> maxpool 2`` (BatchNorm folded) in one pass.
+
+Why it can skip most of the grid: the input is an occupancy grid that is almost all zeros. Where a
+2x2x2 pooling block has no occupied voxel within two voxels, every value that reaches it is a
+bias passed through the layers, so its output is a per-channel constant that depends only on which
+grid faces its voxels touch (the convs pad with zeros). Those 27 face patterns are tabulated on the
+host; only blocks near the hand compute the convolutions. The result is the same function as the
+dense layers, up to float32 rounding (summation order).
+
+Imported only by :func:`fastv2c.sparse_stem.stem_kernels`, after the Warp cache is configured.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+# No unrolling: the nested tap loops would otherwise inline thousands of copies (minutes of compile).
+wp.set_module_options({"enable_backward": False, "max_unroll": 0})
+
+CHANNELS = 16
+vec16 = wp.types.vector(length=CHANNELS, dtype=wp.float32)
+mat16 = wp.types.matrix(shape=(CHANNELS, CHANNELS), dtype=wp.float32)
+
+
+@wp.kernel
+def coarse_occupancy(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8)):
+    """``coarse[n, z, y, x]`` = 1 where the input's 2x2x2 block at ``(2z, 2y, 2x)`` holds a nonzero."""
+    n, z, y, xx = wp.tid()
+    hit = int(0)
+    for dz in range(2):
+        for dy in range(2):
+            for dx in range(2):
+                if float(x[n, 2 * z + dz, 2 * y + dy, 2 * xx + dx]) != 0.0:
+                    hit = 1
+    coarse[n, z, y, xx] = wp.uint8(hit)
+
+
+@wp.func
+def face_class(i: int, g: int) -> int:
+    """0 on the low face, 2 on the high face, 1 inside (the table's index along one axis)."""
+    if i == 0:
+        return 0
+    if i == g - 1:
+        return 2
+    return 1
+
+
+@wp.func
+def first_layer(x: wp.array4d(dtype=Any), n: int, z: int, y: int, xx: int, g: int,
+                w1: wp.array(dtype=vec16), b1: vec16) -> vec16:
+    """ReLU(conv1) at one voxel: 16 channels from its 3x3x3 neighbourhood (zero padding)."""
+    s = b1
+    for kz in range(3):
+        qz = z + kz - 1
+        if qz >= 0 and qz < g:
+            for ky in range(3):
+                qy = y + ky - 1
+                if qy >= 0 and qy < g:
+                    for kx in range(3):
+                        qx = xx + kx - 1
+                        if qx >= 0 and qx < g:
+                            v = float(x[n, qz, qy, qx])
+                            if v != 0.0:
+                                s = s + v * w1[(kz * 3 + ky) * 3 + kx]
+    return wp.max(s, vec16())
+
+
+@wp.kernel
+def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
+                 w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16,
+                 table: wp.array(dtype=vec16), g: int, out: wp.array(dtype=vec16)):
+    """One thread per pooled voxel ``(n, oz, oy, ox)``; ``out`` is ``(N * (G/2)^3)`` vec16, i.e.
+    ``(N, G/2, G/2, G/2, 16)`` channels-last float32."""
+    n, oz, oy, ox = wp.tid()
+    h = g // 2
+    active = int(0)
+    for dz in range(3):
+        cz = oz + dz - 1
+        if cz >= 0 and cz < h:
+            for dy in range(3):
+                cy = oy + dy - 1
+                if cy >= 0 and cy < h:
+                    for dx in range(3):
+                        cx = ox + dx - 1
+                        if cx >= 0 and cx < h:
+                            if coarse[n, cz, cy, cx] != wp.uint8(0):
+                                active = 1
+    best = vec16()  # every output is a ReLU (>= 0), so 0 is a safe start for the max
+    for bz in range(2):
+        z = 2 * oz + bz
+        for by in range(2):
+            y = 2 * oy + by
+            for bx in range(2):
+                xx = 2 * ox + bx
+                if active == 0:
+                    t = table[(face_class(z, g) * 3 + face_class(y, g)) * 3 + face_class(xx, g)]
+                    best = wp.max(best, t)
+                else:
+                    acc = b2
+                    for kz in range(3):
+                        pz = z + kz - 1
+                        if pz >= 0 and pz < g:
+                            for ky in range(3):
+                                py = y + ky - 1
+                                if py >= 0 and py < g:
+                                    for kx in range(3):
+                                        px = xx + kx - 1
+                                        if px >= 0 and px < g:
+                                            h1 = first_layer(x, n, pz, py, px, g, w1, b1)
+                                            acc = acc + w2[(kz * 3 + ky) * 3 + kx] * h1
+                    best = wp.max(best, acc)
+    out[((n * h + oz) * h + oy) * h + ox] = best

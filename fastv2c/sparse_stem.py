@@ -1,0 +1,168 @@
+"""FastV2CNet inference with a sparse first block: the 88^3 layers computed only near the hand.
+
+FastV2CNet spends most of its forward time in its first block (two 3x3x3 convs at 88^3 and the
+first max-pool: about 75% on an H100 with cuDNN), yet almost every voxel there is empty: an
+MSRA-like frame occupies about 0.6% of the grid. :class:`SparseStemNet` replaces that block with
+two Warp kernels (:mod:`fastv2c._stem_kernels`): a 2x2x2 occupancy pre-pass, then one thread per
+pooled voxel that either reads a tabulated constant (no occupied voxel within reach: the value
+is the biases passed through the layers, which depends only on the grid faces it touches) or
+computes the two convolutions in float32. The rest of the network runs unchanged in torch.
+
+Inference only (no gradients), BatchNorm folded (eval mode). ``SparseStemNet(net)(x)`` equals
+``net(x)`` up to float32 rounding; ``tests/test_sparse_stem.py`` checks both against each other.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import torch
+from torch import nn
+
+_lock = threading.Lock()
+_stem = None
+
+
+def stem_kernels():
+    """The stem kernel module (imports and initialises Warp, with the project's kernel cache)."""
+    global _stem
+    if _stem is None:
+        from ._warp import kernels
+        kernels()  # Warp initialised with fastv2c's cache folder and log level
+        with _lock:
+            if _stem is None:
+                import warp as wp
+                from . import _stem_kernels as k
+                for dtype in (wp.uint8, wp.float32):
+                    wp.overload(k.coarse_occupancy, {"x": wp.array4d(dtype=dtype)})
+                    wp.overload(k.stem_forward, {"x": wp.array4d(dtype=dtype)})
+                _stem = k
+    return _stem
+
+
+def _conv_relu_pairs(features: nn.Sequential):
+    """``(conv1, conv2, pool)`` of a folded FastV2CNet's first block, checked layer by layer."""
+    layers = [m for m in list(features)[:7] if not isinstance(m, nn.Identity)]
+    kinds = [type(m) for m in layers]
+    if kinds != [nn.Conv3d, nn.ReLU, nn.Conv3d, nn.ReLU, nn.MaxPool3d]:
+        raise ValueError("SparseStemNet needs a FastV2CNet with BatchNorm folded (fastv2c.inference.fold_batchnorm); "
+                         f"its first block is {[k.__name__ for k in kinds]}")
+    c1, _, c2, _, pool = layers
+    if c1.in_channels != 1 or c1.out_channels != 16 or c2.in_channels != 16 or c2.out_channels != 16:
+        raise ValueError("SparseStemNet supports the 1 -> 16 -> 16 first block of FastV2CNet")
+    for c in (c1, c2):
+        if c.kernel_size != (3, 3, 3) or c.padding != (1, 1, 1) or c.stride != (1, 1, 1) or c.bias is None:
+            raise ValueError("SparseStemNet expects 3x3x3 convolutions with padding 1, stride 1 and a bias")
+    if pool.kernel_size not in (2, (2, 2, 2)) or pool.stride not in (2, (2, 2, 2)):
+        raise ValueError("SparseStemNet expects a 2x2x2 max-pool with stride 2")
+    return c1, c2
+
+
+class SparseStem:
+    """The first block as Warp kernels: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
+
+    The output is float32 in ``channels_last_3d`` memory order. Weights are copied (float32) from
+    the folded convs at construction; call :meth:`to` to move them to another device.
+    """
+
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, device="cpu"):
+        self.grid = int(grid)
+        if self.grid % 2:
+            raise ValueError(f"grid must be even for the 2x2x2 pool, got {grid}")
+        self.device = torch.device(device)
+        with torch.no_grad():
+            w1 = conv1.weight.detach().float().cpu()          # (16, 1, 3, 3, 3)
+            b1 = conv1.bias.detach().float().cpu()
+            w2 = conv2.weight.detach().float().cpu()          # (16, 16, 3, 3, 3)
+            b2 = conv2.bias.detach().float().cpu()
+        # Tap k = (kz * 3 + ky) * 3 + kx, offsets (kz - 1, ky - 1, kx - 1) on (z, y, x), as Conv3d.
+        self.w1 = w1.reshape(16, 27).t().contiguous()                    # (27, 16)
+        self.w2 = w2.permute(2, 3, 4, 0, 1).reshape(27, 16, 16).contiguous()  # (27, out, in)
+        self.b1, self.b2 = b1.contiguous(), b2.contiguous()
+        self.table = self._face_table()
+        self._dev = {}
+
+    def _face_table(self) -> torch.Tensor:
+        """``(27, 16)``: the block's output at an empty voxel, per (z, y, x) face class (low, inside, high)."""
+        h1 = torch.relu(self.b1).double()
+        table = torch.empty(27, 16, dtype=torch.float64)
+        for cz in range(3):
+            for cy in range(3):
+                for cx in range(3):
+                    acc = self.b2.double().clone()
+                    for kz in range(3):
+                        for ky in range(3):
+                            for kx in range(3):
+                                # A tap leaving the grid reads the zero padding.
+                                if (cz == 0 and kz == 0) or (cz == 2 and kz == 2) or (cy == 0 and ky == 0) or \
+                                        (cy == 2 and ky == 2) or (cx == 0 and kx == 0) or (cx == 2 and kx == 2):
+                                    continue
+                                acc += self.w2[(kz * 3 + ky) * 3 + kx].double() @ h1
+                    table[(cz * 3 + cy) * 3 + cx] = torch.relu(acc)
+        return table.float()
+
+    def _weights_on(self, device: torch.device):
+        key = (device.type, device.index)
+        if key not in self._dev:
+            self._dev[key] = tuple(t.to(device) for t in (self.w1, self.w2, self.table))
+        return self._dev[key]
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        import warp as wp
+        from ._warp import _wp, _wp_device_and_stream
+        k = stem_kernels()
+        g = self.grid
+        if not isinstance(x, torch.Tensor) or x.dtype not in (torch.uint8, torch.float32):
+            raise TypeError(f"x must be a uint8 or float32 torch.Tensor, got "
+                            f"{getattr(x, 'dtype', type(x).__name__)}")
+        if x.dim() == 5 and x.shape[1] == 1:
+            x = x[:, 0]
+        if x.dim() != 4 or tuple(x.shape[1:]) != (g, g, g):
+            raise ValueError(f"x must have shape (N, 1, {g}, {g}, {g}) or (N, {g}, {g}, {g}), got {tuple(x.shape)}")
+        x = x.contiguous()
+        n, h = x.shape[0], g // 2
+        out = torch.empty((n, h, h, h, 16), dtype=torch.float32, device=x.device)
+        if n:
+            w1, w2, table = self._weights_on(x.device)
+            coarse = torch.empty((n, h, h, h), dtype=torch.uint8, device=x.device)
+            device, stream = _wp_device_and_stream(x.device)
+            wx = _wp(x)
+            wp.launch(k.coarse_occupancy, dim=(n, h, h, h), device=device, stream=stream, inputs=[wx, _wp(coarse)])
+            wp.launch(k.stem_forward, dim=(n, h, h, h), device=device, stream=stream,
+                      inputs=[wx, _wp(coarse), _wp(w1, k.vec16), k.vec16(*self.b1.tolist()), _wp(w2, k.mat16),
+                              k.vec16(*self.b2.tolist()), _wp(table, k.vec16), g,
+                              _wp(out.view(-1, 16), k.vec16)])
+        return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
+
+
+class SparseStemNet(nn.Module):
+    """A folded FastV2CNet whose first block runs as :class:`SparseStem`; same input and output.
+
+    ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` uint8 or float32 occupancy (values other than 0 count
+    as their value, as in the dense conv) -> ``(N, F, 3)`` in the dtype of the network's weights.
+    The layers after the stem run in the dtype and memory format the network was moved to.
+    """
+
+    def __init__(self, folded: nn.Module):
+        super().__init__()
+        c1, c2 = _conv_relu_pairs(folded.features)
+        self.grid, self.joints, self.head_kind = folded.grid, folded.joints, folded.head_kind
+        self.stem = SparseStem(c1, c2, folded.grid)
+        self.tail = nn.Sequential(*list(folded.features)[7:])
+        self.head = folded.head
+        if folded.head is None:
+            self.register_buffer("coords", folded.coords, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from .model import soft_argmax3d
+        if x.is_floating_point() and x.dtype != torch.float32:
+            x = x.float()
+        ref = next(self.tail.parameters())
+        fmt = torch.channels_last_3d if ref.dim() == 5 and ref.is_contiguous(memory_format=torch.channels_last_3d) \
+            and not ref.is_contiguous() else torch.contiguous_format
+        y = self.stem(x).to(ref.dtype, memory_format=fmt)
+        volume = self.tail(y)
+        n = volume.shape[0]
+        if self.head is not None:
+            return self.head(volume.reshape(n, self.joints, -1))
+        return soft_argmax3d(volume, self.coords)

@@ -1,0 +1,106 @@
+"""The sparse stem (fastv2c.sparse_stem) computes the same function as FastV2CNet's dense first block.
+
+Run on Warp's CPU device here (small grids); the CUDA variants run on the GPU machine.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("warp")
+
+from fastv2c.inference import fold_batchnorm  # noqa: E402
+from fastv2c.model import FastV2CNet  # noqa: E402
+from fastv2c.sparse_stem import SparseStem, SparseStemNet  # noqa: E402
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def _net(grid, head="dense", seed=0):
+    """A folded FastV2CNet with random, non-trivial weights and BN statistics (negative biases too)."""
+    torch.manual_seed(seed)
+    net = FastV2CNet(grid=grid, head=head)
+    for m in net.modules():
+        if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear)):
+            torch.nn.init.normal_(m.weight, 0.0, 0.15)
+            torch.nn.init.normal_(m.bias, 0.0, 0.3)
+        elif isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.normal_(0.0, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0.0, 0.3)
+    return fold_batchnorm(net.eval())
+
+
+def _grids(n, grid, seed=0, density=0.01):
+    """Sparse random occupancy, with voxels on faces, edges and corners, an empty and a dense frame."""
+    rng = np.random.default_rng(seed)
+    x = (rng.random((n, 1, grid, grid, grid)) < density).astype(np.uint8)
+    x[0] = 0                                                  # empty frame: all tabulated
+    x[1, 0, 0, 0, 0] = x[1, 0, -1, -1, -1] = x[1, 0, 0, grid // 2, -1] = 1   # corners and a face
+    if n > 2:
+        x[2] = (rng.random((1, grid, grid, grid)) < 0.5)       # dense frame: all computed
+    return torch.from_numpy(x)
+
+
+def _dense_stem(net, x):
+    return torch.nn.Sequential(*list(net.features)[:7])(x.float())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("grid", [8, 16])
+def test_stem_matches_the_dense_block(device, grid):
+    net = _net(grid)
+    x = _grids(4, grid, seed=grid)
+    want = _dense_stem(net, x)
+    c1, c2 = [m for m in net.features[:4] if isinstance(m, torch.nn.Conv3d)]
+    stem = SparseStem(c1, c2, grid)
+    got = stem(x.to(device)).cpu()
+    assert got.shape == want.shape == (4, 16, grid // 2, grid // 2, grid // 2)
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # float32 input with non-binary values: the same function as the dense conv.
+    xf = x.float() * torch.rand(x.shape)
+    torch.testing.assert_close(stem(xf.to(device)).cpu(), _dense_stem(net, xf), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("head", ["dense", "integral"])
+def test_network_with_sparse_stem_matches_the_folded_network(head):
+    grid = 16
+    net = _net(grid, head=head, seed=3)
+    x = _grids(3, grid, seed=5)
+    with torch.no_grad():
+        want = net(x.float())
+        got = SparseStemNet(net)(x)
+    # float32 rounding of the stem (different summation order), amplified by the random deep layers.
+    scale = float(want.abs().max())
+    torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-4 * scale)
+
+
+def test_msra_like_frames_agree_at_full_size():
+    """At 88^3 on real voxelized hands: the tabulated and computed regions together give the dense result."""
+    from fastv2c import spec
+    from fastv2c.testing import msra_like_batch
+    from fastv2c.voxelize import voxelize_depth
+    frames = msra_like_batch(2, seed=1)
+    aug = spec.augmentation_params(0, 0, np.arange(frames.n))
+    grids = voxelize_depth(frames.depth, frames.boxes, frames.offsets, frames.refs, aug, dtype=np.uint8,
+                           backend="numpy")
+    x = torch.from_numpy(grids)
+    net = _net(88, seed=7)
+    c1, c2 = [m for m in net.features[:4] if isinstance(m, torch.nn.Conv3d)]
+    with torch.no_grad():
+        torch.testing.assert_close(SparseStem(c1, c2, 88)(x), _dense_stem(net, x), rtol=1e-5, atol=1e-5)
+
+
+def test_bad_input():
+    net = _net(8)
+    c1, c2 = [m for m in net.features[:4] if isinstance(m, torch.nn.Conv3d)]
+    stem = SparseStem(c1, c2, 8)
+    with pytest.raises(TypeError, match="uint8 or float32"):
+        stem(torch.zeros(1, 1, 8, 8, 8, dtype=torch.int32))
+    with pytest.raises(ValueError, match=r"\(N, 1, 8, 8, 8\)"):
+        stem(torch.zeros(1, 1, 8, 8, 4))
+    with pytest.raises(ValueError, match="fold_batchnorm"):
+        SparseStemNet(FastV2CNet(grid=8).eval())  # BatchNorm not folded
+    assert stem(torch.zeros(0, 1, 8, 8, 8)).shape == (0, 16, 4, 4, 4)
