@@ -104,20 +104,21 @@ def main() -> int:
     try:
         from fastv2c.sparse_stem import SparseStem
         convs = [m for m in list(net.features)[:7] if isinstance(m, torch.nn.Conv3d)]
-        stem = SparseStem(*convs, args.grid)
+        stems = {mode: SparseStem(*convs, args.grid, mode=mode) for mode in SparseStem.MODES}
         xs = x0.float().contiguous()
         dense_block = torch.nn.Sequential(*list(net.features)[:7]).to(memory_format=torch.channels_last_3d)
         xd = x0.contiguous(memory_format=torch.channels_last_3d)
         with cudnn_autotune(True):
             dense_ms = time_ms(lambda: dense_block(xd))
-        sparse_ms = time_ms(lambda: stem(xs))
+        sparse_ms = {mode: time_ms(lambda: stem(xs)) for mode, stem in stems.items()}
+        xu = (x0 != 0).to(torch.uint8).contiguous()
+        sparse_ms["compact, uint8 input"] = time_ms(lambda: stems["compact"](xu))
         occupied = float((x0 != 0).float().mean())
-        results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3,
-                               sparse_us_per_frame=sparse_ms / args.batch * 1e3,
-                               occupied_fraction=occupied)
-        print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame, "
-              f"sparse stem (Warp, float32) {sparse_ms / args.batch * 1e3:.1f} us/frame; "
-              f"{100 * occupied:.2f}% of voxels occupied")
+        results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
+                               sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})
+        print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame; "
+              + "; ".join(f"sparse stem {m} {v / args.batch * 1e3:.1f} us/frame" for m, v in sparse_ms.items())
+              + f"; {100 * occupied:.2f}% of voxels occupied")
     except Exception as exc:
         print(f"== sparse stem FAILED: {type(exc).__name__}: {exc}")
         results["stem"] = dict(error=f"{type(exc).__name__}: {exc}")

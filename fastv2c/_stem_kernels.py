@@ -68,14 +68,9 @@ def first_layer(x: wp.array4d(dtype=Any), n: int, z: int, y: int, xx: int, g: in
     return wp.max(s, vec16())
 
 
-@wp.kernel
-def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
-                 w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16,
-                 table: wp.array(dtype=vec16), g: int, out: wp.array(dtype=vec16)):
-    """One thread per pooled voxel ``(n, oz, oy, ox)``; ``out`` is ``(N * (G/2)^3)`` vec16, i.e.
-    ``(N, G/2, G/2, G/2, 16)`` channels-last float32."""
-    n, oz, oy, ox = wp.tid()
-    h = g // 2
+@wp.func
+def is_active(coarse: wp.array4d(dtype=wp.uint8), n: int, oz: int, oy: int, ox: int, h: int) -> int:
+    """1 if an occupied input voxel lies within two voxels of pooled block ``(oz, oy, ox)``."""
     active = int(0)
     for dz in range(3):
         cz = oz + dz - 1
@@ -88,28 +83,88 @@ def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
                         if cx >= 0 and cx < h:
                             if coarse[n, cz, cy, cx] != wp.uint8(0):
                                 active = 1
+    return active
+
+
+@wp.func
+def background(table: wp.array(dtype=vec16), oz: int, oy: int, ox: int, g: int) -> vec16:
+    """The pooled output of an empty block: the max of its eight voxels' face-class constants."""
     best = vec16()  # every output is a ReLU (>= 0), so 0 is a safe start for the max
+    for bz in range(2):
+        cz = face_class(2 * oz + bz, g)
+        for by in range(2):
+            cy = face_class(2 * oy + by, g)
+            for bx in range(2):
+                best = wp.max(best, table[(cz * 3 + cy) * 3 + face_class(2 * ox + bx, g)])
+    return best
+
+
+@wp.func
+def computed(x: wp.array4d(dtype=Any), n: int, oz: int, oy: int, ox: int, g: int,
+             w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16) -> vec16:
+    """The pooled output of a block near the hand: both convolutions in float32, then the max."""
+    best = vec16()
     for bz in range(2):
         z = 2 * oz + bz
         for by in range(2):
             y = 2 * oy + by
             for bx in range(2):
                 xx = 2 * ox + bx
-                if active == 0:
-                    t = table[(face_class(z, g) * 3 + face_class(y, g)) * 3 + face_class(xx, g)]
-                    best = wp.max(best, t)
-                else:
-                    acc = b2
-                    for kz in range(3):
-                        pz = z + kz - 1
-                        if pz >= 0 and pz < g:
-                            for ky in range(3):
-                                py = y + ky - 1
-                                if py >= 0 and py < g:
-                                    for kx in range(3):
-                                        px = xx + kx - 1
-                                        if px >= 0 and px < g:
-                                            h1 = first_layer(x, n, pz, py, px, g, w1, b1)
-                                            acc = acc + w2[(kz * 3 + ky) * 3 + kx] * h1
-                    best = wp.max(best, acc)
-    out[((n * h + oz) * h + oy) * h + ox] = best
+                acc = b2
+                for kz in range(3):
+                    pz = z + kz - 1
+                    if pz >= 0 and pz < g:
+                        for ky in range(3):
+                            py = y + ky - 1
+                            if py >= 0 and py < g:
+                                for kx in range(3):
+                                    px = xx + kx - 1
+                                    if px >= 0 and px < g:
+                                        h1 = first_layer(x, n, pz, py, px, g, w1, b1)
+                                        acc = acc + w2[(kz * 3 + ky) * 3 + kx] * h1
+                best = wp.max(best, acc)
+    return best
+
+
+@wp.kernel
+def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
+                 w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16,
+                 table: wp.array(dtype=vec16), g: int, out: wp.array(dtype=vec16)):
+    """One thread per pooled voxel ``(n, oz, oy, ox)``; ``out`` is ``(N * (G/2)^3)`` vec16, i.e.
+    ``(N, G/2, G/2, G/2, 16)`` channels-last float32. Threads near the hand and empty ones share warps."""
+    n, oz, oy, ox = wp.tid()
+    h = g // 2
+    if is_active(coarse, n, oz, oy, ox, h) == 0:
+        out[((n * h + oz) * h + oy) * h + ox] = background(table, oz, oy, ox, g)
+    else:
+        out[((n * h + oz) * h + oy) * h + ox] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)
+
+
+@wp.kernel
+def stem_split(coarse: wp.array4d(dtype=wp.uint8), table: wp.array(dtype=vec16), g: int,
+               out: wp.array(dtype=vec16), count: wp.array(dtype=wp.int32), work: wp.array(dtype=wp.int32)):
+    """Empty blocks get their constant; blocks near the hand are appended to ``work`` (any order)."""
+    n, oz, oy, ox = wp.tid()
+    h = g // 2
+    i = ((n * h + oz) * h + oy) * h + ox
+    if is_active(coarse, n, oz, oy, ox, h) == 0:
+        out[i] = background(table, oz, oy, ox, g)
+    else:
+        work[wp.atomic_add(count, 0, 1)] = i
+
+
+@wp.kernel
+def stem_work(x: wp.array4d(dtype=Any), w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16),
+              b2: vec16, g: int, count: wp.array(dtype=wp.int32), work: wp.array(dtype=wp.int32),
+              out: wp.array(dtype=vec16)):
+    """The blocks near the hand, packed into full warps; launched over the worst case, extra threads exit."""
+    t = wp.tid()
+    if t >= count[0]:
+        return
+    i = work[t]
+    h = g // 2
+    ox = i % h
+    oy = (i // h) % h
+    oz = (i // (h * h)) % h
+    n = i // (h * h * h)
+    out[i] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)

@@ -67,6 +67,8 @@ class RealtimeEstimator:
         voxelizer: ``"warp"`` (required on CUDA) or ``"cpp"`` (default on the CPU when built).
         channels_last: ``channels_last_3d`` activations; ``None``: on CUDA only.
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
+        sparse_stem: run the network's 88^3 block as the Warp sparse stem (:mod:`fastv2c.sparse_stem`),
+            fed the uint8 grid directly; needs the Warp voxelizer.
 
     :meth:`predict` takes a ``(H, W)`` float32 or uint16 image in host memory (mm, 0 = no data) and
     returns ``(21, 3)`` float32 joints in mm on the host, the same as
@@ -75,7 +77,7 @@ class RealtimeEstimator:
 
     def __init__(self, model: torch.nn.Module, config: dict, localizer=None, device="cuda", dtype=None,
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
-                 threads: int = 1):
+                 threads: int = 1, sparse_stem: bool = False):
         from .inference import FastPredictor
 
         self.device = torch.device(device)
@@ -110,7 +112,7 @@ class RealtimeEstimator:
         if channels_last is None:
             channels_last = on_cuda
         self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
-                                       fold_bn=True, cudnn_benchmark=on_cuda)
+                                       fold_bn=True, cudnn_benchmark=on_cuda, sparse_stem=sparse_stem)
         self.joints = int(getattr(model, "joints", 21))
         self._allocate()
         self.graphs = False
@@ -160,6 +162,8 @@ class RealtimeEstimator:
         if self.voxelizer == "cpp":  # the C++ core writes uint8/float32 NumPy arrays
             self._vox_np = np.zeros((1, 1, g, g, g), np.float32)
             self._vox = torch.from_numpy(self._vox_np)
+        elif self.predictor.sparse_stem:  # the stem reads the voxelizer's uint8 grid as it is
+            self._vox = torch.zeros((1, 1, g, g, g), dtype=torch.uint8, device=self.device)
         else:
             self._vox = torch.zeros((1, 1, g, g, g), dtype=self.dtype, device=self.device).to(memory_format=fmt)
         self._refs = torch.zeros((1, 3), dtype=torch.float64, device=self.device)
@@ -195,7 +199,8 @@ class RealtimeEstimator:
                       self._flag)
 
     def _network(self) -> None:
-        x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
+        x = self._vox if self.predictor.sparse_stem else \
+            self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
         with cudnn_autotune(self.predictor.cudnn_benchmark):
             y = self.predictor.forward(x)
         self._result[:-3].copy_(y.reshape(-1))

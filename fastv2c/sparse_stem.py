@@ -36,6 +36,7 @@ def stem_kernels():
                 for dtype in (wp.uint8, wp.float32):
                     wp.overload(k.coarse_occupancy, {"x": wp.array4d(dtype=dtype)})
                     wp.overload(k.stem_forward, {"x": wp.array4d(dtype=dtype)})
+                    wp.overload(k.stem_work, {"x": wp.array4d(dtype=dtype)})
                 _stem = k
     return _stem
 
@@ -65,7 +66,14 @@ class SparseStem:
     the folded convs at construction; call :meth:`to` to move them to another device.
     """
 
-    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, device="cpu"):
+    #: ``"compact"``: empty blocks written by one kernel that also lists the others, which a second
+    #: kernel computes in full warps; ``"simple"``: one kernel, near and empty blocks sharing warps.
+    MODES = ("compact", "simple")
+
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, device="cpu", mode: str = "compact"):
+        if mode not in self.MODES:
+            raise ValueError(f"mode must be one of {self.MODES}, got {mode!r}")
+        self.mode = mode
         self.grid = int(grid)
         if self.grid % 2:
             raise ValueError(f"grid must be even for the 2x2x2 pool, got {grid}")
@@ -128,10 +136,19 @@ class SparseStem:
             device, stream = _wp_device_and_stream(x.device)
             wx = _wp(x)
             wp.launch(k.coarse_occupancy, dim=(n, h, h, h), device=device, stream=stream, inputs=[wx, _wp(coarse)])
-            wp.launch(k.stem_forward, dim=(n, h, h, h), device=device, stream=stream,
-                      inputs=[wx, _wp(coarse), _wp(w1, k.vec16), k.vec16(*self.b1.tolist()), _wp(w2, k.mat16),
-                              k.vec16(*self.b2.tolist()), _wp(table, k.vec16), g,
-                              _wp(out.view(-1, 16), k.vec16)])
+            ww1, ww2, wt = _wp(w1, k.vec16), _wp(w2, k.mat16), _wp(table, k.vec16)
+            b1, b2, wout = k.vec16(*self.b1.tolist()), k.vec16(*self.b2.tolist()), _wp(out.view(-1, 16), k.vec16)
+            if self.mode == "simple":
+                wp.launch(k.stem_forward, dim=(n, h, h, h), device=device, stream=stream,
+                          inputs=[wx, _wp(coarse), ww1, b1, ww2, b2, wt, g, wout])
+            else:
+                count = torch.zeros(1, dtype=torch.int32, device=x.device)
+                work = torch.empty(n * h ** 3, dtype=torch.int32, device=x.device)
+                wcount, wwork = _wp(count), _wp(work)
+                wp.launch(k.stem_split, dim=(n, h, h, h), device=device, stream=stream,
+                          inputs=[_wp(coarse), wt, g, wout, wcount, wwork])
+                wp.launch(k.stem_work, dim=n * h ** 3, device=device, stream=stream,
+                          inputs=[wx, ww1, b1, ww2, b2, g, wcount, wwork, wout])
         return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
 
 

@@ -204,3 +204,25 @@ def test_grid_is_the_reference_grid_after_a_larger_frame(images, model_cfg, voxe
         want = R.voxelize_depth(flat, box[None], np.array([0, flat.size]), rt._refs.numpy(), grid=rt.grid,
                                 dtype=np.float32)
         np.testing.assert_array_equal(rt._vox.float().numpy(), want)
+
+
+def test_sparse_stem_matches_the_general_path(images):
+    """The realtime path with the Warp sparse stem (here on Warp's CPU device) within 1e-3 mm of fp32."""
+    model = trained_like()
+    cfg = dict(tiny_config(0), grid=24)
+    general = HandPoseEstimator(model, cfg, device="cpu")
+    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, voxelizer="warp", sparse_stem=True)
+    for img in images:
+        np.testing.assert_allclose(rt.predict(img), general.predict(img)[0], atol=1e-3)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: CUDA-graph path not tested here")
+def test_cuda_graph_sparse_stem_matches(images):
+    model = trained_like()
+    cfg = dict(tiny_config(0), grid=24)
+    general = HandPoseEstimator(model, cfg, device="cpu")
+    fast = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, sparse_stem=True)
+    assert fast.graphs, "the device stages with the sparse stem must be captured in CUDA graphs"
+    errs = np.concatenate([np.linalg.norm(fast.predict(img) - general.predict(img)[0], axis=-1)
+                           for img in images + images])
+    assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())

@@ -49,12 +49,13 @@ def _dense_stem(net, x):
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("grid", [8, 16])
-def test_stem_matches_the_dense_block(device, grid):
+@pytest.mark.parametrize("mode", SparseStem.MODES)
+def test_stem_matches_the_dense_block(device, grid, mode):
     net = _net(grid)
     x = _grids(4, grid, seed=grid)
     want = _dense_stem(net, x)
     c1, c2 = [m for m in net.features[:4] if isinstance(m, torch.nn.Conv3d)]
-    stem = SparseStem(c1, c2, grid)
+    stem = SparseStem(c1, c2, grid, mode=mode)
     got = stem(x.to(device)).cpu()
     assert got.shape == want.shape == (4, 16, grid // 2, grid // 2, grid // 2)
     assert got.is_contiguous(memory_format=torch.channels_last_3d)
@@ -101,6 +102,8 @@ def test_bad_input():
         stem(torch.zeros(1, 1, 8, 8, 8, dtype=torch.int32))
     with pytest.raises(ValueError, match=r"\(N, 1, 8, 8, 8\)"):
         stem(torch.zeros(1, 1, 8, 8, 4))
+    with pytest.raises(ValueError, match="mode"):
+        SparseStem(c1, c2, 8, mode="fast")
     with pytest.raises(ValueError, match="fold_batchnorm"):
         SparseStemNet(FastV2CNet(grid=8).eval())  # BatchNorm not folded
     assert stem(torch.zeros(0, 1, 8, 8, 8)).shape == (0, 16, 4, 4, 4)
