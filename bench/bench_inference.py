@@ -95,6 +95,7 @@ def main() -> int:
     ap.add_argument("--grid", type=int, default=88)
     ap.add_argument("--quick", action="store_true", help="tiny smoke run (small grid, batches 1,4)")
     ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument("--repeats", type=int, default=50, help="timed calls per row (median), after a fifth as many warm-ups")
     ap.add_argument("--only-compile", action="store_true",
                     help="batch 64: the eager baseline, the best eager row and torch.compile; writes inference_compile.json")
     args = ap.parse_args()
@@ -104,7 +105,7 @@ def main() -> int:
     if args.only_compile:
         args.batches = "64"
     batches = [int(b) for b in args.batches.split(",")]
-    warmup, repeats = (2, 5) if args.quick else (10, 50)
+    warmup, repeats = (2, 5) if args.quick else (max(2, args.repeats // 5), args.repeats)
     torch.manual_seed(0)
     model = FastV2CNet(grid=args.grid).eval()
     flops = flops_per_frame(model)

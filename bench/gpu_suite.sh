@@ -64,14 +64,15 @@ case "$phase" in
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference
     ;;
   final)
-    # After the stash call on a fresh machine: GPU tests (no -x: one failure must not hide the rest),
-    # the layer profile with the sparse stem, inference with the sparse stem, e2e with the shipped model.
-    step tests_gpu 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_warp.py tests/test_torch_ops.py \
+    # After the stash call on a fresh machine, lean (little device time left): GPU tests (no -x: one
+    # failure must not hide the rest; the slow torch.compile test left out), the sparse stem against the
+    # dense first block, inference rows with the sparse stem, e2e with the shipped model.
+    step tests_gpu 110 python3 -m pytest -q -rs -p no:cacheprovider tests/test_warp.py tests/test_torch_ops.py \
       tests/test_compact.py tests/test_inference.py tests/test_estimator.py tests/test_realtime.py tests/test_sparse_stem.py \
-      -k "cuda or gpu or warp or compact or torch_ops or sparse"
-    step profile_forward 80 python3 bench/profile_forward.py --out "$res"
-    step bench_inference 150 python3 bench/bench_inference.py --out "$res" --no-compile
-    step bench_e2e "$(left 5)" python3 bench/bench_e2e.py --out "$res" --checkpoint fastv2c/weights/model.safetensors
+      -k "(cuda or gpu or warp or compact or torch_ops or sparse) and not autotune"
+    step profile_stem 40 python3 bench/profile_forward.py --out "$res" --stem-only
+    step bench_inference 75 python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64,256 --repeats 20
+    step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 300 --checkpoint fastv2c/weights/model.safetensors
     ;;
   more)
     step bench_compile "$(left 100)" python3 bench/bench_inference.py --out "$res" --only-compile

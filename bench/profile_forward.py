@@ -70,6 +70,7 @@ def main() -> int:
     ap.add_argument("--out", default=None)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--grid", type=int, default=88)
+    ap.add_argument("--stem-only", action="store_true", help="only the sparse stem against the dense first block")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = ap.parse_args()
     dev = torch.device(args.device)
@@ -79,7 +80,8 @@ def main() -> int:
     x0 = real_inputs(args.batch, args.grid, 1, dev)[0].to(dtype)
     rows = []
     results = {}
-    for fmt_name, fmt in (("ncdhw", torch.contiguous_format), ("channels_last", torch.channels_last_3d)):
+    layouts = () if args.stem_only else (("ncdhw", torch.contiguous_format), ("channels_last", torch.channels_last_3d))
+    for fmt_name, fmt in layouts:
         net = net.to(memory_format=fmt)
         for bench in (False, True):
             with cudnn_autotune(bench):
@@ -101,6 +103,7 @@ def main() -> int:
                           f"  {r['gmac_per_frame']:6.3f} GMAC  {tf:6.1f} TFLOP/s")
                 rows.append(key)
     # The sparse stem (fastv2c.sparse_stem) against the dense first block it replaces.
+    net = net.to(memory_format=torch.channels_last_3d)
     try:
         from fastv2c.sparse_stem import SparseStem
         convs = [m for m in list(net.features)[:7] if isinstance(m, torch.nn.Conv3d)]
