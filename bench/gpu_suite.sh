@@ -28,6 +28,8 @@ step() {  # step NAME SECONDS CMD...: time-boxed, logged, never stops the phase
   echo "=== $name (limit ${limit}s, at $(( $(date +%s) - t0 ))s)"
   timeout "$limit" "$@" > "$res/$name.log" 2>&1; local rc=$?
   tail -n 12 "$res/$name.log"; echo "=== $name rc=$rc"
+  # Packed after every step: a call cut short at its time limit still returns what finished.
+  [ -n "${OUT:-}" ] && tar czf "$OUT/$phase.tgz" -C /tmp/fastv2c-results "$phase"
 }
 # Each call may run 600 s: a step gets what is left of the call's budget (CALL_START = the call's start).
 call_start=${CALL_START:-$t0}
@@ -71,8 +73,8 @@ case "$phase" in
       tests/test_compact.py tests/test_inference.py tests/test_estimator.py tests/test_realtime.py tests/test_sparse_stem.py \
       -k "(cuda or gpu or warp or compact or torch_ops or sparse) and not autotune"
     step profile_stem 40 python3 bench/profile_forward.py --out "$res" --stem-only
-    step bench_inference 75 python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64,256 --repeats 20
-    step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 300 --checkpoint fastv2c/weights/model.safetensors
+    step bench_inference 45 python3 bench/bench_inference.py --out "$res" --no-compile --batches 64,1 --repeats 20
+    step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 200 --checkpoint fastv2c/weights/model.safetensors
     ;;
   more)
     step bench_compile "$(left 100)" python3 bench/bench_inference.py --out "$res" --only-compile
