@@ -174,6 +174,13 @@ def run_case(n, reps, numba_kernel, threads_all):
                                                  threads_all),
         "e_fill_floor": lambda: out.fill(0),
     }
+    try:  # Warp's CPU device (one thread): the CI back end of the GPU kernels
+        from fastv2c import _warp
+        _warp.kernels()
+        methods["f_warp_cpu"] = lambda: _warp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs,
+                                                             aug, out=out)
+    except ImportError:
+        pass
     if numba_kernel is not None:
         flat_out = out.reshape(n, -1)
         methods["c_numba"] = lambda: numba_kernel(batch.depth, batch.boxes, batch.offsets, packed, G, cx, cy, ifx, ify,
@@ -205,6 +212,8 @@ def ratios(t):
         "cpp_1t_over_all": t["d_cpp_1t"] / t["d_cpp_all"],
         "cpp_core_1t_over_all": t["d_cpp_core_1t"] / t["d_cpp_core_all"],
     }
+    if "f_warp_cpu" in t:
+        r["warp_cpu_over_cpp_1t"] = t["f_warp_cpu"] / t["d_cpp_1t"]
     if "c_numba" in t:
         r["numba_over_cpp_1t"] = t["c_numba"] / t["d_cpp_1t"]
         r["numba_over_cpp_core_1t"] = t["c_numba"] / t["d_cpp_core_1t"]

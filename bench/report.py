@@ -213,12 +213,49 @@ def plot(results: Path, png: Path) -> bool:
     return True
 
 
+#: (label, key) of the CPU benchmark's methods in the back-end table.
+CPU_BACKENDS = [("NumPy, the V2V-PoseNet way", "a_v2v_numpy"), ("NumPy, best vectorised", "b_numpy_vectorised"),
+                ("numba", "c_numba"), ("C++ (`backend='cpp'`), 1 thread", "d_cpp_1t"),
+                ("C++, all threads", "d_cpp_all"), ("Warp CPU device (`backend='warp'`, CPU tensors)", "f_warp_cpu"),
+                ("floor: `out.fill(0)`", "e_fill_floor")]
+
+
+def render_backends(results: Path) -> str | None:
+    """One table of every voxelizer back end: the CPU benchmark's rows per CPU machine, the GPU one's per card."""
+    rows = []
+    for f in sorted(results.glob("*/bench_voxelize_cpu.json")):
+        d = json.loads(f.read_text())
+        t64, t8 = d["cases"]["batch64"]["us_per_frame_median"], d["cases"]["batch8"]["us_per_frame_median"]
+        threads = d["machine"].get("threads_all")
+        for label, key in CPU_BACKENDS:
+            if key in t64:
+                rows.append((f.parent.name, label.replace("all threads", f"{threads} threads"), "uint8",
+                             t8.get(key), t64[key], None))
+    for f in sorted(results.glob("*/bench_voxelize_gpu.json")):
+        d = json.loads(f.read_text())
+        b = d["batches"]
+        for dtype in ("float32", "bf16", "uint8"):
+            for label, key in (("Warp CUDA kernel", "warp_kernel"), ("Warp CUDA, public function", "warp_api"),
+                               ("torch-only scatter", "torch"), ("floor: `zero_()`", "floor_zero")):
+                cell = lambda n: b.get(n, {}).get("rows", {}).get(dtype, {}).get(key, {}).get("per_frame_us")  # noqa: E731
+                rows.append((f.parent.name, label, dtype, None, cell("64"), cell("256")))
+    if not rows:
+        return None
+    return ("Every back end of `fastv2c.voxelize_depth` on one page, us per frame (median), from "
+            "`bench/bench_voxelize_cpu.py` (CPU machines: batch 8 and 64) and `bench/bench_voxelize_gpu.py` "
+            "(GPU cards: batch 64 and 256, depth already on the GPU). Ratios are only meaningful within one "
+            "machine.\n\n" + table(["machine", "back end", "grid dtype", "batch 8", "batch 64", "batch 256"], rows))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--results", type=Path, default=Path("docs/results"))
     ap.add_argument("--doc", type=Path, default=Path("docs/benchmarks.md"))
     args = ap.parse_args()
     sections = []
+    backends = render_backends(args.results)
+    if backends:
+        sections.append("### Voxelizer back ends, all machines\n\n" + backends)
     for folder in sorted(p for p in args.results.iterdir() if p.is_dir()):
         note = (folder / "README.md").read_text().strip() if (folder / "README.md").is_file() else ""
         sections.append(f"### {folder.name}\n\n{note}".rstrip())
