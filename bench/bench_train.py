@@ -59,11 +59,12 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
     return Path(preprocess(work / f"msra_f{frames_per_sequence}", store, workers=workers, progress=False))
 
 
-def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool) -> Trainer:
+def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
+                compile: bool = False) -> Trainer:
     device = torch.device(args.device)
     settings = fast_profile(1, args.batch)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
-                    pin_memory=device.type == "cuda", warmup_steps=0)
+                    pin_memory=device.type == "cuda", warmup_steps=0, compile=compile)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, **settings)
     g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
@@ -164,6 +165,7 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--workers", type=int, default=None, help="loader worker processes")
     p.add_argument("--no-inference", action="store_true")
+    p.add_argument("--compiled", action="store_true", help="also time the step with --compile (torch.compile)")
     args = p.parse_args(argv)
     q = args.quick
     args.grid = args.grid or (16 if q else 88)
@@ -205,9 +207,19 @@ def main(argv=None) -> int:
     print(f"  {'premade_fp32':13s} {rows['premade_fp32']['frames_per_s']:9.1f} frames/s  "
           f"{rows['premade_fp32']['ms_per_step']:8.1f} ms/step", flush=True)
     del trainer
+    if args.compiled:  # the fast step through torch.compile (warm-up steps include the compile)
+        trainer = trainer_for(args, store, Path(runs) / "compiled", "step", amp, on_cuda, compile=True)
+        t0 = time.perf_counter()
+        rows["premade_compiled"] = time_premade_steps(trainer, max(args.warmup, 3), args.steps)
+        rows["premade_compiled"]["wall_s_incl_compile"] = time.perf_counter() - t0
+        print(f"  {'premade_compiled':13s} {rows['premade_compiled']['frames_per_s']:9.1f} frames/s  "
+              f"{rows['premade_compiled']['ms_per_step']:8.1f} ms/step", flush=True)
+        del trainer
     ratios = {"pipeline_over_premade": rows["pipeline"]["frames_per_s"] / rows["premade"]["frames_per_s"],
               "cpu_voxels_over_premade": rows["cpu_voxels"]["frames_per_s"] / rows["premade"]["frames_per_s"],
               "premade_over_premade_fp32": rows["premade"]["frames_per_s"] / rows["premade_fp32"]["frames_per_s"]}
+    if "premade_compiled" in rows:
+        ratios["premade_compiled_over_premade"] = rows["premade_compiled"]["frames_per_s"] / rows["premade"]["frames_per_s"]
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")
     inference = []

@@ -5,7 +5,7 @@
 #   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
 #   bash bench/gpu_suite.sh torch           # just the layer profile and the inference benchmark (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
-#   bash bench/gpu_suite.sh more            # torch.compile max-autotune at batch 64, CPU voxelizer on 16 cores
+#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune, CPU voxelizer on 16 cores
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
 set -uo pipefail
 phase=$1
@@ -77,6 +77,8 @@ case "$phase" in
     step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 200 --checkpoint fastv2c/weights/model.safetensors
     ;;
   more)
+    [ -d /tmp/fastv2c-data/store ] || step prepare 200 bash bench/gpu_prepare.sh
+    step bench_train_compiled 240 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference --compiled
     step bench_compile "$(left 100)" python3 bench/bench_inference.py --out "$res" --only-compile
     step bench_voxelize_cpu 90 python3 bench/bench_voxelize_cpu.py --out "$res"
     ;;

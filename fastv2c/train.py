@@ -70,6 +70,7 @@ class TrainConfig:
     device: str = "auto"
     amp: str = "none"
     channels_last: bool = False
+    compile: bool = False               # torch.compile the model (fuses BatchNorm/ReLU passes; first steps compile)
     voxelize: str = "loader"
     num_workers: int = 0
     pin_memory: bool = False
@@ -262,6 +263,8 @@ class Trainer:
         if self.info.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
+        if cfg.compile:  # the wrapper only: state_dict, checkpoints and weights stay those of `model`
+            self.net = torch.compile(self.net)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.steps_per_epoch = len(train_batches)
         if self.steps_per_epoch < 1:
@@ -558,6 +561,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warmup-steps", type=int, default=None)
     parser.add_argument("--amp", choices=AMP_MODES, default=None, help="autocast on CUDA")
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile)")
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
                         help="loader: dense grids built on the CPU; step: compact crops voxelized on the device")
     parser.add_argument("--workers", type=int, default=None, help="data loader worker processes")
@@ -592,7 +597,7 @@ def config_from_args(args) -> TrainConfig:
                                                           translation_vox=tuple(args.translation_vox))
     return TrainConfig(store=args.store, test_subject=args.test_subject,
                        out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
-                       dropout=args.dropout,
+                       dropout=args.dropout, compile=args.compile,
                        epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
                        max_steps=args.max_steps, resume=args.resume, threads=args.threads,

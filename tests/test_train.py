@@ -317,3 +317,17 @@ def test_sigkilled_cli_run_resumes_exactly(tmp_path, tiny_store):
     b, _ = ckpt.load_model(killed / "model.safetensors")
     for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.allclose(x.float(), y.float(), rtol=1e-5, atol=1e-7), name
+
+
+def test_compiled_network_trains_and_saves_the_plain_weights(tmp_path, hands):
+    """--compile: the step runs through torch.compile, the checkpoint holds the uncompiled model's keys."""
+    trainer = make_trainer(tmp_path, hands, grid=8, augment=None, epochs=1, lr=1e-3, compile=True, eval_frames=0,
+                           dropout=0.0)
+    before = _state(trainer)
+    result = trainer.run()
+    assert result.steps == 6 and all(math.isfinite(l) for _, l in result.losses)
+    after = _state(trainer)
+    assert set(after) == set(before) and not any(k.startswith("_orig_mod") for k in after)
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    saved = ckpt.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert set(saved["model"]) == set(before) and saved["config"]["train"]["compile"] is True
