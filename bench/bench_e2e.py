@@ -95,6 +95,17 @@ def time_loop(fn, frames, warmup: int) -> list[float]:
     return out
 
 
+def stage_times(rt, frames) -> dict:
+    """Per-stage seconds of a second, separately timed pass over ``frames`` (the timings add syncs)."""
+    per_stage = {s: [] for s in STAGES + ("total",)}
+    for img in frames:
+        t = {}
+        rt.predict(img, timings=t)
+        for k, v in t.items():
+            per_stage[k].append(v)
+    return per_stage
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=None, help="folder for bench_e2e.json")
@@ -136,12 +147,7 @@ def main() -> int:
           f"ref source {rt.ref_source}, set up in {setup_s:.2f} s")
 
     total = time_loop(rt.predict, frames, args.warmup)
-    per_stage = {s: [] for s in STAGES + ("total",)}
-    for img in frames:
-        t = {}
-        rt.predict(img, timings=t)
-        for k, v in t.items():
-            per_stage[k].append(v)
+    per_stage = stage_times(rt, frames)
 
     general = HandPoseEstimator(model, config, device=device, localizer=loc)
     gen_frames = frames[:n_general]
@@ -154,12 +160,7 @@ def main() -> int:
             rts = RealtimeEstimator(model, config, localizer=loc, device=device, dtype=dtype,
                                     cuda_graph=not args.no_graph, voxelizer="warp", sparse_stem=True)
             sp_total = time_loop(rts.predict, frames, args.warmup)
-            sp_stages = {s: [] for s in STAGES + ("total",)}
-            for img in frames:
-                t = {}
-                rts.predict(img, timings=t)
-                for k, v in t.items():
-                    sp_stages[k].append(v)
+            sp_stages = stage_times(rts, frames)
             sp_diff = max(float(np.abs(rts.predict(im) - general.predict(im)[0]).max()) for im in gen_frames[:50])
             sparse = dict(stats(sp_total), cuda_graphs=rts.graphs, stages={k: stats(v) for k, v in sp_stages.items()},
                           max_abs_diff_mm_vs_general=sp_diff)
