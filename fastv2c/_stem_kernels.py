@@ -17,8 +17,10 @@ from typing import Any
 
 import warp as wp
 
-# No unrolling: the nested tap loops would otherwise inline thousands of copies (minutes of compile).
-wp.set_module_options({"enable_backward": False, "max_unroll": 0})
+# No unrolling in Warp's codegen: the nested tap loops would otherwise inline thousands of copies
+# (minutes of compile; nvcc may still unroll). Blocks of 64 threads: a frame has only ~5K blocks
+# near the hand, and small thread blocks spread them over every SM.
+wp.set_module_options({"enable_backward": False, "max_unroll": 0, "block_dim": 64})
 
 CHANNELS = 16
 vec16 = wp.types.vector(length=CHANNELS, dtype=wp.float32)
@@ -100,29 +102,33 @@ def background(table: wp.array(dtype=vec16), oz: int, oy: int, ox: int, g: int) 
 
 
 @wp.func
+def second_layer(x: wp.array4d(dtype=Any), n: int, z: int, y: int, xx: int, g: int,
+                 w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16) -> vec16:
+    """ReLU(conv2(ReLU(conv1))) at one voxel, float32, taps in a fixed order (zero padding)."""
+    acc = b2
+    for kz in range(3):
+        pz = z + kz - 1
+        if pz >= 0 and pz < g:
+            for ky in range(3):
+                py = y + ky - 1
+                if py >= 0 and py < g:
+                    for kx in range(3):
+                        px = xx + kx - 1
+                        if px >= 0 and px < g:
+                            h1 = first_layer(x, n, pz, py, px, g, w1, b1)
+                            acc = acc + w2[(kz * 3 + ky) * 3 + kx] * h1
+    return wp.max(acc, vec16())
+
+
+@wp.func
 def computed(x: wp.array4d(dtype=Any), n: int, oz: int, oy: int, ox: int, g: int,
              w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16) -> vec16:
     """The pooled output of a block near the hand: both convolutions in float32, then the max."""
     best = vec16()
     for bz in range(2):
-        z = 2 * oz + bz
         for by in range(2):
-            y = 2 * oy + by
             for bx in range(2):
-                xx = 2 * ox + bx
-                acc = b2
-                for kz in range(3):
-                    pz = z + kz - 1
-                    if pz >= 0 and pz < g:
-                        for ky in range(3):
-                            py = y + ky - 1
-                            if py >= 0 and py < g:
-                                for kx in range(3):
-                                    px = xx + kx - 1
-                                    if px >= 0 and px < g:
-                                        h1 = first_layer(x, n, pz, py, px, g, w1, b1)
-                                        acc = acc + w2[(kz * 3 + ky) * 3 + kx] * h1
-                best = wp.max(best, acc)
+                best = wp.max(best, second_layer(x, n, 2 * oz + bz, 2 * oy + by, 2 * ox + bx, g, w1, b1, w2, b2))
     return best
 
 
@@ -150,6 +156,7 @@ def stem_split(coarse: wp.array4d(dtype=wp.uint8), table: wp.array(dtype=vec16),
     if is_active(coarse, n, oz, oy, ox, h) == 0:
         out[i] = background(table, oz, oy, ox, g)
     else:
+        out[i] = vec16()  # the start of stem_voxels' max (every value is a ReLU, >= 0); stem_work overwrites
         work[wp.atomic_add(count, 0, 1)] = i
 
 
@@ -168,3 +175,27 @@ def stem_work(x: wp.array4d(dtype=Any), w1: wp.array(dtype=vec16), b1: vec16, w2
     oz = (i // (h * h)) % h
     n = i // (h * h * h)
     out[i] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)
+
+
+@wp.kernel
+def stem_voxels(x: wp.array4d(dtype=Any), w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16),
+                b2: vec16, g: int, count: wp.array(dtype=wp.int32), work: wp.array(dtype=wp.int32),
+                out: wp.array(dtype=wp.float32)):
+    """Eight threads per listed block, one per voxel, pooled by an atomic max (order-free, so exact).
+
+    ``out`` is the flat float32 view of the vec16 output, which stem_split zeroed for listed blocks.
+    """
+    t = wp.tid()
+    slot = t // 8
+    if slot >= count[0]:
+        return
+    i = work[slot]
+    b = t % 8
+    h = g // 2
+    ox = i % h
+    oy = (i // h) % h
+    oz = (i // (h * h)) % h
+    n = i // (h * h * h)
+    v = second_layer(x, n, 2 * oz + b // 4, 2 * oy + (b // 2) % 2, 2 * ox + b % 2, g, w1, b1, w2, b2)
+    for c in range(16):
+        wp.atomic_max(out, i * 16 + c, v[c])

@@ -121,7 +121,7 @@ class FastPredictor:
                 self.forward(static_in)
         torch.cuda.current_stream(self.device).wait_stream(stream)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        with torch.cuda.graph(graph, stream=stream):  # the warm-up's stream: Warp has seen it already
             static_out = self.forward(static_in)
         return graph, static_in, static_out
 

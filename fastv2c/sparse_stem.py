@@ -37,6 +37,7 @@ def stem_kernels():
                     wp.overload(k.coarse_occupancy, {"x": wp.array4d(dtype=dtype)})
                     wp.overload(k.stem_forward, {"x": wp.array4d(dtype=dtype)})
                     wp.overload(k.stem_work, {"x": wp.array4d(dtype=dtype)})
+                    wp.overload(k.stem_voxels, {"x": wp.array4d(dtype=dtype)})
                 _stem = k
     return _stem
 
@@ -66,11 +67,13 @@ class SparseStem:
     the folded convs at construction; call :meth:`to` to move them to another device.
     """
 
-    #: ``"compact"``: empty blocks written by one kernel that also lists the others, which a second
-    #: kernel computes in full warps; ``"simple"``: one kernel, near and empty blocks sharing warps.
-    MODES = ("compact", "simple")
+    #: ``"voxel"``: empty blocks written by one kernel that also lists the others, which a second
+    #: kernel computes with a thread per voxel (8 a block, pooled by atomic max); ``"compact"``: the
+    #: same list, a thread per block; ``"simple"``: one kernel, near and empty blocks sharing warps.
+    #: All three give the same values (float32, fixed summation order per voxel).
+    MODES = ("voxel", "compact", "simple")
 
-    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, device="cpu", mode: str = "compact"):
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, device="cpu", mode: str = "voxel"):
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {self.MODES}, got {mode!r}")
         self.mode = mode
@@ -80,9 +83,9 @@ class SparseStem:
         self.device = torch.device(device)
         with torch.no_grad():
             w1 = conv1.weight.detach().float().cpu()          # (16, 1, 3, 3, 3)
-            b1 = conv1.bias.detach().float().cpu()
+            b1 = conv1.bias.detach().float().cpu().clone()  # copies: later edits of the convs do not leak in
             w2 = conv2.weight.detach().float().cpu()          # (16, 16, 3, 3, 3)
-            b2 = conv2.bias.detach().float().cpu()
+            b2 = conv2.bias.detach().float().cpu().clone()
         # Tap k = (kz * 3 + ky) * 3 + kx, offsets (kz - 1, ky - 1, kx - 1) on (z, y, x), as Conv3d.
         self.w1 = w1.reshape(16, 27).t().contiguous()                    # (27, 16)
         self.w2 = w2.permute(2, 3, 4, 0, 1).reshape(27, 16, 16).contiguous()  # (27, out, in)
@@ -129,6 +132,8 @@ class SparseStem:
             raise ValueError(f"x must have shape (N, 1, {g}, {g}, {g}) or (N, {g}, {g}, {g}), got {tuple(x.shape)}")
         x = x.contiguous()
         n, h = x.shape[0], g // 2
+        if 8 * n * h ** 3 > 2 ** 31 - 1:  # Warp thread and element indices are int32
+            raise ValueError(f"{n} frames of {g}^3 are too many for one stem launch (int32 indices); split the batch")
         out = torch.empty((n, h, h, h, 16), dtype=torch.float32, device=x.device)
         if n:
             w1, w2, table = self._weights_on(x.device)
@@ -147,8 +152,12 @@ class SparseStem:
                 wcount, wwork = _wp(count), _wp(work)
                 wp.launch(k.stem_split, dim=(n, h, h, h), device=device, stream=stream,
                           inputs=[_wp(coarse), wt, g, wout, wcount, wwork])
-                wp.launch(k.stem_work, dim=n * h ** 3, device=device, stream=stream,
-                          inputs=[wx, ww1, b1, ww2, b2, g, wcount, wwork, wout])
+                if self.mode == "compact":
+                    wp.launch(k.stem_work, dim=n * h ** 3, device=device, stream=stream,
+                              inputs=[wx, ww1, b1, ww2, b2, g, wcount, wwork, wout])
+                else:
+                    wp.launch(k.stem_voxels, dim=8 * n * h ** 3, device=device, stream=stream,
+                              inputs=[wx, ww1, b1, ww2, b2, g, wcount, wwork, _wp(out.view(-1))])
         return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
 
 
