@@ -11,7 +11,10 @@ set -uo pipefail
 phase=$1
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
-case "$phase" in torch|train-integral) ;; *) bash .device/install.sh finish >/dev/null || exit $? ;; esac
+# train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
+needs_warp=1
+case "$phase" in torch|train-integral) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
+[ "$needs_warp" = 1 ] && { bash .device/install.sh finish >/dev/null || exit $?; }
 if [ "$phase" != torch ] && ! python3 -c "import fastv2c._core" 2>/dev/null; then
   # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
   ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
@@ -50,6 +53,7 @@ case "$phase" in
     # The paper's head layers with dropout 0 (dropout 0.5 gave 20.7 mm in session 1); Warp in the
     # step when the GPU tests of the bench phase passed on this machine, else the C++ loader.
     [ -f /tmp/fastv2c-results/bench/warp_ok ] || export FASTV2C_VOXELIZE=loader
+    step prepare 200 bash bench/gpu_prepare.sh
     echo "voxelize: ${FASTV2C_VOXELIZE:-step}" | tee "$res/voxelize_mode.txt"
     step train_dense_d0 "$(left 5)" bash bench/gpu_train.sh "$res" 3 dense dense-d0 --dropout 0
     ;;
