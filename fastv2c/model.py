@@ -47,11 +47,14 @@ class FastV2CNet(nn.Module):
         joints: number of joints F (21 for MSRA).
         head: ``"dense"`` (the paper's shared Dense 44-11-3) or ``"integral"`` (soft-argmax).
         dropout: dropout probability of the dense head (0.5 in the paper).
+        sparse_input: compute the first conv from the occupied voxels only
+            (:class:`fastv2c.occupancy_conv.OccupancyConv3d`; same function, same parameters).
 
     ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` float -> ``(N, F, 3)`` normalised ``(x, y, z)``.
     """
 
-    def __init__(self, grid: int = 88, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5):
+    def __init__(self, grid: int = 88, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
+                 sparse_input: bool = False):
         super().__init__()
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 8 or grid % 8:
             raise ValueError(f"grid must be a positive multiple of 8 (three 2x max-pools), got {grid!r}")
@@ -86,6 +89,9 @@ class FastV2CNet(nn.Module):
             half = grid / 2.0
             coords = ((torch.arange(side, dtype=torch.float32) + 0.5) * 4.0 - half) / half
             self.register_buffer("coords", coords, persistent=False)
+        if sparse_input:
+            from .occupancy_conv import OccupancyConv3d
+            self.features[0] = OccupancyConv3d.from_conv(self.features[0])
         self.reset_parameters()
 
     def reset_parameters(self) -> None:

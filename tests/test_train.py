@@ -11,6 +11,7 @@ from fastv2c import checkpoint as ckpt
 from fastv2c import reference as ref
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params
 from fastv2c.train import StepVoxelizer, TrainConfig, Trainer, config_from_args, fast_profile
+from fastv2c.occupancy_conv import OccupancyConv3d
 from train_helpers import TinyBatches, TinyHands
 
 torch.set_num_threads(2)
@@ -331,3 +332,25 @@ def test_compiled_network_trains_and_saves_the_plain_weights(tmp_path, hands):
     assert any(not torch.equal(before[k], after[k]) for k in before)
     saved = ckpt.load_checkpoint(tmp_path / "checkpoint.pt")
     assert set(saved["model"]) == set(before) and saved["config"]["train"]["compile"] is True
+
+
+def test_sparse_input_trains_like_the_dense_first_conv(tmp_path, hands):
+    """--sparse-input changes how the first conv is computed, not what is learned.
+
+    The gradients agree to float rounding (tests/test_occupancy_conv.py); through Adam, a rounding-level
+    difference in a near-zero gradient can flip a step's sign, so weights are only compared to within
+    the steps Adam can take (2 x lr x steps), and the losses, which are not amplified, tightly. (BatchNorm
+    running statistics follow the weights and are left out.)
+    """
+    runs, losses = {}, {}
+    for sparse in (False, True):
+        trainer = make_trainer(tmp_path / str(sparse), hands, grid=8, augment=None, epochs=1, lr=1e-3, eval_frames=0,
+                               dropout=0.0, sparse_input=sparse)
+        result = trainer.run()
+        runs[sparse] = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
+        losses[sparse] = np.array([l for _, l in result.losses])
+    assert isinstance(trainer.model.features[0], OccupancyConv3d)
+    np.testing.assert_allclose(losses[True], losses[False], rtol=1e-5)
+    assert set(runs[True]) == set(runs[False])
+    for k in runs[False]:
+        torch.testing.assert_close(runs[True][k], runs[False][k], rtol=0, atol=2 * 1e-3 * len(losses[True]), msg=k)
