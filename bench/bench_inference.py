@@ -120,6 +120,8 @@ def main() -> int:
         fast = dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True)
         steps.append(("+ cudnn.benchmark", fast))
         steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
+        # The first conv as a scatter from the occupied voxels (fastv2c.occupancy_conv, plain torch).
+        steps.append(("+ occupancy conv (torch)", dict(fast, sparse_input=True)))
         # The first block as Warp kernels that skip the empty grid (fastv2c.sparse_stem).
         steps.append(("+ sparse stem (Warp)", dict(fast, sparse_stem=True)))
         steps.append(("+ sparse stem + CUDA graph", dict(fast, sparse_stem=True, cuda_graph=True)))

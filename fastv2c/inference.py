@@ -57,6 +57,8 @@ class FastPredictor:
         fold_bn: fold BatchNorm into the convolutions.
         compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"``.
         cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
+        sparse_input: compute the first conv from the occupied voxels only
+            (:class:`fastv2c.occupancy_conv.OccupancyConv3d`, plain torch); not with ``cuda_graph``.
         sparse_stem: run the first block (the 88^3 layers) as Warp kernels that skip the empty
             grid (:mod:`fastv2c.sparse_stem`); needs ``fold_bn``; the rest runs as above.
         cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
@@ -68,18 +70,25 @@ class FastPredictor:
 
     def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
                  fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
-                 cudnn_benchmark: bool = False, sparse_stem: bool = False):
+                 cudnn_benchmark: bool = False, sparse_stem: bool = False, sparse_input: bool = False):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self.device = torch.device(device)
         if cuda_graph and self.device.type != "cuda":
             raise ValueError("cuda_graph=True needs a CUDA device")
+        if sparse_input and (cuda_graph or sparse_stem):
+            raise ValueError("sparse_input=True cannot be captured in a CUDA graph (it finds the occupied voxels "
+                             "on the host) and is an alternative to sparse_stem")
         if sparse_stem and not fold_bn:
             raise ValueError("sparse_stem=True needs fold_bn=True (the stem kernels take folded convolutions)")
         net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
         self.grid = getattr(model, "grid", None)
         self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
         self.sparse_stem = bool(sparse_stem)
+        if sparse_input:
+            from .occupancy_conv import OccupancyConv3d
+            if not isinstance(net.features[0], OccupancyConv3d):
+                net.features[0] = OccupancyConv3d.from_conv(net.features[0])
         if self.sparse_stem:
             from .sparse_stem import SparseStemNet
             net = SparseStemNet(net)  # its stem keeps float32 weights; the tail follows dtype/format below

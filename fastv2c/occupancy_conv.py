@@ -28,7 +28,9 @@ def _taps(device) -> torch.Tensor:
 def occupancy_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """``F.conv3d(x, weight, bias, padding=1)`` for ``x`` ``(N, 1, D, H, W)``, ``weight`` ``(C, 1, 3, 3, 3)``.
 
-    Returns ``(N, C, D, H, W)`` float32 (or the weight's dtype) in ``channels_last_3d`` memory order.
+    Returns ``(N, C, D, H, W)`` in the weight's dtype and ``channels_last_3d`` memory order; the sums
+    are formed in float32 whatever that dtype (bf16 weights are rounded once, at the end, like cuDNN's).
+    Not capturable in a CUDA graph: finding the occupied voxels (``torch.nonzero``) syncs the host.
     """
     if x.dim() != 5 or x.shape[1] != 1:
         raise ValueError(f"x must have shape (N, 1, D, H, W), got {tuple(x.shape)}")
@@ -36,7 +38,8 @@ def occupancy_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
         raise ValueError(f"weight must have shape (C, 1, 3, 3, 3), got {tuple(weight.shape)}")
     n, _, d, h, w = x.shape
     c = weight.shape[0]
-    dtype = weight.dtype if weight.is_floating_point() else torch.float32
+    out_dtype = weight.dtype
+    dtype = torch.float64 if weight.dtype == torch.float64 else torch.float32
     occ = x[:, 0]
     where = torch.nonzero(occ)                                     # (M, 4): n, z, y, x of occupied voxels
     values = occ[where[:, 0], where[:, 1], where[:, 2], where[:, 3]].to(dtype)
@@ -51,7 +54,7 @@ def occupancy_conv3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     base = (bias.to(dtype) if bias is not None else torch.zeros(c, dtype=dtype, device=x.device))
     base = base.reshape(1, c).expand(cells + 1, c)
     out = torch.index_add(base, 0, rows.reshape(-1), src.reshape(-1, c))[:cells]
-    return out.reshape(n, d, h, w, c).permute(0, 4, 1, 2, 3)
+    return out.to(out_dtype).reshape(n, d, h, w, c).permute(0, 4, 1, 2, 3)
 
 
 class OccupancyConv3d(nn.Conv3d):

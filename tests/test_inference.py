@@ -133,3 +133,16 @@ def test_cuda_sparse_stem_matches_eager(graph, voxels_and_refs):
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
     again = to_mm(pred(x.cuda()).cpu(), refs)  # a second call (a replay with graphs) gives the same answer
     np.testing.assert_allclose(again, got, atol=1e-4)  # cuDNN's autotuned tail may be non-deterministic
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-3), (torch.bfloat16, 2.0)])
+def test_occupancy_conv_predictor_matches_eager(dtype, tol, voxels_and_refs):
+    x, refs = voxels_and_refs
+    model = trained_like()
+    with torch.no_grad():
+        expected = to_mm(model(x), refs)
+    pred = FastPredictor(model, dtype=dtype, channels_last=True, sparse_input=True)
+    err = np.abs(to_mm(pred(x), refs) - expected)
+    assert err.max() < tol, err.max()
+    with pytest.raises(ValueError, match="CUDA graph"):
+        FastPredictor(model, sparse_input=True, sparse_stem=True)
