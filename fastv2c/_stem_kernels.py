@@ -51,22 +51,27 @@ def face_class(i: int, g: int) -> int:
 
 
 @wp.func
+def tap(z: int, y: int, xx: int, k: int) -> wp.vec3i:
+    """The neighbour of ``(z, y, x)`` at tap ``k`` of a 3x3x3 kernel, in Conv3d's ``(kD, kH, kW)`` order."""
+    return wp.vec3i(z + k // 9 - 1, y + (k // 3) % 3 - 1, xx + k % 3 - 1)
+
+
+@wp.func
+def inside(q: wp.vec3i, g: int) -> bool:
+    return q[0] >= 0 and q[0] < g and q[1] >= 0 and q[1] < g and q[2] >= 0 and q[2] < g
+
+
+@wp.func
 def first_layer(x: wp.array4d(dtype=Any), n: int, z: int, y: int, xx: int, g: int,
                 w1: wp.array(dtype=vec16), b1: vec16) -> vec16:
     """ReLU(conv1) at one voxel: 16 channels from its 3x3x3 neighbourhood (zero padding)."""
     s = b1
-    for kz in range(3):
-        qz = z + kz - 1
-        if qz >= 0 and qz < g:
-            for ky in range(3):
-                qy = y + ky - 1
-                if qy >= 0 and qy < g:
-                    for kx in range(3):
-                        qx = xx + kx - 1
-                        if qx >= 0 and qx < g:
-                            v = float(x[n, qz, qy, qx])
-                            if v != 0.0:
-                                s = s + v * w1[(kz * 3 + ky) * 3 + kx]
+    for k in range(27):
+        q = tap(z, y, xx, k)
+        if inside(q, g):
+            v = float(x[n, q[0], q[1], q[2]])
+            if v != 0.0:
+                s = s + v * w1[k]
     return wp.max(s, vec16())
 
 
@@ -74,18 +79,18 @@ def first_layer(x: wp.array4d(dtype=Any), n: int, z: int, y: int, xx: int, g: in
 def is_active(coarse: wp.array4d(dtype=wp.uint8), n: int, oz: int, oy: int, ox: int, h: int) -> int:
     """1 if an occupied input voxel lies within two voxels of pooled block ``(oz, oy, ox)``."""
     active = int(0)
-    for dz in range(3):
-        cz = oz + dz - 1
-        if cz >= 0 and cz < h:
-            for dy in range(3):
-                cy = oy + dy - 1
-                if cy >= 0 and cy < h:
-                    for dx in range(3):
-                        cx = ox + dx - 1
-                        if cx >= 0 and cx < h:
-                            if coarse[n, cz, cy, cx] != wp.uint8(0):
-                                active = 1
+    for k in range(27):
+        q = tap(oz, oy, ox, k)
+        if inside(q, h):
+            if coarse[n, q[0], q[1], q[2]] != wp.uint8(0):
+                active = 1
     return active
+
+
+@wp.func
+def block_of(i: int, h: int) -> wp.vec4i:
+    """``(n, oz, oy, ox)`` of flat pooled index ``i = ((n * h + oz) * h + oy) * h + ox``."""
+    return wp.vec4i(i // (h * h * h), (i // (h * h)) % h, (i // h) % h, i % h)
 
 
 @wp.func
@@ -106,17 +111,10 @@ def second_layer(x: wp.array4d(dtype=Any), n: int, z: int, y: int, xx: int, g: i
                  w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16) -> vec16:
     """ReLU(conv2(ReLU(conv1))) at one voxel, float32, taps in a fixed order (zero padding)."""
     acc = b2
-    for kz in range(3):
-        pz = z + kz - 1
-        if pz >= 0 and pz < g:
-            for ky in range(3):
-                py = y + ky - 1
-                if py >= 0 and py < g:
-                    for kx in range(3):
-                        px = xx + kx - 1
-                        if px >= 0 and px < g:
-                            h1 = first_layer(x, n, pz, py, px, g, w1, b1)
-                            acc = acc + w2[(kz * 3 + ky) * 3 + kx] * h1
+    for k in range(27):
+        p = tap(z, y, xx, k)
+        if inside(p, g):
+            acc = acc + w2[k] * first_layer(x, n, p[0], p[1], p[2], g, w1, b1)
     return wp.max(acc, vec16())
 
 
@@ -140,10 +138,11 @@ def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
     ``(N, G/2, G/2, G/2, 16)`` channels-last float32. Threads near the hand and empty ones share warps."""
     n, oz, oy, ox = wp.tid()
     h = g // 2
+    i = ((n * h + oz) * h + oy) * h + ox
     if is_active(coarse, n, oz, oy, ox, h) == 0:
-        out[((n * h + oz) * h + oy) * h + ox] = background(table, oz, oy, ox, g)
+        out[i] = background(table, oz, oy, ox, g)
     else:
-        out[((n * h + oz) * h + oy) * h + ox] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)
+        out[i] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)
 
 
 @wp.kernel
@@ -169,12 +168,8 @@ def stem_work(x: wp.array4d(dtype=Any), w1: wp.array(dtype=vec16), b1: vec16, w2
     if t >= count[0]:
         return
     i = work[t]
-    h = g // 2
-    ox = i % h
-    oy = (i // h) % h
-    oz = (i // (h * h)) % h
-    n = i // (h * h * h)
-    out[i] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)
+    b = block_of(i, g // 2)
+    out[i] = computed(x, b[0], b[1], b[2], b[3], g, w1, b1, w2, b2)
 
 
 @wp.kernel
@@ -190,12 +185,8 @@ def stem_voxels(x: wp.array4d(dtype=Any), w1: wp.array(dtype=vec16), b1: vec16, 
     if slot >= count[0]:
         return
     i = work[slot]
-    b = t % 8
-    h = g // 2
-    ox = i % h
-    oy = (i // h) % h
-    oz = (i // (h * h)) % h
-    n = i // (h * h * h)
-    v = second_layer(x, n, 2 * oz + b // 4, 2 * oy + (b // 2) % 2, 2 * ox + b % 2, g, w1, b1, w2, b2)
+    v8 = t % 8
+    b = block_of(i, g // 2)
+    v = second_layer(x, b[0], 2 * b[1] + v8 // 4, 2 * b[2] + (v8 // 2) % 2, 2 * b[3] + v8 % 2, g, w1, b1, w2, b2)
     for c in range(16):
         wp.atomic_max(out, i * 16 + c, v[c])

@@ -111,12 +111,16 @@ class FastV2CNet(nn.Module):
         if not x.is_floating_point():
             raise TypeError(f"FastV2CNet expects a floating-point occupancy grid (float32/bfloat16), got {x.dtype}; "
                             "convert uint8 grids with .float()")
-        volume = self.features(x)
-        n = volume.shape[0]
-        if self.head is not None:
-            # reshape, not view: under channels_last_3d the volume is not contiguous in NCDHW order.
-            return self.head(volume.reshape(n, self.joints, -1))
-        return soft_argmax3d(volume, self.coords)
+        return joint_readout(self.features(x), self.head, getattr(self, "coords", None), self.joints)
+
+
+def joint_readout(volume: torch.Tensor, head: nn.Module | None, coords: torch.Tensor | None,
+                  joints: int) -> torch.Tensor:
+    """The ``F x (G/4)^3`` feature volume -> ``(N, F, 3)``: the dense head, or soft-argmax when ``head`` is None."""
+    if head is not None:
+        # reshape, not view: under channels_last_3d the volume is not contiguous in NCDHW order.
+        return head(volume.reshape(volume.shape[0], joints, -1))
+    return soft_argmax3d(volume, coords)
 
 
 def soft_argmax3d(volume: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:

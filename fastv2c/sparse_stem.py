@@ -64,7 +64,7 @@ class SparseStem:
     """The first block as Warp kernels: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
 
     The output is float32 in ``channels_last_3d`` memory order. Weights are copied (float32) from
-    the folded convs at construction; call :meth:`to` to move them to another device.
+    the folded convs at construction and to each device on its first call.
     """
 
     #: ``"voxel"``: empty blocks written by one kernel that also lists the others, which a second
@@ -73,14 +73,13 @@ class SparseStem:
     #: All three give the same values (float32, fixed summation order per voxel).
     MODES = ("voxel", "compact", "simple")
 
-    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, device="cpu", mode: str = "voxel"):
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, mode: str = "voxel"):
         if mode not in self.MODES:
             raise ValueError(f"mode must be one of {self.MODES}, got {mode!r}")
         self.mode = mode
         self.grid = int(grid)
         if self.grid % 2:
             raise ValueError(f"grid must be even for the 2x2x2 pool, got {grid}")
-        self.device = torch.device(device)
         with torch.no_grad():
             w1 = conv1.weight.detach().float().cpu()          # (16, 1, 3, 3, 3)
             b1 = conv1.bias.detach().float().cpu().clone()  # copies: later edits of the convs do not leak in
@@ -94,23 +93,15 @@ class SparseStem:
         self._dev = {}
 
     def _face_table(self) -> torch.Tensor:
-        """``(27, 16)``: the block's output at an empty voxel, per (z, y, x) face class (low, inside, high)."""
-        h1 = torch.relu(self.b1).double()
-        table = torch.empty(27, 16, dtype=torch.float64)
-        for cz in range(3):
-            for cy in range(3):
-                for cx in range(3):
-                    acc = self.b2.double().clone()
-                    for kz in range(3):
-                        for ky in range(3):
-                            for kx in range(3):
-                                # A tap leaving the grid reads the zero padding.
-                                if (cz == 0 and kz == 0) or (cz == 2 and kz == 2) or (cy == 0 and ky == 0) or \
-                                        (cy == 2 and ky == 2) or (cx == 0 and kx == 0) or (cx == 2 and kx == 2):
-                                    continue
-                                acc += self.w2[(kz * 3 + ky) * 3 + kx].double() @ h1
-                    table[(cz * 3 + cy) * 3 + cx] = torch.relu(acc)
-        return table.float()
+        """``(27, 16)``: the block's output at an empty voxel, per (z, y, x) face class (low, inside, high).
+
+        The three classes along each axis are exactly the voxels of a 3-voxel grid: conv2 with zero
+        padding over a 3^3 volume holding ReLU(b1) everywhere gives all 27 (in float64).
+        """
+        h1 = torch.relu(self.b1).double().reshape(1, 16, 1, 1, 1).expand(1, 16, 3, 3, 3)
+        w2 = self.w2.double().reshape(3, 3, 3, 16, 16).permute(3, 4, 0, 1, 2)  # back to (out, in, kD, kH, kW)
+        table = torch.relu(torch.nn.functional.conv3d(h1, w2, self.b2.double(), padding=1))
+        return table[0].permute(1, 2, 3, 0).reshape(27, 16).float().contiguous()
 
     def _weights_on(self, device: torch.device):
         key = (device.type, device.index)
@@ -180,15 +171,11 @@ class SparseStemNet(nn.Module):
             self.register_buffer("coords", folded.coords, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        from .model import soft_argmax3d
+        from .model import joint_readout
         if x.is_floating_point() and x.dtype != torch.float32:
             x = x.float()
         ref = next(self.tail.parameters())
         fmt = torch.channels_last_3d if ref.dim() == 5 and ref.is_contiguous(memory_format=torch.channels_last_3d) \
             and not ref.is_contiguous() else torch.contiguous_format
         y = self.stem(x).to(ref.dtype, memory_format=fmt)
-        volume = self.tail(y)
-        n = volume.shape[0]
-        if self.head is not None:
-            return self.head(volume.reshape(n, self.joints, -1))
-        return soft_argmax3d(volume, self.coords)
+        return joint_readout(self.tail(y), self.head, getattr(self, "coords", None), self.joints)
