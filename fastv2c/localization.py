@@ -317,6 +317,23 @@ def _mean_dist(a, b) -> float:
     return float(np.linalg.norm(a - b, axis=1).mean()) if len(a) else float("nan")
 
 
+def _refine_store(model: LocalizationNet, store, test_subject: int, *, device, **fields) -> LocalizerResult:
+    """Every frame's ref refined from its centre of mass, and the mean distance from the joint-box centre
+    before and after, per split of fold ``test_subject``; ``fields`` go into the result as they are."""
+    cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
+    coms = np.asarray(store.refs, dtype=np.float64)
+    refs = refine_refs(model, store.depth, store.boxes, store.offsets, coms, cube_mm=cube_mm,
+                       intrinsics=getattr(store, "intrinsics", MSRA_INTRINSICS), device=device)
+    result = LocalizerResult(model=model, refs=refs, source=ref_source_name(test_subject),
+                             test_subject=int(test_subject), **fields)
+    target = joint_box_centres(store.joints)
+    for split, idx in zip(("train", "test"), store.split(test_subject)):
+        idx = np.asarray(idx)
+        result.com_error_mm[split] = _mean_dist(coms[idx], target[idx])
+        result.loc_error_mm[split] = _mean_dist(refs[idx], target[idx])
+    return result
+
+
 def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,
                     lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0, device=None, save: bool = True,
                     weights_path=None, progress: bool = True) -> LocalizerResult:
@@ -342,15 +359,8 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
     model, losses = fit_localizer(batch["depth"], batch["boxes"], batch["offsets"], batch["refs"], batch["joints"],
                                   crop=crop, epochs=epochs, batch_size=batch_size, lr=lr, jitter_mm=jitter_mm,
                                   seed=seed, cube_mm=cube_mm, intrinsics=intrinsics, device=device, progress=progress)
-    coms = np.asarray(store.refs, dtype=np.float64)
-    refs = refine_refs(model, store.depth, store.boxes, store.offsets, coms, cube_mm=cube_mm,
-                       intrinsics=intrinsics, device=device)
-    target = joint_box_centres(store.joints)
-    source = ref_source_name(test_subject)
-    result = LocalizerResult(model=model, refs=refs, source=source, test_subject=int(test_subject), losses=losses)
-    for split, idx in (("train", np.asarray(train_idx)), ("test", np.asarray(test_idx))):
-        result.com_error_mm[split] = _mean_dist(coms[idx], target[idx])
-        result.loc_error_mm[split] = _mean_dist(refs[idx], target[idx])
+    result = _refine_store(model, store, test_subject, device=device, losses=losses)
+    source, refs = result.source, result.refs
     if save:
         note = (f"LocalizationNet (Fig. 2) trained on every subject except {test_subject} for {epochs} epochs "
                 f"(crop {crop}, jitter {jitter_mm} mm, seed {seed}); target = centre of the joints' 3D bounding box; "
@@ -385,21 +395,11 @@ def apply_localizer(store, weights_path, *, test_subject: int | None = None, dev
     cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
     if abs(float(meta.get("cube_mm", cube_mm)) - cube_mm) > 1e-9:
         raise ValueError(f"{weights_path} was trained with cube {meta['cube_mm']} mm, the store uses {cube_mm} mm")
-    intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
-    coms = np.asarray(store.refs, dtype=np.float64)
-    refs = refine_refs(model, store.depth, store.boxes, store.offsets, coms, cube_mm=cube_mm,
-                       intrinsics=intrinsics, device=next(model.parameters()).device)
-    source = ref_source_name(test_subject)
-    result = LocalizerResult(model=model, refs=refs, source=source, test_subject=test_subject,
-                             weights_path=Path(weights_path))
-    target = joint_box_centres(store.joints)
-    for split, idx in zip(("train", "test"), store.split(test_subject)):
-        idx = np.asarray(idx)
-        result.com_error_mm[split] = _mean_dist(coms[idx], target[idx])
-        result.loc_error_mm[split] = _mean_dist(refs[idx], target[idx])
-    store.save_refs(source, refs, f"LocalizationNet weights {Path(weights_path).name} (trained without subject "
-                                  f"{test_subject}) applied to this store; mean |ref - box centre| test "
-                                  f"{result.loc_error_mm['test']:.2f} mm")
+    result = _refine_store(model, store, test_subject, device=next(model.parameters()).device,
+                           weights_path=Path(weights_path))
+    store.save_refs(result.source, result.refs,
+                    f"LocalizationNet weights {Path(weights_path).name} (trained without subject {test_subject}) "
+                    f"applied to this store; mean |ref - box centre| test {result.loc_error_mm['test']:.2f} mm")
     return result
 
 
