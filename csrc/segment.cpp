@@ -1,82 +1,167 @@
 #include "segment.hpp"
 
 #include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
 #include <stdexcept>
 
 #include "threads.hpp"
 
 namespace fastv2c {
 
+namespace {
+
+// The nearest depth is found as a min over integer keys (positive floats order like their bit
+// patterns), branch-free so the loop vectorises.
+constexpr std::int32_t kNoDepth = 0x7f800000;  // +inf's bits: above every positive finite float
+
+inline float depth_of_key(std::int32_t key, float) {
+  float v;
+  std::memcpy(&v, &key, sizeof v);
+  return v;
+}
+inline std::uint16_t depth_of_key(std::int32_t key, std::uint16_t) { return static_cast<std::uint16_t>(key); }
+
+// The largest D that is <= limit, so `v <= depth_limit(limit)` is exactly `double(v) <= limit`
+// (compared in D, the mask loop vectorises).
+inline float depth_limit(double limit, float) {
+  float f = static_cast<float>(limit);
+  if (static_cast<double>(f) > limit) f = std::nextafter(f, -std::numeric_limits<float>::infinity());
+  return f;
+}
+inline std::uint16_t depth_limit(double limit, std::uint16_t) {
+  return limit >= 65535.0 ? std::uint16_t(65535) : static_cast<std::uint16_t>(std::floor(limit));
+}
+
+// Sets key to the least positive depth (as a key) and says whether any depth is invalid (NaN, inf,
+// negative).
+// Invalid floats show in the min and max of their bits as signed integers: NaN and inf at or above
+// +inf's bits, negative values below 0 (except -0.0, INT32_MIN, a valid 0).
+inline bool scan_depths(const float* image, std::int64_t size, std::int32_t& key) {
+  std::int32_t k = kNoDepth, hi = 0, lo = 0;
+  for (std::int64_t i = 0; i < size; ++i) {
+    std::int32_t s;
+    std::memcpy(&s, image + i, sizeof s);
+    const std::int32_t cand = s > 0 && s < kNoDepth ? s : kNoDepth;
+    const std::int32_t neg = s == std::numeric_limits<std::int32_t>::min() ? 0 : s;
+    k = cand < k ? cand : k;
+    hi = s > hi ? s : hi;
+    lo = neg < lo ? neg : lo;
+  }
+  key = k;
+  return hi >= kNoDepth || lo < 0;
+}
+inline bool scan_depths(const std::uint16_t* image, std::int64_t size, std::int32_t& key) {
+  std::int32_t k = kNoDepth;
+  for (std::int64_t i = 0; i < size; ++i) {
+    const std::int32_t cand = image[i] ? std::int32_t(image[i]) : kNoDepth;
+    k = cand < k ? cand : k;
+  }
+  key = k;
+  return false;
+}
+
+// A horizontal run [c0, c1) of masked pixels in one row, and its union-find parent (a run index).
+struct Run {
+  std::int64_t row, c0, c1, parent;
+};
+
+std::int64_t find_root(std::vector<Run>& runs, std::size_t i) {
+  std::int64_t root = static_cast<std::int64_t>(i);
+  while (runs[root].parent != root) root = runs[root].parent;
+  for (std::int64_t j = static_cast<std::int64_t>(i); runs[j].parent != root;) {  // path compression
+    const std::int64_t next = runs[j].parent;
+    runs[j].parent = root;
+    j = next;
+  }
+  return root;
+}
+
+void unite(std::vector<Run>& runs, std::int64_t a, std::int64_t b) {
+  const std::int64_t ra = find_root(runs, a), rb = find_root(runs, b);
+  if (ra < rb) runs[rb].parent = ra;
+  else if (rb < ra) runs[ra].parent = rb;
+}
+
+}  // namespace
+
 template <class D>
 Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width, double cube_mm) {
   if (height <= 0 || width <= 0) throw std::invalid_argument("image must have a positive height and width");
   Segment<D> seg;
   const std::int64_t size = height * width;
-  bool any = false;
-  D d0{};
-  for (std::int64_t i = 0; i < size; ++i) {
-    if (invalid_depth(image[i])) {
-      seg.bad_pixel = i;
-      seg.bad_value = static_cast<double>(image[i]);
-      return seg;
-    }
-    if (image[i] > D(0) && (!any || image[i] < d0)) {
-      d0 = image[i];
-      any = true;
-    }
+  // Validity and the nearest depth in one branch-free pass (it vectorises); the first bad pixel
+  // is looked for only when there is one.
+  std::int32_t key = kNoDepth;
+  const bool bad = scan_depths(image, size, key);
+  if (bad) {
+    for (std::int64_t i = 0; i < size; ++i)
+      if (invalid_depth(image[i])) {
+        seg.bad_pixel = i;
+        seg.bad_value = static_cast<double>(image[i]);
+        return seg;
+      }
   }
-  if (!any) {
+  if (key == kNoDepth) {
     seg.empty = true;
     return seg;
   }
-  const double limit = static_cast<double>(d0) + cube_mm;
+  const D d0 = depth_of_key(key, D{});
+  // d0 is the least positive depth, so every positive depth is >= d0: the mask is 0 < d <= d0 + C.
+  const D limit = depth_limit(static_cast<double>(d0) + cube_mm, D{});
   std::vector<std::uint8_t> mask(static_cast<std::size_t>(size));
-  for (std::int64_t i = 0; i < size; ++i)
-    mask[i] = image[i] > D(0) && image[i] >= d0 && static_cast<double>(image[i]) <= limit;
+  for (std::int64_t i = 0; i < size; ++i) mask[i] = (image[i] > D(0)) & (image[i] <= limit);
 
-  // Flood fill in raster order: components are found in the order of their first pixel, so a
-  // strict '>' keeps the earliest of equally large ones.
-  std::vector<std::int32_t> label(static_cast<std::size_t>(size), 0);
-  std::vector<std::int64_t> stack;
-  std::int32_t next = 0, best = 0;
-  std::int64_t best_count = 0;
-  Box best_box{0, 0, 0, 0};
-  for (std::int64_t start = 0; start < size; ++start) {
-    if (!mask[start] || label[start]) continue;
-    const std::int32_t id = ++next;
-    std::int64_t count = 0, r0 = height, r1 = -1, c0 = width, c1 = -1;
-    label[start] = id;
-    stack.assign(1, start);
-    while (!stack.empty()) {
-      const std::int64_t p = stack.back();
-      stack.pop_back();
-      ++count;
-      const std::int64_t r = p / width, c = p % width;
-      r0 = std::min(r0, r), r1 = std::max(r1, r), c0 = std::min(c0, c), c1 = std::max(c1, c);
-      for (std::int64_t dr = -1; dr <= 1; ++dr) {
-        for (std::int64_t dc = -1; dc <= 1; ++dc) {
-          const std::int64_t rr = r + dr, cc = c + dc;
-          if (rr < 0 || rr >= height || cc < 0 || cc >= width) continue;
-          const std::int64_t q = rr * width + cc;
-          if (mask[q] && !label[q]) {
-            label[q] = id;
-            stack.push_back(q);
-          }
-        }
-      }
+  // 8-connected components over runs of masked pixels (runs are few: tens a row at most).
+  // Runs are made in raster order and a union keeps the smaller index as the root, so each root
+  // is its component's first pixel in raster order, and a strict '>' over roots in index order
+  // keeps the earliest of equally large components.
+  std::vector<Run> runs;
+  std::int64_t prev_begin = 0, prev_end = 0;
+  for (std::int64_t r = 0; r < height; ++r) {
+    const std::uint8_t* row = mask.data() + r * width;
+    const std::int64_t row_begin = static_cast<std::int64_t>(runs.size());
+    for (std::int64_t c = 0; c < width;) {
+      const void* one = std::memchr(row + c, 1, static_cast<std::size_t>(width - c));
+      if (!one) break;
+      const std::int64_t c0 = static_cast<const std::uint8_t*>(one) - row;
+      const void* zero = std::memchr(row + c0, 0, static_cast<std::size_t>(width - c0));
+      const std::int64_t c1 = zero ? static_cast<const std::uint8_t*>(zero) - row : width;
+      runs.push_back(Run{r, c0, c1, static_cast<std::int64_t>(runs.size())});
+      c = c1;
     }
-    if (count > best_count) {
-      best_count = count;
-      best = id;
-      best_box = {c0, r0, c1 + 1, r1 + 1};
+    // Join each run with the runs of the row above that touch it, diagonals included:
+    // above.c0 <= run.c1 and above.c1 >= run.c0 (half-open [c0, c1)).
+    std::int64_t k = prev_begin;
+    for (std::int64_t i = row_begin; i < static_cast<std::int64_t>(runs.size()); ++i) {
+      while (k < prev_end && runs[k].c1 < runs[i].c0) ++k;
+      for (std::int64_t j = k; j < prev_end && runs[j].c0 <= runs[i].c1; ++j) unite(runs, i, j);
     }
+    prev_begin = row_begin, prev_end = static_cast<std::int64_t>(runs.size());
   }
-  seg.box = best_box;
-  seg.crop.assign(static_cast<std::size_t>(best_box.width() * best_box.height()), D(0));
-  for (std::int64_t r = best_box.top; r < best_box.bottom; ++r)
-    for (std::int64_t c = best_box.left; c < best_box.right; ++c)
-      if (label[r * width + c] == best)
-        seg.crop[(r - best_box.top) * best_box.width() + (c - best_box.left)] = image[r * width + c];
+  std::vector<std::int64_t> count(runs.size(), 0);
+  for (std::size_t i = 0; i < runs.size(); ++i) count[find_root(runs, i)] += runs[i].c1 - runs[i].c0;
+  // (find_root compressed every path: each run's parent is now its root.)
+  std::int64_t best = -1, best_count = 0;
+  for (std::size_t i = 0; i < runs.size(); ++i)
+    if (count[i] > best_count) best_count = count[i], best = static_cast<std::int64_t>(i);
+  // (best >= 0: d0 itself is masked.)
+  Box box{width, height, -1, -1};
+  for (std::size_t i = 0; i < runs.size(); ++i) {
+    if (runs[i].parent != best) continue;
+    box.left = std::min(box.left, runs[i].c0), box.right = std::max(box.right, runs[i].c1);
+    box.top = std::min(box.top, runs[i].row), box.bottom = std::max(box.bottom, runs[i].row + 1);
+  }
+  seg.box = box;
+  const std::int64_t bw = box.width();
+  seg.crop.assign(static_cast<std::size_t>(bw * box.height()), D(0));
+  for (std::size_t i = 0; i < runs.size(); ++i) {
+    if (runs[i].parent != best) continue;
+    const Run& run = runs[i];
+    std::memcpy(seg.crop.data() + (run.row - box.top) * bw + (run.c0 - box.left), image + run.row * width + run.c0,
+                static_cast<std::size_t>(run.c1 - run.c0) * sizeof(D));
+  }
   return seg;
 }
 

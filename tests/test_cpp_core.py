@@ -326,12 +326,69 @@ def test_hypothesis_segmentation_matches(seed, dtype, k, cube):
     assert np.array_equal(crop, want_crop)
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), dtype=st.sampled_from([np.float32, np.uint16]),
+       h=st.integers(1, 20), w=st.integers(1, 20), density=st.sampled_from([0.2, 0.45, 0.6, 0.9]))
+def test_hypothesis_segmentation_speckle_matches(seed, dtype, h, w, density):
+    # Many small components touching along diagonals, equal sizes (ties), a few depths only.
+    rng = np.random.default_rng(seed)
+    img = np.where(rng.random((h, w)) < density, rng.choice([300, 301, 420, 700], size=(h, w)), 0).astype(dtype)
+    if not np.any(img > 0):
+        img[rng.integers(0, h), rng.integers(0, w)] = 300
+    crop, box = _cpp.segment_hand(img, 120.0)
+    want_crop, want_box = reference.segment_hand(img, 120.0)
+    assert np.array_equal(box, want_box)
+    assert np.array_equal(crop, want_crop)
+
+
+def test_segmentation_depth_band_edge_is_exact():
+    # d0 + C is compared in float64: the float32 just below it is kept, the one just above is not.
+    d0, cube = np.float32(300.1), 200.0
+    limit = float(d0) + cube
+    below = np.nextafter(np.float32(limit), np.float32(0))
+    above = np.nextafter(np.float32(limit), np.float32(1e9))
+    assert float(below) <= limit < float(above)
+    img = np.zeros((3, 8), np.float32)
+    img[1, 1], img[1, 2], img[1, 3] = d0, below, above
+    crop, box = _cpp.segment_hand(img, cube)
+    want_crop, want_box = reference.segment_hand(img, cube)
+    assert box.tolist() == want_box.tolist() == [1, 1, 3, 2]
+    assert np.array_equal(crop, want_crop)
+    u = np.zeros((2, 4), np.uint16)
+    u[0, :] = [65535, 65535, 0, 65535]
+    crop, box = _cpp.segment_hand(u, 200.0)
+    assert box.tolist() == reference.segment_hand(u, 200.0)[1].tolist() == [0, 0, 2, 1]
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf, -1.0, -1e-30])
+def test_segmentation_reports_first_invalid_pixel(bad):
+    img = np.full((4, 6), 500.0, np.float32)
+    img[0, 0] = -0.0  # negative zero is 'no data', not an error
+    img[2, 1] = bad
+    img[3, 5] = np.nan
+    with pytest.raises(ValueError, match="flat index 13"):
+        _cpp.segment_hand(img)
+    img[2, 1] = img[3, 5] = 500.0
+    crop, box = _cpp.segment_hand(img)
+    assert box.tolist() == [0, 0, 6, 4] and crop[0, 0] == 0
+
+
 def test_segmentation_tie_goes_to_first_in_raster_order():
     img = np.zeros((10, 12), np.float32)
     img[6:8, 1:3] = 300  # 4 pixels, first pixel at row 6
     img[1:3, 8:10] = 310  # 4 pixels, first pixel at row 1: comes first in raster order
     crop, box = _cpp.segment_hand(img, 200.0)
     assert box.tolist() == [8, 1, 10, 3]
+    assert box.tolist() == reference.segment_hand(img, 200.0)[1].tolist()
+
+
+def test_segmentation_tie_uses_first_pixel_not_last():
+    # A starts first in raster order but ends last; B, just as large, lies inside A's rows.
+    img = np.zeros((8, 8), np.float32)
+    img[0:8, 0] = 300   # A: 8 pixels, rows 0-7
+    img[2:4, 4:8] = 305  # B: 8 pixels, rows 2-3
+    crop, box = _cpp.segment_hand(img, 200.0)
+    assert box.tolist() == [0, 0, 1, 8]
     assert box.tolist() == reference.segment_hand(img, 200.0)[1].tolist()
 
 
