@@ -78,7 +78,7 @@ case "$phase" in
       -k "(cuda or gpu or warp or compact or torch_ops or sparse) and not autotune"
     step profile_stem 40 python3 bench/profile_forward.py --out "$res" --stem-only
     step bench_inference 45 python3 bench/bench_inference.py --out "$res" --no-compile --batches 64,1 --repeats 20
-    step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 200 --checkpoint fastv2c/weights/model.safetensors
+    step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 1000 --checkpoint fastv2c/weights/model.safetensors
     ;;
   more)
     [ -d /tmp/fastv2c-data/store ] || step prepare 200 bash bench/gpu_prepare.sh

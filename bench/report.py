@@ -94,7 +94,10 @@ def render_evaluation(d: dict) -> str:
 
 def render_profile_forward(d: dict) -> str:
     """``profile_forward.py``: us/frame per layer (rows) and configuration (columns)."""
-    res = d["results"]
+    res = {k: v for k, v in d["results"].items() if "layers" in v}
+    stem = d["results"].get("stem")
+    if not res:
+        return render_stem(stem) if stem else render_generic(d)
     cfgs = list(res)
     fast = min(cfgs, key=lambda c: res[c]["total_ms_per_frame"])
     rows = []
@@ -117,7 +120,16 @@ def render_profile_forward(d: dict) -> str:
             f"\n\nThe torch.profiler kernel table ({len(kern):,} characters) is omitted here; it is in the JSON."
             if kern else "")
     return head + "\n\n" + table(["layer", "out shape", *cfgs, "GMAC/frame", "TFLOP/s"],
-                                  rows) + tail
+                                  rows) + tail + ("\n\n" + render_stem(stem) if stem else "")
+
+
+def render_stem(stem: dict) -> str:
+    """``profile_forward.py``'s first-block comparison: the dense 88^3 block against the sparse stem's launch shapes."""
+    rows = [["dense (cuDNN, channels_last, bf16)", stem["dense_us_per_frame"], 1.0]]
+    rows += [[f"sparse stem, {mode}", us, stem["dense_us_per_frame"] / us] for mode, us in stem["sparse_us_per_frame"].items()]
+    return (f"The first block (conv-BN-ReLU x2, max-pool) alone, us per frame; "
+            f"{100 * stem['occupied_fraction']:.2f}% of input voxels occupied.\n\n" +
+            table(["first block", "us/frame", "speed-up over dense"], rows))
 
 
 def render_e2e(d: dict) -> str:

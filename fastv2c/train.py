@@ -122,11 +122,16 @@ class TrainResult:
 
 
 def fast_profile(world_size: int = 1, batch_size: int = 64) -> dict:
-    """The GPU profile's settings; the LR follows sqrt scaling from the paper's batch of 4."""
+    """The GPU profile's settings; the LR follows sqrt scaling from the paper's batch of 4.
+
+    Measured choices (docs/benchmarks.md, fold 3 of the synthetic set on one H200): dropout 0 in the
+    dense head (the paper's 0.5 gave 20.7 mm, 0 gives 5.6 mm) and ``torch.compile`` (1.36x the
+    frames per second of the eager step; the first steps compile for about 30 s).
+    """
     global_batch = batch_size * world_size
     return dict(batch_size=batch_size, lr=PAPER_LR * math.sqrt(global_batch / PAPER_BATCH), schedule="cosine",
                 warmup_steps=200, amp="bf16", channels_last=True, voxelize="step", num_workers=4, pin_memory=True,
-                profile="fast")
+                dropout=0.0, compile=True, profile="fast")
 
 
 def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float) -> dict:
@@ -555,7 +560,8 @@ def add_arguments(parser) -> None:
                              "voxelization on the GPU in the step")
     parser.add_argument("--grid", type=int, default=88, help="grid side G, a multiple of 8 (default 88)")
     parser.add_argument("--head", choices=HEADS, default="dense", help="dense (the paper's) or integral (soft-argmax)")
-    parser.add_argument("--dropout", type=float, default=0.5, help="dropout of the dense head (paper: 0.5)")
+    parser.add_argument("--dropout", type=float, default=None,
+                        help="dropout of the dense head (default: the paper's 0.5; 0 with --fast)")
     parser.add_argument("--epochs", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=None, help="frames per process per step (paper: 4)")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (paper: 3e-4)")
@@ -565,8 +571,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
     parser.add_argument("--sparse-input", action="store_true",
                         help="compute the first conv from the occupied voxels only (same function and weights)")
-    parser.add_argument("--compile", action="store_true",
-                        help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile)")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                        help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile); "
+                             "on by default with --fast")
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
                         help="loader: dense grids built on the CPU; step: compact crops voxelized on the device")
     parser.add_argument("--workers", type=int, default=None, help="data loader worker processes")
@@ -591,7 +598,7 @@ def config_from_args(args) -> TrainConfig:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
-              "num_workers": args.workers}
+              "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile}
     settings = fast_profile(world, args.batch_size or 64) if args.fast else {}
     if args.fast and args.lr is None and args.batch_size is not None:
         settings["lr"] = PAPER_LR * math.sqrt(args.batch_size * world / PAPER_BATCH)
@@ -601,7 +608,7 @@ def config_from_args(args) -> TrainConfig:
                                                           translation_vox=tuple(args.translation_vox))
     return TrainConfig(store=args.store, test_subject=args.test_subject,
                        out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
-                       dropout=args.dropout, compile=args.compile, sparse_input=args.sparse_input,
+                       sparse_input=args.sparse_input,
                        epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
                        max_steps=args.max_steps, resume=args.resume, threads=args.threads,

@@ -204,6 +204,9 @@ def test_fast_profile_and_cli_config():
     fast = config_from_args(parser.parse_args(["store", "--test-subject", "3", "--fast"]))
     assert (fast.batch_size, fast.amp, fast.channels_last, fast.voxelize, fast.schedule) == (64, "bf16", True, "step", "cosine")
     assert fast.lr == pytest.approx(3e-4 * 4) and fast.pin_memory
+    assert (paper.dropout, paper.compile) == (0.5, False) and (fast.dropout, fast.compile) == (0.0, True)
+    chosen = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--dropout", "0.5", "--no-compile"]))
+    assert (chosen.dropout, chosen.compile) == (0.5, False)
     mixed = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--batch-size", "16",
                                                 "--no-channels-last", "--no-augment"]))
     assert mixed.batch_size == 16 and mixed.lr == pytest.approx(6e-4) and not mixed.channels_last and mixed.augment is None
