@@ -125,6 +125,8 @@ def main() -> int:
         # The first block as Warp kernels that skip the empty grid (fastv2c.sparse_stem).
         steps.append(("+ sparse stem (Warp)", dict(fast, sparse_stem=True)))
         steps.append(("+ sparse stem + CUDA graph", dict(fast, sparse_stem=True, cuda_graph=True)))
+        # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.gather_stem).
+        steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
     rows = []
     for batch in batches:
         inputs = real_inputs(batch, args.grid, 3, device)
@@ -133,6 +135,11 @@ def main() -> int:
         if batch == 64 and not args.no_compile and device.type == "cuda":
             variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True,
                                                                  cudnn_benchmark=True, compile_mode="max-autotune")))
+            # The stems stay eager; FastPredictor compiles the layers after them.
+            for stem in ("gather", "warp"):
+                variants.append((f"{stem} stem + torch.compile max-autotune tail",
+                                 dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                                      sparse_stem=stem, compile_mode="max-autotune")))
         for name, opts in variants:
             try:
                 pred = FastPredictor(model, device=device, **opts)

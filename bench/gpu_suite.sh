@@ -73,11 +73,11 @@ case "$phase" in
     # After the stash call on a fresh machine, lean (little device time left): GPU tests (no -x: one
     # failure must not hide the rest; the slow torch.compile test left out), the sparse stem against the
     # dense first block, inference rows with the sparse stem, e2e with the shipped model.
-    step tests_gpu 110 python3 -m pytest -q -rs -p no:cacheprovider tests/test_warp.py tests/test_torch_ops.py \
-      tests/test_compact.py tests/test_inference.py tests/test_estimator.py tests/test_realtime.py tests/test_sparse_stem.py \
-      -k "(cuda or gpu or warp or compact or torch_ops or sparse) and not autotune"
-    step profile_stem 40 python3 bench/profile_forward.py --out "$res" --stem-only
-    step bench_inference 45 python3 bench/bench_inference.py --out "$res" --no-compile --batches 64,1 --repeats 20
+    step tests_gpu 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_warp.py tests/test_torch_ops.py \
+      tests/test_compact.py tests/test_inference.py tests/test_estimator.py tests/test_realtime.py tests/test_sparse_stem.py tests/test_gather_stem.py \
+      -k "(cuda or gpu or warp or compact or torch_ops or sparse or gather) and not autotune"
+    step profile_stem 60 python3 bench/profile_forward.py --out "$res" --stem-only
+    step bench_inference 60 python3 bench/bench_inference.py --out "$res" --no-compile --batches 64,1 --repeats 20
     step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 1000 --checkpoint fastv2c/weights/model.safetensors
     ;;
   more)

@@ -116,6 +116,14 @@ def main() -> int:
         sparse_ms = {mode: time_ms(lambda: stem(xs)) for mode, stem in stems.items()}
         xu = (x0 != 0).to(torch.uint8).contiguous()
         sparse_ms["compact, uint8 input"] = time_ms(lambda: stems["compact"](xu))
+        # The gather stem (fastv2c.gather_stem): cuDNN on the patches near the hand, in the net's dtype.
+        from fastv2c.gather_stem import GatherStem
+        for tile in (1, 2, 4):
+            for first in GatherStem.FIRST:
+                gs = GatherStem(*convs, args.grid, tile=tile, first=first).to(dev, dtype,
+                                                                              memory_format=torch.channels_last_3d)
+                with cudnn_autotune(True):
+                    sparse_ms[f"gather tile {tile} {first}"] = time_ms(lambda: gs(xu))
         occupied = float((x0 != 0).float().mean())
         results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
                                sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})

@@ -55,12 +55,17 @@ class FastPredictor:
         dtype: ``torch.float32`` or ``torch.bfloat16`` (weights and activations).
         channels_last: use ``torch.channels_last_3d`` memory format.
         fold_bn: fold BatchNorm into the convolutions.
-        compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"``.
+        compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"`` (with a
+            sparse stem, the layers after the stem are compiled).
         cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
         sparse_input: compute the first conv from the occupied voxels only
             (:class:`fastv2c.occupancy_conv.OccupancyConv3d`, plain torch); not with ``cuda_graph``.
-        sparse_stem: run the first block (the 88^3 layers) as Warp kernels that skip the empty
-            grid (:mod:`fastv2c.sparse_stem`); needs ``fold_bn``; the rest runs as above.
+        sparse_stem: compute the first block (the 88^3 layers) only near the hand; needs ``fold_bn``,
+            the rest runs as above. ``True`` or ``"warp"``: Warp kernels (:mod:`fastv2c.sparse_stem`);
+            ``"gather"``: torch convs on the gathered patches near the hand (:mod:`fastv2c.gather_stem`,
+            not with ``cuda_graph``).
+        stem_options: options of the stem (``mode``; ``tile``, ``first``), see
+            :class:`fastv2c.sparse_stem.SparseStemNet`.
         cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
             (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed).
 
@@ -70,7 +75,8 @@ class FastPredictor:
 
     def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
                  fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
-                 cudnn_benchmark: bool = False, sparse_stem: bool = False, sparse_input: bool = False):
+                 cudnn_benchmark: bool = False, sparse_stem: bool | str = False, sparse_input: bool = False,
+                 stem_options: dict | None = None):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self.device = torch.device(device)
@@ -79,28 +85,40 @@ class FastPredictor:
         if sparse_input and (cuda_graph or sparse_stem):
             raise ValueError("sparse_input=True cannot be captured in a CUDA graph (it finds the occupied voxels "
                              "on the host) and is an alternative to sparse_stem")
+        stem = "warp" if sparse_stem is True else sparse_stem or None
+        if stem not in (None, "warp", "gather"):
+            raise ValueError(f"sparse_stem must be False, True, 'warp' or 'gather', got {sparse_stem!r}")
+        if stem == "gather" and cuda_graph:
+            raise ValueError("sparse_stem='gather' cannot be captured in a CUDA graph (it lists the tiles near "
+                             "the hand with a host synchronisation); use sparse_stem='warp'")
         if sparse_stem and not fold_bn:
             raise ValueError("sparse_stem=True needs fold_bn=True (the stem kernels take folded convolutions)")
         net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
         self.grid = getattr(model, "grid", None)
         self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
-        self.sparse_stem = bool(sparse_stem)
+        self.sparse_stem = stem
         if sparse_input:
             from .occupancy_conv import OccupancyConv3d
             if not isinstance(net.features[0], OccupancyConv3d):
                 net.features[0] = OccupancyConv3d.from_conv(net.features[0])
         if self.sparse_stem:
             from .sparse_stem import SparseStemNet
-            net = SparseStemNet(net)  # its stem keeps float32 weights; the tail follows dtype/format below
+            # The Warp stem keeps float32 weights; the gather stem and the tail follow dtype/format below.
+            net = SparseStemNet(net, stem, **(stem_options or {}))
         self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
         self.dtype = dtype
-        self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
+        if compile_mode and self.sparse_stem:
+            # The stems stay eager (Warp launches; a data-dependent tile list): compile the layers after them.
+            self.net.tail = torch.compile(self.net.tail, mode=compile_mode)
+            self.forward = self.net
+        else:
+            self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
         self.cuda_graph = cuda_graph
         self.cudnn_benchmark = bool(cudnn_benchmark)
         self._graphs: dict[tuple, tuple] = {}
 
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
-        if self.sparse_stem:  # the stem reads uint8 or float32 occupancy as it is
+        if self.sparse_stem:  # the stems read uint8 or float32 occupancy as it is
             x = x.to(self.device, non_blocking=True)
             return (x if x.dtype in (torch.uint8, torch.float32) else x.float()).contiguous()
         return x.to(self.device, dtype=self.dtype, non_blocking=True).contiguous(memory_format=self.memory_format)

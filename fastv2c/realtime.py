@@ -80,6 +80,9 @@ class RealtimeEstimator:
                  threads: int = 1, sparse_stem: bool = False):
         from .inference import FastPredictor
 
+        if sparse_stem not in (False, True, "warp"):
+            raise ValueError(f"sparse_stem must be True/'warp' (the Warp stem, which CUDA graphs capture) or False, "
+                             f"got {sparse_stem!r}")
         self.device = torch.device(device)
         if self.device.type not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")

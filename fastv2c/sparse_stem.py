@@ -152,19 +152,36 @@ class SparseStem:
         return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
 
 
-class SparseStemNet(nn.Module):
-    """A folded FastV2CNet whose first block runs as :class:`SparseStem`; same input and output.
+STEMS = ("warp", "gather")
 
-    ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` uint8 or float32 occupancy (values other than 0 count
+
+class SparseStemNet(nn.Module):
+    """A folded FastV2CNet whose first block skips the empty grid; same input and output.
+
+    Args:
+        folded: a FastV2CNet with BatchNorm folded (:func:`fastv2c.inference.fold_batchnorm`).
+        stem: ``"warp"`` (:class:`SparseStem`, Warp kernels, float32, capturable in a CUDA graph) or
+            ``"gather"`` (:class:`fastv2c.gather_stem.GatherStem`, plain torch convs on gathered
+            patches in the network's dtype; one host synchronisation, so no CUDA graph).
+        **stem_options: ``mode`` for the Warp stem; ``tile`` and ``first`` for the gather stem.
+
+    ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` uint8 or float occupancy (values other than 0 count
     as their value, as in the dense conv) -> ``(N, F, 3)`` in the dtype of the network's weights.
     The layers after the stem run in the dtype and memory format the network was moved to.
     """
 
-    def __init__(self, folded: nn.Module):
+    def __init__(self, folded: nn.Module, stem: str = "warp", **stem_options):
         super().__init__()
+        if stem not in STEMS:
+            raise ValueError(f"stem must be one of {STEMS}, got {stem!r}")
         c1, c2 = _conv_relu_pairs(folded.features)
         self.grid, self.joints, self.head_kind = folded.grid, folded.joints, folded.head_kind
-        self.stem = SparseStem(c1, c2, folded.grid)
+        self.stem_kind = stem
+        if stem == "gather":
+            from .gather_stem import GatherStem
+            self.stem = GatherStem(c1, c2, folded.grid, **stem_options)
+        else:
+            self.stem = SparseStem(c1, c2, folded.grid, **stem_options)
         self.tail = nn.Sequential(*list(folded.features)[7:])
         self.head = folded.head
         if folded.head is None:
@@ -172,7 +189,7 @@ class SparseStemNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         from .model import joint_readout
-        if x.is_floating_point() and x.dtype != torch.float32:
+        if self.stem_kind == "warp" and x.is_floating_point() and x.dtype != torch.float32:
             x = x.float()
         ref = next(self.tail.parameters())
         fmt = torch.channels_last_3d if ref.dim() == 5 and ref.is_contiguous(memory_format=torch.channels_last_3d) \

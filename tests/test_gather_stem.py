@@ -1,0 +1,158 @@
+"""The gather stem (fastv2c.gather_stem) computes the same function as FastV2CNet's dense first block.
+
+Plain torch, so it runs here on the CPU (float64 for exactness, float32 for the whole network);
+the CUDA variant runs on the GPU machine.
+"""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fastv2c.gather_stem import GatherStem
+from fastv2c.inference import FastPredictor, fold_batchnorm
+from fastv2c.model import FastV2CNet
+from fastv2c.sparse_stem import SparseStemNet, _conv_relu_pairs
+
+
+def _net(grid, head="dense", seed=0):
+    """A folded FastV2CNet with random, non-trivial weights and BN statistics (negative biases too)."""
+    torch.manual_seed(seed)
+    net = FastV2CNet(grid=grid, head=head)
+    for m in net.modules():
+        if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear)):
+            torch.nn.init.normal_(m.weight, 0.0, 0.15)
+            torch.nn.init.normal_(m.bias, 0.0, 0.3)
+        elif isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.normal_(0.0, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0.0, 0.3)
+    return fold_batchnorm(net.eval())
+
+
+def _grids(n, grid, seed=0, density=0.01):
+    """Sparse random occupancy with voxels on corners and faces, an empty frame and a dense one."""
+    rng = np.random.default_rng(seed)
+    x = (rng.random((n, 1, grid, grid, grid)) < density).astype(np.float64)
+    x[0] = 0
+    x[1, 0, 0, 0, 0] = x[1, 0, -1, -1, -1] = x[1, 0, 0, grid // 2, -1] = 1
+    x[-1] = rng.random((grid, grid, grid)) < 0.5
+    return torch.from_numpy(x)
+
+
+def _dense_block(folded):
+    return torch.nn.Sequential(*list(folded.features)[:7])
+
+
+@pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (8, 4), (16, 2), (24, 1), (24, 2), (24, 3), (24, 4)])
+@pytest.mark.parametrize("first", GatherStem.FIRST)
+def test_matches_the_dense_block_in_float64(grid, tile, first):
+    folded = _net(grid).double()
+    c1, c2 = _conv_relu_pairs(folded.features)
+    x = _grids(4, grid, seed=grid + tile)
+    stem = GatherStem(c1, c2, grid, tile=tile, first=first).double()
+    with torch.no_grad():
+        got, want = stem(x), _dense_block(folded)(x)
+    assert got.shape == want.shape == (4, 16, grid // 2, grid // 2, grid // 2)
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), density=st.sampled_from([0.0, 0.002, 0.02, 0.2]),
+       tile=st.sampled_from([1, 2, 4]), value=st.sampled_from([1.0, 0.5, 3.0]))
+def test_hypothesis_random_grids(seed, density, tile, value):
+    folded = _net(16, seed=seed % 7).double()
+    c1, c2 = _conv_relu_pairs(folded.features)
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy((rng.random((2, 1, 16, 16, 16)) < density) * value)
+    with torch.no_grad():
+        got = GatherStem(c1, c2, 16, tile=tile).double()(x)
+        want = _dense_block(folded)(x)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_only_tiles_near_the_hand_are_listed():
+    folded = _net(16)
+    c1, c2 = _conv_relu_pairs(folded.features)
+    x = torch.zeros(2, 16, 16, 16)
+    x[1, 8, 8, 8] = 1  # pooled (4, 4, 4): reach 1 in pooled coordinates -> pooled 3..5 -> tiles of 2: 1..2
+    stem = GatherStem(c1, c2, 16, tile=2)
+    idx = stem.listed_tiles(x)
+    assert sorted(map(tuple, idx.tolist())) == [(1, z, y, xx) for z in (1, 2) for y in (1, 2) for xx in (1, 2)]
+    assert GatherStem(c1, c2, 16, tile=1).listed_tiles(x).shape[0] == 27
+
+
+def test_empty_batch_and_empty_frames_give_the_background():
+    folded = _net(8)
+    c1, c2 = _conv_relu_pairs(folded.features)
+    stem = GatherStem(c1, c2, 8)
+    with torch.no_grad():
+        assert stem(torch.zeros(0, 1, 8, 8, 8)).shape == (0, 16, 4, 4, 4)
+        torch.testing.assert_close(stem(torch.zeros(2, 1, 8, 8, 8)), _dense_block(folded)(torch.zeros(2, 1, 8, 8, 8)))
+
+
+def test_bad_arguments_are_named():
+    folded = _net(8)
+    c1, c2 = _conv_relu_pairs(folded.features)
+    with pytest.raises(ValueError, match="tile"):
+        GatherStem(c1, c2, 8, tile=3)
+    with pytest.raises(ValueError, match="grid"):
+        GatherStem(c1, c2, 12)
+    with pytest.raises(ValueError, match="first"):
+        GatherStem(c1, c2, 8, first="fft")
+    with pytest.raises(ValueError, match=r"shape \(N, 1, 8, 8, 8\)"):
+        GatherStem(c1, c2, 8)(torch.zeros(1, 1, 8, 8, 4))
+    with pytest.raises(ValueError, match="stem must be one of"):
+        SparseStemNet(folded, stem="dense")
+
+
+@pytest.mark.parametrize("head", ["dense", "integral"])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_predictor_with_gather_stem_matches_the_folded_network(head, channels_last):
+    """float32: the gather path is as close to the float64 network as the dense float32 path is."""
+    folded = _net(16, head=head)
+    x = _grids(3, 16, seed=5).float()
+    with torch.no_grad():
+        exact = copy.deepcopy(folded).double()(x.double()).float()
+    pred = FastPredictor(folded, sparse_stem="gather", channels_last=channels_last, stem_options={"tile": 2})
+    got = pred(x.to(torch.uint8))
+    dense = FastPredictor(folded, channels_last=channels_last)(x)
+    assert (got - exact).abs().max() <= 4 * (dense - exact).abs().max() + 1e-5
+    assert pred.sparse_stem == "gather"
+
+
+def test_predictor_refuses_gather_stem_in_a_cuda_graph_and_unknown_stems():
+    folded = _net(8)
+    with pytest.raises(ValueError, match="CUDA graph"):
+        FastPredictor(folded, device="cuda", sparse_stem="gather", cuda_graph=True)
+    with pytest.raises(ValueError, match="sparse_stem must be"):
+        FastPredictor(folded, sparse_stem="fast")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_gather_stem_bf16_matches_eager():
+    folded = _net(24)
+    x = _grids(4, 24, seed=9).float()
+    with torch.no_grad():
+        want = folded(x)
+    pred = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                         sparse_stem="gather")
+    got = pred(x.cuda().to(torch.uint8)).cpu()
+    dense = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True)(x.cuda()).cpu()
+    # bf16 rounding differs between the two paths; both stay as close to the float32 network.
+    assert (got - want).abs().max() <= 2 * (dense - want).abs().max() + 0.02
+
+
+def test_compiled_tail_after_the_gather_stem():
+    """compile_mode with a sparse stem compiles only the layers after it; same values."""
+    folded = _net(8)
+    x = _grids(2, 8, seed=3).float()
+    eager = FastPredictor(folded, sparse_stem="gather")
+    compiled = FastPredictor(folded, sparse_stem="gather", compile_mode="default")
+    assert compiled.forward is compiled.net and hasattr(compiled.net.tail, "_orig_mod")
+    torch.testing.assert_close(compiled(x), eager(x), rtol=1e-4, atol=1e-5)
