@@ -5,7 +5,8 @@
 #   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
 #   bash bench/gpu_suite.sh torch           # just the layer profile and the inference benchmark (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
-#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune, CPU voxelizer on 16 cores
+#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune, CPU voxelizer
+#                                           # and preprocessing (against the NumPy loader) on the machine's cores
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
 set -uo pipefail
 phase=$1
@@ -85,6 +86,9 @@ case "$phase" in
     step bench_train_compiled 240 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference --compiled
     step bench_compile "$(left 100)" python3 bench/bench_inference.py --out "$res" --only-compile
     step bench_voxelize_cpu 90 python3 bench/bench_voxelize_cpu.py --out "$res"
+    # Issue 6 item 4 on this machine's cores: the full set through `fastv2c preprocess` and the NumPy loader.
+    step bench_preprocess "$(left 5)" python3 bench/bench_preprocess.py --data /tmp/fastv2c-data/msra --out "$res" \
+      --work /tmp/fastv2c-prep
     ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac
