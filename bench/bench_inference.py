@@ -127,6 +127,7 @@ def main() -> int:
         steps.append(("+ sparse stem + CUDA graph", dict(fast, sparse_stem=True, cuda_graph=True)))
         # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.gather_stem).
         steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
+        steps.append(("+ gather trunk (torch)", dict(fast, sparse_stem="gather", stem_options={"trunk": True})))
     rows = []
     for batch in batches:
         inputs = real_inputs(batch, args.grid, 3, device)

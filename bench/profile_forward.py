@@ -124,6 +124,21 @@ def main() -> int:
                                                                               memory_format=torch.channels_last_3d)
                 with cudnn_autotune(True):
                     sparse_ms[f"gather tile {tile} {first}"] = time_ms(lambda: gs(xu))
+        # The gather trunk: first block + residual 16 -> 32 + pool against the same dense layers.
+        from fastv2c.gather_stem import GatherTrunk
+        prefix = torch.nn.Sequential(*list(net.features)[:9]).to(memory_format=torch.channels_last_3d)
+        with cudnn_autotune(True):
+            prefix_ms = time_ms(lambda: prefix(xd))
+            trunk_ms = {}
+            for res_tile in (1, 2):
+                tr = GatherTrunk(*convs, net.features[7], args.grid, tile=2, res_tile=res_tile).to(
+                    dev, dtype, memory_format=torch.channels_last_3d)
+                trunk_ms[f"gather trunk, res_tile {res_tile}"] = time_ms(lambda: tr(xu))
+        results["trunk"] = dict(dense_us_per_frame=prefix_ms / args.batch * 1e3,
+                                occupied_fraction=float((x0 != 0).float().mean()),
+                                sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in trunk_ms.items()})
+        print(f"== first block + residual + pool: dense {prefix_ms / args.batch * 1e3:.1f} us/frame; "
+              + "; ".join(f"{m} {v / args.batch * 1e3:.1f} us/frame" for m, v in trunk_ms.items()))
         occupied = float((x0 != 0).float().mean())
         results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
                                sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})

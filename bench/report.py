@@ -95,9 +95,12 @@ def render_evaluation(d: dict) -> str:
 def render_profile_forward(d: dict) -> str:
     """``profile_forward.py``: us/frame per layer (rows) and configuration (columns)."""
     res = {k: v for k, v in d["results"].items() if "layers" in v}
-    stem = d["results"].get("stem")
+    stem, trunk = d["results"].get("stem"), d["results"].get("trunk")
+    extra = "".join("\n\n" + render_stem(s, what) for s, what in
+                    ((stem, "The first block (conv-BN-ReLU x2, max-pool)"),
+                     (trunk, "The first block, the residual block 16 -> 32 and its max-pool")) if s)
     if not res:
-        return render_stem(stem) if stem else render_generic(d)
+        return extra.strip() or render_generic(d)
     cfgs = list(res)
     fast = min(cfgs, key=lambda c: res[c]["total_ms_per_frame"])
     rows = []
@@ -120,16 +123,18 @@ def render_profile_forward(d: dict) -> str:
             f"\n\nThe torch.profiler kernel table ({len(kern):,} characters) is omitted here; it is in the JSON."
             if kern else "")
     return head + "\n\n" + table(["layer", "out shape", *cfgs, "GMAC/frame", "TFLOP/s"],
-                                  rows) + tail + ("\n\n" + render_stem(stem) if stem else "")
+                                  rows) + tail + extra
 
 
-def render_stem(stem: dict) -> str:
-    """``profile_forward.py``'s first-block comparison: the dense 88^3 block against the sparse stem's launch shapes."""
+def render_stem(stem: dict, what: str) -> str:
+    """``profile_forward.py``'s comparison of dense layers against the sparse ways to compute them."""
+    if "error" in stem:
+        return f"{what}: failed ({stem['error']})."
     rows = [["dense (cuDNN, channels_last, bf16)", stem["dense_us_per_frame"], 1.0]]
-    rows += [[f"sparse stem, {mode}", us, stem["dense_us_per_frame"] / us] for mode, us in stem["sparse_us_per_frame"].items()]
-    return (f"The first block (conv-BN-ReLU x2, max-pool) alone, us per frame; "
-            f"{100 * stem['occupied_fraction']:.2f}% of input voxels occupied.\n\n" +
-            table(["first block", "us/frame", "speed-up over dense"], rows))
+    rows += [[f"sparse stem, {mode}" if "trunk" not in mode else mode, us, stem["dense_us_per_frame"] / us]
+             for mode, us in stem["sparse_us_per_frame"].items()]
+    return (f"{what} alone, us per frame; {100 * stem['occupied_fraction']:.2f}% of input voxels occupied.\n\n" +
+            table(["layers", "us/frame", "speed-up over dense"], rows))
 
 
 def render_e2e(d: dict) -> str:

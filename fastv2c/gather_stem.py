@@ -27,6 +27,56 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _near_mask(changed: torch.Tensor, reach: int) -> torch.Tensor:
+    """``(N, 1, S, S, S)`` float: 1 within ``reach`` positions (Chebyshev) of a True in ``changed`` (N, S, S, S)."""
+    m = changed.unsqueeze(1).to(torch.float16 if changed.is_cuda else torch.float32)
+    return F.max_pool3d(m, 2 * reach + 1, 1, reach) if reach else m
+
+
+def _tiles_of(near: torch.Tensor, tile: int) -> torch.Tensor:
+    """``(B, 4)`` ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near`` (N, 1, S, S, S) holding a 1."""
+    return (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
+
+
+def _gather(padded: torch.Tensor, idx: torch.Tensor, side: int, step: int) -> torch.Tensor:
+    """Cubes of ``side`` at ``step * (tz, ty, tx)`` of ``padded`` (N, S, S, S[, C]) -> (B, [C,] side, side, side)."""
+    windows = padded.unfold(1, side, step).unfold(2, side, step).unfold(3, side, step)
+    return windows[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]
+
+
+def _scatter(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor, tile: int) -> None:
+    """Write ``values`` (B, C, t, t, t) over the tiles ``idx`` of ``out`` (N, S, S, S, C), in place."""
+    n, s, c = out.shape[0], out.shape[1], out.shape[-1]
+    nt = s // tile
+    tiled = out.view(n, nt, tile, nt, tile, nt, tile, c).permute(0, 1, 3, 5, 2, 4, 6, 7)
+    tiled[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]] = values.permute(0, 2, 3, 4, 1).to(out.dtype)
+
+
+def _edge_mask(idx: torch.Tensor, tile: int, tiles: int, dtype: torch.dtype) -> torch.Tensor:
+    """``(B, 2t+2, 2t+2, 2t+2)``: 0 where the first conv output of a tile's patch lies outside the grid.
+
+    Output j of tile k along an axis is position ``2 t k - 1 + j``: outside for j = 0 of the first
+    tile and j = 2t+1 of the last (there the dense next conv reads its zero padding).
+    """
+    axes = []
+    for a in (1, 2, 3):
+        m = torch.ones((idx.shape[0], 2 * tile + 2), dtype=dtype, device=idx.device)
+        m[:, 0] = (idx[:, a] != 0).to(dtype)
+        m[:, -1] = (idx[:, a] != tiles - 1).to(dtype)
+        axes.append(m)
+    mz, my, mx = axes
+    return mz[:, :, None, None] * my[:, None, :, None] * mx[:, None, None, :]
+
+
+def _classes(size: int, low: int, small: int) -> torch.Tensor:
+    """Index into a ``small``-sized background of each of ``size`` positions: the ``low`` positions at
+    either face keep their own index (face effects reach them), every other one the first inner one."""
+    kind = torch.full((size,), low, dtype=torch.long)
+    kind[:low] = torch.arange(low)
+    kind[size - low:] = torch.arange(small - low, small)
+    return kind
+
+
 class GatherStem(nn.Module):
     """The first block on gathered tiles: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
 
@@ -70,44 +120,47 @@ class GatherStem(nn.Module):
         """
         c1, c2 = copy.deepcopy(self.conv1).double().cpu(), copy.deepcopy(self.conv2).double().cpu()
         small = F.max_pool3d(torch.relu(c2(torch.relu(c1(torch.zeros(1, 1, 6, 6, 6, dtype=torch.float64))))), 2)
-        h = self.grid // 2
-        kind = torch.ones(h, dtype=torch.long)
-        kind[0], kind[-1] = 0, 2
+        kind = _classes(self.grid // 2, 1, 3)
         full = small[0][:, kind][:, :, kind][:, :, :, kind]  # (16, h, h, h)
         return full.permute(1, 2, 3, 0).unsqueeze(0).contiguous()
 
+    def near(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, 1, G/2, G/2, G/2)`` float: 1 at pooled outputs with an occupied voxel within reach
+        (everywhere else the output is the background)."""
+        n, h = x.shape[0], self.grid // 2
+        occupied = (x.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)  # pooled (N, h, h, h)
+        return _near_mask(occupied, 1)  # a pooled output sees input voxels up to two away: pooled distance 1
+
     def listed_tiles(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, 4)`` int64 ``(n, tz, ty, tx)`` of the tiles with an occupied voxel within reach."""
-        n, g, h, t = x.shape[0], self.grid, self.grid // 2, self.tile
-        occupied = (x.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)  # pooled (N, h, h, h)
-        # A pooled output sees input voxels up to two away: pooled neighbours at distance 1.
-        near = F.max_pool3d(occupied.unsqueeze(1).to(torch.float16 if x.is_cuda else torch.float32), 3, 1, 1)
-        tiles = F.max_pool3d(near, t, t)[:, 0] if t > 1 else near[:, 0]
-        return tiles.nonzero()
+        return _tiles_of(self.near(self._frames(x)), self.tile)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        g, h, t = self.grid, self.grid // 2, self.tile
+    def _frames(self, x: torch.Tensor) -> torch.Tensor:
+        g = self.grid
         if x.dim() == 5 and x.shape[1] == 1:
             x = x[:, 0]
         if x.dim() != 4 or tuple(x.shape[1:]) != (g, g, g):
             raise ValueError(f"x must have shape (N, 1, {g}, {g}, {g}) or (N, {g}, {g}, {g}), got {tuple(x.shape)}")
-        w = self.conv1.weight
-        n = x.shape[0]
-        out = self.background.to(w.dtype).expand(n, h, h, h, 16).contiguous()  # (N, h, h, h, 16)
-        idx = self.listed_tiles(x) if n else x.new_zeros((0, 4), dtype=torch.long)
+        return x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_with_near(x)[0]
+
+    def forward_with_near(self, x: torch.Tensor):
+        """``(output (N, 16, h, h, h) channels_last_3d, near (N, 1, h, h, h))``, see :meth:`near`."""
+        x = self._frames(x)
+        h, n = self.grid // 2, x.shape[0]
+        out = self.background.to(self.conv1.weight.dtype).expand(n, h, h, h, 16).contiguous()  # (N, h, h, h, 16)
+        near = self.near(x)
+        idx = _tiles_of(near, self.tile)
         if idx.shape[0]:
-            values = self._tiles(x, idx)  # (B, 16, t, t, t)
-            nt = h // t
-            tiled = out.view(n, nt, t, nt, t, nt, t, 16).permute(0, 1, 3, 5, 2, 4, 6, 7)
-            tiled[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]] = values.permute(0, 2, 3, 4, 1).to(out.dtype)
-        return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
+            _scatter(out, idx, self._tiles(x, idx), self.tile)
+        return out.permute(0, 4, 1, 2, 3), near  # (N, 16, h, h, h), channels_last_3d strides
 
     def _tiles(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        g, t = self.grid, self.tile
+        t = self.tile
         side = 2 * t + 4  # input voxels a patch needs: the tile's 2t plus two either side
-        padded = F.pad(x, (2, 2, 2, 2, 2, 2))
-        windows = padded.unfold(1, side, 2 * t).unfold(2, side, 2 * t).unfold(3, side, 2 * t)
-        patches = windows[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]  # (B, side, side, side)
+        patches = _gather(F.pad(x, (2, 2, 2, 2, 2, 2)), idx, side, 2 * t)  # (B, side, side, side)
         c1, c2 = self.conv1, self.conv2
         p1 = side - 2
         if self.first == "matmul":
@@ -117,22 +170,94 @@ class GatherStem(nn.Module):
             y1 = torch.addmm(c1.bias, cols.reshape(-1, 27), c1.weight.reshape(16, 27).t()).view(-1, p1, p1, p1, 16)
         else:
             y1 = F.conv3d(patches.unsqueeze(1).to(c1.weight.dtype), c1.weight, c1.bias).permute(0, 2, 3, 4, 1)
-        y1 = torch.relu(y1) * self._inside_mask(idx, y1.dtype)  # (B, p1, p1, p1, 16)
+        y1 = torch.relu(y1) * _edge_mask(idx, t, self.grid // (2 * t), y1.dtype).unsqueeze(-1)  # (B, p1^3, 16)
         y2 = torch.relu(F.conv3d(y1.permute(0, 4, 1, 2, 3), c2.weight, c2.bias))  # (B, 16, 2t, 2t, 2t)
         return F.max_pool3d(y2, 2)
 
-    def _inside_mask(self, idx: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        """``(B, 2t+2, 2t+2, 2t+2, 1)``: 0 where a first-layer output of the patch lies outside the grid.
 
-        Output j of tile k along an axis is voxel ``2 t k - 1 + j``: outside for j = 0 of the first
-        tile and j = 2t+1 of the last (there the dense conv2 reads its zero padding).
+class GatherTrunk(nn.Module):
+    """The first block, the residual block 16 -> 32 and its max-pool, each on the tiles near the hand:
+    ``(N, 1, G, G, G)`` occupancy -> ``(N, 32, G/4, G/4, G/4)`` (features[:9] of a folded FastV2CNet).
+
+    The first block runs as :class:`GatherStem`; its output (background plus the computed tiles) is
+    the residual block's input, which is gathered again for the ``res_tile``-sided output tiles
+    (at G/4) within reach of a changed stem output (two 3x3x3 convs: two positions at G/2). Each
+    patch runs conv-ReLU-conv plus the 1x1 skip without padding (zeroing the first conv's outputs
+    outside the grid), ReLU, max-pool. Elsewhere the output is the background of the whole
+    prefix on an empty grid.
+
+    Args:
+        conv1, conv2: the folded first block's convolutions.
+        residual: the folded :class:`fastv2c.model.Residual3d` (16 -> 32).
+        grid: the input side G (a multiple of 8).
+        tile, first: the stem's (see :class:`GatherStem`).
+        res_tile: output positions (at G/4) per residual tile side; must divide G/4.
+    """
+
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, residual: nn.Module, grid: int, tile: int = 2,
+                 first: str = "conv", res_tile: int = 2):
+        super().__init__()
+        self.stem = GatherStem(conv1, conv2, grid, tile=tile, first=first)
+        res_tile = int(res_tile)
+        if res_tile < 1 or (grid // 4) % res_tile:
+            raise ValueError(f"res_tile must be a positive divisor of grid / 4 = {grid // 4}, got {res_tile}")
+        self.grid, self.res_tile = int(grid), res_tile
+        self.conv_a, self.conv_b, self.skip = _residual_convs(residual)
+        for p in self.parameters():
+            p.requires_grad_(False)
+        self.register_buffer("background", self._background(), persistent=False)
+
+    @torch.no_grad()
+    def _background(self) -> torch.Tensor:
+        """``(1, G/4, G/4, G/4, 32)`` float64: the prefix's output on an empty grid.
+
+        Along each axis, face effects reach the two outputs (at G/4) nearest each face; every other
+        output is alike. So the prefix on an empty 24^3 grid (6 outputs an axis: two low, two
+        inner, two high) holds every value (small grids are computed at their own size).
         """
-        t, last = self.tile, self.grid // (2 * self.tile) - 1
-        axes = []
-        for a in (1, 2, 3):
-            m = torch.ones((idx.shape[0], 2 * t + 2), dtype=dtype, device=idx.device)
-            m[:, 0] = (idx[:, a] != 0).to(dtype)
-            m[:, -1] = (idx[:, a] != last).to(dtype)
-            axes.append(m)
-        mz, my, mx = axes
-        return (mz[:, :, None, None] * my[:, None, :, None] * mx[:, None, None, :]).unsqueeze(-1)
+        side = self.grid if self.grid <= 24 else 24
+        x = torch.zeros(1, 1, side, side, side, dtype=torch.float64)
+        c1, c2, ca, cb, cs = (copy.deepcopy(c).double().cpu() for c in
+                              (self.stem.conv1, self.stem.conv2, self.conv_a, self.conv_b, self.skip))
+        y = F.max_pool3d(torch.relu(c2(torch.relu(c1(x)))), 2)
+        small = F.max_pool3d(torch.relu(cb(torch.relu(ca(y))) + cs(y)), 2)[0]  # (32, s, s, s)
+        kind = _classes(self.grid // 4, 2, side // 4) if self.grid > 24 else torch.arange(self.grid // 4)
+        full = small[:, kind][:, :, kind][:, :, :, kind]
+        return full.permute(1, 2, 3, 0).unsqueeze(0).contiguous()
+
+    def listed_tiles(self, near: torch.Tensor) -> torch.Tensor:
+        """Residual output tiles within reach of a changed stem output (``near`` from the stem)."""
+        return _tiles_of(_near_mask(near[:, 0] > 0, 2), 2 * self.res_tile)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        s1, near = self.stem.forward_with_near(x)
+        q, t, n = self.grid // 4, self.res_tile, s1.shape[0]
+        out = self.background.to(self.conv_a.weight.dtype).expand(n, q, q, q, 32).contiguous()  # (N, q, q, q, 32)
+        idx = self.listed_tiles(near)
+        if idx.shape[0]:
+            _scatter(out, idx, self._tiles(s1, idx), t)
+        return out.permute(0, 4, 1, 2, 3)  # (N, 32, q, q, q), channels_last_3d strides
+
+    def _tiles(self, s1: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        t = self.res_tile
+        side = 2 * t + 4  # stem outputs a tile needs: its 2t (pooled to t) plus two either side
+        padded = F.pad(s1.permute(0, 2, 3, 4, 1), (0, 0, 2, 2, 2, 2, 2, 2))  # (N, h+4, h+4, h+4, 16), zero outside
+        patches = _gather(padded, idx, side, 2 * t).contiguous(memory_format=torch.channels_last_3d)  # (B, 16, side^3)
+        a = torch.relu(F.conv3d(patches, self.conv_a.weight, self.conv_a.bias))  # (B, 32, 2t+2, ...)
+        a = a * _edge_mask(idx, t, self.grid // (4 * t), a.dtype).unsqueeze(1)
+        b = F.conv3d(a, self.conv_b.weight, self.conv_b.bias)  # (B, 32, 2t, 2t, 2t)
+        s = F.conv3d(patches[:, :, 2:-2, 2:-2, 2:-2], self.skip.weight, self.skip.bias)
+        return F.max_pool3d(torch.relu(b + s), 2)  # (B, 32, t, t, t)
+
+
+def _residual_convs(residual: nn.Module):
+    """``(conv_a, conv_b, skip)`` of a folded Residual3d (16 -> 32), checked."""
+    body = [m for m in residual.body if not isinstance(m, nn.Identity)]
+    skip = [m for m in residual.skip if not isinstance(m, nn.Identity)]
+    if [type(m) for m in body] != [nn.Conv3d, nn.ReLU, nn.Conv3d] or [type(m) for m in skip] != [nn.Conv3d]:
+        raise ValueError("GatherTrunk needs a Residual3d with BatchNorm folded (fastv2c.inference.fold_batchnorm)")
+    conv_a, _, conv_b = body
+    for c, k in ((conv_a, 3), (conv_b, 3), (skip[0], 1)):
+        if c.kernel_size != (k, k, k) or c.stride != (1, 1, 1) or c.bias is None:
+            raise ValueError("GatherTrunk expects the residual block's 3x3x3 convs and 1x1x1 skip, stride 1, with bias")
+    return copy.deepcopy(conv_a), copy.deepcopy(conv_b), copy.deepcopy(skip[0])

@@ -163,7 +163,9 @@ class SparseStemNet(nn.Module):
         stem: ``"warp"`` (:class:`SparseStem`, Warp kernels, float32, capturable in a CUDA graph) or
             ``"gather"`` (:class:`fastv2c.gather_stem.GatherStem`, plain torch convs on gathered
             patches in the network's dtype; one host synchronisation, so no CUDA graph).
-        **stem_options: ``mode`` for the Warp stem; ``tile`` and ``first`` for the gather stem.
+        **stem_options: ``mode`` for the Warp stem; ``tile`` and ``first`` for the gather stem, and
+            ``trunk=True`` (with ``res_tile``) to gather the residual block 16 -> 32 and its pool too
+            (:class:`fastv2c.gather_stem.GatherTrunk`).
 
     ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` uint8 or float occupancy (values other than 0 count
     as their value, as in the dense conv) -> ``(N, F, 3)`` in the dtype of the network's weights.
@@ -177,12 +179,19 @@ class SparseStemNet(nn.Module):
         c1, c2 = _conv_relu_pairs(folded.features)
         self.grid, self.joints, self.head_kind = folded.grid, folded.joints, folded.head_kind
         self.stem_kind = stem
-        if stem == "gather":
+        start = 7  # the tail: the layers after the first block's max-pool
+        if stem == "gather" and stem_options.pop("trunk", False):
+            from .gather_stem import GatherTrunk
+            pool = folded.features[8]
+            if not isinstance(pool, nn.MaxPool3d) or pool.kernel_size not in (2, (2, 2, 2)):
+                raise ValueError("trunk=True expects the residual block to be followed by a 2x2x2 max-pool")
+            self.stem, start = GatherTrunk(c1, c2, folded.features[7], folded.grid, **stem_options), 9
+        elif stem == "gather":
             from .gather_stem import GatherStem
             self.stem = GatherStem(c1, c2, folded.grid, **stem_options)
         else:
             self.stem = SparseStem(c1, c2, folded.grid, **stem_options)
-        self.tail = nn.Sequential(*list(folded.features)[7:])
+        self.tail = nn.Sequential(*list(folded.features)[start:])
         self.head = folded.head
         if folded.head is None:
             self.register_buffer("coords", folded.coords, persistent=False)

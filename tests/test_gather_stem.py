@@ -12,7 +12,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fastv2c.gather_stem import GatherStem
+from fastv2c.gather_stem import GatherStem, GatherTrunk
 from fastv2c.inference import FastPredictor, fold_batchnorm
 from fastv2c.model import FastV2CNet
 from fastv2c.sparse_stem import SparseStemNet, _conv_relu_pairs
@@ -74,6 +74,32 @@ def test_hypothesis_random_grids(seed, density, tile, value):
         got = GatherStem(c1, c2, 16, tile=tile).double()(x)
         want = _dense_block(folded)(x)
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("grid,res_tile", [(8, 1), (16, 2), (24, 1), (24, 3), (40, 1), (40, 2)])
+def test_trunk_matches_the_dense_prefix_in_float64(grid, res_tile):
+    # grid 40: ten outputs an axis at G/4, so the background comes from the 24^3 face classes.
+    folded = _net(grid).double()
+    c1, c2 = _conv_relu_pairs(folded.features)
+    x = _grids(4, grid, seed=grid + res_tile)
+    trunk = GatherTrunk(c1, c2, folded.features[7], grid, tile=2, res_tile=res_tile).double()
+    with torch.no_grad():
+        got, want = trunk(x), torch.nn.Sequential(*list(folded.features)[:9])(x)
+    assert got.shape == want.shape == (4, 32, grid // 4, grid // 4, grid // 4)
+    torch.testing.assert_close(got, want, rtol=1e-11, atol=1e-11)
+    with pytest.raises(ValueError, match="res_tile"):
+        GatherTrunk(c1, c2, folded.features[7], grid, res_tile=grid)
+
+
+def test_predictor_with_gather_trunk_matches_the_folded_network():
+    folded = _net(24, head="integral")
+    x = _grids(3, 24, seed=2).float()
+    with torch.no_grad():
+        exact = copy.deepcopy(folded).double()(x.double()).float()
+    pred = FastPredictor(folded, sparse_stem="gather", channels_last=True, stem_options={"trunk": True})
+    assert isinstance(pred.net.stem, GatherTrunk) and len(pred.net.tail) == len(folded.features) - 9
+    dense = FastPredictor(folded, channels_last=True)(x)
+    assert (pred(x) - exact).abs().max() <= 4 * (dense - exact).abs().max() + 1e-5
 
 
 def test_only_tiles_near_the_hand_are_listed():
