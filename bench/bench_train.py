@@ -221,6 +221,16 @@ def main(argv=None) -> int:
         rows["premade_compiled"]["wall_s_incl_compile"] = time.perf_counter() - t0
         print(f"  {'premade_compiled':13s} {rows['premade_compiled']['frames_per_s']:9.1f} frames/s  "
               f"{rows['premade_compiled']['ms_per_step']:8.1f} ms/step", flush=True)
+        # The real data path into the compiled step (what `fastv2c train --fast` runs).
+        rows["pipeline_compiled"] = time_loader_steps(trainer, args.warmup, args.steps)
+        print(f"  {'pipeline_compiled':13s} {rows['pipeline_compiled']['frames_per_s']:9.1f} frames/s  "
+              f"{rows['pipeline_compiled']['ms_per_step']:8.1f} ms/step", flush=True)
+        del trainer
+        trainer = trainer_for(args, store, Path(runs) / "compiled_sparse", "step", amp, on_cuda, compile=True,
+                              sparse_input=True)
+        rows["premade_compiled_sparse_input"] = time_premade_steps(trainer, max(args.warmup, 3), args.steps)
+        print(f"  {'premade_compiled_sparse_input':13s} {rows['premade_compiled_sparse_input']['frames_per_s']:9.1f} "
+              f"frames/s  {rows['premade_compiled_sparse_input']['ms_per_step']:8.1f} ms/step", flush=True)
         del trainer
     ratios = {"pipeline_over_premade": rows["pipeline"]["frames_per_s"] / rows["premade"]["frames_per_s"],
               "cpu_voxels_over_premade": rows["cpu_voxels"]["frames_per_s"] / rows["premade"]["frames_per_s"],
@@ -229,6 +239,10 @@ def main(argv=None) -> int:
                                                    / rows["premade"]["frames_per_s"])
     if "premade_compiled" in rows:
         ratios["premade_compiled_over_premade"] = rows["premade_compiled"]["frames_per_s"] / rows["premade"]["frames_per_s"]
+        ratios["pipeline_compiled_over_premade_compiled"] = (rows["pipeline_compiled"]["frames_per_s"]
+                                                             / rows["premade_compiled"]["frames_per_s"])
+        ratios["premade_compiled_sparse_input_over_premade"] = (rows["premade_compiled_sparse_input"]["frames_per_s"]
+                                                                / rows["premade"]["frames_per_s"])
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")
     inference = []
