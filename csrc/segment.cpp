@@ -23,16 +23,29 @@ inline float depth_of_key(std::int32_t key, float) {
 }
 inline std::uint16_t depth_of_key(std::int32_t key, std::uint16_t) { return static_cast<std::uint16_t>(key); }
 
-// The largest D that is <= limit, so `v <= depth_limit(limit)` is exactly `double(v) <= limit`
-// (compared in D, the mask loop vectorises).
-inline float depth_limit(double limit, float) {
-  float f = static_cast<float>(limit);
+// The key of the largest D <= limit, so `depth_key(v) <= key_limit(limit)` is exactly
+// `0 < double(v) <= limit` for a valid v. Comparing keys (not floats) keeps the mask consistent
+// with the integer min that found d0, also where the FPU treats subnormals as zero (DAZ).
+inline std::int32_t key_limit(double limit, float) {
+  const double top = std::numeric_limits<float>::max();
+  float f = static_cast<float>(limit < top ? limit : top);  // (the cast of a larger double is undefined)
   if (static_cast<double>(f) > limit) f = std::nextafter(f, -std::numeric_limits<float>::infinity());
-  return f;
+  std::int32_t bits;
+  std::memcpy(&bits, &f, sizeof bits);
+  return bits;
 }
-inline std::uint16_t depth_limit(double limit, std::uint16_t) {
-  return limit >= 65535.0 ? std::uint16_t(65535) : static_cast<std::uint16_t>(std::floor(limit));
+inline std::int32_t key_limit(double limit, std::uint16_t) {
+  return limit >= 65535.0 ? 65535 : static_cast<std::int32_t>(std::floor(limit));
 }
+
+// A valid depth's key: its bits for a float (positive floats order like their bit patterns),
+// its value for a uint16; 0 and -0.0 map to values <= 0.
+inline std::int32_t depth_key(float v) {
+  std::int32_t bits;
+  std::memcpy(&bits, &v, sizeof bits);
+  return bits;
+}
+inline std::int32_t depth_key(std::uint16_t v) { return v; }
 
 // Sets key to the least positive depth (as a key) and says whether any depth is invalid (NaN, inf,
 // negative).
@@ -109,9 +122,12 @@ Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width,
   }
   const D d0 = depth_of_key(key, D{});
   // d0 is the least positive depth, so every positive depth is >= d0: the mask is 0 < d <= d0 + C.
-  const D limit = depth_limit(static_cast<double>(d0) + cube_mm, D{});
+  const std::int32_t limit = key_limit(static_cast<double>(d0) + cube_mm, D{});
   std::vector<std::uint8_t> mask(static_cast<std::size_t>(size));
-  for (std::int64_t i = 0; i < size; ++i) mask[i] = (image[i] > D(0)) & (image[i] <= limit);
+  for (std::int64_t i = 0; i < size; ++i) {
+    const std::int32_t k = depth_key(image[i]);
+    mask[i] = (k > 0) & (k <= limit);
+  }
 
   // 8-connected components over runs of masked pixels (runs are few: tens a row at most).
   // Runs are made in raster order and a union keeps the smaller index as the root, so each root
@@ -146,7 +162,10 @@ Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width,
   std::int64_t best = -1, best_count = 0;
   for (std::size_t i = 0; i < runs.size(); ++i)
     if (count[i] > best_count) best_count = count[i], best = static_cast<std::int64_t>(i);
-  // (best >= 0: d0 itself is masked.)
+  if (best < 0) {  // cannot happen (d0's own pixel is masked); a guard against a silent garbage box
+    seg.empty = true;
+    return seg;
+  }
   Box box{width, height, -1, -1};
   for (std::size_t i = 0; i < runs.size(); ++i) {
     if (runs[i].parent != best) continue;

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import torch
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -390,6 +391,20 @@ def test_segmentation_tie_uses_first_pixel_not_last():
     crop, box = _cpp.segment_hand(img, 200.0)
     assert box.tolist() == [0, 0, 1, 8]
     assert box.tolist() == reference.segment_hand(img, 200.0)[1].tolist()
+
+
+def test_segmentation_consistent_when_subnormals_flush_to_zero():
+    # The nearest depth and the band both come from integer keys: with denormals-are-zero on (a
+    # process-wide FPU mode some libraries set) the box stays the one found in the default mode.
+    img = np.array([[1e-40, 0, 500, 510]], np.float32)
+    want = _cpp.segment_hand(img, 200.0)[1].tolist()
+    assert want == reference.segment_hand(img, 200.0)[1].tolist() == [0, 0, 1, 1]
+    if not torch.set_flush_denormal(True):
+        pytest.skip("this CPU cannot flush denormals")
+    try:
+        assert _cpp.segment_hand(img, 200.0)[1].tolist() == want
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def test_segmentation_full_image_and_batch():
