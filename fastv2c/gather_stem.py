@@ -34,8 +34,19 @@ def _near_mask(changed: torch.Tensor, reach: int) -> torch.Tensor:
 
 
 def _tiles_of(near: torch.Tensor, tile: int) -> torch.Tensor:
-    """``(B, 4)`` ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near`` (N, 1, S, S, S) holding a 1."""
-    return (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
+    """``(B', 4)`` ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near`` (N, 1, S, S, S) holding a 1.
+
+    B' is the count rounded up to one of four sizes an octave (the first tile repeated): the convs
+    then see few distinct batch sizes, so cuDNN plans (and ``cudnn.benchmark`` searches) are reused
+    instead of made for every frame. A repeated tile is computed and written twice, identically.
+    """
+    idx = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
+    b = idx.shape[0]
+    if b <= 16:
+        return idx
+    step = 1 << max(0, b.bit_length() - 3)  # a quarter of the octave [2^k, 2^(k+1))
+    padded = -(-b // step) * step
+    return torch.cat([idx, idx[:1].expand(padded - b, 4)]) if padded > b else idx
 
 
 def _gather(padded: torch.Tensor, idx: torch.Tensor, side: int, step: int) -> torch.Tensor:
@@ -44,12 +55,13 @@ def _gather(padded: torch.Tensor, idx: torch.Tensor, side: int, step: int) -> to
     return windows[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]
 
 
-def _scatter(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor, tile: int) -> None:
-    """Write ``values`` (B, C, t, t, t) over the tiles ``idx`` of ``out`` (N, S, S, S, C), in place."""
-    n, s, c = out.shape[0], out.shape[1], out.shape[-1]
-    nt = s // tile
-    tiled = out.view(n, nt, tile, nt, tile, nt, tile, c).permute(0, 1, 3, 5, 2, 4, 6, 7)
-    tiled[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]] = values.permute(0, 2, 3, 4, 1).to(out.dtype)
+def _scatter(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor, tile: int, offset: int = 0) -> None:
+    """Write ``values`` (B, C, t, t, t) over the tiles ``idx`` of ``out`` (N, S, S, S, C), in place,
+    tile k along an axis starting at position ``offset + t k`` (any strides: indices, not views)."""
+    r = torch.arange(tile, device=idx.device)
+    z, y, x = (offset + idx[:, a, None] * tile + r for a in (1, 2, 3))  # (B, t) each
+    out[idx[:, 0, None, None, None], z[:, :, None, None], y[:, None, :, None], x[:, None, None, :]] = \
+        values.permute(0, 2, 3, 4, 1).to(out.dtype)
 
 
 def _edge_mask(idx: torch.Tensor, tile: int, tiles: int, dtype: torch.dtype) -> torch.Tensor:
@@ -144,18 +156,27 @@ class GatherStem(nn.Module):
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.forward_with_near(x)[0]
+        out, _ = self.forward_with_near(x)
+        return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
 
-    def forward_with_near(self, x: torch.Tensor):
-        """``(output (N, 16, h, h, h) channels_last_3d, near (N, 1, h, h, h))``, see :meth:`near`."""
+    def forward_with_near(self, x: torch.Tensor, halo: int = 0):
+        """``(output, near)``: the output ``(N, h + 2 halo, ..., 16)`` (channels last, zero in the
+        ``halo`` positions around the grid, so a next gather needs no padded copy) and :meth:`near`."""
         x = self._frames(x)
         h, n = self.grid // 2, x.shape[0]
-        out = self.background.to(self.conv1.weight.dtype).expand(n, h, h, h, 16).contiguous()  # (N, h, h, h, 16)
+        s = h + 2 * halo
+        out = torch.empty((n, s, s, s, 16), dtype=self.conv1.weight.dtype, device=x.device)  # always a fresh tensor
+        if halo:
+            for a in (1, 2, 3):
+                out.narrow(a, 0, halo).zero_()
+                out.narrow(a, s - halo, halo).zero_()
+        inner = out[:, halo:s - halo, halo:s - halo, halo:s - halo] if halo else out
+        inner.copy_(self.background.expand(n, h, h, h, 16))
         near = self.near(x)
         idx = _tiles_of(near, self.tile)
         if idx.shape[0]:
-            _scatter(out, idx, self._tiles(x, idx), self.tile)
-        return out.permute(0, 4, 1, 2, 3), near  # (N, 16, h, h, h), channels_last_3d strides
+            _scatter(out, idx, self._tiles(x, idx), self.tile, offset=halo)
+        return out, near
 
     def _tiles(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         t = self.tile
@@ -230,19 +251,19 @@ class GatherTrunk(nn.Module):
         return _tiles_of(_near_mask(near[:, 0] > 0, 2), 2 * self.res_tile)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        s1, near = self.stem.forward_with_near(x)
-        q, t, n = self.grid // 4, self.res_tile, s1.shape[0]
-        out = self.background.to(self.conv_a.weight.dtype).expand(n, q, q, q, 32).contiguous()  # (N, q, q, q, 32)
+        s1, near = self.stem.forward_with_near(x, halo=2)  # (N, h+4, h+4, h+4, 16), zero outside the grid
+        q, n = self.grid // 4, s1.shape[0]
+        out = torch.empty((n, q, q, q, 32), dtype=self.conv_a.weight.dtype, device=s1.device)
+        out.copy_(self.background.expand(n, q, q, q, 32))
         idx = self.listed_tiles(near)
         if idx.shape[0]:
-            _scatter(out, idx, self._tiles(s1, idx), t)
+            _scatter(out, idx, self._tiles(s1, idx), self.res_tile)
         return out.permute(0, 4, 1, 2, 3)  # (N, 32, q, q, q), channels_last_3d strides
 
     def _tiles(self, s1: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         t = self.res_tile
         side = 2 * t + 4  # stem outputs a tile needs: its 2t (pooled to t) plus two either side
-        padded = F.pad(s1.permute(0, 2, 3, 4, 1), (0, 0, 2, 2, 2, 2, 2, 2))  # (N, h+4, h+4, h+4, 16), zero outside
-        patches = _gather(padded, idx, side, 2 * t).contiguous(memory_format=torch.channels_last_3d)  # (B, 16, side^3)
+        patches = _gather(s1, idx, side, 2 * t).contiguous(memory_format=torch.channels_last_3d)  # (B, 16, side^3)
         a = torch.relu(F.conv3d(patches, self.conv_a.weight, self.conv_a.bias))  # (B, 32, 2t+2, ...)
         a = a * _edge_mask(idx, t, self.grid // (4 * t), a.dtype).unsqueeze(1)
         b = F.conv3d(a, self.conv_b.weight, self.conv_b.bias)  # (B, 32, 2t, 2t, 2t)

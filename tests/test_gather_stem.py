@@ -110,7 +110,42 @@ def test_only_tiles_near_the_hand_are_listed():
     stem = GatherStem(c1, c2, 16, tile=2)
     idx = stem.listed_tiles(x)
     assert sorted(map(tuple, idx.tolist())) == [(1, z, y, xx) for z in (1, 2) for y in (1, 2) for xx in (1, 2)]
-    assert GatherStem(c1, c2, 16, tile=1).listed_tiles(x).shape[0] == 27
+    listed = GatherStem(c1, c2, 16, tile=1).listed_tiles(x)
+    assert len(set(map(tuple, listed.tolist()))) == 27 and listed.shape[0] == 28  # 27 rounded up to a bucket
+    assert (listed[27] == listed[0]).all()  # the padding repeats the first tile
+
+
+def test_batch_sizes_of_the_convs_come_in_few_buckets():
+    from fastv2c.gather_stem import _tiles_of
+    sizes = set()
+    for b in range(1, 3000):
+        near = torch.zeros(1, 1, 64, 64, 64)
+        near.view(-1)[:b] = 1
+        got = _tiles_of(near, 1)
+        assert len(set(map(tuple, got.tolist()))) == b and b <= got.shape[0] <= max(16, 1.25 * b)
+        sizes.add(got.shape[0])
+    assert len(sizes) < 16 + 4 * 8  # up to 16 exact sizes, then four an octave
+
+
+@pytest.mark.parametrize("options", [{}, {"trunk": True}])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_single_frames_one_after_another(options, channels_last):
+    """Batch 1 must not write into the stored background (an output once aliased it)."""
+    folded = _net(16)
+    x = _grids(3, 16, seed=4).float()
+    pred = FastPredictor(folded, sparse_stem="gather", channels_last=channels_last, stem_options=options)
+    dense = FastPredictor(folded, channels_last=channels_last)
+    with torch.no_grad():
+        exact = copy.deepcopy(folded).double()(x.double()).float()
+    bound = 4 * (dense(x) - exact).abs().max() + 1e-5  # float32 rounding of the dense path
+
+    def close(got, i):
+        return (got - exact[i:i + 1]).abs().max() <= bound
+
+    first = pred(x[1:2])
+    for i in (2, 0, 1):
+        assert close(pred(x[i:i + 1]), i)
+    assert close(first, 1)  # the first result was not changed by the later calls
 
 
 def test_empty_batch_and_empty_frames_give_the_background():
