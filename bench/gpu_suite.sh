@@ -3,7 +3,7 @@
 # Run from the repo root after `bash .device/install.sh stash` (see ../shared/device/README.md):
 #   bash bench/gpu_suite.sh train-integral  # (with the stash call) full synthetic set, fold-3 refs, integral head, eval
 #   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
-#   bash bench/gpu_suite.sh torch           # just the layer profile and the inference benchmark (no Warp, no C++)
+#   bash bench/gpu_suite.sh torch           # gather-stem tests, layer profile, inference incl. compile (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune, CPU voxelizer
 #                                           # and preprocessing (against the NumPy loader) on the machine's cores
@@ -40,8 +40,12 @@ call_start=${CALL_START:-$t0}
 left() { echo $(( ${CALL_BUDGET:-585} - ($(date +%s) - call_start) - ${1:-0} )); }
 case "$phase" in
   torch)
+    # Needs neither Warp nor the C++ core (the Warp stem rows fail and are recorded as such), so it
+    # can share a fresh machine's stash call: the gather stem and trunk timed, eager and compiled.
+    step tests_gather 60 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_stem.py
     step profile_forward 100 python3 bench/profile_forward.py --out "$res"
-    step bench_inference "$(left 5)" python3 bench/bench_inference.py --out "$res" --no-compile
+    step bench_inference 200 python3 bench/bench_inference.py --out "$res" --no-compile --repeats 20
+    step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
     ;;
   train-integral)
     # C++ voxelization in the loader (the Warp kernels are tested on CUDA in the bench phase).

@@ -102,52 +102,59 @@ def main() -> int:
                     print(f"  {r['layer']:32s} {str(r['out_shape']):20s} {r['ms_per_frame'] * 1e3:8.1f} us/frame"
                           f"  {r['gmac_per_frame']:6.3f} GMAC  {tf:6.1f} TFLOP/s")
                 rows.append(key)
-    # The sparse stem (fastv2c.sparse_stem) against the dense first block it replaces.
+    # The sparse stems against the dense layers they replace; each way timed on its own, so one
+    # failing (the Warp stem where Warp is missing) keeps the others' figures.
     net = net.to(memory_format=torch.channels_last_3d)
-    try:
+    convs = [m for m in list(net.features)[:7] if isinstance(m, torch.nn.Conv3d)]
+    xd = x0.contiguous(memory_format=torch.channels_last_3d)
+    xu = (x0 != 0).to(torch.uint8).contiguous()
+    occupied = float((x0 != 0).float().mean())
+
+    def attempt(table: dict, name: str, make):
+        try:
+            fn = make()
+            with cudnn_autotune(True):
+                table[name] = time_ms(fn)
+        except Exception as exc:
+            print(f"== {name} FAILED: {type(exc).__name__}: {exc}")
+            errors[name] = f"{type(exc).__name__}: {exc}"
+
+    def warp_stem(mode, x):
         from fastv2c.sparse_stem import SparseStem
-        convs = [m for m in list(net.features)[:7] if isinstance(m, torch.nn.Conv3d)]
-        stems = {mode: SparseStem(*convs, args.grid, mode=mode) for mode in SparseStem.MODES}
-        xs = x0.float().contiguous()
-        dense_block = torch.nn.Sequential(*list(net.features)[:7]).to(memory_format=torch.channels_last_3d)
-        xd = x0.contiguous(memory_format=torch.channels_last_3d)
-        with cudnn_autotune(True):
-            dense_ms = time_ms(lambda: dense_block(xd))
-        sparse_ms = {mode: time_ms(lambda: stem(xs)) for mode, stem in stems.items()}
-        xu = (x0 != 0).to(torch.uint8).contiguous()
-        sparse_ms["compact, uint8 input"] = time_ms(lambda: stems["compact"](xu))
-        # The gather stem (fastv2c.gather_stem): cuDNN on the patches near the hand, in the net's dtype.
-        from fastv2c.gather_stem import GatherStem
-        for tile in (1, 2, 4):
-            for first in GatherStem.FIRST:
-                gs = GatherStem(*convs, args.grid, tile=tile, first=first).to(dev, dtype,
-                                                                              memory_format=torch.channels_last_3d)
-                with cudnn_autotune(True):
-                    sparse_ms[f"gather tile {tile} {first}"] = time_ms(lambda: gs(xu))
-        # The gather trunk: first block + residual 16 -> 32 + pool against the same dense layers.
-        from fastv2c.gather_stem import GatherTrunk
-        prefix = torch.nn.Sequential(*list(net.features)[:9]).to(memory_format=torch.channels_last_3d)
-        with cudnn_autotune(True):
-            prefix_ms = time_ms(lambda: prefix(xd))
-            trunk_ms = {}
-            for res_tile in (1, 2):
-                tr = GatherTrunk(*convs, net.features[7], args.grid, tile=2, res_tile=res_tile).to(
-                    dev, dtype, memory_format=torch.channels_last_3d)
-                trunk_ms[f"gather trunk, res_tile {res_tile}"] = time_ms(lambda: tr(xu))
-        results["trunk"] = dict(dense_us_per_frame=prefix_ms / args.batch * 1e3,
-                                occupied_fraction=float((x0 != 0).float().mean()),
-                                sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in trunk_ms.items()})
-        print(f"== first block + residual + pool: dense {prefix_ms / args.batch * 1e3:.1f} us/frame; "
-              + "; ".join(f"{m} {v / args.batch * 1e3:.1f} us/frame" for m, v in trunk_ms.items()))
-        occupied = float((x0 != 0).float().mean())
-        results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
-                               sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})
-        print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame; "
-              + "; ".join(f"sparse stem {m} {v / args.batch * 1e3:.1f} us/frame" for m, v in sparse_ms.items())
-              + f"; {100 * occupied:.2f}% of voxels occupied")
-    except Exception as exc:
-        print(f"== sparse stem FAILED: {type(exc).__name__}: {exc}")
-        results["stem"] = dict(error=f"{type(exc).__name__}: {exc}")
+        stem = SparseStem(*convs, args.grid, mode=mode)
+        return lambda: stem(x)
+
+    def gather(cls, x, **kw):
+        layers = [net.features[7]] if cls == "trunk" else []
+        from fastv2c.gather_stem import GatherStem, GatherTrunk
+        m = (GatherTrunk if cls == "trunk" else GatherStem)(*convs, *layers, args.grid, **kw).to(
+            dev, dtype, memory_format=torch.channels_last_3d)
+        return lambda: m(x)
+
+    errors, sparse_ms, trunk_ms = {}, {}, {}
+    dense_block = torch.nn.Sequential(*list(net.features)[:7])
+    prefix = torch.nn.Sequential(*list(net.features)[:9])
+    with cudnn_autotune(True):
+        dense_ms, prefix_ms = time_ms(lambda: dense_block(xd)), time_ms(lambda: prefix(xd))
+    for mode in ("voxel", "compact", "simple"):
+        attempt(sparse_ms, mode, lambda: warp_stem(mode, x0.float().contiguous()))
+    attempt(sparse_ms, "compact, uint8 input", lambda: warp_stem("compact", xu))
+    for tile in (1, 2, 4):  # the gather stem (fastv2c.gather_stem): cuDNN on the patches near the hand
+        for first in ("conv", "matmul"):
+            attempt(sparse_ms, f"gather tile {tile} {first}", lambda: gather("stem", xu, tile=tile, first=first))
+    for res_tile in (1, 2):  # the gather trunk: first block + residual 16 -> 32 + pool
+        attempt(trunk_ms, f"gather trunk, res_tile {res_tile}", lambda: gather("trunk", xu, tile=2, res_tile=res_tile))
+    results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
+                           sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})
+    results["trunk"] = dict(dense_us_per_frame=prefix_ms / args.batch * 1e3, occupied_fraction=occupied,
+                            sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in trunk_ms.items()})
+    if errors:
+        results["stem"]["errors"] = errors
+    print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame; "
+          + "; ".join(f"sparse stem {m} {v / args.batch * 1e3:.1f} us/frame" for m, v in sparse_ms.items())
+          + f"; {100 * occupied:.2f}% of voxels occupied")
+    print(f"== first block + residual + pool: dense {prefix_ms / args.batch * 1e3:.1f} us/frame; "
+          + "; ".join(f"{m} {v / args.batch * 1e3:.1f} us/frame" for m, v in trunk_ms.items()))
     # The kernels of one whole forward in the fastest configuration (channels_last, autotuned).
     from torch.profiler import ProfilerActivity, profile
     activity, sort = ((ProfilerActivity.CUDA, "cuda_time_total") if dev.type == "cuda"

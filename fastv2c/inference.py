@@ -67,7 +67,8 @@ class FastPredictor:
         stem_options: options of the stem (``mode``; ``tile``, ``first``), see
             :class:`fastv2c.sparse_stem.SparseStemNet`.
         cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
-            (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed).
+            (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed,
+            and the gather stem rounds its conv batch sizes to a few buckets).
 
     ``predictor(x)`` takes ``(N, 1, G, G, G)`` occupancy on ``device`` (any float/uint8 dtype)
     and returns float32 ``(N, F, 3)`` normalised coordinates.
