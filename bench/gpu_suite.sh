@@ -5,6 +5,7 @@
 #   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
 #   bash bench/gpu_suite.sh torch           # gather-stem tests, layer profile, inference incl. compile (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
+#   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune, CPU voxelizer
 #                                           # and preprocessing (against the NumPy loader) on the machine's cores
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
@@ -61,6 +62,16 @@ case "$phase" in
     step prepare 200 bash bench/gpu_prepare.sh
     echo "voxelize: ${FASTV2C_VOXELIZE:-step}" | tee "$res/voxelize_mode.txt"
     step train_dense_d0 "$(left 5)" bash bench/gpu_train.sh "$res" 3 dense dense-d0 --dropout 0
+    ;;
+  train-e2e)
+    # Issue 6 on a fresh machine after the stash call (needs Warp: the finish call): the full
+    # `fastv2c train --fast` (dense head, dropout 0, torch.compile, Warp voxelization in the step),
+    # timed from the run's log, evaluated on every held-out frame; then end-to-end latency with the
+    # shipped model (segmentation and host stages as they are now).
+    step prepare 200 bash bench/gpu_prepare.sh
+    cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
+    step train_fast "$(left 150)" bash bench/gpu_train.sh "$res" 3 dense fast
+    step bench_e2e "$(left 5)" python3 bench/bench_e2e.py --out "$res" --frames 1000 --checkpoint fastv2c/weights/model.safetensors
     ;;
   bench)
     step tests_gpu 200 python3 -m pytest -q -x -rs tests/test_warp.py tests/test_torch_ops.py tests/test_compact.py \
