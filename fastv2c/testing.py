@@ -68,3 +68,25 @@ def msra_like_batch(n: int, seed: int = 0, dtype=np.float32, intrinsics: Intrins
     depth = np.concatenate([c.reshape(-1) for c in crops]) if n else np.zeros(0, np.float32)
     return RaggedBatch(depth=depth.astype(dtype), boxes=np.array(boxes, dtype=np.int64).reshape(n, 4),
                        offsets=offsets, refs=np.array(refs, dtype=np.float64).reshape(n, 3))
+
+
+def random_folded_net(grid: int, head: str = "dense", seed: int = 0):
+    """A BatchNorm-folded FastV2CNet with random, non-trivial weights and BN statistics (negative
+    biases too): the paper's tiny init would hide mistakes in the layers that skip empty voxels."""
+    import torch
+
+    from .inference import fold_batchnorm
+    from .model import FastV2CNet
+
+    torch.manual_seed(seed)
+    net = FastV2CNet(grid=grid, head=head)
+    for m in net.modules():
+        if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear)):
+            torch.nn.init.normal_(m.weight, 0.0, 0.15)
+            torch.nn.init.normal_(m.bias, 0.0, 0.3)
+        elif isinstance(m, torch.nn.BatchNorm3d):
+            m.running_mean.normal_(0.0, 0.2)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0.0, 0.3)
+    return fold_batchnorm(net.eval())

@@ -9,27 +9,14 @@ import torch
 
 pytest.importorskip("warp")
 
-from fastv2c.inference import fold_batchnorm  # noqa: E402
 from fastv2c.model import FastV2CNet  # noqa: E402
 from fastv2c.sparse_stem import SparseStem, SparseStemNet  # noqa: E402
+from fastv2c.testing import random_folded_net  # noqa: E402
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
-def _net(grid, head="dense", seed=0):
-    """A folded FastV2CNet with random, non-trivial weights and BN statistics (negative biases too)."""
-    torch.manual_seed(seed)
-    net = FastV2CNet(grid=grid, head=head)
-    for m in net.modules():
-        if isinstance(m, (torch.nn.Conv3d, torch.nn.ConvTranspose3d, torch.nn.Linear)):
-            torch.nn.init.normal_(m.weight, 0.0, 0.15)
-            torch.nn.init.normal_(m.bias, 0.0, 0.3)
-        elif isinstance(m, torch.nn.BatchNorm3d):
-            m.running_mean.normal_(0.0, 0.2)
-            m.running_var.uniform_(0.5, 2.0)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.normal_(0.0, 0.3)
-    return fold_batchnorm(net.eval())
+_net = random_folded_net
 
 
 def _grids(n, grid, seed=0, density=0.01):
