@@ -33,7 +33,7 @@ import torch
 from . import _validate as check
 from .estimator import grid_from_config, intrinsics_from_config
 from .inference import cudnn_autotune
-from .spec import affine_maps, identity_augmentation
+from .spec import affine_maps, identity_augmentation, identity_offset
 
 __all__ = ["RealtimeEstimator", "STAGES"]
 
@@ -304,11 +304,11 @@ class RealtimeEstimator:
 
     def _inverse(self, y: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """:func:`fastv2c.reference.target_to_joints` of one frame (identity augmentation), float64."""
-        A, b = affine_maps(ref[None], identity_augmentation(1), self.grid)
         if self._inv_a is None:  # A = (G / C) I whatever the reference point: invert it once
+            A, _ = affine_maps(ref[None], identity_augmentation(1), self.grid)
             self._inv_a = np.linalg.inv(A[0].astype(np.float64)).T
         half = self.grid.grid / 2.0
-        return (y * half + half - b[0].astype(np.float64)) @ self._inv_a
+        return (y * half + half - identity_offset(ref, self.grid).astype(np.float64)) @ self._inv_a
 
     # ----------------------------------------------------------------------------------- predict
 

@@ -200,6 +200,14 @@ def affine_maps(refs: np.ndarray, aug: np.ndarray, grid: VoxelGrid = DEFAULT_GRI
     return A.astype(np.float32), b.astype(np.float32)
 
 
+def identity_offset(ref: np.ndarray, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarray:
+    """``b`` of :func:`affine_maps` for one reference point ``(3,)`` under the identity augmentation,
+    float32, without building the matrices: there ``A = (G / C) I``, and the off-diagonal terms of
+    ``A @ ref`` add only zeros, so ``b = G / 2 - (G / C) ref`` to the bit (a per-frame host hot path)."""
+    k = 1.0 * (grid.grid / grid.cube_mm)
+    return (grid.grid / 2.0 - k * np.asarray(ref, dtype=np.float64)).astype(np.float32)
+
+
 def pack_affine(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``(N, 12)`` float32 rows ``A00 A01 A02 b0 A10 A11 A12 b1 A20 A21 A22 b2`` for native kernels."""
     A = np.asarray(A, dtype=np.float32).reshape(-1, 3, 3)

@@ -93,3 +93,14 @@ def test_bad_intrinsics_and_ranges_are_refused():
         spec.AugmentRanges(scale=(1.2, 0.7))
     with pytest.raises(ValueError, match="scale"):
         spec.AugmentRanges(scale=(-1.0, 1.0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(ref=st.tuples(*[st.floats(-2000, 2000, allow_nan=False, width=64)] * 3),
+       g=st.sampled_from([16, 24, 88]), cube=st.sampled_from([150.0, 200.0, 250.0]))
+def test_identity_offset_is_affine_maps_b_to_the_bit(ref, g, cube):
+    grid = spec.VoxelGrid(grid=g, cube_mm=cube)
+    ref = np.array(ref, np.float64)
+    _, b = spec.affine_maps(ref[None], spec.identity_augmentation(1), grid)
+    got = spec.identity_offset(ref, grid)
+    assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), b[0].view(np.uint32))
