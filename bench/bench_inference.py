@@ -129,6 +129,19 @@ def main() -> int:
         steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
         steps.append(("+ gather trunk (torch)", dict(fast, sparse_stem="gather", stem_options={"trunk": True})))
     rows = []
+
+    def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured
+        if not args.out:
+            return
+        result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
+                      cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
+                      repeats=repeats, rows=rows)
+        os.makedirs(args.out, exist_ok=True)
+        path = os.path.join(args.out, "inference_compile.json" if args.only_compile else "inference.json")
+        with open(path + ".tmp", "w") as f:
+            json.dump(result, f, indent=1)
+        os.replace(path + ".tmp", path)
+
     for batch in batches:
         inputs = real_inputs(batch, args.grid, 3, device)
         base = None
@@ -153,6 +166,7 @@ def main() -> int:
             except Exception as exc:  # one failing variant must not lose the others' rows
                 print(f"batch {batch:4d}  {name:28s} FAILED: {type(exc).__name__}: {exc}", flush=True)
                 rows.append(dict(batch=batch, variant=name, error=f"{type(exc).__name__}: {exc}"))
+                save()
                 continue
             base = sec if base is None else base
             precision = "bf16" if opts.get("dtype") == torch.bfloat16 else (
@@ -165,18 +179,12 @@ def main() -> int:
             if "compile" in name:
                 row["compile_s"] = first_call
             rows.append(row)
+            save()
             print(f"batch {batch:4d}  {name:28s} {row['ms_per_frame']:9.4f} ms/frame  x{row['speedup_vs_eager']:5.2f}"
                   f"  {tflops:7.1f} TFLOP/s" + (f"  {100 * row['peak_fraction']:5.1f}% of {precision} peak" if peak else "")
                   + (f"  (compile {first_call:.0f} s)" if "compile" in name else ""), flush=True)
             del pred
-    result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
-                  cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
-                  repeats=repeats, rows=rows)
-    if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        name = "inference_compile.json" if args.only_compile else "inference.json"
-        with open(os.path.join(args.out, name), "w") as f:
-            json.dump(result, f, indent=1)
+    save()
     return 0
 
 

@@ -6,8 +6,8 @@
 #   bash bench/gpu_suite.sh torch           # gather-stem tests, layer profile, inference incl. compile (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
-#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune, CPU voxelizer
-#                                           # and preprocessing (against the NumPy loader) on the machine's cores
+#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. stems)
+#   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
 set -uo pipefail
 phase=$1
@@ -38,7 +38,10 @@ step() {  # step NAME SECONDS CMD...: time-boxed, logged, never stops the phase
 }
 # Each call may run 600 s: a step gets what is left of the call's budget (CALL_START = the call's start).
 call_start=${CALL_START:-$t0}
-left() { echo $(( ${CALL_BUDGET:-585} - ($(date +%s) - call_start) - ${1:-0} )); }
+left() {  # never below 1 s: `timeout 0` would mean no limit at all
+  local v=$(( ${CALL_BUDGET:-585} - ($(date +%s) - call_start) - ${1:-0} ))
+  echo $(( v < 1 ? 1 : v ))
+}
 case "$phase" in
   torch)
     # Needs neither Warp nor the C++ core (the Warp stem rows fail and are recorded as such), so it
@@ -98,10 +101,14 @@ case "$phase" in
     ;;
   more)
     [ -d /tmp/fastv2c-data/store ] || step prepare 200 bash bench/gpu_prepare.sh
-    step bench_train_compiled 240 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference --compiled
-    step bench_compile "$(left 100)" python3 bench/bench_inference.py --out "$res" --only-compile
+    step bench_train_compiled 300 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference --compiled
+    step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
+    ;;
+  cpu)
+    # Issue 6 items 4 and 5 on this machine's cores: the CPU voxelizer back ends, and the full set
+    # through `fastv2c preprocess` against the NumPy loader.
+    [ -d /tmp/fastv2c-data/msra ] || step prepare 200 bash bench/gpu_prepare.sh
     step bench_voxelize_cpu 90 python3 bench/bench_voxelize_cpu.py --out "$res"
-    # Issue 6 item 4 on this machine's cores: the full set through `fastv2c preprocess` and the NumPy loader.
     step bench_preprocess "$(left 5)" python3 bench/bench_preprocess.py --data /tmp/fastv2c-data/msra --out "$res" \
       --work /tmp/fastv2c-prep
     ;;

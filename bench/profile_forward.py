@@ -110,14 +110,14 @@ def main() -> int:
     xu = (x0 != 0).to(torch.uint8).contiguous()
     occupied = float((x0 != 0).float().mean())
 
-    def attempt(table: dict, name: str, make):
+    def attempt(table: dict, failed: dict, name: str, make):
         try:
             fn = make()
             with cudnn_autotune(True):
                 table[name] = time_ms(fn)
         except Exception as exc:
             print(f"== {name} FAILED: {type(exc).__name__}: {exc}")
-            errors[name] = f"{type(exc).__name__}: {exc}"
+            failed[name] = f"{type(exc).__name__}: {exc}"
 
     def warp_stem(mode, x):
         from fastv2c.sparse_stem import SparseStem
@@ -131,25 +131,28 @@ def main() -> int:
             dev, dtype, memory_format=torch.channels_last_3d)
         return lambda: m(x)
 
-    errors, sparse_ms, trunk_ms = {}, {}, {}
+    sparse_ms, trunk_ms, stem_errors, trunk_errors = {}, {}, {}, {}
     dense_block = torch.nn.Sequential(*list(net.features)[:7])
     prefix = torch.nn.Sequential(*list(net.features)[:9])
     with cudnn_autotune(True):
         dense_ms, prefix_ms = time_ms(lambda: dense_block(xd)), time_ms(lambda: prefix(xd))
     for mode in ("voxel", "compact", "simple"):
-        attempt(sparse_ms, mode, lambda: warp_stem(mode, x0.float().contiguous()))
-    attempt(sparse_ms, "compact, uint8 input", lambda: warp_stem("compact", xu))
+        attempt(sparse_ms, stem_errors, mode, lambda: warp_stem(mode, x0.float().contiguous()))
+    attempt(sparse_ms, stem_errors, "compact, uint8 input", lambda: warp_stem("compact", xu))
     for tile in (1, 2, 4):  # the gather stem (fastv2c.gather_stem): cuDNN on the patches near the hand
         for first in ("conv", "matmul"):
-            attempt(sparse_ms, f"gather tile {tile} {first}", lambda: gather("stem", xu, tile=tile, first=first))
+            attempt(sparse_ms, stem_errors, f"gather tile {tile} {first}",
+                    lambda: gather("stem", xu, tile=tile, first=first))
     for res_tile in (1, 2):  # the gather trunk: first block + residual 16 -> 32 + pool
-        attempt(trunk_ms, f"gather trunk, res_tile {res_tile}", lambda: gather("trunk", xu, tile=2, res_tile=res_tile))
+        attempt(trunk_ms, trunk_errors, f"gather trunk, res_tile {res_tile}",
+                lambda: gather("trunk", xu, tile=2, res_tile=res_tile))
     results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
                            sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})
     results["trunk"] = dict(dense_us_per_frame=prefix_ms / args.batch * 1e3, occupied_fraction=occupied,
                             sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in trunk_ms.items()})
-    if errors:
-        results["stem"]["errors"] = errors
+    for key, failed in (("stem", stem_errors), ("trunk", trunk_errors)):
+        if failed:
+            results[key]["errors"] = failed
     print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame; "
           + "; ".join(f"sparse stem {m} {v / args.batch * 1e3:.1f} us/frame" for m, v in sparse_ms.items())
           + f"; {100 * occupied:.2f}% of voxels occupied")

@@ -133,6 +133,7 @@ def render_stem(stem: dict, what: str) -> str:
     rows = [["dense (cuDNN, channels_last, bf16)", stem["dense_us_per_frame"], 1.0]]
     rows += [[f"sparse stem, {mode}" if "trunk" not in mode else mode, us, stem["dense_us_per_frame"] / us]
              for mode, us in stem["sparse_us_per_frame"].items()]
+    rows += [[f"{mode}: failed ({why})", None, None] for mode, why in stem.get("errors", {}).items()]
     return (f"{what} alone, us per frame; {100 * stem['occupied_fraction']:.2f}% of input voxels occupied.\n\n" +
             table(["layers", "us/frame", "speed-up over dense"], rows))
 

@@ -80,7 +80,7 @@ class RealtimeEstimator:
                  threads: int = 1, sparse_stem: bool = False):
         from .inference import FastPredictor
 
-        if sparse_stem not in (False, True, "warp"):
+        if sparse_stem not in (None, False, True, "warp"):
             raise ValueError(f"sparse_stem must be True/'warp' (the Warp stem, which CUDA graphs capture) or False, "
                              f"got {sparse_stem!r}")
         self.device = torch.device(device)

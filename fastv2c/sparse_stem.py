@@ -180,7 +180,10 @@ class SparseStemNet(nn.Module):
         self.grid, self.joints, self.head_kind = folded.grid, folded.joints, folded.head_kind
         self.stem_kind = stem
         start = 7  # the tail: the layers after the first block's max-pool
-        if stem == "gather" and stem_options.pop("trunk", False):
+        trunk = stem_options.pop("trunk", False)
+        if trunk and stem != "gather":
+            raise ValueError("trunk=True is an option of the gather stem (stem='gather')")
+        if trunk:
             from .gather_stem import GatherTrunk
             pool = folded.features[8]
             if not isinstance(pool, nn.MaxPool3d) or pool.kernel_size not in (2, (2, 2, 2)):

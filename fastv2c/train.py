@@ -4,8 +4,9 @@ Targets are the data set's ``"target"``: joints relative to the reference point,
 passed through the same augmentation as the voxels (NOTES §3 step 6); the loss is MSE on them.
 The paper's recipe is the default (Adam 3e-4, batch 4, 3 epochs, constant LR). ``--fast`` is the
 GPU profile: batch 64 with the LR scaled by sqrt(global batch / 4), warm-up + cosine decay, bf16
-autocast, channels_last_3d, and voxelization on the GPU inside the step (Warp) from compact depth
-crops sent in pinned memory with non-blocking copies.
+autocast, channels_last_3d, voxelization on the GPU inside the step (Warp) from compact depth
+crops sent in pinned memory with non-blocking copies, dropout 0 in the dense head and, on a GPU,
+``torch.compile`` (both measured: docs/benchmarks.md).
 
 Checkpoints (``OUT/checkpoint.pt``) are written atomically every ``--checkpoint-every`` steps and at
 each epoch end with model, optimizer, scaler, scheduler, every rank's RNG state and the data
@@ -314,7 +315,7 @@ class Trainer:
     def restore(self) -> None:
         state = ckpt.load_checkpoint(self.ckpt_path, map_location="cpu")
         saved, now = state["config"], self.config
-        for key in ("grid", "head", "margin", "cube_mm", "test_subject", "seed"):
+        for key in ("grid", "head", "dropout", "margin", "cube_mm", "test_subject", "seed"):
             if saved.get(key) != now.get(key):
                 raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={saved.get(key)!r}, "
                                  f"this run asks for {key}={now.get(key)!r}")
@@ -573,7 +574,7 @@ def add_arguments(parser) -> None:
                         help="compute the first conv from the occupied voxels only (same function and weights)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile); "
-                             "on by default with --fast")
+                             "on by default with --fast on a GPU")
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
                         help="loader: dense grids built on the CPU; step: compact crops voxelized on the device")
     parser.add_argument("--workers", type=int, default=None, help="data loader worker processes")
@@ -594,12 +595,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
 
 
+def _runs_on_cuda(device: str) -> bool:
+    return str(device).startswith("cuda") or (device == "auto" and torch.cuda.is_available())
+
+
 def config_from_args(args) -> TrainConfig:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
               "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile}
     settings = fast_profile(world, args.batch_size or 64) if args.fast else {}
+    if args.fast and args.compile is None and not _runs_on_cuda(args.device):
+        settings["compile"] = False  # compiling pays off on a GPU; on the CPU it mostly costs start-up
     if args.fast and args.lr is None and args.batch_size is not None:
         settings["lr"] = PAPER_LR * math.sqrt(args.batch_size * world / PAPER_BATCH)
     settings.update({k: v for k, v in chosen.items() if v is not None})

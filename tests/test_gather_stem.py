@@ -157,6 +157,8 @@ def test_bad_arguments_are_named():
         GatherStem(c1, c2, 8)(torch.zeros(1, 1, 8, 8, 4))
     with pytest.raises(ValueError, match="stem must be one of"):
         SparseStemNet(folded, stem="dense")
+    with pytest.raises(ValueError, match="trunk=True is an option of the gather stem"):
+        SparseStemNet(folded, stem="warp", trunk=True)
 
 
 @pytest.mark.parametrize("head", ["dense", "integral"])

@@ -93,6 +93,8 @@ def test_resume_refuses_a_different_run(tmp_path, hands):
     make_trainer(tmp_path, hands, train=range(8), epochs=1, max_steps=2, checkpoint_every=1).run()
     with pytest.raises(ValueError, match="grid"):
         make_trainer(tmp_path, hands, grid=24, train=range(8), epochs=1, resume=True).run()
+    with pytest.raises(ValueError, match="dropout"):  # the run's first steps used another dropout
+        make_trainer(tmp_path, hands, dropout=0.0, train=range(8), epochs=1, resume=True).run()
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         make_trainer(tmp_path / "empty", hands, train=range(8), epochs=1, resume=True).run()
 
@@ -204,9 +206,17 @@ def test_fast_profile_and_cli_config():
     fast = config_from_args(parser.parse_args(["store", "--test-subject", "3", "--fast"]))
     assert (fast.batch_size, fast.amp, fast.channels_last, fast.voxelize, fast.schedule) == (64, "bf16", True, "step", "cosine")
     assert fast.lr == pytest.approx(3e-4 * 4) and fast.pin_memory
-    assert (paper.dropout, paper.compile) == (0.5, False) and (fast.dropout, fast.compile) == (0.0, True)
-    chosen = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--dropout", "0.5", "--no-compile"]))
+    # --fast compiles where it pays off (a GPU), unless told otherwise.
+    assert (paper.dropout, paper.compile) == (0.5, False)
+    assert (fast.dropout, fast.compile) == (0.0, torch.cuda.is_available())
+    on_gpu = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda"]))
+    on_cpu = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cpu"]))
+    assert on_gpu.compile is True and on_cpu.compile is False
+    chosen = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--dropout", "0.5", "--no-compile",
+                                                 "--device", "cuda"]))
     assert (chosen.dropout, chosen.compile) == (0.5, False)
+    forced = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--compile", "--device", "cpu"]))
+    assert forced.compile is True
     mixed = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--batch-size", "16",
                                                 "--no-channels-last", "--no-augment"]))
     assert mixed.batch_size == 16 and mixed.lr == pytest.approx(6e-4) and not mixed.channels_last and mixed.augment is None
