@@ -60,12 +60,12 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
-                compile: bool = False, sparse_input: bool = False) -> Trainer:
+                compile: bool = False, sparse_input: bool = False, gather_block: bool = False) -> Trainer:
     device = torch.device(args.device)
     settings = fast_profile(1, args.batch)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
                     pin_memory=device.type == "cuda", warmup_steps=0, compile=compile,
-                    sparse_input=sparse_input)
+                    sparse_input=sparse_input, gather_block=gather_block)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, **settings)
     g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
@@ -214,6 +214,12 @@ def main(argv=None) -> int:
     print(f"  {'premade_sparse_input':13s} {rows['premade_sparse_input']['frames_per_s']:9.1f} frames/s  "
           f"{rows['premade_sparse_input']['ms_per_step']:8.1f} ms/step", flush=True)
     del trainer
+    # The fast step with the whole first block on the tiles near the hand (fastv2c.gather_block).
+    trainer = trainer_for(args, store, Path(runs) / "gather_block", "step", amp, on_cuda, gather_block=True)
+    rows["premade_gather_block"] = time_premade_steps(trainer, args.warmup, args.steps)
+    print(f"  {'premade_gather_block':13s} {rows['premade_gather_block']['frames_per_s']:9.1f} frames/s  "
+          f"{rows['premade_gather_block']['ms_per_step']:8.1f} ms/step", flush=True)
+    del trainer
     if args.compiled:  # the fast step through torch.compile (warm-up steps include the compile)
         trainer = trainer_for(args, store, Path(runs) / "compiled", "step", amp, on_cuda, compile=True)
         t0 = time.perf_counter()
@@ -232,16 +238,26 @@ def main(argv=None) -> int:
         print(f"  {'premade_compiled_sparse_input':13s} {rows['premade_compiled_sparse_input']['frames_per_s']:9.1f} "
               f"frames/s  {rows['premade_compiled_sparse_input']['ms_per_step']:8.1f} ms/step", flush=True)
         del trainer
+        trainer = trainer_for(args, store, Path(runs) / "compiled_gather", "step", amp, on_cuda, compile=True,
+                              gather_block=True)
+        rows["premade_compiled_gather_block"] = time_premade_steps(trainer, max(args.warmup, 3), args.steps)
+        print(f"  {'premade_compiled_gather_block':13s} {rows['premade_compiled_gather_block']['frames_per_s']:9.1f} "
+              f"frames/s  {rows['premade_compiled_gather_block']['ms_per_step']:8.1f} ms/step", flush=True)
+        del trainer
     ratios = {"pipeline_over_premade": rows["pipeline"]["frames_per_s"] / rows["premade"]["frames_per_s"],
               "cpu_voxels_over_premade": rows["cpu_voxels"]["frames_per_s"] / rows["premade"]["frames_per_s"],
               "premade_over_premade_fp32": rows["premade"]["frames_per_s"] / rows["premade_fp32"]["frames_per_s"]}
     ratios["premade_sparse_input_over_premade"] = (rows["premade_sparse_input"]["frames_per_s"]
+                                                   / rows["premade"]["frames_per_s"])
+    ratios["premade_gather_block_over_premade"] = (rows["premade_gather_block"]["frames_per_s"]
                                                    / rows["premade"]["frames_per_s"])
     if "premade_compiled" in rows:
         ratios["premade_compiled_over_premade"] = rows["premade_compiled"]["frames_per_s"] / rows["premade"]["frames_per_s"]
         ratios["pipeline_compiled_over_premade_compiled"] = (rows["pipeline_compiled"]["frames_per_s"]
                                                              / rows["premade_compiled"]["frames_per_s"])
         ratios["premade_compiled_sparse_input_over_premade"] = (rows["premade_compiled_sparse_input"]["frames_per_s"]
+                                                                / rows["premade"]["frames_per_s"])
+        ratios["premade_compiled_gather_block_over_premade"] = (rows["premade_compiled_gather_block"]["frames_per_s"]
                                                                 / rows["premade"]["frames_per_s"])
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")

@@ -33,16 +33,17 @@ def _near_mask(changed: torch.Tensor, reach: int) -> torch.Tensor:
     return F.max_pool3d(m, 2 * reach + 1, 1, reach) if reach else m
 
 
-def _tiles_of(near: torch.Tensor, tile: int) -> torch.Tensor:
+def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tensor:
     """``(B', 4)`` ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near`` (N, 1, S, S, S) holding a 1.
 
     B' is the count rounded up to one of four sizes an octave (the first tile repeated): the convs
     then see few distinct batch sizes, so cuDNN plans (and ``cudnn.benchmark`` searches) are reused
-    instead of made for every frame. A repeated tile is computed and written twice, identically.
+    instead of made for every frame. A repeated tile is computed and written twice, identically
+    (``bucket=False``: each tile once, for sums and gradients that must count it once).
     """
     idx = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
     b = idx.shape[0]
-    if b <= 16:
+    if b <= 16 or not bucket:
         return idx
     step = 1 << max(0, b.bit_length() - 3)  # a quarter of the octave [2^k, 2^(k+1))
     padded = -(-b // step) * step

@@ -49,12 +49,16 @@ class FastV2CNet(nn.Module):
         dropout: dropout probability of the dense head (0.5 in the paper).
         sparse_input: compute the first conv from the occupied voxels only
             (:class:`fastv2c.occupancy_conv.OccupancyConv3d`; same function, same parameters).
+        gather_block: compute the whole first block (both convs, their BatchNorms in training or
+            eval mode, the max-pool) only on the tiles near occupied voxels
+            (:func:`fastv2c.gather_block.gather_first_block`; same function, same parameters).
+        gather_tile: the tile side (pooled voxels) of ``gather_block``; must divide G/2.
 
     ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` float -> ``(N, F, 3)`` normalised ``(x, y, z)``.
     """
 
     def __init__(self, grid: int = 88, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
-                 sparse_input: bool = False):
+                 sparse_input: bool = False, gather_block: bool = False, gather_tile: int = 2):
         super().__init__()
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 8 or grid % 8:
             raise ValueError(f"grid must be a positive multiple of 8 (three 2x max-pools), got {grid!r}")
@@ -89,6 +93,12 @@ class FastV2CNet(nn.Module):
             half = grid / 2.0
             coords = ((torch.arange(side, dtype=torch.float32) + 0.5) * 4.0 - half) / half
             self.register_buffer("coords", coords, persistent=False)
+        if sparse_input and gather_block:
+            raise ValueError("sparse_input and gather_block both replace the first conv; choose one")
+        if gather_block and (isinstance(gather_tile, bool) or not isinstance(gather_tile, int) or gather_tile < 1
+                             or (grid // 2) % gather_tile):
+            raise ValueError(f"gather_tile must be a positive divisor of grid / 2 = {grid // 2}, got {gather_tile!r}")
+        self.gather_block, self.gather_tile = bool(gather_block), int(gather_tile)
         if sparse_input:
             from .occupancy_conv import OccupancyConv3d
             self.features[0] = OccupancyConv3d.from_conv(self.features[0])
@@ -111,6 +121,11 @@ class FastV2CNet(nn.Module):
         if not x.is_floating_point():
             raise TypeError(f"FastV2CNet expects a floating-point occupancy grid (float32/bfloat16), got {x.dtype}; "
                             "convert uint8 grids with .float()")
+        if self.gather_block:
+            from .gather_block import gather_first_block
+            f = self.features
+            y = gather_first_block(x, f[0], f[1], f[3], f[4], self.gather_tile)
+            return joint_readout(f[7:](y), self.head, getattr(self, "coords", None), self.joints)
         return joint_readout(self.features(x), self.head, getattr(self, "coords", None), self.joints)
 
 

@@ -73,6 +73,7 @@ class TrainConfig:
     channels_last: bool = False
     compile: bool = False               # torch.compile the model (fuses BatchNorm/ReLU passes; first steps compile)
     sparse_input: bool = False          # first conv from the occupied voxels only (OccupancyConv3d; same function)
+    gather_block: bool = False          # first block on the tiles near the hand only (gather_first_block; same function)
     voxelize: str = "loader"
     num_workers: int = 0
     pin_memory: bool = False
@@ -263,7 +264,7 @@ class Trainer:
             torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick the fastest 3D conv
         torch.manual_seed(cfg.seed)  # identical init on every rank
         model = FastV2CNet(grid=cfg.grid, joints=JOINTS, head=cfg.head, dropout=cfg.dropout,
-                           sparse_input=cfg.sparse_input).to(self.device)
+                           sparse_input=cfg.sparse_input, gather_block=cfg.gather_block).to(self.device)
         if cfg.channels_last:
             model = model.to(memory_format=torch.channels_last_3d)
         self.model = model
@@ -570,6 +571,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warmup-steps", type=int, default=None)
     parser.add_argument("--amp", choices=AMP_MODES, default=None, help="autocast on CUDA")
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
+    parser.add_argument("--gather-block", action="store_true",
+                        help="compute the first block (convs, BatchNorms, pool) only on the tiles near the hand "
+                             "(same function and weights)")
     parser.add_argument("--sparse-input", action="store_true",
                         help="compute the first conv from the occupied voxels only (same function and weights)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
@@ -615,7 +619,7 @@ def config_from_args(args) -> TrainConfig:
                                                           translation_vox=tuple(args.translation_vox))
     return TrainConfig(store=args.store, test_subject=args.test_subject,
                        out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
-                       sparse_input=args.sparse_input,
+                       sparse_input=args.sparse_input, gather_block=args.gather_block,
                        epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
                        max_steps=args.max_steps, resume=args.resume, threads=args.threads,

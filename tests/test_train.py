@@ -367,3 +367,25 @@ def test_sparse_input_trains_like_the_dense_first_conv(tmp_path, hands):
     assert set(runs[True]) == set(runs[False])
     for k in runs[False]:
         torch.testing.assert_close(runs[True][k], runs[False][k], rtol=0, atol=2 * 1e-3 * len(losses[True]), msg=k)
+
+
+def test_gather_block_training_matches_the_dense_run(tmp_path, hands):
+    """--gather-block: the same steps give the same losses (float32 rounding) and state_dict keys."""
+    kw = dict(grid=16, train=range(8), epochs=1, max_steps=4, lr=1e-3, eval_frames=0)
+    dense = make_trainer(tmp_path / "dense", hands, **kw).run()
+    gathered_trainer = make_trainer(tmp_path / "gather", hands, gather_block=True, **kw)
+    assert gathered_trainer.model.gather_block
+    gathered = gathered_trainer.run()
+    np.testing.assert_allclose([l for _, l in gathered.losses], [l for _, l in dense.losses], rtol=1e-3)
+    a = ckpt.load_checkpoint(tmp_path / "dense" / "checkpoint.pt")["model"]
+    b = ckpt.load_checkpoint(tmp_path / "gather" / "checkpoint.pt")["model"]
+    assert a.keys() == b.keys()
+
+
+def test_gather_block_cli_flag():
+    import argparse
+    from fastv2c.train import add_arguments
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block"])).gather_block
+    assert not config_from_args(parser.parse_args(["s", "--test-subject", "0"])).gather_block

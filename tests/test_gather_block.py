@@ -1,0 +1,124 @@
+"""fastv2c.gather_block: the first block with BatchNorm in training mode on the tiles near the hand
+equals the dense layers: output, running statistics and every gradient (float64 here)."""
+
+import copy
+
+import pytest
+import torch
+
+from fastv2c.gather_block import gather_first_block
+from fastv2c.model import FastV2CNet
+
+
+def _net(grid, seed=0):
+    torch.manual_seed(seed)
+    net = FastV2CNet(grid=grid).double()
+    for m in net.modules():
+        if isinstance(m, torch.nn.Conv3d):
+            torch.nn.init.normal_(m.weight, 0.0, 0.3)
+            torch.nn.init.normal_(m.bias, 0.0, 0.3)
+        elif isinstance(m, torch.nn.BatchNorm3d):
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0.0, 0.3)
+    return net
+
+
+def _grids(n, grid, seed=0, density=0.03):
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.rand(n, 1, grid, grid, grid, generator=g, dtype=torch.float64) < density).double()
+    x[0] = 0                                     # an empty frame
+    if n > 1:
+        x[1, 0, 0, 0, 0] = x[1, 0, -1, -1, -1] = 2.0  # corners, a value other than 1
+    return x
+
+
+def _compare(dense_net, gather_net, x, tile):
+    f, f2 = dense_net.features, gather_net.features
+    want = torch.nn.Sequential(*list(f)[:7])(x)
+    got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], tile)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    for a, b in ((f[1], f2[1]), (f[4], f2[4])):
+        torch.testing.assert_close(b.running_mean, a.running_mean, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(b.running_var, a.running_var, rtol=1e-10, atol=1e-12)
+        assert int(b.num_batches_tracked) == int(a.num_batches_tracked)
+    return got, want
+
+
+@pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (8, 4), (16, 2), (24, 3), (24, 4)])
+def test_training_mode_output_statistics_and_gradients(grid, tile):
+    dense = _net(grid).train()
+    gather = copy.deepcopy(dense)
+    x = _grids(3, grid, seed=grid * 10 + tile)
+    got, want = _compare(dense, gather, x, tile)
+    weights = torch.randn_like(want)
+    (want * weights).sum().backward()
+    (got * weights).sum().backward()
+    for (name, p), q in zip(dense.named_parameters(), gather.parameters()):
+        if p.grad is None:
+            continue
+        # The conv biases feed a training-mode BatchNorm: their true gradient is 0 (both are rounding).
+        atol = 1e-9 * max(1.0, float(p.grad.abs().max()))
+        torch.testing.assert_close(q.grad, p.grad, rtol=1e-8, atol=atol, msg=name)
+
+
+def test_eval_mode_uses_the_running_statistics():
+    dense = _net(16).train()
+    with torch.no_grad():
+        dense(_grids(2, 16, seed=1))  # some running statistics
+    dense.eval()
+    gather = copy.deepcopy(dense)
+    _compare(dense, gather, _grids(3, 16, seed=2), 2)
+
+
+def test_all_empty_batch_and_several_steps():
+    dense = _net(8).train()
+    gather = copy.deepcopy(dense)
+    _compare(dense, gather, torch.zeros(2, 1, 8, 8, 8, dtype=torch.float64), 2)
+    for seed in range(3):  # running statistics stay in step over several updates
+        _compare(dense, gather, _grids(2, 8, seed=seed), 2)
+
+
+def test_model_option_trains_like_the_dense_model():
+    torch.manual_seed(0)
+    dense = FastV2CNet(grid=16, dropout=0.0).double()  # no dropout: the two nets would draw different masks
+    gather = copy.deepcopy(dense)
+    gather.gather_block, gather.gather_tile = True, 2
+    # SGD, not Adam: Adam's g / sqrt(v) turns the rounding noise in the (truly zero) gradients of
+    # the conv biases in front of BatchNorm into full-size steps of random sign.
+    opt_d = torch.optim.SGD(dense.parameters(), lr=1e-2)
+    opt_g = torch.optim.SGD(gather.parameters(), lr=1e-2)
+    target = torch.randn(2, 21, 3, dtype=torch.float64)
+    for seed in range(3):
+        x = _grids(2, 16, seed=seed, density=0.02)
+        losses = []
+        for net, opt in ((dense, opt_d), (gather, opt_g)):
+            opt.zero_grad()
+            loss = torch.nn.functional.mse_loss(net(x), target)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        assert losses[1] == pytest.approx(losses[0], rel=1e-9)
+    for p, q in zip(dense.parameters(), gather.parameters()):
+        torch.testing.assert_close(q, p, rtol=1e-7, atol=1e-9)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="gather_tile"):
+        FastV2CNet(grid=16, gather_block=True, gather_tile=3)
+    with pytest.raises(ValueError, match="choose one"):
+        FastV2CNet(grid=16, gather_block=True, sparse_input=True)
+    net = _net(8)
+    f = net.features
+    with pytest.raises(ValueError, match="shape"):
+        gather_first_block(torch.zeros(1, 2, 8, 8, 8, dtype=torch.float64), f[0], f[1], f[3], f[4])
+
+
+def test_cpu_bfloat16_autocast_stays_close():
+    dense = FastV2CNet(grid=16, dropout=0.0).train()
+    gather = copy.deepcopy(dense)
+    gather.gather_block = True
+    x = _grids(2, 16, seed=4).float()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        want, got = dense(x), gather(x)
+    assert got.dtype == want.dtype
+    assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-3
