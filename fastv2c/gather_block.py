@@ -7,7 +7,8 @@ bias; conv2's depends only on which grid faces a voxel touches), so :func:`gathe
 
 1. gathers the input patches of the tiles near the hand and runs conv1 on them without padding;
 2. takes BatchNorm 1's mean and variance from the tiles' own positions plus the empty positions'
-   known value (the bias), counted, shifted by that value so the sums do not cancel;
+   known value, counted (the conv biases, which cancel in a batch-statistics BatchNorm, are left
+   out, so that value is 0; the variance is summed around the mean, a second pass);
 3. runs conv2 on the normalised patches (zero outside the grid, where the dense conv pads), and
    the empty positions' conv2 output for each of the 27 face classes from a 3^3 grid;
 4. takes BatchNorm 2's statistics the same way (tile positions plus class values times the
@@ -26,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gather_stem import _edge_mask, _gather, _near_mask, _tiles_of
+from .gather_stem import _bucketed, _edge_mask, _gather, _near_mask, _tiles_of
 
 
 def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
@@ -47,84 +48,122 @@ def _class_counts(grid: int) -> torch.Tensor:
     return axis[:, None, None] * axis[None, :, None] * axis[None, None, :]
 
 
-def _batch_norm(z: torch.Tensor, bn: nn.BatchNorm3d, mean: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
-    """``bn`` applied to ``z`` (channels on dim 1) with the given statistics."""
-    shape = (1, -1) + (1,) * (z.dim() - 2)
-    scale = bn.weight / torch.sqrt(var + bn.eps)
-    return (z - mean.view(shape)) * scale.view(shape) + bn.bias.view(shape)
+def _affine(bn: nn.BatchNorm3d, mean: torch.Tensor, var: torch.Tensor):
+    """Per-channel ``(scale, shift)`` with ``bn(z) = z * scale + shift`` for the given statistics."""
+    inv = torch.rsqrt(var + bn.eps)
+    scale = inv * bn.weight.to(inv.dtype) if bn.weight is not None else inv
+    shift = -mean * scale + (bn.bias.to(inv.dtype) if bn.bias is not None else 0.0)
+    return scale, shift
 
 
-def _statistics(core_shift_sum, core_shift_sq, count, shift, bn: nn.BatchNorm3d, training: bool):
-    """Mean and biased variance from sums of ``value - shift`` over all ``count`` positions, and the
-    running statistics' update (unbiased variance, ``bn.momentum``), as nn.BatchNorm3d in training."""
-    if not training:
-        return bn.running_mean, bn.running_var
-    m1 = core_shift_sum / count
-    var = (core_shift_sq / count - m1 * m1).clamp_min(0.0)
-    mean = shift + m1
-    if bn.track_running_stats:
-        with torch.no_grad():
-            bn.num_batches_tracked += 1
-            momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-            bn.running_mean.mul_(1 - momentum).add_(momentum * mean.detach().to(bn.running_mean.dtype))
-            unbiased = var.detach() * (count / max(count - 1.0, 1.0))
-            bn.running_var.mul_(1 - momentum).add_(momentum * unbiased.to(bn.running_var.dtype))
-    return mean, var
+def _update_running(bn: nn.BatchNorm3d, mean: torch.Tensor, var: torch.Tensor, count: float) -> None:
+    """The running statistics' update of nn.BatchNorm3d in training (unbiased variance, momentum)."""
+    if not (bn.training and bn.track_running_stats):
+        return
+    with torch.no_grad():
+        bn.num_batches_tracked += 1
+        momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+        bn.running_mean.mul_(1 - momentum).add_(momentum * mean.detach().to(bn.running_mean.dtype))
+        unbiased = var.detach() * (count / max(count - 1.0, 1.0))
+        bn.running_var.mul_(1 - momentum).add_(momentum * unbiased.to(bn.running_var.dtype))
+
+
+def _refined_mean(core: torch.Tensor, mean: torch.Tensor, empty, bg, count: float) -> torch.Tensor:
+    """A second pass on a batch mean: ``mean + sum(value - mean) / count`` over the tiles' values
+    and the empty positions (value 0 with ``bg`` None, else ``bg`` (C, 3, 3, 3) times the ``empty``
+    counts), so its error is set by the spread of the values, not by their size."""
+    resid = (core - _channels(mean)).sum(dim=(0, 2, 3, 4))
+    if bg is None:
+        resid = resid - empty * mean
+    else:
+        resid = resid + ((bg - mean.view(-1, 1, 1, 1)) * empty).sum(dim=(1, 2, 3))
+    return mean + resid / count
+
+
+def _channels(t: torch.Tensor) -> torch.Tensor:
+    """Per-channel view for broadcasting over ``(B, C, D, H, W)``."""
+    return t.view(1, -1, 1, 1, 1)
 
 
 def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
                        bn2: nn.BatchNorm3d, tile: int = 2) -> torch.Tensor:
     """``conv1-BN-ReLU-conv2-BN-ReLU-maxpool 2`` of FastV2CNet on ``x`` ``(N, 1, G, G, G)``, computed
     on the tiles near occupied voxels; BatchNorm as its ``training`` flag says. Returns
-    ``(N, 16, G/2, G/2, G/2)`` in the convs' compute dtype (channels_last_3d strides)."""
+    ``(N, 16, G/2, G/2, G/2)`` in the convs' compute dtype (channels_last_3d strides).
+
+    Gradients reach every parameter (the conv biases' are exactly 0 where BatchNorm uses batch
+    statistics, which cancel them); gradients with respect to ``x`` are not computed.
+    """
     if x.dim() != 5 or x.shape[1] != 1 or not (x.shape[2] == x.shape[3] == x.shape[4]):
         raise ValueError(f"x must have shape (N, 1, G, G, G), got {tuple(x.shape)}")
+    if x.requires_grad:
+        raise ValueError("gather_first_block computes no gradient with respect to x (it reads only the tiles "
+                         "near occupied voxels); pass an input that does not require grad")
     n, g = x.shape[0], x.shape[2]
     h = g // 2
     if g % 2 or h % tile:
         raise ValueError(f"tile must divide G / 2 = {h}, got {tile}")
-    training = bn1.training
+    dev = x.device
     xs = x[:, 0]
     occupied = (xs.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)
-    idx = _tiles_of(_near_mask(occupied, 1), tile, bucket=False)  # each tile once: sums and gradients
-    nt = h // tile
-    count = float(n) * g ** 3
+    idx = _tiles_of(_near_mask(occupied, 1), tile, bucket=False)  # each tile once: sums and the scatter
+    b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
+    # The convs run on a bucketed batch (the first tile repeated) so cuDNN reuses its plans across
+    # steps; the repeats are dropped before any sum, so they get no gradient.
+    padded = _bucketed(idx)
     side = 2 * tile + 4
-    patches = _gather(F.pad(xs, (2, 2, 2, 2, 2, 2)), idx, side, 2 * tile).unsqueeze(1)  # (B, 1, side^3)
-    z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, conv1.bias)  # (B, 16, 2t+2, ...); autocast may cast
+    patches = _gather(F.pad(xs, (2, 2, 2, 2, 2, 2)), padded, side, 2 * tile).unsqueeze(1)  # (B', 1, side^3)
+    acc = torch.promote_types(conv1.weight.dtype, torch.float32)  # statistics in float32 at least
+    batch1 = bn1.training or bn1.running_mean is None
+    batch2 = bn2.training or bn2.running_mean is None
+    # With batch statistics a conv's bias cancels in its BatchNorm: leave it out (conv1's empty
+    # positions are then exactly 0, no rounding against the tiles) and add it to the running mean only.
+    z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, None if batch1 else conv1.bias)  # (B', 16, 2t+2, ...)
     dtype = z1.dtype  # the compute dtype (bf16 under autocast): activations and the output keep it
-    acc = torch.promote_types(conv1.weight.dtype, torch.float32)  # statistics and BatchNorm at least in float32
-    b1 = conv1.bias.to(acc)  # conv1's output wherever its 3x3x3 input is empty
-    # BatchNorm 1: every position belongs to one tile's core; cores of unlisted tiles are all b1.
-    core1 = z1[:, :, 1:-1, 1:-1, 1:-1].to(acc) - b1.view(1, -1, 1, 1, 1)
-    mean1, var1 = _statistics(core1.sum(dim=(0, 2, 3, 4)), (core1 * core1).sum(dim=(0, 2, 3, 4)), count, b1, bn1,
-                              training)
-    a1 = torch.relu(_batch_norm(z1.to(acc), bn1, mean1, var1))
-    a1 = (a1 * _edge_mask(idx, tile, nt, a1.dtype).unsqueeze(1)).to(dtype)
-    c1 = torch.relu(_batch_norm(b1.view(1, -1), bn1, mean1, var1))[0]  # (16,) the empty positions' a1
+    e1 = torch.zeros(16, dtype=acc, device=dev) if batch1 else conv1.bias.to(acc)  # conv1 at empty positions
+    if batch1:  # every position is in one tile's core; the cores of unlisted tiles are all 0
+        core = z1[:b, :, 1:-1, 1:-1, 1:-1].to(acc)
+        empty1 = count - b * (2 * tile) ** 3
+        mean1 = _refined_mean(core, core.sum(dim=(0, 2, 3, 4)) / count, empty1, None, count)
+        var1 = (((core - _channels(mean1)) ** 2).sum(dim=(0, 2, 3, 4)) + empty1 * mean1 * mean1) / count
+        _update_running(bn1, mean1 + conv1.bias.to(acc), var1, count)
+    else:
+        mean1, var1 = bn1.running_mean.to(acc), bn1.running_var.to(acc)
+    scale1, shift1 = _affine(bn1, mean1, var1)
+    if batch1:
+        shift1 = shift1 + 0.0 * conv1.bias.to(acc)  # keeps the bias in the graph (DDP wants every gradient)
+    mask = _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
+    a1 = torch.relu(z1 * _channels(scale1).to(dtype) + _channels(shift1).to(dtype)) * mask
+    c1 = torch.relu(e1 * scale1 + shift1)  # (16,) a1 at empty positions
     z2 = F.conv3d(a1.contiguous(memory_format=torch.channels_last_3d), conv2.weight,
-                  conv2.bias).to(acc)  # (B, 16, 2t, 2t, 2t): the tiles' cores
-    # conv2 of the constant field c1 with zero padding: one value per face class (a 3^3 grid).
-    field = c1.view(1, -1, 1, 1, 1).expand(1, -1, 3, 3, 3)
-    bg2 = F.conv3d(field, conv2.weight.to(acc), conv2.bias.to(acc), padding=1)[0]  # (16, 3, 3, 3)
-    shift2 = bg2[:, 1, 1, 1]
-    d2 = z2 - shift2.view(1, -1, 1, 1, 1)
-    empty = (_class_counts(g) * n - _face_counts(idx, tile, nt)).to(bg2.dtype)  # (3, 3, 3) empty positions
-    dbg = bg2 - shift2.view(-1, 1, 1, 1)
-    s2 = d2.sum(dim=(0, 2, 3, 4)) + (dbg * empty).sum(dim=(1, 2, 3))
-    q2 = (d2 * d2).sum(dim=(0, 2, 3, 4)) + (dbg * dbg * empty).sum(dim=(1, 2, 3))
-    mean2, var2 = _statistics(s2, q2, count, shift2, bn2, training)
-    tiles_out = F.max_pool3d(torch.relu(_batch_norm(z2, bn2, mean2, var2)), 2)  # (B, 16, t, t, t)
-    a2_bg = torch.relu(_batch_norm(bg2.unsqueeze(0), bn2, mean2, var2))[0]  # (16, 3, 3, 3) by voxel class
+                  None if batch2 else conv2.bias)[:b]  # (b, 16, 2t, 2t, 2t): the tiles' cores
+    with torch.autocast(dev.type, enabled=False):  # the empty positions' values and counts in full precision
+        field = c1.view(1, -1, 1, 1, 1).expand(1, -1, 3, 3, 3)
+        bg2 = F.conv3d(field, conv2.weight.to(acc), None if batch2 else conv2.bias.to(acc), padding=1)[0]
+    empty = (_class_counts(g).to(dev) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
+    if batch2:
+        d2 = z2.to(acc)
+        mean2 = (d2.sum(dim=(0, 2, 3, 4)) + (bg2 * empty).sum(dim=(1, 2, 3))) / count
+        mean2 = _refined_mean(d2, mean2, empty, bg2, count)
+        dev_bg = bg2 - mean2.view(-1, 1, 1, 1)
+        var2 = (((d2 - _channels(mean2)) ** 2).sum(dim=(0, 2, 3, 4)) + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
+        _update_running(bn2, mean2 + conv2.bias.to(acc), var2, count)
+    else:
+        mean2, var2 = bn2.running_mean.to(acc), bn2.running_var.to(acc)
+    scale2, shift2 = _affine(bn2, mean2, var2)
+    if batch2:
+        shift2 = shift2 + 0.0 * conv2.bias.to(acc)
+    tiles_out = F.max_pool3d(torch.relu(z2 * _channels(scale2).to(z2.dtype) + _channels(shift2).to(z2.dtype)), 2)
+    a2_bg = torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))  # (16, 3, 3, 3) by voxel class
     # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
-    six = torch.tensor([0, 1, 1, 1, 1, 2], device=x.device)
+    six = torch.tensor([0, 1, 1, 1, 1, 2], device=dev)
     pooled = F.max_pool3d(a2_bg[:, six][:, :, six][:, :, :, six].unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
-    kind = torch.ones(h, dtype=torch.long, device=x.device)
+    kind = torch.ones(h, dtype=torch.long, device=dev)
     kind[0], kind[-1] = 0, 2
     background = pooled[:, kind][:, :, kind][:, :, :, kind].permute(1, 2, 3, 0)  # (h, h, h, 16)
     out = background.unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
-    if idx.shape[0]:
-        r = torch.arange(tile, device=x.device)
+    if b:
+        r = torch.arange(tile, device=dev)
         z, y, xx = (idx[:, a, None] * tile + r for a in (1, 2, 3))
         out = out.index_put((idx[:, 0, None, None, None], z[:, :, None, None], y[:, None, :, None],
                              xx[:, None, None, :]), tiles_out.permute(0, 2, 3, 4, 1).to(dtype))

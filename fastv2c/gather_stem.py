@@ -42,8 +42,13 @@ def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tenso
     (``bucket=False``: each tile once, for sums and gradients that must count it once).
     """
     idx = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
+    return _bucketed(idx) if bucket else idx
+
+
+def _bucketed(idx: torch.Tensor) -> torch.Tensor:
+    """``idx`` with its first row repeated at the end up to a bucket size (see :func:`_tiles_of`)."""
     b = idx.shape[0]
-    if b <= 16 or not bucket:
+    if b <= 16:
         return idx
     step = 1 << max(0, b.bit_length() - 3)  # a quarter of the octave [2^k, 2^(k+1))
     padded = -(-b // step) * step

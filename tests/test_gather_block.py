@@ -122,3 +122,59 @@ def test_cpu_bfloat16_autocast_stays_close():
         want, got = dense(x), gather(x)
     assert got.dtype == want.dtype
     assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-3
+
+
+def test_batchnorm_variants_track_running_stats_off_and_no_affine():
+    for kw in (dict(track_running_stats=False), dict(affine=False)):
+        dense = _net(8).train()
+        for i in (1, 4):
+            dense.features[i] = torch.nn.BatchNorm3d(16, **kw).double()
+        gather = copy.deepcopy(dense)
+        x = _grids(2, 8, seed=7)
+        for mode in ("train", "eval"):
+            getattr(dense, mode)(), getattr(gather, mode)()
+            f, f2 = dense.features, gather.features
+            want = torch.nn.Sequential(*list(f)[:7])(x)
+            got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], 2)
+            torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+
+
+def test_float32_error_is_like_the_dense_path_also_when_dense():
+    # Mostly occupied grids: the batch mean is far from the empty positions' value (two-pass variance).
+    for density in (0.05, 1.0):
+        net64 = _net(24).train()
+        x = _grids(2, 24, seed=3, density=density)
+        x[0] = 1.0 if density == 1.0 else x[0]
+        with torch.no_grad():
+            exact = torch.nn.Sequential(*list(copy.deepcopy(net64).features)[:7])(x)
+            net32 = copy.deepcopy(net64).float()
+            f = net32.features
+            dense = torch.nn.Sequential(*list(copy.deepcopy(net32).features)[:7])(x.float())
+            got = gather_first_block(x.float(), f[0], f[1], f[3], f[4], 2)
+        dense_err = (dense.double() - exact).abs().max()
+        assert (got.double() - exact).abs().max() <= 10 * dense_err + 1e-6, density
+
+
+def test_conv_bias_gradients_are_exactly_zero_and_input_gradients_refused():
+    net = _net(8).train()
+    f = net.features
+    gather_first_block(_grids(2, 8, seed=1), f[0], f[1], f[3], f[4], 2).sum().backward()
+    assert torch.count_nonzero(f[0].bias.grad) == 0 and torch.count_nonzero(f[3].bias.grad) == 0
+    assert f[0].weight.grad.abs().max() > 0
+    with pytest.raises(ValueError, match="requires? grad"):
+        gather_first_block(_grids(1, 8).requires_grad_(), f[0], f[1], f[3], f[4], 2)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_training_step_matches_the_dense_block():
+    dense = _net(24).float().cuda().train()
+    gather = copy.deepcopy(dense)
+    x = _grids(4, 24, seed=11).float().cuda()
+    f, f2 = dense.features, gather.features
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        want = torch.nn.Sequential(*list(f)[:7])(x)
+        got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], 2)
+    assert got.dtype == want.dtype and got.is_cuda
+    assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-2
+    (got.float().sum() + want.float().sum()).backward()
+    torch.testing.assert_close(f2[0].weight.grad, f[0].weight.grad, rtol=0.05, atol=0.05 * f[0].weight.grad.abs().max())
