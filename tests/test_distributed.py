@@ -61,3 +61,10 @@ def test_setup_outside_torchrun_is_one_process(monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "two")
     with pytest.raises(ValueError, match="WORLD_SIZE"):
         dd.setup("cpu")
+
+
+def test_two_gloo_ranks_with_the_gather_block(tmp_path, tiny_store):
+    """--gather-block under DDP: every parameter gets a gradient (the conv biases an exact zero), ranks agree."""
+    final = torchrun(tiny_store, tmp_path / "gather", "--max-steps", "3", "--gather-block")[-1]
+    assert final["event"] == "final" and final["step"] == 3
+    assert final["param_digests"][0] == final["param_digests"][1]
