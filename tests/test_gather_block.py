@@ -96,7 +96,7 @@ def test_model_option_trains_like_the_dense_model():
             loss = torch.nn.functional.mse_loss(net(x), target)
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         assert losses[1] == pytest.approx(losses[0], rel=1e-9)
     for p, q in zip(dense.parameters(), gather.parameters()):
         torch.testing.assert_close(q, p, rtol=1e-7, atol=1e-9)
