@@ -203,62 +203,52 @@ def main(argv=None) -> int:
             print(f"  {'premade':13s} {rows['premade']['frames_per_s']:9.1f} frames/s  "
                   f"{rows['premade']['ms_per_step']:8.1f} ms/step", flush=True)
         del trainer
-    trainer = trainer_for(args, store, Path(runs) / "fp32", "step", "none", False)
-    rows["premade_fp32"] = time_premade_steps(trainer, args.warmup, args.steps)
-    print(f"  {'premade_fp32':13s} {rows['premade_fp32']['frames_per_s']:9.1f} frames/s  "
-          f"{rows['premade_fp32']['ms_per_step']:8.1f} ms/step", flush=True)
-    del trainer
-    # The fast step with the first conv computed from the occupied voxels (fastv2c.occupancy_conv).
-    trainer = trainer_for(args, store, Path(runs) / "sparse_input", "step", amp, on_cuda, sparse_input=True)
-    rows["premade_sparse_input"] = time_premade_steps(trainer, args.warmup, args.steps)
-    print(f"  {'premade_sparse_input':13s} {rows['premade_sparse_input']['frames_per_s']:9.1f} frames/s  "
-          f"{rows['premade_sparse_input']['ms_per_step']:8.1f} ms/step", flush=True)
-    del trainer
-    # The fast step with the whole first block on the tiles near the hand (fastv2c.gather_block).
-    trainer = trainer_for(args, store, Path(runs) / "gather_block", "step", amp, on_cuda, gather_block=True)
-    rows["premade_gather_block"] = time_premade_steps(trainer, args.warmup, args.steps)
-    print(f"  {'premade_gather_block':13s} {rows['premade_gather_block']['frames_per_s']:9.1f} frames/s  "
-          f"{rows['premade_gather_block']['ms_per_step']:8.1f} ms/step", flush=True)
-    del trainer
-    if args.compiled:  # the fast step through torch.compile (warm-up steps include the compile)
-        trainer = trainer_for(args, store, Path(runs) / "compiled", "step", amp, on_cuda, compile=True)
+    def show(name: str) -> None:
+        r = rows[name]
+        print(f"  {name:13s} " + (f"FAILED: {r['error']}" if "error" in r else
+                                  f"{r['frames_per_s']:9.1f} frames/s  {r['ms_per_step']:8.1f} ms/step"), flush=True)
+
+    def premade_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int, **options) -> None:
+        """One pre-made-input row; a failing variant is recorded, not fatal (the others' rows stay)."""
         t0 = time.perf_counter()
-        rows["premade_compiled"] = time_premade_steps(trainer, max(args.warmup, 3), args.steps)
-        rows["premade_compiled"]["wall_s_incl_compile"] = time.perf_counter() - t0
-        print(f"  {'premade_compiled':13s} {rows['premade_compiled']['frames_per_s']:9.1f} frames/s  "
-              f"{rows['premade_compiled']['ms_per_step']:8.1f} ms/step", flush=True)
-        # The real data path into the compiled step (what `fastv2c train --fast` runs).
-        rows["pipeline_compiled"] = time_loader_steps(trainer, args.warmup, args.steps)
-        print(f"  {'pipeline_compiled':13s} {rows['pipeline_compiled']['frames_per_s']:9.1f} frames/s  "
-              f"{rows['pipeline_compiled']['ms_per_step']:8.1f} ms/step", flush=True)
-        del trainer
-        trainer = trainer_for(args, store, Path(runs) / "compiled_sparse", "step", amp, on_cuda, compile=True,
-                              sparse_input=True)
-        rows["premade_compiled_sparse_input"] = time_premade_steps(trainer, max(args.warmup, 3), args.steps)
-        print(f"  {'premade_compiled_sparse_input':13s} {rows['premade_compiled_sparse_input']['frames_per_s']:9.1f} "
-              f"frames/s  {rows['premade_compiled_sparse_input']['ms_per_step']:8.1f} ms/step", flush=True)
-        del trainer
-        trainer = trainer_for(args, store, Path(runs) / "compiled_gather", "step", amp, on_cuda, compile=True,
-                              gather_block=True)
-        rows["premade_compiled_gather_block"] = time_premade_steps(trainer, max(args.warmup, 3), args.steps)
-        print(f"  {'premade_compiled_gather_block':13s} {rows['premade_compiled_gather_block']['frames_per_s']:9.1f} "
-              f"frames/s  {rows['premade_compiled_gather_block']['ms_per_step']:8.1f} ms/step", flush=True)
-        del trainer
-    ratios = {"pipeline_over_premade": rows["pipeline"]["frames_per_s"] / rows["premade"]["frames_per_s"],
-              "cpu_voxels_over_premade": rows["cpu_voxels"]["frames_per_s"] / rows["premade"]["frames_per_s"],
-              "premade_over_premade_fp32": rows["premade"]["frames_per_s"] / rows["premade_fp32"]["frames_per_s"]}
-    ratios["premade_sparse_input_over_premade"] = (rows["premade_sparse_input"]["frames_per_s"]
-                                                   / rows["premade"]["frames_per_s"])
-    ratios["premade_gather_block_over_premade"] = (rows["premade_gather_block"]["frames_per_s"]
-                                                   / rows["premade"]["frames_per_s"])
-    if "premade_compiled" in rows:
-        ratios["premade_compiled_over_premade"] = rows["premade_compiled"]["frames_per_s"] / rows["premade"]["frames_per_s"]
-        ratios["pipeline_compiled_over_premade_compiled"] = (rows["pipeline_compiled"]["frames_per_s"]
-                                                             / rows["premade_compiled"]["frames_per_s"])
-        ratios["premade_compiled_sparse_input_over_premade"] = (rows["premade_compiled_sparse_input"]["frames_per_s"]
-                                                                / rows["premade"]["frames_per_s"])
-        ratios["premade_compiled_gather_block_over_premade"] = (rows["premade_compiled_gather_block"]["frames_per_s"]
-                                                                / rows["premade"]["frames_per_s"])
+        try:
+            trainer = trainer_for(args, store, Path(runs) / folder, "step", amp_mode, channels_last, **options)
+            rows[name] = time_premade_steps(trainer, warmup, args.steps)
+            if options.get("compile"):
+                rows[name]["wall_s_incl_compile"] = time.perf_counter() - t0
+                # The real data path into the compiled step (what `fastv2c train --fast` runs on a GPU).
+                if not options.get("sparse_input") and not options.get("gather_block"):
+                    rows["pipeline_compiled"] = time_loader_steps(trainer, args.warmup, args.steps)
+            del trainer
+        except Exception as exc:
+            rows[name] = dict(error=f"{type(exc).__name__}: {exc}")
+        show(name)
+        if name == "premade_compiled" and "pipeline_compiled" in rows:
+            show("pipeline_compiled")
+
+    premade_row("premade_fp32", "fp32", "none", False, args.warmup)
+    # The first conv computed from the occupied voxels (fastv2c.occupancy_conv).
+    premade_row("premade_sparse_input", "sparse_input", amp, on_cuda, args.warmup, sparse_input=True)
+    # The whole first block on the tiles near the hand (fastv2c.gather_block).
+    premade_row("premade_gather_block", "gather_block", amp, on_cuda, args.warmup, gather_block=True)
+    if args.compiled:  # the fast step through torch.compile (warm-up steps include the compile)
+        warm = max(args.warmup, 3)
+        premade_row("premade_compiled", "compiled", amp, on_cuda, warm, compile=True)
+        premade_row("premade_compiled_sparse_input", "compiled_sparse", amp, on_cuda, warm, compile=True,
+                    sparse_input=True)
+        premade_row("premade_compiled_gather_block", "compiled_gather", amp, on_cuda, warm, compile=True,
+                    gather_block=True)
+
+    def fps(name: str):
+        return rows.get(name, {}).get("frames_per_s")
+
+    ratios = {}
+    for num, den in (("pipeline", "premade"), ("cpu_voxels", "premade"), ("premade", "premade_fp32"),
+                     ("premade_sparse_input", "premade"), ("premade_gather_block", "premade"),
+                     ("premade_compiled", "premade"), ("pipeline_compiled", "premade_compiled"),
+                     ("premade_compiled_sparse_input", "premade"), ("premade_compiled_gather_block", "premade")):
+        if fps(num) and fps(den):
+            ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")
     inference = []

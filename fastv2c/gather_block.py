@@ -85,6 +85,9 @@ def _channels(t: torch.Tensor) -> torch.Tensor:
     return t.view(1, -1, 1, 1, 1)
 
 
+# Not traced by torch.compile (the model around it still is): its tile count is data-dependent and
+# steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
+@torch.compiler.disable
 def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
                        bn2: nn.BatchNorm3d, tile: int = 2) -> torch.Tensor:
     """``conv1-BN-ReLU-conv2-BN-ReLU-maxpool 2`` of FastV2CNet on ``x`` ``(N, 1, G, G, G)``, computed

@@ -165,6 +165,7 @@ class GatherStem(nn.Module):
         out, _ = self.forward_with_near(x)
         return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
 
+    @torch.compiler.disable  # a data-dependent tile count: tracing it would recompile for every count
     def forward_with_near(self, x: torch.Tensor, halo: int = 0):
         """``(output, near)``: the output ``(N, h + 2 halo, ..., 16)`` (channels last, zero in the
         ``halo`` positions around the grid, so a next gather needs no padded copy) and :meth:`near`."""
@@ -256,6 +257,7 @@ class GatherTrunk(nn.Module):
         """Residual output tiles within reach of a changed stem output (``near`` from the stem)."""
         return _tiles_of(_near_mask(near[:, 0] > 0, 2), 2 * self.res_tile)
 
+    @torch.compiler.disable  # as GatherStem.forward_with_near
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         s1, near = self.stem.forward_with_near(x, halo=2)  # (N, h+4, h+4, h+4, 16), zero outside the grid
         q, n = self.grid // 4, s1.shape[0]

@@ -178,3 +178,19 @@ def test_cuda_training_step_matches_the_dense_block():
     assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-2
     (got.float().sum() + want.float().sum()).backward()
     torch.testing.assert_close(f2[0].weight.grad, f[0].weight.grad, rtol=0.05, atol=0.05 * f[0].weight.grad.abs().max())
+
+
+def test_compiled_model_runs_the_block_eagerly_without_recompiling():
+    """torch.compile of FastV2CNet(gather_block=True): the block is not traced (its tile count changes
+    every batch), so new counts cost no recompiles, and the values are the eager model's."""
+    from torch._dynamo.utils import counters
+    torch._dynamo.reset()
+    counters.clear()
+    torch.manual_seed(0)
+    eager = FastV2CNet(grid=16, dropout=0.0, gather_block=True).train()
+    compiled = torch.compile(copy.deepcopy(eager))
+    for seed in range(6):
+        x = _grids(4, 16, seed=seed, density=0.01 + 0.02 * seed).float()
+        torch.testing.assert_close(compiled(x), eager(x), rtol=1e-4, atol=1e-5)
+    # Traced, the block gave 5 graphs over these batches (recompiles for new tile counts).
+    assert counters["stats"]["unique_graphs"] <= 2, dict(counters["stats"])
