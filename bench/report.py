@@ -167,7 +167,8 @@ def render_train(d: dict) -> str:
             f"torch {d['torch']}; batch {d['batch']}, grid {d['grid']}, {d['loader_workers']} loader workers, "
             f"{d['steps']} timed steps after {d['warmup']}, store of {d['frames']:,} frames"
             + (" (**quick smoke run**)" if d.get("quick") else "") + ".")
-    rows = [(k, r["frames_per_s"], r["ms_per_step"], r.get("voxelizer"), r.get("loss")) for k, r in d["rows"].items()]
+    rows = [(k, r.get("frames_per_s"), r.get("ms_per_step"), r.get("voxelizer"), r.get("loss", r.get("error")))
+            for k, r in d["rows"].items()]
     ratios = ", ".join(f"{k.replace('_over_', ' / ')} {v:.3f}" for k, v in d["ratios"].items())
     out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "voxelizer", "loss"], rows) + f"\n\nRatios: {ratios}."
     inf = d.get("inference_fp32_eager") or []
