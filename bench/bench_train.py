@@ -203,6 +203,18 @@ def main(argv=None) -> int:
             print(f"  {'premade':13s} {rows['premade']['frames_per_s']:9.1f} frames/s  "
                   f"{rows['premade']['ms_per_step']:8.1f} ms/step", flush=True)
         del trainer
+    def save(ratios: dict | None = None, inference: list | None = None) -> None:
+        """The JSON so far (after every row: a run cut short at its time limit keeps what it measured)."""
+        result = {"bench": "train", "device": str(device), "card": card, "torch": torch.__version__,
+                  "cpu_threads": torch.get_num_threads(), "grid": args.grid, "batch": args.batch, "steps": args.steps,
+                  "warmup": args.warmup, "loader_workers": args.workers, "store": str(store_path), "frames": len(store),
+                  "amp": amp, "channels_last": on_cuda, "rows": rows, "ratios": ratios or {},
+                  "inference_fp32_eager": inference or [], "quick": q, "time": time.time()}
+        path = out / "bench_train.json"
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(result, indent=2))
+        os.replace(tmp, path)
+
     def show(name: str) -> None:
         r = rows[name]
         print(f"  {name:13s} " + (f"FAILED: {r['error']}" if "error" in r else
@@ -225,6 +237,7 @@ def main(argv=None) -> int:
         show(name)
         if name == "premade_compiled" and "pipeline_compiled" in rows:
             show("pipeline_compiled")
+        save()
 
     premade_row("premade_fp32", "fp32", "none", False, args.warmup)
     # The first conv computed from the occupied voxels (fastv2c.occupancy_conv).
@@ -258,15 +271,8 @@ def main(argv=None) -> int:
         for r in inference:
             print(f"  inference fp32 eager batch {r['batch']:4d}: " +
                   (r["error"] if "error" in r else f"{r['ms_per_frame']:.3f} ms/frame"))
-    result = {"bench": "train", "device": str(device), "card": card, "torch": torch.__version__,
-              "cpu_threads": torch.get_num_threads(), "grid": args.grid, "batch": args.batch, "steps": args.steps,
-              "warmup": args.warmup, "loader_workers": args.workers, "store": str(store_path), "frames": len(store),
-              "amp": amp, "channels_last": on_cuda, "rows": rows, "ratios": ratios, "inference_fp32_eager": inference,
-              "quick": q, "time": time.time()}
+    save(ratios, inference)
     path = out / "bench_train.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, path)
     print(f"wrote {path}")
     return 0
 
