@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gather_stem import _bucketed, _edge_mask, _gather, _near_mask, _tiles_of
+from .gather_stem import _bucketed, _classes, _edge_mask, _gather, _near_mask, _scatter, _tiles_of
 
 
 def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
@@ -159,15 +159,11 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     tiles_out = F.max_pool3d(torch.relu(z2 * _channels(scale2).to(z2.dtype) + _channels(shift2).to(z2.dtype)), 2)
     a2_bg = torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))  # (16, 3, 3, 3) by voxel class
     # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
-    six = torch.tensor([0, 1, 1, 1, 1, 2], device=dev)
+    six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)
     pooled = F.max_pool3d(a2_bg[:, six][:, :, six][:, :, :, six].unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
-    kind = torch.ones(h, dtype=torch.long, device=dev)
-    kind[0], kind[-1] = 0, 2
+    kind = _classes(h, 1, 3).to(dev)
     background = pooled[:, kind][:, :, kind][:, :, :, kind].permute(1, 2, 3, 0)  # (h, h, h, 16)
     out = background.unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
     if b:
-        r = torch.arange(tile, device=dev)
-        z, y, xx = (idx[:, a, None] * tile + r for a in (1, 2, 3))
-        out = out.index_put((idx[:, 0, None, None, None], z[:, :, None, None], y[:, None, :, None],
-                             xx[:, None, None, :]), tiles_out.permute(0, 2, 3, 4, 1).to(dtype))
+        _scatter(out, idx, tiles_out, tile)  # in place on the clone: autograd sees through it
     return out.permute(0, 4, 1, 2, 3)
