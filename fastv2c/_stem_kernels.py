@@ -88,6 +88,12 @@ def is_active(coarse: wp.array4d(dtype=wp.uint8), n: int, oz: int, oy: int, ox: 
 
 
 @wp.func
+def flat_of(n: int, oz: int, oy: int, ox: int, h: int) -> int:
+    """The flat pooled index of ``(n, oz, oy, ox)`` (the inverse of :func:`block_of`)."""
+    return ((n * h + oz) * h + oy) * h + ox
+
+
+@wp.func
 def block_of(i: int, h: int) -> wp.vec4i:
     """``(n, oz, oy, ox)`` of flat pooled index ``i = ((n * h + oz) * h + oy) * h + ox``."""
     return wp.vec4i(i // (h * h * h), (i // (h * h)) % h, (i // h) % h, i % h)
@@ -130,6 +136,18 @@ def computed(x: wp.array4d(dtype=Any), n: int, oz: int, oy: int, ox: int, g: int
     return best
 
 
+@wp.func
+def fill_if_empty(coarse: wp.array4d(dtype=wp.uint8), table: wp.array(dtype=vec16), g: int,
+                  out: wp.array(dtype=vec16), n: int, oz: int, oy: int, ox: int) -> int:
+    """Writes an empty block's constant and returns -1; for a block near the hand, its flat index."""
+    h = g // 2
+    i = flat_of(n, oz, oy, ox, h)
+    if is_active(coarse, n, oz, oy, ox, h) == 0:
+        out[i] = background(table, oz, oy, ox, g)
+        return -1
+    return i
+
+
 @wp.kernel
 def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
                  w1: wp.array(dtype=vec16), b1: vec16, w2: wp.array(dtype=mat16), b2: vec16,
@@ -137,11 +155,8 @@ def stem_forward(x: wp.array4d(dtype=Any), coarse: wp.array4d(dtype=wp.uint8),
     """One thread per pooled voxel ``(n, oz, oy, ox)``; ``out`` is ``(N * (G/2)^3)`` vec16, i.e.
     ``(N, G/2, G/2, G/2, 16)`` channels-last float32. Threads near the hand and empty ones share warps."""
     n, oz, oy, ox = wp.tid()
-    h = g // 2
-    i = ((n * h + oz) * h + oy) * h + ox
-    if is_active(coarse, n, oz, oy, ox, h) == 0:
-        out[i] = background(table, oz, oy, ox, g)
-    else:
+    i = fill_if_empty(coarse, table, g, out, n, oz, oy, ox)
+    if i >= 0:
         out[i] = computed(x, n, oz, oy, ox, g, w1, b1, w2, b2)
 
 
@@ -150,11 +165,8 @@ def stem_split(coarse: wp.array4d(dtype=wp.uint8), table: wp.array(dtype=vec16),
                out: wp.array(dtype=vec16), count: wp.array(dtype=wp.int32), work: wp.array(dtype=wp.int32)):
     """Empty blocks get their constant; blocks near the hand are appended to ``work`` (any order)."""
     n, oz, oy, ox = wp.tid()
-    h = g // 2
-    i = ((n * h + oz) * h + oy) * h + ox
-    if is_active(coarse, n, oz, oy, ox, h) == 0:
-        out[i] = background(table, oz, oy, ox, g)
-    else:
+    i = fill_if_empty(coarse, table, g, out, n, oz, oy, ox)
+    if i >= 0:
         out[i] = vec16()  # the start of stem_voxels' max (every value is a ReLU, >= 0); stem_work overwrites
         work[wp.atomic_add(count, 0, 1)] = i
 
