@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gather_stem import _bucketed, _classes, _edge_mask, _gather, _near_mask, _scatter, _tiles_of
+from .gather_stem import _bucketed, _by_class, _classes, _edge_mask, _gather, _near_mask, _scatter, _tiles_of
 
 
 def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
@@ -160,9 +160,9 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     a2_bg = torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))  # (16, 3, 3, 3) by voxel class
     # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
     six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)
-    pooled = F.max_pool3d(a2_bg[:, six][:, :, six][:, :, :, six].unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
+    pooled = F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
     kind = _classes(h, 1, 3).to(dev)
-    background = pooled[:, kind][:, :, kind][:, :, :, kind].permute(1, 2, 3, 0)  # (h, h, h, 16)
+    background = _by_class(pooled, kind).permute(1, 2, 3, 0)  # (h, h, h, 16)
     out = background.unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
     if b:
         _scatter(out, idx, tiles_out, tile)  # in place on the clone: autograd sees through it

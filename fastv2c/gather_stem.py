@@ -95,6 +95,12 @@ def _classes(size: int, low: int, small: int) -> torch.Tensor:
     return kind
 
 
+def _by_class(values: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
+    """``(C, s, s, s)`` values per face class -> ``(C, S, S, S)``: position ``(z, y, x)`` takes class
+    ``(kind[z], kind[y], kind[x])`` (see :func:`_classes`)."""
+    return values[:, kind][:, :, kind][:, :, :, kind]
+
+
 class GatherStem(nn.Module):
     """The first block on gathered tiles: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
 
@@ -139,7 +145,7 @@ class GatherStem(nn.Module):
         c1, c2 = copy.deepcopy(self.conv1).double().cpu(), copy.deepcopy(self.conv2).double().cpu()
         small = F.max_pool3d(torch.relu(c2(torch.relu(c1(torch.zeros(1, 1, 6, 6, 6, dtype=torch.float64))))), 2)
         kind = _classes(self.grid // 2, 1, 3)
-        full = small[0][:, kind][:, :, kind][:, :, :, kind]  # (16, h, h, h)
+        full = _by_class(small[0], kind)  # (16, h, h, h)
         return full.permute(1, 2, 3, 0).unsqueeze(0).contiguous()
 
     def near(self, x: torch.Tensor) -> torch.Tensor:
@@ -250,7 +256,7 @@ class GatherTrunk(nn.Module):
         y = F.max_pool3d(torch.relu(c2(torch.relu(c1(x)))), 2)
         small = F.max_pool3d(torch.relu(cb(torch.relu(ca(y))) + cs(y)), 2)[0]  # (32, s, s, s)
         kind = _classes(self.grid // 4, 2, side // 4) if self.grid > 24 else torch.arange(self.grid // 4)
-        full = small[:, kind][:, :, kind][:, :, :, kind]
+        full = _by_class(small, kind)
         return full.permute(1, 2, 3, 0).unsqueeze(0).contiguous()
 
     def listed_tiles(self, near: torch.Tensor) -> torch.Tensor:
