@@ -261,7 +261,7 @@ class Trainer:
         self.config = model_config(cfg, intrinsics, cube_mm)
 
         if self.device.type == "cuda" and cfg.profile == "fast":
-            torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick the fastest 3D conv
+            torch.backends.cudnn.benchmark = True  # fixed input shapes (the gather block buckets its own): let cuDNN pick
         torch.manual_seed(cfg.seed)  # identical init on every rank
         model = FastV2CNet(grid=cfg.grid, joints=JOINTS, head=cfg.head, dropout=cfg.dropout,
                            sparse_input=cfg.sparse_input, gather_block=cfg.gather_block).to(self.device)
