@@ -150,10 +150,13 @@ def main() -> int:
             variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True,
                                                                  cudnn_benchmark=True, compile_mode="max-autotune")))
             # The stems stay eager; FastPredictor compiles the layers after them.
-            for stem in ("gather", "warp"):
-                variants.append((f"{stem} stem + torch.compile max-autotune tail",
+            for stem, stem_options in (("gather", None), ("gather", {"first": "matmul"}), ("warp", None),
+                                       ("gather", {"trunk": True})):
+                what = ("gather trunk" if "trunk" in (stem_options or {}) else
+                        f"{stem} stem" + (f" ({stem_options['first']})" if stem_options else ""))
+                variants.append((f"{what} + torch.compile max-autotune tail",
                                  dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
-                                      sparse_stem=stem, compile_mode="max-autotune")))
+                                      sparse_stem=stem, stem_options=stem_options, compile_mode="max-autotune")))
         for name, opts in variants:
             try:
                 pred = FastPredictor(model, device=device, **opts)

@@ -91,14 +91,17 @@ def test_flop_count_matches_the_paper_notes():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("compile_mode,graph", [(None, True), ("max-autotune-no-cudagraphs", False)])
-def test_cuda_fast_paths_match_eager(compile_mode, graph, voxels_and_refs):
+@pytest.mark.parametrize("compile_mode,graph,stem,stem_options", [
+    (None, True, False, None), ("max-autotune-no-cudagraphs", False, False, None),
+    # the fastest batch path (docs/benchmarks.md): gather stem, matmul first conv, compiled tail
+    ("max-autotune", False, "gather", {"first": "matmul"}), (None, False, "gather", {"first": "conv"})])
+def test_cuda_fast_paths_match_eager(compile_mode, graph, stem, stem_options, voxels_and_refs):
     x, refs = voxels_and_refs
     model = trained_like()
     with torch.no_grad():
         expected = to_mm(model(x), refs)
     pred = FastPredictor(model, device="cuda", dtype=torch.bfloat16, channels_last=True,
-                         compile_mode=compile_mode, cuda_graph=graph)
+                         compile_mode=compile_mode, cuda_graph=graph, sparse_stem=stem, stem_options=stem_options)
     got = to_mm(pred(x.cuda()).cpu(), refs)
     err = np.linalg.norm(got - expected, axis=-1)
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
