@@ -167,6 +167,9 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=None, help="loader worker processes")
     p.add_argument("--no-inference", action="store_true")
     p.add_argument("--compiled", action="store_true", help="also time the step with --compile (torch.compile)")
+    p.add_argument("--rows", default=None,
+                   help="comma-separated pre-made row names to run (e.g. premade_compiled_gather_block); the "
+                        "compiled rows time their real-data-path twin too; default: all")
     args = p.parse_args(argv)
     q = args.quick
     args.grid = args.grid or (16 if q else 88)
@@ -192,7 +195,8 @@ def main(argv=None) -> int:
           f"{args.warmup}, {args.workers} loader workers, store {store_path} ({len(store)} frames)", flush=True)
     rows = {}
     runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
-    specs = [("pipeline", "step", amp, on_cuda), ("cpu_voxels", "loader", amp, on_cuda)]
+    only = set(args.rows.split(",")) if args.rows else None
+    specs = [] if only else [("pipeline", "step", amp, on_cuda), ("cpu_voxels", "loader", amp, on_cuda)]
     for name, vox, a, cl in specs:
         trainer = trainer_for(args, store, Path(runs) / name, vox, a, cl)
         rows[name] = time_loader_steps(trainer, args.warmup, args.steps)
@@ -222,21 +226,25 @@ def main(argv=None) -> int:
 
     def premade_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int, **options) -> None:
         """One pre-made-input row; a failing variant is recorded, not fatal (the others' rows stay)."""
+        if only and name not in only:
+            return
+        twin = "pipeline" + name[len("premade"):]  # the same step fed by the real data path
         t0 = time.perf_counter()
         try:
             trainer = trainer_for(args, store, Path(runs) / folder, "step", amp_mode, channels_last, **options)
             rows[name] = time_premade_steps(trainer, warmup, args.steps)
             if options.get("compile"):
                 rows[name]["wall_s_incl_compile"] = time.perf_counter() - t0
-                # The real data path into the compiled step (what `fastv2c train --fast` runs on a GPU).
-                if not options.get("sparse_input") and not options.get("gather_block"):
-                    rows["pipeline_compiled"] = time_loader_steps(trainer, args.warmup, args.steps)
+                # The real data path into the compiled step (what `fastv2c train --fast` runs on a GPU,
+                # with or without --gather-block).
+                if not options.get("sparse_input"):
+                    rows[twin] = time_loader_steps(trainer, args.warmup, args.steps)
             del trainer
         except Exception as exc:
             rows[name] = dict(error=f"{type(exc).__name__}: {exc}")
         show(name)
-        if name == "premade_compiled" and "pipeline_compiled" in rows:
-            show("pipeline_compiled")
+        if twin in rows:
+            show(twin)
         save()
 
     premade_row("premade_fp32", "fp32", "none", False, args.warmup)
@@ -259,7 +267,8 @@ def main(argv=None) -> int:
     for num, den in (("pipeline", "premade"), ("cpu_voxels", "premade"), ("premade", "premade_fp32"),
                      ("premade_sparse_input", "premade"), ("premade_gather_block", "premade"),
                      ("premade_compiled", "premade"), ("pipeline_compiled", "premade_compiled"),
-                     ("premade_compiled_sparse_input", "premade"), ("premade_compiled_gather_block", "premade")):
+                     ("premade_compiled_sparse_input", "premade"), ("premade_compiled_gather_block", "premade"),
+                     ("pipeline_compiled_gather_block", "premade_compiled_gather_block")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     for k, v in ratios.items():

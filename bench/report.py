@@ -205,7 +205,8 @@ def renderer_for(name: str):
 
 
 def plot(results: Path, png: Path) -> bool:
-    """Inference ms/frame per variant and batch, one panel per machine folder that has inference.json."""
+    """Inference ms/frame per variant and batch, one panel per machine folder that has inference.json
+    (with its folder's batch-64 compiled rows as stars)."""
     files = sorted(results.glob("*/inference.json"))
     if not files:
         return False
@@ -221,9 +222,14 @@ def plot(results: Path, png: Path) -> bool:
             pts = [(r["batch"], r["ms_per_frame"]) for r in d["rows"] if r["variant"] == v and "error" not in r]
             if pts:
                 ax.plot(*zip(*pts), marker="o", label=v)
+        compiled = f.parent / "inference_compile.json"  # batch-64 torch.compile rows: one point each
+        if compiled.exists():
+            for r in json.loads(compiled.read_text())["rows"]:
+                if "compile" in r["variant"] and "error" not in r:
+                    ax.plot([r["batch"]], [r["ms_per_frame"]], marker="*", ms=11, ls="none", label=r["variant"])
         ax.axhline(0.185, color="k", ls="--", lw=1, label="paper's claim 0.185 ms")
         ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="ms per frame", title=f"{d['card']} ({f.parent.name})")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     tmp = png.with_suffix(".tmp.png")
