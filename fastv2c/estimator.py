@@ -63,7 +63,8 @@ def _voxelize(depth, boxes, offsets, refs, grid: VoxelGrid, intrinsics: Intrinsi
 
 @torch.no_grad()
 def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: VoxelGrid, intrinsics: Intrinsics,
-                  device="cpu", backend: str | None = None, batch_size: int = 32, progress: bool = False) -> np.ndarray:
+                  device="cpu", backend: str | None = None, batch_size: int = 32, progress: bool = False,
+                  fast: bool = False) -> np.ndarray:
     """Joints ``(N, J, 3)`` float64 mm of a ragged batch of crops, every frame (the last partial batch too).
 
     Args:
@@ -72,6 +73,9 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
         refs: ``(N, 3)`` reference points (mm) the network's cube is centred on.
         backend: voxelizer (``"cpp"``, ``"numpy"``, ``"warp"``); default ``"warp"`` on CUDA, else
             :func:`default_backend`.
+        fast: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (on CUDA bf16
+            and a compiled tail: joints move by bf16 rounding, a fraction of a mm); default: the model
+            as it is, in float32.
     """
     from tqdm.auto import tqdm
 
@@ -86,12 +90,17 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
     n = boxes.shape[0]
     refs = check.check_refs(refs, n)
     model = model.eval().to(device)
+    if fast:
+        from .inference import FastPredictor
+        forward = FastPredictor.fastest(model, device)
+    else:
+        forward = model
     out = np.empty((n, int(getattr(model, "joints", 21)), 3), dtype=np.float64)
     for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", disable=not progress, dynamic_ncols=True):
         e = min(s + batch_size, n)
         lo, hi = int(offsets[s]), int(offsets[e])
         x = _voxelize(depth[lo:hi], boxes[s:e], offsets[s:e + 1] - lo, refs[s:e], grid, intrinsics, device, backend)
-        y = model(x).double().cpu().numpy()
+        y = forward(x).double().cpu().numpy()
         out[s:e] = target_to_joints(y, refs[s:e], None, grid=grid)
     return out
 

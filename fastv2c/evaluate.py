@@ -61,7 +61,7 @@ def _pick(indices: np.ndarray, max_frames: int | None) -> np.ndarray:
 
 def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", refs: str | None = None,
                   device=None, backend: str | None = None, batch_size: int = 32, max_frames: int | None = None,
-                  allow_fold_mismatch: bool = False, progress: bool = True) -> dict:
+                  allow_fold_mismatch: bool = False, progress: bool = True, fast: bool = False) -> dict:
     """Evaluate ``checkpoint`` on subject ``test_subject`` of ``store``; writes the files above, returns the results.
 
     Args:
@@ -72,6 +72,8 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         max_frames: evaluate at most this many held-out frames, evenly spread (default: all of them).
         allow_fold_mismatch: evaluate even when the network was trained with another subject held out
             (then the "held-out" frames were training data; the JSON says so).
+        fast: the fastest inference path (:meth:`fastv2c.inference.FastPredictor.fastest`; on CUDA bf16,
+            so the errors move by a fraction of a mm); the JSON records it as ``"fast"``.
     """
     import torch
 
@@ -112,7 +114,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         b = store.gather(chosen[s:s + chunk])
         pred[s:s + chunk] = predict_crops(model, b["depth"], b["boxes"], b["offsets"], b["refs"], grid=grid,
                                           intrinsics=intrinsics, device=dev, backend=backend,
-                                          batch_size=batch_size, progress=progress)
+                                          batch_size=batch_size, progress=progress, fast=fast)
     seconds = time.perf_counter() - t0
     result = metrics.summary(pred, gt)
     errors = metrics.joint_errors(pred, gt)
@@ -125,6 +127,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         "frames_evaluated": int(chosen.size), "subset": bool(chosen.size < test_idx[valid].size),
         "max_joint_error_mm_mean": float(errors.max(axis=1).mean()),
         "seconds": seconds, "ms_per_frame": 1000.0 * seconds / max(chosen.size, 1), "device": str(dev),
+        "fast": bool(fast),
         "success_at_mm": {str(d): float(np.mean(errors.max(axis=1) < d)) for d in TABLE_THRESHOLDS},
     })
     out = Path(out_dir)
@@ -246,6 +249,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
     parser.add_argument("--backend", default=None, choices=("cpp", "numpy", "warp"), help="voxelizer")
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--fast", action="store_true",
+                        help="fastest inference path (CUDA: bf16, gather stem, compiled tail; errors move by "
+                             "a fraction of a mm); default: the model in float32")
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most N held-out frames (evenly spread)")
     parser.add_argument("--allow-fold-mismatch", action="store_true",
                         help="evaluate a network on a subject it was trained on")
@@ -260,7 +266,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     common = dict(out_dir=args.out, refs=args.refs, device=args.device, backend=args.backend,
                   batch_size=args.batch_size, max_frames=args.max_frames,
-                  allow_fold_mismatch=args.allow_fold_mismatch, progress=not args.no_progress)
+                  allow_fold_mismatch=args.allow_fold_mismatch, progress=not args.no_progress, fast=args.fast)
     if args.all_folds:
         summary = evaluate_all_folds(args.checkpoint, args.store, train=args.train, train_args=args.train_args,
                                      localize=args.localize, localize_epochs=args.localize_epochs, **common)

@@ -118,6 +118,27 @@ class FastPredictor:
         self.cudnn_benchmark = bool(cudnn_benchmark)
         self._graphs: dict[tuple, tuple] = {}
 
+    @classmethod
+    def fastest(cls, model: nn.Module, device="cuda", compile: bool = True) -> "FastPredictor":
+        """The fastest batch configuration measured for ``device``'s kind (docs/benchmarks.md).
+
+        CUDA: folded BN, bf16, channels_last_3d, cuDNN autotuning, the gather stem with its first conv
+        as a matmul, and (``compile=True``) the layers after it under ``torch.compile`` max-autotune:
+        0.181 ms a frame at batch 64 on an H100, against 0.822 eager fp32; about 8 s of compilation on
+        the first call of each batch size. Results differ from fp32 by bf16 rounding (a fraction of a mm;
+        ``tests/test_inference.py``). The first call per batch size is slow; at batch 1 use
+        :class:`fastv2c.realtime.RealtimeEstimator` instead (the gather stem synchronises with the host).
+
+        CPU: float32, the gather stem (3.6x faster than the dense first block on 2 cores), eager: the
+        same values as the model up to float32 rounding. ``compile`` is ignored.
+        """
+        device = torch.device(device)
+        if device.type == "cuda":
+            return cls(model, device=device, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                       sparse_stem="gather", stem_options={"first": "matmul"},
+                       compile_mode="max-autotune" if compile else None)
+        return cls(model, device=device, sparse_stem="gather")
+
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
         if self.sparse_stem:  # the stems read uint8 or float32 occupancy as it is
             x = x.to(self.device, non_blocking=True)

@@ -81,6 +81,15 @@ def test_every_test_frame_is_evaluated_in_exact_mm(store, checkpoint, tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))
 
 
+def test_fast_path_gives_the_same_joints_on_the_cpu(store, checkpoint, tmp_path):
+    exact = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "exact", backend="numpy", progress=False)
+    fast = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "fast", backend="numpy", progress=False,
+                           fast=True)
+    assert fast["fast"] and not exact["fast"]
+    np.testing.assert_allclose(np.load(tmp_path / "fast" / "fold2_joints.npy"),
+                               np.load(tmp_path / "exact" / "fold2_joints.npy"), rtol=0, atol=1e-3)
+
+
 def test_max_frames_subset(store, checkpoint, tmp_path):
     r = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path, max_frames=5, progress=False)
     assert r["frames_evaluated"] == 5 and r["subset"] and r["frames_in_fold"] == 34
@@ -111,7 +120,10 @@ def test_cli_single_fold(store, checkpoint, tmp_path, capsys):
                  "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "mean joint error" in out and "'com'" in out
-    assert (tmp_path / "fold2.json").is_file()
+    assert not json.loads((tmp_path / "fold2.json").read_text())["fast"]
+    assert main(["evaluate", str(checkpoint), str(store), "--test-subject", "2", "--out", str(tmp_path / "fast"),
+                 "--no-progress", "--fast"]) == 0
+    assert json.loads((tmp_path / "fast" / "fold2.json").read_text())["fast"]
 
 
 def test_all_folds_resume(store, tmp_path, monkeypatch, capsys):

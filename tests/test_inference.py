@@ -108,6 +108,29 @@ def test_cuda_fast_paths_match_eager(compile_mode, graph, stem, stem_options, vo
 
 
 @pytest.mark.parametrize("head", ["dense", "integral"])
+def test_fastest_on_the_cpu_is_the_float32_gather_stem(head, voxels_and_refs):
+    x, refs = voxels_and_refs
+    model = trained_like(head)
+    with torch.no_grad():
+        expected = to_mm(model(x), refs)
+    pred = FastPredictor.fastest(model, "cpu")
+    assert pred.sparse_stem == "gather" and pred.dtype == torch.float32 and pred.forward is pred.net
+    assert np.abs(to_mm(pred(x), refs) - expected).max() < 1e-3
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_fastest_matches_eager(voxels_and_refs):
+    x, refs = voxels_and_refs
+    model = trained_like()
+    with torch.no_grad():
+        expected = to_mm(model(x), refs)
+    pred = FastPredictor.fastest(model, "cuda")
+    assert pred.sparse_stem == "gather" and pred.dtype == torch.bfloat16 and hasattr(pred.net.tail, "_orig_mod")
+    err = np.linalg.norm(to_mm(pred(x.cuda()).cpu(), refs) - expected, axis=-1)
+    assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+
+
+@pytest.mark.parametrize("head", ["dense", "integral"])
 def test_sparse_stem_matches_eager_within_a_micron(head, voxels_and_refs):
     """The Warp sparse first block (here on Warp's CPU device) changes nothing but float32 rounding."""
     pytest.importorskip("warp")
