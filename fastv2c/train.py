@@ -126,14 +126,16 @@ class TrainResult:
 def fast_profile(world_size: int = 1, batch_size: int = 64) -> dict:
     """The GPU profile's settings; the LR follows sqrt scaling from the paper's batch of 4.
 
-    Measured choices (docs/benchmarks.md, fold 3 of the synthetic set on one H200): dropout 0 in the
-    dense head (the paper's 0.5 gave 20.7 mm, 0 gives 5.6 mm) and ``torch.compile`` (1.36x the
-    frames per second of the eager step; the first steps compile for about 30 s).
+    Measured choices (docs/benchmarks.md, fold 3 of the synthetic set): dropout 0 in the dense head
+    (the paper's 0.5 gave 20.7 mm, 0 gives 5.6 mm; H200), ``torch.compile`` (1.30x the frames per
+    second of the eager step on an H100; the first steps compile for about 15-30 s) and the gather
+    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm).
+    On the CPU the command line turns compile and the gather block off unless asked for.
     """
     global_batch = batch_size * world_size
     return dict(batch_size=batch_size, lr=PAPER_LR * math.sqrt(global_batch / PAPER_BATCH), schedule="cosine",
                 warmup_steps=200, amp="bf16", channels_last=True, voxelize="step", num_workers=4, pin_memory=True,
-                dropout=0.0, compile=True, profile="fast")
+                dropout=0.0, compile=True, gather_block=True, profile="fast")
 
 
 def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float) -> dict:
@@ -559,7 +561,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, help="output folder (default: runs/fold<K>)")
     parser.add_argument("--fast", action="store_true",
                         help="GPU profile: batch 64, sqrt-scaled LR with warm-up + cosine, bf16, channels_last_3d, "
-                             "voxelization on the GPU in the step")
+                             "voxelization on the GPU in the step, dropout 0; on a GPU also torch.compile and "
+                             "the gather block")
     parser.add_argument("--grid", type=int, default=88, help="grid side G, a multiple of 8 (default 88)")
     parser.add_argument("--head", choices=HEADS, default="dense", help="dense (the paper's) or integral (soft-argmax)")
     parser.add_argument("--dropout", type=float, default=None,
@@ -571,9 +574,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warmup-steps", type=int, default=None)
     parser.add_argument("--amp", choices=AMP_MODES, default=None, help="autocast on CUDA")
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
-    parser.add_argument("--gather-block", action="store_true",
+    parser.add_argument("--gather-block", action=argparse.BooleanOptionalAction, default=None,
                         help="compute the first block (convs, BatchNorms, pool) only on the tiles near the hand "
-                             "(same function and weights)")
+                             "(same function and weights); on by default with --fast on a GPU")
     parser.add_argument("--sparse-input", action="store_true",
                         help="compute the first conv from the occupied voxels only (same function and weights)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
@@ -607,10 +610,13 @@ def config_from_args(args) -> TrainConfig:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
-              "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile}
+              "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile,
+              "gather_block": args.gather_block}
     settings = fast_profile(world, args.batch_size or 64) if args.fast else {}
     if args.fast and args.compile is None and not _runs_on_cuda(args.device):
         settings["compile"] = False  # compiling pays off on a GPU; on the CPU it mostly costs start-up
+    if args.fast and args.gather_block is None and (args.sparse_input or not _runs_on_cuda(args.device)):
+        settings["gather_block"] = False  # measured on GPUs only; --sparse-input is the other first-block path
     if args.fast and args.lr is None and args.batch_size is not None:
         settings["lr"] = PAPER_LR * math.sqrt(args.batch_size * world / PAPER_BATCH)
     settings.update({k: v for k, v in chosen.items() if v is not None})
@@ -619,7 +625,7 @@ def config_from_args(args) -> TrainConfig:
                                                           translation_vox=tuple(args.translation_vox))
     return TrainConfig(store=args.store, test_subject=args.test_subject,
                        out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
-                       sparse_input=args.sparse_input, gather_block=args.gather_block,
+                       sparse_input=args.sparse_input,
                        epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
                        max_steps=args.max_steps, resume=args.resume, threads=args.threads,
