@@ -162,6 +162,21 @@ def main() -> int:
     from torch.profiler import ProfilerActivity, profile
     activity, sort = ((ProfilerActivity.CUDA, "cuda_time_total") if dev.type == "cuda"
                       else (ProfilerActivity.CPU, "cpu_time_total"))
+    # Where the gather stem's time goes (the fastest batch path's first block): ops and kernels.
+    stem_table = None
+    try:
+        stem_fn = gather("stem", xu, tile=2, first="matmul")
+        with cudnn_autotune(True), torch.no_grad():
+            for _ in range(3):
+                stem_fn()
+            with profile(activities=[ProfilerActivity.CPU] + ([activity] if dev.type == "cuda" else [])) as prof:
+                stem_fn()
+                if dev.type == "cuda":
+                    torch.cuda.synchronize()
+        stem_table = prof.key_averages().table(sort_by=sort, row_limit=20)
+        print("== gather stem (tile 2, matmul), one call:\n" + stem_table)
+    except Exception as exc:
+        print(f"== gather stem profile FAILED: {type(exc).__name__}: {exc}")
     net = net.to(memory_format=torch.channels_last_3d)
     x = x0.contiguous(memory_format=torch.channels_last_3d)
     with cudnn_autotune(True):
@@ -177,7 +192,8 @@ def main() -> int:
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, "profile_forward.json"), "w") as f:
             json.dump(dict(card=torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu", torch=torch.__version__, batch=args.batch,
-                           grid=args.grid, results=results, kernels=table), f, indent=1)
+                           grid=args.grid, results=results, kernels=table, gather_stem_kernels=stem_table),
+                      f, indent=1)
     return 0
 
 
