@@ -64,7 +64,7 @@ def _voxelize(depth, boxes, offsets, refs, grid: VoxelGrid, intrinsics: Intrinsi
 @torch.no_grad()
 def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: VoxelGrid, intrinsics: Intrinsics,
                   device="cpu", backend: str | None = None, batch_size: int = 32, progress: bool = False,
-                  fast: bool = False) -> np.ndarray:
+                  fast: bool = False, predictor=None) -> np.ndarray:
     """Joints ``(N, J, 3)`` float64 mm of a ragged batch of crops, every frame (the last partial batch too).
 
     Args:
@@ -76,6 +76,8 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
         fast: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (on CUDA bf16
             and a compiled tail: joints move by bf16 rounding, a fraction of a mm); default: the model
             as it is, in float32.
+        predictor: a ready :class:`~fastv2c.inference.FastPredictor` of ``model`` to run instead
+            (callers that predict in chunks build and warm it once).
     """
     from tqdm.auto import tqdm
 
@@ -90,7 +92,9 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
     n = boxes.shape[0]
     refs = check.check_refs(refs, n)
     model = model.eval().to(device)
-    if fast:
+    if predictor is not None:
+        forward = predictor
+    elif fast:
         from .inference import FastPredictor
         forward = FastPredictor.fastest(model, device)
     else:

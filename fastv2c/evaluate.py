@@ -73,7 +73,8 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         allow_fold_mismatch: evaluate even when the network was trained with another subject held out
             (then the "held-out" frames were training data; the JSON says so).
         fast: the fastest inference path (:meth:`fastv2c.inference.FastPredictor.fastest`; on CUDA bf16,
-            so the errors move by a fraction of a mm); the JSON records it as ``"fast"``.
+            so the errors move by a fraction of a mm); the JSON records it as ``"fast"``, and the
+            predictor's first call (compilation) as ``"warmup_s"``, outside ``seconds``.
     """
     import torch
 
@@ -108,13 +109,20 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
     dev = torch.device(device if device else ("cuda" if torch.cuda.is_available() else "cpu"))
     pred = np.empty((chosen.size, 21, 3), dtype=np.float64)
     gt = np.asarray(store.joints[chosen], dtype=np.float64)
+    predictor, warmup_s = None, 0.0
+    if fast:  # built once; its first call (cuDNN autotuning, compilation) is kept out of the timing
+        from .inference import FastPredictor
+        t0 = time.perf_counter()
+        predictor = FastPredictor.fastest(model.to(dev), dev)
+        predictor(torch.zeros((max(1, min(batch_size, chosen.size)), 1, grid.grid, grid.grid, grid.grid), device=dev))
+        warmup_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     chunk = 1024  # gather in chunks so memory stays flat on the full data set
     for s in range(0, chosen.size, chunk):
         b = store.gather(chosen[s:s + chunk])
         pred[s:s + chunk] = predict_crops(model, b["depth"], b["boxes"], b["offsets"], b["refs"], grid=grid,
                                           intrinsics=intrinsics, device=dev, backend=backend,
-                                          batch_size=batch_size, progress=progress, fast=fast)
+                                          batch_size=batch_size, progress=progress, predictor=predictor)
     seconds = time.perf_counter() - t0
     result = metrics.summary(pred, gt)
     errors = metrics.joint_errors(pred, gt)
@@ -127,7 +135,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         "frames_evaluated": int(chosen.size), "subset": bool(chosen.size < test_idx[valid].size),
         "max_joint_error_mm_mean": float(errors.max(axis=1).mean()),
         "seconds": seconds, "ms_per_frame": 1000.0 * seconds / max(chosen.size, 1), "device": str(dev),
-        "fast": bool(fast),
+        "fast": bool(fast), "warmup_s": warmup_s,
         "success_at_mm": {str(d): float(np.mean(errors.max(axis=1) < d)) for d in TABLE_THRESHOLDS},
     })
     out = Path(out_dir)

@@ -322,6 +322,12 @@ class Trainer:
             if saved.get(key) != now.get(key):
                 raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={saved.get(key)!r}, "
                                  f"this run asks for {key}={now.get(key)!r}")
+        # The first block's path (same function, other rounding): an exact resume keeps it.
+        for key, flag in (("gather_block", "gather-block"), ("sparse_input", "sparse-input")):
+            was, asked = bool(saved.get("train", {}).get(key, False)), bool(now["train"].get(key, False))
+            if was != asked:
+                raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={was}, this run asks "
+                                 f"for {key}={asked}; pass --{'' if was else 'no-'}{flag} to continue it exactly")
         pos = state["position"]
         if pos.get("world_size", 1) != self.info.world_size:
             raise ValueError(f"--resume: checkpoint {self.ckpt_path} was written by {pos.get('world_size')} processes, "

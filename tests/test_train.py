@@ -95,6 +95,8 @@ def test_resume_refuses_a_different_run(tmp_path, hands):
         make_trainer(tmp_path, hands, grid=24, train=range(8), epochs=1, resume=True).run()
     with pytest.raises(ValueError, match="dropout"):  # the run's first steps used another dropout
         make_trainer(tmp_path, hands, dropout=0.0, train=range(8), epochs=1, resume=True).run()
+    with pytest.raises(ValueError, match="--no-gather-block"):  # --fast on a GPU now gathers by default
+        make_trainer(tmp_path, hands, gather_block=True, train=range(8), epochs=1, resume=True).run()
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         make_trainer(tmp_path / "empty", hands, train=range(8), epochs=1, resume=True).run()
 
