@@ -97,7 +97,9 @@ def main() -> int:
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--repeats", type=int, default=50, help="timed calls per row (median), after a fifth as many warm-ups")
     ap.add_argument("--only-compile", action="store_true",
-                    help="batch 64: the eager baseline, the best eager row and torch.compile; writes inference_compile.json")
+                    help="batch 64: the eager fp32 baseline, the bf16 + channels_last + cudnn.benchmark row, and the "
+                         "torch.compile rows (whole network; gather/Warp stems with a compiled tail); "
+                         "writes inference_compile.json")
     args = ap.parse_args()
     device = torch.device(args.device)
     if args.quick:

@@ -5,17 +5,22 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.Trainer`:
 
 * ``pipeline``: store -> loader workers (gather compact depth crops, augmentation rows, targets;
   pinned memory) -> non-blocking copy -> voxelization with augmentation on the device (Warp on
-  CUDA) -> model -> optimizer. What ``fastv2c train --fast`` runs.
+  CUDA) -> model -> optimizer: ``fastv2c train --fast`` without compile and the gather block.
 * ``cpu_voxels``: the same, but dense grids made by the C++ voxelizer in the loader workers and
   copied to the device (the data path without GPU voxelization).
 * ``premade``: the same step fed an input grid and targets already on the device (the ceiling).
 * ``premade_fp32``: ``premade`` in fp32 without channels_last (the paper's precision).
+* ``premade_sparse_input``, ``premade_gather_block``: the other first-block paths; with ``--compiled``
+  the ``premade_compiled*`` rows, and ``pipeline_compiled`` / ``pipeline_compiled_gather_block``, the
+  real data path into the compiled step (the last is what ``fastv2c train --fast`` runs on a GPU).
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
 inference per frame at batch 1, 4, 64, 256 with the input on the device.
 
     python bench/bench_train.py --out DIR                   # GPU machine (makes a synthetic store first)
     python bench/bench_train.py --quick --out /tmp/bt       # smoke run on this CPU (grid 16)
+    python bench/bench_train.py --out DIR --rows premade_compiled_gather_block   # named rows only,
+                                                            # into DIR/bench_train_rows.json
 """
 
 from __future__ import annotations
@@ -196,6 +201,12 @@ def main(argv=None) -> int:
     rows = {}
     runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
     only = set(args.rows.split(",")) if args.rows else None
+    known = {"premade_fp32", "premade_sparse_input", "premade_gather_block", "premade_compiled",
+             "premade_compiled_sparse_input", "premade_compiled_gather_block"}
+    if only and only - known:
+        p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
+    if only and any("compiled" in r for r in only):
+        args.compiled = True
     specs = [] if only else [("pipeline", "step", amp, on_cuda), ("cpu_voxels", "loader", amp, on_cuda)]
     for name, vox, a, cl in specs:
         trainer = trainer_for(args, store, Path(runs) / name, vox, a, cl)
@@ -214,8 +225,8 @@ def main(argv=None) -> int:
                   "warmup": args.warmup, "loader_workers": args.workers, "store": str(store_path), "frames": len(store),
                   "amp": amp, "channels_last": on_cuda, "rows": rows, "ratios": ratios or {},
                   "inference_fp32_eager": inference or [], "quick": q, "time": time.time()}
-        path = out / "bench_train.json"
-        tmp = path.with_suffix(".json.tmp")
+        path = out / ("bench_train_rows.json" if only else "bench_train.json")  # a partial run never
+        tmp = path.with_suffix(".json.tmp")                                      # replaces the full one
         tmp.write_text(json.dumps(result, indent=2))
         os.replace(tmp, path)
 
@@ -281,8 +292,7 @@ def main(argv=None) -> int:
             print(f"  inference fp32 eager batch {r['batch']:4d}: " +
                   (r["error"] if "error" in r else f"{r['ms_per_frame']:.3f} ms/frame"))
     save(ratios, inference)
-    path = out / "bench_train.json"
-    print(f"wrote {path}")
+    print(f"wrote {out / ('bench_train_rows.json' if only else 'bench_train.json')}")
     return 0
 
 

@@ -73,7 +73,8 @@ case "$phase" in
     # shipped model (segmentation and host stages as they are now).
     step prepare 200 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
-    # TRAIN_ARGS (e.g. "--gather-block") go to `fastv2c train`, and name the run.
+    # TRAIN_ARGS (e.g. "--no-gather-block") go to `fastv2c train`, and name the run. Since session 4,
+    # `--fast` on a GPU includes the gather block, so a plain "fast" run here is not session 3's.
     tag=fast$(echo "${TRAIN_ARGS:-}" | tr -c 'a-z0-9' '-' | tr -s '-' | sed 's/-$//')
     step train_fast "$(left 150)" bash bench/gpu_train.sh "$res" 3 dense "$tag" ${TRAIN_ARGS:-}
     step bench_e2e "$(left 5)" python3 bench/bench_e2e.py --out "$res" --frames 1000 --checkpoint fastv2c/weights/model.safetensors

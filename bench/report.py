@@ -214,7 +214,7 @@ def plot(results: Path, png: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(files), figsize=(7 * len(files), 4.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(files), figsize=(10 * len(files), 4.8), squeeze=False)
     for ax, f in zip(axes[0], files):
         d = json.loads(f.read_text())
         variants = list(dict.fromkeys(r["variant"] for r in d["rows"]))
@@ -224,12 +224,14 @@ def plot(results: Path, png: Path) -> bool:
                 ax.plot(*zip(*pts), marker="o", label=v)
         compiled = f.parent / "inference_compile.json"  # batch-64 torch.compile rows: one point each
         if compiled.exists():
-            for r in json.loads(compiled.read_text())["rows"]:
-                if "compile" in r["variant"] and "error" not in r:
-                    ax.plot([r["batch"]], [r["ms_per_frame"]], marker="*", ms=11, ls="none", label=r["variant"])
+            stars = [r for r in json.loads(compiled.read_text())["rows"] if "compile" in r["variant"] and "error" not in r]
+            colours = plt.get_cmap("Dark2")  # apart from the lines' default cycle
+            for i, r in enumerate(stars):
+                ax.plot([r["batch"]], [r["ms_per_frame"]], marker="*", ms=12, ls="none", color=colours(i % 8),
+                        markeredgecolor="k", markeredgewidth=0.5, label=r["variant"])
         ax.axhline(0.185, color="k", ls="--", lw=1, label="paper's claim 0.185 ms")
         ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="ms per frame", title=f"{d['card']} ({f.parent.name})")
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     tmp = png.with_suffix(".tmp.png")

@@ -125,8 +125,8 @@ class FastPredictor:
         CUDA: folded BN, bf16, channels_last_3d, cuDNN autotuning, the gather stem with its first conv
         as a matmul, and (``compile=True``) the layers after it under ``torch.compile`` max-autotune:
         0.181 ms a frame at batch 64 on an H100, against 0.822 eager fp32; about 8 s of compilation on
-        the first call of each batch size. Results differ from fp32 by bf16 rounding (a fraction of a mm;
-        ``tests/test_inference.py``). The first call per batch size is slow; at batch 1 use
+        the first call, and once more (a dynamic-shape graph) on the first call of a second batch size. Results differ from fp32 by bf16 rounding (a fraction of a mm;
+        ``tests/test_inference.py``). At batch 1 use
         :class:`fastv2c.realtime.RealtimeEstimator` instead (the gather stem synchronises with the host).
 
         CPU: float32, the gather stem (3.6x faster than the dense first block on 2 cores), eager: the
