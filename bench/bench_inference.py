@@ -3,7 +3,9 @@
 Rows (each measured in the same run against the eager baseline of the same batch):
 eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + cuDNN autotuning
 (``cudnn.benchmark``) -> + CUDA graph; and
-``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time.
+``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time. On CUDA also the
+sparse first blocks (occupancy conv, Warp stem, gather stem and trunk, and with ``--only-compile``
+the stems with a compiled tail); on the CPU the float32 gather stem (``FastPredictor.fastest``).
 
     python bench/bench_inference.py --out DIR            # on the GPU machine
     python bench/bench_inference.py --quick --device cpu  # smoke run here
@@ -130,6 +132,8 @@ def main() -> int:
         # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.gather_stem).
         steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
         steps.append(("+ gather trunk (torch)", dict(fast, sparse_stem="gather", stem_options={"trunk": True})))
+    else:  # what FastPredictor.fastest picks on the CPU: folded BN, float32, the gather stem
+        steps.append(("+ gather stem (torch, fp32)", dict(fold_bn=True, sparse_stem="gather")))
     rows = []
 
     def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured

@@ -282,6 +282,10 @@ def main(argv=None) -> int:
                      ("pipeline_compiled_gather_block", "premade_compiled_gather_block")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
+    if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator
+        for num in ("premade_sparse_input", "premade_gather_block"):
+            if fps(num):
+                ratios[f"{num}_over_premade_fp32"] = fps(num) / fps("premade_fp32")
     for k, v in ratios.items():
         print(f"  {k}: {v:.3f}")
     inference = []

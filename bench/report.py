@@ -170,7 +170,8 @@ def render_train(d: dict) -> str:
     rows = [(k, r.get("frames_per_s"), r.get("ms_per_step"), r.get("voxelizer"), r.get("loss", r.get("error")))
             for k, r in d["rows"].items()]
     ratios = ", ".join(f"{k.replace('_over_', ' / ')} {v:.3f}" for k, v in d["ratios"].items())
-    out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "voxelizer", "loss"], rows) + f"\n\nRatios: {ratios}."
+    out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "voxelizer", "loss"], rows)
+    out += f"\n\nRatios: {ratios}." if ratios else ""
     inf = d.get("inference_fp32_eager") or []
     if inf:
         out += "\n\nEager fp32 inference, input on the device:\n\n" + table(
@@ -201,6 +202,8 @@ def renderer_for(name: str):
         return render_evaluation
     if name.startswith("inference"):
         return render_inference
+    if name.startswith("bench_train"):  # bench_train.json and named-row runs (bench_train_rows*.json)
+        return render_train
     return RENDERERS.get(name, render_generic)
 
 

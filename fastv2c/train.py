@@ -129,8 +129,8 @@ def fast_profile(world_size: int = 1, batch_size: int = 64) -> dict:
     Measured choices (docs/benchmarks.md, fold 3 of the synthetic set): dropout 0 in the dense head
     (the paper's 0.5 gave 20.7 mm, 0 gives 5.6 mm; H200), ``torch.compile`` (1.30x the frames per
     second of the eager step on an H100; the first steps compile for about 15-30 s) and the gather
-    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm).
-    On the CPU the command line turns compile and the gather block off unless asked for.
+    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm; 2.56x the
+    dense step at 88^3 on 2 CPU cores). On the CPU the command line turns compile off unless asked for.
     """
     global_batch = batch_size * world_size
     return dict(batch_size=batch_size, lr=PAPER_LR * math.sqrt(global_batch / PAPER_BATCH), schedule="cosine",
@@ -567,8 +567,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, help="output folder (default: runs/fold<K>)")
     parser.add_argument("--fast", action="store_true",
                         help="GPU profile: batch 64, sqrt-scaled LR with warm-up + cosine, bf16, channels_last_3d, "
-                             "voxelization on the GPU in the step, dropout 0; on a GPU also torch.compile and "
-                             "the gather block")
+                             "voxelization on the GPU in the step, dropout 0, the gather block; on a GPU also "
+                             "torch.compile")
     parser.add_argument("--grid", type=int, default=88, help="grid side G, a multiple of 8 (default 88)")
     parser.add_argument("--head", choices=HEADS, default="dense", help="dense (the paper's) or integral (soft-argmax)")
     parser.add_argument("--dropout", type=float, default=None,
@@ -582,7 +582,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
     parser.add_argument("--gather-block", action=argparse.BooleanOptionalAction, default=None,
                         help="compute the first block (convs, BatchNorms, pool) only on the tiles near the hand "
-                             "(same function and weights); on by default with --fast on a GPU")
+                             "(same function and weights); on by default with --fast at grids of 88 and above")
     parser.add_argument("--sparse-input", action="store_true",
                         help="compute the first conv from the occupied voxels only (same function and weights)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
@@ -621,8 +621,10 @@ def config_from_args(args) -> TrainConfig:
     settings = fast_profile(world, args.batch_size or 64) if args.fast else {}
     if args.fast and args.compile is None and not _runs_on_cuda(args.device):
         settings["compile"] = False  # compiling pays off on a GPU; on the CPU it mostly costs start-up
-    if args.fast and args.gather_block is None and (args.sparse_input or not _runs_on_cuda(args.device)):
-        settings["gather_block"] = False  # measured on GPUs only; --sparse-input is the other first-block path
+    if args.fast and args.gather_block is None and (args.sparse_input or args.grid < 88):
+        # --sparse-input is the other first-block path; on small grids the hand fills too much of the
+        # grid for gathering to pay (24^3 on the CPU: 0.86-1.0x the dense step; 88^3: 2.1-2.6x).
+        settings["gather_block"] = False
     if args.fast and args.lr is None and args.batch_size is not None:
         settings["lr"] = PAPER_LR * math.sqrt(args.batch_size * world / PAPER_BATCH)
     settings.update({k: v for k, v in chosen.items() if v is not None})

@@ -391,9 +391,10 @@ def test_gather_block_cli_flag():
     add_arguments(parser)
     assert config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block"])).gather_block
     assert not config_from_args(parser.parse_args(["s", "--test-subject", "0"])).gather_block
-    # --fast gathers on a GPU (measured there), not on the CPU or beside --sparse-input, unless told.
+    # --fast gathers (faster at 88^3 on a GPU and the CPU), except beside --sparse-input or when told not to.
     def fast(*extra):
         return config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", *extra])).gather_block
-    assert fast("--device", "cuda") and not fast("--device", "cpu")
-    assert not fast("--device", "cuda", "--no-gather-block") and fast("--device", "cpu", "--gather-block")
+    assert fast("--device", "cuda") and fast("--device", "cpu")
+    assert not fast("--device", "cuda", "--no-gather-block") and fast("--device", "cpu", "--sparse-input", "--gather-block")
     assert not fast("--device", "cuda", "--sparse-input")
+    assert not fast("--grid", "24") and fast("--grid", "24", "--gather-block") and fast("--grid", "128")
