@@ -5,7 +5,7 @@ eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + cuDNN auto
 (``cudnn.benchmark``) -> + CUDA graph; and
 ``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time. On CUDA also the
 sparse first blocks (occupancy conv, Warp stem, gather stem and trunk, and with ``--only-compile``
-the stems with a compiled tail); on the CPU the float32 gather stem (``FastPredictor.fastest``).
+the stems with a compiled tail); on the CPU the gather stem as ``FastPredictor.fastest`` runs it.
 
     python bench/bench_inference.py --out DIR            # on the GPU machine
     python bench/bench_inference.py --quick --device cpu  # smoke run here
@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c import spec  # noqa: E402
-from fastv2c.inference import FastPredictor, flops_per_frame  # noqa: E402
+from fastv2c.inference import FastPredictor, cpu_has_bf16, flops_per_frame  # noqa: E402
 from fastv2c.model import FastV2CNet  # noqa: E402
 from fastv2c.testing import msra_like_batch  # noqa: E402
 
@@ -132,8 +132,10 @@ def main() -> int:
         # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.gather_stem).
         steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
         steps.append(("+ gather trunk (torch)", dict(fast, sparse_stem="gather", stem_options={"trunk": True})))
-    else:  # what FastPredictor.fastest picks on the CPU: folded BN, float32, the gather stem
-        steps.append(("+ gather stem (torch, fp32)", dict(fold_bn=True, sparse_stem="gather")))
+    else:  # what FastPredictor.fastest picks on the CPU: the gather stem, channels_last, bf16 where native
+        dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
+        steps.append((f"+ gather stem (FastPredictor.fastest, {'bf16' if dtype == torch.bfloat16 else 'fp32'})",
+                      dict(fold_bn=True, dtype=dtype, channels_last=True, sparse_stem="gather")))
     rows = []
 
     def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured

@@ -46,6 +46,15 @@ def cudnn_autotune(enabled: bool = True):
         yield
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU runs bf16 convolutions natively (AVX512-BF16 or AMX); without them bf16 is
+    emulated and slower than float32."""
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # private probes; a torch without them gets float32
+        return False
+
+
 class FastPredictor:
     """Wraps a trained FastV2CNet for fast batched inference.
 
@@ -129,15 +138,17 @@ class FastPredictor:
         ``tests/test_inference.py``). At batch 1 use
         :class:`fastv2c.realtime.RealtimeEstimator` instead (the gather stem synchronises with the host).
 
-        CPU: float32, the gather stem (3.6x faster than the dense first block on 2 cores), eager: the
-        same values as the model up to float32 rounding. ``compile`` is ignored.
+        CPU: channels_last_3d and the gather stem, eager (``compile`` is ignored); bf16 where the CPU
+        has bf16 instructions (AVX512-BF16 or AMX), else float32. On 2 cores of a Xeon with AMX, batch 4
+        at 88^3: 36 ms a frame in bf16, 110 in float32, against 230 for the eager float32 model.
         """
         device = torch.device(device)
         if device.type == "cuda":
             return cls(model, device=device, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
                        sparse_stem="gather", stem_options={"first": "matmul"},
                        compile_mode="max-autotune" if compile else None)
-        return cls(model, device=device, sparse_stem="gather")
+        dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
+        return cls(model, device=device, dtype=dtype, channels_last=True, sparse_stem="gather")
 
     def _prepare(self, x: torch.Tensor) -> torch.Tensor:
         if self.sparse_stem:  # the stems read uint8 or float32 occupancy as it is

@@ -81,13 +81,20 @@ def test_every_test_frame_is_evaluated_in_exact_mm(store, checkpoint, tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))
 
 
-def test_fast_path_gives_the_same_joints_on_the_cpu(store, checkpoint, tmp_path):
+def test_fast_path_gives_the_same_joints_on_the_cpu(store, checkpoint, tmp_path, monkeypatch):
+    # float32 here, so the plumbing is checked exactly (this untrained net's large random weights
+    # amplify bf16 rounding; bf16 accuracy: test_inference.py and test_shipped_weights.py)
+    import fastv2c.inference as inference
+    bf16 = False
+    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: bf16)
     exact = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "exact", backend="numpy", progress=False)
     fast = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "fast", backend="numpy", progress=False,
                            fast=True)
     assert fast["fast"] and not exact["fast"]
-    np.testing.assert_allclose(np.load(tmp_path / "fast" / "fold2_joints.npy"),
-                               np.load(tmp_path / "exact" / "fold2_joints.npy"), rtol=0, atol=1e-3)
+    got, want = (np.load(tmp_path / d / "fold2_joints.npy") for d in ("fast", "exact"))
+    err = np.linalg.norm(got - want, axis=-1)
+    assert (err.max() < 2.0 and err.mean() < 0.5) if bf16 else err.max() < 1e-3, (err.max(), err.mean())
+    assert fast["mean_error_mm"] == pytest.approx(exact["mean_error_mm"], abs=0.5 if bf16 else 1e-3)
 
 
 def test_max_frames_subset(store, checkpoint, tmp_path):

@@ -108,14 +108,23 @@ def test_cuda_fast_paths_match_eager(compile_mode, graph, stem, stem_options, vo
 
 
 @pytest.mark.parametrize("head", ["dense", "integral"])
-def test_fastest_on_the_cpu_is_the_float32_gather_stem(head, voxels_and_refs):
+@pytest.mark.parametrize("bf16", [False, True])
+def test_fastest_on_the_cpu_is_the_gather_stem(head, bf16, voxels_and_refs, monkeypatch):
+    """bf16 where the CPU has bf16 instructions (bf16 rounding), else float32 (float32 rounding only)."""
+    import fastv2c.inference as inference
+    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: bf16)
     x, refs = voxels_and_refs
     model = trained_like(head)
     with torch.no_grad():
         expected = to_mm(model(x), refs)
     pred = FastPredictor.fastest(model, "cpu")
-    assert pred.sparse_stem == "gather" and pred.dtype == torch.float32 and pred.forward is pred.net
-    assert np.abs(to_mm(pred(x), refs) - expected).max() < 1e-3
+    assert pred.sparse_stem == "gather" and pred.forward is pred.net
+    assert pred.dtype == (torch.bfloat16 if bf16 else torch.float32)
+    err = np.linalg.norm(to_mm(pred(x), refs) - expected, axis=-1)
+    if bf16:
+        assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+    else:
+        assert err.max() < 1e-3
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

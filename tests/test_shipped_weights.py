@@ -40,3 +40,28 @@ def test_predicts_held_out_frames_far_better_than_the_reference_point(estimator,
     baseline = np.linalg.norm(refs[:, None, :] - truth, axis=-1).mean()
     assert joints.shape == (len(idx), 21, 3) and joints.dtype == np.float32
     assert err < 15.0 and err < 0.3 * baseline, (err, baseline)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_fastest_cpu_path_moves_the_trained_networks_joints_by_a_fraction_of_a_mm(bf16, monkeypatch):
+    """FastPredictor.fastest on the CPU (gather stem; bf16 where the CPU has bf16 instructions) against
+    the eager float32 model, on the trained network and voxelized MSRA-like frames."""
+    import torch
+
+    import fastv2c.inference as inference
+    from fastv2c import reference as R
+    from fastv2c import spec
+    from fastv2c.checkpoint import load_model
+    from fastv2c.testing import msra_like_batch
+    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: bf16)
+    model, _ = load_model(DEFAULT_CHECKPOINT)
+    grid = spec.VoxelGrid(grid=88)
+    b = msra_like_batch(4, seed=5)
+    x = torch.from_numpy(R.voxelize_depth(b.depth, b.boxes, b.offsets, b.refs, spec.augmentation_params(0, 0, np.arange(4)),
+                                          grid=grid, dtype=np.float32))
+    with torch.no_grad():
+        want = R.target_to_joints(model(x).double().numpy(), b.refs, grid=grid)
+    pred = inference.FastPredictor.fastest(model, "cpu")
+    assert pred.dtype == (torch.bfloat16 if bf16 else torch.float32)
+    err = np.linalg.norm(R.target_to_joints(pred(x).double().numpy(), b.refs, grid=grid) - want, axis=-1)
+    assert (err.max() < 2.0 and err.mean() < 0.5) if bf16 else err.max() < 1e-3, (err.max(), err.mean())
