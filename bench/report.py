@@ -217,8 +217,12 @@ def plot(results: Path, png: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(files), figsize=(10 * len(files), 4.8), squeeze=False)
-    for ax, f in zip(axes[0], files):
+    cols = min(2, len(files))
+    rows_n = -(-len(files) // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(10 * cols, 4.8 * rows_n), squeeze=False)
+    for ax in axes.flat[len(files):]:
+        ax.set_visible(False)
+    for ax, f in zip(axes.flat, files):
         d = json.loads(f.read_text())
         variants = list(dict.fromkeys(r["variant"] for r in d["rows"]))
         for v in variants:
@@ -232,7 +236,8 @@ def plot(results: Path, png: Path) -> bool:
             for i, r in enumerate(stars):
                 ax.plot([r["batch"]], [r["ms_per_frame"]], marker="*", ms=12, ls="none", color=colours(i % 8),
                         markeredgecolor="k", markeredgewidth=0.5, label=r["variant"])
-        ax.axhline(0.185, color="k", ls="--", lw=1, label="paper's claim 0.185 ms")
+        if str(d.get("device", "")).startswith("cuda"):  # the paper's figure is a GPU's
+            ax.axhline(0.185, color="k", ls="--", lw=1, label="paper's claim 0.185 ms")
         ax.set(xscale="log", yscale="log", xlabel="batch", ylabel="ms per frame", title=f"{d['card']} ({f.parent.name})")
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
