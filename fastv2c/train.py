@@ -5,8 +5,9 @@ passed through the same augmentation as the voxels (NOTES §3 step 6); the loss 
 The paper's recipe is the default (Adam 3e-4, batch 4, 3 epochs, constant LR). ``--fast`` is the
 GPU profile: batch 64 with the LR scaled by sqrt(global batch / 4), warm-up + cosine decay, bf16
 autocast, channels_last_3d, voxelization on the GPU inside the step (Warp) from compact depth
-crops sent in pinned memory with non-blocking copies, dropout 0 in the dense head and, on a GPU,
-``torch.compile`` (both measured: docs/benchmarks.md).
+crops sent in pinned memory with non-blocking copies, dropout 0 in the dense head, the gather block
+(the first block only near the hand) at grids of 88 and above and, on a GPU, ``torch.compile``
+(all measured: docs/benchmarks.md).
 
 Checkpoints (``OUT/checkpoint.pt``) are written atomically every ``--checkpoint-every`` steps and at
 each epoch end with model, optimizer, scaler, scheduler, every rank's RNG state and the data
@@ -129,8 +130,8 @@ def fast_profile(world_size: int = 1, batch_size: int = 64) -> dict:
     Measured choices (docs/benchmarks.md, fold 3 of the synthetic set): dropout 0 in the dense head
     (the paper's 0.5 gave 20.7 mm, 0 gives 5.6 mm; H200), ``torch.compile`` (1.30x the frames per
     second of the eager step on an H100; the first steps compile for about 15-30 s) and the gather
-    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm; 2.56x the
-    dense step at 88^3 on 2 CPU cores). On the CPU the command line turns compile off unless asked for.
+    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm; 2.06-2.56x
+    the dense step at 88^3 on 2 CPU cores). On the CPU the command line turns compile off unless asked for.
     """
     global_batch = batch_size * world_size
     return dict(batch_size=batch_size, lr=PAPER_LR * math.sqrt(global_batch / PAPER_BATCH), schedule="cosine",

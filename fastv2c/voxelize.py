@@ -27,7 +27,7 @@ def backend_module(backend: str):
 
 def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
                    intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, backend: str = "cpp",
-                   threads: int | None = None):
+                   threads: int | None = None, check_values: bool = True):
     """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)``, augmentation fused in.
 
     Args:
@@ -44,6 +44,8 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
         dtype: dtype of a newly allocated ``out``.
         backend: ``"numpy"``, ``"cpp"`` or ``"warp"``.
         threads: CPU threads for ``"cpp"`` (default: all cores); results never depend on it.
+        check_values: ``"warp"`` only: check the input values (syncs a GPU); ``False`` under CUDA
+            graph capture (the other back ends always check).
 
     Returns:
         ``out``, with voxel ``out[n, 0, iz, iy, ix] = 1`` where a pixel of frame n lands.
@@ -52,6 +54,10 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     kwargs = dict(grid=grid, intrinsics=intrinsics, dtype=dtype)
     if backend == "cpp":
         kwargs["threads"] = threads
+    if backend == "warp":
+        kwargs["check_values"] = check_values
+    elif not check_values:
+        raise ValueError(f"check_values=False is a backend='warp' option (the {backend!r} back end always checks)")
     return mod.voxelize_depth(depth, boxes, offsets, refs, aug, out, **kwargs)
 
 

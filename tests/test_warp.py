@@ -268,6 +268,18 @@ def test_check_values_false_skips_bad_pixels(device, batch):
     assert_grids_near(_grid_np(out), expected, depth, batch.boxes, batch.offsets, batch.refs, None, SMALL)
 
 
+def test_public_function_passes_check_values(device, batch):
+    from fastv2c.voxelize import voxelize_depth
+    depth = torch.from_numpy(batch.depth).to(device)
+    checked = voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="warp")
+    unchecked = voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="warp",
+                               check_values=False)
+    assert torch.equal(checked, unchecked)
+    with pytest.raises(ValueError, match="backend='warp' option"):
+        voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="numpy",
+                       check_values=False)
+
+
 def test_bad_arguments(batch):
     d = torch.from_numpy(batch.depth)
     args = (batch.boxes, batch.offsets, batch.refs)
