@@ -46,7 +46,10 @@ case "$phase" in
   torch)
     # Needs neither Warp nor the C++ core (the Warp stem rows fail and are recorded as such), so it
     # can share a fresh machine's stash call: the gather stem and trunk timed, eager and compiled.
-    step tests_gather 60 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_stem.py
+    # The gather stem/block tests and the fast inference paths against eager fp32 in mm (61 tests
+    # took 148 s on an H100 in session 4; 60 s was too short).
+    step tests_gather 200 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_stem.py \
+      tests/test_gather_block.py tests/test_inference.py -k "gather or cuda"
     step profile_forward 100 python3 bench/profile_forward.py --out "$res"
     step bench_inference 200 python3 bench/bench_inference.py --out "$res" --no-compile --repeats 20
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
@@ -104,6 +107,8 @@ case "$phase" in
     ;;
   more)
     [ -d /tmp/fastv2c-data/store ] || step prepare 200 bash bench/gpu_prepare.sh
+    # The --fast profile (compile + gather block + Warp in the step) trains and resumes on CUDA.
+    step tests_train_cuda 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_train.py -k cuda
     step bench_train_compiled 300 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store --no-inference --compiled
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
     ;;
