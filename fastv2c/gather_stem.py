@@ -86,6 +86,18 @@ def _edge_mask(idx: torch.Tensor, tile: int, tiles: int, dtype: torch.dtype) -> 
     return mz[:, :, None, None] * my[:, None, :, None] * mx[:, None, None, :]
 
 
+def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, tile: int, tiles: int, channel_dim: int) -> torch.Tensor:
+    """``y`` (B, ... first conv outputs of the patches ...) with the outputs outside the grid set to 0,
+    in place (see :func:`_edge_mask`). Only the tiles at a grid face have such outputs, and an
+    MSRA hand sits inside its cube, so most batches list none: masking every tile was a full
+    read-modify-write of the largest intermediate for nothing."""
+    rows = ((idx[:, 1:] == 0) | (idx[:, 1:] == tiles - 1)).any(dim=1).nonzero()[:, 0]
+    if rows.numel():
+        mask = _edge_mask(idx[rows], tile, tiles, y.dtype).unsqueeze(channel_dim)
+        y[rows] = y[rows] * mask
+    return y
+
+
 def _classes(size: int, low: int, small: int) -> torch.Tensor:
     """Index into a ``small``-sized background of each of ``size`` positions: the ``low`` positions at
     either face keep their own index (face effects reach them), every other one the first inner one."""
@@ -204,8 +216,8 @@ class GatherStem(nn.Module):
             y1 = torch.addmm(c1.bias, cols.reshape(-1, 27), c1.weight.reshape(16, 27).t()).view(-1, p1, p1, p1, 16)
         else:
             y1 = F.conv3d(patches.unsqueeze(1).to(c1.weight.dtype), c1.weight, c1.bias).permute(0, 2, 3, 4, 1)
-        y1 = torch.relu(y1) * _edge_mask(idx, t, self.grid // (2 * t), y1.dtype).unsqueeze(-1)  # (B, p1^3, 16)
-        y2 = torch.relu(F.conv3d(y1.permute(0, 4, 1, 2, 3), c2.weight, c2.bias))  # (B, 16, 2t, 2t, 2t)
+        y1 = _zero_outside_(y1.relu_(), idx, t, self.grid // (2 * t), -1)  # (B, p1, p1, p1, 16); fresh, so in place
+        y2 = F.conv3d(y1.permute(0, 4, 1, 2, 3), c2.weight, c2.bias).relu_()  # (B, 16, 2t, 2t, 2t)
         return F.max_pool3d(y2, 2)
 
 
@@ -278,11 +290,11 @@ class GatherTrunk(nn.Module):
         t = self.res_tile
         side = 2 * t + 4  # stem outputs a tile needs: its 2t (pooled to t) plus two either side
         patches = _gather(s1, idx, side, 2 * t).contiguous(memory_format=torch.channels_last_3d)  # (B, 16, side^3)
-        a = torch.relu(F.conv3d(patches, self.conv_a.weight, self.conv_a.bias))  # (B, 32, 2t+2, ...)
-        a = a * _edge_mask(idx, t, self.grid // (4 * t), a.dtype).unsqueeze(1)
+        a = F.conv3d(patches, self.conv_a.weight, self.conv_a.bias).relu_()  # (B, 32, 2t+2, ...)
+        a = _zero_outside_(a, idx, t, self.grid // (4 * t), 1)
         b = F.conv3d(a, self.conv_b.weight, self.conv_b.bias)  # (B, 32, 2t, 2t, 2t)
-        s = F.conv3d(patches[:, :, 2:-2, 2:-2, 2:-2], self.skip.weight, self.skip.bias)
-        return F.max_pool3d(torch.relu(b + s), 2)  # (B, 32, t, t, t)
+        b += F.conv3d(patches[:, :, 2:-2, 2:-2, 2:-2], self.skip.weight, self.skip.bias)
+        return F.max_pool3d(b.relu_(), 2)  # (B, 32, t, t, t)
 
 
 def _residual_convs(residual: nn.Module):

@@ -49,6 +49,29 @@ def test_matches_the_dense_block_in_float64(grid, tile, first):
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("trunk", [False, True])
+def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk):
+    """The usual case: occupancy well inside the grid, so no listed tile touches a face and the
+    outside-the-grid masking is skipped; the output must still be the dense one."""
+    grid = 40
+    folded = _net(grid).double()
+    c1, c2 = _conv_relu_pairs(folded.features)
+    rng = np.random.default_rng(4)
+    x = np.zeros((2, 1, grid, grid, grid))
+    x[:, :, 14:26, 12:28, 15:25] = rng.random((2, 1, 12, 16, 10)) < 0.1
+    x = torch.from_numpy(x)
+    stem = GatherStem(c1, c2, grid, tile=2).double()
+    tiles = stem.listed_tiles(x)
+    assert tiles.shape[0] and not ((tiles[:, 1:] == 0) | (tiles[:, 1:] == grid // 4 - 1)).any()
+    with torch.no_grad():
+        if trunk:
+            got = GatherTrunk(c1, c2, folded.features[7], grid, tile=2).double()(x)
+            want = torch.nn.Sequential(*list(folded.features)[:9])(x)
+        else:
+            got, want = stem(x), _dense_block(folded)(x)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+
+
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2 ** 31 - 1), density=st.sampled_from([0.0, 0.002, 0.02, 0.2]),
        tile=st.sampled_from([1, 2, 4]), value=st.sampled_from([1.0, 0.5, 3.0]))
