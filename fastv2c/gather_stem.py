@@ -86,12 +86,18 @@ def _edge_mask(idx: torch.Tensor, tile: int, tiles: int, dtype: torch.dtype) -> 
     return mz[:, :, None, None] * my[:, None, :, None] * mx[:, None, None, :]
 
 
-def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, tile: int, tiles: int, channel_dim: int) -> torch.Tensor:
+def _face_rows(idx: torch.Tensor, tiles: int) -> torch.Tensor:
+    """Rows of ``idx`` whose tile touches a grid face (a host sync: taken right after the tile list's
+    own, while the device queue is empty anyway)."""
+    return ((idx[:, 1:] == 0) | (idx[:, 1:] == tiles - 1)).any(dim=1).nonzero()[:, 0]
+
+
+def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor, tile: int, tiles: int,
+                   channel_dim: int) -> torch.Tensor:
     """``y`` (B, ... first conv outputs of the patches ...) with the outputs outside the grid set to 0,
-    in place (see :func:`_edge_mask`). Only the tiles at a grid face have such outputs, and an
-    MSRA hand sits inside its cube, so most batches list none: masking every tile was a full
-    read-modify-write of the largest intermediate for nothing."""
-    rows = ((idx[:, 1:] == 0) | (idx[:, 1:] == tiles - 1)).any(dim=1).nonzero()[:, 0]
+    in place (see :func:`_edge_mask`), on the tiles ``rows`` (:func:`_face_rows`): only tiles at a
+    grid face have such outputs, and an MSRA hand sits inside its cube, so most batches list none
+    (masking every tile was a full read-modify-write of the largest intermediate for nothing)."""
     if rows.numel():
         mask = _edge_mask(idx[rows], tile, tiles, y.dtype).unsqueeze(channel_dim)
         y[rows] = y[rows] * mask
@@ -200,10 +206,11 @@ class GatherStem(nn.Module):
         near = self.near(x)
         idx = _tiles_of(near, self.tile)
         if idx.shape[0]:
-            _scatter(out, idx, self._tiles(x, idx), self.tile, offset=halo)
+            rows = _face_rows(idx, self.grid // (2 * self.tile))
+            _scatter(out, idx, self._tiles(x, idx, rows), self.tile, offset=halo)
         return out, near
 
-    def _tiles(self, x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    def _tiles(self, x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         t = self.tile
         side = 2 * t + 4  # input voxels a patch needs: the tile's 2t plus two either side
         patches = _gather(F.pad(x, (2, 2, 2, 2, 2, 2)), idx, side, 2 * t)  # (B, side, side, side)
@@ -216,7 +223,7 @@ class GatherStem(nn.Module):
             y1 = torch.addmm(c1.bias, cols.reshape(-1, 27), c1.weight.reshape(16, 27).t()).view(-1, p1, p1, p1, 16)
         else:
             y1 = F.conv3d(patches.unsqueeze(1).to(c1.weight.dtype), c1.weight, c1.bias).permute(0, 2, 3, 4, 1)
-        y1 = _zero_outside_(y1.relu_(), idx, t, self.grid // (2 * t), -1)  # (B, p1, p1, p1, 16); fresh, so in place
+        y1 = _zero_outside_(y1.relu_(), idx, rows, t, self.grid // (2 * t), -1)  # (B, p1, p1, p1, 16); fresh, so in place
         y2 = F.conv3d(y1.permute(0, 4, 1, 2, 3), c2.weight, c2.bias).relu_()  # (B, 16, 2t, 2t, 2t)
         return F.max_pool3d(y2, 2)
 
@@ -283,15 +290,15 @@ class GatherTrunk(nn.Module):
         out.copy_(self.background.expand(n, q, q, q, 32))
         idx = self.listed_tiles(near)
         if idx.shape[0]:
-            _scatter(out, idx, self._tiles(s1, idx), self.res_tile)
+            _scatter(out, idx, self._tiles(s1, idx, _face_rows(idx, self.grid // (4 * self.res_tile))), self.res_tile)
         return out.permute(0, 4, 1, 2, 3)  # (N, 32, q, q, q), channels_last_3d strides
 
-    def _tiles(self, s1: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    def _tiles(self, s1: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         t = self.res_tile
         side = 2 * t + 4  # stem outputs a tile needs: its 2t (pooled to t) plus two either side
         patches = _gather(s1, idx, side, 2 * t).contiguous(memory_format=torch.channels_last_3d)  # (B, 16, side^3)
         a = F.conv3d(patches, self.conv_a.weight, self.conv_a.bias).relu_()  # (B, 32, 2t+2, ...)
-        a = _zero_outside_(a, idx, t, self.grid // (4 * t), 1)
+        a = _zero_outside_(a, idx, rows, t, self.grid // (4 * t), 1)
         b = F.conv3d(a, self.conv_b.weight, self.conv_b.bias)  # (B, 32, 2t, 2t, 2t)
         b += F.conv3d(patches[:, :, 2:-2, 2:-2, 2:-2], self.skip.weight, self.skip.bias)
         return F.max_pool3d(b.relu_(), 2)  # (B, 32, t, t, t)
