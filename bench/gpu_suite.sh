@@ -8,6 +8,9 @@
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. stems)
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
+#   MACHINE=h100 bash bench/gpu_suite.sh all  # a GPU box without the device tool's 10-minute limit (warp installed):
+#                                           # torch, train-e2e, more, cpu in turn, then bench/collect.py into
+#                                           # docs/results/$MACHINE and bench/report.py (the one command)
 # Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
 set -uo pipefail
 phase=$1
@@ -16,7 +19,19 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
 case "$phase" in torch|train-integral) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
-[ "$needs_warp" = 1 ] && { bash .device/install.sh finish >/dev/null || exit $?; }
+if [ "$phase" = all ]; then
+  : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
+  # Each phase in its own process, with no per-call budget; later phases' files replace earlier ones
+  # (more's inference_compile.json over torch's), then the doc and plot are regenerated.
+  for p in torch train-e2e more cpu; do CALL_START=$(date +%s) CALL_BUDGET=${CALL_BUDGET:-100000} bash "$0" "$p"; done
+  for p in torch train-e2e more cpu; do
+    python3 bench/collect.py "/tmp/fastv2c-results/$p" --machine "$MACHINE" --force
+  done
+  exec python3 bench/report.py
+fi
+# Warp: already importable (a warm device machine, or a GPU box with warp-lang installed), else the
+# device tool's second call unpacks it.
+[ "$needs_warp" = 1 ] && ! python3 -c "import warp" 2>/dev/null && { bash .device/install.sh finish >/dev/null || exit $?; }
 if [ "$phase" != torch ] && ! python3 -c "import fastv2c._core" 2>/dev/null; then
   # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
   ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
@@ -122,5 +137,7 @@ case "$phase" in
     ;;
   *) echo "unknown phase $phase" >&2; exit 2 ;;
 esac
-tar czf "$OUT/$phase.tgz" -C /tmp/fastv2c-results "$phase"
-ls -la "$OUT"
+if [ -n "${OUT:-}" ]; then  # the device tool's return folder
+  tar czf "$OUT/$phase.tgz" -C /tmp/fastv2c-results "$phase"
+  ls -la "$OUT"
+fi
