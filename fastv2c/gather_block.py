@@ -111,6 +111,9 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     occupied = (xs.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)
     idx = _tiles_of(_near_mask(occupied, 1), tile, bucket=False)  # each tile once: sums and the scatter
     b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
+    # Only tiles at a grid face have conv1 outputs outside the grid to mask; a hand inside its cube
+    # lists none, so the mask pass is usually skipped (checked here, right after the tile list's sync).
+    at_face = bool(((idx[:, 1:] == 0) | (idx[:, 1:] == nt - 1)).any())
     # The convs run on a bucketed batch (the first tile repeated) so cuDNN reuses its plans across
     # steps; the repeats are dropped before any sum, so they get no gradient.
     padded = _bucketed(idx)
@@ -135,8 +138,9 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     scale1, shift1 = _affine(bn1, mean1, var1)
     if batch1:
         shift1 = shift1 + 0.0 * conv1.bias.to(acc)  # keeps the bias in the graph (DDP wants every gradient)
-    mask = _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
-    a1 = torch.relu(z1 * _channels(scale1).to(dtype) + _channels(shift1).to(dtype)) * mask
+    a1 = torch.relu(torch.addcmul(_channels(shift1).to(dtype), z1, _channels(scale1).to(dtype)))
+    if at_face:
+        a1 = a1 * _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
     c1 = torch.relu(e1 * scale1 + shift1)  # (16,) a1 at empty positions
     z2 = F.conv3d(a1.contiguous(memory_format=torch.channels_last_3d), conv2.weight,
                   None if batch2 else conv2.bias)[:b]  # (b, 16, 2t, 2t, 2t): the tiles' cores
@@ -156,7 +160,7 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     scale2, shift2 = _affine(bn2, mean2, var2)
     if batch2:
         shift2 = shift2 + 0.0 * conv2.bias.to(acc)
-    tiles_out = F.max_pool3d(torch.relu(z2 * _channels(scale2).to(z2.dtype) + _channels(shift2).to(z2.dtype)), 2)
+    tiles_out = F.max_pool3d(torch.relu(torch.addcmul(_channels(shift2).to(z2.dtype), z2, _channels(scale2).to(z2.dtype))), 2)
     a2_bg = torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))  # (16, 3, 3, 3) by voxel class
     # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
     six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)

@@ -32,14 +32,14 @@ def _grids(n, grid, seed=0, density=0.03):
     return x
 
 
-def _compare(dense_net, gather_net, x, tile):
+def _compare(dense_net, gather_net, x, tile, stat_rtol=1e-10):
     f, f2 = dense_net.features, gather_net.features
     want = torch.nn.Sequential(*list(f)[:7])(x)
     got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], tile)
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
     for a, b in ((f[1], f2[1]), (f[4], f2[4])):
-        torch.testing.assert_close(b.running_mean, a.running_mean, rtol=1e-10, atol=1e-12)
-        torch.testing.assert_close(b.running_var, a.running_var, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(b.running_mean, a.running_mean, rtol=stat_rtol, atol=1e-12)
+        torch.testing.assert_close(b.running_var, a.running_var, rtol=stat_rtol, atol=1e-12)
         assert int(b.num_batches_tracked) == int(a.num_batches_tracked)
     return got, want
 
@@ -59,6 +59,29 @@ def test_training_mode_output_statistics_and_gradients(grid, tile):
         # The conv biases feed a training-mode BatchNorm: their true gradient is 0 (both are rounding).
         atol = 1e-9 * max(1.0, float(p.grad.abs().max()))
         torch.testing.assert_close(q.grad, p.grad, rtol=1e-8, atol=atol, msg=name)
+
+
+def test_hand_inside_the_cube_skips_the_face_mask_and_still_matches():
+    """No listed tile at a grid face (the usual frame): the outside-the-grid mask is skipped; output,
+    statistics and gradients are still the dense layers'."""
+    grid = 40
+    dense = _net(grid).train()
+    gather = copy.deepcopy(dense)
+    g = torch.Generator().manual_seed(5)
+    x = torch.zeros(2, 1, grid, grid, grid, dtype=torch.float64)
+    x[:, :, 14:26, 12:28, 15:25] = (torch.rand(2, 1, 12, 16, 10, generator=g, dtype=torch.float64) < 0.1).double()
+    # 2 x 40^3 positions a channel: the dense BatchNorm's running update (a per-element streaming
+    # mean) carries a relative error of order N * eps there, above the 1e-10 of the small grids.
+    got, want = _compare(dense, gather, x, 2, stat_rtol=1e-9)
+    weights = torch.randn_like(want)
+    (want * weights).sum().backward()
+    (got * weights).sum().backward()
+    # The conv biases' true gradient is 0 (a training-mode BatchNorm follows): the gathered one is exactly
+    # 0, the dense one rounding of the size of the other gradients times eps times N (2.7e-8 here).
+    scale = max(float(p.grad.abs().max()) for p in dense.parameters() if p.grad is not None)
+    for (name, p), q in zip(dense.named_parameters(), gather.parameters()):
+        if p.grad is not None:
+            torch.testing.assert_close(q.grad, p.grad, rtol=1e-8, atol=1e-9 * scale, msg=name)
 
 
 def test_eval_mode_uses_the_running_statistics():
