@@ -44,11 +44,12 @@ def plan(phase_dir: Path) -> list[tuple[Path, str]]:
 
 
 def phase_dirs(path: Path, scratch: Path) -> list[Path]:
-    """The phase folders in ``path``: itself, or what its ``.tgz`` holds (unpacked under ``scratch``)."""
+    """The phase folders in ``path``: itself, or what its ``.tgz`` holds (unpacked in a folder of its
+    own under ``scratch``, so two archives of the same name never merge)."""
     if path.is_dir():
         return [path]
     if path.is_file() and path.name.endswith((".tgz", ".tar.gz")):
-        dest = scratch / path.name
+        dest = Path(tempfile.mkdtemp(prefix=path.name + "-", dir=scratch))
         with tarfile.open(path) as tar:
             tar.extractall(dest, filter="data")
         return sorted(p for p in dest.iterdir() if p.is_dir())

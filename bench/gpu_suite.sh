@@ -11,7 +11,8 @@
 #   MACHINE=h100 bash bench/gpu_suite.sh all  # a GPU box without the device tool's 10-minute limit (warp installed):
 #                                           # torch, train-e2e, more, cpu in turn, then bench/collect.py into
 #                                           # docs/results/$MACHINE and bench/report.py (the one command)
-# Results land in /tmp/fastv2c-results/<phase> and are packed into $OUT/<phase>.tgz.
+# Results land in /tmp/fastv2c-results/<phase> and, when $OUT is set (the device tool), are packed into
+# $OUT/<phase>.tgz. The `all` phase leaves out `bench` (Warp GPU tests, bench_voxelize_gpu.json): run it too.
 set -uo pipefail
 phase=$1
 export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
@@ -21,13 +22,21 @@ needs_warp=1
 case "$phase" in torch|train-integral) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
-  # Each phase in its own process, with no per-call budget; later phases' files replace earlier ones
-  # (more's inference_compile.json over torch's), then the doc and plot are regenerated.
-  for p in torch train-e2e more cpu; do CALL_START=$(date +%s) CALL_BUDGET=${CALL_BUDGET:-100000} bash "$0" "$p"; done
+  # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
+  # phase must not hand on an older run's files); later phases' files replace earlier ones (more's
+  # inference_compile.json over torch's); the exit status names the phases with a failed step.
+  failed=""
   for p in torch train-e2e more cpu; do
-    python3 bench/collect.py "/tmp/fastv2c-results/$p" --machine "$MACHINE" --force
+    rm -rf "/tmp/fastv2c-results/$p"
+    # A phase that fails still has its finished steps' files (fresh: the folder was cleared), so they
+    # are collected; the failure is reported at the end.
+    CALL_START=$(date +%s) CALL_BUDGET=${CALL_BUDGET:-100000} bash "$0" "$p" || failed="$failed $p"
+    [ -d "/tmp/fastv2c-results/$p" ] || continue
+    python3 bench/collect.py "/tmp/fastv2c-results/$p" --machine "$MACHINE" --force || failed="$failed $p(collect)"
   done
-  exec python3 bench/report.py
+  python3 bench/report.py || failed="$failed report"
+  [ -z "$failed" ] || { echo "failed:$failed" >&2; exit 1; }
+  exit 0
 fi
 # Warp: already importable (a warm device machine, or a GPU box with warp-lang installed), else the
 # device tool's second call unpacks it.
@@ -47,6 +56,7 @@ step() {  # step NAME SECONDS CMD...: time-boxed, logged, never stops the phase
   local name=$1 limit=$2; shift 2
   echo "=== $name (limit ${limit}s, at $(( $(date +%s) - t0 ))s)"
   timeout "$limit" "$@" > "$res/$name.log" 2>&1; local rc=$?
+  [ "$rc" = 0 ] || failed_steps="${failed_steps:-} $name"
   tail -n 12 "$res/$name.log"; echo "=== $name rc=$rc"
   # Packed after every step: a call cut short at its time limit still returns what finished.
   [ -n "${OUT:-}" ] && tar czf "$OUT/$phase.tgz" -C /tmp/fastv2c-results "$phase"
@@ -141,3 +151,4 @@ if [ -n "${OUT:-}" ]; then  # the device tool's return folder
   tar czf "$OUT/$phase.tgz" -C /tmp/fastv2c-results "$phase"
   ls -la "$OUT"
 fi
+[ -z "${failed_steps:-}" ] || { echo "phase $phase: failed steps:$failed_steps" >&2; exit 1; }

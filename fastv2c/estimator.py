@@ -73,8 +73,8 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
         refs: ``(N, 3)`` reference points (mm) the network's cube is centred on.
         backend: voxelizer (``"cpp"``, ``"numpy"``, ``"warp"``); default ``"warp"`` on CUDA, else
             :func:`default_backend`.
-        fast: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (on CUDA bf16
-            and a compiled tail: joints move by bf16 rounding, a fraction of a mm); default: the model
+        fast: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (bf16 on CUDA and on
+            CPUs with bf16 instructions, a compiled tail on CUDA: joints move by bf16 rounding, a fraction of a mm); default: the model
             as it is, in float32.
         predictor: a ready :class:`~fastv2c.inference.FastPredictor` of ``model`` to run instead
             (callers that predict in chunks build and warm it once).

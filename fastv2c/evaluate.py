@@ -72,8 +72,8 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         max_frames: evaluate at most this many held-out frames, evenly spread (default: all of them).
         allow_fold_mismatch: evaluate even when the network was trained with another subject held out
             (then the "held-out" frames were training data; the JSON says so).
-        fast: the fastest inference path (:meth:`fastv2c.inference.FastPredictor.fastest`; on CUDA bf16,
-            so the errors move by a fraction of a mm); the JSON records it as ``"fast"``, and the
+        fast: the fastest inference path (:meth:`fastv2c.inference.FastPredictor.fastest`; bf16 on CUDA
+            and on CPUs with bf16 instructions, so the errors move by a fraction of a mm); the JSON records it as ``"fast"``, and the
             predictor's first call (compilation) as ``"warmup_s"``, outside ``seconds``.
     """
     import torch

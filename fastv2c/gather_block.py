@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gather_stem import _bucketed, _by_class, _classes, _edge_mask, _gather, _near_mask, _scatter, _tiles_of
+from .gather_stem import (_bucketed, _by_class, _classes, _edge_mask, _face_rows, _gather, _near_mask, _scatter,
+                          _tiles_of)
 
 
 def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
@@ -113,7 +114,7 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
     # Only tiles at a grid face have conv1 outputs outside the grid to mask; a hand inside its cube
     # lists none, so the mask pass is usually skipped (checked here, right after the tile list's sync).
-    at_face = bool(((idx[:, 1:] == 0) | (idx[:, 1:] == nt - 1)).any())
+    at_face = _face_rows(idx, nt).numel() > 0
     # The convs run on a bucketed batch (the first tile repeated) so cuDNN reuses its plans across
     # steps; the repeats are dropped before any sum, so they get no gradient.
     padded = _bucketed(idx)

@@ -85,16 +85,15 @@ def test_fast_path_gives_the_same_joints_on_the_cpu(store, checkpoint, tmp_path,
     # float32 here, so the plumbing is checked exactly (this untrained net's large random weights
     # amplify bf16 rounding; bf16 accuracy: test_inference.py and test_shipped_weights.py)
     import fastv2c.inference as inference
-    bf16 = False
-    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: bf16)
+    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: False)
     exact = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "exact", backend="numpy", progress=False)
     fast = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "fast", backend="numpy", progress=False,
                            fast=True)
     assert fast["fast"] and not exact["fast"]
     got, want = (np.load(tmp_path / d / "fold2_joints.npy") for d in ("fast", "exact"))
     err = np.linalg.norm(got - want, axis=-1)
-    assert (err.max() < 2.0 and err.mean() < 0.5) if bf16 else err.max() < 1e-3, (err.max(), err.mean())
-    assert fast["mean_error_mm"] == pytest.approx(exact["mean_error_mm"], abs=0.5 if bf16 else 1e-3)
+    assert err.max() < 1e-3, (err.max(), err.mean())
+    assert fast["mean_error_mm"] == pytest.approx(exact["mean_error_mm"], abs=1e-3)
 
 
 def test_max_frames_subset(store, checkpoint, tmp_path):

@@ -61,7 +61,7 @@ def test_training_mode_output_statistics_and_gradients(grid, tile):
         torch.testing.assert_close(q.grad, p.grad, rtol=1e-8, atol=atol, msg=name)
 
 
-def test_hand_inside_the_cube_skips_the_face_mask_and_still_matches():
+def test_hand_inside_the_cube_skips_the_face_mask_and_still_matches(monkeypatch):
     """No listed tile at a grid face (the usual frame): the outside-the-grid mask is skipped; output,
     statistics and gradients are still the dense layers'."""
     grid = 40
@@ -70,6 +70,8 @@ def test_hand_inside_the_cube_skips_the_face_mask_and_still_matches():
     g = torch.Generator().manual_seed(5)
     x = torch.zeros(2, 1, grid, grid, grid, dtype=torch.float64)
     x[:, :, 14:26, 12:28, 15:25] = (torch.rand(2, 1, 12, 16, 10, generator=g, dtype=torch.float64) < 0.1).double()
+    import fastv2c.gather_block as gb
+    monkeypatch.setattr(gb, "_edge_mask", lambda *a: pytest.fail("masked a batch with no tile at a face"))
     # 2 x 40^3 positions a channel: the dense BatchNorm's running update (a per-element streaming
     # mean) carries a relative error of order N * eps there, above the 1e-10 of the small grids.
     got, want = _compare(dense, gather, x, 2, stat_rtol=1e-9)

@@ -50,7 +50,7 @@ def test_matches_the_dense_block_in_float64(grid, tile, first):
 
 
 @pytest.mark.parametrize("trunk", [False, True])
-def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk):
+def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk, monkeypatch):
     """The usual case: occupancy well inside the grid, so no listed tile touches a face and the
     outside-the-grid masking is skipped; the output must still be the dense one."""
     grid = 40
@@ -58,11 +58,13 @@ def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk):
     c1, c2 = _conv_relu_pairs(folded.features)
     rng = np.random.default_rng(4)
     x = np.zeros((2, 1, grid, grid, grid))
-    x[:, :, 14:26, 12:28, 15:25] = rng.random((2, 1, 12, 16, 10)) < 0.1
+    x[:, :, 14:26, 14:26, 15:25] = rng.random((2, 1, 12, 12, 10)) < 0.1
     x = torch.from_numpy(x)
     stem = GatherStem(c1, c2, grid, tile=2).double()
     tiles = stem.listed_tiles(x)
     assert tiles.shape[0] and not ((tiles[:, 1:] == 0) | (tiles[:, 1:] == grid // 4 - 1)).any()
+    import fastv2c.gather_stem as gs
+    monkeypatch.setattr(gs, "_edge_mask", lambda *a: pytest.fail("masked a batch with no tile at a face"))
     with torch.no_grad():
         if trunk:
             got = GatherTrunk(c1, c2, folded.features[7], grid, tile=2).double()(x)

@@ -270,11 +270,17 @@ def test_check_values_false_skips_bad_pixels(device, batch):
 
 def test_public_function_passes_check_values(device, batch):
     from fastv2c.voxelize import voxelize_depth
-    depth = torch.from_numpy(batch.depth).to(device)
-    checked = voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="warp")
-    unchecked = voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="warp",
-                               check_values=False)
-    assert torch.equal(checked, unchecked)
+    depth = batch.depth.copy()
+    depth[5] = np.nan
+    d = torch.from_numpy(depth).to(device)
+    with pytest.raises(ValueError, match="pixel"):
+        voxelize_depth(d, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="warp")
+    unchecked = voxelize_depth(d, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="warp",
+                               check_values=False)  # the kernel skips the bad pixel
+    depth[5] = 0
+    want = voxelize_depth(torch.from_numpy(depth).to(device), batch.boxes, batch.offsets, batch.refs, grid=SMALL,
+                          backend="warp")
+    assert torch.equal(unchecked, want)
     with pytest.raises(ValueError, match="backend='warp' option"):
         voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, grid=SMALL, backend="numpy",
                        check_values=False)
