@@ -118,9 +118,13 @@ class HandPoseEstimator:
     """
 
     def __init__(self, model: torch.nn.Module, config: dict, *, device=None, localizer=None,
-                 backend: str | None = None, batch_size: int = 32):
+                 backend: str | None = None, batch_size: int = 32, fast: bool = False):
         self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = model.eval().to(self.device)
+        # fast: the network through FastPredictor.fastest (bf16 where it pays; a fraction of a mm),
+        # built on the first predict and kept.
+        self.fast = bool(fast)
+        self._predictor = None
         self.config = dict(config)
         self.grid = grid_from_config(config)
         self.intrinsics = intrinsics_from_config(config)
@@ -135,8 +139,11 @@ class HandPoseEstimator:
 
     @classmethod
     def from_checkpoint(cls, path, device=None, *, localizer="auto", backend: str | None = None,
-                        batch_size: int = 32) -> "HandPoseEstimator":
+                        batch_size: int = 32, fast: bool = False) -> "HandPoseEstimator":
         """Load a trained network (``.pt`` or ``.safetensors``; see :func:`fastv2c.checkpoint.load_model`).
+
+        ``fast``: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (bf16 on
+        CUDA and on CPUs with bf16 instructions, the gather stem; joints move by a fraction of a mm).
 
         ``localizer``: a LocalizationNet weights file, ``None`` (centre of mass), or ``"auto"``: when
         the network was trained with ``"loc-fold{k}"`` refs, look for ``loc-fold{k}.safetensors`` at the
@@ -159,7 +166,7 @@ class HandPoseEstimator:
                     loc, _ = load_localizer(found)
         elif localizer is not None:
             loc, _ = load_localizer(localizer)
-        return cls(model, config, device=device, localizer=loc, backend=backend, batch_size=batch_size)
+        return cls(model, config, device=device, localizer=loc, backend=backend, batch_size=batch_size, fast=fast)
 
     # ---- input forms -> a ragged batch of crops ----
 
@@ -262,8 +269,12 @@ class HandPoseEstimator:
             refs = self.reference_points(flat, boxes, offsets)
         else:
             refs = check.check_refs(np.asarray(refs, dtype=np.float64).reshape(-1, 3), boxes.shape[0])
+        if self.fast and self._predictor is None:
+            from .inference import FastPredictor
+            self._predictor = FastPredictor.fastest(self.model, self.device)
         joints = predict_crops(self.model, flat, boxes, offsets, refs, grid=self.grid, intrinsics=self.intrinsics,
-                               device=self.device, backend=self.backend, batch_size=self.batch_size)
+                               device=self.device, backend=self.backend, batch_size=self.batch_size,
+                               predictor=self._predictor)
         return joints.astype(np.float32)
 
     def predict_file(self, bin_path) -> np.ndarray:

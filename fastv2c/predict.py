@@ -52,7 +52,8 @@ def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None) -
     joints = estimator.predict(crops, boxes, refs=refs)
     result = {
         "checkpoint": estimator.config.get("checkpoint_path"), "units": "mm (camera coordinates, z away from the camera)",
-        "ref_source": estimator.ref_source, "grid": estimator.grid.grid, "joint_names": list(JOINT_NAMES),
+        "ref_source": estimator.ref_source, "grid": estimator.grid.grid, "fast": bool(getattr(estimator, "fast", False)),
+        "joint_names": list(JOINT_NAMES),
         "frames": [{"file": str(f), "box": [int(x) for x in b], "ref_mm": [float(x) for x in r],
                     "joints_mm": j.astype(float).round(3).tolist()} for f, b, r, j in zip(files, boxes, refs, joints)],
     }
@@ -82,13 +83,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--localizer", default="auto",
                         help="LocalizationNet weights, 'none' for the centre of mass, or 'auto' (default)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
+    parser.add_argument("--fast", action="store_true",
+                        help="fastest inference path (bf16 where it pays, the gather stem; joints move by a "
+                             "fraction of a mm); default: the model in float32")
 
 
 def run(args) -> int:
     from .estimator import HandPoseEstimator
 
     localizer = None if args.localizer == "none" else args.localizer
-    est = HandPoseEstimator.from_checkpoint(args.checkpoint, device=args.device, localizer=localizer)
+    est = HandPoseEstimator.from_checkpoint(args.checkpoint, device=args.device, localizer=localizer, fast=args.fast)
     est.config["checkpoint_path"] = str(args.checkpoint)
     result = predict_files(est, args.files, out=args.out, plot=args.plot, plot_dir=args.plot_dir)
     print(f"{len(result['frames'])} frame(s): joints (mm) written to {args.out}; reference points from "

@@ -65,3 +65,27 @@ def test_fastest_cpu_path_moves_the_trained_networks_joints_by_a_fraction_of_a_m
     assert pred.dtype == (torch.bfloat16 if bf16 else torch.float32)
     err = np.linalg.norm(R.target_to_joints(pred(x).double().numpy(), b.refs, grid=grid) - want, axis=-1)
     assert (err.max() < 2.0 and err.mean() < 0.5) if bf16 else err.max() < 1e-3, (err.max(), err.mean())
+
+
+def test_fast_estimator_and_predict_cli_agree_with_the_exact_one(estimator, tiny_store, tmp_path):
+    """HandPoseEstimator(fast=True) and `fastv2c predict --fast`: the same joints up to bf16 rounding."""
+    from fastv2c.cli import main
+    from fastv2c.data.store import FrameStore
+    from fastv2c.estimator import HandPoseEstimator
+    store = FrameStore.open(tiny_store)
+    idx = np.flatnonzero(np.asarray(store.subject) == 3)[:4]
+    crops, boxes = [np.asarray(store.crop(i)) for i in idx], np.asarray(store.boxes)[idx]
+    fast = HandPoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, device="cpu", fast=True)
+    got, want = fast.predict(crops, boxes), estimator.predict(crops, boxes)
+    err = np.linalg.norm(got - want, axis=-1)
+    assert fast._predictor is not None and err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+    image = tmp_path / "frame.npy"
+    full = np.zeros((240, 320), np.float32)
+    left, top, right, bottom = (int(v) for v in boxes[0])
+    full[top:bottom, left:right] = crops[0]
+    np.save(image, full)
+    out = tmp_path / "joints.json"
+    assert main(["predict", str(DEFAULT_CHECKPOINT), str(image), "--out", str(out), "--fast", "--device", "cpu"]) == 0
+    import json
+    saved = json.loads(out.read_text())
+    assert saved["fast"] is True and np.asarray(saved["frames"][0]["joints_mm"]).shape == (21, 3)
