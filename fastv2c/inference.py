@@ -140,8 +140,8 @@ class FastPredictor:
 
         CPU: channels_last_3d and the gather stem, eager (``compile`` is ignored); bf16 where the CPU
         has bf16 instructions (AVX512-BF16 or AMX), else float32. On 2 cores of a Xeon with AMX, batch 4
-        at 88^3: 36-53 ms a frame in bf16 (two runs), 110 in float32, against 230-240 for the eager
-        float32 model.
+        at 88^3: about 31 ms a frame in bf16, 105 in float32, against 230-280 for the eager float32
+        model (docs/benchmarks.md).
         """
         device = torch.device(device)
         if device.type == "cuda":
