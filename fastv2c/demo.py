@@ -68,6 +68,7 @@ def run(args) -> int:
     from .data.store import FrameStore
     from .data.synth import SynthOptions, generate
     from .evaluate import evaluate_fold
+    from .inference import cpu_has_bf16
     from .train import TrainConfig, train
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -94,11 +95,15 @@ def run(args) -> int:
     if not weights.is_file():
         cfg = TrainConfig(store=str(store_dir), test_subject=args.test_subject, out=str(run_dir), grid=args.grid,
                           batch_size=args.batch_size, epochs=1000, max_steps=args.steps, lr=1e-3, seed=args.seed,
-                          eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu")
+                          eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu",
+                          # bf16 autocast where this CPU has bf16 instructions (1.8x the float32 step at 24^3
+                          # on 2 AMX cores; float32 elsewhere, see fastv2c.train.amp_dtype)
+                          amp="bf16" if cpu_has_bf16() else "none", channels_last=True)
         result = train(cfg)
         weights = result.weights
         first, last = result.losses[0][1], float(np.mean([v for _, v in result.losses[-20:]]))
-        _say("4 train", f"SMALL GRID {args.grid}^3, {result.steps} steps of {args.batch_size}: loss {first:.4f} -> "
+        _say("4 train", f"SMALL GRID {args.grid}^3, {result.steps} steps of {args.batch_size} "
+                        f"({'bf16 autocast' if cfg.amp == 'bf16' else 'float32'}): loss {first:.4f} -> "
                         f"{last:.4f}; weights {weights}")
     else:
         _say("4 train", f"reusing {weights} (SMALL GRID {args.grid}^3); delete it to train again")

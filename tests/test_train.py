@@ -89,6 +89,29 @@ def test_resume_continues_exactly(tmp_path, hands):
     assert steps == sorted(set(steps)) and steps[-1] == 8
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, monkeypatch, capsys):
+    """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said on
+    stderr); either way the run trains and resumes exactly."""
+    import fastv2c.inference as inference
+    from fastv2c.train import amp_dtype
+    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: native)
+    cpu = torch.device("cpu")
+    assert amp_dtype("bf16", cpu) == (torch.bfloat16 if native else None) and amp_dtype("none", cpu) is None
+    assert amp_dtype("fp16", cpu) is None and "float32 instead" in capsys.readouterr().err
+    kw = dict(train=range(12), epochs=2, checkpoint_every=3, max_steps=6, lr=1e-3, amp="bf16", eval_frames=0)
+    straight = make_trainer(tmp_path / "a", hands, **kw)
+    assert straight.amp_dtype == (torch.bfloat16 if native else None)
+    straight.run()
+    assert all(math.isfinite(l) for _, l in straight.result.losses)
+    make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=3)).run()
+    resumed = make_trainer(tmp_path / "b", hands, **dict(kw, resume=True))
+    resumed.run()
+    a, b = _state(straight), _state(resumed)
+    for name in a:
+        assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
+
+
 def test_resume_refuses_a_different_run(tmp_path, hands):
     make_trainer(tmp_path, hands, train=range(8), epochs=1, max_steps=2, checkpoint_every=1).run()
     with pytest.raises(ValueError, match="grid"):
