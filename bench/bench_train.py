@@ -41,6 +41,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c.data.dataset import StoreBatches, make_loader  # noqa: E402
 from fastv2c.data.store import FrameStore  # noqa: E402
+from fastv2c.inference import cpu_has_bf16  # noqa: E402
 from fastv2c.model import FastV2CNet  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
 from fastv2c.train import TrainConfig, Trainer, fast_profile  # noqa: E402
@@ -202,7 +203,8 @@ def main(argv=None) -> int:
     runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
     only = set(args.rows.split(",")) if args.rows else None
     known = {"premade_fp32", "premade_sparse_input", "premade_gather_block", "premade_compiled",
-             "premade_compiled_sparse_input", "premade_compiled_gather_block"}
+             "premade_compiled_sparse_input", "premade_compiled_gather_block", "premade_cpu_bf16",
+             "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
     if only and any("compiled" in r for r in only):
@@ -263,6 +265,9 @@ def main(argv=None) -> int:
     premade_row("premade_sparse_input", "sparse_input", amp, on_cuda, args.warmup, sparse_input=True)
     # The whole first block on the tiles near the hand (fastv2c.gather_block).
     premade_row("premade_gather_block", "gather_block", amp, on_cuda, args.warmup, gather_block=True)
+    if not on_cuda and cpu_has_bf16():  # bf16 autocast + channels_last on a CPU with bf16 instructions
+        premade_row("premade_cpu_bf16", "cpu_bf16", "bf16", True, args.warmup)
+        premade_row("premade_cpu_bf16_gather_block", "cpu_bf16_gather", "bf16", True, args.warmup, gather_block=True)
     if args.compiled:  # the fast step through torch.compile (warm-up steps include the compile)
         warm = max(args.warmup, 3)
         premade_row("premade_compiled", "compiled", amp, on_cuda, warm, compile=True)
@@ -283,7 +288,7 @@ def main(argv=None) -> int:
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator
-        for num in ("premade_sparse_input", "premade_gather_block"):
+        for num in ("premade_sparse_input", "premade_gather_block", "premade_cpu_bf16", "premade_cpu_bf16_gather_block"):
             if fps(num):
                 ratios[f"{num}_over_premade_fp32"] = fps(num) / fps("premade_fp32")
     for k, v in ratios.items():
