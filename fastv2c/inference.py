@@ -46,6 +46,16 @@ def cudnn_autotune(enabled: bool = True):
         yield
 
 
+def _has_triton() -> bool:
+    """Whether torch.compile can generate GPU kernels here (inductor needs Triton); without it
+    :meth:`FastPredictor.fastest` stays eager instead of failing on its first call."""
+    try:
+        from torch.utils._triton import has_triton
+        return bool(has_triton())
+    except ImportError:
+        return False
+
+
 def cpu_has_bf16() -> bool:
     """Whether this CPU runs bf16 convolutions natively (AVX512-BF16 or AMX); without them bf16 is
     emulated and slower than float32."""
@@ -132,7 +142,8 @@ class FastPredictor:
         """The fastest batch configuration measured for ``device``'s kind (docs/benchmarks.md).
 
         CUDA: folded BN, bf16, channels_last_3d, cuDNN autotuning, the gather stem with its first conv
-        as a matmul, and (``compile=True``) the layers after it under ``torch.compile`` max-autotune:
+        as a matmul, and (``compile=True``, where Triton is installed) the layers after it under
+        ``torch.compile`` max-autotune:
         0.181 ms a frame at batch 64 on an H100, against 0.822 eager fp32; about 8 s of compilation on
         the first call, and once more (a dynamic-shape graph) on the first call of a second batch size. Results differ from fp32 by bf16 rounding (a fraction of a mm;
         ``tests/test_inference.py``). At batch 1 use
@@ -147,7 +158,7 @@ class FastPredictor:
         if device.type == "cuda":
             return cls(model, device=device, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
                        sparse_stem="gather", stem_options={"first": "matmul"},
-                       compile_mode="max-autotune" if compile else None)
+                       compile_mode="max-autotune" if compile and _has_triton() else None)
         dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
         return cls(model, device=device, dtype=dtype, channels_last=True, sparse_stem="gather")
 
