@@ -38,6 +38,15 @@ PEAK_TFLOPS = {"H100": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0},
                "H200": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0}}
 
 
+def warp_version() -> str | None:
+    """warp-lang's version where it is installed (the Warp stem rows need it), else None."""
+    try:
+        import warp
+        return warp.__version__
+    except ImportError:
+        return None
+
+
 def card_name(device: torch.device) -> str:
     if device.type != "cuda":
         return platform.processor() or "cpu"
@@ -141,7 +150,7 @@ def main() -> int:
     def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured
         if not args.out:
             return
-        result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
+        result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda, warp=warp_version(),
                       cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
                       repeats=repeats, rows=rows)
         os.makedirs(args.out, exist_ok=True)

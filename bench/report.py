@@ -39,7 +39,8 @@ def render_inference(d: dict) -> str:
     rows += [(r["batch"], r["variant"], "failed: " + r["error"][:80], None, None, None, None, None)
              for r in d["rows"] if "error" in r]
     head = (f"FastV2CNet forward, grid {d['grid']}, {d['flops_per_frame'] / 1e9:.1f} GFLOP/frame; {d['card']}, "
-            f"torch {d['torch']}, CUDA {d['cuda']}; median of {d['repeats']} after warm-up (CUDA events). "
+            f"torch {d['torch']}, CUDA {d['cuda']}" + (f", warp {d['warp']}" if d.get("warp") else "")
+            + f"; median of {d['repeats']} after warm-up (CUDA events). "
             f"'fp32' rows use cuDNN's TF32 convolutions (PyTorch default, allow_tf32={d['cudnn_tf32']}).")
     return head + "\n\n" + table(["batch", "variant", "precision", "ms/frame", "x eager", "TFLOP/s", "% peak",
                                   "compile s"], rows)
