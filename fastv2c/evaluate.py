@@ -256,7 +256,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--refs", default=None, help="reference source (default: the one the network trained with)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
     parser.add_argument("--backend", default=None, choices=("cpp", "numpy", "warp"), help="voxelizer")
-    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="frames per forward (default 32; 64 with --fast, the batch its speed was measured at)")
     parser.add_argument("--fast", action="store_true",
                         help="fastest inference path (CUDA: bf16, gather stem, compiled tail; errors move by "
                              "a fraction of a mm); default: the model in float32")
@@ -272,8 +273,9 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    batch_size = args.batch_size if args.batch_size is not None else (64 if args.fast else 32)
     common = dict(out_dir=args.out, refs=args.refs, device=args.device, backend=args.backend,
-                  batch_size=args.batch_size, max_frames=args.max_frames,
+                  batch_size=batch_size, max_frames=args.max_frames,
                   allow_fold_mismatch=args.allow_fold_mismatch, progress=not args.no_progress, fast=args.fast)
     if args.all_folds:
         summary = evaluate_all_folds(args.checkpoint, args.store, train=args.train, train_args=args.train_args,
