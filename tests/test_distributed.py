@@ -68,3 +68,14 @@ def test_two_gloo_ranks_with_the_gather_block(tmp_path, tiny_store):
     final = torchrun(tiny_store, tmp_path / "gather", "--max-steps", "3", "--gather-block")[-1]
     assert final["event"] == "final" and final["step"] == 3
     assert final["param_digests"][0] == final["param_digests"][1]
+
+
+def test_two_gloo_ranks_with_the_fast_gpu_step_on_the_cpu(tmp_path, tiny_store):
+    """What `--fast` runs on a GPU, here on 2 CPU ranks: torch.compile of a gather-block network under DDP
+    (bf16 autocast where the CPU has bf16 instructions); the run finishes and the ranks agree."""
+    final = torchrun(tiny_store, tmp_path / "fast", "--max-steps", "3", "--fast", "--compile", "--gather-block",
+                     "--batch-size", "2", "--voxelize", "loader", "--workers", "0")[-1]
+    assert final["event"] == "final" and final["step"] == 3
+    assert final["param_digests"][0] == final["param_digests"][1]
+    model, config = ckpt.load_model(tmp_path / "fast" / "model.safetensors")
+    assert config["train"]["compile"] and config["train"]["gather_block"] and config["train"]["profile"] == "fast"
