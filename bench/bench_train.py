@@ -10,6 +10,8 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.Trainer`:
   copied to the device (the data path without GPU voxelization).
 * ``premade``: the same step fed an input grid and targets already on the device (the ceiling).
 * ``premade_fp32``: ``premade`` in fp32 without channels_last (the paper's precision).
+* ``premade_cpu_bf16``, ``premade_cpu_bf16_gather_block`` (a CPU with bf16 instructions only): bf16
+  autocast + channels_last, without and with the gather block (what ``--fast`` runs on such a CPU).
 * ``premade_sparse_input``, ``premade_gather_block``: the other first-block paths; with ``--compiled``
   the ``premade_compiled*`` rows, and ``pipeline_compiled`` / ``pipeline_compiled_gather_block``, the
   real data path into the compiled step (the last is what ``fastv2c train --fast`` runs on a GPU).
@@ -207,6 +209,9 @@ def main(argv=None) -> int:
              "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
+    if only and any(r.startswith("premade_cpu_bf16") for r in only) and (
+            torch.device(args.device).type != "cpu" or not cpu_has_bf16()):
+        p.error("--rows: the premade_cpu_bf16 rows run only on a CPU with bf16 instructions")
     if only and any("compiled" in r for r in only):
         args.compiled = True
     specs = [] if only else [("pipeline", "step", amp, on_cuda), ("cpu_voxels", "loader", amp, on_cuda)]
@@ -246,6 +251,7 @@ def main(argv=None) -> int:
         try:
             trainer = trainer_for(args, store, Path(runs) / folder, "step", amp_mode, channels_last, **options)
             rows[name] = time_premade_steps(trainer, warmup, args.steps)
+            rows[name].update(amp=amp_mode, channels_last=channels_last)  # rows may differ from the header's
             if options.get("compile"):
                 rows[name]["wall_s_incl_compile"] = time.perf_counter() - t0
                 # The real data path into the compiled step (what `fastv2c train --fast` runs on a GPU,

@@ -164,14 +164,18 @@ def render_e2e(d: dict) -> str:
 
 def render_train(d: dict) -> str:
     """``bench_train.py``: training-step throughput with the real data path against pre-made inputs."""
-    head = (f"Training step (`--fast`: Adam, MSE, amp {d['amp']}, channels_last {d['channels_last']}) on {d['card']}, "
+    head = (f"Training step (`--fast`: Adam, MSE, amp {d['amp']}, channels_last {d['channels_last']} unless a row says otherwise) on {d['card']}, "
             f"torch {d['torch']}; batch {d['batch']}, grid {d['grid']}, {d['loader_workers']} loader workers, "
             f"{d['steps']} timed steps after {d['warmup']}, store of {d['frames']:,} frames"
             + (" (**quick smoke run**)" if d.get("quick") else "") + ".")
-    rows = [(k, r.get("frames_per_s"), r.get("ms_per_step"), r.get("voxelizer"), r.get("loss", r.get("error")))
-            for k, r in d["rows"].items()]
+    def precision(r):  # per row where the row says (rows of one run may differ), else the header's
+        if "amp" not in r:
+            return None
+        return f"{r['amp']}{', channels_last' if r.get('channels_last') else ''}"
+    rows = [(k, r.get("frames_per_s"), r.get("ms_per_step"), precision(r), r.get("voxelizer"),
+             r.get("loss", r.get("error"))) for k, r in d["rows"].items()]
     ratios = ", ".join(f"{k.replace('_over_', ' / ')} {v:.3f}" for k, v in d["ratios"].items())
-    out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "voxelizer", "loss"], rows)
+    out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "amp (row)", "voxelizer", "loss"], rows)
     out += f"\n\nRatios: {ratios}." if ratios else ""
     inf = d.get("inference_fp32_eager") or []
     if inf:

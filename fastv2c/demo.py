@@ -96,9 +96,9 @@ def run(args) -> int:
         cfg = TrainConfig(store=str(store_dir), test_subject=args.test_subject, out=str(run_dir), grid=args.grid,
                           batch_size=args.batch_size, epochs=1000, max_steps=args.steps, lr=1e-3, seed=args.seed,
                           eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu",
-                          # bf16 autocast where this CPU has bf16 instructions (1.8x the float32 step at 24^3
-                          # on 2 AMX cores; float32 elsewhere, see fastv2c.train.amp_dtype)
-                          amp="bf16" if cpu_has_bf16() else "none", channels_last=True)
+                          # bf16 autocast + channels_last where this CPU has bf16 instructions (1.5-2.0x the
+                          # float32 step at 24^3 on 2 AMX cores); the float32 demo as before elsewhere
+                          amp="bf16" if cpu_has_bf16() else "none", channels_last=cpu_has_bf16())
         result = train(cfg)
         weights = result.weights
         first, last = result.losses[0][1], float(np.mean([v for _, v in result.losses[-20:]]))

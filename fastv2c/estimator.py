@@ -142,8 +142,9 @@ class HandPoseEstimator:
                         batch_size: int = 32, fast: bool = False) -> "HandPoseEstimator":
         """Load a trained network (``.pt`` or ``.safetensors``; see :func:`fastv2c.checkpoint.load_model`).
 
-        ``fast``: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (bf16 on
-        CUDA and on CPUs with bf16 instructions, the gather stem; joints move by a fraction of a mm).
+        ``fast``: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` without
+        torch.compile (bf16 on CUDA and on CPUs with bf16 instructions, the gather stem; joints move
+        by a fraction of a mm). For large batches on a GPU, ``FastPredictor.fastest`` itself compiles.
 
         ``localizer``: a LocalizationNet weights file, ``None`` (centre of mass), or ``"auto"``: when
         the network was trained with ``"loc-fold{k}"`` refs, look for ``loc-fold{k}.safetensors`` at the
@@ -271,7 +272,8 @@ class HandPoseEstimator:
             refs = check.check_refs(np.asarray(refs, dtype=np.float64).reshape(-1, 3), boxes.shape[0])
         if self.fast and self._predictor is None:
             from .inference import FastPredictor
-            self._predictor = FastPredictor.fastest(self.model, self.device)
+            # no torch.compile: a one-off call on a few frames would wait ~8 s for it
+            self._predictor = FastPredictor.fastest(self.model, self.device, compile=False)
         joints = predict_crops(self.model, flat, boxes, offsets, refs, grid=self.grid, intrinsics=self.intrinsics,
                                device=self.device, backend=self.backend, batch_size=self.batch_size,
                                predictor=self._predictor)

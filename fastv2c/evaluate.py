@@ -257,7 +257,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
     parser.add_argument("--backend", default=None, choices=("cpp", "numpy", "warp"), help="voxelizer")
     parser.add_argument("--batch-size", type=int, default=None,
-                        help="frames per forward (default 32; 64 with --fast, the batch its speed was measured at)")
+                        help="frames per forward (default 32; 64 with --fast on CUDA, the batch its speed was "
+                             "measured at)")
     parser.add_argument("--fast", action="store_true",
                         help="fastest inference path (CUDA: bf16, gather stem, compiled tail; errors move by "
                              "a fraction of a mm); default: the model in float32")
@@ -273,7 +274,9 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    batch_size = args.batch_size if args.batch_size is not None else (64 if args.fast else 32)
+    import torch
+    on_cuda = str(args.device).startswith("cuda") or (args.device is None and torch.cuda.is_available())
+    batch_size = args.batch_size if args.batch_size is not None else (64 if args.fast and on_cuda else 32)
     common = dict(out_dir=args.out, refs=args.refs, device=args.device, backend=args.backend,
                   batch_size=batch_size, max_frames=args.max_frames,
                   allow_fold_mismatch=args.allow_fold_mismatch, progress=not args.no_progress, fast=args.fast)

@@ -52,7 +52,7 @@ def _has_triton() -> bool:
     try:
         from torch.utils._triton import has_triton
         return bool(has_triton())
-    except ImportError:
+    except Exception:  # a private probe: any failure means no
         return False
 
 

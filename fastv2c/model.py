@@ -145,12 +145,13 @@ def soft_argmax3d(volume: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     Computed in float32 even under autocast, since exp over ~10^4 cells loses a lot in bf16.
     """
     n, f, d, h, w = volume.shape
-    prob = torch.softmax(volume.float().reshape(n, f, -1), dim=-1).reshape(n, f, d, h, w)
-    coords = coords.float()
-    px = prob.sum(dim=(2, 3))   # marginal over W (x)
-    py = prob.sum(dim=(2, 4))   # over H (y)
-    pz = prob.sum(dim=(3, 4))   # over D (z)
-    return torch.stack([px @ coords, py @ coords, pz @ coords], dim=-1)
+    with torch.autocast(volume.device.type, enabled=False):  # else autocast runs the matmuls in bf16
+        prob = torch.softmax(volume.float().reshape(n, f, -1), dim=-1).reshape(n, f, d, h, w)
+        coords = coords.float()
+        px = prob.sum(dim=(2, 3))   # marginal over W (x)
+        py = prob.sum(dim=(2, 4))   # over H (y)
+        pz = prob.sum(dim=(3, 4))   # over D (z)
+        return torch.stack([px @ coords, py @ coords, pz @ coords], dim=-1)
 
 
 def parameter_count(model: nn.Module) -> int:

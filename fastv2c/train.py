@@ -130,8 +130,8 @@ def fast_profile(world_size: int = 1, batch_size: int = 64) -> dict:
     Measured choices (docs/benchmarks.md, fold 3 of the synthetic set): dropout 0 in the dense head
     (the paper's 0.5 gave 20.7 mm, 0 gives 5.6 mm; H200), ``torch.compile`` (1.30x the frames per
     second of the eager step on an H100; the first steps compile for about 15-30 s) and the gather
-    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm; 2.06-2.56x
-    the dense step at 88^3 on 2 CPU cores). On the CPU the command line turns compile off unless asked for.
+    block (with compile 2.38x the eager dense step on an H100: 3 epochs in 170 s, 5.62 mm; 1.8-2.6x
+    the dense step at 88^3 on 2 CPU cores over several runs). On the CPU the command line turns compile off unless asked for.
     """
     global_batch = batch_size * world_size
     return dict(batch_size=batch_size, lr=PAPER_LR * math.sqrt(global_batch / PAPER_BATCH), schedule="cosine",
@@ -143,8 +143,8 @@ def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype of ``amp`` on ``device`` (``None``: float32).
 
     CUDA: bf16 or fp16. CPU: bf16 where the CPU has bf16 instructions (AVX512-BF16/AMX; the 88^3
-    training step 3.1x, the 24^3 one 1.8x faster than float32 on 2 cores of such a Xeon); elsewhere,
-    and fp16 on a CPU, float32, said once on stderr.
+    training step 2.5x, the 24^3 one 1.5-2.0x faster than float32 on 2 cores of such a Xeon:
+    docs/results/cpu-2core); elsewhere, and fp16 on a CPU, float32, said once a process on stderr.
     """
     if amp == "none":
         return None
@@ -153,9 +153,15 @@ def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
     from .inference import cpu_has_bf16
     if amp == "bf16" and device.type == "cpu" and cpu_has_bf16():
         return torch.bfloat16
-    why = "this CPU has no bf16 instructions" if amp == "bf16" else f"{amp} autocast is for CUDA"
-    print(f"fastv2c train: amp={amp!r} on {device}: float32 instead ({why})", file=sys.stderr)
+    why = ("this CPU has no bf16 instructions" if device.type == "cpu" else f"no autocast on {device.type}") \
+        if amp == "bf16" else f"{amp} autocast is for CUDA"
+    if (amp, device.type) not in _AMP_NOTED:
+        _AMP_NOTED.add((amp, device.type))
+        print(f"fastv2c train: amp={amp!r} on {device}: float32 instead ({why})", file=sys.stderr)
     return None
+
+
+_AMP_NOTED: set = set()  # (amp, device type) pairs already reported by amp_dtype
 
 
 def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float) -> dict:
@@ -330,6 +336,9 @@ class Trainer:
                 "scaler": self.scaler.state_dict(), "scheduler": self.scheduler.state_dict(), "rng": rngs,
                 "position": {"epoch": self.epoch, "batch": self.batch, "step": self.step,
                              "world_size": self.info.world_size},
+                # the autocast dtype this run resolved to (the same --amp can mean bf16 on one CPU and
+                # float32 on another): --resume keeps it
+                "autocast": str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32",
             }
             ckpt.save_checkpoint(self.ckpt_path, state)
         dd.barrier()
@@ -347,6 +356,14 @@ class Trainer:
             if was != asked:
                 raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={was}, this run asks "
                                  f"for {key}={asked}; pass --{'' if was else 'no-'}{flag} to continue it exactly")
+        now_autocast = str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32"
+        # Checkpoints from before the key never autocast on a CPU (amp was CUDA-only then).
+        was_autocast = state.get("autocast", now_autocast if self.device.type == "cuda" else "float32")
+        if was_autocast != now_autocast:
+            hint = "--amp none" if was_autocast == "float32" else f"--amp {'bf16' if was_autocast == 'bfloat16' else 'fp16'}"
+            raise ValueError(f"--resume: checkpoint {self.ckpt_path} trained with {was_autocast} autocast, this run "
+                             f"would use {now_autocast} (amp={self.cfg.amp!r} on {self.device}); pass {hint} to "
+                             "continue it exactly")
         pos = state["position"]
         if pos.get("world_size", 1) != self.info.world_size:
             raise ValueError(f"--resume: checkpoint {self.ckpt_path} was written by {pos.get('world_size')} processes, "
@@ -643,7 +660,7 @@ def config_from_args(args) -> TrainConfig:
         settings["compile"] = False  # compiling pays off on a GPU; on the CPU it mostly costs start-up
     if args.fast and args.gather_block is None and (args.sparse_input or args.grid < 88):
         # --sparse-input is the other first-block path; on small grids the hand fills too much of the
-        # grid for gathering to pay (24^3 on the CPU: 0.86-1.0x the dense step; 88^3: 2.1-2.6x).
+        # grid for gathering to pay (24^3 on the CPU: 0.75-1.0x the dense step; 88^3: 1.8-2.6x).
         settings["gather_block"] = False
     if args.fast and args.lr is None and args.batch_size is not None:
         settings["lr"] = PAPER_LR * math.sqrt(args.batch_size * world / PAPER_BATCH)

@@ -134,7 +134,9 @@ def test_cuda_fastest_matches_eager(voxels_and_refs):
     with torch.no_grad():
         expected = to_mm(model(x), refs)
     pred = FastPredictor.fastest(model, "cuda")
-    assert pred.sparse_stem == "gather" and pred.dtype == torch.bfloat16 and hasattr(pred.net.tail, "_orig_mod")
+    from fastv2c.inference import _has_triton
+    assert pred.sparse_stem == "gather" and pred.dtype == torch.bfloat16
+    assert hasattr(pred.net.tail, "_orig_mod") == _has_triton()  # compiled where inductor can
     err = np.linalg.norm(to_mm(pred(x.cuda()).cpu(), refs) - expected, axis=-1)
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
 

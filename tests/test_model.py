@@ -147,3 +147,15 @@ def test_soft_argmax_matches_numpy(logits):
     iz, iy, ix = np.meshgrid(coords, coords, coords, indexing="ij")
     expect = np.stack([(p * ix).sum((2, 3, 4)), (p * iy).sum((2, 3, 4)), (p * iz).sum((2, 3, 4))], axis=-1)
     assert np.allclose(out, expect, atol=1e-5)
+
+
+def test_soft_argmax_stays_float32_under_bf16_autocast():
+    """The expectation is a matmul, which autocast would run in bf16 (3.5e-3 off in normalised units)."""
+    torch.manual_seed(0)
+    vol, coords = torch.randn(2, 21, 11, 11, 11) * 3, torch.linspace(-1, 1, 11)
+    want = soft_argmax3d(vol, coords)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = soft_argmax3d(vol.bfloat16(), coords)
+    assert got.dtype == torch.float32 and not torch.equal(got, want)  # the bf16 logits did round
+    # bf16 logits in, float32 math after: exactly the float32 function of the rounded logits
+    assert torch.equal(got, soft_argmax3d(vol.bfloat16().float(), coords))

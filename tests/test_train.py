@@ -94,8 +94,10 @@ def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, mo
     """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said on
     stderr); either way the run trains and resumes exactly."""
     import fastv2c.inference as inference
+    import fastv2c.train as train_module
     from fastv2c.train import amp_dtype
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: native)
+    monkeypatch.setattr(train_module, "_AMP_NOTED", set())  # the note is once a process
     cpu = torch.device("cpu")
     assert amp_dtype("bf16", cpu) == (torch.bfloat16 if native else None) and amp_dtype("none", cpu) is None
     assert amp_dtype("fp16", cpu) is None and "float32 instead" in capsys.readouterr().err
@@ -110,6 +112,10 @@ def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, mo
     a, b = _state(straight), _state(resumed)
     for name in a:
         assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
+    # The same --amp on a CPU of the other kind would change the precision mid-run: refused, with the fix.
+    monkeypatch.setattr(inference, "cpu_has_bf16", lambda: not native)
+    with pytest.raises(ValueError, match="--amp none" if not native else "--amp bf16"):
+        make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=7, resume=True)).run()
 
 
 def test_resume_refuses_a_different_run(tmp_path, hands):
