@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .gather_stem import (_bucketed, _by_class, _classes, _edge_mask, _face_rows, _gather, _near_mask, _scatter,
-                          _tiles_of)
+from .gather_stem import (_bucketed, _by_class, _classes, _edge_mask, _face_rows, _input_patches, _near_occupied,
+                          _scatter, _tiles_of)
 
 
 def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
@@ -109,8 +109,7 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
         raise ValueError(f"tile must divide G / 2 = {h}, got {tile}")
     dev = x.device
     xs = x[:, 0]
-    occupied = (xs.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)
-    idx = _tiles_of(_near_mask(occupied, 1), tile, bucket=False)  # each tile once: sums and the scatter
+    idx = _tiles_of(_near_occupied(xs), tile, bucket=False)  # each tile once: sums and the scatter
     b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
     # Only tiles at a grid face have conv1 outputs outside the grid to mask; a hand inside its cube
     # lists none, so the mask pass is usually skipped (checked here, right after the tile list's sync).
@@ -118,8 +117,7 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     # The convs run on a bucketed batch (the first tile repeated) so cuDNN reuses its plans across
     # steps; the repeats are dropped before any sum, so they get no gradient.
     padded = _bucketed(idx)
-    side = 2 * tile + 4
-    patches = _gather(F.pad(xs, (2, 2, 2, 2, 2, 2)), padded, side, 2 * tile).unsqueeze(1)  # (B', 1, side^3)
+    patches = _input_patches(xs, padded, tile).unsqueeze(1)  # (B', 1, (2t+4)^3)
     acc = torch.promote_types(conv1.weight.dtype, torch.float32)  # statistics in float32 at least
     batch1 = bn1.training or bn1.running_mean is None
     batch2 = bn2.training or bn2.running_mean is None

@@ -33,6 +33,20 @@ def _near_mask(changed: torch.Tensor, reach: int) -> torch.Tensor:
     return F.max_pool3d(m, 2 * reach + 1, 1, reach) if reach else m
 
 
+def _near_occupied(x: torch.Tensor) -> torch.Tensor:
+    """``(N, 1, G/2, G/2, G/2)`` float: 1 at the first block's pooled outputs with an occupied voxel of
+    ``x`` (N, G, G, G) within reach (everywhere else that block outputs its empty-grid background)."""
+    n, h = x.shape[0], x.shape[1] // 2
+    occupied = (x.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)  # pooled (N, h, h, h)
+    return _near_mask(occupied, 1)  # a pooled output sees input voxels up to two away: pooled distance 1
+
+
+def _input_patches(x: torch.Tensor, idx: torch.Tensor, tile: int) -> torch.Tensor:
+    """``(B, 2t+4, 2t+4, 2t+4)``: the input voxels of ``x`` (N, G, G, G) that the first block's
+    ``tile``-sided tiles ``idx`` need (the tile's 2t plus two either side; zero beyond the grid)."""
+    return _gather(F.pad(x, (2, 2, 2, 2, 2, 2)), idx, 2 * tile + 4, 2 * tile)
+
+
 def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tensor:
     """``(B', 4)`` ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near`` (N, 1, S, S, S) holding a 1.
 
@@ -168,10 +182,8 @@ class GatherStem(nn.Module):
 
     def near(self, x: torch.Tensor) -> torch.Tensor:
         """``(N, 1, G/2, G/2, G/2)`` float: 1 at pooled outputs with an occupied voxel within reach
-        (everywhere else the output is the background)."""
-        n, h = x.shape[0], self.grid // 2
-        occupied = (x.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)  # pooled (N, h, h, h)
-        return _near_mask(occupied, 1)  # a pooled output sees input voxels up to two away: pooled distance 1
+        (everywhere else the output is the background); see :func:`_near_occupied`."""
+        return _near_occupied(x)
 
     def listed_tiles(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, 4)`` int64 ``(n, tz, ty, tx)`` of the tiles with an occupied voxel within reach."""
@@ -212,10 +224,9 @@ class GatherStem(nn.Module):
 
     def _tiles(self, x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         t = self.tile
-        side = 2 * t + 4  # input voxels a patch needs: the tile's 2t plus two either side
-        patches = _gather(F.pad(x, (2, 2, 2, 2, 2, 2)), idx, side, 2 * t)  # (B, side, side, side)
+        patches = _input_patches(x, idx, t)  # (B, 2t+4, 2t+4, 2t+4)
         c1, c2 = self.conv1, self.conv2
-        p1 = side - 2
+        p1 = 2 * t + 2
         if self.first == "matmul":
             # One input channel is a poor shape for conv kernels; as a matmul over the patches' 3x3x3
             # neighbourhoods conv1 writes its output channels-last, the layout conv2 wants.
