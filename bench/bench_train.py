@@ -214,17 +214,22 @@ def main(argv=None) -> int:
         p.error("--rows: the premade_cpu_bf16 rows run only on a CPU with bf16 instructions")
     if only and any("compiled" in r for r in only):
         args.compiled = True
+    def show(name: str) -> None:
+        r = rows[name]
+        print(f"  {name:13s} " + (f"FAILED: {r['error']}" if "error" in r else
+                                  f"{r['frames_per_s']:9.1f} frames/s  {r['ms_per_step']:8.1f} ms/step"), flush=True)
+
     specs = [] if only else [("pipeline", "step", amp, on_cuda), ("cpu_voxels", "loader", amp, on_cuda)]
     for name, vox, a, cl in specs:
         trainer = trainer_for(args, store, Path(runs) / name, vox, a, cl)
         rows[name] = time_loader_steps(trainer, args.warmup, args.steps)
         rows[name]["voxelizer"] = trainer.voxelizer.backend if trainer.voxelizer else "cpp (loader workers)"
-        print(f"  {name:13s} {rows[name]['frames_per_s']:9.1f} frames/s  {rows[name]['ms_per_step']:8.1f} ms/step", flush=True)
+        show(name)
         if name == "pipeline":
             rows["premade"] = time_premade_steps(trainer, args.warmup, args.steps)
-            print(f"  {'premade':13s} {rows['premade']['frames_per_s']:9.1f} frames/s  "
-                  f"{rows['premade']['ms_per_step']:8.1f} ms/step", flush=True)
+            show("premade")
         del trainer
+
     def save(ratios: dict | None = None, inference: list | None = None) -> None:
         """The JSON so far (after every row: a run cut short at its time limit keeps what it measured)."""
         result = {"bench": "train", "device": str(device), "card": card, "torch": torch.__version__,
@@ -236,11 +241,6 @@ def main(argv=None) -> int:
         tmp = path.with_suffix(".json.tmp")                                      # replaces the full one
         tmp.write_text(json.dumps(result, indent=2))
         os.replace(tmp, path)
-
-    def show(name: str) -> None:
-        r = rows[name]
-        print(f"  {name:13s} " + (f"FAILED: {r['error']}" if "error" in r else
-                                  f"{r['frames_per_s']:9.1f} frames/s  {r['ms_per_step']:8.1f} ms/step"), flush=True)
 
     def premade_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int, **options) -> None:
         """One pre-made-input row; a failing variant is recorded, not fatal (the others' rows stay)."""

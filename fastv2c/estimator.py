@@ -64,7 +64,7 @@ def _voxelize(depth, boxes, offsets, refs, grid: VoxelGrid, intrinsics: Intrinsi
 @torch.no_grad()
 def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: VoxelGrid, intrinsics: Intrinsics,
                   device="cpu", backend: str | None = None, batch_size: int = 32, progress: bool = False,
-                  fast: bool = False, predictor=None) -> np.ndarray:
+                  predictor=None) -> np.ndarray:
     """Joints ``(N, J, 3)`` float64 mm of a ragged batch of crops, every frame (the last partial batch too).
 
     Args:
@@ -73,11 +73,9 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
         refs: ``(N, 3)`` reference points (mm) the network's cube is centred on.
         backend: voxelizer (``"cpp"``, ``"numpy"``, ``"warp"``); default ``"warp"`` on CUDA, else
             :func:`default_backend`.
-        fast: run the network through :meth:`fastv2c.inference.FastPredictor.fastest` (bf16 on CUDA and on
-            CPUs with bf16 instructions, a compiled tail on CUDA: joints move by bf16 rounding, a fraction of a mm); default: the model
-            as it is, in float32.
-        predictor: a ready :class:`~fastv2c.inference.FastPredictor` of ``model`` to run instead
-            (callers that predict in chunks build and warm it once).
+        predictor: a :class:`~fastv2c.inference.FastPredictor` of ``model`` to run instead of the model
+            itself, e.g. ``FastPredictor.fastest(model, device)`` (bf16: joints move by a fraction of a
+            mm); callers that predict in chunks build and warm it once. Default: the model in float32.
     """
     from tqdm.auto import tqdm
 
@@ -92,13 +90,7 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
     n = boxes.shape[0]
     refs = check.check_refs(refs, n)
     model = model.eval().to(device)
-    if predictor is not None:
-        forward = predictor
-    elif fast:
-        from .inference import FastPredictor
-        forward = FastPredictor.fastest(model, device)
-    else:
-        forward = model
+    forward = model if predictor is None else predictor
     out = np.empty((n, int(getattr(model, "joints", 21)), 3), dtype=np.float64)
     for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", disable=not progress, dynamic_ncols=True):
         e = min(s + batch_size, n)

@@ -310,6 +310,8 @@ class Trainer:
         self.total_steps = cfg.epochs * self.steps_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(cfg, self.total_steps))
         self.amp_dtype = amp_dtype(cfg.amp, self.device)
+        # its name in checkpoints: the same --amp can mean bf16 on one CPU and float32 on another
+        self.autocast = str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
         self.step_rng = StepRNG(cfg.seed * 1000003 + 7919 * self.info.rank + 1)
         self.voxelizer = None
@@ -336,9 +338,7 @@ class Trainer:
                 "scaler": self.scaler.state_dict(), "scheduler": self.scheduler.state_dict(), "rng": rngs,
                 "position": {"epoch": self.epoch, "batch": self.batch, "step": self.step,
                              "world_size": self.info.world_size},
-                # the autocast dtype this run resolved to (the same --amp can mean bf16 on one CPU and
-                # float32 on another): --resume keeps it
-                "autocast": str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32",
+                "autocast": self.autocast,  # --resume keeps it
             }
             ckpt.save_checkpoint(self.ckpt_path, state)
         dd.barrier()
@@ -356,7 +356,7 @@ class Trainer:
             if was != asked:
                 raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={was}, this run asks "
                                  f"for {key}={asked}; pass --{'' if was else 'no-'}{flag} to continue it exactly")
-        now_autocast = str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32"
+        now_autocast = self.autocast
         # Checkpoints from before the key never autocast on a CPU (amp was CUDA-only then).
         was_autocast = state.get("autocast", now_autocast if self.device.type == "cuda" else "float32")
         if was_autocast != now_autocast:
