@@ -32,4 +32,4 @@ target_compile_options(fastv2c_core PUBLIC -O3 -ffp-contract=off -fno-fast-math)
 
 pybind11_add_module(_core MODULE csrc/bindings.cpp)
 target_link_libraries(_core PRIVATE fastv2c_core)
-install(TARGETS _core LIBRARY DESTINATION fastv2c)
+install(TARGETS _core LIBRARY DESTINATION fastv2c/voxel)

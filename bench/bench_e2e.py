@@ -1,6 +1,6 @@
 """End-to-end single-frame latency: full depth image in host memory -> 21 joints in mm on the host.
 
-Times :class:`fastv2c.realtime.RealtimeEstimator` (segment -> centre of mass -> LocalizationNet ->
+Times :class:`fastv2c.runtime.realtime.RealtimeEstimator` (segment -> centre of mass -> LocalizationNet ->
 Warp voxelization -> FastV2CNet bf16 in CUDA graphs -> inverse transform) on full 320 x 240
 synthetic frames (hand + forearm + wall/table, from ``fastv2c.data.synth`` in full-frame mode),
 each frame a different pose, median and p99 of the total over ``--frames`` frames; then the same
@@ -29,8 +29,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fastv2c.estimator import HandPoseEstimator  # noqa: E402
-from fastv2c.realtime import STAGES, RealtimeEstimator  # noqa: E402
+from fastv2c.runtime.estimator import HandPoseEstimator  # noqa: E402
+from fastv2c.runtime.realtime import STAGES, RealtimeEstimator  # noqa: E402
 
 PAPER_MS = {"FastV2C-HandNet (network only, paper)": 0.185, "V2V-PoseNet (paper)": 28.5}
 
@@ -51,8 +51,8 @@ def render_frames(n: int, seed: int = 0) -> list[np.ndarray]:
 
 
 def build(args):
-    from fastv2c.localization import LocalizationNet
-    from fastv2c.model import FastV2CNet
+    from fastv2c.nn.localization import LocalizationNet
+    from fastv2c.nn.model import FastV2CNet
     if args.checkpoint:
         est = HandPoseEstimator.from_checkpoint(args.checkpoint, device="cpu")
         return est.model, est.config, est.localizer

@@ -23,13 +23,13 @@ import time
 
 import torch
 
-from fastv2c.gather_block import gather_first_block
-from fastv2c.gather_stem import GatherStem
-from fastv2c.inference import fold_batchnorm
-from fastv2c.model import FastV2CNet
-from fastv2c.sparse_stem import _conv_relu_pairs
+from fastv2c.nn.gather import gather_first_block
+from fastv2c.nn.gather import GatherStem
+from fastv2c.runtime.predictor import fold_batchnorm
+from fastv2c.nn.model import FastV2CNet
+from sparse_stem import _conv_relu_pairs
 from fastv2c.testing import msra_like_batch
-from fastv2c.voxelize import reference_points, voxelize_depth
+from fastv2c.voxel import reference_points, voxelize_depth
 
 
 def median_s(fn, device: torch.device, repeats: int) -> float:

@@ -1,8 +1,8 @@
 """Controlled small-grid comparison of FastV2CNet heads / dropout / LR on the CPU.
 
 Every run uses the same store, fold, seed, grid, batch, augmentation and step budget; only the
-named setting changes. Each run is trained with :func:`fastv2c.train.train` and scored with
-:func:`fastv2c.evaluate.evaluate_fold` on ALL valid held-out frames. Two model-free baselines are
+named setting changes. Each run is trained with :func:`fastv2c.train.trainer.train` and scored with
+:func:`fastv2c.eval.evaluate.evaluate_fold` on ALL valid held-out frames. Two model-free baselines are
 scored on the same frames: every joint at the reference point, and reference + mean training
 offset (joint - reference, in mm, averaged over the training frames).
 
@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fastv2c import metrics
+from fastv2c.eval import metrics
 from fastv2c.data.store import FrameStore, write_json_atomic
-from fastv2c.evaluate import evaluate_fold
-from fastv2c.train import TrainConfig, train
+from fastv2c.eval.evaluate import evaluate_fold
+from fastv2c.train.trainer import TrainConfig, train
 
 # name -> the settings that differ from the shared ones
 RUNS = {

@@ -29,8 +29,8 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c import spec  # noqa: E402
-from fastv2c.inference import FastPredictor, cpu_has_bf16, flops_per_frame  # noqa: E402
-from fastv2c.model import FastV2CNet  # noqa: E402
+from fastv2c.runtime.predictor import FastPredictor, cpu_has_bf16, flops_per_frame  # noqa: E402
+from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from fastv2c.testing import msra_like_batch  # noqa: E402
 
 #: Dense peak rates of the cards this project is lent (TFLOP/s, SXM datasheets).
@@ -62,9 +62,9 @@ def peak_for(card: str, precision: str) -> float | None:
 
 def real_inputs(batch: int, grid: int, sets: int, device) -> list[torch.Tensor]:
     """``sets`` different batches of voxelized MSRA-like frames (C++ voxelizer if built, else NumPy)."""
-    from fastv2c.voxelize import voxelize_depth
+    from fastv2c.voxel import voxelize_depth
     try:
-        import fastv2c._cpp  # noqa: F401
+        import fastv2c.voxel.cpp  # noqa: F401
         backend = "cpp"
     except ImportError:
         backend = "numpy"
@@ -135,10 +135,10 @@ def main() -> int:
         steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
         # The first conv as a scatter from the occupied voxels (fastv2c.occupancy_conv, plain torch).
         steps.append(("+ occupancy conv (torch)", dict(fast, sparse_input=True)))
-        # The first block as Warp kernels that skip the empty grid (fastv2c.sparse_stem).
+        # The first block as Warp kernels that skip the empty grid (sparse_stem).
         steps.append(("+ sparse stem (Warp)", dict(fast, sparse_stem=True)))
         steps.append(("+ sparse stem + CUDA graph", dict(fast, sparse_stem=True, cuda_graph=True)))
-        # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.gather_stem).
+        # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.nn.gather).
         steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
         steps.append(("+ gather trunk (torch)", dict(fast, sparse_stem="gather", stem_options={"trunk": True})))
     else:  # what FastPredictor.fastest picks on the CPU: the gather stem, channels_last, bf16 where native

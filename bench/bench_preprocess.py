@@ -32,7 +32,7 @@ from fastv2c.data import msra
 from fastv2c.data.msra_format import GESTURES, SUBJECTS, read_joint_txt
 from fastv2c.data.preprocess import preprocess
 from fastv2c.data.store import FrameStore
-from fastv2c.reference import reference_point
+from fastv2c.voxel.reference import reference_point
 from fastv2c.spec import MSRA_INTRINSICS
 
 FULL_FRAMES = 76_391

@@ -1,7 +1,7 @@
 """Training-step throughput: the real data path against the same step fed a pre-made input.
 
 Rows, all in one run on one device, each the ``--fast`` training step (Adam, MSE, bf16 autocast and
-channels_last_3d on CUDA) of :class:`fastv2c.train.Trainer`:
+channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
 
 * ``pipeline``: store -> loader workers (gather compact depth crops, augmentation rows, targets;
   pinned memory) -> non-blocking copy -> voxelization with augmentation on the device (Warp on
@@ -43,10 +43,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c.data.dataset import StoreBatches, make_loader  # noqa: E402
 from fastv2c.data.store import FrameStore  # noqa: E402
-from fastv2c.inference import cpu_has_bf16  # noqa: E402
-from fastv2c.model import FastV2CNet  # noqa: E402
+from fastv2c.runtime.predictor import cpu_has_bf16  # noqa: E402
+from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
-from fastv2c.train import TrainConfig, Trainer, fast_profile  # noqa: E402
+from fastv2c.train.trainer import TrainConfig, Trainer, fast_profile  # noqa: E402
 
 
 def sync(device: torch.device) -> None:
@@ -269,7 +269,7 @@ def main(argv=None) -> int:
     premade_row("premade_fp32", "fp32", "none", False, args.warmup)
     # The first conv computed from the occupied voxels (fastv2c.occupancy_conv).
     premade_row("premade_sparse_input", "sparse_input", amp, on_cuda, args.warmup, sparse_input=True)
-    # The whole first block on the tiles near the hand (fastv2c.gather_block).
+    # The whole first block on the tiles near the hand (fastv2c.nn.gather).
     premade_row("premade_gather_block", "gather_block", amp, on_cuda, args.warmup, gather_block=True)
     if not on_cuda and cpu_has_bf16():  # bf16 autocast + channels_last on a CPU with bf16 instructions
         premade_row("premade_cpu_bf16", "cpu_bf16", "bf16", True, args.warmup)

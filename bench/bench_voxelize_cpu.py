@@ -24,9 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c import _core, _cpp, reference
-from fastv2c._validate import check_threads
-from fastv2c.compact import compact_nbytes
+from fastv2c.voxel import _core
+from fastv2c.voxel import cpp as _cpp
+from fastv2c.voxel import reference
+from fastv2c.checks import check_threads
+from fastv2c.voxel.compact import compact_nbytes
 from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, affine_maps, augmentation_params, pack_affine)
 from fastv2c.testing import msra_like_batch
 
@@ -175,7 +177,7 @@ def run_case(n, reps, numba_kernel, threads_all):
         "e_fill_floor": lambda: out.fill(0),
     }
     try:  # Warp's CPU device (one thread): the CI back end of the GPU kernels
-        from fastv2c import _warp
+        from fastv2c.voxel import warp as _warp
         _warp.kernels()
         methods["f_warp_cpu"] = lambda: _warp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs,
                                                              aug, out=out)

@@ -5,16 +5,16 @@ float32, bfloat16 and uint8 grids (all measured side by side in one run):
 
 (d) floor        ``out.zero_()`` on the same output tensor: the grid write alone
 (c) warp kernel  zero + the fused Warp kernel on device tensors (maps precomputed on the device)
-(c) warp api     ``fastv2c._warp.voxelize_depth(..., check_values=False)``: host maps, checks, launch
+(c) warp api     ``fastv2c.voxel.warp.voxelize_depth(..., check_values=False)``: host maps, checks, launch
     warp checked the same with ``check_values=True`` (host checks + the NaN flag read back: a sync)
 (a) torch        the same arithmetic in torch ops: per-pixel frame ids, ``index_put_`` into the grid
 (a) torch.compile  (a) through inductor (GPU only; ``--no-compile`` skips it)
 (b) cpp e2e      C++ ``occupied_indices`` on the host CPUs + pinned host-to-device copy + GPU scatter
                  (the bench's ``index_put_``); ``cpp_e2e_compact`` the same with
-                 ``fastv2c.compact.scatter_occupancy``, which also validates the indices on the host
+                 ``fastv2c.voxel.compact.scatter_occupancy``, which also validates the indices on the host
 
 Each is checked against the NumPy reference (voxel differences reported). Also one FastV2CNet
-training step (forward, backward, Adam) per frame, when :mod:`fastv2c.model` exists.
+training step (forward, backward, Adam) per frame, when :mod:`fastv2c.nn.model` exists.
 
     python bench/bench_voxelize_gpu.py --out DIR                  # on the GPU machine
     python bench/bench_voxelize_gpu.py --quick --out /tmp/bvg     # smoke run on a CPU
@@ -39,7 +39,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fastv2c import _warp, reference  # noqa: E402
+from fastv2c.voxel import warp as _warp
+from fastv2c.voxel import reference  # noqa: E402
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, pack_affine  # noqa: E402
 from fastv2c.testing import msra_like_batch  # noqa: E402
 
@@ -118,9 +119,9 @@ def scatter_compact(indices, index_offsets, out):
 
 
 def compact_scatter():
-    """fastv2c.compact.scatter_occupancy (it validates the indices on the host first), or None."""
+    """fastv2c.voxel.compact.scatter_occupancy (it validates the indices on the host first), or None."""
     try:
-        from fastv2c.compact import scatter_occupancy
+        from fastv2c.voxel.compact import scatter_occupancy
     except ImportError:
         return None
     return scatter_occupancy
@@ -130,9 +131,9 @@ def compact_scatter():
 
 def training_step_per_frame(device, batch: int, reps: int, warmup: int):
     try:
-        from fastv2c.model import FastV2CNet
+        from fastv2c.nn.model import FastV2CNet
     except ImportError as exc:
-        return {"skipped": f"fastv2c.model unavailable: {exc}"}
+        return {"skipped": f"fastv2c.nn.model unavailable: {exc}"}
     torch.manual_seed(0)
     model = FastV2CNet(grid=88).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=3e-4)
@@ -186,7 +187,7 @@ def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatt
 
     cpp = None
     try:
-        from fastv2c.voxelize import occupied_indices
+        from fastv2c.voxel import occupied_indices
         occupied_indices(frames.depth[:0], frames.boxes[:0], frames.offsets[:1], frames.refs[:0], aug[:0], grid=grid,
                          backend="cpp")
         cpp = occupied_indices
@@ -294,8 +295,8 @@ def main(argv=None) -> int:
 
     import warp as wp
     scatter = compact_scatter()
-    scatter_name = ("bench index_put_ scatter (cpp_e2e); fastv2c.compact.scatter_occupancy (cpp_e2e_compact)"
-                    if scatter else "bench index_put_ scatter only (fastv2c.compact missing)")
+    scatter_name = ("bench index_put_ scatter (cpp_e2e); fastv2c.voxel.compact.scatter_occupancy (cpp_e2e_compact)"
+                    if scatter else "bench index_put_ scatter only (fastv2c.voxel.compact missing)")
     report = {
         "device": str(device), "card": card(device), "torch": torch.__version__, "cuda": torch.version.cuda,
         "warp": wp.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),

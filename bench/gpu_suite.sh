@@ -41,7 +41,7 @@ fi
 # Warp: already importable (a warm device machine, or a GPU box with warp-lang installed), else the
 # device tool's second call unpacks it.
 [ "$needs_warp" = 1 ] && ! python3 -c "import warp" 2>/dev/null && { bash .device/install.sh finish >/dev/null || exit $?; }
-if [ "$phase" != torch ] && ! python3 -c "import fastv2c._core" 2>/dev/null; then
+if [ "$phase" != torch ] && ! python3 -c "import fastv2c.voxel._core" 2>/dev/null; then
   # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
   ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
   python3 -m pip install -q --no-build-isolation --no-deps -e . 2>&1 | tail -3

@@ -20,8 +20,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fastv2c.inference import cudnn_autotune, fold_batchnorm  # noqa: E402
-from fastv2c.model import FastV2CNet  # noqa: E402
+from fastv2c.runtime.predictor import cudnn_autotune, fold_batchnorm  # noqa: E402
+from fastv2c.nn.model import FastV2CNet  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_inference import real_inputs  # noqa: E402
@@ -120,13 +120,13 @@ def main() -> int:
             failed[name] = f"{type(exc).__name__}: {exc}"
 
     def warp_stem(mode, x):
-        from fastv2c.sparse_stem import SparseStem
+        from sparse_stem import SparseStem
         stem = SparseStem(*convs, args.grid, mode=mode)
         return lambda: stem(x)
 
     def gather(cls, x, **kw):
         layers = [net.features[7]] if cls == "trunk" else []
-        from fastv2c.gather_stem import GatherStem, GatherTrunk
+        from fastv2c.nn.gather import GatherStem, GatherTrunk
         m = (GatherTrunk if cls == "trunk" else GatherStem)(*convs, *layers, args.grid, **kw).to(
             dev, dtype, memory_format=torch.channels_last_3d)
         return lambda: m(x)
@@ -139,7 +139,7 @@ def main() -> int:
     for mode in ("voxel", "compact", "simple"):
         attempt(sparse_ms, stem_errors, mode, lambda: warp_stem(mode, x0.float().contiguous()))
     attempt(sparse_ms, stem_errors, "compact, uint8 input", lambda: warp_stem("compact", xu))
-    for tile in (1, 2, 4):  # the gather stem (fastv2c.gather_stem): cuDNN on the patches near the hand
+    for tile in (1, 2, 4):  # the gather stem (fastv2c.nn.gather): cuDNN on the patches near the hand
         for first in ("conv", "matmul"):
             attempt(sparse_ms, stem_errors, f"gather tile {tile} {first}",
                     lambda: gather("stem", xu, tile=tile, first=first))

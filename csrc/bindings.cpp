@@ -9,7 +9,6 @@
 #include <string>
 #include <vector>
 
-#include "joints.hpp"
 #include "reference_point.hpp"
 #include "segment.hpp"
 #include "threads.hpp"
@@ -207,18 +206,6 @@ py::tuple segment_hands(const py::array& images, double cube_mm, int threads) {
   throw py::type_error("images must be float32 or uint16, got " + std::string(py::str(images.dtype())));
 }
 
-py::array_t<double> joints_map(const py::array& values, const py::array& affine, int grid, bool inverse) {
-  const double* v = input<double>(values, inverse ? "target" : "joints", {-1, -1, 3});
-  const std::int64_t n = values.shape(0), j = values.shape(1);
-  const float* A = affine_input(affine, n);
-  py::array_t<double> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(j), py::ssize_t(3)});
-  if (inverse)
-    fastv2c::target_to_joints(v, n, j, A, grid, out.mutable_data());
-  else
-    fastv2c::joints_to_target(v, n, j, A, grid, out.mutable_data());
-  return out;
-}
-
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -238,8 +225,4 @@ PYBIND11_MODULE(_core, m) {
         "(refs (N,3) float64, bad pixel or None, first empty frame or -1).");
   m.def("segment_hands", &segment_hands, py::arg("images"), py::arg("cube_mm"), py::arg("threads"),
         "(N,H,W) images -> (flat crops, boxes (N,4), offsets (N+1,), bad pixel or None, first empty image or -1).");
-  m.def("joints_to_target", [](const py::array& j, const py::array& a, int g) { return joints_map(j, a, g, false); },
-        py::arg("joints"), py::arg("affine"), py::arg("grid"));
-  m.def("target_to_joints", [](const py::array& t, const py::array& a, int g) { return joints_map(t, a, g, true); },
-        py::arg("target"), py::arg("affine"), py::arg("grid"));
 }

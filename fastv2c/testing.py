@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .spec import MSRA_INTRINSICS, Intrinsics
+from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
 
 
 @dataclass
@@ -70,13 +70,14 @@ def msra_like_batch(n: int, seed: int = 0, dtype=np.float32, intrinsics: Intrins
                        offsets=offsets, refs=np.array(refs, dtype=np.float64).reshape(n, 3))
 
 
-def random_folded_net(grid: int, head: str = "dense", seed: int = 0):
-    """A BatchNorm-folded FastV2CNet with random, non-trivial weights and BN statistics (negative
-    biases too): the paper's tiny init would hide mistakes in the layers that skip empty voxels."""
+def random_folded_net(grid: int, head: str = "dense", seed: int = 0, fold: bool = True):
+    """A BatchNorm-folded FastV2CNet (eval mode) with random, non-trivial weights and BN statistics
+    (negative biases too): the paper's tiny init would hide mistakes in the layers that skip empty
+    voxels. ``fold=False``: the same network with its BatchNorms."""
     import torch
 
-    from .inference import fold_batchnorm
-    from .model import FastV2CNet
+    from fastv2c.nn.folding import fold_batchnorm
+    from fastv2c.nn.model import FastV2CNet
 
     torch.manual_seed(seed)
     net = FastV2CNet(grid=grid, head=head)
@@ -89,4 +90,4 @@ def random_folded_net(grid: int, head: str = "dense", seed: int = 0):
             m.running_var.uniform_(0.5, 2.0)
             m.weight.data.uniform_(0.5, 1.5)
             m.bias.data.normal_(0.0, 0.3)
-    return fold_batchnorm(net.eval())
+    return fold_batchnorm(net.eval()) if fold else net.eval()

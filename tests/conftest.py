@@ -35,7 +35,7 @@ def assert_grids_near(actual, expected, depth, boxes, offsets, refs, aug, grid, 
     """Grids equal up to fused multiply-add: every differing voxel must be one that a pixel within
     ``eps`` voxel of a face could fall into on either side, and fewer than ``max_fraction`` of the
     occupied voxels differ (``None``: no limit, for hand-built inputs that sit on faces on purpose)."""
-    from fastv2c import reference
+    from fastv2c.voxel import reference
     from fastv2c.spec import MSRA_INTRINSICS, affine_maps, identity_augmentation
 
     intrinsics = intrinsics or MSRA_INTRINSICS

@@ -10,7 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fastv2c import _core, _cpp, reference
+from fastv2c.voxel import _core
+from fastv2c.voxel import cpp as _cpp
+from fastv2c.voxel import reference
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid
 from fastv2c.testing import msra_like_batch
 
@@ -251,8 +253,7 @@ def test_fuzz_native_module(depth, boxes, offsets, affine, out, grid, threads):
     for call in (lambda: _core.voxelize(depth, boxes, offsets, affine, out, grid, CAMERA, threads),
                  lambda: _core.occupied_indices(depth, boxes, offsets, affine, grid, CAMERA, threads),
                  lambda: _core.reference_points(depth, boxes, offsets, CAMERA, 200.0, threads),
-                 lambda: _core.segment_hands(depth, 200.0, threads),
-                 lambda: _core.joints_to_target(depth, affine, grid)):
+                 lambda: _core.segment_hands(depth, 200.0, threads)):
         try:
             call()
         except (ValueError, TypeError):

@@ -3,7 +3,7 @@
 import pytest
 
 from fastv2c import cli
-from fastv2c.demo import DEFAULT_CHECKPOINT
+from fastv2c.cli.demo import DEFAULT_CHECKPOINT
 
 
 def test_help_lists_every_command(capsys):

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from conftest import assert_grids_equal
-from fastv2c import _cpp, reference
-from fastv2c.compact import compact_nbytes, expand_indices, scatter_occupancy
+from fastv2c.voxel import cpp as _cpp
+from fastv2c.voxel import reference
+from fastv2c.voxel.compact import compact_nbytes, expand_indices, scatter_occupancy
 from fastv2c.spec import VoxelGrid, augmentation_params
 from fastv2c.testing import msra_like_batch
 

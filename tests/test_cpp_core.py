@@ -9,7 +9,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import assert_grids_equal
-from fastv2c import _core, _cpp, reference
+from fastv2c.voxel import _core
+from fastv2c.voxel import cpp as _cpp
+from fastv2c.voxel import reference
 from fastv2c.spec import (MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, identity_augmentation,
                           pack_affine)
 from fastv2c.testing import msra_like_batch
@@ -437,20 +439,6 @@ def test_segmentation_errors():
         _cpp.segment_hand(np.ones((2, 5, 5), np.float32))
     with pytest.raises(TypeError, match="float32 or uint16"):
         _cpp.segment_hand(np.ones((5, 5), np.int32))
-
-
-# ---- joints --------------------------------------------------------------------------------------
-
-def test_joint_transform_matches_reference_and_inverts(small_batch):
-    b = small_batch
-    rng = np.random.default_rng(1)
-    joints = b.refs[:, None, :] + rng.normal(0, 60, (b.n, 21, 3))
-    aug = augmentation_params(2, 0, np.arange(b.n))
-    y = _cpp.joints_to_target(joints, b.refs, aug)
-    assert np.abs(y - reference.joints_to_target(joints, b.refs, aug)).max() < 1e-9
-    back = _cpp.target_to_joints(y, b.refs, aug)
-    assert np.abs(back - joints).max() < 1e-3
-    assert np.abs(reference.target_to_joints(y, b.refs, aug) - back).max() < 1e-6
 
 
 @pytest.mark.parametrize("n,dtype", [(26, np.uint8), (7, np.float32)])

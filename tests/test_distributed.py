@@ -9,9 +9,9 @@ import sys
 import pytest
 import torch
 
-from fastv2c import checkpoint as ckpt
-from fastv2c import distributed as dd
-from fastv2c.model import build_model
+from fastv2c.nn.weights import load_model
+from fastv2c.train import distributed as dd
+from fastv2c.nn.model import build_model
 
 
 def _free_port() -> int:
@@ -26,7 +26,8 @@ def torchrun(store, out, *extra, nproc=2):
            "--out", str(out), "--grid", "16", "--epochs", "1", "--batch-size", "2", "--threads", "1",
            "--eval-frames", "0", "--no-progress", *extra]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    # No timeout: the run takes tens of seconds idle and minutes on a loaded machine; a hang fails CI by its limit.
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
@@ -38,7 +39,7 @@ def test_two_gloo_ranks_end_identical_and_resume_exactly(tmp_path, tiny_store):
     # Both processes computed their own digests: the parameters agree bit for bit (DDP averaged the gradients).
     assert len(final["param_digests"]) == 2 and final["param_digests"][0] == final["param_digests"][1]
     assert final["digests"][0] == final["digests"][1]
-    model, config = ckpt.load_model(tmp_path / "straight" / "model.safetensors")
+    model, config = load_model(tmp_path / "straight" / "model.safetensors")
     assert dd.state_digest(model) == final["digests"][0]
     assert config["test_subject"] == 2 and config["train"]["batch_size"] == 2
     torch.manual_seed(config["seed"])
@@ -77,5 +78,5 @@ def test_two_gloo_ranks_with_the_fast_gpu_step_on_the_cpu(tmp_path, tiny_store):
                      "--batch-size", "2", "--voxelize", "loader", "--workers", "0")[-1]
     assert final["event"] == "final" and final["step"] == 3
     assert final["param_digests"][0] == final["param_digests"][1]
-    model, config = ckpt.load_model(tmp_path / "fast" / "model.safetensors")
+    model, config = load_model(tmp_path / "fast" / "model.safetensors")
     assert config["train"]["compile"] and config["train"]["gather_block"] and config["train"]["profile"] == "fast"

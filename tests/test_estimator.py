@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c.checkpoint import save_safetensors
+from fastv2c.nn.weights import save_safetensors
 from fastv2c.data.msra_format import write_depth_bin
-from fastv2c.estimator import HandPoseEstimator
-from fastv2c.reference import reference_points
+from fastv2c.runtime.estimator import HandPoseEstimator
+from fastv2c.voxel.reference import reference_points
 from fastv2c.testing import msra_like_batch
 from test_evaluate import tiny_config, tiny_model
 
@@ -126,7 +126,7 @@ def test_predict_file(est, frames, tmp_path):
 
 
 def test_localizer_refs(frames, tmp_path):
-    from fastv2c.localization import LocalizationNet, save_localizer
+    from fastv2c.nn.localization import LocalizationNet, save_localizer
     b, images = frames
     path = tmp_path / "model.safetensors"
     save_safetensors(path, tiny_model().state_dict(), tiny_config(0, ref_source="loc-fold0"))

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c import evaluate as E
-from fastv2c import metrics
-from fastv2c.checkpoint import save_safetensors
+from fastv2c.eval import evaluate as E
+from fastv2c.eval import metrics
+from fastv2c.nn.weights import save_safetensors
 from fastv2c.data.preprocess import preprocess
 from fastv2c.data.store import FrameStore
-from fastv2c.model import FastV2CNet
-from fastv2c.reference import target_to_joints, voxelize_depth
+from fastv2c.nn.model import FastV2CNet
+from fastv2c.voxel.reference import target_to_joints, voxelize_depth
 from fastv2c.spec import VoxelGrid
 from test_msra_reader import write_tree
 
@@ -84,7 +84,7 @@ def test_every_test_frame_is_evaluated_in_exact_mm(store, checkpoint, tmp_path):
 def test_fast_path_gives_the_same_joints_on_the_cpu(store, checkpoint, tmp_path, monkeypatch):
     # float32 here, so the plumbing is checked exactly (this untrained net's large random weights
     # amplify bf16 rounding; bf16 accuracy: test_inference.py and test_shipped_weights.py)
-    import fastv2c.inference as inference
+    import fastv2c.runtime.predictor as inference
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: False)
     exact = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "exact", backend="numpy", progress=False)
     fast = E.evaluate_fold(checkpoint, store, 2, out_dir=tmp_path / "fast", backend="numpy", progress=False,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c.export import MIN_OPSET, export_onnx
+from fastv2c.runtime.export import MIN_OPSET, export_onnx
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -16,7 +16,7 @@ torch.set_num_threads(2)
 
 def _random_model(head, grid=16, seed=0):
     """A FastV2CNet whose outputs are O(1): the paper's init (sigma 0.005) would make the check vacuous."""
-    from fastv2c.model import FastV2CNet
+    from fastv2c.nn.model import FastV2CNet
 
     torch.manual_seed(seed)
     model = FastV2CNet(grid=grid, head=head)
@@ -61,7 +61,7 @@ def test_bad_opset(tmp_path):
 
 
 def test_export_cli(tmp_path, capsys):
-    from fastv2c.checkpoint import save_safetensors
+    from fastv2c.nn.weights import save_safetensors
     from fastv2c.cli import main
     model = _random_model("dense")
     config = dict(grid=16, cube_mm=200.0, margin=4, joints=21, head="dense",
@@ -83,7 +83,7 @@ def test_export_cli(tmp_path, capsys):
 def test_missing_onnx_is_explained(tmp_path, capsys, monkeypatch):
     """Without the optional export dependencies the command says what to install."""
     from fastv2c.cli import main
-    from fastv2c.demo import DEFAULT_CHECKPOINT
+    from fastv2c.cli.demo import DEFAULT_CHECKPOINT
     monkeypatch.setitem(sys.modules, "onnx", None)  # makes `import onnx` raise ImportError
     assert main(["export", str(DEFAULT_CHECKPOINT), str(tmp_path / "m.onnx")]) == 2
     assert "fastv2c[export]" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""fastv2c.gather_block: the first block with BatchNorm in training mode on the tiles near the hand
+"""fastv2c.nn.gather: the first block with BatchNorm in training mode on the tiles near the hand
 equals the dense layers: output, running statistics and every gradient (float64 here)."""
 
 import copy
@@ -6,8 +6,8 @@ import copy
 import pytest
 import torch
 
-from fastv2c.gather_block import gather_first_block
-from fastv2c.model import FastV2CNet
+from fastv2c.nn.gather import GatherFirstBlock, gather_first_block
+from fastv2c.nn.model import FastV2CNet
 
 
 def _net(grid, seed=0):
@@ -33,11 +33,11 @@ def _grids(n, grid, seed=0, density=0.03):
 
 
 def _compare(dense_net, gather_net, x, tile, stat_rtol=1e-10):
-    f, f2 = dense_net.features, gather_net.features
-    want = torch.nn.Sequential(*list(f)[:7])(x)
-    got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], tile)
+    f, f2 = dense_net.stem, gather_net.stem
+    want = f(x)
+    got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, tile)
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
-    for a, b in ((f[1], f2[1]), (f[4], f2[4])):
+    for a, b in ((f.bn1, f2.bn1), (f.bn2, f2.bn2)):
         torch.testing.assert_close(b.running_mean, a.running_mean, rtol=stat_rtol, atol=1e-12)
         torch.testing.assert_close(b.running_var, a.running_var, rtol=stat_rtol, atol=1e-12)
         assert int(b.num_batches_tracked) == int(a.num_batches_tracked)
@@ -70,7 +70,7 @@ def test_hand_inside_the_cube_skips_the_face_mask_and_still_matches(monkeypatch)
     g = torch.Generator().manual_seed(5)
     x = torch.zeros(2, 1, grid, grid, grid, dtype=torch.float64)
     x[:, :, 14:26, 12:28, 15:25] = (torch.rand(2, 1, 12, 16, 10, generator=g, dtype=torch.float64) < 0.1).double()
-    import fastv2c.gather_block as gb
+    import fastv2c.nn.gather as gb
     monkeypatch.setattr(gb, "_edge_mask", lambda *a: pytest.fail("masked a batch with no tile at a face"))
     # 2 x 40^3 positions a channel: the dense BatchNorm's running update (a per-element streaming
     # mean) carries a relative error of order N * eps there, above the 1e-10 of the small grids.
@@ -130,18 +130,16 @@ def test_model_option_trains_like_the_dense_model():
 def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="gather_tile"):
         FastV2CNet(grid=16, gather_block=True, gather_tile=3)
-    with pytest.raises(ValueError, match="choose one"):
-        FastV2CNet(grid=16, gather_block=True, sparse_input=True)
     net = _net(8)
-    f = net.features
+    f = net.stem
     with pytest.raises(ValueError, match="shape"):
-        gather_first_block(torch.zeros(1, 2, 8, 8, 8, dtype=torch.float64), f[0], f[1], f[3], f[4])
+        gather_first_block(torch.zeros(1, 2, 8, 8, 8, dtype=torch.float64), f.conv1, f.bn1, f.conv2, f.bn2)
 
 
 def test_cpu_bfloat16_autocast_stays_close():
     dense = FastV2CNet(grid=16, dropout=0.0).train()
     gather = copy.deepcopy(dense)
-    gather.gather_block = True
+    gather.stem = GatherFirstBlock(gather.stem)
     x = _grids(2, 16, seed=4).float()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         want, got = dense(x), gather(x)
@@ -152,15 +150,15 @@ def test_cpu_bfloat16_autocast_stays_close():
 def test_batchnorm_variants_track_running_stats_off_and_no_affine():
     for kw in (dict(track_running_stats=False), dict(affine=False)):
         dense = _net(8).train()
-        for i in (1, 4):
-            dense.features[i] = torch.nn.BatchNorm3d(16, **kw).double()
+        for name in ("bn1", "bn2"):
+            setattr(dense.stem, name, torch.nn.BatchNorm3d(16, **kw).double())
         gather = copy.deepcopy(dense)
         x = _grids(2, 8, seed=7)
         for mode in ("train", "eval"):
             getattr(dense, mode)(), getattr(gather, mode)()
-            f, f2 = dense.features, gather.features
-            want = torch.nn.Sequential(*list(f)[:7])(x)
-            got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], 2)
+            f, f2 = dense.stem, gather.stem
+            want = f(x)
+            got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, 2)
             torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
 
 
@@ -171,23 +169,23 @@ def test_float32_error_is_like_the_dense_path_also_when_dense():
         x = _grids(2, 24, seed=3, density=density)
         x[0] = 1.0 if density == 1.0 else x[0]
         with torch.no_grad():
-            exact = torch.nn.Sequential(*list(copy.deepcopy(net64).features)[:7])(x)
+            exact = copy.deepcopy(net64).stem(x)
             net32 = copy.deepcopy(net64).float()
-            f = net32.features
-            dense = torch.nn.Sequential(*list(copy.deepcopy(net32).features)[:7])(x.float())
-            got = gather_first_block(x.float(), f[0], f[1], f[3], f[4], 2)
+            f = net32.stem
+            dense = copy.deepcopy(net32).stem(x.float())
+            got = gather_first_block(x.float(), f.conv1, f.bn1, f.conv2, f.bn2, 2)
         dense_err = (dense.double() - exact).abs().max()
         assert (got.double() - exact).abs().max() <= 10 * dense_err + 1e-6, density
 
 
 def test_conv_bias_gradients_are_exactly_zero_and_input_gradients_refused():
     net = _net(8).train()
-    f = net.features
-    gather_first_block(_grids(2, 8, seed=1), f[0], f[1], f[3], f[4], 2).sum().backward()
-    assert torch.count_nonzero(f[0].bias.grad) == 0 and torch.count_nonzero(f[3].bias.grad) == 0
-    assert f[0].weight.grad.abs().max() > 0
+    f = net.stem
+    gather_first_block(_grids(2, 8, seed=1), f.conv1, f.bn1, f.conv2, f.bn2, 2).sum().backward()
+    assert torch.count_nonzero(f.conv1.bias.grad) == 0 and torch.count_nonzero(f.conv2.bias.grad) == 0
+    assert f.conv1.weight.grad.abs().max() > 0
     with pytest.raises(ValueError, match="requires? grad"):
-        gather_first_block(_grids(1, 8).requires_grad_(), f[0], f[1], f[3], f[4], 2)
+        gather_first_block(_grids(1, 8).requires_grad_(), f.conv1, f.bn1, f.conv2, f.bn2, 2)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -195,14 +193,14 @@ def test_cuda_training_step_matches_the_dense_block():
     dense = _net(24).float().cuda().train()
     gather = copy.deepcopy(dense)
     x = _grids(4, 24, seed=11).float().cuda()
-    f, f2 = dense.features, gather.features
+    f, f2 = dense.stem, gather.stem
     with torch.autocast("cuda", dtype=torch.bfloat16):
-        want = torch.nn.Sequential(*list(f)[:7])(x)
-        got = gather_first_block(x, f2[0], f2[1], f2[3], f2[4], 2)
+        want = f(x)
+        got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, 2)
     assert got.dtype == want.dtype and got.is_cuda
     assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-2
     (got.float().sum() + want.float().sum()).backward()
-    torch.testing.assert_close(f2[0].weight.grad, f[0].weight.grad, rtol=0.05, atol=0.05 * f[0].weight.grad.abs().max())
+    torch.testing.assert_close(f2.conv1.weight.grad, f.conv1.weight.grad, rtol=0.05, atol=0.05 * f.conv1.weight.grad.abs().max())
 
 
 def test_compiled_model_runs_the_block_eagerly_without_recompiling():

@@ -1,4 +1,4 @@
-"""The gather stem (fastv2c.gather_stem) computes the same function as FastV2CNet's dense first block.
+"""The gather stem (fastv2c.nn.gather) computes the same function as FastV2CNet's dense first block.
 
 Plain torch, so it runs here on the CPU (float64 for exactness, float32 for the whole network);
 the CUDA variant runs on the GPU machine.
@@ -12,9 +12,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fastv2c.gather_stem import GatherStem, GatherTrunk
-from fastv2c.inference import FastPredictor
-from fastv2c.sparse_stem import SparseStemNet, _conv_relu_pairs
+from fastv2c.nn.gather import GatherStem
+from fastv2c.runtime.predictor import FastPredictor
 from fastv2c.testing import random_folded_net
 
 
@@ -32,14 +31,14 @@ def _grids(n, grid, seed=0, density=0.01):
 
 
 def _dense_block(folded):
-    return torch.nn.Sequential(*list(folded.features)[:7])
+    return folded.stem
 
 
 @pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (8, 4), (16, 2), (24, 1), (24, 2), (24, 3), (24, 4)])
 @pytest.mark.parametrize("first", GatherStem.FIRST)
 def test_matches_the_dense_block_in_float64(grid, tile, first):
     folded = _net(grid).double()
-    c1, c2 = _conv_relu_pairs(folded.features)
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
     x = _grids(4, grid, seed=grid + tile)
     stem = GatherStem(c1, c2, grid, tile=tile, first=first).double()
     with torch.no_grad():
@@ -49,13 +48,12 @@ def test_matches_the_dense_block_in_float64(grid, tile, first):
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("trunk", [False, True])
-def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk, monkeypatch):
+def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(monkeypatch):
     """The usual case: occupancy well inside the grid, so no listed tile touches a face and the
     outside-the-grid masking is skipped; the output must still be the dense one."""
     grid = 40
     folded = _net(grid).double()
-    c1, c2 = _conv_relu_pairs(folded.features)
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
     rng = np.random.default_rng(4)
     x = np.zeros((2, 1, grid, grid, grid))
     x[:, :, 14:26, 14:26, 15:25] = rng.random((2, 1, 12, 12, 10)) < 0.1
@@ -63,14 +61,10 @@ def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk, monkey
     stem = GatherStem(c1, c2, grid, tile=2).double()
     tiles = stem.listed_tiles(x)
     assert tiles.shape[0] and not ((tiles[:, 1:] == 0) | (tiles[:, 1:] == grid // 4 - 1)).any()
-    import fastv2c.gather_stem as gs
+    import fastv2c.nn.gather as gs
     monkeypatch.setattr(gs, "_edge_mask", lambda *a: pytest.fail("masked a batch with no tile at a face"))
     with torch.no_grad():
-        if trunk:
-            got = GatherTrunk(c1, c2, folded.features[7], grid, tile=2).double()(x)
-            want = torch.nn.Sequential(*list(folded.features)[:9])(x)
-        else:
-            got, want = stem(x), _dense_block(folded)(x)
+        got, want = stem(x), _dense_block(folded)(x)
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
 
 
@@ -79,7 +73,7 @@ def test_hand_inside_the_cube_lists_no_face_tile_and_still_matches(trunk, monkey
        tile=st.sampled_from([1, 2, 4]), value=st.sampled_from([1.0, 0.5, 3.0]))
 def test_hypothesis_random_grids(seed, density, tile, value):
     folded = _net(16, seed=seed % 7).double()
-    c1, c2 = _conv_relu_pairs(folded.features)
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
     rng = np.random.default_rng(seed)
     x = torch.from_numpy((rng.random((2, 1, 16, 16, 16)) < density) * value)
     with torch.no_grad():
@@ -88,35 +82,9 @@ def test_hypothesis_random_grids(seed, density, tile, value):
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("grid,res_tile", [(8, 1), (16, 2), (24, 1), (24, 3), (40, 1), (40, 2)])
-def test_trunk_matches_the_dense_prefix_in_float64(grid, res_tile):
-    # grid 40: ten outputs an axis at G/4, so the background comes from the 24^3 face classes.
-    folded = _net(grid).double()
-    c1, c2 = _conv_relu_pairs(folded.features)
-    x = _grids(4, grid, seed=grid + res_tile)
-    trunk = GatherTrunk(c1, c2, folded.features[7], grid, tile=2, res_tile=res_tile).double()
-    with torch.no_grad():
-        got, want = trunk(x), torch.nn.Sequential(*list(folded.features)[:9])(x)
-    assert got.shape == want.shape == (4, 32, grid // 4, grid // 4, grid // 4)
-    torch.testing.assert_close(got, want, rtol=1e-11, atol=1e-11)
-    with pytest.raises(ValueError, match="res_tile"):
-        GatherTrunk(c1, c2, folded.features[7], grid, res_tile=grid)
-
-
-def test_predictor_with_gather_trunk_matches_the_folded_network():
-    folded = _net(24, head="integral")
-    x = _grids(3, 24, seed=2).float()
-    with torch.no_grad():
-        exact = copy.deepcopy(folded).double()(x.double()).float()
-    pred = FastPredictor(folded, sparse_stem="gather", channels_last=True, stem_options={"trunk": True})
-    assert isinstance(pred.net.stem, GatherTrunk) and len(pred.net.tail) == len(folded.features) - 9
-    dense = FastPredictor(folded, channels_last=True)(x)
-    assert (pred(x) - exact).abs().max() <= 4 * (dense - exact).abs().max() + 1e-5
-
-
 def test_only_tiles_near_the_hand_are_listed():
     folded = _net(16)
-    c1, c2 = _conv_relu_pairs(folded.features)
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
     x = torch.zeros(2, 16, 16, 16)
     x[1, 8, 8, 8] = 1  # pooled (4, 4, 4): reach 1 in pooled coordinates -> pooled 3..5 -> tiles of 2: 1..2
     stem = GatherStem(c1, c2, 16, tile=2)
@@ -128,7 +96,7 @@ def test_only_tiles_near_the_hand_are_listed():
 
 
 def test_batch_sizes_of_the_convs_come_in_few_buckets():
-    from fastv2c.gather_stem import _tiles_of
+    from fastv2c.nn.gather import _tiles_of
     sizes = set()
     for b in range(1, 3000):
         near = torch.zeros(1, 1, 64, 64, 64)
@@ -139,13 +107,12 @@ def test_batch_sizes_of_the_convs_come_in_few_buckets():
     assert len(sizes) < 16 + 4 * 8  # up to 16 exact sizes, then four an octave
 
 
-@pytest.mark.parametrize("options", [{}, {"trunk": True}])
 @pytest.mark.parametrize("channels_last", [False, True])
-def test_single_frames_one_after_another(options, channels_last):
+def test_single_frames_one_after_another(channels_last):
     """Batch 1 must not write into the stored background (an output once aliased it)."""
     folded = _net(16)
     x = _grids(3, 16, seed=4).float()
-    pred = FastPredictor(folded, sparse_stem="gather", channels_last=channels_last, stem_options=options)
+    pred = FastPredictor(folded, gather_stem=True, channels_last=channels_last)
     dense = FastPredictor(folded, channels_last=channels_last)
     with torch.no_grad():
         exact = copy.deepcopy(folded).double()(x.double()).float()
@@ -162,7 +129,7 @@ def test_single_frames_one_after_another(options, channels_last):
 
 def test_empty_batch_and_empty_frames_give_the_background():
     folded = _net(8)
-    c1, c2 = _conv_relu_pairs(folded.features)
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
     stem = GatherStem(c1, c2, 8)
     with torch.no_grad():
         assert stem(torch.zeros(0, 1, 8, 8, 8)).shape == (0, 16, 4, 4, 4)
@@ -171,7 +138,7 @@ def test_empty_batch_and_empty_frames_give_the_background():
 
 def test_bad_arguments_are_named():
     folded = _net(8)
-    c1, c2 = _conv_relu_pairs(folded.features)
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
     with pytest.raises(ValueError, match="tile"):
         GatherStem(c1, c2, 8, tile=3)
     with pytest.raises(ValueError, match="grid"):
@@ -180,10 +147,8 @@ def test_bad_arguments_are_named():
         GatherStem(c1, c2, 8, first="fft")
     with pytest.raises(ValueError, match=r"shape \(N, 1, 8, 8, 8\)"):
         GatherStem(c1, c2, 8)(torch.zeros(1, 1, 8, 8, 4))
-    with pytest.raises(ValueError, match="stem must be one of"):
-        SparseStemNet(folded, stem="dense")
-    with pytest.raises(ValueError, match="trunk=True is an option of the gather stem"):
-        SparseStemNet(folded, stem="warp", trunk=True)
+    with pytest.raises(ValueError, match="BatchNorm folded"):
+        GatherStem.from_block(_net(8, fold=False).stem, 8)
 
 
 @pytest.mark.parametrize("head", ["dense", "integral"])
@@ -194,19 +159,19 @@ def test_predictor_with_gather_stem_matches_the_folded_network(head, channels_la
     x = _grids(3, 16, seed=5).float()
     with torch.no_grad():
         exact = copy.deepcopy(folded).double()(x.double()).float()
-    pred = FastPredictor(folded, sparse_stem="gather", channels_last=channels_last, stem_options={"tile": 2})
+    pred = FastPredictor(folded, gather_stem=True, channels_last=channels_last, tile=2)
     got = pred(x.to(torch.uint8))
     dense = FastPredictor(folded, channels_last=channels_last)(x)
     assert (got - exact).abs().max() <= 4 * (dense - exact).abs().max() + 1e-5
-    assert pred.sparse_stem == "gather"
+    assert pred.gather_stem and isinstance(pred.net.stem, GatherStem)
 
 
 def test_predictor_refuses_gather_stem_in_a_cuda_graph_and_unknown_stems():
     folded = _net(8)
     with pytest.raises(ValueError, match="CUDA graph"):
-        FastPredictor(folded, device="cuda", sparse_stem="gather", cuda_graph=True)
-    with pytest.raises(ValueError, match="sparse_stem must be"):
-        FastPredictor(folded, sparse_stem="fast")
+        FastPredictor(folded, device="cuda", gather_stem=True, cuda_graph=True)
+    with pytest.raises(ValueError, match="first must be one of"):
+        FastPredictor(folded, gather_stem=True, first="fft")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -216,7 +181,7 @@ def test_cuda_gather_stem_bf16_matches_eager():
     with torch.no_grad():
         want = folded(x)
     pred = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
-                         sparse_stem="gather")
+                         gather_stem=True)
     got = pred(x.cuda().to(torch.uint8)).cpu()
     dense = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True)(x.cuda()).cpu()
     # bf16 rounding differs between the two paths; both stay as close to the float32 network.
@@ -224,10 +189,10 @@ def test_cuda_gather_stem_bf16_matches_eager():
 
 
 def test_compiled_tail_after_the_gather_stem():
-    """compile_mode with a sparse stem compiles only the layers after it; same values."""
+    """compile_mode with the gather stem compiles the net around it (the stem is not traced); same values."""
     folded = _net(8)
     x = _grids(2, 8, seed=3).float()
-    eager = FastPredictor(folded, sparse_stem="gather")
-    compiled = FastPredictor(folded, sparse_stem="gather", compile_mode="default")
-    assert compiled.forward is compiled.net and hasattr(compiled.net.tail, "_orig_mod")
+    eager = FastPredictor(folded, gather_stem=True)
+    compiled = FastPredictor(folded, gather_stem=True, compile_mode="default")
+    assert compiled.forward is not compiled.net and hasattr(compiled.forward, "_orig_mod")
     torch.testing.assert_close(compiled(x), eager(x), rtol=1e-4, atol=1e-5)

@@ -5,10 +5,10 @@ import pytest
 import torch
 from torch import nn
 
-from fastv2c import reference as R
+from fastv2c.voxel import reference as R
 from fastv2c import spec
-from fastv2c.inference import FastPredictor, flops_per_frame, fold_batchnorm
-from fastv2c.model import FastV2CNet
+from fastv2c.runtime.predictor import FastPredictor, flops_per_frame, fold_batchnorm
+from fastv2c.nn.model import FastV2CNet
 from fastv2c.testing import msra_like_batch
 
 GRID = spec.VoxelGrid(grid=24)
@@ -91,17 +91,17 @@ def test_flop_count_matches_the_paper_notes():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("compile_mode,graph,stem,stem_options", [
-    (None, True, False, None), ("max-autotune-no-cudagraphs", False, False, None),
+@pytest.mark.parametrize("compile_mode,graph,stem,first", [
+    (None, True, False, "conv"), ("max-autotune-no-cudagraphs", False, False, "conv"),
     # the fastest batch path (docs/benchmarks.md): gather stem, matmul first conv, compiled tail
-    ("max-autotune", False, "gather", {"first": "matmul"}), (None, False, "gather", {"first": "conv"})])
-def test_cuda_fast_paths_match_eager(compile_mode, graph, stem, stem_options, voxels_and_refs):
+    ("max-autotune", False, True, "matmul"), (None, False, True, "conv")])
+def test_cuda_fast_paths_match_eager(compile_mode, graph, stem, first, voxels_and_refs):
     x, refs = voxels_and_refs
     model = trained_like()
     with torch.no_grad():
         expected = to_mm(model(x), refs)
     pred = FastPredictor(model, device="cuda", dtype=torch.bfloat16, channels_last=True,
-                         compile_mode=compile_mode, cuda_graph=graph, sparse_stem=stem, stem_options=stem_options)
+                         compile_mode=compile_mode, cuda_graph=graph, gather_stem=stem, first=first)
     got = to_mm(pred(x.cuda()).cpu(), refs)
     err = np.linalg.norm(got - expected, axis=-1)
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
@@ -111,14 +111,14 @@ def test_cuda_fast_paths_match_eager(compile_mode, graph, stem, stem_options, vo
 @pytest.mark.parametrize("bf16", [False, True])
 def test_fastest_on_the_cpu_is_the_gather_stem(head, bf16, voxels_and_refs, monkeypatch):
     """bf16 where the CPU has bf16 instructions (bf16 rounding), else float32 (float32 rounding only)."""
-    import fastv2c.inference as inference
+    import fastv2c.runtime.predictor as inference
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: bf16)
     x, refs = voxels_and_refs
     model = trained_like(head)
     with torch.no_grad():
         expected = to_mm(model(x), refs)
     pred = FastPredictor.fastest(model, "cpu")
-    assert pred.sparse_stem == "gather" and pred.forward is pred.net
+    assert pred.gather_stem and pred.forward is pred.net
     assert pred.dtype == (torch.bfloat16 if bf16 else torch.float32)
     err = np.linalg.norm(to_mm(pred(x), refs) - expected, axis=-1)
     if bf16:
@@ -134,52 +134,8 @@ def test_cuda_fastest_matches_eager(voxels_and_refs):
     with torch.no_grad():
         expected = to_mm(model(x), refs)
     pred = FastPredictor.fastest(model, "cuda")
-    from fastv2c.inference import _has_triton
-    assert pred.sparse_stem == "gather" and pred.dtype == torch.bfloat16
-    assert hasattr(pred.net.tail, "_orig_mod") == _has_triton()  # compiled where inductor can
+    from fastv2c.runtime.predictor import has_triton
+    assert pred.gather_stem and pred.dtype == torch.bfloat16
+    assert hasattr(pred.forward, "_orig_mod") == has_triton()  # compiled where inductor can
     err = np.linalg.norm(to_mm(pred(x.cuda()).cpu(), refs) - expected, axis=-1)
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
-
-
-@pytest.mark.parametrize("head", ["dense", "integral"])
-def test_sparse_stem_matches_eager_within_a_micron(head, voxels_and_refs):
-    """The Warp sparse first block (here on Warp's CPU device) changes nothing but float32 rounding."""
-    pytest.importorskip("warp")
-    x, refs = voxels_and_refs
-    model = trained_like(head)
-    with torch.no_grad():
-        expected = to_mm(model(x), refs)
-    got = to_mm(FastPredictor(model, sparse_stem=True)(x.to(torch.uint8)), refs)
-    assert np.abs(got - expected).max() < 1e-3
-    with pytest.raises(ValueError, match="fold_bn"):
-        FastPredictor(model, sparse_stem=True, fold_bn=False)
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-@pytest.mark.parametrize("graph", [False, True])
-def test_cuda_sparse_stem_matches_eager(graph, voxels_and_refs):
-    pytest.importorskip("warp")
-    x, refs = voxels_and_refs
-    model = trained_like()
-    with torch.no_grad():
-        expected = to_mm(model(x), refs)
-    pred = FastPredictor(model, device="cuda", dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
-                         sparse_stem=True, cuda_graph=graph)
-    got = to_mm(pred(x.cuda()).cpu(), refs)
-    err = np.linalg.norm(got - expected, axis=-1)
-    assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
-    again = to_mm(pred(x.cuda()).cpu(), refs)  # a second call (a replay with graphs) gives the same answer
-    np.testing.assert_allclose(again, got, atol=1e-4)  # cuDNN's autotuned tail may be non-deterministic
-
-
-@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-3), (torch.bfloat16, 2.0)])
-def test_occupancy_conv_predictor_matches_eager(dtype, tol, voxels_and_refs):
-    x, refs = voxels_and_refs
-    model = trained_like()
-    with torch.no_grad():
-        expected = to_mm(model(x), refs)
-    pred = FastPredictor(model, dtype=dtype, channels_last=True, sparse_input=True)
-    err = np.abs(to_mm(pred(x), refs) - expected)
-    assert err.max() < tol, err.max()
-    with pytest.raises(ValueError, match="CUDA graph"):
-        FastPredictor(model, sparse_input=True, sparse_stem=True)

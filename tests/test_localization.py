@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c import localization as L
-from fastv2c.reference import reference_points
+from fastv2c.nn import localization as L
+from fastv2c.voxel.reference import reference_points
 from fastv2c.testing import msra_like_batch
 
 torch.set_num_threads(2)

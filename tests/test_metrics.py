@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from fastv2c import metrics, plots
+from fastv2c.eval import metrics
+from fastv2c.eval import plots
 
 
 def _offsets_case():
@@ -121,7 +122,7 @@ def test_skeleton_plot_full_image_and_crop(tmp_path):
 
 
 def test_projection_matches_the_camera_model():
-    from fastv2c.reference import points_to_pixels
+    from fastv2c.voxel.reference import points_to_pixels
     pts = np.array([[10.0, -20.0, 300.0], [-50.0, 40.0, 410.0]])
     np.testing.assert_allclose(plots.project_joints(pts), points_to_pixels(pts)[:, :2])
     with pytest.raises(ValueError, match="in front of the camera"):

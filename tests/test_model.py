@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c.model import FastV2CNet, parameter_count, soft_argmax3d
+from fastv2c.nn.model import FastV2CNet, parameter_count, soft_argmax3d
 
 torch.set_num_threads(2)
 
@@ -72,13 +72,13 @@ def test_integral_head_axis_order_and_coordinates():
 
 def test_integral_head_cell_centre_matches_the_target_of_that_cell():
     # the (G/4)-map voxel c covers G-grid coordinates [4c, 4c + 4); its centre's target is the head's coordinate
-    from fastv2c.reference import joints_to_target, target_to_joints
+    from fastv2c.voxel.reference import joints_to_target, target_to_joints
     from fastv2c.spec import VoxelGrid
     g = VoxelGrid(grid=24)
     model = FastV2CNet(24, head="integral")
     refs = np.array([[10.0, -20.0, 300.0]])
     for c in (0, 3, 5):
-        y = np.full((1, 1, 3), model.coords[c].item())
+        y = np.full((1, 1, 3), model.head.coords[c].item())
         mm = target_to_joints(y, refs, grid=g)
         w = joints_to_target(mm, refs, grid=g)[0, 0] * 12 + 12
         assert np.allclose(w, (c + 0.5) * 4, atol=1e-4)
@@ -159,3 +159,28 @@ def test_soft_argmax_stays_float32_under_bf16_autocast():
     assert got.dtype == torch.float32 and not torch.equal(got, want)  # the bf16 logits did round
     # bf16 logits in, float32 math after: exactly the float32 function of the rounded logits
     assert torch.equal(got, soft_argmax3d(vol.bfloat16().float(), coords))
+
+
+def test_a_0_1_0_state_dict_loads_through_the_layout_map():
+    """0.1.0 files name the layers features.0-19; layout 2 names stem / trunk, with the same tensors."""
+    from fastv2c.nn.model import LAYOUT, upgrade_state_dict
+    torch.manual_seed(0)
+    net = FastV2CNet(16, head="dense")
+    old = {}
+    for key, value in net.state_dict().items():
+        part, rest = key.split(".", 1)
+        if part == "stem":
+            name, tail = rest.split(".", 1)
+            key = f"features.{ {'conv1': 0, 'bn1': 1, 'conv2': 3, 'bn2': 4}[name] }.{tail}"
+        elif part == "trunk":
+            i, tail = rest.split(".", 1)
+            key = f"features.{int(i) + 7}.{tail}"
+        old[key] = value
+    assert any(k.startswith("features.26.") for k in old) and not any(k.startswith("stem") for k in old)
+    fresh = FastV2CNet(16, head="dense")
+    fresh.load_state_dict(upgrade_state_dict(old, 1))
+    for (k, a), b in zip(net.state_dict().items(), fresh.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert upgrade_state_dict(net.state_dict(), LAYOUT).keys() == net.state_dict().keys()
+    with pytest.raises(ValueError, match="layout"):
+        upgrade_state_dict(old, 7)

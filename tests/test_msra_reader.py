@@ -7,7 +7,7 @@ import pytest
 
 from fastv2c.data import msra
 from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
-from fastv2c.reference import depth_to_points
+from fastv2c.voxel.reference import depth_to_points
 
 
 def write_tree(root, frames=2, seed=0, fractional=False, counts=None):

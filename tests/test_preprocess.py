@@ -15,7 +15,7 @@ from fastv2c.cli import main
 from fastv2c.data.msra import read_msra
 from fastv2c.data.preprocess import CHUNKS, preprocess
 from fastv2c.data.store import FrameStore, partial_path
-from fastv2c.reference import reference_points
+from fastv2c.voxel.reference import reference_points
 from test_msra_reader import write_tree
 
 REPO = Path(__file__).resolve().parents[1]
@@ -161,7 +161,7 @@ def test_cli_missing_folder(tmp_path, capsys):
 
 from fastv2c.data.voxelize_store import VoxelFile, voxelize_store  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params  # noqa: E402
-from fastv2c.reference import voxelize_depth  # noqa: E402
+from fastv2c.voxel.reference import voxelize_depth  # noqa: E402
 
 SMALL = VoxelGrid(grid=24, margin=2)
 
@@ -204,7 +204,7 @@ def test_voxelize_cli(baseline, tmp_path):
 def test_segment_full_frames(tmp_path):
     """--segment: full 320 x 240 frames (hand + a far wall + a speck) -> the reference segmentation."""
     from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
-    from fastv2c.reference import segment_hand
+    from fastv2c.voxel.reference import segment_hand
 
     rng = np.random.default_rng(8)
     root = tmp_path / "MSRA"

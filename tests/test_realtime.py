@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c import reference as R
-from fastv2c.checkpoint import save_safetensors
+from fastv2c.voxel import reference as R
+from fastv2c.nn.weights import save_safetensors
 from fastv2c.data import synth
-from fastv2c.estimator import HandPoseEstimator
-from fastv2c.localization import LocalizationNet, localization_crops
-from fastv2c.realtime import STAGES, RealtimeEstimator
+from fastv2c.runtime.estimator import HandPoseEstimator
+from fastv2c.nn.localization import LocalizationNet, localization_crops
+from fastv2c.runtime.realtime import STAGES, RealtimeEstimator
 from test_evaluate import tiny_config, tiny_model
 from test_inference import trained_like
 
@@ -206,23 +206,3 @@ def test_grid_is_the_reference_grid_after_a_larger_frame(images, model_cfg, voxe
         np.testing.assert_array_equal(rt._vox.float().numpy(), want)
 
 
-def test_sparse_stem_matches_the_general_path(images):
-    """The realtime path with the Warp sparse stem (here on Warp's CPU device) within 1e-3 mm of fp32."""
-    model = trained_like()
-    cfg = dict(tiny_config(0), grid=24)
-    general = HandPoseEstimator(model, cfg, device="cpu")
-    rt = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, voxelizer="warp", sparse_stem=True)
-    for img in images:
-        np.testing.assert_allclose(rt.predict(img), general.predict(img)[0], atol=1e-3)
-
-
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: CUDA-graph path not tested here")
-def test_cuda_graph_sparse_stem_matches(images):
-    model = trained_like()
-    cfg = dict(tiny_config(0), grid=24)
-    general = HandPoseEstimator(model, cfg, device="cpu")
-    fast = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, sparse_stem=True)
-    assert fast.graphs, "the device stages with the sparse stem must be captured in CUDA graphs"
-    errs = np.concatenate([np.linalg.norm(fast.predict(img) - general.predict(img)[0], axis=-1)
-                           for img in images + images])
-    assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fastv2c import reference as R
+from fastv2c.voxel import reference as R
 from fastv2c import spec
 from fastv2c.testing import msra_like_batch
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from fastv2c.demo import DEFAULT_CHECKPOINT, WEIGHTS_DIR
+from fastv2c.nn.weights import SHIPPED_MODEL as DEFAULT_CHECKPOINT
+from fastv2c.nn.weights import SHIPPED_WEIGHTS_DIR as WEIGHTS_DIR
 
 
 def test_shipped_files_are_there():
@@ -13,7 +14,7 @@ def test_shipped_files_are_there():
 
 @pytest.fixture(scope="module")
 def estimator():
-    from fastv2c.estimator import HandPoseEstimator
+    from fastv2c.runtime.estimator import HandPoseEstimator
     return HandPoseEstimator.from_checkpoint(DEFAULT_CHECKPOINT, device="cpu")
 
 
@@ -48,10 +49,10 @@ def test_fastest_cpu_path_moves_the_trained_networks_joints_by_a_fraction_of_a_m
     the eager float32 model, on the trained network and voxelized MSRA-like frames."""
     import torch
 
-    import fastv2c.inference as inference
-    from fastv2c import reference as R
+    import fastv2c.runtime.predictor as inference
+    from fastv2c.voxel import reference as R
     from fastv2c import spec
-    from fastv2c.checkpoint import load_model
+    from fastv2c.nn.weights import load_model
     from fastv2c.testing import msra_like_batch
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: bf16)
     model, _ = load_model(DEFAULT_CHECKPOINT)
@@ -71,7 +72,7 @@ def test_fast_estimator_and_predict_cli_agree_with_the_exact_one(estimator, tiny
     """HandPoseEstimator(fast=True) and `fastv2c predict --fast`: the same joints up to bf16 rounding."""
     from fastv2c.cli import main
     from fastv2c.data.store import FrameStore
-    from fastv2c.estimator import HandPoseEstimator
+    from fastv2c.runtime.estimator import HandPoseEstimator
     store = FrameStore.open(tiny_store)
     idx = np.flatnonzero(np.asarray(store.subject) == 3)[:4]
     crops, boxes = [np.asarray(store.crop(i)) for i in idx], np.asarray(store.boxes)[idx]

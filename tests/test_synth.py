@@ -8,8 +8,7 @@ import pytest
 from fastv2c.data import hand_model as hm
 from fastv2c.data import msra_format as mf
 from fastv2c.data import render, synth
-from fastv2c.reference import depth_to_points, points_to_pixels, reference_point, segment_hand
-from fastv2c.spec import MSRA_INTRINSICS
+from fastv2c.voxel.reference import depth_to_points, points_to_pixels, reference_point, segment_hand
 
 
 # --- hand model ---------------------------------------------------------------------------------

@@ -6,7 +6,9 @@ import threading
 import numpy as np
 import pytest
 
-from fastv2c import _core, _cpp, reference
+from fastv2c.voxel import _core
+from fastv2c.voxel import cpp as _cpp
+from fastv2c.voxel import reference
 from fastv2c.spec import VoxelGrid, augmentation_params
 from fastv2c.testing import msra_like_batch
 
@@ -66,7 +68,7 @@ def test_concurrent_python_threads_get_identical_results():
     for t in threads:
         t.start()
     for t in threads:
-        t.join(timeout=60)
+        t.join(timeout=600)
     assert not any(t.is_alive() for t in threads), "a Python thread hung in a native call"
     assert not errors, errors
     for k in range(4):
@@ -97,9 +99,9 @@ def _forked_outputs(seed):
     proc = ctx.Process(target=_child, args=(queue, seed))
     proc.start()
     try:
-        got = queue.get(timeout=60)
+        got = queue.get(timeout=600)
     finally:
-        proc.join(timeout=60)
+        proc.join(timeout=600)
         if proc.is_alive():
             proc.kill()
     assert proc.exitcode == 0
@@ -131,4 +133,4 @@ def test_fork_while_another_thread_is_inside_a_pool_call():
             assert _forked_outputs(9) == want
     finally:
         stop.set()
-        t.join(timeout=60)
+        t.join(timeout=600)

@@ -1,11 +1,12 @@
-"""fastv2c.torch_ops: the custom op (eager, fake, torch.compile) and the torch joint transform."""
+"""fastv2c.voxel.torch_ops: the custom op (eager, fake, torch.compile) and the torch joint transform."""
 
 import numpy as np
 import pytest
 import torch
 from conftest import assert_grids_near
 
-from fastv2c import reference, torch_ops
+from fastv2c.voxel import reference
+from fastv2c.voxel import torch_ops
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, identity_augmentation
 from fastv2c.testing import msra_like_batch
 

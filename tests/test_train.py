@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c import checkpoint as ckpt
-from fastv2c import reference as ref
+from fastv2c.train import checkpoint as ckpt
+from fastv2c.nn.weights import load_checkpoint, load_model
+from fastv2c.voxel import reference as ref
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params
-from fastv2c.train import StepVoxelizer, TrainConfig, Trainer, config_from_args, fast_profile
-from fastv2c.occupancy_conv import OccupancyConv3d
+from fastv2c.cli.train import config_from_args
+from fastv2c.train.config import TrainConfig, fast_profile
+from fastv2c.train.trainer import StepVoxelizer, Trainer
 from train_helpers import TinyBatches, TinyHands
 
 torch.set_num_threads(2)
@@ -49,7 +51,7 @@ def test_loss_falls_and_mm_error_drops(tmp_path, hands):
     assert steps and all(r["frames_per_s"] > 0 and math.isfinite(r["loss"]) for r in steps)
     assert [r["eval_mm"] for r in records if r.get("event") == "epoch_end"] == pytest.approx(mm)
     assert records[-1]["event"] == "final" and records[-1]["ranks_agree"]
-    pos = ckpt.load_checkpoint(tmp_path / "checkpoint.pt")["position"]  # written at the last epoch end
+    pos = load_checkpoint(tmp_path / "checkpoint.pt")["position"]  # written at the last epoch end
     assert (pos["step"], pos["epoch"], pos["batch"]) == (36, 6, 0)
 
 
@@ -64,7 +66,7 @@ def test_resume_continues_exactly(tmp_path, hands):
     straight.run()
     first = make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=4))
     first.run()
-    state = ckpt.load_checkpoint(tmp_path / "b" / "checkpoint.pt")
+    state = load_checkpoint(tmp_path / "b" / "checkpoint.pt")
     pos = state["position"]
     assert (pos["step"], pos["epoch"], pos["batch"]) == (4, 1, 1)
     assert {"model", "optimizer", "scaler", "scheduler", "rng", "config"} <= set(state)
@@ -93,9 +95,9 @@ def test_resume_continues_exactly(tmp_path, hands):
 def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, monkeypatch, capsys):
     """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said on
     stderr); either way the run trains and resumes exactly."""
-    import fastv2c.inference as inference
-    import fastv2c.train as train_module
-    from fastv2c.train import amp_dtype
+    import fastv2c.runtime.predictor as inference
+    import fastv2c.train.config as train_module
+    from fastv2c.train.config import amp_dtype
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: native)
     monkeypatch.setattr(train_module, "_AMP_NOTED", set())  # the note is once a process
     cpu = torch.device("cpu")
@@ -136,7 +138,7 @@ def test_load_model_from_pt_and_safetensors(tmp_path, hands):
     x = (torch.rand(2, 1, 16, 16, 16) > 0.9).float()
     outs = []
     for name in ("checkpoint.pt", "model.safetensors"):
-        model, config = ckpt.load_model(tmp_path / name)
+        model, config = load_model(tmp_path / name)
         assert not model.training and config["head"] == "integral" and config["grid"] == 16
         for key in ckpt.CONFIG_KEYS:
             assert key in config
@@ -150,19 +152,19 @@ def test_load_model_from_pt_and_safetensors(tmp_path, hands):
 
 def test_bad_checkpoint_files(tmp_path, hands):
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        ckpt.load_model(tmp_path / "missing.pt")
+        load_model(tmp_path / "missing.pt")
     make_trainer(tmp_path, hands, train=range(8), epochs=1, eval_frames=0).run()
     data = (tmp_path / "checkpoint.pt").read_bytes()
     (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="truncated"):
-        ckpt.load_model(tmp_path / "cut.pt")
+        load_model(tmp_path / "cut.pt")
     st = (tmp_path / "model.safetensors").read_bytes()
     (tmp_path / "cut.safetensors").write_bytes(st[: len(st) // 2])
     with pytest.raises(ValueError, match="truncated"):
-        ckpt.load_model(tmp_path / "cut.safetensors")
+        load_model(tmp_path / "cut.safetensors")
     torch.save({"hello": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a fastv2c checkpoint"):
-        ckpt.load_model(tmp_path / "other.pt")
+        load_model(tmp_path / "other.pt")
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files behind
 
 
@@ -228,7 +230,7 @@ def test_step_voxelization_trains_like_loader_voxelization(tmp_path, hands):
 
 def test_fast_profile_and_cli_config():
     import argparse
-    from fastv2c.train import add_arguments
+    from fastv2c.cli.train import add_arguments
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     paper = config_from_args(parser.parse_args(["store", "--test-subject", "3"]))
@@ -274,7 +276,7 @@ def test_cli_trains_on_a_real_store_with_step_voxelization(tmp_path, tiny_store,
     assert records[0]["event"] == "start" and records[0]["config"]["train"]["voxelize"] == "step"
     assert [r["step"] for r in records if "loss" in r] == [2, 4, 6]
     assert records[-1]["event"] == "final" and records[-1]["step"] == 6
-    model, config = ckpt.load_model(out / "model.safetensors")
+    model, config = load_model(out / "model.safetensors")
     assert config["test_subject"] == 1 and config["ref_source"] == "com" and config["grid"] == 16
     assert "weights:" in capsys.readouterr().out
 
@@ -319,7 +321,7 @@ def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
     """--fast on the GPU: Warp voxels in the step equal the C++ loader voxels; a few bf16 steps; resume works."""
     from fastv2c.data.dataset import StoreBatches
     from fastv2c.data.store import FrameStore
-    from fastv2c.train import train
+    from fastv2c.train.trainer import train
     store = FrameStore.open(tiny_store)
     g = VoxelGrid(grid=32)
     batch = next(iter(StoreBatches(store, np.arange(16), 16, seed=3, grid=g, voxelize="cpu")))
@@ -331,7 +333,7 @@ def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
     assert first.steps == 2 and all(math.isfinite(l) for _, l in first.losses)
     second = train(TrainConfig(**dict(kw, max_steps=4, resume=True)))
     assert second.steps == 4
-    model, config = ckpt.load_model(tmp_path / "model.safetensors", device="cuda")
+    model, config = load_model(tmp_path / "model.safetensors", device="cuda")
     assert next(model.parameters()).is_cuda and config["train"]["amp"] == "bf16"
 
 
@@ -354,12 +356,12 @@ def test_sigkilled_cli_run_resumes_exactly(tmp_path, tiny_store):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    step = ckpt.load_checkpoint(killed / "checkpoint.pt")["position"]["step"]
+    step = load_checkpoint(killed / "checkpoint.pt")["position"]["step"]
     print(f"killed with the checkpoint at step {step}")
     assert 2 <= step <= 10
     assert main(["train", *common, "--out", str(killed), "--resume"]) == 0
-    a, _ = ckpt.load_model(tmp_path / "straight" / "model.safetensors")
-    b, _ = ckpt.load_model(killed / "model.safetensors")
+    a, _ = load_model(tmp_path / "straight" / "model.safetensors")
+    b, _ = load_model(killed / "model.safetensors")
     for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.allclose(x.float(), y.float(), rtol=1e-5, atol=1e-7), name
 
@@ -374,30 +376,8 @@ def test_compiled_network_trains_and_saves_the_plain_weights(tmp_path, hands):
     after = _state(trainer)
     assert set(after) == set(before) and not any(k.startswith("_orig_mod") for k in after)
     assert any(not torch.equal(before[k], after[k]) for k in before)
-    saved = ckpt.load_checkpoint(tmp_path / "checkpoint.pt")
+    saved = load_checkpoint(tmp_path / "checkpoint.pt")
     assert set(saved["model"]) == set(before) and saved["config"]["train"]["compile"] is True
-
-
-def test_sparse_input_trains_like_the_dense_first_conv(tmp_path, hands):
-    """--sparse-input changes how the first conv is computed, not what is learned.
-
-    The gradients agree to float rounding (tests/test_occupancy_conv.py); through Adam, a rounding-level
-    difference in a near-zero gradient can flip a step's sign, so weights are only compared to within
-    the steps Adam can take (2 x lr x steps), and the losses, which are not amplified, tightly. (BatchNorm
-    running statistics follow the weights and are left out.)
-    """
-    runs, losses = {}, {}
-    for sparse in (False, True):
-        trainer = make_trainer(tmp_path / str(sparse), hands, grid=8, augment=None, epochs=1, lr=1e-3, eval_frames=0,
-                               dropout=0.0, sparse_input=sparse)
-        result = trainer.run()
-        runs[sparse] = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
-        losses[sparse] = np.array([l for _, l in result.losses])
-    assert isinstance(trainer.model.features[0], OccupancyConv3d)
-    np.testing.assert_allclose(losses[True], losses[False], rtol=1e-5)
-    assert set(runs[True]) == set(runs[False])
-    for k in runs[False]:
-        torch.testing.assert_close(runs[True][k], runs[False][k], rtol=0, atol=2 * 1e-3 * len(losses[True]), msg=k)
 
 
 def test_gather_block_training_matches_the_dense_run(tmp_path, hands):
@@ -408,14 +388,14 @@ def test_gather_block_training_matches_the_dense_run(tmp_path, hands):
     assert gathered_trainer.model.gather_block
     gathered = gathered_trainer.run()
     np.testing.assert_allclose([l for _, l in gathered.losses], [l for _, l in dense.losses], rtol=1e-3)
-    a = ckpt.load_checkpoint(tmp_path / "dense" / "checkpoint.pt")["model"]
-    b = ckpt.load_checkpoint(tmp_path / "gather" / "checkpoint.pt")["model"]
+    a = load_checkpoint(tmp_path / "dense" / "checkpoint.pt")["model"]
+    b = load_checkpoint(tmp_path / "gather" / "checkpoint.pt")["model"]
     assert a.keys() == b.keys()
 
 
 def test_gather_block_cli_flag():
     import argparse
-    from fastv2c.train import add_arguments
+    from fastv2c.cli.train import add_arguments
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     assert config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block"])).gather_block

@@ -10,8 +10,9 @@ from conftest import assert_grids_near
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fastv2c import _warp, reference
-from fastv2c import voxelize as dispatcher
+from fastv2c.voxel import warp as _warp
+from fastv2c.voxel import reference
+from fastv2c import voxel as dispatcher
 from fastv2c.spec import VoxelGrid, augmentation_params
 from fastv2c.testing import msra_like_batch
 
@@ -235,15 +236,6 @@ def test_reference_points_empty_frame_raises(device):
 
 # ------------------------------------------------------------------------------ joint transform
 
-def test_joint_transform_and_inverse(device, batch, aug):
-    rng = np.random.default_rng(5)
-    joints = batch.refs[:, None, :] + rng.normal(0, 40, (batch.n, 21, 3))
-    target = _warp.joints_to_target(torch.from_numpy(joints).to(device), batch.refs, aug)
-    np.testing.assert_allclose(target.cpu().numpy(), reference.joints_to_target(joints, batch.refs, aug), atol=1e-4, rtol=0)
-    back = _warp.target_to_joints(target, batch.refs, aug)
-    np.testing.assert_allclose(back.cpu().numpy(), joints, atol=1e-6, rtol=0)
-
-
 # ------------------------------------------------------------------------------------ bad input
 
 def test_bad_depth_values_name_the_pixel(device, batch):
@@ -269,7 +261,7 @@ def test_check_values_false_skips_bad_pixels(device, batch):
 
 
 def test_public_function_passes_check_values(device, batch):
-    from fastv2c.voxelize import voxelize_depth
+    from fastv2c.voxel import voxelize_depth
     depth = batch.depth.copy()
     depth[5] = np.nan
     d = torch.from_numpy(depth).to(device)
@@ -319,10 +311,6 @@ def test_bad_arguments(batch):
         _warp.voxelize_depth(d, *args, out=torch.zeros((batch.n, 1, 8, 16, 16), dtype=torch.uint8), grid=SMALL)
     with pytest.raises(ValueError, match="does not fit the padded depth"):
         _warp.voxelize_depth_padded(torch.zeros((batch.n, 10, 10)), batch.boxes, batch.refs, grid=SMALL)
-    with pytest.raises(ValueError, match="joints must have shape"):
-        _warp.joints_to_target(np.zeros((batch.n, 21)), batch.refs)
-    with pytest.raises(ValueError, match="joints must be finite"):
-        _warp.joints_to_target(np.full((batch.n, 2, 3), np.nan), batch.refs)
 
 
 
@@ -340,7 +328,7 @@ def test_every_launch_path_checks_the_cell_limit(monkeypatch, batch):
     """The int32 cell limit is checked where the launches share their setup, not only when the
     public functions build ``out``: a caller's ``out`` to launch_ragged / launch_padded and the torch
     custom ops are refused too. The limit is lowered (monkeypatch) so a normal-size grid is over it."""
-    from fastv2c import torch_ops
+    from fastv2c.voxel import torch_ops
     from fastv2c.spec import MSRA_INTRINSICS
     g = SMALL.grid
     depth = torch.from_numpy(batch.depth)
@@ -377,7 +365,7 @@ def test_nan_reference_point_gives_an_empty_frame(batch, aug):
     launch_ragged with a hand-made map that is NaN on one axis only. CUDA converts NaN to 0 (a
     spurious voxel); x86 converts it to INT_MIN, which for a NaN y or z wraps (INT_MIN * 88 = 0 in
     int32) onto a real voxel, so the single-axis loop catches the old "outside" test on CPU too."""
-    from fastv2c import torch_ops
+    from fastv2c.voxel import torch_ops
     from fastv2c.spec import MSRA_INTRINSICS
     k = 2
     padded = _padded(batch)
@@ -409,7 +397,7 @@ def test_nan_reference_point_gives_an_empty_frame(batch, aug):
 # --------------------------------------------------------------------------------- import / GPU
 
 def test_import_does_not_load_warp():
-    code = ("import sys, fastv2c, fastv2c.voxelize, fastv2c.torch_ops; "
+    code = ("import sys, fastv2c, fastv2c.voxel, fastv2c.voxel.torch_ops; "
             "assert 'warp' not in sys.modules, 'warp imported eagerly'")
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from fastv2c import reference as ref
+from fastv2c.voxel import reference as ref
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, augmentation_params
 
 # Knuckle x (mm) and bone lengths of index, middle, ring, little, thumb (NOTES §6, rounded).

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from ..reference import joints_to_target
-from ..spec import DEFAULT_GRID, PAPER_AUGMENTATION, AugmentRanges, VoxelGrid, augmentation_params
-from .store import FrameStore
+from fastv2c.voxel.reference import joints_to_target
+from fastv2c.spec import DEFAULT_GRID, PAPER_AUGMENTATION, AugmentRanges, VoxelGrid, augmentation_params
+from fastv2c.data.store import FrameStore
 
 log = logging.getLogger(__name__)
 
@@ -134,11 +134,6 @@ class StoreBatches(IterableDataset):
         per_rank = -(-n // w)
         return -(-per_rank // b)
 
-    def batch_indices(self, k: int, epoch: int | None = None) -> np.ndarray:
-        """Global frame indices of batch ``k`` of this rank."""
-        mine = self.shard(epoch)
-        return mine[k * self.batch_size:(k + 1) * self.batch_size]
-
     def make_batch(self, idx: np.ndarray, epoch: int | None = None) -> dict:
         """The batch dict of frames ``idx`` (see the class docstring)."""
         epoch = self.epoch if epoch is None else epoch
@@ -155,7 +150,7 @@ class StoreBatches(IterableDataset):
         return out
 
     def _voxels(self, b: dict, aug: np.ndarray) -> torch.Tensor:
-        from ..voxelize import voxelize_depth
+        from fastv2c.voxel import voxelize_depth
         threads = self.threads
         if threads is None and get_worker_info() is not None:
             threads = 1  # the loader's worker processes already share the cores

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..spec import MSRA_INTRINSICS, Intrinsics
-from .msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, NUM_JOINTS, SUBJECTS, decode_depth_bin,
+from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
+from fastv2c.data.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, NUM_JOINTS, SUBJECTS, decode_depth_bin,
                           depth_bin_name, parse_joint_txt)
 
 log = logging.getLogger(__name__)

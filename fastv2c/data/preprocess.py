@@ -14,7 +14,6 @@ byte-identical to an uninterrupted run (the manifest's ``created`` time is the f
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -26,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
-from ..spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
-from . import msra
-from .msra_format import GESTURES, NUM_JOINTS, SUBJECTS
-from .store import FORMAT, MANIFEST, VERSION, partial_path, write_json_atomic
+from fastv2c import __version__
+from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
+from fastv2c.data import msra
+from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
+from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, write_json_atomic
 
 JOB = "job.json"
 CHUNKS = "chunks"
@@ -44,7 +43,7 @@ def resolve_backend(backend: str) -> str:
     if backend != "auto":
         return backend
     try:
-        import fastv2c._cpp  # noqa: F401
+        import fastv2c.voxel.cpp  # noqa: F401
         return "cpp"
     except ImportError:
         return "numpy"
@@ -77,9 +76,9 @@ def segment_crops(depth: np.ndarray, boxes: np.ndarray, offsets: np.ndarray, int
             out_boxes.append(boxes[i])
             continue
         if backend == "cpp":
-            from .._cpp import segment_hand
+            from fastv2c.voxel.cpp import segment_hand
         else:
-            from ..reference import segment_hand
+            from fastv2c.voxel.reference import segment_hand
         part, box = segment_hand(crop, cube_mm)
         out_depth.append(np.ascontiguousarray(part).reshape(-1))
         out_boxes.append(np.asarray(box, np.int64) + np.array([left, top, left, top]))
@@ -92,7 +91,7 @@ def segment_crops(depth: np.ndarray, boxes: np.ndarray, offsets: np.ndarray, int
 def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backend: str,
                      intrinsics: Intrinsics, cube_mm: float, segment: bool = False) -> dict:
     """Phase 1 for one sequence: read, check, reference points, write the chunk. Returns its meta."""
-    from ..voxelize import reference_points
+    from fastv2c.voxel import reference_points
 
     data = msra.read_sequence(seq, skip_bad, intrinsics)
     raw_bytes = int(len(data) * 24 + 4 * data.depth.size)
@@ -307,40 +306,3 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     os.replace(partial / JOB, partial / "job.done.json")
     os.rename(partial, store)
     return store
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("data_dir", metavar="DATA_DIR", help="MSRA-format tree (P0..P8/<gesture>/)")
-    parser.add_argument("store", metavar="STORE", help="output store folder (built in STORE.partial, then renamed)")
-    parser.add_argument("--centers", metavar="PATH", default=None,
-                        help="V2V-PoseNet-style center files: a folder with center_test_{k}_refined.txt "
-                             "(and optionally center_train_{k}_refined.txt), or one file with a line per frame")
-    parser.add_argument("--skip-bad", action="store_true", help="log and skip bad frames instead of stopping")
-    parser.add_argument("--segment", action="store_true",
-                        help="segment the hand out of each frame first (full 320x240 frames with background)")
-    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: two per core)")
-    parser.add_argument("--backend", choices=("auto", "cpp", "numpy"), default="auto",
-                        help="reference-point back end (default: cpp when built)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
-    parser.add_argument("--max-sequences", type=int, default=None,
-                        help="stop after this many sequences (the partial store resumes on the next run)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def run(args) -> int:
-    start = time.perf_counter()
-    try:
-        out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
-                         workers=args.workers, backend=args.backend, overwrite=args.overwrite,
-                         max_sequences=args.max_sequences, progress=not args.quiet, segment=args.segment)
-    except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
-        print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
-        return 2
-    if out is None:
-        print(f"stopped after --max-sequences {args.max_sequences}; rerun to continue "
-              f"({partial_path(args.store)})", file=sys.stderr)
-        return 3
-    manifest = json.loads((Path(out) / MANIFEST).read_text(encoding="utf-8"))
-    print(f"wrote {out}: {manifest['frames']} frames, {manifest['pixels']} pixels ({manifest['depth_dtype']}), "
-          f"{manifest['skipped']} skipped, {time.perf_counter() - start:.1f} s")
-    return 0

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..spec import MSRA_INTRINSICS, Intrinsics
-from .hand_model import Capsule, Ellipsoid, HandGeometry
+from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
+from fastv2c.data.hand_model import Capsule, Ellipsoid, HandGeometry
 
 
 @dataclass

@@ -21,14 +21,15 @@ from __future__ import annotations
 
 import json
 import mmap
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
-from ..spec import Intrinsics
-from .msra_format import GESTURES, NUM_JOINTS, SUBJECTS
+from fastv2c import files
+from fastv2c.files import save_npy_atomic
+from fastv2c.spec import Intrinsics
+from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
 
 FORMAT = "fastv2c-store"
 VERSION = 1
@@ -44,24 +45,8 @@ def partial_path(path) -> Path:
 
 
 def write_json_atomic(path: Path, obj) -> None:
-    """Write JSON to a temp file, fsync, rename over ``path``."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def save_npy_atomic(path: Path, array: np.ndarray) -> None:
-    """``np.save`` to a temp name, then rename (a reader never sees half a file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, np.ascontiguousarray(array), allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """A store's JSON files (indent 1, sorted keys), atomically."""
+    files.write_json_atomic(path, obj, indent=1)
 
 
 def refs_file(name: str) -> str:
@@ -175,10 +160,6 @@ class FrameStore:
     @property
     def ref_sources(self) -> list[str]:
         return sorted(self.manifest["ref_sources"])
-
-    def with_refs(self, refs: str) -> "FrameStore":
-        """The same store with another reference source."""
-        return FrameStore(self.path, self.manifest, refs)
 
     def crop(self, i: int) -> np.ndarray:
         """Frame ``i``'s depth crop, ``(bottom - top, right - left)``: a read-only view, no copy."""

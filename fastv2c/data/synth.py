@@ -18,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..spec import MSRA_INTRINSICS, Intrinsics
-from . import hand_model as hm
-from . import msra_format as mf
-from . import render
+from fastv2c.files import write_json_atomic
+from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
+from fastv2c.data import hand_model as hm
+from fastv2c.data import msra_format as mf
+from fastv2c.data import render
 
 #: Frames per subject in the current MSRA15 release (NOTES §4); they add up to 76,392.
 FULL_SUBJECT_FRAMES = (8499, 8499, 8406, 8498, 8500, 8497, 8498, 8499, 8496)
@@ -340,9 +341,7 @@ def _check_manifest(root: Path, options: SynthOptions) -> None:
             raise ValueError(f"{root} holds a synthetic set made with other settings {diff} (have, want); "
                              "use another folder or the same options to resume")
         return
-    tmp = root / f".{MANIFEST}.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(want, indent=1) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, want, indent=1, sort_keys=False)
 
 
 def _clean_partials(root: Path) -> None:

@@ -1,7 +1,7 @@
 """``fastv2c voxelize STORE OUT``: a store's occupancy grids on disk, compact or dense.
 
 ``--format compact`` (default) writes, per frame, the sorted int32 linear voxel indices
-``(iz*G + iy)*G + ix`` (:func:`fastv2c.voxelize.occupied_indices`), ragged: ``indices.npy`` (K,)
+``(iz*G + iy)*G + ix`` (:func:`fastv2c.voxel.occupied_indices`), ragged: ``indices.npy`` (K,)
 int32 and ``offsets.npy`` (N+1,) int64. ``--format dense`` writes ``voxels.npy``, a
 memory-mappable uint8 ``(N, 1, G, G, G)`` array (G**3 bytes a frame: 681 KB at G = 88).
 Both also write ``aug.npy`` (N, 5), the augmentation rows used (identity without ``--augment``),
@@ -14,7 +14,6 @@ an uninterrupted run.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -25,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..spec import MARGIN, GRID, PAPER_AUGMENTATION, VoxelGrid, augmentation_params
-from .store import FrameStore, partial_path, write_json_atomic
+from fastv2c.spec import MARGIN, GRID, PAPER_AUGMENTATION, VoxelGrid, augmentation_params
+from fastv2c.data.store import FrameStore, partial_path, write_json_atomic
 
 FORMAT = "fastv2c-voxels"
 VERSION = 1
@@ -51,7 +50,7 @@ def voxelize_store(store, out, *, fmt: str = "compact", grid: VoxelGrid | None =
     """
     from tqdm import tqdm
 
-    from ..voxelize import occupied_indices, voxelize_depth
+    from fastv2c.voxel import occupied_indices, voxelize_depth
 
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
@@ -172,39 +171,3 @@ class VoxelFile:
         out = np.zeros(self.g ** 3, dtype=np.uint8)
         out[self.indices[self.offsets[i]:self.offsets[i + 1]]] = 1
         return out.reshape(1, self.g, self.g, self.g)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("store", metavar="STORE", help="store made by `fastv2c preprocess`")
-    parser.add_argument("out", metavar="OUT", help="output folder (built in OUT.partial, then renamed)")
-    parser.add_argument("--format", choices=FORMATS, default="compact",
-                        help="compact: ragged int32 voxel indices + int64 offsets; dense: uint8 (N,1,G,G,G) .npy")
-    parser.add_argument("--augment", action="store_true", help="apply the paper's augmentation of (seed, epoch, frame)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--epoch", type=int, default=0)
-    parser.add_argument("--refs", default="com", help="reference source of the store (default: com)")
-    parser.add_argument("--grid", type=int, default=GRID, help="grid side G (default 88)")
-    parser.add_argument("--margin", type=int, default=MARGIN, help="crop margin (default 4)")
-    parser.add_argument("--chunk", type=int, default=512, help="frames per resumable chunk")
-    parser.add_argument("--threads", type=int, default=None, help="C++ threads (default: all cores)")
-    parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument("--max-chunks", type=int, default=None, help="stop after this many chunks (rerun resumes)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def run(args) -> int:
-    start = time.perf_counter()
-    try:
-        store = FrameStore.open(args.store, refs=args.refs)
-        grid = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid, margin=args.margin)
-        out = voxelize_store(store, args.out, fmt=args.format, grid=grid, augment=args.augment, seed=args.seed,
-                             epoch=args.epoch, chunk=args.chunk, threads=args.threads, overwrite=args.overwrite,
-                             max_chunks=args.max_chunks, progress=not args.quiet)
-    except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
-        print(f"fastv2c voxelize: error: {exc}", file=sys.stderr)
-        return 2
-    if out is None:
-        print(f"stopped after --max-chunks {args.max_chunks}; rerun to continue", file=sys.stderr)
-        return 3
-    print(f"wrote {out} ({args.format}, {len(store)} frames, {time.perf_counter() - start:.1f} s)")
-    return 0

@@ -1,0 +1,58 @@
+"""The ``fastv2c`` command line: one sub-command per job, each living in its own module.
+
+Each command module defines ``add_arguments(parser)`` and ``run(args) -> int``; only the
+chosen command's module is imported, so ``fastv2c --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+#: name -> (module, one-line help)
+COMMANDS = {
+    "synth": ("fastv2c.cli.synth", "write a synthetic MSRA-format data set"),
+    "preprocess": ("fastv2c.cli.preprocess", "pack an MSRA-format tree into a memory-mappable store"),
+    "voxelize": ("fastv2c.cli.voxelize", "write a store's voxel grids to disk (compact or dense)"),
+    "localize": ("fastv2c.cli.localize", "train LocalizationNet for one fold and store its reference points"),
+    "train": ("fastv2c.cli.train", "train FastV2CNet on a store (leave-one-subject-out)"),
+    "evaluate": ("fastv2c.cli.evaluate", "mean joint error, per-joint error and success-frame curves"),
+    "predict": ("fastv2c.cli.predict", "predict 21 joints (mm) for depth files"),
+    "export": ("fastv2c.cli.export", "export the network to ONNX"),
+    "demo": ("fastv2c.cli.demo", "the whole pipeline end to end on a small built-in default"),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fastv2c", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == command:
+            importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command is not None and command not in COMMANDS:
+        build_parser().error(f"unknown command {command!r}; choose from {', '.join(COMMANDS)}")
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(importlib.import_module(COMMANDS[args.command][0]).run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError, ImportError) as exc:
+        # Bad input gets one line naming the problem; FASTV2C_DEBUG=1 shows the traceback.
+        if os.environ.get("FASTV2C_DEBUG"):
+            raise
+        print(f"fastv2c {args.command}: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,78 @@
+"""``fastv2c evaluate``: the command line of :mod:`fastv2c.eval`."""
+
+from __future__ import annotations
+import sys
+from pathlib import Path
+
+from fastv2c.eval.evaluate import evaluate_fold
+from fastv2c.eval.folds import evaluate_all_folds, format_table
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("checkpoint", help="trained model (.pt/.safetensors); with --all-folds a pattern with {k}")
+    parser.add_argument("store", help="preprocessed store folder")
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--test-subject", type=int, help="held-out subject 0..8")
+    group.add_argument("--all-folds", action="store_true", help="all 9 leave-one-subject-out folds, resumable")
+    parser.add_argument("--out", default="runs/eval", help="output folder (default runs/eval)")
+    parser.add_argument("--refs", default=None, help="reference source (default: the one the network trained with)")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
+    parser.add_argument("--backend", default=None, choices=("cpp", "numpy", "warp"), help="voxelizer")
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help="frames per forward (default 32; 64 with --fast on CUDA, the batch its speed was "
+                             "measured at)")
+    parser.add_argument("--fast", action="store_true",
+                        help="fastest inference path (CUDA: bf16, gather stem, compiled tail; errors move by "
+                             "a fraction of a mm); default: the model in float32")
+    parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most N held-out frames (evenly spread)")
+    parser.add_argument("--allow-fold-mismatch", action="store_true",
+                        help="evaluate a network on a subject it was trained on")
+    parser.add_argument("--train", action="store_true", help="with --all-folds: train folds whose checkpoint is missing")
+    parser.add_argument("--train-args", default="", help="extra `fastv2c train` options for --train, one string")
+    parser.add_argument("--localize", action="store_true",
+                        help="with --train: train LocalizationNet per fold and train/test with its refs")
+    parser.add_argument("--localize-epochs", type=int, default=10)
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def _train_config(args):
+    """The recipe of ``--train``: ``fastv2c train``'s own flags, parsed from ``--train-args``."""
+    import argparse
+    import shlex
+
+    from fastv2c.cli import train as train_cli
+    parser = argparse.ArgumentParser(prog="fastv2c evaluate --train-args")
+    train_cli.add_arguments(parser)
+    extra = shlex.split(args.train_args)
+    if args.device and "--device" not in extra:
+        extra += ["--device", str(args.device)]
+    return train_cli.config_from_args(parser.parse_args([str(args.store), "--test-subject", "0"] + extra))
+
+
+def run(args) -> int:
+    import torch
+    on_cuda = str(args.device).startswith("cuda") or (args.device is None and torch.cuda.is_available())
+    batch_size = args.batch_size if args.batch_size is not None else (64 if args.fast and on_cuda else 32)
+    common = dict(out_dir=args.out, refs=args.refs, device=args.device, backend=args.backend,
+                  batch_size=batch_size, max_frames=args.max_frames,
+                  allow_fold_mismatch=args.allow_fold_mismatch, progress=not args.no_progress, fast=args.fast)
+    if args.all_folds:
+        template = _train_config(args) if args.train else None
+        summary = evaluate_all_folds(args.checkpoint, args.store, train_config=template,
+                                     localize=args.localize, localize_epochs=args.localize_epochs, **common)
+        print(summary["table"])
+        print(f"results: {Path(args.out) / 'all_folds.json'}")
+        if summary["missing_folds"]:
+            print(f"missing folds (no checkpoint): {summary['missing_folds']}", file=sys.stderr)
+            return 1
+        return 0
+    r = evaluate_fold(args.checkpoint, args.store, args.test_subject, **common)
+    print(format_table([r]))
+    note = " (a subset)" if r["subset"] else ""
+    print(f"subject {r['test_subject']}: {r['frames_evaluated']} frames{note}, mean joint error "
+          f"{r['mean_error_mm']:.2f} mm, reference points from {r['ref_source']!r}, grid {r['grid']}, "
+          f"{r['ms_per_frame']:.2f} ms/frame on {r['device']}")
+    for name, path in r["files"].items():
+        print(f"  {name}: {path}")
+    print(f"  results: {Path(args.out) / ('fold%d.json' % r['test_subject'])}")
+    return 0

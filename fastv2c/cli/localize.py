@@ -1,0 +1,36 @@
+"""``fastv2c localize STORE --test-subject K``: train LocalizationNet for a fold and store its refs."""
+
+from __future__ import annotations
+
+from fastv2c.nn.localization import CROP_SIZE
+from fastv2c.train.localizer import apply_localizer, train_localizer
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("store", help="preprocessed store folder (fastv2c preprocess)")
+    parser.add_argument("--test-subject", type=int, required=True, help="held-out subject 0..8 (not trained on)")
+    parser.add_argument("--weights", default=None,
+                        help="apply these trained localizer weights instead of training (must be for this fold)")
+    parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--crop", type=int, default=CROP_SIZE, help="input crop side in pixels (multiple of 8)")
+    parser.add_argument("--jitter-mm", type=float, default=10.0, help="training jitter of the centre per axis")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
+
+
+def run(args) -> int:
+    if args.weights is not None:
+        result = apply_localizer(args.store, args.weights, test_subject=args.test_subject, device=args.device)
+    else:
+        result = train_localizer(args.store, args.test_subject, crop=args.crop, epochs=args.epochs,
+                                 batch_size=args.batch_size, lr=args.lr, jitter_mm=args.jitter_mm, seed=args.seed,
+                                 device=args.device)
+    print(f"reference source {result.source!r} written to {args.store} (all {len(result.refs)} frames)")
+    for split in ("train", "test"):
+        print(f"  {split}: mean |ref - joint-box centre| centre of mass {result.com_error_mm[split]:.2f} mm -> "
+              f"LocalizationNet {result.loc_error_mm[split]:.2f} mm")
+    if result.weights_path:
+        print(f"  weights: {result.weights_path}")
+    return 0

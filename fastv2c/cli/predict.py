@@ -1,0 +1,101 @@
+"""``fastv2c predict CHECKPOINT FILES... --out joints.json [--plot]``: 21 joints (mm) per depth file.
+
+FILES are MSRA ``*_depth.bin`` crops, or ``.npy`` full depth images ``(H, W)`` in mm (segmented
+here, NOTES §3). ``joints.json`` holds, per file, the 21 joints ``[x, y, z]`` in camera mm (MSRA
+order, :data:`fastv2c.eval.metrics.JOINT_NAMES`), the hand's box and the reference point used, with the
+reference source named once at the top. ``--plot`` writes ``<stem>.png`` per file beside the JSON
+(or into ``--plot-dir``): the skeleton projected with the camera intrinsics over the depth image.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fastv2c.files import write_json_atomic
+
+
+def load_frame(estimator, path: Path):
+    """``(crop, box)`` of one file: a ``*_depth.bin`` as stored, a ``.npy`` full image segmented."""
+    if not path.is_file():
+        raise FileNotFoundError(f"depth file not found: {path}")
+    if path.suffix == ".npy":
+        try:
+            image = np.load(path, allow_pickle=False)
+        except Exception as exc:
+            raise ValueError(f"{path}: not a readable .npy depth image: {exc}") from None
+        if image.ndim != 2:
+            raise ValueError(f"{path}: a .npy input must be one (H, W) depth image in mm, got shape {image.shape}")
+        try:
+            flat, boxes, _ = estimator.to_crops(image)
+        except (TypeError, ValueError) as exc:
+            raise type(exc)(f"{path}: {exc}") from None
+        left, top, right, bottom = (int(x) for x in boxes[0])
+        return flat.reshape(bottom - top, right - left), boxes[0]
+    crop, box, _ = estimator.read_file(path)
+    return crop, box
+
+
+def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None) -> dict:
+    """Predict every file, write ``out`` (JSON, atomically) and optional PNGs; returns the JSON dict."""
+    from fastv2c.eval.metrics import JOINT_NAMES
+
+    files = [Path(f) for f in files]
+    if not files:
+        raise ValueError("no input files given")
+    frames = [load_frame(estimator, f) for f in files]
+    crops, boxes = [c for c, _ in frames], np.stack([b for _, b in frames])
+    flat, boxes, offsets = estimator.to_crops(crops, boxes)
+    refs = estimator.reference_points(flat, boxes, offsets)
+    joints = estimator.predict(crops, boxes, refs=refs)
+    result = {
+        "checkpoint": estimator.config.get("checkpoint_path"), "units": "mm (camera coordinates, z away from the camera)",
+        "ref_source": estimator.ref_source, "grid": estimator.grid.grid, "fast": bool(getattr(estimator, "fast", False)),
+        "joint_names": list(JOINT_NAMES),
+        "frames": [{"file": str(f), "box": [int(x) for x in b], "ref_mm": [float(x) for x in r],
+                    "joints_mm": j.astype(float).round(3).tolist()} for f, b, r, j in zip(files, boxes, refs, joints)],
+    }
+    out = Path(out)
+    write_json_atomic(out, result, indent=1, sort_keys=False)
+    if plot:
+        from fastv2c.eval.plots import plot_skeleton
+        folder = Path(plot_dir) if plot_dir else out.parent
+        pngs = []
+        for f, (crop, box), j in zip(files, frames, joints):
+            name = f.stem if f.parent == files[0].parent else f"{f.parent.name}_{f.stem}"
+            pngs.append(str(plot_skeleton(crop, j, folder / f"{name}.png", box=box, intrinsics=estimator.intrinsics,
+                                          title=f"{f.name} (refs: {estimator.ref_source})")))
+        result["plots"] = pngs
+    return result
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("checkpoint", help="trained model (.pt or .safetensors)")
+    parser.add_argument("files", nargs="+", help="MSRA *_depth.bin files or .npy full depth images (mm)")
+    parser.add_argument("--out", default="joints.json", help="output JSON (default joints.json)")
+    parser.add_argument("--plot", action="store_true", help="also write a skeleton PNG per frame")
+    parser.add_argument("--plot-dir", default=None, help="folder of the PNGs (default: beside --out)")
+    parser.add_argument("--localizer", default="auto",
+                        help="LocalizationNet weights, 'none' for the centre of mass, or 'auto' (default)")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
+    parser.add_argument("--fast", action="store_true",
+                        help="fastest inference path (bf16 where it pays, the gather stem; joints move by a "
+                             "fraction of a mm); default: the model in float32")
+
+
+def run(args) -> int:
+    from fastv2c.runtime.estimator import HandPoseEstimator
+
+    localizer = None if args.localizer == "none" else args.localizer
+    est = HandPoseEstimator.from_checkpoint(args.checkpoint, device=args.device, localizer=localizer, fast=args.fast)
+    est.config["checkpoint_path"] = str(args.checkpoint)
+    result = predict_files(est, args.files, out=args.out, plot=args.plot, plot_dir=args.plot_dir)
+    print(f"{len(result['frames'])} frame(s): joints (mm) written to {args.out}; reference points from "
+          f"{est.ref_source!r}")
+    for png in result.get("plots", []):
+        print(f"  plot: {png}")
+    if est.grid.grid != 88:
+        print(f"  note: a small-grid network (grid {est.grid.grid}), not the paper's 88^3", file=sys.stderr)
+    return 0

@@ -1,0 +1,48 @@
+"""``fastv2c preprocess DATA_DIR STORE``: the command line of :func:`fastv2c.data.preprocess.preprocess`."""
+
+from __future__ import annotations
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from fastv2c.data.store import MANIFEST, partial_path
+
+from fastv2c.data.preprocess import preprocess
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data_dir", metavar="DATA_DIR", help="MSRA-format tree (P0..P8/<gesture>/)")
+    parser.add_argument("store", metavar="STORE", help="output store folder (built in STORE.partial, then renamed)")
+    parser.add_argument("--centers", metavar="PATH", default=None,
+                        help="V2V-PoseNet-style center files: a folder with center_test_{k}_refined.txt "
+                             "(and optionally center_train_{k}_refined.txt), or one file with a line per frame")
+    parser.add_argument("--skip-bad", action="store_true", help="log and skip bad frames instead of stopping")
+    parser.add_argument("--segment", action="store_true",
+                        help="segment the hand out of each frame first (full 320x240 frames with background)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: two per core)")
+    parser.add_argument("--backend", choices=("auto", "cpp", "numpy"), default="auto",
+                        help="reference-point back end (default: cpp when built)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    parser.add_argument("--max-sequences", type=int, default=None,
+                        help="stop after this many sequences (the partial store resumes on the next run)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    start = time.perf_counter()
+    try:
+        out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
+                         workers=args.workers, backend=args.backend, overwrite=args.overwrite,
+                         max_sequences=args.max_sequences, progress=not args.quiet, segment=args.segment)
+    except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
+        print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
+        return 2
+    if out is None:
+        print(f"stopped after --max-sequences {args.max_sequences}; rerun to continue "
+              f"({partial_path(args.store)})", file=sys.stderr)
+        return 3
+    manifest = json.loads((Path(out) / MANIFEST).read_text(encoding="utf-8"))
+    print(f"wrote {out}: {manifest['frames']} frames, {manifest['pixels']} pixels ({manifest['depth_dtype']}), "
+          f"{manifest['skipped']} skipped, {time.perf_counter() - start:.1f} s")
+    return 0

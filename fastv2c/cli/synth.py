@@ -1,0 +1,45 @@
+"""``fastv2c synth OUT_DIR``: write a synthetic data set in the MSRA15 on-disk format."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from fastv2c.data import synth
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write P0..P8/<gesture>/ into (resumable)")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--frames", type=int, default=synth.DEFAULT_FRAMES_PER_SEQUENCE, metavar="N",
+                      help="frames per sequence (default %(default)s: 9 x 17 x N frames in all)")
+    size.add_argument("--full", action="store_true",
+                      help="the real set's sizes: 76,392 frames, NOTES §4's per-subject counts, ~500 a gesture")
+    parser.add_argument("--full-frame", action="store_true",
+                        help="write whole 320x240 images with forearm and background instead of hand crops")
+    parser.add_argument("--seed", type=int, default=0, help="data set seed (default %(default)s)")
+    parser.add_argument("--noise-mm", type=float, default=synth.SynthOptions.noise_mm,
+                        help="depth noise (mm) at 320 mm (default %(default)s)")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    parser.add_argument("--subjects", nargs="+", default=None, metavar="P", help="only these subjects (e.g. P0 P3)")
+    parser.add_argument("--gestures", nargs="+", default=None, metavar="G", help="only these gestures (e.g. 1 TIP)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.full and args.frames < 1:
+        raise SystemExit(f"fastv2c synth: --frames must be >= 1, got {args.frames}")
+    if not (args.noise_mm >= 0):
+        raise SystemExit(f"fastv2c synth: --noise-mm must be >= 0, got {args.noise_mm}")
+    options = synth.SynthOptions(seed=args.seed, frames_per_sequence=None if args.full else args.frames,
+                                 full_frame=bool(args.full_frame), noise_mm=float(args.noise_mm))
+    start = time.perf_counter()
+    try:
+        summary = synth.generate(args.out_dir, options, workers=args.workers, progress=not args.no_progress,
+                                 subjects=args.subjects, gestures=args.gestures)
+    except ValueError as exc:
+        raise SystemExit(f"fastv2c synth: {exc}") from None
+    summary["seconds"] = round(time.perf_counter() - start, 2)
+    print(json.dumps(summary))
+    return 0

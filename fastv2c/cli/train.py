@@ -1,0 +1,93 @@
+"""``fastv2c train STORE --test-subject K``: the command line of :mod:`fastv2c.train`."""
+
+from __future__ import annotations
+import argparse
+import os
+import sys
+from fastv2c.nn.model import HEADS
+from fastv2c.spec import PAPER_AUGMENTATION, AugmentRanges
+
+from fastv2c.train.config import AMP_MODES, VOXELIZE_MODES, TrainConfig, fast_profile
+from fastv2c.train.trainer import train
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("store", help="preprocessed store (from `fastv2c preprocess`)")
+    parser.add_argument("--test-subject", type=int, required=True, help="held-out subject (0-8)")
+    parser.add_argument("--out", default=None, help="output folder (default: runs/fold<K>)")
+    parser.add_argument("--fast", action="store_true",
+                        help="GPU profile: batch 64, sqrt-scaled LR with warm-up + cosine, bf16, channels_last_3d, "
+                             "voxelization on the GPU in the step, dropout 0, the gather block; on a GPU also "
+                             "torch.compile")
+    parser.add_argument("--grid", type=int, default=88, help="grid side G, a multiple of 8 (default 88)")
+    parser.add_argument("--head", choices=HEADS, default="dense", help="dense (the paper's) or integral (soft-argmax)")
+    parser.add_argument("--dropout", type=float, default=None,
+                        help="dropout of the dense head (default: the paper's 0.5; 0 with --fast)")
+    parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=None, help="frames per process per step (paper: 4)")
+    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (paper: 3e-4)")
+    parser.add_argument("--schedule", choices=("constant", "cosine"), default=None)
+    parser.add_argument("--warmup-steps", type=int, default=None)
+    parser.add_argument("--amp", choices=AMP_MODES, default=None,
+                        help="autocast: bf16/fp16 on CUDA, bf16 on CPUs with bf16 instructions (AMX/AVX512-BF16)")
+    parser.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None)
+    parser.add_argument("--gather-block", action=argparse.BooleanOptionalAction, default=None,
+                        help="compute the first block (convs, BatchNorms, pool) only on the tiles near the hand "
+                             "(same function and weights); on by default with --fast at grids of 88 and above")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                        help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile); "
+                             "on by default with --fast on a GPU")
+    parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
+                        help="loader: dense grids built on the CPU; step: compact crops voxelized on the device")
+    parser.add_argument("--workers", type=int, default=None, help="data loader worker processes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    parser.add_argument("--scale-range", type=float, nargs=2, default=PAPER_AUGMENTATION.scale, metavar=("LO", "HI"))
+    parser.add_argument("--rotation-deg", type=float, nargs=2, default=PAPER_AUGMENTATION.rotation_deg, metavar=("LO", "HI"))
+    parser.add_argument("--translation-vox", type=float, nargs=2, default=PAPER_AUGMENTATION.translation_vox,
+                        metavar=("LO", "HI"))
+    parser.add_argument("--refs", default="com", help="reference-point source in the store (default: com)")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N")
+    parser.add_argument("--checkpoint-every", type=int, default=1000, help="steps between checkpoints")
+    parser.add_argument("--log-every", type=int, default=20, help="steps between log records")
+    parser.add_argument("--eval-frames", type=int, default=256, help="held-out frames evaluated at each epoch end (0: none)")
+    parser.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def config_from_args(args) -> TrainConfig:
+    """The :class:`TrainConfig` the command line asks for: ``--fast``'s profile, then every flag given."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
+              "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
+              "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile,
+              "gather_block": args.gather_block}
+    settings = fast_profile(world, args.batch_size, device=args.device, grid=args.grid) if args.fast else {}
+    settings.update({k: v for k, v in chosen.items() if v is not None})
+    augment = None if args.no_augment else AugmentRanges(scale=tuple(args.scale_range),
+                                                          rotation_deg=tuple(args.rotation_deg),
+                                                          translation_vox=tuple(args.translation_vox))
+    return TrainConfig(store=args.store, test_subject=args.test_subject,
+                       out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
+                       epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
+                       checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
+                       max_steps=args.max_steps, resume=args.resume, threads=args.threads,
+                       progress=not args.no_progress, **settings)
+
+
+def run(args) -> int:
+    try:
+        cfg = config_from_args(args)
+        result = train(cfg)
+    except (FileNotFoundError, ValueError, TypeError) as exc:
+        print(f"fastv2c train: error: {exc}", file=sys.stderr)
+        return 2
+    if int(os.environ.get("RANK", "0")) == 0:
+        last = result.losses[-1][1] if result.losses else float("nan")
+        print(f"trained {result.steps} steps ({result.parameters:,} parameters), last loss {last:.5g}", file=sys.stderr)
+        for epoch, mm in result.eval_mm:
+            print(f"  held-out mean joint error after epoch {epoch}: {mm:.2f} mm", file=sys.stderr)
+        print(f"checkpoint: {result.checkpoint}\nweights:    {result.weights}\nlog:        {result.out / 'metrics.jsonl'}")
+    return 0

@@ -1,0 +1,117 @@
+"""The paper's protocol: nine leave-one-subject-out folds, each trained (optionally with its own
+LocalizationNet), evaluated on every held-out frame, and tabulated; resumable fold by fold."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fastv2c.eval.evaluate import N_FOLDS, TABLE_THRESHOLDS, evaluate_fold
+from fastv2c.files import write_json_atomic
+from fastv2c.nn.localization import ref_source_name
+from fastv2c.train import TrainConfig, train
+
+
+
+def fold_checkpoint(pattern: str, k: int) -> Path:
+    if "{k}" not in pattern:
+        raise ValueError(f"with --all-folds, CHECKPOINT must be a pattern containing {{k}} "
+                         f"(e.g. runs/fold{{k}}/model.safetensors), got {pattern!r}")
+    return Path(pattern.replace("{k}", str(k)))
+
+
+def train_fold(config: TrainConfig, k: int, checkpoint: Path, *, localize: bool = False,
+               localize_epochs: int = 10) -> None:
+    """Train fold ``k`` into ``checkpoint``'s folder with ``config`` (its store, recipe and device;
+    test subject, output folder and resume set here), resuming a killed run.
+
+    ``localize``: train with LocalizationNet refs ``loc-fold{k}``. When the store lacks them they come
+    from ``loc-fold{k}.safetensors`` beside the checkpoint if that exists (no retraining), else a
+    LocalizationNet is trained for the fold and saved there.
+    """
+    from fastv2c.data.store import FrameStore
+    from fastv2c.train.localizer import apply_localizer, train_localizer
+
+    out = checkpoint.parent
+    changes = dict(test_subject=k, out=str(out), resume=(out / "checkpoint.pt").is_file())
+    if localize:
+        source = ref_source_name(k)
+        if source not in FrameStore.open(config.store).ref_sources:
+            weights = out / f"{source}.safetensors"
+            if weights.is_file():
+                print(f"fold {k}: reference points {source!r} from {weights}")
+                apply_localizer(config.store, weights, test_subject=k, device=_device_arg(config.device))
+            else:
+                print(f"fold {k}: training LocalizationNet -> {weights}")
+                train_localizer(config.store, k, epochs=localize_epochs, device=_device_arg(config.device),
+                                weights_path=weights)
+        changes["ref_source"] = source
+    result = train(dataclasses.replace(config, **changes))
+    if Path(result.weights) != checkpoint and not checkpoint.is_file():
+        raise FileNotFoundError(f"training fold {k} wrote {result.weights}, not the expected {checkpoint}")
+
+
+def _device_arg(device: str):
+    return None if device == "auto" else device
+
+
+def format_table(rows: list[dict]) -> str:
+    """The per-fold table (paper Section 5) with a mean row; ``rows`` are fold results."""
+    head = (f"{'fold':>4}  {'test':>4}  {'frames':>7}  {'mean mm':>8}  {'median':>7}  "
+            + "  ".join(f"{'<' + str(d) + 'mm':>6}" for d in TABLE_THRESHOLDS) + f"  {'ms/frame':>8}  refs")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['test_subject']:>4}  P{r['test_subject']:<3}  {r['frames_evaluated']:>7}  "
+                     f"{r['mean_error_mm']:>8.2f}  {r['median_error_mm']:>7.2f}  "
+                     + "  ".join(f"{100 * r['success_at_mm'][str(d)]:>5.1f}%" for d in TABLE_THRESHOLDS)
+                     + f"  {r['ms_per_frame']:>8.2f}  {r['ref_source']}")
+    if rows:
+        frames = sum(r["frames_evaluated"] for r in rows)
+        fold_mean = float(np.mean([r["mean_error_mm"] for r in rows]))
+        frame_mean = sum(r["mean_error_mm"] * r["frames_evaluated"] for r in rows) / frames
+        succ = {d: sum(r["success_at_mm"][str(d)] * r["frames_evaluated"] for r in rows) / frames for d in TABLE_THRESHOLDS}
+        lines.append("-" * len(head))
+        lines.append(f"{'mean':>4}  {len(rows):>3}f  {frames:>7}  {fold_mean:>8.2f}  {'':>7}  "
+                     + "  ".join(f"{100 * succ[d]:>5.1f}%" for d in TABLE_THRESHOLDS)
+                     + f"  {'':>8}  (mean of fold means; over all frames {frame_mean:.2f} mm)")
+    return "\n".join(lines)
+
+
+def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=range(N_FOLDS),
+                       train_config: TrainConfig | None = None, localize: bool = False, localize_epochs: int = 10,
+                       **fold_kwargs) -> dict:
+    """Run the leave-one-subject-out protocol fold by fold, skipping folds already done; returns the summary.
+
+    ``pattern``: the checkpoint path with ``{k}`` for the fold. ``train_config``: train the folds whose
+    checkpoint is missing with this recipe (see :func:`train_fold`); ``None``: report them missing.
+    ``fold_kwargs`` go to :func:`fastv2c.eval.evaluate.evaluate_fold`.
+    """
+    out = Path(out_dir)
+    rows, missing = [], []
+    for k in folds:
+        done = out / f"fold{k}.json"
+        if done.is_file():
+            print(f"fold {k}: already evaluated ({done}), not run again")
+            rows.append(json.loads(done.read_text(encoding="utf-8")))
+            continue
+        ckpt = fold_checkpoint(pattern, k)
+        if not ckpt.is_file():
+            if train_config is None:
+                print(f"fold {k}: no checkpoint {ckpt} (pass --train to train it)", file=sys.stderr)
+                missing.append(k)
+                continue
+            print(f"fold {k}: training into {ckpt.parent}")
+            train_fold(dataclasses.replace(train_config, store=str(store)), k, ckpt, localize=localize,
+                       localize_epochs=localize_epochs)
+        print(f"fold {k}: evaluating {ckpt}")
+        rows.append(evaluate_fold(ckpt, store, k, out_dir=out, **fold_kwargs))
+    summary = {"folds": [r["test_subject"] for r in rows], "missing_folds": missing,
+               "mean_error_mm_per_fold": {str(r["test_subject"]): r["mean_error_mm"] for r in rows},
+               "mean_error_mm": float(np.mean([r["mean_error_mm"] for r in rows])) if rows else None,
+               "table": format_table(rows)}
+    write_json_atomic(out / "all_folds.json", summary)
+    return summary

@@ -1,0 +1,91 @@
+"""Accuracy metrics of 3D hand pose (NOTES §5): pure functions on ``(N, J, 3)`` joints in mm.
+
+* mean 3D joint error: the Euclidean error averaged over every joint of every frame;
+* per-joint mean error (the paper's Fig. 4);
+* success frames (the paper's Fig. 5): the fraction of frames whose MAXIMUM joint error is
+  below a threshold D, for D in 0..80 mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fastv2c import checks as check
+
+#: MSRA joint order (NOTES §4): wrist, then index, middle, ring, little, thumb, each mcp -> tip.
+JOINT_NAMES = ("wrist",
+               "index_mcp", "index_pip", "index_dip", "index_tip",
+               "middle_mcp", "middle_pip", "middle_dip", "middle_tip",
+               "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
+               "little_mcp", "little_pip", "little_dip", "little_tip",
+               "thumb_mcp", "thumb_pip", "thumb_dip", "thumb_tip")
+
+#: Thresholds (mm) of the success-frame curve: 0, 1, ..., 80.
+DEFAULT_THRESHOLDS_MM = np.arange(0.0, 81.0, 1.0)
+
+
+def joint_errors(pred, gt) -> np.ndarray:
+    """Euclidean error of each joint of each frame, float64 ``(N, J)`` mm.
+
+    ``pred`` and ``gt`` are ``(N, J, 3)`` (or one frame ``(J, 3)``) in mm, same shape, finite.
+    """
+    p = check.as_array("pred", pred, dtype=np.float64)
+    g = check.as_array("gt", gt, dtype=np.float64)
+    if p.ndim == 2:
+        p = p[None]
+    if g.ndim == 2:
+        g = g[None]
+    if p.ndim != 3 or p.shape[2] != 3:
+        raise ValueError(f"pred must have shape (N, J, 3), got {np.shape(pred)}")
+    if p.shape != g.shape:
+        raise ValueError(f"pred and gt must have the same shape (N, J, 3), got {p.shape} and {g.shape}")
+    if p.shape[0] == 0 or p.shape[1] == 0:
+        raise ValueError(f"pred and gt must hold at least one frame and one joint, got shape {p.shape}")
+    check.check_finite("pred", p)
+    check.check_finite("gt", g)
+    return np.sqrt(np.sum((p - g) ** 2, axis=2))
+
+
+def mean_joint_error(pred, gt) -> float:
+    """Mean 3D joint error (mm) over all joints of all frames."""
+    return float(joint_errors(pred, gt).mean())
+
+
+def per_joint_error(pred, gt) -> np.ndarray:
+    """Mean error (mm) of each joint over the frames, float64 ``(J,)``."""
+    return joint_errors(pred, gt).mean(axis=0)
+
+
+def max_joint_error(pred, gt) -> np.ndarray:
+    """Worst joint's error (mm) in each frame, float64 ``(N,)``."""
+    return joint_errors(pred, gt).max(axis=1)
+
+
+def success_fraction(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM) -> tuple[np.ndarray, np.ndarray]:
+    """``(thresholds, fraction)``: fraction of frames whose maximum joint error is below each D.
+
+    "Below" is strict (``max error < D``), so D = 0 gives 0 unless a frame is exact.
+    Both arrays are float64 ``(T,)``; ``fraction`` is non-decreasing in D.
+    """
+    d = check.as_array("thresholds", thresholds, dtype=np.float64)
+    if d.ndim != 1 or d.size == 0:
+        raise ValueError(f"thresholds must be a non-empty 1-D array of mm, got shape {d.shape}")
+    check.check_finite("thresholds", d)
+    worst = max_joint_error(pred, gt)
+    fraction = (worst[None, :] < d[:, None]).mean(axis=1)
+    return d, fraction
+
+
+def summary(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM) -> dict:
+    """All the metrics as a JSON-ready dict (floats and lists)."""
+    errors = joint_errors(pred, gt)
+    d, fraction = success_fraction(pred, gt, thresholds)
+    names = JOINT_NAMES if errors.shape[1] == len(JOINT_NAMES) else tuple(f"joint{j}" for j in range(errors.shape[1]))
+    return {
+        "frames": int(errors.shape[0]),
+        "mean_error_mm": float(errors.mean()),
+        "median_error_mm": float(np.median(errors)),
+        "per_joint_error_mm": {name: float(e) for name, e in zip(names, errors.mean(axis=0))},
+        "success_thresholds_mm": d.tolist(),
+        "success_fraction": fraction.tolist(),
+    }

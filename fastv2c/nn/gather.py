@@ -1,0 +1,445 @@
+"""FastV2CNet's first block computed only on the tiles near the hand: inference and training.
+
+The first block (``conv3(1->16) -> ReLU -> conv3(16->16) -> ReLU -> maxpool 2``, BatchNorm folded)
+is most of the network's inference time, yet an MSRA-like frame occupies about 0.6% of the 88^3
+grid. Where no occupied voxel lies within reach of a pooled output, that output is the biases
+passed through the layers: a constant that depends only on which grid faces the output's voxels
+touch. :class:`GatherStem` therefore
+
+1. marks the pooled tiles (``tile^3`` pooled voxels each) with an occupied voxel within reach,
+2. gathers each such tile's input patch (its ``2 tile + 4`` voxels a side, zero beyond the grid),
+3. runs both convolutions *without* padding on the batch of patches (cuDNN on a GPU), zeroing the first layer's outputs that lie outside the grid (where the dense conv2 sees
+   its zero padding), and pools,
+4. writes the results over a copy of the empty-grid output (the background).
+
+Every output of a listed tile is computed exactly as the dense layers compute it (up to the
+summation order of the conv kernels), and every other output equals the background, so the
+result is the dense block's. Plain torch: it runs on any device, but it finds the listed tiles
+with ``nonzero`` (a host synchronisation), so it cannot be captured in a CUDA graph.
+
+In training, :class:`GatherFirstBlock` (:func:`gather_first_block`) does the same with BatchNorm
+live (batch statistics over all positions, the empty ones counted by face class), so autograd
+gives the dense block's gradients; see the section comment before :func:`gather_first_block`.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _near_mask(changed: torch.Tensor, reach: int) -> torch.Tensor:
+    """``(N, 1, S, S, S)`` float: 1 within ``reach`` positions (Chebyshev) of a True in ``changed`` (N, S, S, S)."""
+    m = changed.unsqueeze(1).to(torch.float16 if changed.is_cuda else torch.float32)
+    return F.max_pool3d(m, 2 * reach + 1, 1, reach) if reach else m
+
+
+def _near_occupied(x: torch.Tensor) -> torch.Tensor:
+    """``(N, 1, G/2, G/2, G/2)`` float: 1 at the first block's pooled outputs with an occupied voxel of
+    ``x`` (N, G, G, G) within reach (everywhere else that block outputs its empty-grid background)."""
+    n, h = x.shape[0], x.shape[1] // 2
+    occupied = (x.reshape(n, h, 2, h, 2, h, 2) != 0).any(dim=6).any(dim=4).any(dim=2)  # pooled (N, h, h, h)
+    return _near_mask(occupied, 1)  # a pooled output sees input voxels up to two away: pooled distance 1
+
+
+def _input_patches(x: torch.Tensor, idx: torch.Tensor, tile: int) -> torch.Tensor:
+    """``(B, 2t+4, 2t+4, 2t+4)``: the input voxels of ``x`` (N, G, G, G) that the first block's
+    ``tile``-sided tiles ``idx`` need (the tile's 2t plus two either side; zero beyond the grid)."""
+    return _gather(F.pad(x, (2, 2, 2, 2, 2, 2)), idx, 2 * tile + 4, 2 * tile)
+
+
+def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tensor:
+    """``(B', 4)`` ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near`` (N, 1, S, S, S) holding a 1.
+
+    B' is the count rounded up to one of four sizes an octave (the first tile repeated): the convs
+    then see few distinct batch sizes, so cuDNN plans (and ``cudnn.benchmark`` searches) are reused
+    instead of made for every frame. A repeated tile is computed and written twice, identically
+    (``bucket=False``: each tile once, for sums and gradients that must count it once).
+    """
+    idx = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
+    return _bucketed(idx) if bucket else idx
+
+
+def _bucketed(idx: torch.Tensor) -> torch.Tensor:
+    """``idx`` with its first row repeated at the end up to a bucket size (see :func:`_tiles_of`)."""
+    b = idx.shape[0]
+    if b <= 16:
+        return idx
+    step = 1 << max(0, b.bit_length() - 3)  # a quarter of the octave [2^k, 2^(k+1))
+    padded = -(-b // step) * step
+    return torch.cat([idx, idx[:1].expand(padded - b, 4)]) if padded > b else idx
+
+
+def _gather(padded: torch.Tensor, idx: torch.Tensor, side: int, step: int) -> torch.Tensor:
+    """Cubes of ``side`` at ``step * (tz, ty, tx)`` of ``padded`` (N, S, S, S[, C]) -> (B, [C,] side, side, side)."""
+    windows = padded.unfold(1, side, step).unfold(2, side, step).unfold(3, side, step)
+    return windows[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]
+
+
+def _scatter(out: torch.Tensor, idx: torch.Tensor, values: torch.Tensor, tile: int, offset: int = 0) -> None:
+    """Write ``values`` (B, C, t, t, t) over the tiles ``idx`` of ``out`` (N, S, S, S, C), in place,
+    tile k along an axis starting at position ``offset + t k`` (any strides: indices, not views)."""
+    r = torch.arange(tile, device=idx.device)
+    z, y, x = (offset + idx[:, a, None] * tile + r for a in (1, 2, 3))  # (B, t) each
+    out[idx[:, 0, None, None, None], z[:, :, None, None], y[:, None, :, None], x[:, None, None, :]] = \
+        values.permute(0, 2, 3, 4, 1).to(out.dtype)
+
+
+def _edge_mask(idx: torch.Tensor, tile: int, tiles: int, dtype: torch.dtype) -> torch.Tensor:
+    """``(B, 2t+2, 2t+2, 2t+2)``: 0 where the first conv output of a tile's patch lies outside the grid.
+
+    Output j of tile k along an axis is position ``2 t k - 1 + j``: outside for j = 0 of the first
+    tile and j = 2t+1 of the last (there the dense next conv reads its zero padding).
+    """
+    axes = []
+    for a in (1, 2, 3):
+        m = torch.ones((idx.shape[0], 2 * tile + 2), dtype=dtype, device=idx.device)
+        m[:, 0] = (idx[:, a] != 0).to(dtype)
+        m[:, -1] = (idx[:, a] != tiles - 1).to(dtype)
+        axes.append(m)
+    mz, my, mx = axes
+    return mz[:, :, None, None] * my[:, None, :, None] * mx[:, None, None, :]
+
+
+def _face_rows(idx: torch.Tensor, tiles: int) -> torch.Tensor:
+    """Rows of ``idx`` whose tile touches a grid face (a host sync: taken right after the tile list's
+    own, while the device queue is empty anyway)."""
+    return ((idx[:, 1:] == 0) | (idx[:, 1:] == tiles - 1)).any(dim=1).nonzero()[:, 0]
+
+
+def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor, tile: int, tiles: int,
+                   channel_dim: int) -> torch.Tensor:
+    """``y`` (B, ... first conv outputs of the patches ...) with the outputs outside the grid set to 0,
+    in place (see :func:`_edge_mask`), on the tiles ``rows`` (:func:`_face_rows`): only tiles at a
+    grid face have such outputs, and an MSRA hand sits inside its cube, so most batches list none
+    (masking every tile was a full read-modify-write of the largest intermediate for nothing)."""
+    if rows.numel():
+        mask = _edge_mask(idx[rows], tile, tiles, y.dtype).unsqueeze(channel_dim)
+        y[rows] = y[rows] * mask
+    return y
+
+
+def _classes(size: int, low: int, small: int) -> torch.Tensor:
+    """Index into a ``small``-sized background of each of ``size`` positions: the ``low`` positions at
+    either face keep their own index (face effects reach them), every other one the first inner one."""
+    kind = torch.full((size,), low, dtype=torch.long)
+    kind[:low] = torch.arange(low)
+    kind[size - low:] = torch.arange(small - low, small)
+    return kind
+
+
+def _by_class(values: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
+    """``(C, s, s, s)`` values per face class -> ``(C, S, S, S)``: position ``(z, y, x)`` takes class
+    ``(kind[z], kind[y], kind[x])`` (see :func:`_classes`)."""
+    return values[:, kind][:, :, kind][:, :, :, kind]
+
+
+class GatherStem(nn.Module):
+    """The first block on gathered tiles: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
+
+    Args:
+        conv1, conv2: the folded 3x3x3 convolutions (padding 1, with bias); copied.
+        grid: the input side G (a multiple of 8).
+        tile: pooled voxels per tile side (1, 2 or 4; must divide G/2). Larger tiles gather fewer,
+            larger patches (less overlap between patches, more empty voxels computed).
+        first: how conv1 (one input channel) runs on the patches: ``"conv"`` (``F.conv3d``) or
+            ``"matmul"`` (an ``addmm`` over the unfolded 3x3x3 neighbourhoods).
+
+    The output is in the convs' dtype, ``channels_last_3d`` memory order.
+    """
+
+    FIRST = ("conv", "matmul")
+    #: Reads uint8 or float32 occupancy as it is (FastV2CNet skips its floating-point check).
+    reads_occupancy = True
+
+    @classmethod
+    def from_block(cls, block: nn.Module, grid: int, tile: int = 2, first: str = "conv") -> "GatherStem":
+        """The stem of a folded first block (``conv1``, ``conv2`` children; see
+        :func:`fastv2c.nn.folding.fold_batchnorm`), checked to be FastV2CNet's."""
+        c1, c2 = getattr(block, "conv1", None), getattr(block, "conv2", None)
+        bns = [m for m in block.modules() if isinstance(m, nn.BatchNorm3d)]
+        if not (isinstance(c1, nn.Conv3d) and isinstance(c2, nn.Conv3d)) or bns:
+            raise ValueError("GatherStem needs FastV2CNet's first block with BatchNorm folded "
+                             "(fastv2c.nn.folding.fold_batchnorm)")
+        if (c1.in_channels, c1.out_channels, c2.in_channels, c2.out_channels) != (1, 16, 16, 16) or \
+                any(c.kernel_size != (3, 3, 3) or c.padding != (1, 1, 1) or c.bias is None for c in (c1, c2)):
+            raise ValueError("GatherStem supports FastV2CNet's 1 -> 16 -> 16 block of 3x3x3 convs with padding 1 and bias")
+        return cls(c1, c2, grid, tile=tile, first=first)
+
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, tile: int = 2, first: str = "conv"):
+        super().__init__()
+        grid, tile = int(grid), int(tile)
+        if first not in self.FIRST:
+            raise ValueError(f"first must be one of {self.FIRST}, got {first!r}")
+        self.first = first
+        if grid < 8 or grid % 8:
+            raise ValueError(f"grid must be a positive multiple of 8, got {grid}")
+        if tile < 1 or (grid // 2) % tile:
+            raise ValueError(f"tile must be a positive divisor of grid / 2 = {grid // 2}, got {tile}")
+        self.grid, self.tile = grid, tile
+        self.conv1, self.conv2 = copy.deepcopy(conv1), copy.deepcopy(conv2)
+        for p in self.parameters():
+            p.requires_grad_(False)
+        self.register_buffer("background", self._background(), persistent=False)
+
+    @torch.no_grad()
+    def _background(self) -> torch.Tensor:
+        """``(1, G/2, G/2, G/2, 16)`` float64: the block's output on an empty grid (5-D, so that
+        ``Module.to(memory_format=...)`` accepts it; only its values are used).
+
+        Along each axis a pooled voxel is one of three kinds (its pair touches the low face, the
+        high face, or neither), so the dense block on an empty 6^3 grid (pooled 3^3: low, inside,
+        high) holds every value; each axis index is then mapped to its kind.
+        """
+        c1, c2 = copy.deepcopy(self.conv1).double().cpu(), copy.deepcopy(self.conv2).double().cpu()
+        small = F.max_pool3d(torch.relu(c2(torch.relu(c1(torch.zeros(1, 1, 6, 6, 6, dtype=torch.float64))))), 2)
+        kind = _classes(self.grid // 2, 1, 3)
+        full = _by_class(small[0], kind)  # (16, h, h, h)
+        return full.permute(1, 2, 3, 0).unsqueeze(0).contiguous()
+
+    def near(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, 1, G/2, G/2, G/2)`` float: 1 at pooled outputs with an occupied voxel within reach
+        (everywhere else the output is the background); see :func:`_near_occupied`."""
+        return _near_occupied(x)
+
+    def listed_tiles(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, 4)`` int64 ``(n, tz, ty, tx)`` of the tiles with an occupied voxel within reach."""
+        return _tiles_of(self.near(self._frames(x)), self.tile)
+
+    def _frames(self, x: torch.Tensor) -> torch.Tensor:
+        g = self.grid
+        if x.dim() == 5 and x.shape[1] == 1:
+            x = x[:, 0]
+        if x.dim() != 4 or tuple(x.shape[1:]) != (g, g, g):
+            raise ValueError(f"x must have shape (N, 1, {g}, {g}, {g}) or (N, {g}, {g}, {g}), got {tuple(x.shape)}")
+        return x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out, _ = self.forward_with_near(x)
+        return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
+
+    @torch.compiler.disable  # a data-dependent tile count: tracing it would recompile for every count
+    def forward_with_near(self, x: torch.Tensor, halo: int = 0):
+        """``(output, near)``: the output ``(N, h + 2 halo, ..., 16)`` (channels last, zero in the
+        ``halo`` positions around the grid, so a next gather needs no padded copy) and :meth:`near`."""
+        x = self._frames(x)
+        h, n = self.grid // 2, x.shape[0]
+        s = h + 2 * halo
+        out = torch.empty((n, s, s, s, 16), dtype=self.conv1.weight.dtype, device=x.device)  # always a fresh tensor
+        if halo:
+            for a in (1, 2, 3):
+                out.narrow(a, 0, halo).zero_()
+                out.narrow(a, s - halo, halo).zero_()
+        inner = out[:, halo:s - halo, halo:s - halo, halo:s - halo] if halo else out
+        inner.copy_(self.background.expand(n, h, h, h, 16))
+        near = self.near(x)
+        idx = _tiles_of(near, self.tile)
+        if idx.shape[0]:
+            rows = _face_rows(idx, self.grid // (2 * self.tile))
+            _scatter(out, idx, self._tiles(x, idx, rows), self.tile, offset=halo)
+        return out, near
+
+    def _tiles(self, x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        t = self.tile
+        patches = _input_patches(x, idx, t)  # (B, 2t+4, 2t+4, 2t+4)
+        c1, c2 = self.conv1, self.conv2
+        p1 = 2 * t + 2
+        if self.first == "matmul":
+            # One input channel is a poor shape for conv kernels; as a matmul over the patches' 3x3x3
+            # neighbourhoods conv1 writes its output channels-last, the layout conv2 wants.
+            cols = patches.to(c1.weight.dtype).unfold(1, 3, 1).unfold(2, 3, 1).unfold(3, 3, 1)  # (B, p1^3, 3, 3, 3)
+            y1 = torch.addmm(c1.bias, cols.reshape(-1, 27), c1.weight.reshape(16, 27).t()).view(-1, p1, p1, p1, 16)
+        else:
+            y1 = F.conv3d(patches.unsqueeze(1).to(c1.weight.dtype), c1.weight, c1.bias).permute(0, 2, 3, 4, 1)
+        y1 = _zero_outside_(y1.relu_(), idx, rows, t, self.grid // (2 * t), -1)  # (B, p1, p1, p1, 16); fresh, so in place
+        y2 = F.conv3d(y1.permute(0, 4, 1, 2, 3), c2.weight, c2.bias).relu_()  # (B, 16, 2t, 2t, 2t)
+        return F.max_pool3d(y2, 2)
+
+
+# ---------------------------------------------------------------- training: BatchNorm with batch statistics
+# FastV2CNet's first block with BatchNorm in training mode, computed only on the tiles near the hand.
+#
+# The inference stems (:mod:`fastv2c.nn.gather`) fold BatchNorm into fixed constants. In training,
+# BatchNorm normalises with the batch's own statistics over all ``N * G^3`` positions, most of them
+# empty. Away from the hand every value is still a constant of the layers (conv1's output is its
+# bias; conv2's depends only on which grid faces a voxel touches), so :func:`gather_first_block`
+#
+# 1. gathers the input patches of the tiles near the hand and runs conv1 on them without padding;
+# 2. takes BatchNorm 1's mean and variance from the tiles' own positions plus the empty positions'
+#    known value, counted (the conv biases, which cancel in a batch-statistics BatchNorm, are left
+#    out, so that value is 0; the variance is summed around the mean, a second pass);
+# 3. runs conv2 on the normalised patches (zero outside the grid, where the dense conv pads), and
+#    the empty positions' conv2 output for each of the 27 face classes from a 3^3 grid;
+# 4. takes BatchNorm 2's statistics the same way (tile positions plus class values times the
+#    number of empty positions of each class), normalises, ReLU, max-pools;
+# 5. writes the tiles over the pooled background of each face class.
+#
+# Every step is a torch op, so autograd gives the weight and BatchNorm gradients of the dense
+# layers; the running statistics are updated as ``nn.BatchNorm3d`` does. In eval mode the running
+# statistics are used instead. The result equals the dense block up to rounding (tests check the
+# output, the running statistics and every gradient in float64).
+
+
+def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
+    """``(3, 3, 3)`` float: how many core positions of the tiles ``idx`` fall in each face class
+    (per axis: the low face, inside, the high face)."""
+    per_axis = []
+    for a in (1, 2, 3):
+        low = (idx[:, a] == 0).double()
+        high = (idx[:, a] == tiles - 1).double()
+        per_axis.append(torch.stack([low, 2 * tile - low - high, high], dim=1))  # (B, 3)
+    cz, cy, cx = per_axis
+    return (cz[:, :, None, None] * cy[:, None, :, None] * cx[:, None, None, :]).sum(0)
+
+
+def _class_counts(grid: int) -> torch.Tensor:
+    """``(3, 3, 3)``: positions of one ``grid^3`` frame in each face class."""
+    axis = torch.tensor([1.0, grid - 2.0, 1.0], dtype=torch.float64)
+    return axis[:, None, None] * axis[None, :, None] * axis[None, None, :]
+
+
+def _affine(bn: nn.BatchNorm3d, mean: torch.Tensor, var: torch.Tensor):
+    """Per-channel ``(scale, shift)`` with ``bn(z) = z * scale + shift`` for the given statistics."""
+    inv = torch.rsqrt(var + bn.eps)
+    scale = inv * bn.weight.to(inv.dtype) if bn.weight is not None else inv
+    shift = -mean * scale + (bn.bias.to(inv.dtype) if bn.bias is not None else 0.0)
+    return scale, shift
+
+
+def _update_running(bn: nn.BatchNorm3d, mean: torch.Tensor, var: torch.Tensor, count: float) -> None:
+    """The running statistics' update of nn.BatchNorm3d in training (unbiased variance, momentum)."""
+    if not (bn.training and bn.track_running_stats):
+        return
+    with torch.no_grad():
+        bn.num_batches_tracked += 1
+        momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+        bn.running_mean.mul_(1 - momentum).add_(momentum * mean.detach().to(bn.running_mean.dtype))
+        unbiased = var.detach() * (count / max(count - 1.0, 1.0))
+        bn.running_var.mul_(1 - momentum).add_(momentum * unbiased.to(bn.running_var.dtype))
+
+
+def _refined_mean(core: torch.Tensor, mean: torch.Tensor, empty, bg, count: float) -> torch.Tensor:
+    """A second pass on a batch mean: ``mean + sum(value - mean) / count`` over the tiles' values
+    and the empty positions (value 0 with ``bg`` None, else ``bg`` (C, 3, 3, 3) times the ``empty``
+    counts), so its error is set by the spread of the values, not by their size."""
+    resid = (core - _channels(mean)).sum(dim=(0, 2, 3, 4))
+    if bg is None:
+        resid = resid - empty * mean
+    else:
+        resid = resid + ((bg - mean.view(-1, 1, 1, 1)) * empty).sum(dim=(1, 2, 3))
+    return mean + resid / count
+
+
+def _channels(t: torch.Tensor) -> torch.Tensor:
+    """Per-channel view for broadcasting over ``(B, C, D, H, W)``."""
+    return t.view(1, -1, 1, 1, 1)
+
+
+# Not traced by torch.compile (the model around it still is): its tile count is data-dependent and
+# steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
+@torch.compiler.disable
+def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
+                       bn2: nn.BatchNorm3d, tile: int = 2) -> torch.Tensor:
+    """``conv1-BN-ReLU-conv2-BN-ReLU-maxpool 2`` of FastV2CNet on ``x`` ``(N, 1, G, G, G)``, computed
+    on the tiles near occupied voxels; BatchNorm as its ``training`` flag says. Returns
+    ``(N, 16, G/2, G/2, G/2)`` in the convs' compute dtype (channels_last_3d strides).
+
+    Gradients reach every parameter (the conv biases' are exactly 0 where BatchNorm uses batch
+    statistics, which cancel them); gradients with respect to ``x`` are not computed.
+    """
+    if x.dim() != 5 or x.shape[1] != 1 or not (x.shape[2] == x.shape[3] == x.shape[4]):
+        raise ValueError(f"x must have shape (N, 1, G, G, G), got {tuple(x.shape)}")
+    if x.requires_grad:
+        raise ValueError("gather_first_block computes no gradient with respect to x (it reads only the tiles "
+                         "near occupied voxels); pass an input that does not require grad")
+    n, g = x.shape[0], x.shape[2]
+    h = g // 2
+    if g % 2 or h % tile:
+        raise ValueError(f"tile must divide G / 2 = {h}, got {tile}")
+    dev = x.device
+    xs = x[:, 0]
+    idx = _tiles_of(_near_occupied(xs), tile, bucket=False)  # each tile once: sums and the scatter
+    b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
+    # Only tiles at a grid face have conv1 outputs outside the grid to mask; a hand inside its cube
+    # lists none, so the mask pass is usually skipped (checked here, right after the tile list's sync).
+    at_face = _face_rows(idx, nt).numel() > 0
+    # The convs run on a bucketed batch (the first tile repeated) so cuDNN reuses its plans across
+    # steps; the repeats are dropped before any sum, so they get no gradient.
+    padded = _bucketed(idx)
+    patches = _input_patches(xs, padded, tile).unsqueeze(1)  # (B', 1, (2t+4)^3)
+    acc = torch.promote_types(conv1.weight.dtype, torch.float32)  # statistics in float32 at least
+    batch1 = bn1.training or bn1.running_mean is None
+    batch2 = bn2.training or bn2.running_mean is None
+    # With batch statistics a conv's bias cancels in its BatchNorm: leave it out (conv1's empty
+    # positions are then exactly 0, no rounding against the tiles) and add it to the running mean only.
+    z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, None if batch1 else conv1.bias)  # (B', 16, 2t+2, ...)
+    dtype = z1.dtype  # the compute dtype (bf16 under autocast): activations and the output keep it
+    e1 = torch.zeros(16, dtype=acc, device=dev) if batch1 else conv1.bias.to(acc)  # conv1 at empty positions
+    if batch1:  # every position is in one tile's core; the cores of unlisted tiles are all 0
+        core = z1[:b, :, 1:-1, 1:-1, 1:-1].to(acc)
+        empty1 = count - b * (2 * tile) ** 3
+        mean1 = _refined_mean(core, core.sum(dim=(0, 2, 3, 4)) / count, empty1, None, count)
+        var1 = (((core - _channels(mean1)) ** 2).sum(dim=(0, 2, 3, 4)) + empty1 * mean1 * mean1) / count
+        _update_running(bn1, mean1 + conv1.bias.to(acc), var1, count)
+    else:
+        mean1, var1 = bn1.running_mean.to(acc), bn1.running_var.to(acc)
+    scale1, shift1 = _affine(bn1, mean1, var1)
+    if batch1:
+        shift1 = shift1 + 0.0 * conv1.bias.to(acc)  # keeps the bias in the graph (DDP wants every gradient)
+    a1 = torch.relu(torch.addcmul(_channels(shift1).to(dtype), z1, _channels(scale1).to(dtype)))
+    if at_face:
+        a1 = a1 * _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
+    c1 = torch.relu(e1 * scale1 + shift1)  # (16,) a1 at empty positions
+    z2 = F.conv3d(a1.contiguous(memory_format=torch.channels_last_3d), conv2.weight,
+                  None if batch2 else conv2.bias)[:b]  # (b, 16, 2t, 2t, 2t): the tiles' cores
+    with torch.autocast(dev.type, enabled=False):  # the empty positions' values and counts in full precision
+        field = c1.view(1, -1, 1, 1, 1).expand(1, -1, 3, 3, 3)
+        bg2 = F.conv3d(field, conv2.weight.to(acc), None if batch2 else conv2.bias.to(acc), padding=1)[0]
+    empty = (_class_counts(g).to(dev) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
+    if batch2:
+        d2 = z2.to(acc)
+        mean2 = (d2.sum(dim=(0, 2, 3, 4)) + (bg2 * empty).sum(dim=(1, 2, 3))) / count
+        mean2 = _refined_mean(d2, mean2, empty, bg2, count)
+        dev_bg = bg2 - mean2.view(-1, 1, 1, 1)
+        var2 = (((d2 - _channels(mean2)) ** 2).sum(dim=(0, 2, 3, 4)) + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
+        _update_running(bn2, mean2 + conv2.bias.to(acc), var2, count)
+    else:
+        mean2, var2 = bn2.running_mean.to(acc), bn2.running_var.to(acc)
+    scale2, shift2 = _affine(bn2, mean2, var2)
+    if batch2:
+        shift2 = shift2 + 0.0 * conv2.bias.to(acc)
+    tiles_out = F.max_pool3d(torch.relu(torch.addcmul(_channels(shift2).to(z2.dtype), z2, _channels(scale2).to(z2.dtype))), 2)
+    a2_bg = torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))  # (16, 3, 3, 3) by voxel class
+    # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
+    six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)
+    pooled = F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
+    kind = _classes(h, 1, 3).to(dev)
+    background = _by_class(pooled, kind).permute(1, 2, 3, 0)  # (h, h, h, 16)
+    out = background.unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
+    if b:
+        _scatter(out, idx, tiles_out, tile)  # in place on the clone: autograd sees through it
+    return out.permute(0, 4, 1, 2, 3)
+
+
+class GatherFirstBlock(nn.Sequential):
+    """FastV2CNet's first block (``conv1 bn1 relu1 conv2 bn2 relu2 pool``, the same children and
+    state-dict keys as the dense one) whose forward is :func:`gather_first_block`: the same function,
+    computed on the tiles near occupied voxels, in training (batch statistics) and eval mode alike.
+
+    Args:
+        block: the dense first block (an ``nn.Sequential`` with those named children); its modules
+            are shared, not copied.
+        tile: pooled voxels per tile side; must divide G/2.
+    """
+
+    def __init__(self, block: nn.Sequential, tile: int = 2):
+        super().__init__(block._modules)
+        if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
+            raise ValueError(f"tile must be a positive integer, got {tile!r}")
+        self.tile = tile
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return gather_first_block(x, self.conv1, self.bn1, self.conv2, self.bn2, self.tile)

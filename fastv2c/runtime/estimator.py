@@ -1,0 +1,241 @@
+"""The library API: :class:`HandPoseEstimator`, 21 hand joints in millimetres from depth.
+
+The full pipeline of one frame::
+
+    full 320 x 240 image -> segment the hand (NOTES §3) -> crop + box
+    crop -> centre of mass -> [LocalizationNet] -> reference point
+    reference point + crop -> 88^3 occupancy (identity augmentation) -> FastV2CNet
+    normalised output -> world mm by the exact inverse transform (fastv2c.voxel.reference.target_to_joints)
+
+The reference point comes from the source the network was trained with (its config's
+``ref_source``): ``"com"`` (centre of mass), ``"loc-fold{k}"`` (LocalizationNet, whose weights
+must be found), or user centres passed as ``refs=`` to :meth:`HandPoseEstimator.predict`.
+:attr:`HandPoseEstimator.ref_source` always says which one is used.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fastv2c import checks as check
+from fastv2c.runtime import pipeline
+from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
+from fastv2c.voxel import default_backend
+from fastv2c.spec import Intrinsics, VoxelGrid
+
+
+def _voxelize(depth, boxes, offsets, refs, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device,
+              backend: str) -> torch.Tensor:
+    """Identity-augmentation occupancy ``(B, 1, G, G, G)`` float32 on ``device``."""
+    from fastv2c.voxel import voxelize_depth
+
+    if backend == "warp":
+        d = torch.as_tensor(np.asarray(depth, dtype=np.float32), device=device)
+        return voxelize_depth(d, boxes, offsets, refs, None, grid=grid, intrinsics=intrinsics,
+                              dtype=torch.float32, backend="warp")
+    out = voxelize_depth(depth, boxes, offsets, refs, None, grid=grid, intrinsics=intrinsics,
+                         dtype=np.float32, backend=backend)
+    return torch.from_numpy(out).to(device, non_blocking=True)
+
+
+@torch.no_grad()
+def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: VoxelGrid, intrinsics: Intrinsics,
+                  device="cpu", backend: str | None = None, batch_size: int = 32, progress: bool = False,
+                  predictor=None) -> np.ndarray:
+    """Joints ``(N, J, 3)`` float64 mm of a ragged batch of crops, every frame (the last partial batch too).
+
+    Args:
+        model: FastV2CNet (put in eval mode here).
+        depth, boxes, offsets: the crops, as for :func:`fastv2c.voxel.voxelize_depth`.
+        refs: ``(N, 3)`` reference points (mm) the network's cube is centred on.
+        backend: voxelizer (``"cpp"``, ``"numpy"``, ``"warp"``); default ``"warp"`` on CUDA, else
+            :func:`default_backend`.
+        predictor: a :class:`~fastv2c.runtime.predictor.FastPredictor` of ``model`` to run instead of the model
+            itself, e.g. ``FastPredictor.fastest(model, device)`` (bf16: joints move by a fraction of a
+            mm); callers that predict in chunks build and warm it once. Default: the model in float32.
+    """
+    from tqdm.auto import tqdm
+
+    device = torch.device(device)
+    if backend is None:
+        backend = default_backend(device)
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    depth = check.check_depth("depth", depth)
+    boxes = check.check_boxes(boxes, None, intrinsics)
+    offsets = check.check_offsets(offsets, boxes, depth.size)
+    n = boxes.shape[0]
+    refs = check.check_refs(refs, n)
+    model = model.eval().to(device)
+    forward = model if predictor is None else predictor
+    out = np.empty((n, int(getattr(model, "joints", 21)), 3), dtype=np.float64)
+    for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", disable=not progress, dynamic_ncols=True):
+        e = min(s + batch_size, n)
+        lo, hi = int(offsets[s]), int(offsets[e])
+        x = _voxelize(depth[lo:hi], boxes[s:e], offsets[s:e + 1] - lo, refs[s:e], grid, intrinsics, device, backend)
+        y = forward(x).double().cpu().numpy()
+        out[s:e] = pipeline.to_millimetres(y, refs[s:e], grid)
+    return out
+
+
+class HandPoseEstimator:
+    """21 hand joints (mm, camera coordinates) from depth images with a trained FastV2CNet.
+
+    Build with :meth:`from_checkpoint`. :meth:`predict` accepts one full ``(H, W)`` image, an
+    ``(N, H, W)`` batch of full images, an MSRA crop with its ``box``, or a list of crops with
+    ``(N, 4)`` boxes; it returns ``(N, 21, 3)`` float32 mm (N = 1 for a single frame).
+    """
+
+    def __init__(self, model: torch.nn.Module, config: dict, *, device=None, localizer=None,
+                 backend: str | None = None, batch_size: int = 32, fast: bool = False):
+        self.device = torch.device(device if device is not None else ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.model = model.eval().to(self.device)
+        # fast: the network through FastPredictor.fastest (bf16 where it pays; a fraction of a mm),
+        # built on the first predict and kept.
+        self.fast = bool(fast)
+        self._predictor = None
+        self.config = dict(config)
+        self.grid = grid_from_config(config)
+        self.intrinsics = intrinsics_from_config(config)
+        self.localizer = localizer.eval().to(self.device) if localizer is not None else None
+        self.backend = backend or default_backend(self.device)
+        self.batch_size = batch_size
+        trained = str(config.get("ref_source", "com"))
+        self.ref_source = trained if (trained == "com" or self.localizer is not None) else "com"
+        if trained.startswith("loc-") and self.localizer is None:
+            warnings.warn(f"the network was trained with reference points {trained!r} (LocalizationNet) but no "
+                          "localizer was given: using the centre of mass, which may cost accuracy", stacklevel=2)
+
+    @classmethod
+    def from_checkpoint(cls, path, device=None, *, localizer="auto", backend: str | None = None,
+                        batch_size: int = 32, fast: bool = False) -> "HandPoseEstimator":
+        """Load a trained network (``.pt`` or ``.safetensors``; see :func:`fastv2c.nn.weights.load_model`).
+
+        ``fast``: run the network through :meth:`fastv2c.runtime.predictor.FastPredictor.fastest` without
+        torch.compile (bf16 on CUDA and on CPUs with bf16 instructions, the gather stem; joints move
+        by a fraction of a mm). For large batches on a GPU, ``FastPredictor.fastest`` itself compiles.
+
+        ``localizer``: a LocalizationNet weights file, ``None`` (centre of mass), or ``"auto"``: when
+        the network was trained with ``"loc-fold{k}"`` refs, look for ``loc-fold{k}.safetensors`` at the
+        config's ``localizer`` path, beside the checkpoint, or in the training store's folder.
+        """
+        model, config, loc = pipeline.load_trained(path, localizer)
+        return cls(model, config, device=device, localizer=loc, backend=backend, batch_size=batch_size, fast=fast)
+
+    # ---- input forms -> a ragged batch of crops ----
+
+    def _full_images(self, images: np.ndarray):
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if images.shape[1:] != (h, w):
+            raise ValueError(f"depth must be a full {h} x {w} image (or (N, {h}, {w})), or a crop with box=, "
+                             f"got shape {images.shape[1:] if images.shape[0] > 1 else images.shape[1:]}")
+        for i in range(images.shape[0]):
+            self._check_frame(f"depth[{i}]" if images.shape[0] > 1 else "depth", images[i])
+        return pipeline.segment(images, self.grid.cube_mm)
+
+    @staticmethod
+    def _check_frame(name: str, frame: np.ndarray) -> None:
+        if frame.size == 0:
+            raise ValueError(f"{name} is empty (shape {frame.shape})")
+        if frame.dtype == np.float32 and not np.all(np.isfinite(frame)):
+            raise ValueError(f"{name} must be finite; it holds NaN or inf")
+        if frame.dtype == np.float32 and np.any(frame < 0):
+            raise ValueError(f"{name} must hold non-negative depths in mm (0 = no data)")
+        if not np.any(frame > 0):
+            raise ValueError(f"{name} has no valid depth: every pixel is 0")
+
+    def _crops(self, crops, boxes):
+        boxes = check.as_array("box", boxes, dtype=np.int64)
+        single = boxes.ndim == 1
+        if single:
+            if boxes.shape != (4,):
+                raise ValueError(f"box must be (left, top, right, bottom), got shape {boxes.shape}")
+            boxes, crops = boxes[None], [crops]
+        boxes = check.check_boxes(boxes, None, self.intrinsics)
+        if len(crops) != boxes.shape[0]:
+            raise ValueError(f"got {len(crops)} crops but {boxes.shape[0]} boxes")
+        flat = []
+        for i, (crop, box) in enumerate(zip(crops, boxes)):
+            name = "depth" if single else f"depth[{i}]"
+            c = check.check_depth(name, crop)
+            want = (int(box[3] - box[1]), int(box[2] - box[0]))
+            if c.shape != want:
+                raise ValueError(f"{name} must have shape {want} for box {tuple(int(x) for x in box)}, got {c.shape}")
+            self._check_frame(name, c)
+            flat.append(c.reshape(-1).astype(np.float32))
+        offsets = np.zeros(len(flat) + 1, np.int64)
+        offsets[1:] = np.cumsum([f.size for f in flat])
+        return np.concatenate(flat), boxes, offsets
+
+    def to_crops(self, depth, box=None):
+        """Any accepted input form -> ``(depth (P,), boxes (N, 4), offsets (N + 1,))`` segmented crops."""
+        if box is not None:
+            return self._crops(depth, box)
+        if isinstance(depth, (list, tuple)):
+            depth = [check.check_depth(f"depth[{i}]", d) for i, d in enumerate(depth)]
+            if not depth:
+                raise ValueError("depth is an empty list of frames")
+            depth = np.stack(depth) if all(d.shape == depth[0].shape for d in depth) else depth
+            if isinstance(depth, list):
+                raise ValueError("frames of different sizes need their boxes: pass box= (N, 4)")
+        images = check.check_depth("depth", depth)
+        if images.ndim == 2:
+            images = images[None]
+        if images.ndim != 3:
+            raise ValueError(f"depth must be (H, W) or (N, H, W), got shape {images.shape}")
+        if images.shape[0] == 0:
+            raise ValueError("depth holds no frames (N = 0)")
+        return self._full_images(np.ascontiguousarray(images))
+
+    def reference_points(self, depth, boxes, offsets) -> np.ndarray:
+        """Reference points ``(N, 3)`` mm: centre of mass, refined by LocalizationNet when present."""
+        com = pipeline.centre_of_mass(depth, boxes, offsets, self.intrinsics, self.grid.cube_mm)
+        return pipeline.localize(self.localizer, depth, boxes, offsets, com, self.intrinsics, self.grid.cube_mm,
+                                 self.device)
+
+    def predict(self, depth, box=None, *, refs=None) -> np.ndarray:
+        """Joints ``(N, 21, 3)`` float32 mm.
+
+        Args:
+            depth: a full ``(H, W)`` image or ``(N, H, W)`` batch (segmented here), or, with ``box``,
+                an MSRA crop ``(bottom - top, right - left)`` / a list of crops. float32 or uint16 mm,
+                0 = no data; NaN, negative and all-zero frames are errors.
+            box: ``(4,)`` or ``(N, 4)`` ``(left, top, right, bottom)`` of the crop(s), half-open.
+            refs: optional ``(N, 3)`` user reference points (mm, e.g. from center files) instead of
+                the centre of mass / LocalizationNet.
+        """
+        flat, boxes, offsets = self.to_crops(depth, box)
+        if refs is None:
+            refs = self.reference_points(flat, boxes, offsets)
+        else:
+            refs = check.check_refs(np.asarray(refs, dtype=np.float64).reshape(-1, 3), boxes.shape[0])
+        if self.fast and self._predictor is None:
+            from fastv2c.runtime.predictor import FastPredictor
+            # no torch.compile: a one-off call on a few frames would wait ~8 s for it
+            self._predictor = FastPredictor.fastest(self.model, self.device, compile=False)
+        joints = predict_crops(self.model, flat, boxes, offsets, refs, grid=self.grid, intrinsics=self.intrinsics,
+                               device=self.device, backend=self.backend, batch_size=self.batch_size,
+                               predictor=self._predictor)
+        return joints.astype(np.float32)
+
+    def predict_file(self, bin_path) -> np.ndarray:
+        """Joints ``(1, 21, 3)`` float32 mm of one MSRA ``*_depth.bin`` file."""
+        crop, box, _ = self.read_file(bin_path)
+        return self.predict(crop, box)
+
+    def read_file(self, bin_path):
+        """``(crop, box, (width, height))`` of an MSRA ``*_depth.bin``, checked against this camera."""
+        from fastv2c.data.msra_format import read_depth_bin
+
+        path = Path(bin_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"depth file not found: {path}")
+        crop, box, (w, h) = read_depth_bin(path)
+        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
+            raise ValueError(f"{path}: image size {w} x {h} differs from the model's camera "
+                             f"{self.intrinsics.width} x {self.intrinsics.height}")
+        return crop, box, (w, h)

@@ -1,0 +1,91 @@
+"""The pipeline of one or many frames as plain functions, in the order they run::
+
+    segment -> centre_of_mass -> localize -> voxelize (fastv2c.voxel) -> network -> to_millimetres
+
+:class:`fastv2c.runtime.estimator.HandPoseEstimator` (batches) and
+:class:`fastv2c.runtime.realtime.RealtimeEstimator` (one frame, CUDA graphs) both call these, so each
+step has one implementation. :func:`load_trained` reads a network, its config and its
+LocalizationNet the same way for both.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from fastv2c.spec import Intrinsics, VoxelGrid
+from fastv2c.voxel import default_backend, reference_points, segment_hands
+from fastv2c.voxel.reference import target_to_joints
+
+
+def grid_from_config(config: dict) -> VoxelGrid:
+    """The :class:`VoxelGrid` a checkpoint was trained with."""
+    return VoxelGrid(cube_mm=float(config["cube_mm"]), grid=int(config["grid"]), margin=int(config["margin"]))
+
+
+def intrinsics_from_config(config: dict) -> Intrinsics:
+    """The camera a checkpoint was trained with (MSRA's when the config has none)."""
+    cam = config.get("intrinsics")
+    return Intrinsics(**cam) if isinstance(cam, dict) else Intrinsics()
+
+
+def cpu_backend() -> str:
+    """The host back end of segmentation and centre of mass: the C++ core when built, else NumPy."""
+    return default_backend()
+
+
+def segment(images: np.ndarray, cube_mm: float, *, threads: int | None = None):
+    """Full ``(N, H, W)`` depth images -> the segmented hands as a ragged batch ``(depth, boxes, offsets)``
+    (NOTES §3; :func:`fastv2c.voxel.segment_hands`)."""
+    return segment_hands(images, cube_mm=cube_mm, backend=cpu_backend(), threads=threads)
+
+
+def centre_of_mass(depth, boxes, offsets, intrinsics: Intrinsics, cube_mm: float, *,
+                   threads: int | None = None) -> np.ndarray:
+    """``(N, 3)`` float64 mm: each crop's centre of mass refined in the cube (NOTES §3)."""
+    return reference_points(depth, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=cpu_backend(),
+                            threads=threads)
+
+
+def localize(localizer, depth, boxes, offsets, com: np.ndarray, intrinsics: Intrinsics, cube_mm: float,
+             device) -> np.ndarray:
+    """The reference points ``(N, 3)`` float64 mm: ``com`` moved by LocalizationNet, or ``com`` itself
+    when ``localizer`` is ``None``."""
+    if localizer is None:
+        return com
+    from fastv2c.nn.localization import refine_refs
+    return refine_refs(localizer, depth, boxes, offsets, com, cube_mm=cube_mm, intrinsics=intrinsics, device=device)
+
+
+def to_millimetres(y: np.ndarray, refs: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """The network's normalised ``(N, J, 3)`` output -> joints in mm, float64 (the exact inverse map)."""
+    return target_to_joints(y, refs, None, grid=grid)
+
+
+def find_localizer(checkpoint, config: dict) -> Path | None:
+    """Where the LocalizationNet of a network trained with ``loc-fold{k}`` refs lies: the config's
+    ``localizer`` path, beside the checkpoint, or in the training store's folder (``None``: not found)."""
+    source = str(config.get("ref_source", "com"))
+    if not source.startswith("loc-"):
+        return None
+    candidates = [Path(p) for p in [config.get("localizer")] if p] + [Path(checkpoint).parent / f"{source}.safetensors"]
+    if config.get("store"):
+        candidates.append(Path(config["store"]) / f"{source}.safetensors")
+    return next((p for p in candidates if p.is_file()), None)
+
+
+def load_trained(path, localizer="auto"):
+    """``(model, config, localizer)`` of a trained network on the CPU.
+
+    ``localizer``: a LocalizationNet weights file, ``None`` (centre of mass), or ``"auto"``
+    (:func:`find_localizer`; ``None`` when not found).
+    """
+    from fastv2c.nn.localization import load_localizer
+    from fastv2c.nn.weights import load_model
+
+    model, config = load_model(path, device="cpu")
+    if localizer == "auto":
+        localizer = find_localizer(path, config)
+    loc = load_localizer(localizer)[0] if localizer is not None else None
+    return model, config, loc

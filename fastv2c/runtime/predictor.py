@@ -1,0 +1,170 @@
+"""The fast inference path of FastV2CNet: BatchNorm folded into the convs, bf16, channels_last_3d,
+``torch.compile`` and CUDA graphs, each optional so the benchmarks can measure every step.
+
+None of these change what the network computes beyond rounding: ``tests/test_inference.py``
+checks the fast path against the eager fp32 model in mm.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+
+import torch
+from torch import nn
+
+from fastv2c.nn.folding import fold_batchnorm
+from fastv2c.nn.gather import GatherStem
+
+
+@contextlib.contextmanager
+def cudnn_autotune(enabled: bool = True):
+    """Within the block, cuDNN times its algorithms per conv shape (``cudnn.benchmark``); other flags kept."""
+    if not enabled:
+        yield
+        return
+    cudnn = torch.backends.cudnn
+    with cudnn.flags(enabled=cudnn.enabled, benchmark=True, deterministic=cudnn.deterministic,
+                     allow_tf32=cudnn.allow_tf32):
+        yield
+
+
+def has_triton() -> bool:
+    """Whether torch.compile can generate GPU kernels here (inductor needs Triton); without it
+    :meth:`FastPredictor.fastest` stays eager instead of failing on its first call."""
+    try:
+        from torch.utils._triton import has_triton
+        return bool(has_triton())
+    except Exception:  # a private probe: any failure means no
+        return False
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU runs bf16 convolutions natively (AVX512-BF16 or AMX); without them bf16 is
+    emulated and slower than float32."""
+    try:
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:  # private probes; a torch without them gets float32
+        return False
+
+
+class FastPredictor:
+    """Wraps a trained FastV2CNet for fast batched inference.
+
+    Args:
+        model: a FastV2CNet (any mode; a folded copy is made, the original is untouched).
+        device: where to run.
+        dtype: ``torch.float32`` or ``torch.bfloat16`` (weights and activations).
+        channels_last: use ``torch.channels_last_3d`` memory format.
+        fold_bn: fold BatchNorm into the convolutions.
+        compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"`` (with
+            the gather stem, the layers after it are compiled: the stem is not traced).
+        cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
+        gather_stem: run the first block (the G^3 layers) only on the tiles near the hand
+            (:class:`fastv2c.nn.gather.GatherStem`); needs ``fold_bn``; not with ``cuda_graph`` (it
+            lists the tiles with a host synchronisation).
+        tile, first: the gather stem's tile side and conv1 form (``"conv"`` or ``"matmul"``).
+        cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
+            (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed,
+            and the gather stem rounds its conv batch sizes to a few buckets).
+
+    ``predictor(x)`` takes ``(N, 1, G, G, G)`` occupancy on ``device`` (any float/uint8 dtype)
+    and returns float32 ``(N, F, 3)`` normalised coordinates.
+    """
+
+    def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
+                 fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
+                 cudnn_benchmark: bool = False, gather_stem: bool = False, tile: int = 2, first: str = "conv"):
+        if dtype not in (torch.float32, torch.bfloat16):
+            raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
+        self.device = torch.device(device)
+        if cuda_graph and self.device.type != "cuda":
+            raise ValueError("cuda_graph=True needs a CUDA device")
+        if gather_stem and cuda_graph:
+            raise ValueError("gather_stem=True cannot be captured in a CUDA graph (it lists the tiles near "
+                             "the hand with a host synchronisation)")
+        if gather_stem and not fold_bn:
+            raise ValueError("gather_stem=True needs fold_bn=True (the stem takes folded convolutions)")
+        net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
+        self.grid = getattr(model, "grid", None)
+        self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
+        self.gather_stem = bool(gather_stem)
+        if self.gather_stem:
+            net.stem = GatherStem.from_block(net.stem, net.grid, tile=tile, first=first)
+        self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
+        self.dtype = dtype
+        # The gather stem is not traced (torch.compiler.disable): compiling the net compiles what follows it.
+        self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
+        self.cuda_graph = cuda_graph
+        self.cudnn_benchmark = bool(cudnn_benchmark)
+        self._graphs: dict[tuple, tuple] = {}
+
+    @classmethod
+    def fastest(cls, model: nn.Module, device="cuda", compile: bool = True) -> "FastPredictor":
+        """The fastest batch configuration measured for ``device``'s kind (figures: docs/benchmarks.md).
+
+        CUDA: folded BN, bf16, channels_last_3d, cuDNN autotuning, the gather stem with its first conv
+        as a matmul, and (``compile=True``, where Triton is installed) the layers after it under
+        ``torch.compile`` max-autotune, which compiles on the first call (and once more, a
+        dynamic-shape graph, on the first call of a second batch size). At batch 1 use
+        :class:`fastv2c.runtime.realtime.RealtimeEstimator` instead (the gather stem synchronises
+        with the host).
+
+        CPU: channels_last_3d and the gather stem, eager (``compile`` is ignored); bf16 where the CPU
+        has bf16 instructions (AVX512-BF16 or AMX), else float32.
+
+        Results differ from eager float32 by bf16 rounding (a fraction of a mm; ``tests/test_inference.py``).
+        """
+        device = torch.device(device)
+        if device.type == "cuda":
+            return cls(model, device=device, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                       gather_stem=True, first="matmul",
+                       compile_mode="max-autotune" if compile and has_triton() else None)
+        dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
+        return cls(model, device=device, dtype=dtype, channels_last=True, gather_stem=True)
+
+    def _prepare(self, x: torch.Tensor) -> torch.Tensor:
+        if self.gather_stem:  # the stem reads uint8 or float32 occupancy as it is
+            x = x.to(self.device, non_blocking=True)
+            return (x if x.dtype in (torch.uint8, torch.float32) else x.float()).contiguous()
+        return x.to(self.device, dtype=self.dtype, non_blocking=True).contiguous(memory_format=self.memory_format)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        with cudnn_autotune(self.cudnn_benchmark):
+            return self._call(x)
+
+    @torch.inference_mode()
+    def _call(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.cuda_graph:
+            return self.forward(self._prepare(x)).float()
+        key = tuple(x.shape)
+        if key not in self._graphs:
+            self._graphs[key] = self._capture(x)
+        graph, static_in, static_out = self._graphs[key]
+        static_in.copy_(self._prepare(x))
+        graph.replay()
+        return static_out.float().clone()
+
+    def _capture(self, x: torch.Tensor):
+        static_in = self._prepare(x).clone()
+        stream = torch.cuda.Stream(self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(stream):
+            for _ in range(3):  # warm-up: cuDNN picks its algorithms outside the capture
+                self.forward(static_in)
+        torch.cuda.current_stream(self.device).wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=stream):  # the warm-up's stream: Warp has seen it already
+            static_out = self.forward(static_in)
+        return graph, static_in, static_out
+
+
+def flops_per_frame(model: nn.Module, grid: int | None = None) -> int:
+    """Forward FLOPs of one frame, counted by torch's FLOP counter on the CPU (2 per MAC)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    grid = grid or model.grid
+    net = copy.deepcopy(model).cpu().eval()
+    with FlopCounterMode(display=False) as counter, torch.no_grad():
+        net(torch.zeros(1, 1, grid, grid, grid))
+    return int(counter.get_total_flops())

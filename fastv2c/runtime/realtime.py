@@ -1,0 +1,330 @@
+"""Low-latency single-frame inference: :class:`RealtimeEstimator`, one full depth image -> 21 joints in mm.
+
+The same pipeline as :meth:`fastv2c.runtime.estimator.HandPoseEstimator.predict` (segmentation, centre of
+mass, optional LocalizationNet, identity-augmentation voxelization, FastV2CNet, exact inverse
+transform), laid out for one frame at a time with everything preallocated::
+
+    host   segment (C++ core, full image) -> centre of mass (C++) -> [LocalizationNet input crop]
+           -> one staging buffer (pinned on CUDA): com | boxes | offsets | loc crop | depth crop
+    upload one asynchronous copy of the used bytes of the staging buffer
+    device [LocalizationNet -> refs]  -> Warp voxelization into the (1, 1, G, G, G) input tensor
+           -> FastV2CNet (folded BN, bf16, channels_last_3d) -> (21, 3) output + refs, float64
+    host   one copy back, one sync -> exact inverse transform to mm (float64, the reference formula)
+
+On CUDA each device stage is captured once in a CUDA graph (shapes never change: the Warp kernel
+runs over the whole staging depth area, a dummy empty second frame owns the unused tail), so a
+frame costs one copy up, a few graph launches, one copy down and one synchronisation.
+On the CPU the same stages run eagerly (the C++ voxelizer by default, or ``voxelizer="warp"``,
+which runs the exact device code path on Warp's CPU device).
+
+Depth values (NaN, inf, negative, all zero) are checked by the native segmentation, which every
+frame passes through first, so the device stages need no value checks (and no syncs).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from fastv2c import checks as check
+from fastv2c.nn.localization import localization_crops
+from fastv2c.runtime import pipeline
+from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
+from fastv2c.runtime.predictor import cudnn_autotune
+from fastv2c.voxel import default_backend
+
+__all__ = ["RealtimeEstimator", "STAGES"]
+
+#: Stage names of :meth:`RealtimeEstimator.predict`'s ``timings`` (milliseconds each).
+STAGES = ("segment", "com", "upload", "localize", "voxelize", "network", "download", "inverse")
+
+_HEADER = 80  # bytes: com f64[3] @0 | boxes i32[2, 4] @32 | offsets i32[3] @64 | pad to 80
+
+
+class RealtimeEstimator:
+    """Joints of one full depth image at a time, with the fewest copies and synchronisations.
+
+    Args:
+        model: a trained :class:`~fastv2c.nn.model.FastV2CNet` (a folded copy is made; it is untouched).
+        config: its checkpoint config (grid, cube_mm, margin, intrinsics, ref_source, ...).
+        localizer: a :class:`~fastv2c.nn.localization.LocalizationNet` when the network was trained with
+            ``"loc-fold{k}"`` refs (run in float32), else ``None`` (centre of mass).
+        device: ``"cuda"`` (default) or ``"cpu"``.
+        dtype: network precision, ``torch.bfloat16`` or ``torch.float32``; ``None``: bf16 on CUDA,
+            float32 on the CPU.
+        cuda_graph: capture the device stages in CUDA graphs (CUDA only; ignored on the CPU). If the
+            capture fails the stages run eagerly, with a warning; :attr:`graphs` says which.
+        voxelizer: ``"warp"`` (required on CUDA) or ``"cpp"`` (default on the CPU when built).
+        channels_last: ``channels_last_3d`` activations; ``None``: on CUDA only.
+        threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
+
+    :meth:`predict` takes a ``(H, W)`` float32 or uint16 image in host memory (mm, 0 = no data) and
+    returns ``(21, 3)`` float32 joints in mm on the host, the same as
+    ``HandPoseEstimator.predict(image)[0]`` up to the rounding of ``dtype``.
+    """
+
+    def __init__(self, model: torch.nn.Module, config: dict, localizer=None, device="cuda", dtype=None,
+                 cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
+                 threads: int = 1):
+        from fastv2c.runtime.predictor import FastPredictor
+
+        self.device = torch.device(device)
+        if self.device.type not in ("cpu", "cuda"):
+            raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+        if self.device.type == "cuda":
+            if not torch.cuda.is_available():
+                raise ValueError("device='cuda' but torch sees no CUDA device; pass device='cpu'")
+            if self.device.index is None:
+                self.device = torch.device("cuda", torch.cuda.current_device())
+        on_cuda = self.device.type == "cuda"
+        self.config = dict(config)
+        self.grid = grid_from_config(config)
+        self.intrinsics = intrinsics_from_config(config)
+        self.dtype = dtype if dtype is not None else (torch.bfloat16 if on_cuda else torch.float32)
+        if voxelizer is None:
+            voxelizer = "warp" if (on_cuda or default_backend() != "cpp") else "cpp"
+        if voxelizer not in ("warp", "cpp"):
+            raise ValueError(f"voxelizer must be 'warp' or 'cpp', got {voxelizer!r}")
+        if voxelizer == "cpp" and on_cuda:
+            raise ValueError("voxelizer='cpp' runs on the host; on CUDA the grid is made on the device with 'warp'")
+        self.voxelizer = voxelizer
+        self.threads = check.check_threads(threads)
+        trained = str(config.get("ref_source", "com"))
+        if trained.startswith("loc-") and localizer is None:
+            warnings.warn(f"the network was trained with reference points {trained!r} (LocalizationNet) but no "
+                          "localizer was given: using the centre of mass, which may cost accuracy", stacklevel=2)
+        self.ref_source = trained if (trained == "com" or localizer is not None) else "com"
+        # A private copy: the CUDA graphs hold its weights' addresses, which must not move.
+        self.localizer = None if localizer is None else copy.deepcopy(localizer).eval().to(self.device, torch.float32)
+        self.crop = 0 if localizer is None else int(localizer.crop)
+        if channels_last is None:
+            channels_last = on_cuda
+        self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
+                                       fold_bn=True, cudnn_benchmark=on_cuda)
+        self.joints = int(getattr(model, "joints", 21))
+        self._allocate()
+        self.graphs = False
+        self._events = None
+        if on_cuda:
+            self._events = [torch.cuda.Event(enable_timing=True) for _ in range(6)]
+            self._warm_up()
+            if cuda_graph:
+                self._capture()
+
+    # ------------------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_checkpoint(cls, path, device="cuda", *, localizer="auto", **kwargs) -> "RealtimeEstimator":
+        """Load a trained network as :meth:`HandPoseEstimator.from_checkpoint` does (same localizer
+        search for ``localizer="auto"``); ``kwargs`` go to the constructor."""
+        model, config, loc = pipeline.load_trained(path, localizer)
+        return cls(model, config, localizer=loc, device=device, **kwargs)
+
+    def _allocate(self) -> None:
+        h, w, s, g = self.intrinsics.height, self.intrinsics.width, self.crop, self.grid.grid
+        self._depth_at = _HEADER + 4 * s * s
+        nbytes = self._depth_at + 4 * h * w
+        pin = self.device.type == "cuda"
+        self._stage = torch.zeros(nbytes, dtype=torch.uint8, pin_memory=pin)
+        self._dev = torch.zeros(nbytes, dtype=torch.uint8, device=self.device) if pin else self._stage
+        host = self._stage.numpy()
+        self._h_com = host[0:24].view(np.float64)
+        self._h_boxes = host[32:64].view(np.int32).reshape(2, 4)
+        self._h_offsets = host[64:76].view(np.int32)
+        self._h_loc = host[_HEADER:self._depth_at].view(np.float32).reshape(s, s)
+        self._h_depth = host[self._depth_at:].view(np.float32)
+        # Frame 1 is empty (zero width) and owns the depth area after the crop, so the kernel can
+        # always run over the whole area: no shape depends on the frame.
+        self._h_boxes[1] = 0
+        self._h_offsets[2] = h * w
+        d = self._dev
+        self._com = d[0:24].view(torch.float64).view(1, 3)
+        self._boxes = d[32:64].view(torch.int32).view(2, 4)
+        self._offsets = d[64:76].view(torch.int32)
+        self._loc_in = d[_HEADER:self._depth_at].view(torch.float32).view(1, 1, s, s)
+        self._depth = d[self._depth_at:].view(torch.float32)
+        fmt = self.predictor.memory_format
+        if self.voxelizer == "cpp":  # the C++ core writes uint8/float32 NumPy arrays
+            self._vox_np = np.zeros((1, 1, g, g, g), np.float32)
+            self._vox = torch.from_numpy(self._vox_np)
+        else:
+            self._vox = torch.zeros((1, 1, g, g, g), dtype=self.dtype, device=self.device).to(memory_format=fmt)
+        self._refs = torch.zeros((1, 3), dtype=torch.float64, device=self.device)
+        self._flag = torch.zeros(1, dtype=torch.int32, device=self.device)
+        self._result = torch.zeros(self.joints * 3 + 3, dtype=torch.float64, device=self.device)
+        self._h_result = (torch.zeros(self._result.numel(), dtype=torch.float64, pin_memory=True)
+                          if pin else self._result)
+
+    # ----------------------------------------------------------------------------- device stages
+
+    def _localize(self) -> None:
+        if self.localizer is None:
+            self._refs.copy_(self._com)
+            return
+        offset = self.localizer(self._loc_in)  # float32 (1, 3), as refine_refs computes it
+        half = self.grid.cube_mm / 2.0
+        self._refs.copy_(self._com + offset.double() * half)  # offsets_to_refs, in float64
+
+    def _voxelize(self) -> None:
+        if self.voxelizer == "cpp":
+            from fastv2c.voxel.cpp import voxelize_depth
+            n = int(self._h_offsets[1])
+            voxelize_depth(self._h_depth[:n], self._h_boxes[:1], self._h_offsets[:2], self._refs.numpy(), None,
+                           out=self._vox_np, grid=self.grid, intrinsics=self.intrinsics, threads=self.threads)
+            return
+        from fastv2c.voxel.warp import launch_ragged
+        from fastv2c.voxel.torch_ops import affine_maps_torch, pack_affine_torch
+        affine = pack_affine_torch(*affine_maps_torch(self._refs, None, self.grid))
+        launch_ragged(self._depth, self._offsets, self._boxes, affine, self._vox, self.grid.grid, self.intrinsics,
+                      self._flag)
+
+    def _network(self) -> None:
+        x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
+        with cudnn_autotune(self.predictor.cudnn_benchmark):
+            y = self.predictor.forward(x)
+        self._result[:-3].copy_(y.reshape(-1))
+        self._result[-3:].copy_(self._refs.reshape(-1))
+
+    def _device_stages(self):
+        return [self._localize, self._voxelize, self._network]
+
+    def _warm_up(self) -> None:
+        """Run the device stages on a side stream (Warp loads its module, cuDNN picks algorithms)."""
+        self._h_com[:] = (0.0, 0.0, 400.0)  # a valid empty frame: nothing to voxelize
+        self._h_boxes[0] = (0, 0, 1, 1)
+        self._h_offsets[:2] = (0, 1)
+        self._h_depth[0] = 0.0
+        self._dev.copy_(self._stage)
+        self._side = torch.cuda.Stream(self.device)
+        self._side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.no_grad(), torch.cuda.stream(self._side):
+            for _ in range(3):
+                for stage in self._device_stages():
+                    stage()
+        torch.cuda.current_stream(self.device).wait_stream(self._side)
+        torch.cuda.synchronize(self.device)
+
+    def _capture(self) -> None:
+        graphs = []
+        try:
+            with torch.no_grad():
+                for stage in self._device_stages():
+                    g = torch.cuda.CUDAGraph()
+                    with torch.cuda.graph(g, stream=self._side):
+                        stage()
+                    graphs.append(g)
+        except Exception as exc:  # a stage that cannot be captured: run eagerly, and say so
+            warnings.warn(f"CUDA graph capture failed ({type(exc).__name__}: {exc}); running the device stages "
+                          "eagerly", stacklevel=3)
+            torch.cuda.synchronize(self.device)
+            return
+        self._graph_list = graphs
+        self.graphs = True
+
+    # ------------------------------------------------------------------------------- host stages
+
+    def _check_image(self, image) -> np.ndarray:
+        img = check.check_depth("depth", image)
+        h, w = self.intrinsics.height, self.intrinsics.width
+        if img.shape != (h, w):
+            raise ValueError(f"depth must be one full {h} x {w} image (H, W) = ({h}, {w}), got shape {img.shape}")
+        return img
+
+    def _segment(self, img: np.ndarray):
+        """``(flat crop, box (4,) int64)`` of the hand; depth values checked there."""
+        flat, boxes, _ = pipeline.segment(img[None], self.grid.cube_mm, threads=self.threads)
+        return flat, boxes[0]
+
+    def _centre(self, flat: np.ndarray, box: np.ndarray) -> np.ndarray:
+        offsets = np.array([0, flat.size], np.int64)
+        return pipeline.centre_of_mass(flat, box[None], offsets, self.intrinsics, self.grid.cube_mm, threads=1)[0]
+
+    def _loc_crop(self, flat: np.ndarray, box: np.ndarray, c: np.ndarray) -> None:
+        """LocalizationNet's input crop of the frame, written into the staging buffer."""
+        offsets = np.array([0, flat.size], np.int64)
+        self._h_loc[...] = localization_crops(flat, box[None], offsets, c[None], size=self.crop,
+                                              cube_mm=self.grid.cube_mm, intrinsics=self.intrinsics)[0, 0]
+
+    # ----------------------------------------------------------------------------------- predict
+
+    @torch.no_grad()
+    def predict(self, image, timings: dict | None = None) -> np.ndarray:
+        """Joints ``(21, 3)`` float32 mm (camera coordinates) of one full depth image.
+
+        Args:
+            image: ``(H, W)`` float32 or uint16 depth in mm in host memory (0 = no data), H x W the
+                model's camera (320 x 240 for MSRA). NaN, inf, negative or all-zero images are errors.
+            timings: optional dict, filled with the milliseconds of each of :data:`STAGES` and
+                ``"total"`` (on CUDA the device stages are timed with CUDA events, which adds a
+                little host work; leave it ``None`` when timing the total).
+        """
+        t0 = time.perf_counter()
+        img = self._check_image(image)
+        flat, box = self._segment(img)
+        t1 = time.perf_counter()
+        com = self._centre(flat, box)
+        t2 = time.perf_counter()
+        n = flat.size
+        self._h_com[:] = com
+        self._h_boxes[0] = box
+        self._h_offsets[1] = n
+        self._h_depth[:n] = flat  # uint16 widens exactly to float32
+        if self.localizer is not None:
+            self._loc_crop(flat, box, com)
+        t3 = time.perf_counter()
+        if self.device.type == "cuda":
+            y, ref, marks = self._run_cuda(n, timings is not None)
+        else:
+            marks = []
+            for stage in self._device_stages():
+                stage()
+                marks.append(time.perf_counter())
+            res = self._result.numpy()
+            y, ref = res[:-3].reshape(-1, 3), res[-3:]
+        t4 = time.perf_counter()
+        joints = pipeline.to_millimetres(y[None], ref[None], self.grid)[0].astype(np.float32)
+        t5 = time.perf_counter()
+        if timings is not None:
+            ms = 1e3
+            timings.update(segment=(t1 - t0) * ms, com=(t2 - t1) * ms, inverse=(t5 - t4) * ms, total=(t5 - t0) * ms)
+            if self.device.type == "cuda":
+                ev = self._events
+                # Host staging counts as upload; device stages from the events between them.
+                timings["upload"] = (t3 - t2) * ms + ev[0].elapsed_time(ev[1])
+                for name, a in zip(("localize", "voxelize", "network", "download"), range(1, 5)):
+                    timings[name] = ev[a].elapsed_time(ev[a + 1])
+            else:
+                timings.update(upload=(t3 - t2) * ms, localize=(marks[0] - t3) * ms,
+                               voxelize=(marks[1] - marks[0]) * ms, network=(marks[2] - marks[1]) * ms,
+                               download=(t4 - marks[2]) * ms)
+        return joints
+
+    def _run_cuda(self, n: int, timed: bool):
+        stream = torch.cuda.current_stream(self.device)
+        ev = self._events if timed else None
+        if ev:
+            ev[0].record(stream)
+        used = self._depth_at + 4 * n
+        self._dev[:used].copy_(self._stage[:used], non_blocking=True)
+        if ev:
+            ev[1].record(stream)
+        if self.graphs:
+            for i, g in enumerate(self._graph_list):
+                g.replay()
+                if ev:
+                    ev[2 + i].record(stream)
+        else:
+            for i, stage in enumerate(self._device_stages()):
+                stage()
+                if ev:
+                    ev[2 + i].record(stream)
+        self._h_result.copy_(self._result, non_blocking=True)
+        if ev:
+            ev[5].record(stream)
+        stream.synchronize()
+        res = self._h_result.numpy()
+        return res[:-3].reshape(-1, 3), res[-3:].copy(), ev

@@ -1,0 +1,193 @@
+"""Training LocalizationNet (:mod:`fastv2c.nn.localization`) on one fold of a store, and writing the
+refined reference points of every frame back into the store as ``loc-fold{k}``."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from fastv2c import checks as check
+from fastv2c.nn.localization import (CROP_SIZE, LocalizationNet, check_centres, default_device, joint_box_centres,
+                                     load_localizer, localization_crops, ref_source_name,
+                                     refine_refs, save_localizer)
+from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
+
+
+@dataclass
+class LocalizerResult:
+    """What :func:`train_localizer` returns: the model, the refined refs of every frame and the history."""
+
+    model: LocalizationNet
+    refs: np.ndarray                 # (N, 3) float64 mm, every frame of the store
+    source: str                      # reference-source name, "loc-fold{k}"
+    test_subject: int
+    losses: list = field(default_factory=list)          # mean training loss per epoch
+    com_error_mm: dict = field(default_factory=dict)    # {"train": ..., "test": ...}: |com - box centre|
+    loc_error_mm: dict = field(default_factory=dict)    # the same for the refined refs
+    weights_path: Path | None = None
+
+
+def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SIZE, epochs: int = 10,
+                  batch_size: int = 64, lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0,
+                  cube_mm: float = CUBE_MM, intrinsics: Intrinsics = MSRA_INTRINSICS, device=None,
+                  progress: bool = True) -> tuple[LocalizationNet, list]:
+    """Train a LocalizationNet on one ragged batch of training frames; returns ``(model, losses per epoch)``.
+
+    ``centres`` are the centres of mass ``(N, 3)`` mm, ``joints`` the ground truth ``(N, J, 3)`` mm.
+    Each epoch re-jitters every centre by ``U[-jitter_mm, jitter_mm]`` per axis (deterministic
+    in ``seed``) and re-crops; the loss is the MSE of the normalised offset. Adam, ``lr``.
+    """
+    from tqdm.auto import tqdm
+
+    boxes = check.check_boxes(boxes, None, intrinsics)
+    n = boxes.shape[0]
+    if n == 0:
+        raise ValueError("fit_localizer needs at least one training frame, got 0")
+    centres = check_centres(centres, n)
+    target_centres = joint_box_centres(joints)
+    if target_centres.shape[0] != n:
+        raise ValueError(f"joints must have one row per frame ({n}), got {target_centres.shape[0]}")
+    for name, value in (("epochs", epochs), ("batch_size", batch_size)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if not (np.isfinite(jitter_mm) and jitter_mm >= 0):
+        raise ValueError(f"jitter_mm must be a finite non-negative number, got {jitter_mm!r}")
+    dev = default_device(device)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = LocalizationNet(crop).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    half = cube_mm / 2.0
+    losses = []
+    bar = tqdm(total=epochs * ((n + batch_size - 1) // batch_size), desc="localizer", disable=not progress,
+               unit="batch", dynamic_ncols=True)
+    for _ in range(epochs):
+        jittered = centres + rng.uniform(-jitter_mm, jitter_mm, size=centres.shape)
+        crops = localization_crops(depth, boxes, offsets, jittered, size=crop, cube_mm=cube_mm, intrinsics=intrinsics)
+        targets = ((target_centres - jittered) / half).astype(np.float32)
+        order = rng.permutation(n)
+        model.train()
+        total, t0 = 0.0, time.perf_counter()
+        for s in range(0, n, batch_size):  # the last partial batch trains too
+            idx = order[s:s + batch_size]
+            x = torch.from_numpy(crops[idx]).to(dev)
+            y = torch.from_numpy(targets[idx]).to(dev)
+            loss = nn.functional.mse_loss(model(x), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            value = loss.item()
+            total += value * idx.size
+            bar.update(1)
+            bar.set_postfix(loss=f"{value:.4g}", fps=f"{(s + idx.size) / max(time.perf_counter() - t0, 1e-9):.0f}")
+        losses.append(total / n)
+    bar.close()
+    model.eval()
+    return model, losses
+
+
+def _open_com_store(store):
+    """The store opened with the centre-of-mass refs (the localizer's input centres)."""
+    if isinstance(store, (str, os.PathLike)):
+        from fastv2c.data.store import FrameStore
+        return FrameStore.open(store, refs="com")
+    if getattr(store, "ref_source", "com") != "com":
+        raise ValueError(f"train_localizer needs the store opened with refs='com' (its input is the centre of mass), "
+                         f"got ref_source={store.ref_source!r}; pass the store path instead")
+    return store
+
+
+def _mean_dist(a, b) -> float:
+    return float(np.linalg.norm(a - b, axis=1).mean()) if len(a) else float("nan")
+
+
+def _refine_store(model: LocalizationNet, store, test_subject: int, *, device, **fields) -> LocalizerResult:
+    """Every frame's ref refined from its centre of mass, and the mean distance from the joint-box centre
+    before and after, per split of fold ``test_subject``; ``fields`` go into the result as they are."""
+    cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
+    coms = np.asarray(store.refs, dtype=np.float64)
+    refs = refine_refs(model, store.depth, store.boxes, store.offsets, coms, cube_mm=cube_mm,
+                       intrinsics=getattr(store, "intrinsics", MSRA_INTRINSICS), device=device)
+    result = LocalizerResult(model=model, refs=refs, source=ref_source_name(test_subject),
+                             test_subject=int(test_subject), **fields)
+    target = joint_box_centres(store.joints)
+    for split, idx in zip(("train", "test"), store.split(test_subject)):
+        idx = np.asarray(idx)
+        result.com_error_mm[split] = _mean_dist(coms[idx], target[idx])
+        result.loc_error_mm[split] = _mean_dist(refs[idx], target[idx])
+    return result
+
+
+def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,
+                    lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0, device=None, save: bool = True,
+                    weights_path=None, progress: bool = True) -> LocalizerResult:
+    """Train LocalizationNet on fold ``test_subject``'s training subjects; refine and store every frame's ref.
+
+    Args:
+        store: a :class:`fastv2c.data.store.FrameStore` opened with ``refs="com"``, or its path.
+        test_subject: the held-out subject (0..8); its frames are never trained on.
+        save: write the refs with ``store.save_refs("loc-fold{k}", refs, note)`` and the weights to
+            ``weights_path`` (default ``<store>/loc-fold{k}.safetensors`` when the store has a ``path``).
+
+    Returns:
+        :class:`LocalizerResult` with refs ``(len(store), 3)`` float64 mm and the mean distance from
+        the joint-box centre before (centre of mass) and after (LocalizationNet), per split.
+    """
+    store = _open_com_store(store)
+    train_idx, test_idx = store.split(test_subject)
+    if len(train_idx) == 0:
+        raise ValueError(f"fold {test_subject}: no training frames (every frame belongs to subject {test_subject})")
+    cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
+    intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
+    batch = store.gather(np.asarray(train_idx))
+    model, losses = fit_localizer(batch["depth"], batch["boxes"], batch["offsets"], batch["refs"], batch["joints"],
+                                  crop=crop, epochs=epochs, batch_size=batch_size, lr=lr, jitter_mm=jitter_mm,
+                                  seed=seed, cube_mm=cube_mm, intrinsics=intrinsics, device=device, progress=progress)
+    result = _refine_store(model, store, test_subject, device=device, losses=losses)
+    source, refs = result.source, result.refs
+    if save:
+        note = (f"LocalizationNet (Fig. 2) trained on every subject except {test_subject} for {epochs} epochs "
+                f"(crop {crop}, jitter {jitter_mm} mm, seed {seed}); target = centre of the joints' 3D bounding box; "
+                f"mean |ref - box centre| train {result.loc_error_mm['train']:.2f} mm, test {result.loc_error_mm['test']:.2f} mm "
+                f"(centre of mass: {result.com_error_mm['train']:.2f} / {result.com_error_mm['test']:.2f} mm)")
+        store.save_refs(source, refs, note)
+        if weights_path is None and getattr(store, "path", None) is not None:
+            weights_path = Path(store.path) / f"{source}.safetensors"
+        if weights_path is not None:
+            result.weights_path = save_localizer(weights_path, model, {
+                "cube_mm": cube_mm, "test_subject": int(test_subject), "source": source,
+                "target": "joint bounding-box centre", "epochs": int(epochs), "seed": int(seed)})
+    return result
+
+
+def apply_localizer(store, weights_path, *, test_subject: int | None = None, device=None) -> LocalizerResult:
+    """Refine and store every frame's ref with an already trained localizer (no training).
+
+    The refs are saved under the source name of the fold the weights were trained for
+    (``loc-fold{k}``, from the file's metadata), so training and testing use the same source.
+    A store whose frames differ from the ones the weights saw gives refs that are only as good
+    as the network generalises; the printed errors say how good.
+    """
+    model, meta = load_localizer(weights_path, device=device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if "test_subject" not in meta:
+        raise ValueError(f"{weights_path}: localizer metadata has no test_subject, so its fold is unknown")
+    if test_subject is not None and int(meta["test_subject"]) != int(test_subject):
+        raise ValueError(f"{weights_path} was trained for fold {meta['test_subject']} (subject "
+                         f"{meta['test_subject']} held out), not for test subject {test_subject}")
+    test_subject = int(meta["test_subject"])
+    store = _open_com_store(store)
+    cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
+    if abs(float(meta.get("cube_mm", cube_mm)) - cube_mm) > 1e-9:
+        raise ValueError(f"{weights_path} was trained with cube {meta['cube_mm']} mm, the store uses {cube_mm} mm")
+    result = _refine_store(model, store, test_subject, device=next(model.parameters()).device,
+                           weights_path=Path(weights_path))
+    store.save_refs(result.source, result.refs,
+                    f"LocalizationNet weights {Path(weights_path).name} (trained without subject {test_subject}) "
+                    f"applied to this store; mean |ref - box centre| test {result.loc_error_mm['test']:.2f} mm")
+    return result

@@ -1,0 +1,475 @@
+"""``fastv2c train STORE --test-subject K``: train FastV2CNet on one leave-one-subject-out fold.
+
+Targets are the data set's ``"target"``: joints relative to the reference point, normalised and
+passed through the same augmentation as the voxels (NOTES §3 step 6); the loss is MSE on them.
+The paper's recipe is the default (Adam 3e-4, batch 4, 3 epochs, constant LR). ``--fast`` is the
+GPU profile: batch 64 with the LR scaled by sqrt(global batch / 4), warm-up + cosine decay, bf16
+autocast, channels_last_3d, voxelization on the GPU inside the step (Warp) from compact depth
+crops sent in pinned memory with non-blocking copies, dropout 0 in the dense head, the gather block
+(the first block only near the hand) at grids of 88 and above and, on a GPU, ``torch.compile``
+(all measured: docs/benchmarks.md).
+
+Checkpoints (``OUT/checkpoint.pt``) are written atomically every ``--checkpoint-every`` steps and at
+each epoch end with model, optimizer, scaler, scheduler, every rank's RNG state and the data
+position; ``--resume`` continues exactly. The final weights also go to ``OUT/model.safetensors``.
+Metrics go to ``OUT/metrics.jsonl`` (and TensorBoard when installed). Under
+``torchrun --nproc_per_node N`` the same command trains with DistributedDataParallel, each rank
+reading its own shard of every epoch's batches.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from fastv2c.files import write_text_atomic
+from fastv2c.train import checkpoint as ckpt
+from fastv2c.train import distributed as dd
+from fastv2c.nn.model import JOINTS, FastV2CNet, parameter_count, upgrade_state_dict
+from fastv2c.nn.weights import load_checkpoint, save_safetensors
+from fastv2c.train.config import TrainConfig, amp_dtype, model_config
+from fastv2c.spec import MSRA_INTRINSICS, Intrinsics, VoxelGrid
+
+@dataclass
+class TrainResult:
+    """What a run produced: file paths, final step, the last logged losses and held-out errors."""
+
+    out: Path
+    checkpoint: Path
+    weights: Path
+    steps: int
+    epoch: int
+    losses: list = field(default_factory=list)       # (step, loss) of every step on this rank
+    eval_mm: list = field(default_factory=list)      # (epoch, mean joint error mm) per epoch end
+    digest: str = ""                                 # sha256 of the final state_dict
+    parameters: int = 0
+
+
+class StepRNG:
+    """A private CPU RNG stream for the training step (dropout), swapped in around each step.
+
+    Data loaders and evaluation draw from torch's global generator too; keeping the step's stream
+    apart makes a resumed run see exactly the dropout masks the uninterrupted run saw.
+    """
+
+    def __init__(self, seed: int):
+        gen = torch.Generator().manual_seed(int(seed))
+        self.state = gen.get_state()
+
+    def __enter__(self):
+        self._outside = torch.get_rng_state()
+        torch.set_rng_state(self.state)
+        return self
+
+    def __exit__(self, *exc):
+        self.state = torch.get_rng_state()
+        torch.set_rng_state(self._outside)
+        return False
+
+
+def _lr_lambda(cfg: TrainConfig, total_steps: int):
+    warm = max(0, int(cfg.warmup_steps))
+
+    def factor(step: int) -> float:
+        if warm and step < warm:
+            return (step + 1) / warm
+        if cfg.schedule == "constant":
+            return 1.0
+        progress = min(1.0, (step - warm) / max(1, total_steps - warm))
+        return 0.5 * (1.0 + math.cos(math.pi * progress))
+    return factor
+
+
+class StepVoxelizer:
+    """Voxelizes a batch's compact depth crops on the training device (Warp on CUDA, C++/NumPy on CPU)."""
+
+    def __init__(self, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device, dtype: torch.dtype = torch.float32,
+                 backend: str | None = None):
+        self.grid, self.intrinsics, self.device = grid, intrinsics, device
+        if backend is not None:
+            if backend not in ("warp", "cpp", "numpy"):
+                raise ValueError(f"backend must be 'warp', 'cpp' or 'numpy', got {backend!r}")
+            self.backend = backend
+        elif device.type == "cuda":
+            self.backend = "warp"
+        else:
+            try:
+                from fastv2c.voxel import backend_module
+                backend_module("cpp")
+                self.backend = "cpp"
+            except ImportError:
+                self.backend = "numpy"
+        # bfloat16 grids (exact 0/1) halve the memory traffic under bf16 autocast; Warp writes them directly.
+        self.dtype = dtype if self.backend == "warp" else torch.float32
+        self._out = None
+
+    def __call__(self, batch: dict) -> torch.Tensor:
+        from fastv2c.voxel import voxelize_depth
+        n = batch["boxes"].shape[0]
+        g = self.grid.grid
+        if self._out is None or self._out.shape[0] != n:
+            self._out = torch.zeros((n, 1, g, g, g), dtype=self.dtype, device=self.device)
+        if self.backend == "warp":
+            from fastv2c.voxel import warp as _warp
+            # Only the depth pixels travel (pinned, async); the small per-frame arrays stay on the host,
+            # where the exact float32 maps are computed. The store's values were checked at preprocessing,
+            # so skip the value check that would sync the GPU every step.
+            depth = batch["depth"].to(self.device, non_blocking=True)
+            if depth.dtype != torch.float32:
+                depth = depth.float()  # the store's whole-millimetre depths arrive as int32
+            _warp.voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]), _np(batch["aug"]),
+                                 self._out, grid=self.grid, intrinsics=self.intrinsics, check_values=False)
+            return self._out
+        depth = _np(batch["depth"])
+        if depth.dtype != np.float32:
+            depth = depth.astype(np.float32)  # int32 from a uint16 store: exact
+        vox = voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]),
+                             _np(batch["aug"]), self._out.numpy(), grid=self.grid, intrinsics=self.intrinsics,
+                             dtype=np.float32, backend=self.backend)
+        return torch.from_numpy(vox)
+
+
+def _np(x):
+    return x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def joint_error_mm(pred: torch.Tensor, batch: dict, grid: VoxelGrid) -> np.ndarray:
+    """Per-frame mean joint error (mm) of normalised predictions against the batch's world joints."""
+    from fastv2c.voxel.reference import target_to_joints
+    mm = target_to_joints(pred.detach().float().cpu().numpy(), _np(batch["refs"]), _np(batch["aug"]), grid=grid)
+    return np.linalg.norm(mm - _np(batch["joints"]).astype(np.float64), axis=-1).mean(axis=-1)
+
+
+class Trainer:
+    """One training run; :func:`train` is the entry point. Separate so tests can feed in-memory batches."""
+
+    def __init__(self, cfg: TrainConfig, train_batches, eval_batches=None, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                 cube_mm: float = 200.0, make_loader=None, info: dd.DistInfo | None = None):
+        self.cfg = cfg
+        self.info = info or dd.DistInfo(0, 1, 0, dd.resolve_device(cfg.device))
+        self.device = self.info.device
+        self.grid = VoxelGrid(cube_mm=cube_mm, grid=cfg.grid, margin=cfg.margin)
+        self.intrinsics = intrinsics
+        self.train_batches, self.eval_batches = train_batches, eval_batches
+        self.make_loader = make_loader or (lambda batches, workers, pin: batches)
+        self.out = Path(cfg.out)
+        self.ckpt_path = self.out / "checkpoint.pt"
+        self.weights_path = self.out / "model.safetensors"
+        self.log_path = self.out / "metrics.jsonl"
+        self.config = model_config(cfg, intrinsics, cube_mm)
+
+        if self.device.type == "cuda" and cfg.profile == "fast":
+            torch.backends.cudnn.benchmark = True  # fixed input shapes (the gather block buckets its own): let cuDNN pick
+        torch.manual_seed(cfg.seed)  # identical init on every rank
+        model = FastV2CNet(grid=cfg.grid, joints=JOINTS, head=cfg.head, dropout=cfg.dropout,
+                           gather_block=cfg.gather_block).to(self.device)
+        if cfg.channels_last:
+            model = model.to(memory_format=torch.channels_last_3d)
+        self.model = model
+        self.net = model
+        if self.info.distributed:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
+        if cfg.compile:  # the wrapper only: state_dict, checkpoints and weights stay those of `model`
+            self.net = torch.compile(self.net)
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.steps_per_epoch = len(train_batches)
+        if self.steps_per_epoch < 1:
+            raise ValueError(f"no training batches: the training split has fewer frames than one batch "
+                             f"({cfg.batch_size} per rank x {self.info.world_size} ranks)")
+        self.total_steps = cfg.epochs * self.steps_per_epoch
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(cfg, self.total_steps))
+        self.amp_dtype = amp_dtype(cfg.amp, self.device)
+        # its name in checkpoints: the same --amp can mean bf16 on one CPU and float32 on another
+        self.autocast = str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
+        self.step_rng = StepRNG(cfg.seed * 1000003 + 7919 * self.info.rank + 1)
+        self.voxelizer = None
+        if cfg.voxelize == "step":
+            self.voxelizer = StepVoxelizer(self.grid, intrinsics, self.device,
+                                           torch.bfloat16 if self.amp_dtype is torch.bfloat16 else torch.float32)
+        self.step, self.epoch, self.batch = 0, 0, 0
+        self.result = TrainResult(out=self.out, checkpoint=self.ckpt_path, weights=self.weights_path, steps=0, epoch=0,
+                                  parameters=parameter_count(model))
+        self._tb = None
+
+    # ---- state -------------------------------------------------------------------------------
+    def _rng_state(self) -> dict:
+        state = ckpt.rng_state()
+        state["step"] = self.step_rng.state
+        return state
+
+    def save(self) -> None:
+        """Checkpoint the run (rank 0 writes; every rank's RNG state is gathered into it)."""
+        rngs = dd.all_gather_object(self._rng_state())
+        if self.info.is_main:
+            state = {
+                "config": self.config, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scaler": self.scaler.state_dict(), "scheduler": self.scheduler.state_dict(), "rng": rngs,
+                "position": {"epoch": self.epoch, "batch": self.batch, "step": self.step,
+                             "world_size": self.info.world_size},
+                "autocast": self.autocast,  # --resume keeps it
+            }
+            ckpt.save_checkpoint(self.ckpt_path, state)
+        dd.barrier()
+
+    def restore(self) -> None:
+        state = load_checkpoint(self.ckpt_path, map_location="cpu")
+        saved, now = state["config"], self.config
+        for key in ("grid", "head", "dropout", "margin", "cube_mm", "test_subject", "seed"):
+            if saved.get(key) != now.get(key):
+                raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={saved.get(key)!r}, "
+                                 f"this run asks for {key}={now.get(key)!r}")
+        # The first block's path (same function, other rounding): an exact resume keeps it.
+        for key, flag in (("gather_block", "gather-block"),):
+            was, asked = bool(saved.get("train", {}).get(key, False)), bool(now["train"].get(key, False))
+            if was != asked:
+                raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={was}, this run asks "
+                                 f"for {key}={asked}; pass --{'' if was else 'no-'}{flag} to continue it exactly")
+        now_autocast = self.autocast
+        # Checkpoints from before the key never autocast on a CPU (amp was CUDA-only then).
+        was_autocast = state.get("autocast", now_autocast if self.device.type == "cuda" else "float32")
+        if was_autocast != now_autocast:
+            hint = "--amp none" if was_autocast == "float32" else f"--amp {'bf16' if was_autocast == 'bfloat16' else 'fp16'}"
+            raise ValueError(f"--resume: checkpoint {self.ckpt_path} trained with {was_autocast} autocast, this run "
+                             f"would use {now_autocast} (amp={self.cfg.amp!r} on {self.device}); pass {hint} to "
+                             "continue it exactly")
+        pos = state["position"]
+        if pos.get("world_size", 1) != self.info.world_size:
+            raise ValueError(f"--resume: checkpoint {self.ckpt_path} was written by {pos.get('world_size')} processes, "
+                             f"this run has {self.info.world_size}; the data position would not match")
+        self.model.load_state_dict(upgrade_state_dict(state["model"], int(saved.get("layout", 1))))
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scaler.load_state_dict(state["scaler"])
+        if state.get("scheduler") is not None:
+            self.scheduler.load_state_dict(state["scheduler"])
+        rng = state["rng"][self.info.rank]
+        ckpt.set_rng_state(rng)
+        self.step_rng.state = rng["step"]
+        self.step, self.epoch, self.batch = int(pos["step"]), int(pos["epoch"]), int(pos["batch"])
+        if self.info.is_main and self.log_path.exists():
+            self._truncate_log(self.step)
+
+    def _truncate_log(self, step: int) -> None:
+        """Drop log records of steps after the checkpoint (a killed run logged them, they will be redone)."""
+        keep = []
+        for line in self.log_path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by the kill
+            if rec.get("step", 0) <= step:
+                keep.append(line)
+        write_text_atomic(self.log_path, "".join(k + "\n" for k in keep))
+
+    # ---- logging -----------------------------------------------------------------------------
+    def log(self, record: dict) -> None:
+        if not self.info.is_main:
+            return
+        record = dict(record, time=time.time())
+        with open(self.log_path, "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        if self._tb is not None and "loss" in record:
+            for key in ("loss", "train_mm", "lr", "frames_per_s", "eval_mm"):
+                if record.get(key) is not None:
+                    self._tb.add_scalar(key, record[key], record["step"])
+
+    def _open_tensorboard(self) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except Exception:  # tensorboard is optional
+            return
+        self._tb = SummaryWriter(str(self.out / "tb"))
+
+    # ---- the step ----------------------------------------------------------------------------
+    def inputs(self, batch: dict) -> torch.Tensor:
+        if self.voxelizer is not None:
+            x = self.voxelizer(batch)
+        elif "voxels" in batch:
+            x = batch["voxels"].to(self.device, non_blocking=True)
+        else:
+            raise ValueError("batch has no 'voxels'; build the batches with voxelize='cpu' or train with voxelize='step'")
+        if not (x.dtype == torch.bfloat16 and self.amp_dtype is torch.bfloat16):
+            x = x.float()
+        if self.cfg.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last_3d)
+        return x
+
+    def train_step(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.inputs(batch)
+        target = batch["target"].to(self.device, non_blocking=True).float()
+        self.net.train()
+        with self.step_rng, torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                                           enabled=self.amp_dtype is not None):
+            pred = self.net(x)
+            loss = torch.nn.functional.mse_loss(pred.float(), target)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        return loss.detach(), pred.detach()
+
+    @torch.no_grad()
+    def evaluate(self) -> float | None:
+        """Mean joint error (mm) over the held-out batches, on rank 0 with the unwrapped model."""
+        if self.eval_batches is None or not self.info.is_main:
+            return None
+        self.model.eval()
+        errors = []
+        for batch in self.make_loader(self.eval_batches, 0, False):
+            with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
+                pred = self.model(self.inputs(batch))
+            errors.append(joint_error_mm(pred, batch, self.grid))
+        return float(np.concatenate(errors).mean()) if errors else None
+
+    # ---- the loop ----------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        if self.info.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+        dd.barrier()
+        if cfg.resume:
+            if not self.ckpt_path.is_file():
+                raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
+            self.restore()
+        elif self.info.is_main and self.log_path.exists():
+            self.log_path.unlink()  # a fresh run starts a fresh log
+        if self.info.is_main:
+            self._open_tensorboard()
+            self.log({"event": "start", "step": self.step, "epoch": self.epoch, "batch": self.batch,
+                      "parameters": self.result.parameters, "world_size": self.info.world_size,
+                      "device": str(self.device), "config": self.config})
+        limit = min(self.total_steps, cfg.max_steps or self.total_steps)
+        bar = None
+        if self.info.is_main and cfg.progress:
+            from tqdm import tqdm
+            bar = tqdm(total=limit, initial=min(self.step, limit), desc="train", unit="step", dynamic_ncols=True)
+        frames, t0, window = 0, time.perf_counter(), []
+        stop = self.step >= limit
+        while self.epoch < cfg.epochs and not stop:
+            self.train_batches.set_epoch(self.epoch)
+            self.train_batches.set_start_batch(self.batch)
+            pin = cfg.pin_memory and self.device.type == "cuda"
+            for batch in self.make_loader(self.train_batches, cfg.num_workers, pin):
+                loss, pred = self.train_step(batch)
+                self.step += 1
+                self.batch += 1
+                frames += int(batch["target"].shape[0]) * self.info.world_size
+                window.append(loss)
+                at_end = self.batch >= self.steps_per_epoch
+                if at_end:
+                    self.epoch, self.batch = self.epoch + 1, 0
+                if self.step % cfg.log_every == 0 or self.step == limit or at_end:
+                    losses = torch.stack(window).float().cpu()
+                    mean_loss = float(dd.all_reduce_mean(losses.mean().to(self.device)))
+                    self.result.losses.extend((self.step - len(window) + i + 1, float(v)) for i, v in enumerate(losses))
+                    window = []
+                    dt = time.perf_counter() - t0
+                    rec = {"step": self.step, "epoch": self.epoch, "batch": self.batch, "loss": mean_loss,
+                           "train_mm": float(joint_error_mm(pred, batch, self.grid).mean()),
+                           "lr": self.scheduler.get_last_lr()[0], "frames_per_s": frames / dt if dt > 0 else None}
+                    self.log(rec)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{mean_loss:.4g}", mm=f"{rec['train_mm']:.1f}",
+                                        fps=f"{rec['frames_per_s'] or 0:.1f}")
+                    frames, t0 = 0, time.perf_counter()
+                if bar is not None:
+                    bar.update(1)
+                if at_end:
+                    self._end_epoch()
+                elif self.step % cfg.checkpoint_every == 0:
+                    self.save()
+                if self.step >= limit:
+                    stop = True
+                    break
+                if at_end:
+                    break
+            else:
+                if not stop:
+                    raise RuntimeError(f"the training batches of epoch {self.epoch} ended after batch {self.batch}, "
+                                       f"but len() promised {self.steps_per_epoch}")
+        if bar is not None:
+            bar.close()
+        return self._finish()
+
+    def _end_epoch(self) -> None:
+        self.save()
+        mm = self.evaluate()
+        if mm is not None:
+            self.result.eval_mm.append((self.epoch, mm))
+            self.log({"event": "epoch_end", "step": self.step, "epoch": self.epoch, "eval_mm": mm})
+        dd.barrier()
+
+    def _finish(self) -> TrainResult:
+        # Parameters agree across ranks by DDP's gradient averaging (checked here, before any copying);
+        # BatchNorm running statistics are per rank, so rank 0's are broadcast before saving.
+        param_digests = dd.all_gather_object(dd.parameter_digest(self.model))
+        dd.broadcast_buffers(self.model)
+        digest = dd.state_digest(self.model)
+        digests = dd.all_gather_object(digest)
+        if self.info.is_main:
+            save_safetensors(self.weights_path, self.model.state_dict(), self.config)
+            self.log({"event": "final", "step": self.step, "epoch": self.epoch, "digests": digests,
+                      "param_digests": param_digests, "ranks_agree": len(set(param_digests)) == 1,
+                      "weights": str(self.weights_path)})
+            if self._tb is not None:
+                self._tb.close()
+        dd.barrier()
+        self.result.steps, self.result.epoch, self.result.digest = self.step, self.epoch, digest
+        return self.result
+
+
+def open_data(cfg: TrainConfig, info: dd.DistInfo):
+    """``(store, train_batches, eval_batches, make_loader)`` from the data path for this rank."""
+    from fastv2c.data.dataset import StoreBatches, make_loader
+    from fastv2c.data.store import FrameStore
+    path = Path(cfg.store)
+    if not path.exists():
+        raise FileNotFoundError(f"store {path} does not exist (make one with `fastv2c preprocess DATA STORE`)")
+    store = FrameStore.open(path, refs=cfg.ref_source)
+    train_idx, test_idx = store.split(cfg.test_subject)
+    if len(train_idx) == 0:
+        raise ValueError(f"store {path}: no training frames when subject {cfg.test_subject} is held out")
+    grid = VoxelGrid(cube_mm=_store_cube(store), grid=cfg.grid, margin=cfg.margin)
+    mode = "none" if cfg.voxelize == "step" else "cpu"
+    # Loader grids travel as uint8 (a quarter of float32 through worker IPC and PCIe); inputs() casts on the device.
+    train_batches = StoreBatches(store, train_idx, cfg.batch_size, seed=cfg.seed, augment=cfg.augment, grid=grid,
+                                 voxelize=mode, dtype=np.uint8, shuffle=True, drop_last=True, rank=info.rank,
+                                 world_size=info.world_size)
+    eval_batches = None
+    if cfg.eval_frames and len(test_idx):
+        # An evenly spaced subset, so a short evaluation still covers every gesture.
+        pick = np.asarray(test_idx)[np.linspace(0, len(test_idx) - 1, min(cfg.eval_frames, len(test_idx))).astype(np.int64)]
+        eval_batches = StoreBatches(store, np.unique(pick), max(cfg.batch_size, 8), seed=cfg.seed, augment=None, grid=grid,
+                                    voxelize=mode, dtype=np.uint8, shuffle=False, drop_last=False, rank=0, world_size=1)
+    return store, train_batches, eval_batches, make_loader
+
+
+def _store_cube(store) -> float:
+    return float(getattr(store, "cube_mm", 200.0))
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Train one fold from ``config.store``; returns a :class:`TrainResult` (see the module docstring)."""
+    if config.threads:
+        torch.set_num_threads(int(config.threads))
+    info = dd.setup(config.device)
+    try:
+        store, train_batches, eval_batches, make_loader = open_data(config, info)
+        intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
+        trainer = Trainer(config, train_batches, eval_batches, intrinsics=intrinsics, cube_mm=_store_cube(store),
+                          make_loader=make_loader, info=info)
+        return trainer.run()
+    finally:
+        dd.teardown()
+
+
+# ---- command line ------------------------------------------------------------------------------

@@ -1,0 +1,149 @@
+"""The C++ back end: validates in Python (:mod:`fastv2c.checks`), then calls ``fastv2c.voxel._core``.
+
+Same functions and signatures as :mod:`fastv2c.voxel.reference`, plus ``threads=`` (default: all
+cores; results never depend on it) and the batched :func:`segment_hands`. Depth values
+(NaN, inf, negative) are checked inside the native loops, which report the first bad
+pixel; the error then reads like :func:`fastv2c.checks.check_depth_values`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fastv2c.voxel import _core
+from fastv2c import checks as check
+from fastv2c.voxel.reference import points_to_pixels  # per-point and tiny: the NumPy version is the one
+from fastv2c.spec import DEFAULT_GRID, MSRA_INTRINSICS, Intrinsics, VoxelGrid, affine_maps, pack_affine
+
+__all__ = ["voxelize_depth", "reference_points", "occupied_indices", "depth_to_points", "segment_hand",
+           "segment_hands", "points_to_pixels"]
+
+
+def _camera(intrinsics: Intrinsics) -> tuple[float, float, float, float]:
+    return tuple(float(c) for c in intrinsics.pixel_constants())
+
+
+def _raise_bad(name: str, bad, per_frame: bool = True) -> None:
+    """Turn the native kernel's ``(frame, pixel, value)`` report into the shared error wording."""
+    if bad is None:
+        return
+    frame, pixel, value = bad
+    where = f"frame {frame}, pixel {pixel}" if per_frame else f"flat index {pixel}"
+    raise ValueError(f"{name} must hold finite, non-negative depths (0 = no data); found {np.float32(value)} at {where}")
+
+
+def _affine(refs: np.ndarray, aug: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    A, b = affine_maps(refs, aug, grid)
+    return pack_affine(A, b)
+
+
+def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                   intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, threads: int | None = None) -> np.ndarray:
+    """Ragged batch of depth crops -> occupancy grids, fused in one native pass per frame.
+
+    Args: as :func:`fastv2c.voxel.voxelize_depth`. ``depth`` ``(P,)`` float32/uint16, ``boxes``
+    ``(N, 4)``, ``offsets`` ``(N + 1,)``, ``refs`` ``(N, 3)`` mm, ``aug`` ``(N, 5)`` or ``None``;
+    ``out`` ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` uint8/float32, C-contiguous.
+
+    Returns:
+        ``out`` (a new ``(N, 1, G, G, G)`` array of ``dtype`` when ``None``), each frame zeroed then filled.
+    """
+    depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
+    out = check.check_out(out, boxes.shape[0], grid, dtype)
+    threads = check.check_threads(threads)
+    bad = _core.voxelize(depth, boxes, offsets, _affine(refs, aug, grid), out, grid.grid, _camera(intrinsics), threads)
+    _raise_bad("depth", bad)
+    return out
+
+
+def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                     intrinsics: Intrinsics = MSRA_INTRINSICS, threads: int | None = None):
+    """Compact grids: per frame the sorted unique int32 linear indices ``(iz*G + iy)*G + ix``.
+
+    Returns:
+        ``(indices, index_offsets)``: ``(K,)`` int32 and ``(N + 1,)`` int64; frame i's voxels are
+        ``indices[index_offsets[i]:index_offsets[i + 1]]``.
+    """
+    depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
+    threads = check.check_threads(threads)
+    indices, index_offsets, bad = _core.occupied_indices(depth, boxes, offsets, _affine(refs, aug, grid), grid.grid,
+                                                         _camera(intrinsics), threads)
+    _raise_bad("depth", bad)
+    return indices, index_offsets
+
+
+def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                     cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None) -> np.ndarray:
+    """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 mm."""
+    depth = check.check_depth("depth", depth)
+    if depth.ndim != 1:
+        raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}")
+    boxes = check.check_boxes(boxes, None, intrinsics)
+    offsets = check.check_offsets(offsets, boxes, depth.size)
+    cube_mm = _check_cube(cube_mm)
+    threads = check.check_threads(threads)
+    refs, bad, empty = _core.reference_points(depth, boxes, offsets, _camera(intrinsics), cube_mm, threads)
+    _raise_bad("depth", bad)
+    if empty >= 0:
+        raise ValueError(f"reference_points: frame {empty} has no valid (non-zero) depth pixels")
+    return refs
+
+
+def _check_cube(cube_mm) -> float:
+    try:
+        value = float(cube_mm)
+    except (TypeError, ValueError):
+        raise TypeError(f"cube_mm must be a number, got {type(cube_mm).__name__}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"cube_mm must be a positive finite number of mm, got {cube_mm!r}")
+    return value
+
+
+def depth_to_points(crop, box, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
+    """World points (mm, float32, ``(M, 3)``) of a crop's non-zero pixels (a NumPy one-off, as the reference)."""
+    from fastv2c.voxel.reference import depth_to_points as ref
+    return ref(crop, box, intrinsics)
+
+
+def segment_hands(images, cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None):
+    """Segment the hand in each of N full depth images (NOTES §3), natively and in parallel.
+
+    Args:
+        images: ``(N, H, W)`` float32 or uint16 depth in mm (0 = no data).
+        cube_mm: depth band kept behind the nearest valid pixel.
+
+    Returns:
+        ``(depth, boxes, offsets)``: the crops as a ragged batch ready for :func:`voxelize_depth`
+        (``(P,)`` of the images' dtype, ``(N, 4)`` int64 half-open boxes, ``(N + 1,)`` int64).
+    """
+    images = check.check_depth("images", images)
+    if images.ndim != 3:
+        raise ValueError(f"images must have shape (N, H, W), got {images.shape}")
+    if images.shape[1] == 0 or images.shape[2] == 0:
+        raise ValueError(f"images must have a positive height and width, got shape {images.shape}")
+    cube_mm = _check_cube(cube_mm)
+    threads = check.check_threads(threads)
+    flat, boxes, offsets, bad, empty = _core.segment_hands(images, cube_mm, threads)
+    if bad is not None:
+        frame, pixel, value = bad
+        raise ValueError(f"images must hold finite, non-negative depths (0 = no data); found {np.float32(value)} "
+                         f"at frame {frame}, pixel {pixel}")
+    if empty >= 0:
+        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels")
+    return flat, boxes, offsets
+
+
+def segment_hand(image, cube_mm: float = DEFAULT_GRID.cube_mm):
+    """Full ``(H, W)`` depth image -> ``(crop, box)`` of the hand, identical to the reference."""
+    image = check.check_depth("image", image)
+    if image.ndim != 2:
+        raise ValueError(f"image must be a 2-D depth image (H, W), got shape {image.shape}")
+    if image.size == 0:
+        raise ValueError(f"image must have a positive height and width, got shape {image.shape}")
+    cube_mm = _check_cube(cube_mm)
+    flat, boxes, _, bad, empty = _core.segment_hands(image[None], cube_mm, 1)
+    _raise_bad("image", bad, per_frame=False)
+    if empty >= 0:
+        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels")
+    left, top, right, bottom = (int(x) for x in boxes[0])
+    return flat.reshape(bottom - top, right - left), boxes[0].copy()

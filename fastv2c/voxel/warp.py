@@ -1,0 +1,490 @@
+"""``backend="warp"``: the voxel transform as NVIDIA Warp kernels on torch tensors, CUDA or CPU.
+
+Same functions and arguments as :mod:`fastv2c.voxel.reference`; inputs may be torch tensors (all on
+one device: the device of ``depth``) or NumPy arrays (moved to a torch CPU tensor, or, for the
+small per-frame arrays, to ``depth``'s device). Results are torch tensors on that device.
+Tensors are shared with Warp without copies and kernels run on torch's current CUDA stream,
+so the calls compose with torch code; the grid is written straight into ``out``.
+
+Warp is imported and initialised on the first call, not when :mod:`fastv2c` is imported, with
+its kernel cache in ``$FASTV2C_CACHE/warp`` (default ``~/.cache/fastv2c/warp``). The first call
+on a machine compiles all kernels of :mod:`fastv2c.voxel._warp_kernels` at once (on Warp's CPU device
+through its bundled Clang: about 4-5 s on a loaded 2-core CPU; on CUDA through NVRTC); later
+runs load them from the cache in about 0.03 s. ``import warp`` + ``wp.init()`` add about 0.5 s.
+Under CUDA graph capture, make one call on the capture stream first so the module is loaded.
+
+``check_values=True`` (the default) checks the values of the inputs: boxes and offsets are
+checked on the host before the launch, depth NaN/inf/negative by a flag that the kernel sets,
+read back after it. Both sync a GPU. Pass ``check_values=False`` inside CUDA graph capture or
+``torch.compile``: then only metadata (device, dtype, shape, contiguity) is checked; kernels
+still never read or write outside their arrays, but results for invalid values are undefined.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fastv2c import checks as check
+from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM, Intrinsics, VoxelGrid,
+                   affine_maps, pack_affine)
+
+#: Output dtypes the kernels write (bfloat16 through an int16 view of its bits).
+OUT_DTYPES = (torch.uint8, torch.float32, torch.bfloat16)
+DEPTH_DTYPES = (torch.float32, torch.uint16)
+_INT32_MAX = 2**31 - 1
+_MAX_CELLS = _INT32_MAX  # kernels index the flat N * G**3 output grid with int32
+#: Pixels per thread of the reference-point reduction (fixed, so the summation order is too).
+REFINE_CHUNK = 256
+
+_lock = threading.Lock()
+_kernels = None
+_streams: dict = {}
+
+
+def cache_dir() -> Path:
+    """Where Warp keeps compiled kernels: ``$FASTV2C_CACHE/warp`` or ``~/.cache/fastv2c/warp``."""
+    root = os.environ.get("FASTV2C_CACHE")
+    if root:
+        return Path(root).expanduser() / "warp"
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "fastv2c" / "warp"
+
+
+def kernels():
+    """The kernel module, importing and initialising Warp on first use (cache dir set before ``wp.init``)."""
+    global _kernels
+    if _kernels is None:
+        with _lock:
+            if _kernels is None:
+                try:
+                    import warp as wp
+                except ImportError as exc:  # warp-lang is the optional extra fastv2c[gpu]
+                    raise ImportError("backend='warp' needs NVIDIA Warp: pip install 'fastv2c[gpu]' "
+                                      "(or pip install warp-lang)", name="warp") from exc
+                if wp.config.kernel_cache_dir is None:  # respect a cache folder the user chose
+                    wp.config.kernel_cache_dir = str(cache_dir())
+                if wp.config.log_level == wp.LOG_INFO:  # no banner or per-module load lines
+                    wp.config.log_level = wp.LOG_WARNING
+                wp.init()
+                from fastv2c.voxel import _warp_kernels
+                _kernels = _warp_kernels
+    return _kernels
+
+
+def _wp_device_and_stream(device: torch.device):
+    """Warp device for a torch device, and for CUDA the Warp view of torch's current stream."""
+    import warp as wp
+    if device.type == "cpu":
+        return "cpu", None
+    if device.type != "cuda":
+        raise ValueError(f"backend='warp' runs on CPU or CUDA tensors, got device {device}")
+    ts = torch.cuda.current_stream(device)
+    key = (device.index, ts.cuda_stream)
+    stream = _streams.get(key)
+    if stream is None:
+        stream = _streams[key] = wp.stream_from_torch(ts)
+    return stream.device, stream
+
+
+def _wp(t: torch.Tensor, dtype=None):
+    import warp as wp
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+# ---------------------------------------------------------------------------------------- inputs
+
+def _depth_tensor(depth, ndim: int) -> torch.Tensor:
+    """``depth`` as a float32 torch tensor (uint16 widened exactly), dtype/shape/contiguity checked."""
+    if not isinstance(depth, torch.Tensor):
+        arr = check.check_depth("depth", depth)
+        if arr.ndim != ndim:
+            raise ValueError(_depth_shape_message(ndim, arr.shape))
+        return torch.from_numpy(arr.astype(np.float32, copy=False))
+    check.check_tensor("depth", depth, dtypes=DEPTH_DTYPES)
+    if depth.dim() != ndim:
+        raise ValueError(_depth_shape_message(ndim, tuple(depth.shape)))
+    if depth.numel() > _INT32_MAX:  # kernels index pixels with int32
+        raise ValueError(f"depth has {depth.numel()} pixels, more than the 2**31 - 1 one launch can address; split the batch")
+    return depth if depth.dtype == torch.float32 else depth.to(torch.float32)
+
+
+def _depth_shape_message(ndim: int, shape) -> str:
+    if ndim == 1:
+        return (f"depth must be the flat concatenation of the crops (1-D), got shape {shape}; "
+                "use voxelize_depth_padded for an (N, H, W) batch")
+    return f"depth must have shape (N, H, W), got {shape}"
+
+
+def _numpy(value):
+    """A host copy (a sync for GPU tensors) of a per-frame argument, for the NumPy checks."""
+    return value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else value
+
+
+def _on_device(value, device, dtype) -> torch.Tensor:
+    """Small per-frame array -> contiguous tensor of ``dtype`` on ``device``."""
+    if isinstance(value, torch.Tensor):
+        return value.to(device=device, dtype=dtype).contiguous()
+    return torch.as_tensor(np.ascontiguousarray(value), dtype=dtype).to(device)
+
+
+def _metadata(name: str, value, device, shape) -> None:
+    """The checks that need no values (for ``check_values=False`` on GPU tensors)."""
+    if isinstance(value, torch.Tensor):
+        check.check_tensor(name, value, device=device, shape=shape)
+        if value.dtype == torch.bool or value.is_complex():
+            raise TypeError(f"{name} must be a real numeric tensor, got dtype {value.dtype}")
+    else:
+        check.as_array(name, value, shape=shape)
+
+
+def _upload(device, parts: list) -> list:
+    """NumPy arrays of 4-byte dtypes -> tensors on ``device``: on CUDA one pinned, asynchronous copy
+    (a pageable copy would wait for all queued GPU work, e.g. the previous training step)."""
+    if device.type == "cpu":
+        return [torch.from_numpy(np.ascontiguousarray(p)) for p in parts]
+    words = [np.ascontiguousarray(p).reshape(-1).view(np.int32) for p in parts]
+    staged = torch.empty(sum(w.size for w in words), dtype=torch.int32, pin_memory=True)
+    if staged.numel():
+        staged.numpy()[:] = np.concatenate(words)
+    on_device = staged.to(device, non_blocking=True)
+    out, at = [], 0
+    for p, w in zip(parts, words):
+        t = on_device[at:at + w.size]
+        at += w.size
+        out.append((t.view(torch.float32) if p.dtype == np.float32 else t).view(p.shape))
+    return out
+
+
+def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, intrinsics: Intrinsics,
+                  grid: VoxelGrid, padded_shape=None):
+    """Per-frame arguments checked and on ``depth``'s device: int32 boxes ``(N, 4)``, int32 offsets
+    ``(N + 1,)`` (``None`` without ``offsets``), float32 packed maps ``(N, 12)`` (``None`` without
+    ``refs``), and N.
+
+    Host arrays (NumPy, or all on a CPU device) are always checked (it costs no sync), the maps are
+    the exact :func:`spec.affine_maps`, and all go up in one copy. When any is a GPU tensor, the
+    work stays on the GPU: values are checked on a host copy only with ``check_values``, and the
+    maps come from :func:`fastv2c.voxel.torch_ops.affine_maps_torch` (same float64 formula).
+    """
+    device = depth_t.device
+    given = {"boxes": boxes, "offsets": offsets, "refs": refs, "aug": aug}
+    for name, value in given.items():
+        if isinstance(value, torch.Tensor) and value.device != device:
+            raise ValueError(f"{name} is on {value.device} but depth is on {device}; put all inputs on one device")
+    on_host = device.type == "cpu" or not any(isinstance(v, torch.Tensor) for v in given.values())
+    if on_host or check_values:
+        boxes_h = check.check_boxes(_numpy(boxes), None, intrinsics)
+        n = boxes_h.shape[0]
+        offsets_h = None if offsets is None else check.check_offsets(_numpy(offsets), boxes_h, depth_t.numel())
+        if refs is not None:
+            refs_h, aug_h = check.check_refs(_numpy(refs), n), check.check_aug(_numpy(aug), n)
+        if padded_shape is not None:
+            _check_padded_boxes(boxes_h, padded_shape)
+    if on_host:
+        parts = [boxes_h.astype(np.int32)]
+        if offsets is not None:
+            parts.append(offsets_h.astype(np.int32))
+        if refs is not None:
+            parts.append(pack_affine(*affine_maps(refs_h, aug_h, grid)))
+        tensors = _upload(device, parts)
+        boxes_t = tensors.pop(0)
+        offsets_t = tensors.pop(0) if offsets is not None else None
+        affine_t = tensors.pop(0) if refs is not None else None
+        return boxes_t, offsets_t, affine_t, n
+    if not check_values:
+        _metadata("boxes", boxes, device, (None, 4))
+        n = int((boxes.shape if isinstance(boxes, torch.Tensor) else np.shape(boxes))[0])
+        if offsets is not None:
+            _metadata("offsets", offsets, device, (n + 1,))
+        if refs is not None:
+            _metadata("refs", refs, device, (n, 3))
+        if aug is not None:
+            _metadata("aug", aug, device, (n, 5))
+    boxes_t = _on_device(boxes, device, torch.int32)
+    offsets_t = None if offsets is None else _on_device(offsets, device, torch.int32)
+    affine_t = None
+    if refs is not None:
+        from fastv2c.voxel.torch_ops import affine_maps_torch, pack_affine_torch
+        aug_t = None if aug is None else _on_device(aug, device, torch.float64)
+        affine_t = pack_affine_torch(*affine_maps_torch(_on_device(refs, device, torch.float64), aug_t, grid))
+    return boxes_t, offsets_t, affine_t, n
+
+
+def _maps(refs, aug, n: int, device, *, check_values: bool, grid: VoxelGrid) -> torch.Tensor:
+    """Only the packed ``(N, 12)`` maps, with the rules of :func:`_frame_inputs`."""
+    for name, value in (("refs", refs), ("aug", aug)):
+        if isinstance(value, torch.Tensor) and value.device != device:
+            raise ValueError(f"{name} is on {value.device} but the batch is on {device}; put all inputs on one device")
+    on_host = device.type == "cpu" or not any(isinstance(v, torch.Tensor) for v in (refs, aug))
+    if on_host or check_values:
+        refs_h, aug_h = check.check_refs(_numpy(refs), n), check.check_aug(_numpy(aug), n)
+    if on_host:
+        return _upload(device, [pack_affine(*affine_maps(refs_h, aug_h, grid))])[0]
+    _metadata("refs", refs, device, (n, 3))
+    from fastv2c.voxel.torch_ops import affine_maps_torch, pack_affine_torch
+    aug_t = None if aug is None else _on_device(aug, device, torch.float64)
+    return pack_affine_torch(*affine_maps_torch(_on_device(refs, device, torch.float64), aug_t, grid))
+
+
+def _check_padded_boxes(boxes: np.ndarray, shape) -> None:
+    h, w = boxes[:, 3] - boxes[:, 1], boxes[:, 2] - boxes[:, 0]
+    bad = (h > shape[1]) | (w > shape[2])
+    if boxes.shape[0] != shape[0]:
+        raise ValueError(f"boxes must have shape ({shape[0]}, 4) for depth of shape {tuple(shape)}, got {boxes.shape}")
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"boxes[{i}] = {tuple(int(x) for x in boxes[i])} needs a {h[i]} x {w[i]} crop, "
+                         f"which does not fit the padded depth of shape {tuple(shape[1:])}")
+
+
+def _out_dtype(dtype) -> torch.dtype:
+    if isinstance(dtype, torch.dtype):
+        t = dtype
+    elif isinstance(dtype, str) and dtype in ("bfloat16", "bf16"):
+        t = torch.bfloat16
+    else:
+        try:
+            t = {np.dtype(np.uint8): torch.uint8, np.dtype(np.float32): torch.float32}.get(np.dtype(dtype))
+        except TypeError:
+            t = None
+    if t not in OUT_DTYPES:
+        raise TypeError(f"dtype must be uint8, float32 or bfloat16, got {dtype!r}")
+    return t
+
+
+def _out_tensor(out, n: int, grid: VoxelGrid, dtype, device):
+    """``(out tensor, value to return)``: a caller's grid (tensor or NumPy array) checked, or a new one."""
+    g = grid.grid
+    _check_cells(n, g)  # before allocating a new grid; the launches check again for a caller's ``out``
+    if out is None:
+        t = torch.empty((n, 1, g, g, g), dtype=_out_dtype(dtype), device=device)
+        return t, t
+    given = out
+    if isinstance(out, np.ndarray):
+        if device.type != "cpu":
+            raise ValueError(f"out is a NumPy array but depth is on {device}; pass a tensor on {device}")
+        if not out.flags.writeable:
+            raise ValueError("out must be writeable (it is filled in place)")
+        out = torch.from_numpy(out)
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"out must be a torch.Tensor or numpy.ndarray, got {type(out).__name__}")
+    check.check_tensor("out", out, device=device, dtypes=OUT_DTYPES)
+    if tuple(out.shape) not in ((n, 1, g, g, g), (n, g, g, g)):
+        raise ValueError(f"out must have shape ({n}, 1, {g}, {g}, {g}) or ({n}, {g}, {g}, {g}), got {tuple(out.shape)}")
+    return out, given
+
+
+def _target(out: torch.Tensor):
+    """Flat Warp view of ``out`` and the value of an occupied voxel, per dtype."""
+    import warp as wp
+    flat = out.view(-1)
+    if out.dtype == torch.bfloat16:
+        return _wp(flat.view(torch.int16)), wp.int16(0x3F80), wp.int16
+    if out.dtype == torch.float32:
+        return _wp(flat), wp.float32(1.0), wp.float32
+    return _wp(flat), wp.uint8(1), wp.uint8
+
+
+def _cam(cam):
+    """``vec4(cx, cy, ifx, ify)`` from an :class:`Intrinsics` or its four float32 pixel constants."""
+    import warp as wp
+    if isinstance(cam, Intrinsics):
+        cam = cam.pixel_constants()
+    return wp.vec4(*(float(c) for c in cam))
+
+
+def _bad_flag(device) -> torch.Tensor:
+    return torch.full((1,), _INT32_MAX, dtype=torch.int32, device=device)
+
+
+def _raise_bad_depth(flag: torch.Tensor, depth_flat: torch.Tensor, offsets_t) -> None:
+    """Read the kernel's flag (a sync on GPU) and raise the same message as :func:`check_depth_values`."""
+    first = int(flag.item())
+    if first == _INT32_MAX:
+        return
+    where = f"flat index {first}"
+    if offsets_t is not None:
+        offs = offsets_t.cpu().numpy()
+        frame = int(np.searchsorted(offs, first, side="right") - 1)
+        where = f"frame {frame}, pixel {first - int(offs[frame])}"
+    value = float(depth_flat[first].item())
+    raise ValueError(f"depth must hold finite, non-negative depths (0 = no data); found {value} at {where}")
+
+
+# ------------------------------------------------------------------------------------ voxelizers
+
+def _check_cells(n: int, grid: int, out=None) -> None:
+    """Refuse a launch whose flat output (``n * grid**3`` cells, or ``out``'s size) int32 cannot index."""
+    cells = max(int(n) * int(grid) ** 3, 0 if out is None else out.numel())
+    if cells > _MAX_CELLS:
+        raise ValueError(f"{n} frames of {grid}^3 voxels ({cells} cells) exceeds 2**31-1 cells, the most one launch "
+                         f"can address with int32 indices; split the batch")
+
+
+def _zero_and_prepare(depth_t, out, n: int, grid: int):
+    """Check the cell count and zero ``out``; ``None`` for an empty batch, else the kernels, Warp device,
+    stream and output view. Every launch (checked calls, unchecked calls, the torch custom ops) goes
+    through here, so the int32 cell limit holds for a caller-provided ``out`` too."""
+    _check_cells(n, grid, out)
+    k = kernels()
+    out.zero_()
+    if depth_t.numel() == 0:
+        return None
+    device, stream = _wp_device_and_stream(depth_t.device)
+    return (k, device, stream, *_target(out))
+
+
+def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
+    """Zero ``out`` and launch the ragged kernel on checked device tensors (no sync; graph-capturable).
+
+    ``depth_t`` float32 ``(P,)``, ``offsets_t`` int32 ``(N + 1,)``, ``boxes_t`` int32 ``(N, 4)``,
+    ``affine_t`` float32 ``(N, 12)``, ``cam`` the four floats of :meth:`Intrinsics.pixel_constants`,
+    ``flag`` int32 ``(1,)`` preset to ``2**31 - 1`` (lowered to the first bad pixel's index).
+    """
+    import warp as wp
+    launch = _zero_and_prepare(depth_t, out, boxes_t.shape[0], grid)
+    if launch is None:
+        return
+    k, device, stream, target, one, wtype = launch
+    wp.launch(k.RAGGED[wtype], dim=depth_t.numel(), device=device, stream=stream,
+              inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _wp(affine_t), _cam(cam),
+                      boxes_t.shape[0], grid, one, target, _wp(flag)])
+
+
+def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
+    """Zero ``out`` and launch the padded kernel, ``depth_t`` float32 ``(N, H, W)`` (no sync; graph-capturable)."""
+    import warp as wp
+    launch = _zero_and_prepare(depth_t, out, depth_t.shape[0], grid)
+    if launch is None:
+        return
+    k, device, stream, target, one, wtype = launch
+    wp.launch(k.PADDED[wtype], dim=tuple(depth_t.shape), device=device, stream=stream,
+              inputs=[_wp(depth_t), _wp(boxes_t), _wp(affine_t), _cam(cam), grid, one, target, _wp(flag)])
+
+
+def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                   intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, check_values: bool = True):
+    """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)`` on ``depth``'s device.
+
+    Args:
+        depth: ``(P,)`` float32 or uint16 tensor/array, the crops row-major and concatenated.
+        boxes: ``(N, 4)`` integer ``(left, top, right, bottom)``; offsets: ``(N + 1,)`` integer.
+        refs: ``(N, 3)`` mm; aug: ``(N, 5)`` ``(scale, theta_rad, tx, ty, tz)`` or ``None``.
+        out: optional ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` uint8/float32/bfloat16 tensor on the
+            same device (or a NumPy array for CPU input), zeroed and filled in place.
+        dtype: dtype of a new ``out``: ``np.uint8``/``np.float32``, or torch uint8/float32/bfloat16.
+        check_values: check values (syncs a GPU); see the module docstring.
+
+    Returns:
+        ``out`` (a new torch tensor when ``out`` is ``None``).
+    """
+    depth_t = _depth_tensor(depth, 1)
+    device = depth_t.device
+    boxes_t, offsets_t, affine_t, n = _frame_inputs(depth_t, boxes, offsets, refs, aug, check_values=check_values,
+                                                    intrinsics=intrinsics, grid=grid)
+    out_t, result = _out_tensor(out, n, grid, dtype, device)
+    flag = _bad_flag(device)
+    launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
+    if check_values:
+        _raise_bad_depth(flag, depth_t, offsets_t)
+    return result
+
+
+def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                          intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, check_values: bool = True):
+    """:func:`voxelize_depth` for a fixed-shape ``(N, H, W)`` batch: crop i is ``depth[i, :h_i, :w_i]``.
+
+    The form for CUDA graphs and ``torch.compile`` (shapes do not depend on the crops); values
+    outside each crop are padding and never read as depth.
+    """
+    depth_t = _depth_tensor(depth, 3)
+    device = depth_t.device
+    boxes_t, _, affine_t, n = _frame_inputs(depth_t, boxes, None, refs, aug, check_values=check_values,
+                                            intrinsics=intrinsics, grid=grid, padded_shape=tuple(depth_t.shape))
+    if n != depth_t.shape[0]:
+        raise ValueError(f"boxes must have shape ({depth_t.shape[0]}, 4) for depth of shape {tuple(depth_t.shape)}, "
+                         f"got {tuple(boxes_t.shape)}")
+    out_t, result = _out_tensor(out, n, grid, dtype, device)
+    flag = _bad_flag(device)
+    launch_padded(depth_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
+    if check_values:
+        _raise_bad_depth(flag, depth_t.view(-1), None)
+    return result
+
+
+def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                     intrinsics: Intrinsics = MSRA_INTRINSICS, check_values: bool = True):
+    """Compact grids: per frame the sorted unique int32 linear voxel indices, and int64 offsets ``(N + 1,)``.
+
+    Voxelizes into a uint8 grid on the device and compacts it there (one sync, for the count).
+    """
+    grids = voxelize_depth(depth, boxes, offsets, refs, aug, grid=grid, intrinsics=intrinsics,
+                           dtype=torch.uint8, check_values=check_values)
+    flat = grids.view(grids.shape[0], -1)
+    frame, index = torch.nonzero(flat, as_tuple=True)  # row-major: sorted by frame, then index
+    counts = torch.bincount(frame, minlength=flat.shape[0])
+    index_offsets = torch.zeros(flat.shape[0] + 1, dtype=torch.int64, device=flat.device)
+    index_offsets[1:] = torch.cumsum(counts, 0)
+    return index.to(torch.int32), index_offsets
+
+
+# ----------------------------------------------------------------------------- reference points
+
+def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                     cube_mm: float = DEFAULT_GRID.cube_mm, check_values: bool = True) -> torch.Tensor:
+    """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 tensor, mm.
+
+    Float64 and a fixed reduction (each thread sums ``REFINE_CHUNK`` pixels of one frame in
+    order, then one thread per frame sums its chunks in order), so the result is deterministic.
+    All 1 + ``REFINE_ITERATIONS`` passes are launched; converged frames skip their work.
+    Raises ``ValueError`` naming the frame when a crop has no valid pixel (with
+    ``check_values=False`` that frame's point is NaN instead).
+    """
+    import warp as wp
+    k = kernels()
+    depth_t = _depth_tensor(depth, 1)
+    device = depth_t.device
+    boxes_t, offsets_t, _, n = _frame_inputs(depth_t, boxes, offsets, None, None, check_values=check_values,
+                                             intrinsics=intrinsics, grid=DEFAULT_GRID)
+    if not (np.isfinite(cube_mm) and cube_mm > 0):
+        raise ValueError(f"cube_mm must be a positive finite number, got {cube_mm!r}")
+    refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
+    if n == 0:
+        return refs
+    wdev, stream = _wp_device_and_stream(device)
+    flag = _bad_flag(device)
+    if check_values:
+        wp.launch(k.scan_depth, dim=depth_t.numel(), device=wdev, stream=stream, inputs=[_wp(depth_t), _wp(flag)])
+    sizes = (offsets_t[1:] - offsets_t[:-1]).clamp_min(0)
+    chunk_offsets = torch.zeros(n + 1, dtype=torch.int32, device=device)
+    chunk_offsets[1:] = torch.cumsum((sizes + REFINE_CHUNK - 1) // REFINE_CHUNK, 0)
+    slots = depth_t.numel() // REFINE_CHUNK + n + 1  # an upper bound on the chunks, known without a sync
+    part_sum = torch.empty((slots, 3), dtype=torch.float64, device=device)
+    part_count = torch.empty(slots, dtype=torch.int32, device=device)
+    done = torch.zeros(n, dtype=torch.int32, device=device)
+    empty = _bad_flag(device)
+    refs_w, done_w = _wp(refs, dtype=wp.vec3d), _wp(done)
+    sums_w, counts_w, chunks_w = _wp(part_sum, dtype=wp.vec3d), _wp(part_count), _wp(chunk_offsets)
+    common = [_wp(depth_t), _wp(offsets_t), _wp(boxes_t), chunks_w, _cam(intrinsics), n, REFINE_CHUNK,
+              wp.float64(cube_mm / 2.0)]
+    for step in range(REFINE_ITERATIONS + 1):
+        first = int(step == 0)
+        wp.launch(k.refine_partial, dim=slots, device=wdev, stream=stream,
+                  inputs=common + [first, refs_w, done_w, sums_w, counts_w])
+        wp.launch(k.refine_finish, dim=n, device=wdev, stream=stream,
+                  inputs=[chunks_w, sums_w, counts_w, first, wp.float64(REFINE_TOLERANCE_MM), refs_w, done_w,
+                          _wp(empty)])
+    if check_values:
+        _raise_bad_depth(flag, depth_t, offsets_t)
+        frame = int(empty.item())
+        if frame != _INT32_MAX:
+            raise ValueError(f"reference_points: frame {frame} has no valid (non-zero) depth pixels")
+    return refs
+
+
+# ------------------------------------------------------------------------------- joint transform
