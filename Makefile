@@ -25,7 +25,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
-# CPU benchmarks -> docs/results/cpu-2core/ and docs/benchmarks.md (hours); `make bench BENCH_ARGS=--quick`
+# CPU benchmarks -> docs/results/cpu-2core/ and docs/benchmarks.md (slow); `make bench BENCH_ARGS=--quick`
 # for smoke runs into build/bench-quick/ (see bench/run_all.py --help).
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py $(BENCH_ARGS)

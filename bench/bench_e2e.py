@@ -118,7 +118,6 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--dtype", choices=("bf16", "fp32"), default=None, help="default bf16 on CUDA, fp32 on CPU")
     ap.add_argument("--no-graph", action="store_true", help="run the device stages eagerly")
-    ap.add_argument("--no-sparse-stem", action="store_true", help="skip the realtime row with the Warp sparse stem")
     ap.add_argument("--no-localizer", action="store_true", help="centre of mass only (no LocalizationNet)")
     ap.add_argument("--checkpoint", default=None, help="a trained model (.pt/.safetensors) instead of random weights")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (CPU runs)")
@@ -154,37 +153,18 @@ def main() -> int:
     gen_total = time_loop(lambda im: general.predict(im), gen_frames, min(args.warmup, 10))
     diffs = [float(np.abs(rt.predict(im) - general.predict(im)[0]).max()) for im in gen_frames[:50]]
 
-    sparse = None
-    if not args.no_sparse_stem:  # the same realtime path with the network's 88^3 block as the Warp sparse stem
-        try:
-            rts = RealtimeEstimator(model, config, localizer=loc, device=device, dtype=dtype,
-                                    cuda_graph=not args.no_graph, voxelizer="warp", sparse_stem=True)
-            sp_total = time_loop(rts.predict, frames, args.warmup)
-            sp_stages = stage_times(rts, frames)
-            sp_diff = max(float(np.abs(rts.predict(im) - general.predict(im)[0]).max()) for im in gen_frames[:50])
-            sparse = dict(stats(sp_total), cuda_graphs=rts.graphs, stages={k: stats(v) for k, v in sp_stages.items()},
-                          max_abs_diff_mm_vs_general=sp_diff)
-        except Exception as exc:
-            sparse = dict(error=f"{type(exc).__name__}: {exc}")
-
     result = dict(bench="e2e", device=str(device), **info, grid=rt.grid.grid, dtype=str(rt.dtype).replace("torch.", ""),
                   cuda_graphs=rt.graphs, localizer=loc is not None, voxelizer=rt.voxelizer, frames=n,
                   checkpoint=args.checkpoint, setup_s=setup_s, quick=args.quick,
                   realtime=stats(total), stages={k: stats(v) for k, v in per_stage.items()},
                   general=dict(stats(gen_total), backend=general.backend),
                   speedup_median=float(np.median(gen_total) / np.median(total)),
-                  max_abs_diff_mm_vs_general=max(diffs), paper_ms=PAPER_MS, realtime_sparse_stem=sparse)
+                  max_abs_diff_mm_vs_general=max(diffs), paper_ms=PAPER_MS)
     rs, gs = result["realtime"], result["general"]
     print(f"\nend to end, {n} frames ({info['card']}, grid {rt.grid.grid}, {result['dtype']}):")
     print(f"  RealtimeEstimator.predict     median {rs['median_ms']:8.3f} ms   p99 {rs['p99_ms']:8.3f} ms")
     print(f"  HandPoseEstimator.predict     median {gs['median_ms']:8.3f} ms   p99 {gs['p99_ms']:8.3f} ms "
           f"({n_general} frames, backend {general.backend})")
-    if sparse and "error" not in sparse:
-        print(f"  Realtime + sparse stem        median {sparse['median_ms']:8.3f} ms   p99 {sparse['p99_ms']:8.3f} ms "
-              f"(network stage {sparse['stages']['network']['median_ms']:.4f} ms; max diff vs general "
-              f"{sparse['max_abs_diff_mm_vs_general']:.4f} mm)")
-    elif sparse:
-        print(f"  Realtime + sparse stem        FAILED: {sparse['error']}")
     print(f"  speed-up (median)             {result['speedup_median']:.2f}x;  V2V-PoseNet 28.5 ms;  target <= 3 ms")
     print(f"  max |realtime - general|      {result['max_abs_diff_mm_vs_general']:.4f} mm (first {len(diffs)} frames)")
     print("  stages (timed pass):          median ms    p99 ms")

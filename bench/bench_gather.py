@@ -3,9 +3,9 @@
 MSRA-like frames (``fastv2c.testing.msra_like_batch``) voxelized at 88^3 by the C++ core; the
 first block of a paper-initialised FastV2CNet, timed as the median of warm calls:
 
-1. inference (BatchNorm folded): the dense ``features[:7]`` against ``GatherStem`` (tile 2);
-2. training (BatchNorm with batch statistics): forward + backward of the dense ``features[:7]``
-   against ``gather_first_block`` (tile 2).
+1. inference (BatchNorm folded): the dense ``stem`` against ``GatherStem`` (tile 2);
+2. training (BatchNorm with batch statistics): forward + backward of the dense ``stem`` against
+   ``gather_first_block`` (tile 2; what ``FastV2CNet(gather_block=True)`` runs).
 
 Both are checked for equal outputs before they are timed. Runs on the CPU (this machine) or a GPU.
 
@@ -23,11 +23,9 @@ import time
 
 import torch
 
-from fastv2c.nn.gather import gather_first_block
-from fastv2c.nn.gather import GatherStem
-from fastv2c.runtime.predictor import fold_batchnorm
+from fastv2c.nn.folding import fold_batchnorm
+from fastv2c.nn.gather import GatherStem, gather_first_block
 from fastv2c.nn.model import FastV2CNet
-from sparse_stem import _conv_relu_pairs
 from fastv2c.testing import msra_like_batch
 from fastv2c.voxel import reference_points, voxelize_depth
 
@@ -63,16 +61,15 @@ def main() -> int:
     per_frame = {}
 
     folded = fold_batchnorm(net.eval())
-    dense = torch.nn.Sequential(*list(folded.features)[:7])
-    stem = GatherStem(*_conv_relu_pairs(folded.features), args.grid, tile=2).to(dev)
+    dense = folded.stem
+    stem = GatherStem.from_block(folded.stem, args.grid, tile=2).to(dev)
     with torch.no_grad():
         err = float((stem(x) - dense(x)).abs().max())
         per_frame["inference_dense"] = median_s(lambda: dense(x), dev, args.repeats) / args.frames
         per_frame["inference_gather_stem"] = median_s(lambda: stem(x), dev, args.repeats) / args.frames
 
     net.train()
-    f = net.features
-    block = torch.nn.Sequential(*list(f)[:7])
+    f = block = net.stem  # the dense first block (conv1 bn1 relu1 conv2 bn2 relu2 pool)
 
     def step(fn):
         for p in net.parameters():
@@ -81,11 +78,11 @@ def main() -> int:
 
     with torch.no_grad():  # equal outputs (on a copy of the BatchNorm state, so the timed runs start alike)
         state = {k: v.clone() for k, v in net.state_dict().items()}
-        train_err = float((gather_first_block(x, f[0], f[1], f[3], f[4], 2) - block(x)).abs().max())
+        train_err = float((gather_first_block(x, f.conv1, f.bn1, f.conv2, f.bn2, 2) - block(x)).abs().max())
         net.load_state_dict(state)
     per_frame["training_dense"] = median_s(lambda: step(lambda: block(x)), dev, args.repeats) / args.frames
     per_frame["training_gather_block"] = median_s(
-        lambda: step(lambda: gather_first_block(x, f[0], f[1], f[3], f[4], 2)), dev, args.repeats) / args.frames
+        lambda: step(lambda: gather_first_block(x, f.conv1, f.bn1, f.conv2, f.bn2, 2)), dev, args.repeats) / args.frames
 
     ratios = {"inference_dense_over_gather_stem": per_frame["inference_dense"] / per_frame["inference_gather_stem"],
               "training_dense_over_gather_block": per_frame["training_dense"] / per_frame["training_gather_block"]}

@@ -33,7 +33,8 @@ import torch
 from fastv2c.eval import metrics
 from fastv2c.data.store import FrameStore, write_json_atomic
 from fastv2c.eval.evaluate import evaluate_fold
-from fastv2c.train.trainer import TrainConfig, train
+from fastv2c.train.config import TrainConfig
+from fastv2c.train.trainer import train
 
 # name -> the settings that differ from the shared ones
 RUNS = {

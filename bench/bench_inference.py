@@ -4,8 +4,10 @@ Rows (each measured in the same run against the eager baseline of the same batch
 eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + cuDNN autotuning
 (``cudnn.benchmark``) -> + CUDA graph; and
 ``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time. On CUDA also the
-sparse first blocks (occupancy conv, Warp stem, gather stem and trunk, and with ``--only-compile``
-the stems with a compiled tail); on the CPU the gather stem as ``FastPredictor.fastest`` runs it.
+gather stem (``FastPredictor(gather_stem=True)``: the first block only on the tiles near the hand),
+and at batch 64 the gather stem (conv and matmul first conv) with the rest of the network compiled;
+on the CPU the gather stem as ``FastPredictor.fastest`` runs it. (The Warp sparse stem is an
+experiment now: ``bench/experiments/warp_stem/bench_warp_stem.py``.)
 
     python bench/bench_inference.py --out DIR            # on the GPU machine
     python bench/bench_inference.py --quick --device cpu  # smoke run here
@@ -36,15 +38,6 @@ from fastv2c.testing import msra_like_batch  # noqa: E402
 #: Dense peak rates of the cards this project is lent (TFLOP/s, SXM datasheets).
 PEAK_TFLOPS = {"H100": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0},
                "H200": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0}}
-
-
-def warp_version() -> str | None:
-    """warp-lang's version where it is installed (the Warp stem rows need it), else None."""
-    try:
-        import warp
-        return warp.__version__
-    except ImportError:
-        return None
 
 
 def card_name(device: torch.device) -> str:
@@ -109,7 +102,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=50, help="timed calls per row (median), after a fifth as many warm-ups")
     ap.add_argument("--only-compile", action="store_true",
                     help="batch 64: the eager fp32 baseline, the bf16 + channels_last + cudnn.benchmark row, and the "
-                         "torch.compile rows (whole network; gather/Warp stems with a compiled tail); "
+                         "torch.compile rows (whole network; the gather stem with the rest compiled); "
                          "writes inference_compile.json")
     args = ap.parse_args()
     device = torch.device(args.device)
@@ -133,24 +126,18 @@ def main() -> int:
         fast = dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True)
         steps.append(("+ cudnn.benchmark", fast))
         steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
-        # The first conv as a scatter from the occupied voxels (fastv2c.occupancy_conv, plain torch).
-        steps.append(("+ occupancy conv (torch)", dict(fast, sparse_input=True)))
-        # The first block as Warp kernels that skip the empty grid (sparse_stem).
-        steps.append(("+ sparse stem (Warp)", dict(fast, sparse_stem=True)))
-        steps.append(("+ sparse stem + CUDA graph", dict(fast, sparse_stem=True, cuda_graph=True)))
-        # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.nn.gather).
-        steps.append(("+ gather stem (torch)", dict(fast, sparse_stem="gather")))
-        steps.append(("+ gather trunk (torch)", dict(fast, sparse_stem="gather", stem_options={"trunk": True})))
+        # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.nn.gather.GatherStem).
+        steps.append(("+ gather stem (torch)", dict(fast, gather_stem=True)))
     else:  # what FastPredictor.fastest picks on the CPU: the gather stem, channels_last, bf16 where native
         dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
         steps.append((f"+ gather stem (FastPredictor.fastest, {'bf16' if dtype == torch.bfloat16 else 'fp32'})",
-                      dict(fold_bn=True, dtype=dtype, channels_last=True, sparse_stem="gather")))
+                      dict(fold_bn=True, dtype=dtype, channels_last=True, gather_stem=True)))
     rows = []
 
     def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured
         if not args.out:
             return
-        result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda, warp=warp_version(),
+        result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
                       cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
                       repeats=repeats, rows=rows)
         os.makedirs(args.out, exist_ok=True)
@@ -166,14 +153,13 @@ def main() -> int:
         if batch == 64 and not args.no_compile and device.type == "cuda":
             variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True,
                                                                  cudnn_benchmark=True, compile_mode="max-autotune")))
-            # The stems stay eager; FastPredictor compiles the layers after them.
-            for stem, stem_options in (("gather", None), ("gather", {"first": "matmul"}), ("warp", None),
-                                       ("gather", {"trunk": True})):
-                what = ("gather trunk" if "trunk" in (stem_options or {}) else
-                        f"{stem} stem" + (f" ({stem_options['first']})" if stem_options else ""))
+            # The whole network compiled; the gather stem inside it is not traced (torch.compiler.disable),
+            # so it runs eagerly and the layers after it are compiled (the rows' earlier name, "tail", kept).
+            for first in ("conv", "matmul"):
+                what = "gather stem" + (" (matmul)" if first == "matmul" else "")
                 variants.append((f"{what} + torch.compile max-autotune tail",
                                  dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
-                                      sparse_stem=stem, stem_options=stem_options, compile_mode="max-autotune")))
+                                      gather_stem=True, first=first, compile_mode="max-autotune")))
         for name, opts in variants:
             try:
                 pred = FastPredictor(model, device=device, **opts)

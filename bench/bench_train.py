@@ -12,9 +12,10 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
 * ``premade_fp32``: ``premade`` in fp32 without channels_last (the paper's precision).
 * ``premade_cpu_bf16``, ``premade_cpu_bf16_gather_block`` (a CPU with bf16 instructions only): bf16
   autocast + channels_last, without and with the gather block (what ``--fast`` runs on such a CPU).
-* ``premade_sparse_input``, ``premade_gather_block``: the other first-block paths; with ``--compiled``
-  the ``premade_compiled*`` rows, and ``pipeline_compiled`` / ``pipeline_compiled_gather_block``, the
-  real data path into the compiled step (the last is what ``fastv2c train --fast`` runs on a GPU).
+* ``premade_gather_block``: the first block on the tiles near the hand (``FastV2CNet(gather_block=True)``);
+  with ``--compiled`` the ``premade_compiled*`` rows, and ``pipeline_compiled`` /
+  ``pipeline_compiled_gather_block``, the real data path into the compiled step (the last is what
+  ``fastv2c train --fast`` runs on a GPU).
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
 inference per frame at batch 1, 4, 64, 256 with the input on the device.
@@ -43,10 +44,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c.data.dataset import StoreBatches, make_loader  # noqa: E402
 from fastv2c.data.store import FrameStore  # noqa: E402
-from fastv2c.runtime.predictor import cpu_has_bf16  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
+from fastv2c.runtime.predictor import cpu_has_bf16  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
-from fastv2c.train.trainer import TrainConfig, Trainer, fast_profile  # noqa: E402
+from fastv2c.train.config import TrainConfig, fast_profile  # noqa: E402
+from fastv2c.train.trainer import Trainer  # noqa: E402
 
 
 def sync(device: torch.device) -> None:
@@ -68,12 +70,11 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
-                compile: bool = False, sparse_input: bool = False, gather_block: bool = False) -> Trainer:
+                compile: bool = False, gather_block: bool = False) -> Trainer:
     device = torch.device(args.device)
-    settings = fast_profile(1, args.batch)
+    settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
-                    pin_memory=device.type == "cuda", warmup_steps=0, compile=compile,
-                    sparse_input=sparse_input, gather_block=gather_block)
+                    pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, **settings)
     g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
@@ -204,9 +205,8 @@ def main(argv=None) -> int:
     rows = {}
     runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
     only = set(args.rows.split(",")) if args.rows else None
-    known = {"premade_fp32", "premade_sparse_input", "premade_gather_block", "premade_compiled",
-             "premade_compiled_sparse_input", "premade_compiled_gather_block", "premade_cpu_bf16",
-             "premade_cpu_bf16_gather_block"}
+    known = {"premade_fp32", "premade_gather_block", "premade_compiled", "premade_compiled_gather_block",
+             "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
     if only and any(r.startswith("premade_cpu_bf16") for r in only) and (
@@ -256,8 +256,7 @@ def main(argv=None) -> int:
                 rows[name]["wall_s_incl_compile"] = time.perf_counter() - t0
                 # The real data path into the compiled step (what `fastv2c train --fast` runs on a GPU,
                 # with or without --gather-block).
-                if not options.get("sparse_input"):
-                    rows[twin] = time_loader_steps(trainer, args.warmup, args.steps)
+                rows[twin] = time_loader_steps(trainer, args.warmup, args.steps)
             del trainer
         except Exception as exc:
             rows[name] = dict(error=f"{type(exc).__name__}: {exc}")
@@ -267,8 +266,6 @@ def main(argv=None) -> int:
         save()
 
     premade_row("premade_fp32", "fp32", "none", False, args.warmup)
-    # The first conv computed from the occupied voxels (fastv2c.occupancy_conv).
-    premade_row("premade_sparse_input", "sparse_input", amp, on_cuda, args.warmup, sparse_input=True)
     # The whole first block on the tiles near the hand (fastv2c.nn.gather).
     premade_row("premade_gather_block", "gather_block", amp, on_cuda, args.warmup, gather_block=True)
     if not on_cuda and cpu_has_bf16():  # bf16 autocast + channels_last on a CPU with bf16 instructions
@@ -277,8 +274,6 @@ def main(argv=None) -> int:
     if args.compiled:  # the fast step through torch.compile (warm-up steps include the compile)
         warm = max(args.warmup, 3)
         premade_row("premade_compiled", "compiled", amp, on_cuda, warm, compile=True)
-        premade_row("premade_compiled_sparse_input", "compiled_sparse", amp, on_cuda, warm, compile=True,
-                    sparse_input=True)
         premade_row("premade_compiled_gather_block", "compiled_gather", amp, on_cuda, warm, compile=True,
                     gather_block=True)
 
@@ -287,14 +282,13 @@ def main(argv=None) -> int:
 
     ratios = {}
     for num, den in (("pipeline", "premade"), ("cpu_voxels", "premade"), ("premade", "premade_fp32"),
-                     ("premade_sparse_input", "premade"), ("premade_gather_block", "premade"),
-                     ("premade_compiled", "premade"), ("pipeline_compiled", "premade_compiled"),
-                     ("premade_compiled_sparse_input", "premade"), ("premade_compiled_gather_block", "premade"),
+                     ("premade_gather_block", "premade"), ("premade_compiled", "premade"),
+                     ("pipeline_compiled", "premade_compiled"), ("premade_compiled_gather_block", "premade"),
                      ("pipeline_compiled_gather_block", "premade_compiled_gather_block")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator
-        for num in ("premade_sparse_input", "premade_gather_block", "premade_cpu_bf16", "premade_cpu_bf16_gather_block"):
+        for num in ("premade_gather_block", "premade_cpu_bf16", "premade_cpu_bf16_gather_block"):
             if fps(num):
                 ratios[f"{num}_over_premade_fp32"] = fps(num) / fps("premade_fp32")
     for k, v in ratios.items():

@@ -39,8 +39,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fastv2c.voxel import warp as _warp
 from fastv2c.voxel import reference  # noqa: E402
+from fastv2c.voxel import warp as _warp  # noqa: E402
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, pack_affine  # noqa: E402
 from fastv2c.testing import msra_like_batch  # noqa: E402
 

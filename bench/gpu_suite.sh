@@ -6,7 +6,7 @@
 #   bash bench/gpu_suite.sh torch           # gather-stem tests, layer profile, inference incl. compile (no Warp, no C++)
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
-#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. stems)
+#   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   MACHINE=h100 bash bench/gpu_suite.sh all  # a GPU box without the device tool's 10-minute limit (warp installed):
 #                                           # torch, train-e2e, more, cpu in turn, then bench/collect.py into
@@ -69,8 +69,8 @@ left() {  # never below 1 s: `timeout 0` would mean no limit at all
 }
 case "$phase" in
   torch)
-    # Needs neither Warp nor the C++ core (the Warp stem rows fail and are recorded as such), so it
-    # can share a fresh machine's stash call: the gather stem and trunk timed, eager and compiled.
+    # Needs neither Warp nor the C++ core, so it can share a fresh machine's stash call: the gather
+    # stem timed, eager and compiled.
     # The gather stem/block tests and the fast inference paths against eager fp32 in mm (61 tests
     # took 148 s on an H100 in session 4; 60 s was too short).
     step tests_gather 200 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_stem.py \
@@ -121,13 +121,18 @@ case "$phase" in
     ;;
   final)
     # After the stash call on a fresh machine, lean (little device time left): GPU tests (no -x: one
-    # failure must not hide the rest; the slow torch.compile test left out), the sparse stem against the
-    # dense first block, inference rows with the sparse stem, e2e with the shipped model.
+    # failure must not hide the rest; the slow torch.compile test left out) with the Warp sparse stem
+    # experiment's, the gather stems against the dense first block, inference rows, the Warp stem
+    # experiment (bench/experiments/warp_stem: its JSON stays in this phase's folder, not collected),
+    # e2e with the shipped model.
     step tests_gpu 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_warp.py tests/test_torch_ops.py \
-      tests/test_compact.py tests/test_inference.py tests/test_estimator.py tests/test_realtime.py tests/test_sparse_stem.py tests/test_gather_stem.py \
+      tests/test_compact.py tests/test_inference.py tests/test_estimator.py tests/test_realtime.py tests/test_gather_stem.py \
+      bench/experiments/warp_stem/test_sparse_stem.py \
       -k "(cuda or gpu or warp or compact or torch_ops or sparse or gather) and not autotune"
     step profile_stem 60 python3 bench/profile_forward.py --out "$res" --stem-only
     step bench_inference 60 python3 bench/bench_inference.py --out "$res" --no-compile --batches 64,1 --repeats 20
+    step warp_stem 90 python3 bench/experiments/warp_stem/bench_warp_stem.py --out "$res" --no-compile --batches 64,1 \
+      --repeats 20
     step bench_e2e "$(left 3)" python3 bench/bench_e2e.py --out "$res" --frames 1000 --checkpoint fastv2c/weights/model.safetensors
     ;;
   more)

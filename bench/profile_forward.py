@@ -3,7 +3,11 @@
 For the inference path (BatchNorm folded, bf16) it times every top-level layer of the network on
 its own recorded input, in NCDHW and channels_last_3d, with and without cuDNN autotuning, and
 prints the ten most expensive CUDA kernels of one whole forward (torch.profiler). This is the
-map for speeding up inference: which layers are far from their FLOP or byte floor.
+map for speeding up inference: which layers are far from their FLOP or byte floor. Then the first
+block (the network's ``stem``) alone, dense against the gather stem (``fastv2c.nn.gather.GatherStem``,
+tile 1, 2, 4; conv or matmul first conv), and the op and kernel table of one call of the gather stem
+that ``FastPredictor(gather_stem=True, first="matmul")`` builds (the fastest batch path's first block).
+The Warp sparse stem is timed by ``bench/experiments/warp_stem/bench_warp_stem.py``.
 
     python bench/profile_forward.py --out DIR [--batch 64]
 """
@@ -20,18 +24,21 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fastv2c.runtime.predictor import cudnn_autotune, fold_batchnorm  # noqa: E402
+from fastv2c.nn.folding import fold_batchnorm  # noqa: E402
+from fastv2c.nn.gather import GatherStem  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
+from fastv2c.runtime.predictor import FastPredictor, cudnn_autotune  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_inference import real_inputs  # noqa: E402
 
 
 def layers(net: FastV2CNet) -> list[tuple[str, torch.nn.Module]]:
-    """The forward as a flat list of (name, module), Identity (folded BN) dropped."""
-    out = [(f"features.{i}.{type(m).__name__}", m) for i, m in enumerate(net.features)
-           if not isinstance(m, torch.nn.Identity)]
-    return out
+    """The ``stem`` and ``trunk`` as a flat list of (name, module), Identity (folded BN) dropped
+    (the head, a few small matmuls, is in the whole forward's time only)."""
+    out = [(f"stem.{name}.{type(m).__name__}", m) for name, m in net.stem.named_children()]
+    out += [(f"trunk.{i}.{type(m).__name__}", m) for i, m in enumerate(net.trunk)]
+    return [(name, m) for name, m in out if not isinstance(m, torch.nn.Identity)]
 
 
 def macs(module: torch.nn.Module, x: torch.Tensor, y: torch.Tensor) -> int:
@@ -70,13 +77,14 @@ def main() -> int:
     ap.add_argument("--out", default=None)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--grid", type=int, default=88)
-    ap.add_argument("--stem-only", action="store_true", help="only the sparse stem against the dense first block")
+    ap.add_argument("--stem-only", action="store_true", help="only the gather stems against the dense first block")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = ap.parse_args()
     dev = torch.device(args.device)
     torch.manual_seed(0)
     dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
-    net = fold_batchnorm(FastV2CNet(grid=args.grid).eval()).to(dev, dtype)
+    model = FastV2CNet(grid=args.grid).eval()
+    net = fold_batchnorm(model).to(dev, dtype)
     x0 = real_inputs(args.batch, args.grid, 1, dev)[0].to(dtype)
     rows = []
     results = {}
@@ -96,16 +104,15 @@ def main() -> int:
                     x = y
                 key = f"{fmt_name}/benchmark={bench}"
                 results[key] = dict(total_ms_per_frame=total / args.batch, layers=per_layer)
-                print(f"== {key}: whole features+head {total / args.batch:.4f} ms/frame")
+                print(f"== {key}: whole forward (stem, trunk, head) {total / args.batch:.4f} ms/frame")
                 for r in per_layer:
                     tf = r["gmac_per_frame"] * 2 / (r["ms_per_frame"] * 1e-3) / 1e3 if r["ms_per_frame"] else 0
                     print(f"  {r['layer']:32s} {str(r['out_shape']):20s} {r['ms_per_frame'] * 1e3:8.1f} us/frame"
                           f"  {r['gmac_per_frame']:6.3f} GMAC  {tf:6.1f} TFLOP/s")
                 rows.append(key)
-    # The sparse stems against the dense layers they replace; each way timed on its own, so one
-    # failing (the Warp stem where Warp is missing) keeps the others' figures.
+    # The gather stems against the dense first block they replace; each way timed on its own, so one
+    # failing keeps the others' figures.
     net = net.to(memory_format=torch.channels_last_3d)
-    convs = [m for m in list(net.features)[:7] if isinstance(m, torch.nn.Conv3d)]
     xd = x0.contiguous(memory_format=torch.channels_last_3d)
     xu = (x0 != 0).to(torch.uint8).contiguous()
     occupied = float((x0 != 0).float().mean())
@@ -119,53 +126,36 @@ def main() -> int:
             print(f"== {name} FAILED: {type(exc).__name__}: {exc}")
             failed[name] = f"{type(exc).__name__}: {exc}"
 
-    def warp_stem(mode, x):
-        from sparse_stem import SparseStem
-        stem = SparseStem(*convs, args.grid, mode=mode)
-        return lambda: stem(x)
-
-    def gather(cls, x, **kw):
-        layers = [net.features[7]] if cls == "trunk" else []
-        from fastv2c.nn.gather import GatherStem, GatherTrunk
-        m = (GatherTrunk if cls == "trunk" else GatherStem)(*convs, *layers, args.grid, **kw).to(
-            dev, dtype, memory_format=torch.channels_last_3d)
+    def gather(x, **kw):
+        m = GatherStem.from_block(net.stem, args.grid, **kw).to(dev, dtype, memory_format=torch.channels_last_3d)
         return lambda: m(x)
 
-    sparse_ms, trunk_ms, stem_errors, trunk_errors = {}, {}, {}, {}
-    dense_block = torch.nn.Sequential(*list(net.features)[:7])
-    prefix = torch.nn.Sequential(*list(net.features)[:9])
+    sparse_ms, stem_errors = {}, {}
     with cudnn_autotune(True):
-        dense_ms, prefix_ms = time_ms(lambda: dense_block(xd)), time_ms(lambda: prefix(xd))
-    for mode in ("voxel", "compact", "simple"):
-        attempt(sparse_ms, stem_errors, mode, lambda: warp_stem(mode, x0.float().contiguous()))
-    attempt(sparse_ms, stem_errors, "compact, uint8 input", lambda: warp_stem("compact", xu))
+        dense_ms = time_ms(lambda: net.stem(xd))
     for tile in (1, 2, 4):  # the gather stem (fastv2c.nn.gather): cuDNN on the patches near the hand
         for first in ("conv", "matmul"):
-            attempt(sparse_ms, stem_errors, f"gather tile {tile} {first}",
-                    lambda: gather("stem", xu, tile=tile, first=first))
-    for res_tile in (1, 2):  # the gather trunk: first block + residual 16 -> 32 + pool
-        attempt(trunk_ms, trunk_errors, f"gather trunk, res_tile {res_tile}",
-                lambda: gather("trunk", xu, tile=2, res_tile=res_tile))
+            attempt(sparse_ms, stem_errors, f"gather tile {tile} {first}", lambda: gather(xu, tile=tile, first=first))
     results["stem"] = dict(dense_us_per_frame=dense_ms / args.batch * 1e3, occupied_fraction=occupied,
                            sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in sparse_ms.items()})
-    results["trunk"] = dict(dense_us_per_frame=prefix_ms / args.batch * 1e3, occupied_fraction=occupied,
-                            sparse_us_per_frame={m: v / args.batch * 1e3 for m, v in trunk_ms.items()})
-    for key, failed in (("stem", stem_errors), ("trunk", trunk_errors)):
-        if failed:
-            results[key]["errors"] = failed
+    if stem_errors:
+        results["stem"]["errors"] = stem_errors
     print(f"== first block: dense (cuDNN, channels_last, bf16) {dense_ms / args.batch * 1e3:.1f} us/frame; "
-          + "; ".join(f"sparse stem {m} {v / args.batch * 1e3:.1f} us/frame" for m, v in sparse_ms.items())
+          + "; ".join(f"{m} {v / args.batch * 1e3:.1f} us/frame" for m, v in sparse_ms.items())
           + f"; {100 * occupied:.2f}% of voxels occupied")
-    print(f"== first block + residual + pool: dense {prefix_ms / args.batch * 1e3:.1f} us/frame; "
-          + "; ".join(f"{m} {v / args.batch * 1e3:.1f} us/frame" for m, v in trunk_ms.items()))
     # The kernels of one whole forward in the fastest configuration (channels_last, autotuned).
     from torch.profiler import ProfilerActivity, profile
     activity, sort = ((ProfilerActivity.CUDA, "cuda_time_total") if dev.type == "cuda"
                       else (ProfilerActivity.CPU, "cpu_time_total"))
-    # Where the gather stem's time goes (the fastest batch path's first block): ops and kernels.
+    # Where the gather stem's time goes: the first block of the fastest batch path (FastPredictor.fastest
+    # on CUDA: bf16, channels_last, the gather stem with a matmul conv1), as FastPredictor builds it.
     stem_table = None
     try:
-        stem_fn = gather("stem", xu, tile=2, first="matmul")
+        pred = FastPredictor(model, device=dev, dtype=dtype, channels_last=True, cudnn_benchmark=dev.type == "cuda",
+                             gather_stem=True, first="matmul")
+
+        def stem_fn():
+            return pred.net.stem(xu)
         with cudnn_autotune(True), torch.no_grad():
             for _ in range(3):
                 stem_fn()

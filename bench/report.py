@@ -42,8 +42,10 @@ def render_inference(d: dict) -> str:
             f"torch {d['torch']}, CUDA {d['cuda']}" + (f", warp {d['warp']}" if d.get("warp") else "")
             + f"; median of {d['repeats']} after warm-up (CUDA events). "
             f"'fp32' rows use cuDNN's TF32 convolutions (PyTorch default, allow_tf32={d['cudnn_tf32']}).")
+    stem = d.get("stem")  # the first block alone (bench/experiments/warp_stem/bench_warp_stem.py writes one)
     return head + "\n\n" + table(["batch", "variant", "precision", "ms/frame", "x eager", "TFLOP/s", "% peak",
-                                  "compile s"], rows)
+                                  "compile s"], rows) + \
+        ("\n\n" + render_stem(stem, "The first block (conv-BN-ReLU x2, max-pool)") if stem else "")
 
 
 def render_voxelize_gpu(d: dict) -> str:
@@ -94,7 +96,12 @@ def render_evaluation(d: dict) -> str:
 
 
 def render_profile_forward(d: dict) -> str:
-    """``profile_forward.py``: us/frame per layer (rows) and configuration (columns)."""
+    """``profile_forward.py``: us/frame per layer (rows) and configuration (columns).
+
+    Files written before the Warp stem and the gather trunk left the package also hold their rows
+    (``stem``'s ``voxel``/``compact``/``simple`` modes, a ``trunk`` table); newer ones have neither,
+    and each table is rendered only from what its file holds.
+    """
     res = {k: v for k, v in d["results"].items() if "layers" in v}
     stem, trunk = d["results"].get("stem"), d["results"].get("trunk")
     extra = "".join("\n\n" + render_stem(s, what) for s, what in

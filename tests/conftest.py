@@ -1,9 +1,117 @@
-"""Shared test helpers. Back-end parametrisation lives here so every kernel test uses one list."""
+"""Shared test helpers: the back-end parametrisation, the CUDA marker and grid assertions.
+
+Input makers live in :mod:`fastv2c.testing` (the benchmarks use them too); here is what only tests need:
+
+* ``backend``: every voxel back end, ``numpy``, ``cpp``, ``warp-cpu`` and ``warp-cuda``, each skipped
+  with its reason where it cannot run; ``host_backend``: the NumPy-array ones (numpy, cpp).
+* ``warp_device``: Warp's CPU device, and CUDA when present.
+* ``@pytest.mark.cuda``: the test needs a CUDA device (skipped, with the reason, without one).
+"""
+
+import importlib
+import importlib.util
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
 from fastv2c.testing import msra_like_batch
+
+BACKENDS = ("numpy", "cpp", "warp-cpu", "warp-cuda")
+HOST_BACKENDS = ("numpy", "cpp")
+
+
+def cuda_skip_reason() -> str | None:
+    import torch
+    if not torch.cuda.is_available():
+        return "needs a CUDA device (torch.cuda.is_available() is False)"
+    return None
+
+
+def backend_skip_reason(name: str) -> str | None:
+    """Why back end ``name`` cannot run here, or ``None``."""
+    from fastv2c.voxel import available_backends
+    kind = name.split("-")[0]
+    if kind not in available_backends():
+        return {"cpp": "the C++ core is not built", "warp": "warp-lang is not installed (pip install 'fastv2c[gpu]')"}[kind]
+    if name == "warp-cuda":
+        reason = cuda_skip_reason()
+        if reason:
+            return reason
+        import warp as wp
+        from fastv2c.voxel.warp import kernels
+        kernels()
+        if not wp.is_cuda_available():
+            return "torch sees CUDA but Warp does not (no driver for Warp)"
+    return None
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One voxel back end as the tests call it: ``module`` has the back end's functions; ``device`` is
+    the torch device its inputs go to (``None`` for the NumPy-array back ends)."""
+
+    name: str
+    module: object
+    device: object = None
+
+    def depth(self, depth):
+        """``depth`` as this back end takes it (a torch tensor on its device for Warp)."""
+        if self.device is None:
+            return depth
+        import torch
+        return torch.as_tensor(np.asarray(depth)).to(self.device)
+
+    def numpy(self, result):
+        """A back end's result as a NumPy array."""
+        return result.cpu().numpy() if hasattr(result, "cpu") else np.asarray(result)
+
+
+def make_backend(name: str) -> Backend:
+    reason = backend_skip_reason(name)
+    if reason:
+        pytest.skip(f"{name}: {reason}")
+    kind = name.split("-")[0]
+    module = importlib.import_module({"numpy": "fastv2c.voxel.reference", "cpp": "fastv2c.voxel.cpp",
+                                      "warp": "fastv2c.voxel.warp"}[kind])
+    device = None
+    if kind == "warp":
+        import torch
+        device = torch.device(name.split("-")[1])
+    return Backend(name, module, device)
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> Backend:
+    return make_backend(request.param)
+
+
+@pytest.fixture(params=HOST_BACKENDS)
+def host_backend(request) -> Backend:
+    return make_backend(request.param)
+
+
+@pytest.fixture(params=["cpu", "cuda"], scope="module")
+def warp_device(request):
+    """A torch device for the Warp back end: CPU always, CUDA when Warp can use it."""
+    import torch
+    reason = backend_skip_reason(f"warp-{request.param}")
+    if reason:
+        pytest.skip(f"warp-{request.param}: {reason}")
+    return torch.device(request.param)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "cuda: needs a CUDA device (skipped with the reason without one)")
+
+
+def pytest_collection_modifyitems(config, items):
+    reason = None
+    for item in items:
+        if item.get_closest_marker("cuda") is not None:
+            reason = reason or cuda_skip_reason()
+            if reason:
+                item.add_marker(pytest.mark.skip(reason=reason))
 
 
 @pytest.fixture

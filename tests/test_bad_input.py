@@ -1,4 +1,5 @@
-"""Bad input to the numpy and cpp back ends: a ValueError/TypeError naming the argument, never a crash.
+"""Bad input to every back end (conftest's ``backend``: numpy, cpp, warp-cpu, warp-cuda): a
+ValueError/TypeError naming the argument, never a crash.
 
 The last tests fuzz: hypothesis feeds malformed arguments (wrong dtypes, shapes, NaNs, junk
 objects) to both back ends and to the raw native module; only ValueError/TypeError may come
@@ -16,7 +17,6 @@ from fastv2c.voxel import reference
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid
 from fastv2c.testing import msra_like_batch
 
-BACKENDS = {"numpy": reference, "cpp": _cpp}
 GRID = VoxelGrid(grid=8)
 CAMERA = tuple(float(c) for c in MSRA_INTRINSICS.pixel_constants())
 
@@ -26,8 +26,12 @@ def _batch():
     return dict(depth=b.depth, boxes=b.boxes, offsets=b.offsets, refs=b.refs, aug=None)
 
 
-def _voxelize(mod, args, out=None):
-    return mod.voxelize_depth(args["depth"], args["boxes"], args["offsets"], args["refs"], args["aug"], out, grid=GRID)
+def _voxelize(backend, args, out=None):
+    depth = args["depth"]
+    if backend.device is not None and isinstance(depth, np.ndarray) and depth.dtype in (np.float32, np.uint16):
+        depth = backend.depth(depth)  # Warp takes tensors on its device; other types test its own conversion
+    return backend.module.voxelize_depth(depth, args["boxes"], args["offsets"], args["refs"], args["aug"], out,
+                                         grid=GRID)
 
 
 def _with(**changes):
@@ -73,11 +77,10 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("changes,exc,words", CASES, ids=[c[2][:30] for c in CASES])
 def test_bad_arguments_named(backend, changes, exc, words):
     with pytest.raises(exc) as info:
-        _voxelize(BACKENDS[backend], _with(**changes))
+        _voxelize(backend, _with(**changes))
     assert words in str(info.value)
 
 
@@ -92,20 +95,18 @@ OUT_CASES = [
 ]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("out,exc,words", OUT_CASES, ids=[f"out{i}" for i in range(len(OUT_CASES))])
-def test_bad_out(backend, out, exc, words):
+def test_bad_out(host_backend, out, exc, words):
     with pytest.raises(exc) as info:
-        _voxelize(BACKENDS[backend], _batch(), out)
+        _voxelize(host_backend, _batch(), out)
     assert words in str(info.value)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_read_only_out(backend):
+def test_read_only_out(host_backend):
     out = np.zeros((3, 1, 8, 8, 8), np.uint8)
     out.flags.writeable = False
     with pytest.raises(ValueError, match="writeable"):
-        _voxelize(BACKENDS[backend], _batch(), out)
+        _voxelize(host_backend, _batch(), out)
 
 
 @pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2"])
@@ -114,12 +115,11 @@ def test_bad_threads(threads):
         _cpp.voxelize_depth(B["depth"], B["boxes"], B["offsets"], B["refs"], threads=threads)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_empty_frame_reference_point_named(backend):
     d = _batch()["depth"].copy()
     d[B["offsets"][1]:B["offsets"][2]] = 0
     with pytest.raises(ValueError, match="frame 1 has no valid"):
-        BACKENDS[backend].reference_points(d, B["boxes"], B["offsets"])
+        backend.module.reference_points(backend.depth(d), B["boxes"], B["offsets"])
 
 
 @pytest.mark.parametrize("cube", [0.0, -5.0, np.nan, "x"])

@@ -53,7 +53,7 @@ def test_torch_scatter_equals_dense(batch, shape5, dtype):
     assert torch.equal(out, out2)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (runs on the GPU machine)")
+@pytest.mark.cuda
 def test_torch_scatter_on_cuda(batch):
     idx, off = _cpp.occupied_indices(*batch)
     dense = _cpp.voxelize_depth(*batch)

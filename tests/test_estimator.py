@@ -177,7 +177,7 @@ def test_warp_voxelizer_path_agrees(ckpt, frames):
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.cuda
 def test_cuda_matches_cpu(ckpt, frames):
     b, images = frames
     gpu = HandPoseEstimator.from_checkpoint(ckpt, device="cuda")

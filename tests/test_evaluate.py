@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from fastv2c.eval import evaluate as E
+from fastv2c.eval import folds as F
+from fastv2c.train import TrainConfig
 from fastv2c.eval import metrics
 from fastv2c.nn.weights import save_safetensors
 from fastv2c.data.preprocess import preprocess
@@ -117,7 +119,7 @@ def test_missing_files(store, tmp_path):
     with pytest.raises(FileNotFoundError):
         E.evaluate_fold(tmp_path / "nope.safetensors", store, 2, out_dir=tmp_path)
     with pytest.raises(ValueError, match=r"\{k\}"):
-        E.evaluate_all_folds("model.safetensors", store, out_dir=tmp_path)
+        F.evaluate_all_folds("model.safetensors", store, out_dir=tmp_path)
 
 
 def test_cli_single_fold(store, checkpoint, tmp_path, capsys):
@@ -137,7 +139,7 @@ def test_all_folds_resume(store, tmp_path, monkeypatch, capsys):
     for k in range(9):
         save_safetensors(Path(pattern.replace("{k}", str(k))), tiny_model().state_dict(), tiny_config(k))
     out = tmp_path / "eval"
-    summary = E.evaluate_all_folds(pattern, store, out_dir=out, max_frames=3, progress=False)
+    summary = F.evaluate_all_folds(pattern, store, out_dir=out, max_frames=3, progress=False)
     assert summary["folds"] == list(range(9)) and not summary["missing_folds"]
     table = summary["table"]
     assert table.count("P") >= 9 and "mean" in table
@@ -145,9 +147,9 @@ def test_all_folds_resume(store, tmp_path, monkeypatch, capsys):
     # Resume: finished folds are not run again; a fold whose JSON is gone is.
     (out / "fold4.json").unlink()
     ran = []
-    real = E.evaluate_fold
-    monkeypatch.setattr(E, "evaluate_fold", lambda ckpt, st, k, **kw: ran.append(k) or real(ckpt, st, k, **kw))
-    again = E.evaluate_all_folds(pattern, store, out_dir=out, max_frames=3, progress=False)
+    real = F.evaluate_fold
+    monkeypatch.setattr(F, "evaluate_fold", lambda ckpt, st, k, **kw: ran.append(k) or real(ckpt, st, k, **kw))
+    again = F.evaluate_all_folds(pattern, store, out_dir=out, max_frames=3, progress=False)
     assert ran == [4]
     assert again["mean_error_mm"] == pytest.approx(summary["mean_error_mm"])
 
@@ -155,7 +157,7 @@ def test_all_folds_resume(store, tmp_path, monkeypatch, capsys):
 def test_all_folds_reports_missing_checkpoints(store, tmp_path):
     pattern = str(tmp_path / "fold{k}" / "model.safetensors")
     save_safetensors(Path(pattern.replace("{k}", "0")), tiny_model().state_dict(), tiny_config(0))
-    summary = E.evaluate_all_folds(pattern, store, out_dir=tmp_path / "eval", max_frames=2, progress=False)
+    summary = F.evaluate_all_folds(pattern, store, out_dir=tmp_path / "eval", max_frames=2, progress=False)
     assert summary["folds"] == [0] and summary["missing_folds"] == list(range(1, 9))
 
 
@@ -164,11 +166,22 @@ def test_train_then_evaluate_with_localizer(store, tmp_path):
     local = tmp_path / "store"
     shutil.copytree(store, local)
     pattern = str(tmp_path / "fold{k}" / "model.safetensors")
-    summary = E.evaluate_all_folds(pattern, local, out_dir=tmp_path / "eval", folds=[1], train=True,
-                                   train_args=f"--grid {GRID} --max-steps 2 --batch-size 2 --eval-frames 0 --no-progress",
+    recipe = TrainConfig(store=str(local), test_subject=0, grid=GRID, max_steps=2, batch_size=2, eval_frames=0,
+                         progress=False)
+    summary = F.evaluate_all_folds(pattern, local, out_dir=tmp_path / "eval", folds=[1], train_config=recipe,
                                    localize=True, localize_epochs=1, max_frames=4, progress=False)
     assert summary["folds"] == [1]
     assert "loc-fold1" in FrameStore.open(local).ref_sources
     assert (tmp_path / "fold1" / "loc-fold1.safetensors").is_file()
     result = json.loads((tmp_path / "eval" / "fold1.json").read_text())
     assert result["ref_source"] == "loc-fold1" and "LocalizationNet" in result["ref_source_note"]
+    # A fresh store (no loc-fold1 refs) gets them back from the saved localizer, without retraining it.
+    fresh = tmp_path / "fresh"
+    shutil.copytree(store, fresh)
+    before = (tmp_path / "fold1" / "loc-fold1.safetensors").read_bytes()
+    (tmp_path / "eval" / "fold1.json").unlink()
+    again = F.evaluate_all_folds(pattern, fresh, out_dir=tmp_path / "eval", folds=[1], localize=True, max_frames=4,
+                                 progress=False)
+    assert again["folds"] == [1] and "loc-fold1" in FrameStore.open(fresh).ref_sources
+    assert (tmp_path / "fold1" / "loc-fold1.safetensors").read_bytes() == before
+    np.testing.assert_allclose(FrameStore.open(fresh, refs="loc-fold1").refs, FrameStore.open(local, refs="loc-fold1").refs)

@@ -107,7 +107,7 @@ def test_model_option_trains_like_the_dense_model():
     torch.manual_seed(0)
     dense = FastV2CNet(grid=16, dropout=0.0).double()  # no dropout: the two nets would draw different masks
     gather = copy.deepcopy(dense)
-    gather.gather_block, gather.gather_tile = True, 2
+    gather.stem = GatherFirstBlock(gather.stem, 2)
     # SGD, not Adam: Adam's g / sqrt(v) turns the rounding noise in the (truly zero) gradients of
     # the conv biases in front of BatchNorm into full-size steps of random sign.
     opt_d = torch.optim.SGD(dense.parameters(), lr=1e-2)
@@ -188,7 +188,7 @@ def test_conv_bias_gradients_are_exactly_zero_and_input_gradients_refused():
         gather_first_block(_grids(1, 8).requires_grad_(), f.conv1, f.bn1, f.conv2, f.bn2, 2)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.cuda
 def test_cuda_training_step_matches_the_dense_block():
     dense = _net(24).float().cuda().train()
     gather = copy.deepcopy(dense)

@@ -174,7 +174,7 @@ def test_predictor_refuses_gather_stem_in_a_cuda_graph_and_unknown_stems():
         FastPredictor(folded, gather_stem=True, first="fft")
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.cuda
 def test_cuda_gather_stem_bf16_matches_eager():
     folded = _net(24)
     x = _grids(4, 24, seed=9).float()

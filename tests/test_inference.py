@@ -90,7 +90,7 @@ def test_flop_count_matches_the_paper_notes():
     assert 22.0e9 < flops < 23.2e9
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.cuda
 @pytest.mark.parametrize("compile_mode,graph,stem,first", [
     (None, True, False, "conv"), ("max-autotune-no-cudagraphs", False, False, "conv"),
     # the fastest batch path (docs/benchmarks.md): gather stem, matmul first conv, compiled tail
@@ -127,7 +127,7 @@ def test_fastest_on_the_cpu_is_the_gather_stem(head, bf16, voxels_and_refs, monk
         assert err.max() < 1e-3
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.cuda
 def test_cuda_fastest_matches_eager(voxels_and_refs):
     x, refs = voxels_and_refs
     model = trained_like()

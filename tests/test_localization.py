@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from fastv2c.nn import localization as L
+from fastv2c.train import localizer as TL
 from fastv2c.voxel.reference import reference_points
 from fastv2c.testing import msra_like_batch
 
@@ -102,7 +103,7 @@ def _tiny_set(n, seed):
 
 def test_training_reduces_the_reference_point_error():
     b, com, joints = _tiny_set(64, seed=1)
-    model, losses = L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=32, epochs=25, batch_size=16,
+    model, losses = TL.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=32, epochs=25, batch_size=16,
                                     jitter_mm=10.0, progress=False)
     assert losses[-1] < 0.5 * losses[0]
     # Held-out frames, with centres misplaced by up to 10 mm per axis: the net must look at the image.
@@ -118,7 +119,7 @@ def test_training_reduces_the_reference_point_error():
 
 def test_save_and_load_roundtrip(tmp_path):
     b, com, joints = _tiny_set(8, seed=4)
-    model, _ = L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=1, batch_size=8, progress=False)
+    model, _ = TL.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=1, batch_size=8, progress=False)
     path = L.save_localizer(tmp_path / "loc.safetensors", model, {"cube_mm": 200.0, "test_subject": 3})
     loaded, meta = L.load_localizer(path)
     assert meta["crop"] == 16 and meta["test_subject"] == 3
@@ -134,9 +135,9 @@ def test_save_and_load_roundtrip(tmp_path):
 def test_fit_argument_errors():
     b, com, joints = _tiny_set(2, seed=5)
     with pytest.raises(ValueError, match="one row per frame"):
-        L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints[:1], crop=16, epochs=1, progress=False)
+        TL.fit_localizer(b.depth, b.boxes, b.offsets, com, joints[:1], crop=16, epochs=1, progress=False)
     with pytest.raises(ValueError, match="epochs"):
-        L.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=0, progress=False)
+        TL.fit_localizer(b.depth, b.boxes, b.offsets, com, joints, crop=16, epochs=0, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -154,14 +155,14 @@ def test_train_localizer_on_a_store(tiny_store, tmp_path, monkeypatch):
     local = tmp_path / "store"
     shutil.copytree(tiny_store, local)
     seen = {}
-    real_fit = L.fit_localizer
+    real_fit = TL.fit_localizer
 
     def spy(depth, boxes, offsets, centres, joints, **kw):
         seen["boxes"], seen["joints"] = np.array(boxes), np.array(joints)
         return real_fit(depth, boxes, offsets, centres, joints, **kw)
 
-    monkeypatch.setattr(L, "fit_localizer", spy)
-    result = L.train_localizer(local, 4, crop=16, epochs=2, batch_size=32, progress=False)
+    monkeypatch.setattr(TL, "fit_localizer", spy)
+    result = TL.train_localizer(local, 4, crop=16, epochs=2, batch_size=32, progress=False)
     store = FrameStore.open(local)
     train_idx, test_idx = store.split(4)
     np.testing.assert_array_equal(seen["boxes"], store.boxes[train_idx])  # subject 4 never seen
@@ -174,7 +175,7 @@ def test_train_localizer_on_a_store(tiny_store, tmp_path, monkeypatch):
     assert set(result.loc_error_mm) == {"train", "test"}
     assert len(result.losses) == 2
     with pytest.raises(ValueError, match="refs='com'"):
-        L.train_localizer(again, 4, epochs=1, progress=False)
+        TL.train_localizer(again, 4, epochs=1, progress=False)
 
 
 def test_localize_cli(tiny_store, tmp_path, capsys):
@@ -194,7 +195,7 @@ def test_localize_cli_applies_existing_weights(tiny_store, tmp_path, capsys):
     trained, applied = tmp_path / "a", tmp_path / "b"
     shutil.copytree(tiny_store, trained)
     shutil.copytree(tiny_store, applied)
-    result = L.train_localizer(trained, 2, crop=16, epochs=1, batch_size=32, progress=False)
+    result = TL.train_localizer(trained, 2, crop=16, epochs=1, batch_size=32, progress=False)
     assert main(["localize", str(applied), "--test-subject", "2", "--weights", str(result.weights_path)]) == 0
     assert "loc-fold2" in capsys.readouterr().out
     np.testing.assert_allclose(FrameStore.open(applied, refs="loc-fold2").refs, result.refs, atol=1e-6)

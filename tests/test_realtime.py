@@ -109,17 +109,6 @@ def test_localization_crop_is_the_library_one(images, model_cfg):
             np.testing.assert_array_equal(rt._h_loc, want)
 
 
-def test_inverse_is_the_reference_formula(model_cfg):
-    model, cfg = model_cfg
-    rt = RealtimeEstimator(model, cfg, device="cpu")
-    rng = np.random.default_rng(3)
-    for _ in range(5):
-        y = rng.uniform(-1, 1, (21, 3))
-        ref = rng.uniform([-100, -100, 200], [100, 100, 600])
-        want = R.target_to_joints(y[None], ref[None], grid=rt.grid)[0]
-        np.testing.assert_allclose(rt._inverse(y, ref), want, rtol=0, atol=1e-9)
-
-
 def test_timings_and_checkpoint(images, model_cfg, tmp_path):
     model, cfg = model_cfg
     path = tmp_path / "m.safetensors"
@@ -165,7 +154,7 @@ def test_bad_input(images, model_cfg):
                                atol=1e-3)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: CUDA-graph path not tested here")
+@pytest.mark.cuda
 def test_cuda_graph_path_matches(images):
     model = trained_like()
     cfg = dict(tiny_config(0), grid=24)

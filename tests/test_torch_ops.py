@@ -6,19 +6,17 @@ import torch
 from conftest import assert_grids_near
 
 from fastv2c.voxel import reference
-from fastv2c.voxel import torch_ops
+from fastv2c.voxel import torch_ops, torch_spec
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, identity_augmentation
 from fastv2c.testing import msra_like_batch
 
 GRID = VoxelGrid(cube_mm=200.0, grid=32, margin=2)
 
 
-@pytest.fixture(params=["cpu", "cuda"], scope="module")
-def device(request):
-    if request.param == "cuda" and not torch.cuda.is_available():
-        print("skipping torch_ops on cuda: torch.cuda.is_available() is False")
-        pytest.skip("cuda: torch.cuda.is_available() is False")
-    return torch.device(request.param)
+@pytest.fixture
+def device(warp_device):
+    """The Warp back end's device (conftest.warp_device: CPU, and CUDA when present)."""
+    return warp_device
 
 
 @pytest.fixture(scope="module")
@@ -45,14 +43,14 @@ def test_affine_maps_torch_matches_spec(device):
     rng = np.random.default_rng(0)
     refs = rng.uniform(-300, 300, (64, 3))
     aug = augmentation_params(1, 0, np.arange(64))
-    A, b = torch_ops.affine_maps_torch(torch.from_numpy(refs).to(device), torch.from_numpy(aug).to(device), GRID)
+    A, b = torch_spec.affine_maps_torch(torch.from_numpy(refs).to(device), torch.from_numpy(aug).to(device), GRID)
     A_ref, b_ref = affine_maps(refs, aug, GRID)
     # float64 then float32: equal, bar a rare 1-ulp tie from a different cos/sin.
     np.testing.assert_array_max_ulp(A.cpu().numpy(), A_ref, maxulp=1)
     np.testing.assert_array_max_ulp(b.cpu().numpy(), b_ref, maxulp=1)
     if device.type == "cpu":
         assert np.mean(A.numpy() == A_ref) > 0.99 and np.mean(b.numpy() == b_ref) > 0.99
-    A0, b0 = torch_ops.affine_maps_torch(torch.from_numpy(refs).to(device), None, GRID)
+    A0, b0 = torch_spec.affine_maps_torch(torch.from_numpy(refs).to(device), None, GRID)
     A0_ref, b0_ref = affine_maps(refs, identity_augmentation(64), GRID)
     np.testing.assert_array_max_ulp(A0.cpu().numpy(), A0_ref, maxulp=0)
     np.testing.assert_array_max_ulp(b0.cpu().numpy(), b0_ref, maxulp=1)
@@ -73,7 +71,7 @@ def test_opcheck_schema_and_fake(batch, aug):
     """torch.library.opcheck: schema, fake (meta) kernel and dispatch registrations agree with the real op."""
     depth, boxes = _padded(batch, "cpu")
     A, b = affine_maps(batch.refs, aug, GRID)
-    affine = torch_ops.pack_affine_torch(torch.from_numpy(A), torch.from_numpy(b))
+    affine = torch_spec.pack_affine_torch(torch.from_numpy(A), torch.from_numpy(b))
     cam = [float(c) for c in MSRA_INTRINSICS.pixel_constants()]
     torch.library.opcheck(torch.ops.fastv2c.voxelize_padded.default,
                           (depth, boxes.to(torch.int32), affine, GRID.grid, cam, torch.float32),
@@ -113,17 +111,17 @@ def test_joint_transform_torch_matches_reference(device, batch, aug):
     rng = np.random.default_rng(2)
     joints = batch.refs[:, None, :] + rng.normal(0, 40, (batch.n, 21, 3))
     jt = torch.from_numpy(joints).to(device).requires_grad_(True)
-    target = torch_ops.joints_to_target(jt, torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device),
+    target = torch_spec.joints_to_target(jt, torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device),
                                         grid=GRID)
     np.testing.assert_allclose(target.detach().cpu().numpy(), reference.joints_to_target(joints, batch.refs, aug, grid=GRID),
                                atol=1e-4, rtol=0)
     target.sum().backward()
     assert jt.grad is not None and torch.isfinite(jt.grad).all()
-    back = torch_ops.target_to_joints(target.detach().float(), batch.refs, aug, grid=GRID)
+    back = torch_spec.target_to_joints(target.detach().float(), batch.refs, aug, grid=GRID)
     assert back.dtype == torch.float32
     np.testing.assert_allclose(back.cpu().numpy(), joints, atol=1e-3, rtol=0)
     np.testing.assert_allclose(
-        torch_ops.target_to_joints(target.detach(), batch.refs, aug, grid=GRID).cpu().numpy(),
+        torch_spec.target_to_joints(target.detach(), batch.refs, aug, grid=GRID).cpu().numpy(),
         reference.target_to_joints(target.detach().cpu().numpy(), batch.refs, aug, grid=GRID), atol=1e-9, rtol=0)
 
 
@@ -141,8 +139,8 @@ def test_bad_arguments(batch, aug):
     with pytest.raises(TypeError, match="dtype must be"):
         torch_ops.voxelize_padded(depth, boxes, refs, grid=GRID, dtype=torch.int32)
     with pytest.raises(ValueError, match="joints must have shape"):
-        torch_ops.joints_to_target(torch.zeros(batch.n, 21), refs)
+        torch_spec.joints_to_target(torch.zeros(batch.n, 21), refs)
     with pytest.raises(TypeError, match="floating-point"):
-        torch_ops.joints_to_target(torch.zeros(batch.n, 21, 3, dtype=torch.int64), refs)
+        torch_spec.joints_to_target(torch.zeros(batch.n, 21, 3, dtype=torch.int64), refs)
     with pytest.raises(ValueError, match="refs must have shape"):
-        torch_ops.joints_to_target(torch.zeros(batch.n, 21, 3), refs[:2])
+        torch_spec.joints_to_target(torch.zeros(batch.n, 21, 3), refs[:2])

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c.train import checkpoint as ckpt
-from fastv2c.nn.weights import load_checkpoint, load_model
+from fastv2c.nn.weights import CONFIG_KEYS, load_checkpoint, load_model
 from fastv2c.voxel import reference as ref
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params
 from fastv2c.cli.train import config_from_args
@@ -91,6 +90,42 @@ def test_resume_continues_exactly(tmp_path, hands):
     assert steps == sorted(set(steps)) and steps[-1] == 8
 
 
+def _as_layout_1(state_dict: dict) -> dict:
+    """A state dict under fastv2c 0.1.0's key names (one ``features`` Sequential)."""
+    first = {"conv1": 0, "bn1": 1, "conv2": 3, "bn2": 4}
+    out = {}
+    for key, value in state_dict.items():
+        part, rest = key.split(".", 1)
+        if part == "stem":
+            name, tail = rest.split(".", 1)
+            key = f"features.{first[name]}.{tail}"
+        elif part == "trunk":
+            i, tail = rest.split(".", 1)
+            key = f"features.{int(i) + 7}.{tail}"
+        out[key] = value
+    return out
+
+
+def test_resume_of_a_0_1_0_checkpoint_continues_exactly(tmp_path, hands):
+    """A checkpoint written before the network's parts had names (layout 1, no "layout" in its config)
+    resumes through the key map to the same weights as an uninterrupted run."""
+    kw = dict(train=range(12), epochs=3, checkpoint_every=4, max_steps=8, lr=1e-3)
+    straight = make_trainer(tmp_path / "a", hands, **kw)
+    straight.run()
+    make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=4)).run()
+    path = tmp_path / "b" / "checkpoint.pt"
+    state = load_checkpoint(path)
+    state["model"] = _as_layout_1(state["model"])
+    del state["config"]["layout"]
+    torch.save(state, path)
+    assert any(k.startswith("features.26.") for k in load_checkpoint(path)["model"])
+    resumed = make_trainer(tmp_path / "b", hands, **dict(kw, resume=True))
+    assert resumed.run().steps == 8
+    a, b = _state(straight), _state(resumed)
+    for name in a:
+        assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
+
+
 @pytest.mark.parametrize("native", [True, False])
 def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, monkeypatch, capsys):
     """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said on
@@ -140,7 +175,7 @@ def test_load_model_from_pt_and_safetensors(tmp_path, hands):
     for name in ("checkpoint.pt", "model.safetensors"):
         model, config = load_model(tmp_path / name)
         assert not model.training and config["head"] == "integral" and config["grid"] == 16
-        for key in ckpt.CONFIG_KEYS:
+        for key in CONFIG_KEYS:
             assert key in config
         assert config["intrinsics"]["fx"] == pytest.approx(241.42) and config["augment"]["scale"] == [0.7, 1.2]
         with torch.no_grad():
@@ -312,7 +347,7 @@ def test_cli_errors_are_named(tmp_path, tiny_store, capsys):
     assert "multiple of 8" in capsys.readouterr().err
 
 
-cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+cuda = pytest.mark.cuda
 
 
 @pytest.mark.gpu
@@ -400,10 +435,10 @@ def test_gather_block_cli_flag():
     add_arguments(parser)
     assert config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block"])).gather_block
     assert not config_from_args(parser.parse_args(["s", "--test-subject", "0"])).gather_block
-    # --fast gathers (faster at 88^3 on a GPU and the CPU), except beside --sparse-input or when told not to.
+    # --fast gathers at grids of 88 and above (faster there on a GPU and the CPU), unless told not to.
     def fast(*extra):
         return config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", *extra])).gather_block
     assert fast("--device", "cuda") and fast("--device", "cpu")
-    assert not fast("--device", "cuda", "--no-gather-block") and fast("--device", "cpu", "--sparse-input", "--gather-block")
-    assert not fast("--device", "cuda", "--sparse-input")
+    assert not fast("--device", "cuda", "--no-gather-block") and not fast("--device", "cpu", "--grid", "24")
+    assert fast("--device", "cpu", "--grid", "24", "--gather-block")
     assert not fast("--grid", "24") and fast("--grid", "24", "--gather-block") and fast("--grid", "128")

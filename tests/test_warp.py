@@ -20,24 +20,10 @@ G88 = VoxelGrid()
 SMALL = VoxelGrid(cube_mm=200.0, grid=16, margin=2)
 
 
-def _cuda_reason():
-    if not torch.cuda.is_available():
-        return "torch.cuda.is_available() is False (no CUDA device or a CPU-only torch)"
-    import warp as wp
-    _warp.kernels()
-    if not wp.is_cuda_available():
-        return "torch sees CUDA but Warp does not (no driver for Warp)"
-    return None
-
-
-@pytest.fixture(params=["cpu", "cuda"], scope="module")
-def device(request):
-    if request.param == "cuda":
-        reason = _cuda_reason()
-        if reason:
-            print(f"skipping warp-cuda: {reason}")
-            pytest.skip(f"warp-cuda: {reason}")
-    return torch.device(request.param)
+@pytest.fixture
+def device(warp_device):
+    """The Warp back end's device (conftest.warp_device: CPU, and CUDA when present)."""
+    return warp_device
 
 
 def _grid_np(out):

@@ -3,7 +3,7 @@
 1. generate a small synthetic MSRA-format set (9 subjects x 17 gestures x a few frames)
 2. preprocess it into a packed store (reference points by the C++ core)
 3. time the voxelizer back ends on the store's frames
-4. train FastV2CNet briefly at a SMALL grid (the 88^3 network costs about 0.6 s a frame on this CPU)
+4. train FastV2CNet briefly at a SMALL grid (the 88^3 network is too slow to train on a CPU in a demo)
 5. evaluate on at most 100 held-out frames, write the paper's plots
 6. predict a few held-out frames at full size (88^3) with the checkpoint that ships in the package
 
@@ -18,8 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.nn.weights import SHIPPED_MODEL as DEFAULT_CHECKPOINT  # noqa: E402
-from fastv2c.nn.weights import SHIPPED_WEIGHTS_DIR as WEIGHTS_DIR  # noqa: E402
+from fastv2c.nn.weights import SHIPPED_MODEL as DEFAULT_CHECKPOINT
 
 
 def add_arguments(parser) -> None:
@@ -96,8 +95,8 @@ def run(args) -> int:
         cfg = TrainConfig(store=str(store_dir), test_subject=args.test_subject, out=str(run_dir), grid=args.grid,
                           batch_size=args.batch_size, epochs=1000, max_steps=args.steps, lr=1e-3, seed=args.seed,
                           eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu",
-                          # bf16 autocast + channels_last where this CPU has bf16 instructions (1.5-2.0x the
-                          # float32 step at 24^3 on 2 AMX cores); the float32 demo as before elsewhere
+                          # bf16 autocast + channels_last where this CPU has bf16 instructions (faster there:
+                          # docs/benchmarks.md), float32 elsewhere
                           amp="bf16" if cpu_has_bf16() else "none", channels_last=cpu_has_bf16())
         result = train(cfg)
         weights = result.weights

@@ -24,39 +24,48 @@ def fold_checkpoint(pattern: str, k: int) -> Path:
     return Path(pattern.replace("{k}", str(k)))
 
 
+def localizer_refs(store, k: int, folder: Path, *, device: str = "auto", epochs: int = 10,
+                   train_missing: bool = True) -> str:
+    """Make sure ``store`` holds fold ``k``'s LocalizationNet refs ``loc-fold{k}``; returns that name.
+
+    When the store lacks them they come from ``folder/loc-fold{k}.safetensors`` if it exists (no
+    retraining); otherwise, with ``train_missing``, a LocalizationNet is trained for the fold and saved
+    there, and without it ``FileNotFoundError`` says what is missing.
+    """
+    from fastv2c.data.store import FrameStore
+    from fastv2c.train.localizer import apply_localizer, train_localizer
+
+    source = ref_source_name(k)
+    if source in FrameStore.open(store).ref_sources:
+        return source
+    weights = Path(folder) / f"{source}.safetensors"
+    dev = None if device == "auto" else device
+    if weights.is_file():
+        print(f"fold {k}: reference points {source!r} from {weights}")
+        apply_localizer(store, weights, test_subject=k, device=dev)
+    elif train_missing:
+        print(f"fold {k}: training LocalizationNet -> {weights}")
+        train_localizer(store, k, epochs=epochs, device=dev, weights_path=weights)
+    else:
+        raise FileNotFoundError(f"fold {k}: the store has no {source!r} refs and {weights} does not exist; "
+                                "pass --train to train the fold, or --refs com")
+    return source
+
+
 def train_fold(config: TrainConfig, k: int, checkpoint: Path, *, localize: bool = False,
                localize_epochs: int = 10) -> None:
     """Train fold ``k`` into ``checkpoint``'s folder with ``config`` (its store, recipe and device;
     test subject, output folder and resume set here), resuming a killed run.
 
-    ``localize``: train with LocalizationNet refs ``loc-fold{k}``. When the store lacks them they come
-    from ``loc-fold{k}.safetensors`` beside the checkpoint if that exists (no retraining), else a
-    LocalizationNet is trained for the fold and saved there.
+    ``localize``: train with LocalizationNet refs ``loc-fold{k}`` (:func:`localizer_refs`).
     """
-    from fastv2c.data.store import FrameStore
-    from fastv2c.train.localizer import apply_localizer, train_localizer
-
     out = checkpoint.parent
     changes = dict(test_subject=k, out=str(out), resume=(out / "checkpoint.pt").is_file())
     if localize:
-        source = ref_source_name(k)
-        if source not in FrameStore.open(config.store).ref_sources:
-            weights = out / f"{source}.safetensors"
-            if weights.is_file():
-                print(f"fold {k}: reference points {source!r} from {weights}")
-                apply_localizer(config.store, weights, test_subject=k, device=_device_arg(config.device))
-            else:
-                print(f"fold {k}: training LocalizationNet -> {weights}")
-                train_localizer(config.store, k, epochs=localize_epochs, device=_device_arg(config.device),
-                                weights_path=weights)
-        changes["ref_source"] = source
+        changes["ref_source"] = localizer_refs(config.store, k, out, device=config.device, epochs=localize_epochs)
     result = train(dataclasses.replace(config, **changes))
     if Path(result.weights) != checkpoint and not checkpoint.is_file():
         raise FileNotFoundError(f"training fold {k} wrote {result.weights}, not the expected {checkpoint}")
-
-
-def _device_arg(device: str):
-    return None if device == "auto" else device
 
 
 def format_table(rows: list[dict]) -> str:
@@ -107,6 +116,8 @@ def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=range(
             print(f"fold {k}: training into {ckpt.parent}")
             train_fold(dataclasses.replace(train_config, store=str(store)), k, ckpt, localize=localize,
                        localize_epochs=localize_epochs)
+        elif localize:  # a trained fold on a store that lacks its refs: from its saved localizer
+            localizer_refs(store, k, ckpt.parent, device=fold_kwargs.get("device") or "auto", train_missing=False)
         print(f"fold {k}: evaluating {ckpt}")
         rows.append(evaluate_fold(ckpt, store, k, out_dir=out, **fold_kwargs))
     summary = {"folds": [r["test_subject"] for r in rows], "missing_folds": missing,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
@@ -21,7 +22,7 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     for name, module in list(model.named_modules()):
         if isinstance(module, GatherFirstBlock):
             parent = model.get_submodule(name.rpartition(".")[0]) if "." in name else model
-            setattr(parent, name.rpartition(".")[2], nn.Sequential(module._modules))
+            setattr(parent, name.rpartition(".")[2], nn.Sequential(OrderedDict(module._modules)))
     for module in model.modules():
         if not isinstance(module, nn.Sequential):
             continue

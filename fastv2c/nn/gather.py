@@ -25,6 +25,7 @@ gives the dense block's gradients; see the section comment before :func:`gather_
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
@@ -436,7 +437,7 @@ class GatherFirstBlock(nn.Sequential):
     """
 
     def __init__(self, block: nn.Sequential, tile: int = 2):
-        super().__init__(block._modules)
+        super().__init__(OrderedDict(block._modules))
         if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
             raise ValueError(f"tile must be a positive integer, got {tile!r}")
         self.tile = tile

@@ -177,7 +177,7 @@ class RealtimeEstimator:
                            out=self._vox_np, grid=self.grid, intrinsics=self.intrinsics, threads=self.threads)
             return
         from fastv2c.voxel.warp import launch_ragged
-        from fastv2c.voxel.torch_ops import affine_maps_torch, pack_affine_torch
+        from fastv2c.voxel.torch_spec import affine_maps_torch, pack_affine_torch
         affine = pack_affine_torch(*affine_maps_torch(self._refs, None, self.grid))
         launch_ragged(self._depth, self._offsets, self._boxes, affine, self._vox, self.grid.grid, self.intrinsics,
                       self._flag)

@@ -106,9 +106,8 @@ def fast_profile(world_size: int = 1, batch_size: int | None = None, *, device: 
 def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype of ``amp`` on ``device`` (``None``: float32).
 
-    CUDA: bf16 or fp16. CPU: bf16 where the CPU has bf16 instructions (AVX512-BF16/AMX; the 88^3
-    training step 2.5x, the 24^3 one 1.5-2.0x faster than float32 on 2 cores of such a Xeon:
-    docs/results/cpu-2core); elsewhere, and fp16 on a CPU, float32, said once a process on stderr.
+    CUDA: bf16 or fp16. CPU: bf16 where the CPU has bf16 instructions (AVX512-BF16/AMX; measured
+    speed-ups in docs/benchmarks.md); elsewhere, and fp16 on a CPU, float32, said once a process on stderr.
     """
     if amp == "none":
         return None

@@ -88,24 +88,16 @@ def _lr_lambda(cfg: TrainConfig, total_steps: int):
 
 
 class StepVoxelizer:
-    """Voxelizes a batch's compact depth crops on the training device (Warp on CUDA, C++/NumPy on CPU)."""
+    """Voxelizes a batch's compact depth crops on the training device (:func:`fastv2c.voxel.voxelize_depth`:
+    Warp on CUDA, the C++ or NumPy back end on the CPU; ``backend`` overrides)."""
 
     def __init__(self, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device, dtype: torch.dtype = torch.float32,
                  backend: str | None = None):
+        from fastv2c.voxel import BACKENDS, default_backend
+        if backend is not None and backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.grid, self.intrinsics, self.device = grid, intrinsics, device
-        if backend is not None:
-            if backend not in ("warp", "cpp", "numpy"):
-                raise ValueError(f"backend must be 'warp', 'cpp' or 'numpy', got {backend!r}")
-            self.backend = backend
-        elif device.type == "cuda":
-            self.backend = "warp"
-        else:
-            try:
-                from fastv2c.voxel import backend_module
-                backend_module("cpp")
-                self.backend = "cpp"
-            except ImportError:
-                self.backend = "numpy"
+        self.backend = backend or default_backend(device)
         # bfloat16 grids (exact 0/1) halve the memory traffic under bf16 autocast; Warp writes them directly.
         self.dtype = dtype if self.backend == "warp" else torch.float32
         self._out = None
@@ -116,24 +108,21 @@ class StepVoxelizer:
         g = self.grid.grid
         if self._out is None or self._out.shape[0] != n:
             self._out = torch.zeros((n, 1, g, g, g), dtype=self.dtype, device=self.device)
+        args = (_np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]), _np(batch["aug"]))
         if self.backend == "warp":
-            from fastv2c.voxel import warp as _warp
             # Only the depth pixels travel (pinned, async); the small per-frame arrays stay on the host,
             # where the exact float32 maps are computed. The store's values were checked at preprocessing,
             # so skip the value check that would sync the GPU every step.
             depth = batch["depth"].to(self.device, non_blocking=True)
             if depth.dtype != torch.float32:
                 depth = depth.float()  # the store's whole-millimetre depths arrive as int32
-            _warp.voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]), _np(batch["aug"]),
-                                 self._out, grid=self.grid, intrinsics=self.intrinsics, check_values=False)
-            return self._out
+            return voxelize_depth(depth, *args, self._out, grid=self.grid, intrinsics=self.intrinsics,
+                                  backend="warp", check_values=False)
         depth = _np(batch["depth"])
         if depth.dtype != np.float32:
             depth = depth.astype(np.float32)  # int32 from a uint16 store: exact
-        vox = voxelize_depth(depth, _np(batch["boxes"]), _np(batch["offsets"]), _np(batch["refs"]),
-                             _np(batch["aug"]), self._out.numpy(), grid=self.grid, intrinsics=self.intrinsics,
-                             dtype=np.float32, backend=self.backend)
-        return torch.from_numpy(vox)
+        voxelize_depth(depth, *args, self._out.numpy(), grid=self.grid, intrinsics=self.intrinsics, backend=self.backend)
+        return self._out
 
 
 def _np(x):

@@ -127,9 +127,9 @@ def segment_hands(images, cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | 
     if bad is not None:
         frame, pixel, value = bad
         raise ValueError(f"images must hold finite, non-negative depths (0 = no data); found {np.float32(value)} "
-                         f"at frame {frame}, pixel {pixel}")
+                         f"at frame {frame}, pixel {pixel} (row {pixel // images.shape[2]}, column {pixel % images.shape[2]})")
     if empty >= 0:
-        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels")
+        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels: every pixel is 0")
     return flat, boxes, offsets
 
 
@@ -144,6 +144,6 @@ def segment_hand(image, cube_mm: float = DEFAULT_GRID.cube_mm):
     flat, boxes, _, bad, empty = _core.segment_hands(image[None], cube_mm, 1)
     _raise_bad("image", bad, per_frame=False)
     if empty >= 0:
-        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels")
+        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels: every pixel is 0")
     left, top, right, bottom = (int(x) for x in boxes[0])
     return flat.reshape(bottom - top, right - left), boxes[0].copy()

@@ -134,7 +134,7 @@ def segment_hand(image: np.ndarray, cube_mm: float = DEFAULT_GRID.cube_mm):
     check.check_depth_values("image", image)
     valid = image > 0
     if not np.any(valid):
-        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels")
+        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels: every pixel is 0")
     d0 = image[valid].min()
     mask = valid & (image >= d0) & (image.astype(np.float64) <= float(d0) + cube_mm)
     labels = _label_8connected(mask)

@@ -1,13 +1,11 @@
-"""torch integration: the batched voxelization as a ``torch.library`` custom op, and the joint transform.
+"""torch integration: the batched voxelization as a ``torch.library`` custom op.
 
 * ``torch.ops.fastv2c.voxelize_padded`` / ``voxelize_ragged``: the Warp kernels of
   :mod:`fastv2c.voxel.warp` registered with fake (meta) implementations, so ``torch.compile`` can trace
   a model that voxelizes inside ``forward`` and CUDA graphs can capture it (no host sync inside).
   :func:`voxelize_padded` is the friendly wrapper: refs and augmentation in, grid out.
-* :func:`affine_maps_torch`: :func:`fastv2c.spec.affine_maps` in torch (float64, then float32), on
-  the device of its inputs.
-* :func:`joints_to_target` / :func:`target_to_joints`: :mod:`fastv2c.voxel.reference`'s joint transform for
-  tensors on any device, differentiable, for training.
+
+The maps it builds, and the joint transform for tensors, are in :mod:`fastv2c.voxel.torch_spec`.
 
 Importing this module imports torch, not Warp (Warp loads on the first voxelization).
 """
@@ -18,43 +16,9 @@ import torch
 
 from fastv2c import checks as check
 from fastv2c.spec import DEFAULT_GRID, MSRA_INTRINSICS, Intrinsics, VoxelGrid
+from fastv2c.voxel.torch_spec import affine_maps_torch, pack_affine_torch
 
 _OUT_DTYPES = (torch.uint8, torch.float32, torch.bfloat16)
-
-
-def _as_tensor(value, device, dtype=torch.float64) -> torch.Tensor:
-    return torch.as_tensor(value, dtype=dtype, device=device)
-
-
-def affine_maps_torch(refs: torch.Tensor, aug: torch.Tensor | None = None, grid: VoxelGrid = DEFAULT_GRID):
-    """Per-frame maps ``A`` ``(N, 3, 3)`` and ``b`` ``(N, 3)``, float32, on ``refs``' device.
-
-    The formula of :func:`fastv2c.spec.affine_maps64` (``A = s (G/C) Rz(theta)``,
-    ``b = G/2 + t - A r``) in float64, rounded to float32. ``aug`` is ``(N, 5)``
-    ``(scale, theta_rad, tx, ty, tz)`` or ``None`` for identity.
-    """
-    refs = refs.to(torch.float64)
-    n = refs.shape[0]
-    if aug is None:
-        scale = torch.ones(n, dtype=torch.float64, device=refs.device)
-        theta = torch.zeros_like(scale)
-        shift = torch.zeros((n, 3), dtype=torch.float64, device=refs.device)
-    else:
-        aug = aug.to(device=refs.device, dtype=torch.float64)
-        scale, theta, shift = aug[:, 0], aug[:, 1], aug[:, 2:5]
-    k = scale * (grid.grid / grid.cube_mm)
-    cos, sin = torch.cos(theta), torch.sin(theta)
-    zero = torch.zeros_like(k)
-    A = torch.stack([k * cos, -k * sin, zero, k * sin, k * cos, zero, zero, zero, k], dim=1).view(n, 3, 3)
-    # A r summed left to right, as the reference's einsum does.
-    Ar = (A[:, :, 0] * refs[:, None, 0] + A[:, :, 1] * refs[:, None, 1]) + A[:, :, 2] * refs[:, None, 2]
-    b = (grid.grid / 2.0 + shift) - Ar
-    return A.to(torch.float32), b.to(torch.float32)
-
-
-def pack_affine_torch(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``(N, 12)`` float32 rows ``A00 A01 A02 b0 A10 ...`` (:func:`fastv2c.spec.pack_affine`)."""
-    return torch.cat([A, b[:, :, None]], dim=2).reshape(-1, 12).contiguous()
 
 
 # ------------------------------------------------------------------------------------ custom ops
@@ -119,44 +83,3 @@ def voxelize_padded(depth: torch.Tensor, boxes: torch.Tensor, refs: torch.Tensor
     cam = [float(c) for c in intrinsics.pixel_constants()]
     return torch.ops.fastv2c.voxelize_padded(depth.to(torch.float32), boxes.to(torch.int32), affine,
                                              grid.grid, cam, dtype)
-
-
-# ------------------------------------------------------------------------------- joint transform
-
-def _joint_inputs(name: str, values: torch.Tensor, refs, aug):
-    if not isinstance(values, torch.Tensor) or not values.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point torch.Tensor, got {type(values).__name__}"
-                        + (f" of dtype {values.dtype}" if isinstance(values, torch.Tensor) else ""))
-    if values.dim() != 3 or values.shape[2] != 3:
-        raise ValueError(f"{name} must have shape (N, J, 3), got {tuple(values.shape)}")
-    n = values.shape[0]
-    refs = _as_tensor(refs, values.device)
-    if tuple(refs.shape) != (n, 3):
-        raise ValueError(f"refs must have shape ({n}, 3), got {tuple(refs.shape)}")
-    if aug is not None:
-        aug = _as_tensor(aug, values.device)
-        if tuple(aug.shape) != (n, 5):
-            raise ValueError(f"aug must have shape ({n}, 5), got {tuple(aug.shape)}")
-    return refs, aug
-
-
-def joints_to_target(joints: torch.Tensor, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:
-    """World joints ``(N, J, 3)`` mm -> normalised targets ``(A p + b - G/2) / (G/2)``.
-
-    The voxels' float32 maps, evaluated in float64; the result has ``joints``' dtype and device
-    and is differentiable with respect to ``joints``.
-    """
-    refs, aug = _joint_inputs("joints", joints, refs, aug)
-    A, b = affine_maps_torch(refs, aug, grid)
-    w = torch.einsum("nij,nkj->nki", A.double(), joints.double()) + b.double()[:, None, :]
-    half = grid.grid / 2.0
-    return ((w - half) / half).to(joints.dtype)
-
-
-def target_to_joints(target: torch.Tensor, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:
-    """Exact inverse of :func:`joints_to_target`: normalised ``(N, J, 3)`` -> world mm, ``target``'s dtype."""
-    refs, aug = _joint_inputs("target", target, refs, aug)
-    A, b = affine_maps_torch(refs, aug, grid)
-    half = grid.grid / 2.0
-    w = target.double() * half + half - b.double()[:, None, :]
-    return torch.einsum("nij,nkj->nki", torch.linalg.inv(A.double()), w).to(target.dtype)

@@ -9,8 +9,8 @@ so the calls compose with torch code; the grid is written straight into ``out``.
 Warp is imported and initialised on the first call, not when :mod:`fastv2c` is imported, with
 its kernel cache in ``$FASTV2C_CACHE/warp`` (default ``~/.cache/fastv2c/warp``). The first call
 on a machine compiles all kernels of :mod:`fastv2c.voxel._warp_kernels` at once (on Warp's CPU device
-through its bundled Clang: about 4-5 s on a loaded 2-core CPU; on CUDA through NVRTC); later
-runs load them from the cache in about 0.03 s. ``import warp`` + ``wp.init()`` add about 0.5 s.
+through its bundled Clang; on CUDA through NVRTC), which takes seconds; later runs load them from
+the cache (timings in the README).
 Under CUDA graph capture, make one call on the capture stream first so the module is loaded.
 
 ``check_values=True`` (the default) checks the values of the inputs: boxes and offsets are
@@ -76,9 +76,16 @@ def kernels():
     return _kernels
 
 
+def _warp_lib():
+    """The ``warp`` module, initialised by :func:`kernels` (which names the extra to install when missing)."""
+    kernels()
+    import warp
+    return warp
+
+
 def _wp_device_and_stream(device: torch.device):
     """Warp device for a torch device, and for CUDA the Warp view of torch's current stream."""
-    import warp as wp
+    wp = _warp_lib()
     if device.type == "cpu":
         return "cpu", None
     if device.type != "cuda":
@@ -92,7 +99,7 @@ def _wp_device_and_stream(device: torch.device):
 
 
 def _wp(t: torch.Tensor, dtype=None):
-    import warp as wp
+    wp = _warp_lib()
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
@@ -169,7 +176,7 @@ def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, int
     Host arrays (NumPy, or all on a CPU device) are always checked (it costs no sync), the maps are
     the exact :func:`spec.affine_maps`, and all go up in one copy. When any is a GPU tensor, the
     work stays on the GPU: values are checked on a host copy only with ``check_values``, and the
-    maps come from :func:`fastv2c.voxel.torch_ops.affine_maps_torch` (same float64 formula).
+    maps come from :func:`fastv2c.voxel.torch_spec.affine_maps_torch` (same float64 formula).
     """
     device = depth_t.device
     given = {"boxes": boxes, "offsets": offsets, "refs": refs, "aug": aug}
@@ -209,7 +216,7 @@ def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, int
     offsets_t = None if offsets is None else _on_device(offsets, device, torch.int32)
     affine_t = None
     if refs is not None:
-        from fastv2c.voxel.torch_ops import affine_maps_torch, pack_affine_torch
+        from fastv2c.voxel.torch_spec import affine_maps_torch, pack_affine_torch
         aug_t = None if aug is None else _on_device(aug, device, torch.float64)
         affine_t = pack_affine_torch(*affine_maps_torch(_on_device(refs, device, torch.float64), aug_t, grid))
     return boxes_t, offsets_t, affine_t, n
@@ -226,7 +233,7 @@ def _maps(refs, aug, n: int, device, *, check_values: bool, grid: VoxelGrid) -> 
     if on_host:
         return _upload(device, [pack_affine(*affine_maps(refs_h, aug_h, grid))])[0]
     _metadata("refs", refs, device, (n, 3))
-    from fastv2c.voxel.torch_ops import affine_maps_torch, pack_affine_torch
+    from fastv2c.voxel.torch_spec import affine_maps_torch, pack_affine_torch
     aug_t = None if aug is None else _on_device(aug, device, torch.float64)
     return pack_affine_torch(*affine_maps_torch(_on_device(refs, device, torch.float64), aug_t, grid))
 
@@ -281,7 +288,7 @@ def _out_tensor(out, n: int, grid: VoxelGrid, dtype, device):
 
 def _target(out: torch.Tensor):
     """Flat Warp view of ``out`` and the value of an occupied voxel, per dtype."""
-    import warp as wp
+    wp = _warp_lib()
     flat = out.view(-1)
     if out.dtype == torch.bfloat16:
         return _wp(flat.view(torch.int16)), wp.int16(0x3F80), wp.int16
@@ -292,7 +299,7 @@ def _target(out: torch.Tensor):
 
 def _cam(cam):
     """``vec4(cx, cy, ifx, ify)`` from an :class:`Intrinsics` or its four float32 pixel constants."""
-    import warp as wp
+    wp = _warp_lib()
     if isinstance(cam, Intrinsics):
         cam = cam.pixel_constants()
     return wp.vec4(*(float(c) for c in cam))
@@ -346,7 +353,7 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, fl
     ``affine_t`` float32 ``(N, 12)``, ``cam`` the four floats of :meth:`Intrinsics.pixel_constants`,
     ``flag`` int32 ``(1,)`` preset to ``2**31 - 1`` (lowered to the first bad pixel's index).
     """
-    import warp as wp
+    wp = _warp_lib()
     launch = _zero_and_prepare(depth_t, out, boxes_t.shape[0], grid)
     if launch is None:
         return
@@ -358,7 +365,7 @@ def launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out, grid: int, cam, fl
 
 def launch_padded(depth_t, boxes_t, affine_t, out, grid: int, cam, flag) -> None:
     """Zero ``out`` and launch the padded kernel, ``depth_t`` float32 ``(N, H, W)`` (no sync; graph-capturable)."""
-    import warp as wp
+    wp = _warp_lib()
     launch = _zero_and_prepare(depth_t, out, depth_t.shape[0], grid)
     if launch is None:
         return
@@ -445,7 +452,7 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
     Raises ``ValueError`` naming the frame when a crop has no valid pixel (with
     ``check_values=False`` that frame's point is NaN instead).
     """
-    import warp as wp
+    wp = _warp_lib()
     k = kernels()
     depth_t = _depth_tensor(depth, 1)
     device = depth_t.device
@@ -485,6 +492,3 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
         if frame != _INT32_MAX:
             raise ValueError(f"reference_points: frame {frame} has no valid (non-zero) depth pixels")
     return refs
-
-
-# ------------------------------------------------------------------------------- joint transform

@@ -1,4 +1,4 @@
-"""The Warp sparse stem (an experiment, :mod:`sparse_stem`) against the dense first block and the
+"""The Warp sparse stem (the experiment in sparse_stem.py) against the dense first block and the
 package's gather stem, on a GPU.
 
 Moved here from ``bench/bench_inference.py`` and ``bench/profile_forward.py`` when the Warp stem left
@@ -26,6 +26,7 @@ inputs where it is built (else NumPy). Writes ``inference_warp_stem.json`` (the 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -72,14 +73,13 @@ def warp_version() -> str | None:
 def stem_table(model: FastV2CNet, x0: torch.Tensor, repeats: int) -> dict:
     """The first block alone: dense against the Warp stem's layouts and the gather stem, us per frame."""
     dev, n, grid = x0.device, x0.shape[0], model.grid
-    folded = fold_batchnorm(model)
-    dense = folded.stem.to(dev, torch.bfloat16, memory_format=torch.channels_last_3d)
-    dense32 = fold_batchnorm(model).stem.to(dev)
+    folded = fold_batchnorm(model)  # float32 on the host: every stem below copies its convs from it
+    dense = copy.deepcopy(folded.stem).to(dev, torch.bfloat16, memory_format=torch.channels_last_3d)
     xd = x0.to(torch.bfloat16).contiguous(memory_format=torch.channels_last_3d)
     xf = x0.float().contiguous()
     xu = (x0 != 0).to(torch.uint8).contiguous()
-    with torch.inference_mode():
-        want = dense32(xf)
+    with torch.inference_mode(), torch.backends.cudnn.flags(enabled=True, allow_tf32=False):
+        want = copy.deepcopy(folded.stem).to(dev)(xf)  # the reference: the dense block in float32 (no TF32)
     warmup = max(2, repeats // 5)
 
     def timed(fn) -> float:
@@ -138,9 +138,10 @@ def main() -> int:
     flops = flops_per_frame(model)
     card = card_name(device)
     fast = dict(dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True)
-    rows, result = [], dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
-                            warp=warp_version(), cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid,
-                            flops_per_frame=flops, repeats=repeats, rows=rows)
+    rows = []
+    result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda, warp=warp_version(),
+                  cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops, repeats=repeats,
+                  rows=rows)
 
     def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured
         if not args.out:

@@ -89,7 +89,9 @@ def test_bad_input():
     with pytest.raises(ValueError, match=r"\(N, 1, 8, 8, 8\)"):
         stem(torch.zeros(1, 1, 8, 8, 4))
     with pytest.raises(ValueError, match="mode"):
-        SparseStem(c1, c2, 8, mode="fast")
+        SparseStem(net.stem.conv1, net.stem.conv2, 8, mode="fast")
     with pytest.raises(ValueError, match="fold_batchnorm"):
         SparseStemNet(FastV2CNet(grid=8).eval())  # BatchNorm not folded
+    with pytest.raises(ValueError, match="fold_batchnorm"):
+        SparseStemNet(FastV2CNet(grid=8, gather_block=True).eval())  # the training-time gather block, unfolded
     assert stem(torch.zeros(0, 1, 8, 8, 8)).shape == (0, 16, 4, 4, 4)
