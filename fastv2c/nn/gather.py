@@ -116,7 +116,7 @@ def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor, tile:
     """``y`` (B, ... first conv outputs of the patches ...) with the outputs outside the grid set to 0,
     in place (see :func:`_edge_mask`), on the tiles ``rows`` (:func:`_face_rows`): only tiles at a
     grid face have such outputs, and an MSRA hand sits inside its cube, so most batches list none
-    (masking every tile was a full read-modify-write of the largest intermediate for nothing)."""
+    and skip a read-modify-write of the largest intermediate."""
     if rows.numel():
         mask = _edge_mask(idx[rows], tile, tiles, y.dtype).unsqueeze(channel_dim)
         y[rows] = y[rows] * mask
