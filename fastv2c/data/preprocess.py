@@ -42,11 +42,8 @@ def resolve_backend(backend: str) -> str:
         raise ValueError(f"backend must be 'auto', 'cpp' or 'numpy', got {backend!r}")
     if backend != "auto":
         return backend
-    try:
-        import fastv2c.voxel.cpp  # noqa: F401
-        return "cpp"
-    except ImportError:
-        return "numpy"
+    from fastv2c.voxel import default_backend
+    return default_backend()
 
 
 def as_store_depth(depth: np.ndarray) -> np.ndarray:
