@@ -210,6 +210,7 @@ py::tuple segment_hands(const py::array& images, double cube_mm, int threads) {
 
 PYBIND11_MODULE(_core, m) {
   m.doc() = "fastv2c C++ core (call it through fastv2c._cpp, which validates the arguments)";
+  m.attr("max_depth_mm") = static_cast<double>(fastv2c::kMaxDepthMm);  // = fastv2c.spec.MAX_DEPTH_MM
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");
   m.def("pool_workers", &fastv2c::detail::pool_workers,
         "Worker threads the persistent pool of this process holds (0 until a multi-threaded call)");

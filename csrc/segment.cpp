@@ -47,16 +47,16 @@ inline std::int32_t depth_key(float v) {
 }
 inline std::int32_t depth_key(std::uint16_t v) { return v; }
 
-// Sets key to the least positive depth (as a key) and says whether any depth is invalid (NaN, inf,
-// negative).
+// Sets key to the least depth in (0, far] (as a key; beyond `far` is no data) and says whether any
+// depth is unreadable (NaN, inf, negative).
 // Invalid floats show in the min and max of their bits as signed integers: NaN and inf at or above
 // +inf's bits, negative values below 0 (except -0.0, INT32_MIN, a valid 0).
-inline bool scan_depths(const float* image, std::int64_t size, std::int32_t& key) {
+inline bool scan_depths(const float* image, std::int64_t size, std::int32_t far, std::int32_t& key) {
   std::int32_t k = kNoDepth, hi = 0, lo = 0;
   for (std::int64_t i = 0; i < size; ++i) {
     std::int32_t s;
     std::memcpy(&s, image + i, sizeof s);
-    const std::int32_t cand = s > 0 && s < kNoDepth ? s : kNoDepth;
+    const std::int32_t cand = s > 0 && s <= far ? s : kNoDepth;
     const std::int32_t neg = s == std::numeric_limits<std::int32_t>::min() ? 0 : s;
     k = cand < k ? cand : k;
     hi = s > hi ? s : hi;
@@ -65,10 +65,10 @@ inline bool scan_depths(const float* image, std::int64_t size, std::int32_t& key
   key = k;
   return hi >= kNoDepth || lo < 0;
 }
-inline bool scan_depths(const std::uint16_t* image, std::int64_t size, std::int32_t& key) {
+inline bool scan_depths(const std::uint16_t* image, std::int64_t size, std::int32_t far, std::int32_t& key) {
   std::int32_t k = kNoDepth;
   for (std::int64_t i = 0; i < size; ++i) {
-    const std::int32_t cand = image[i] ? std::int32_t(image[i]) : kNoDepth;
+    const std::int32_t cand = image[i] && image[i] <= far ? std::int32_t(image[i]) : kNoDepth;
     k = cand < k ? cand : k;
   }
   key = k;
@@ -107,10 +107,11 @@ Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width,
   // Validity and the nearest depth in one branch-free pass (it vectorises); the first bad pixel
   // is looked for only when there is one.
   std::int32_t key = kNoDepth;
-  const bool bad = scan_depths(image, size, key);
+  const std::int32_t far = key_limit(kMaxDepthMm, D{});  // a full frame's far background is no data
+  const bool bad = scan_depths(image, size, far, key);
   if (bad) {
     for (std::int64_t i = 0; i < size; ++i)
-      if (invalid_depth(image[i])) {
+      if (unreadable_depth(image[i])) {
         seg.bad_pixel = i;
         seg.bad_value = static_cast<double>(image[i]);
         return seg;
@@ -121,8 +122,8 @@ Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width,
     return seg;
   }
   const D d0 = depth_of_key(key, D{});
-  // d0 is the least positive depth, so every positive depth is >= d0: the mask is 0 < d <= d0 + C.
-  const std::int32_t limit = key_limit(static_cast<double>(d0) + cube_mm, D{});
+  // d0 is the least valid depth, so every valid depth is >= d0: the mask is 0 < d <= min(d0 + C, far).
+  const std::int32_t limit = key_limit(std::min(static_cast<double>(d0) + cube_mm, double(kMaxDepthMm)), D{});
   std::vector<std::uint8_t> mask(static_cast<std::size_t>(size));
   for (std::int64_t i = 0; i < size; ++i) {
     const std::int32_t k = depth_key(image[i]);

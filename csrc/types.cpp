@@ -17,6 +17,10 @@ void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64
     if (left < 0 || top < 0 || right > kMaxExtent || bottom > kMaxExtent || right <= left || bottom <= top)
       throw std::invalid_argument("boxes[" + std::to_string(i) + "] must have 0 <= left < right <= 2^24 and "
                                   "0 <= top < bottom <= 2^24");
+    // Bounded first (offsets[i] already is, from offsets[0] = 0), so the difference cannot overflow:
+    // areas summing past 2^64 must not wrap around to a plausible offsets[n].
+    if (offsets[i + 1] < offsets[i] || offsets[i + 1] > size)
+      throw std::invalid_argument("offsets must be non-decreasing and at most the number of depth values");
     const std::int64_t w = right - left, h = bottom - top;
     if (offsets[i + 1] - offsets[i] != w * h)
       throw std::invalid_argument("frame " + std::to_string(i) + ": offsets do not match the box area");

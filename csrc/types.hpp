@@ -39,13 +39,27 @@ struct RaggedBatch {
 // Throws std::invalid_argument unless boxes and offsets describe `size` values exactly.
 void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64_t* offsets, std::int64_t n);
 
-// True for a depth the kernels refuse: NaN, +-inf or negative (-0 is fine: it means no data).
+// Farthest depth (mm) a crop may hold; beyond it a full frame's pixel is no data. Equals
+// fastv2c.spec.MAX_DEPTH_MM (exported as _core.max_depth_mm; a test compares the two).
+constexpr float kMaxDepthMm = 65535.0f;
+constexpr std::uint32_t kMaxDepthBits = 0x477fff00u;  // the bits of kMaxDepthMm
+
+// True for a depth no image may hold: NaN, +-inf or negative (-0 is fine: it means no data).
 // On the bits, with no branch, so the pixel loops stay vectorisable.
-inline bool invalid_depth(float d) {
+inline bool unreadable_depth(float d) {
   std::uint32_t bits;
   std::memcpy(&bits, &d, sizeof bits);
   return ((bits & 0x7f800000u) == 0x7f800000u) | (bits > 0x80000000u);
 }
-inline bool invalid_depth(std::uint16_t) { return false; }
+inline bool unreadable_depth(std::uint16_t) { return false; }
+
+// True for a depth a crop may not hold: unreadable or beyond kMaxDepthMm. |d|'s bits above
+// kMaxDepthMm's cover too far, inf and NaN at once; still branch-free.
+inline bool invalid_depth(float d) {
+  std::uint32_t bits;
+  std::memcpy(&bits, &d, sizeof bits);
+  return ((bits & 0x7fffffffu) > kMaxDepthBits) | (bits > 0x80000000u);
+}
+inline bool invalid_depth(std::uint16_t d) { return kMaxDepthMm < 65535.0f && d > kMaxDepthMm; }  // false today
 
 }  // namespace fastv2c

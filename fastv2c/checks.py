@@ -1,26 +1,46 @@
 """Argument checks shared by every back end: each message names the argument and what was expected.
 
 Structural checks only (dtype, shape, boxes, offsets, finite parameters): they cost O(N)
-per batch. Depth *values* (NaN, inf, negative) are checked by each back end while it reads
-the pixels, so the fast paths do not pay a second pass over the data.
+per batch. Depth *values* (NaN, inf, negative, beyond :data:`fastv2c.spec.MAX_DEPTH_MM`) are
+checked by each back end while it reads the pixels, so the fast paths do not pay a second pass
+over the data; :func:`depth_error` gives all of them one wording.
 """
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
-from fastv2c.spec import Intrinsics, VoxelGrid
+from fastv2c.spec import MAX_DEPTH_MM, Intrinsics, VoxelGrid
 
 DEPTH_DTYPES = (np.dtype(np.float32), np.dtype(np.uint16))
 OUT_DTYPES = (np.dtype(np.uint8), np.dtype(np.float32))
+#: Largest box coordinate: no depth image is 2**24 pixels wide, and below it the box arithmetic
+#: (areas, offsets) stays far inside int64 and the pixel indices inside the int32 of the Warp kernels.
+MAX_BOX_COORD = 2 ** 24
+#: Most CPU threads one call may ask for (far above any machine's cores; a typo like 2**40 is an error).
+MAX_THREADS = 1024
+# A uint16 depth cannot exceed MAX_DEPTH_MM, so uint16 crops need no value pass at all.
+_UINT16_ALWAYS_VALID = MAX_DEPTH_MM >= np.iinfo(np.uint16).max
+
+
+def require(name: str, value) -> None:
+    """TypeError ``"<name> is required, got None"`` for a missing argument (the wording of every back end)."""
+    if value is None:
+        raise TypeError(f"{name} is required, got None")
 
 
 def as_array(name: str, value, dtype=None, ndim: int | None = None, shape: tuple | None = None) -> np.ndarray:
-    """``value`` as a C-contiguous ndarray, converted to ``dtype`` (a copy only when needed)."""
-    if value is None:
-        raise TypeError(f"{name} is required, got None")
+    """``value`` as a C-contiguous ndarray, converted to ``dtype`` (a copy only when needed).
+
+    Raises TypeError for None, non-numeric or complex values (never drops an imaginary part) and
+    for fractional values where ``dtype`` is an integer type; ValueError for values outside an
+    integer ``dtype``'s range (never wrapped) and for a wrong ``ndim``/``shape``.
+    """
+    require(name, value)
     if type(value) is np.ndarray and value.flags.c_contiguous and (dtype is None or value.dtype == dtype) \
-            and value.dtype != object:
+            and value.dtype.kind not in "Oc":
         arr = value  # the common case, kept cheap: batches of 8 frames pay this per call
         if ndim is not None and arr.ndim != ndim:
             raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
@@ -35,21 +55,33 @@ def as_array(name: str, value, dtype=None, ndim: int | None = None, shape: tuple
         raise TypeError(f"{name} must be array-like, got {type(value).__name__}: {exc}") from None
     if arr.dtype == object:
         raise TypeError(f"{name} must be a numeric array, got dtype object")
-    if dtype is not None:
-        dtype = np.dtype(dtype)
-        if arr.dtype != dtype:
-            if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-                raise TypeError(f"{name} must be numeric, got dtype {arr.dtype}")
-            if np.issubdtype(dtype, np.integer) and not np.issubdtype(arr.dtype, np.integer):
-                whole = np.isfinite(arr) & (arr == np.round(arr))
-                if not np.all(whole):
-                    raise TypeError(f"{name} must hold integers, got dtype {arr.dtype} with fractional or non-finite values")
-            arr = arr.astype(dtype)
+    if arr.dtype.kind == "c":
+        raise TypeError(f"{name} must be real, got complex dtype {arr.dtype}")
+    if dtype is not None and arr.dtype != np.dtype(dtype):
+        arr = _convert(name, arr, np.dtype(dtype))
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
     if shape is not None:
         _check_shape(name, arr, shape)
     return np.ascontiguousarray(arr)
+
+
+def _convert(name: str, arr: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """``arr`` cast to ``dtype``, refusing what the cast would change: for an integer ``dtype``,
+    fractions and non-finite values (TypeError) and values outside its range (ValueError)."""
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
+        raise TypeError(f"{name} must be numeric, got dtype {arr.dtype}")
+    if np.issubdtype(dtype, np.integer) and arr.size and arr.dtype != np.bool_:
+        if not np.issubdtype(arr.dtype, np.integer):
+            whole = np.isfinite(arr) & (arr == np.round(arr))
+            if not np.all(whole):
+                raise TypeError(f"{name} must hold integers, got dtype {arr.dtype} with fractional or non-finite values")
+        info = np.iinfo(dtype)
+        low, high = arr.min().item(), arr.max().item()  # Python scalars compare exactly with the int bounds
+        if low < info.min or high > info.max:
+            bad = low if low < info.min else high
+            raise ValueError(f"{name} holds {bad}, outside the {dtype} range [{info.min}, {info.max}]")
+    return arr.astype(dtype)
 
 
 def _check_shape(name: str, arr: np.ndarray, shape: tuple) -> None:
@@ -80,18 +112,51 @@ def check_finite(name: str, arr: np.ndarray) -> None:
         raise ValueError(f"{name} must be finite; found {arr[tuple(bad)]} at index {tuple(int(i) for i in bad)}")
 
 
+def depth_error(name: str, value, where: str, *, crop: bool = True) -> ValueError:
+    """The one wording of a refused depth value, for every back end.
+
+    ``where`` names the pixel (:func:`pixel_location`); ``crop`` says the limit
+    :data:`~fastv2c.spec.MAX_DEPTH_MM` applies (hand crops), ``False`` for full frames, where a
+    far pixel is no data rather than an error.
+    """
+    limit = f" of at most {MAX_DEPTH_MM:g} mm" if crop else ""
+    return ValueError(f"{name} must hold finite, non-negative depths{limit} (0 = no data); "
+                      f"found {str(np.float32(value))} at {where}")  # str: the float32's shortest form, 1e+30
+
+
+def pixel_location(flat: int, offsets: np.ndarray | None = None) -> str:
+    """``"frame f, pixel p"`` of flat index ``flat`` in a ragged batch, or ``"flat index i"`` without offsets."""
+    if offsets is None:
+        return f"flat index {flat}"
+    frame = int(np.searchsorted(offsets, flat, side="right") - 1)
+    return f"frame {frame}, pixel {flat - int(offsets[frame])}"
+
+
 def check_depth_values(name: str, depth: np.ndarray, offsets: np.ndarray | None = None) -> None:
-    """NaN, inf and negative depths are errors (0 means 'no measurement')."""
-    if depth.dtype == np.uint16 or depth.size == 0:
+    """Hand-crop depths: NaN, inf, negative and beyond ``MAX_DEPTH_MM`` are errors (0 means 'no measurement').
+
+    Raises the :func:`depth_error` of the first bad pixel, located by ``offsets`` when given.
+    """
+    if depth.size == 0 or (depth.dtype == np.uint16 and _UINT16_ALWAYS_VALID):
         return
-    bad = ~(np.isfinite(depth) & (depth >= 0))
+    bad = ~((depth >= 0) & (depth <= MAX_DEPTH_MM))  # NaN fails both comparisons, inf the second
     if np.any(bad):
         flat = int(np.flatnonzero(bad.reshape(-1))[0])
-        where = f"flat index {flat}"
-        if offsets is not None:
-            frame = int(np.searchsorted(offsets, flat, side="right") - 1)
-            where = f"frame {frame}, pixel {flat - int(offsets[frame])}"
-        raise ValueError(f"{name} must hold finite, non-negative depths (0 = no data); found {depth.reshape(-1)[flat]} at {where}")
+        raise depth_error(name, depth.reshape(-1)[flat], pixel_location(flat, offsets))
+
+
+#: Why a full frame has no valid pixel (every back end's wording).
+NO_VALID_PIXEL = f"every pixel is 0 or farther than {MAX_DEPTH_MM:g} mm (no data)"
+
+
+def check_frame_values(name: str, image: np.ndarray) -> None:
+    """Full-frame depths: NaN, inf and negative are errors; far ones are not (the caller treats them as no data)."""
+    if image.dtype == np.uint16 or image.size == 0:
+        return
+    bad = ~(np.isfinite(image) & (image >= 0))
+    if np.any(bad):
+        flat = int(np.flatnonzero(bad.reshape(-1))[0])
+        raise depth_error(name, image.reshape(-1)[flat], pixel_location(flat), crop=False)
 
 
 # Rows of a (4, 6) map whose products with (left, top, right, bottom) must all be >= 0 (after the
@@ -101,47 +166,68 @@ _BOX_TERMS = np.array([[1, 0, 0, 0, -1, 0], [0, 1, 0, 0, 0, -1], [0, 0, -1, 0, 1
                       dtype=np.int64)
 
 
-def _boxes_inside(boxes: np.ndarray, intrinsics: Intrinsics) -> bool:
+def _extent(size) -> int:
+    """An image side as boxes may reach it: at most :data:`MAX_BOX_COORD`."""
+    return min(int(size), MAX_BOX_COORD)
+
+
+def _boxes_inside(boxes: np.ndarray, width: int, height: int) -> bool:
+    # Viewed as uint64 a negative coordinate is huge, so one max bounds all to [0, MAX_BOX_COORD]
+    # first: then the int64 products below cannot wrap (2**63 - 1 and 399 - 2**63 used to pass).
+    if int(boxes.view(np.uint64).max()) > MAX_BOX_COORD:
+        return False
     terms = boxes @ _BOX_TERMS
-    terms += (0, 0, intrinsics.width, intrinsics.height, -1, -1)
+    terms += (0, 0, width, height, -1, -1)
     return bool(terms.min() >= 0)
 
 
 def check_boxes(boxes, n: int | None, intrinsics: Intrinsics) -> np.ndarray:
-    """``(N, 4)`` int64 boxes ``(left, top, right, bottom)``, half-open, inside the image."""
+    """``(N, 4)`` int64 boxes ``(left, top, right, bottom)``, half-open, inside the image.
+
+    Raises TypeError for a non-:class:`Intrinsics` camera or non-integer boxes; ValueError naming
+    the first box outside the image (or with a coordinate beyond :data:`MAX_BOX_COORD`).
+    """
+    check_intrinsics(intrinsics)
     boxes = as_array("boxes", boxes, dtype=np.int64, ndim=2)
     if boxes.shape[1] != 4 or (n is not None and boxes.shape[0] != n):
         raise ValueError(f"boxes must have shape ({'N' if n is None else n}, 4) as (left, top, right, bottom), got {boxes.shape}")
-    if boxes.shape[0] and _boxes_inside(boxes, intrinsics):
+    width, height = _extent(intrinsics.width), _extent(intrinsics.height)
+    if boxes.shape[0] == 0 or _boxes_inside(boxes, width, height):
         return boxes
-    left, top, right, bottom = boxes.T
-    bad = (left < 0) | (top < 0) | (right > intrinsics.width) | (bottom > intrinsics.height) | (right <= left) | (bottom <= top)
-    if np.any(bad):
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(
-            f"boxes[{i}] = {tuple(int(x) for x in boxes[i])} must satisfy 0 <= left < right <= {intrinsics.width} "
-            f"and 0 <= top < bottom <= {intrinsics.height}")
-    return boxes
+    left, top, right, bottom = boxes.T  # comparisons only from here: no arithmetic that could wrap
+    bad = (left < 0) | (top < 0) | (right > width) | (bottom > height) | (right <= left) | (bottom <= top)
+    i = int(np.flatnonzero(bad)[0])
+    capped = " (2**24 at most: the kernels index pixels with 32-bit integers)" \
+        if max(intrinsics.width, intrinsics.height) > MAX_BOX_COORD else ""
+    raise ValueError(f"boxes[{i}] = {tuple(int(x) for x in boxes[i])} must satisfy 0 <= left < right <= {width} "
+                     f"and 0 <= top < bottom <= {height}{capped}")
 
 
 def check_offsets(offsets, boxes: np.ndarray, total: int) -> np.ndarray:
-    """``(N + 1,)`` int64 offsets into the flat depth array, consistent with the boxes."""
+    """``(N + 1,)`` int64 offsets into the flat depth array, consistent with the (checked) boxes.
+
+    Raises ValueError naming the first offset that does not start at 0, end at ``total``, grow, or
+    match its box's area.
+    """
     n = boxes.shape[0]
     offsets = as_array("offsets", offsets, dtype=np.int64, ndim=1)
     if offsets.shape[0] != n + 1:
         raise ValueError(f"offsets must have shape (N + 1,) = ({n + 1},) for {n} boxes, got {offsets.shape}")
-    widths, heights = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
-    if offsets[0] == 0 and np.array_equal(offsets[1:] - offsets[:-1], widths * heights) and offsets[-1] == total:
-        return offsets  # boxes are valid (positive areas), so equal sizes also mean non-decreasing
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    # All offsets in [0, total] (one uint64 max) keeps the differences exact: areas of 2**48 used to
+    # wrap around 2**64 back to offsets[-1] == 0 and send the kernels past the end of depth.
+    if offsets[0] == 0 and offsets[-1] == total and int(offsets.view(np.uint64).max()) <= total \
+            and np.array_equal(offsets[1:] - offsets[:-1], areas):
+        return offsets
     if offsets[0] != 0:
         raise ValueError(f"offsets[0] must be 0, got {int(offsets[0])}")
     if offsets[-1] != total:
         raise ValueError(f"offsets[-1] must equal depth.size = {total}, got {int(offsets[-1])}")
-    sizes = np.diff(offsets)
-    if np.any(sizes < 0):
-        i = int(np.flatnonzero(sizes < 0)[0])
+    falling = offsets[1:] < offsets[:-1]
+    if np.any(falling):
+        i = int(np.flatnonzero(falling)[0])
         raise ValueError(f"offsets must be non-decreasing; offsets[{i + 1}] = {int(offsets[i + 1])} < offsets[{i}] = {int(offsets[i])}")
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    sizes = np.diff(offsets)  # exact now: every offset lies in [0, total]
     if np.any(sizes != areas):
         i = int(np.flatnonzero(sizes != areas)[0])
         raise ValueError(f"frame {i}: offsets give {int(sizes[i])} pixels but boxes[{i}] has area {int(areas[i])}")
@@ -149,6 +235,7 @@ def check_offsets(offsets, boxes: np.ndarray, total: int) -> np.ndarray:
 
 
 def check_refs(refs, n: int) -> np.ndarray:
+    """``(N, 3)`` finite float64 reference points in mm (TypeError for None or complex, ValueError otherwise)."""
     refs = as_array("refs", refs, dtype=np.float64, shape=(n, 3))
     check_finite("refs", refs)
     return refs
@@ -177,9 +264,36 @@ def check_joint_batch(name: str, points, refs, aug):
     return points, check_refs(refs, n), check_aug(aug, n)
 
 
+def check_cube(cube_mm) -> float:
+    """``cube_mm`` as a float: TypeError for a non-number, ValueError unless positive and finite."""
+    if isinstance(cube_mm, bool) or not isinstance(cube_mm, numbers.Real):
+        raise TypeError(f"cube_mm must be a number of mm, got {type(cube_mm).__name__} {cube_mm!r}")
+    value = float(cube_mm)
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"cube_mm must be a positive finite number of mm, got {cube_mm!r}")
+    return value
+
+
+def check_grid(grid) -> VoxelGrid:
+    """``grid`` itself when it is a :class:`VoxelGrid`; TypeError otherwise (an int side is the usual slip)."""
+    if isinstance(grid, VoxelGrid):
+        return grid
+    hint = f"; pass grid=VoxelGrid(grid={int(grid)})" \
+        if isinstance(grid, numbers.Integral) and not isinstance(grid, bool) else ""
+    raise TypeError(f"grid must be a fastv2c.spec.VoxelGrid, got {type(grid).__name__} {grid!r}{hint}")
+
+
+def check_intrinsics(intrinsics) -> Intrinsics:
+    """``intrinsics`` itself when it is an :class:`Intrinsics`; TypeError otherwise."""
+    if isinstance(intrinsics, Intrinsics):
+        return intrinsics
+    raise TypeError(f"intrinsics must be a fastv2c.spec.Intrinsics, got {type(intrinsics).__name__} {intrinsics!r}; "
+                    "pass intrinsics=Intrinsics(fx=..., fy=..., cx=..., cy=..., width=..., height=...)")
+
+
 def check_out(out, n: int, grid: VoxelGrid, dtype=np.uint8) -> np.ndarray:
     """A caller-given ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` grid, or a new one when ``None``."""
-    g = grid.grid
+    g = check_grid(grid).grid
     if out is None:
         dtype = np.dtype(dtype)
         if dtype not in OUT_DTYPES:
@@ -197,12 +311,13 @@ def check_out(out, n: int, grid: VoxelGrid, dtype=np.uint8) -> np.ndarray:
 
 
 def check_threads(threads) -> int:
-    """``None`` means all cores; otherwise a positive int."""
+    """``None`` means all cores; otherwise an int in ``[1, MAX_THREADS]`` (ValueError otherwise)."""
     import os
     if threads is None:
         return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
-    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
-        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS:
+        raise ValueError(f"threads must be a positive integer of at most {MAX_THREADS}, or None for all cores; "
+                         f"got {threads!r}")
     return int(threads)
 
 

@@ -38,6 +38,11 @@ CUBE_MM = 200.0
 GRID = 88
 MARGIN = 4
 
+#: Farthest depth (mm) a hand crop may hold, and beyond which a full frame's pixel counts as no data:
+#: the largest uint16 millimetre value, so every sensor's native mm image fits and far above any
+#: depth camera's range (Kinect v2 8 m, RealSense D4xx about 10 m); larger is a unit or data error.
+MAX_DEPTH_MM = 65535.0
+
 #: Column order of an augmentation row.
 AUG_FIELDS = ("scale", "theta_rad", "tx", "ty", "tz")
 

@@ -100,9 +100,10 @@ def test_general_affine_matches_reference_formula():
 
 
 def test_planar_form_refused_when_x_could_overflow():
-    """With tiny focal lengths |(u - cx) / fx| > 1: the general form must be used, NaN/inf handled alike."""
-    intr = type(MSRA_INTRINSICS)(fx=0.5, fy=0.5)
-    depth = np.array([3e38, 1.0, 2e38, 0.0], np.float32)
+    """With tiny focal lengths |(u - cx) / fx| > 1: the general form must be used, NaN/inf handled alike.
+    (Depths stop at MAX_DEPTH_MM, so the focal length is what overflows x and y to inf here.)"""
+    intr = type(MSRA_INTRINSICS)(fx=1e-35, fy=1e-35)
+    depth = np.array([65535.0, 1.0, 60000.0, 0.0], np.float32)
     boxes = np.array([[0, 0, 2, 2]], np.int64)
     offsets = np.array([0, 4], np.int64)
     refs = np.zeros((1, 3))

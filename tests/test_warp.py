@@ -104,10 +104,10 @@ def test_out_reused_and_numpy_out(batch, aug):
 
 def test_dispatcher_routes_to_warp(batch, aug):
     out = dispatcher.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88, backend="warp")
-    assert isinstance(out, torch.Tensor)
+    assert isinstance(out, np.ndarray)  # NumPy in, NumPy out
     _check(out, batch, aug, G88)
-    idx, offs = dispatcher.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88,
-                                            backend="warp")
+    idx, offs = dispatcher.occupied_indices(torch.from_numpy(batch.depth), batch.boxes, batch.offsets, batch.refs, aug,
+                                            grid=G88, backend="warp")
     ridx, roffs = reference.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=G88)
     assert idx.dtype == torch.int32 and offs.dtype == torch.int64
     np.testing.assert_array_equal(offs.numpy(), roffs)
@@ -118,7 +118,7 @@ def _face_frame():
     """One 6 x 8 crop whose pixels land on and around voxel faces and the grid's edges (grid 8)."""
     depth = np.array([
         [300, 300, 0, 250, 350, 300.5, 299.5, 1e-3],
-        [100, 400, 500, 300, 300, 0, 1e6, 3e38],
+        [100, 400, 500, 300, 300, 0, 60000, 65535],  # far, up to MAX_DEPTH_MM
         [225, 275, 325, 375, 200, 300, 300, 300],
         [300.0001, 299.9999, 312.5, 287.5, 300, 300, 300, 300],
         [0, 0, 0, 0, 0, 0, 0, 1],

@@ -54,8 +54,10 @@ def segment_hands(images, *, cube_mm: float = DEFAULT_GRID.cube_mm, backend: str
     """Segment the hand in each of N full depth images (NOTES §3): ``(N, H, W)`` float32/uint16 mm ->
     ``(depth (P,), boxes (N, 4) int64, offsets (N + 1,) int64)``, a ragged batch of crops.
 
+    0 is no data, and so is a depth beyond :data:`fastv2c.spec.MAX_DEPTH_MM` (far background).
     ``backend``: ``"cpp"`` (native, parallel) or ``"numpy"`` (the reference); default
-    :func:`default_backend`. Raises ``ValueError`` naming the image with no valid pixel or a bad value.
+    :func:`default_backend`. Raises ``ValueError`` naming the image with no valid pixel or a NaN,
+    inf or negative value.
     """
     backend = backend or default_backend()
     if backend == "cpp":
@@ -63,6 +65,7 @@ def segment_hands(images, *, cube_mm: float = DEFAULT_GRID.cube_mm, backend: str
     if backend != "numpy":
         raise ValueError(f"segment_hands runs on backend 'cpp' or 'numpy', got {backend!r}")
     from fastv2c.voxel.reference import segment_hand
+    cube_mm = check.check_cube(cube_mm)
     images = check.check_depth("images", images)
     if images.ndim != 3:
         raise ValueError(f"images must have shape (N, H, W), got {images.shape}")
@@ -81,7 +84,8 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
 
     Args:
         depth: ``(P,)`` float32 or uint16 depths in mm, the N crops row-major and concatenated;
-            0 means no measurement. NaN, inf and negative values are errors.
+            0 means no measurement. NaN, inf, negative values and values beyond
+            :data:`fastv2c.spec.MAX_DEPTH_MM` are errors naming the frame and pixel.
         boxes: ``(N, 4)`` integer ``(left, top, right, bottom)`` of each crop in the image (half-open).
         offsets: ``(N + 1,)`` int64, crop ``i`` is ``depth[offsets[i]:offsets[i + 1]]``.
         refs: ``(N, 3)`` reference points in mm (centre of the cube).
@@ -89,15 +93,19 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
             :func:`fastv2c.spec.augmentation_params`), or ``None`` for identity.
         out: optional ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` uint8/float32 array (or tensor for
             ``"warp"``), zeroed and filled in place and returned; reuse it across batches.
-        grid: cube size, grid side and margin.
+        grid: cube size, grid side and margin, a :class:`~fastv2c.spec.VoxelGrid` (TypeError otherwise).
+        intrinsics: the camera, an :class:`~fastv2c.spec.Intrinsics` (TypeError otherwise).
         dtype: dtype of a newly allocated ``out``.
         backend: ``"numpy"``, ``"cpp"`` or ``"warp"``.
-        threads: CPU threads for ``"cpp"`` (default: all cores); results never depend on it.
+        threads: CPU threads for ``"cpp"`` (default: all cores, at most
+            :data:`fastv2c.checks.MAX_THREADS`); results never depend on it.
         check_values: ``"warp"`` only: check the input values (syncs a GPU); ``False`` under CUDA
             graph capture (the other back ends always check).
 
     Returns:
-        ``out``, with voxel ``out[n, 0, iz, iy, ix] = 1`` where a pixel of frame n lands.
+        ``out``, with voxel ``out[n, 0, iz, iy, ix] = 1`` where a pixel of frame n lands; a new one
+        when ``None``: a NumPy array, or for ``"warp"`` with tensor ``depth`` a tensor on its device.
+        An empty batch (N = 0) gives ``(0, 1, G, G, G)``.
     """
     mod = backend_module(backend)
     kwargs = dict(grid=grid, intrinsics=intrinsics, dtype=dtype)
@@ -142,7 +150,9 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
                      cube_mm: float = DEFAULT_GRID.cube_mm, backend: str = "cpp", threads: int | None = None):
     """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 mm.
 
-    Raises ``ValueError`` naming the frame when a crop has no valid depth pixel.
+    A NumPy array (for ``"warp"`` with tensor ``depth``, a tensor on its device); ``(0, 3)`` for N = 0.
+    Raises ``ValueError`` naming the frame when a crop has no valid depth pixel, and for ``cube_mm``
+    not a positive finite number.
     """
     mod = backend_module(backend)
     kwargs = dict(intrinsics=intrinsics, cube_mm=cube_mm)
@@ -156,7 +166,9 @@ def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid =
     """Compact grids: per frame the sorted unique int32 linear voxel indices, plus int64 offsets ``(N + 1,)``.
 
     About 4 bytes per occupied voxel instead of ``G**3`` bytes a frame: the form to ship to a GPU
-    (expand there with :func:`fastv2c.voxel.compact.scatter_occupancy`) or to disk.
+    (expand there with :func:`fastv2c.voxel.compact.scatter_occupancy`) or to disk. NumPy arrays
+    (for ``"warp"`` with tensor ``depth``, tensors on its device); an empty batch gives no indices
+    and offsets ``[0]``.
     """
     mod = backend_module(backend)
     kwargs = dict(grid=grid, intrinsics=intrinsics)

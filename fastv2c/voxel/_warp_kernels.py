@@ -9,8 +9,8 @@ Conventions shared by the kernels:
 * ``cam`` is ``vec4(cx, cy, ifx, ify)`` in float32 (:meth:`Intrinsics.pixel_constants`).
 * ``affine`` is ``(N, 12)`` float32 rows ``A00 A01 A02 b0 A10 ... b2`` (:func:`spec.pack_affine`).
 * ``bad`` is a one-element int32 array preset to ``BAD_NONE``; a kernel that meets an invalid
-  depth (NaN, inf, negative) lowers it to that pixel's flat index with an integer
-  ``atomic_min`` (deterministic: the lowest bad index wins).
+  depth (NaN, inf, negative, beyond :data:`fastv2c.spec.MAX_DEPTH_MM`) lowers it to that pixel's
+  flat index with an integer ``atomic_min`` (deterministic: the lowest bad index wins).
 * Every kernel stays inside its arrays even when boxes or offsets are inconsistent (the
   host checks them unless the caller opts out), so bad input never becomes a wild write.
 """
@@ -21,12 +21,15 @@ from typing import Any
 
 import warp as wp
 
+from fastv2c.spec import MAX_DEPTH_MM
+
 # No gradients are ever needed: skipping the adjoints shortens the first compile. fuse_fp=False
 # turns off multiply-add contraction (clang -ffp-contract=off, NVRTC --fmad=false), which the spec
 # forbids: with it the kernels can agree with the NumPy reference bit for bit.
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 BAD_NONE = 2147483647
+MAX_DEPTH = wp.constant(float(MAX_DEPTH_MM))
 
 
 @wp.func
@@ -45,7 +48,8 @@ def find_segment(offsets: wp.array(dtype=wp.int32), count: int, i: int) -> int:
 
 @wp.func
 def depth_is_bad(d: float) -> bool:
-    return wp.isnan(d) or wp.isinf(d) or d < 0.0
+    """NaN, inf, negative (not -0) or beyond ``MAX_DEPTH``: NaN fails both comparisons, +inf the second."""
+    return not (d >= 0.0 and d <= MAX_DEPTH)
 
 
 @wp.func

@@ -2,8 +2,8 @@
 
 Same functions and signatures as :mod:`fastv2c.voxel.reference`, plus ``threads=`` (default: all
 cores; results never depend on it) and the batched :func:`segment_hands`. Depth values
-(NaN, inf, negative) are checked inside the native loops, which report the first bad
-pixel; the error then reads like :func:`fastv2c.checks.check_depth_values`.
+(NaN, inf, negative, and in crops beyond :data:`fastv2c.spec.MAX_DEPTH_MM`) are checked inside
+the native loops, which report the first bad pixel; the error is :func:`fastv2c.checks.depth_error`.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ def _camera(intrinsics: Intrinsics) -> tuple[float, float, float, float]:
     return tuple(float(c) for c in intrinsics.pixel_constants())
 
 
-def _raise_bad(name: str, bad, per_frame: bool = True) -> None:
-    """Turn the native kernel's ``(frame, pixel, value)`` report into the shared error wording."""
+def _raise_bad(name: str, bad, per_frame: bool = True, crop: bool = True) -> None:
+    """Turn the native kernel's ``(frame, pixel, value)`` report into :func:`fastv2c.checks.depth_error`."""
     if bad is None:
         return
     frame, pixel, value = bad
     where = f"frame {frame}, pixel {pixel}" if per_frame else f"flat index {pixel}"
-    raise ValueError(f"{name} must hold finite, non-negative depths (0 = no data); found {np.float32(value)} at {where}")
+    raise check.depth_error(name, value, where, crop=crop)
 
 
 def _affine(refs: np.ndarray, aug: np.ndarray, grid: VoxelGrid) -> np.ndarray:
@@ -64,6 +64,7 @@ def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid =
         ``(indices, index_offsets)``: ``(K,)`` int32 and ``(N + 1,)`` int64; frame i's voxels are
         ``indices[index_offsets[i]:index_offsets[i + 1]]``.
     """
+    check.check_grid(grid)
     depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
     threads = check.check_threads(threads)
     indices, index_offsets, bad = _core.occupied_indices(depth, boxes, offsets, _affine(refs, aug, grid), grid.grid,
@@ -80,23 +81,13 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
         raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}")
     boxes = check.check_boxes(boxes, None, intrinsics)
     offsets = check.check_offsets(offsets, boxes, depth.size)
-    cube_mm = _check_cube(cube_mm)
+    cube_mm = check.check_cube(cube_mm)
     threads = check.check_threads(threads)
     refs, bad, empty = _core.reference_points(depth, boxes, offsets, _camera(intrinsics), cube_mm, threads)
     _raise_bad("depth", bad)
     if empty >= 0:
         raise ValueError(f"reference_points: frame {empty} has no valid (non-zero) depth pixels")
     return refs
-
-
-def _check_cube(cube_mm) -> float:
-    try:
-        value = float(cube_mm)
-    except (TypeError, ValueError):
-        raise TypeError(f"cube_mm must be a number, got {type(cube_mm).__name__}") from None
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"cube_mm must be a positive finite number of mm, got {cube_mm!r}")
-    return value
 
 
 def depth_to_points(crop, box, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
@@ -109,27 +100,31 @@ def segment_hands(images, cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | 
     """Segment the hand in each of N full depth images (NOTES §3), natively and in parallel.
 
     Args:
-        images: ``(N, H, W)`` float32 or uint16 depth in mm (0 = no data).
+        images: ``(N, H, W)`` float32 or uint16 depth in mm (0 = no data; beyond
+            :data:`fastv2c.spec.MAX_DEPTH_MM` is far background, also no data).
         cube_mm: depth band kept behind the nearest valid pixel.
 
     Returns:
         ``(depth, boxes, offsets)``: the crops as a ragged batch ready for :func:`voxelize_depth`
         (``(P,)`` of the images' dtype, ``(N, 4)`` int64 half-open boxes, ``(N + 1,)`` int64).
+
+    Raises:
+        ValueError naming the image and pixel of a NaN, inf or negative depth, or the image with no valid pixel.
     """
     images = check.check_depth("images", images)
     if images.ndim != 3:
         raise ValueError(f"images must have shape (N, H, W), got {images.shape}")
     if images.shape[1] == 0 or images.shape[2] == 0:
         raise ValueError(f"images must have a positive height and width, got shape {images.shape}")
-    cube_mm = _check_cube(cube_mm)
+    cube_mm = check.check_cube(cube_mm)
     threads = check.check_threads(threads)
     flat, boxes, offsets, bad, empty = _core.segment_hands(images, cube_mm, threads)
     if bad is not None:
         frame, pixel, value = bad
-        raise ValueError(f"images must hold finite, non-negative depths (0 = no data); found {np.float32(value)} "
-                         f"at frame {frame}, pixel {pixel} (row {pixel // images.shape[2]}, column {pixel % images.shape[2]})")
+        where = f"frame {frame}, pixel {pixel} (row {pixel // images.shape[2]}, column {pixel % images.shape[2]})"
+        raise check.depth_error("images", value, where, crop=False)
     if empty >= 0:
-        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels: every pixel is 0")
+        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels: {check.NO_VALID_PIXEL}")
     return flat, boxes, offsets
 
 
@@ -140,10 +135,10 @@ def segment_hand(image, cube_mm: float = DEFAULT_GRID.cube_mm):
         raise ValueError(f"image must be a 2-D depth image (H, W), got shape {image.shape}")
     if image.size == 0:
         raise ValueError(f"image must have a positive height and width, got shape {image.shape}")
-    cube_mm = _check_cube(cube_mm)
+    cube_mm = check.check_cube(cube_mm)
     flat, boxes, _, bad, empty = _core.segment_hands(image[None], cube_mm, 1)
-    _raise_bad("image", bad, per_frame=False)
+    _raise_bad("image", bad, per_frame=False, crop=False)
     if empty >= 0:
-        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels: every pixel is 0")
+        raise ValueError(f"segment_hand: the image has no valid (non-zero) depth pixels: {check.NO_VALID_PIXEL}")
     left, top, right, bottom = (int(x) for x in boxes[0])
     return flat.reshape(bottom - top, right - left), boxes[0].copy()

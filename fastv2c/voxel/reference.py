@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from fastv2c import checks as check
-from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM, Intrinsics,
-                   VoxelGrid, affine_maps, linear_index)
+from fastv2c.spec import (DEFAULT_GRID, MAX_DEPTH_MM, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM,
+                          Intrinsics, VoxelGrid, affine_maps, linear_index)
 
 
 def depth_to_points(crop: np.ndarray, box, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
@@ -57,8 +57,8 @@ def reference_point(points: np.ndarray, cube_mm: float = DEFAULT_GRID.cube_mm) -
     if p.shape[0] == 0:
         raise ValueError("reference_point: the frame has no valid (non-zero) depth pixels")
     check.check_finite("points", p)
+    half = check.check_cube(cube_mm) / 2.0
     r = p.mean(axis=0)
-    half = cube_mm / 2.0
     for _ in range(REFINE_ITERATIONS):
         inside = np.max(np.abs(p - r), axis=1) <= half
         if not np.any(inside):
@@ -79,10 +79,16 @@ def frames(depth: np.ndarray, boxes: np.ndarray, offsets: np.ndarray):
 
 def reference_points(depth, boxes, offsets, intrinsics: Intrinsics = MSRA_INTRINSICS,
                      cube_mm: float = DEFAULT_GRID.cube_mm) -> np.ndarray:
-    """:func:`reference_point` of every frame of a ragged batch, ``(N, 3)`` float64."""
+    """:func:`reference_point` of every frame of a ragged batch, ``(N, 3)`` float64 (``(0, 3)`` for N = 0).
+
+    Raises ValueError for a bad argument or depth value, and naming the frame that has no valid pixel.
+    """
     depth = check.check_depth("depth", depth)
+    if depth.ndim != 1:
+        raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}")
     boxes = check.check_boxes(boxes, None, intrinsics)
     offsets = check.check_offsets(offsets, boxes, depth.size)
+    cube_mm = check.check_cube(cube_mm)
     check.check_depth_values("depth", depth, offsets)
     out = np.empty((boxes.shape[0], 3), dtype=np.float64)
     for i, crop, box in frames(depth, boxes, offsets):
@@ -127,14 +133,17 @@ def segment_hand(image: np.ndarray, cube_mm: float = DEFAULT_GRID.cube_mm):
     Keeps pixels with ``d0 <= d <= d0 + cube_mm`` (``d0`` the nearest valid depth), then the
     largest 8-connected component (ties: the one whose first pixel comes first in raster
     order); ``box`` is its tight half-open bounding box and ``crop`` zeroes everything else.
+    A depth beyond :data:`~fastv2c.spec.MAX_DEPTH_MM` is far background: no data, like 0.
+    Raises ValueError for NaN, inf or negative depths and for an image with no valid pixel.
     """
     image = check.check_depth("image", image)
     if image.ndim != 2:
         raise ValueError(f"image must be a 2-D depth image (H, W), got shape {image.shape}")
-    check.check_depth_values("image", image)
-    valid = image > 0
+    cube_mm = check.check_cube(cube_mm)
+    check.check_frame_values("image", image)
+    valid = (image > 0) & (image <= MAX_DEPTH_MM)
     if not np.any(valid):
-        raise ValueError("segment_hand: the image has no valid (non-zero) depth pixels: every pixel is 0")
+        raise ValueError(f"segment_hand: the image has no valid (non-zero) depth pixels: {check.NO_VALID_PIXEL}")
     d0 = image[valid].min()
     mask = valid & (image >= d0) & (image.astype(np.float64) <= float(d0) + cube_mm)
     labels = _label_8connected(mask)
@@ -167,12 +176,15 @@ def occupied_linear(w: np.ndarray, grid: int) -> np.ndarray:
 
 def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
                    intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8) -> np.ndarray:
-    """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)`` (the reference back end)."""
+    """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)`` (the reference back end).
+
+    Arguments and errors as :func:`fastv2c.voxel.voxelize_depth`; returns ``out`` (new when ``None``).
+    """
     depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
     out = check.check_out(out, boxes.shape[0], grid, dtype)
     check.check_depth_values("depth", depth, offsets)
     A, b = affine_maps(refs, aug, grid)
-    flat = out.reshape(boxes.shape[0], -1)
+    flat = out.reshape(boxes.shape[0], grid.voxels)  # not -1: an empty batch has no size to infer
     flat[...] = 0
     for i, crop, box in frames(depth, boxes, offsets):
         flat[i, occupied_linear(grid_coordinates(crop, box, A[i], b[i], intrinsics), grid.grid)] = 1
@@ -182,6 +194,7 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
 def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
                      intrinsics: Intrinsics = MSRA_INTRINSICS) -> tuple[np.ndarray, np.ndarray]:
     """Compact grids: per frame the sorted unique int32 linear indices, ragged, with int64 offsets."""
+    check.check_grid(grid)
     depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
     check.check_depth_values("depth", depth, offsets)
     A, b = affine_maps(refs, aug, grid)
@@ -199,6 +212,7 @@ def joints_to_target(joints, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) 
     Uses the same float32-rounded map as the voxels, evaluated in float64, so a joint's
     target points into the voxel its depth point would occupy.
     """
+    check.check_grid(grid)
     joints, refs, aug = check.check_joint_batch("joints", joints, refs, aug)
     A, b = affine_maps(refs, aug, grid)
     w = np.einsum("nij,nkj->nki", A.astype(np.float64), joints) + b.astype(np.float64)[:, None, :]
@@ -208,6 +222,7 @@ def joints_to_target(joints, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) 
 
 def target_to_joints(target, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarray:
     """Exact inverse of :func:`joints_to_target`: normalised ``(N, J, 3)`` -> world mm, float64."""
+    check.check_grid(grid)
     y, refs, aug = check.check_joint_batch("target", target, refs, aug)
     A, b = affine_maps(refs, aug, grid)
     half = grid.grid / 2.0

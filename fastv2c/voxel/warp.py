@@ -2,7 +2,8 @@
 
 Same functions and arguments as :mod:`fastv2c.voxel.reference`; inputs may be torch tensors (all on
 one device: the device of ``depth``) or NumPy arrays (moved to a torch CPU tensor, or, for the
-small per-frame arrays, to ``depth``'s device). Results are torch tensors on that device.
+small per-frame arrays, to ``depth``'s device). Results follow ``depth``: torch tensors on its
+device for a tensor, NumPy arrays for a NumPy array (a caller's ``out`` is returned as given).
 Tensors are shared with Warp without copies and kernels run on torch's current CUDA stream,
 so the calls compose with torch code; the grid is written straight into ``out``.
 
@@ -14,10 +15,11 @@ the cache (timings in the README).
 Under CUDA graph capture, make one call on the capture stream first so the module is loaded.
 
 ``check_values=True`` (the default) checks the values of the inputs: boxes and offsets are
-checked on the host before the launch, depth NaN/inf/negative by a flag that the kernel sets,
-read back after it. Both sync a GPU. Pass ``check_values=False`` inside CUDA graph capture or
-``torch.compile``: then only metadata (device, dtype, shape, contiguity) is checked; kernels
-still never read or write outside their arrays, but results for invalid values are undefined.
+checked on the host before the launch, depth NaN/inf/negative/beyond ``MAX_DEPTH_MM`` by a flag
+that the kernel sets, read back after it. Both sync a GPU. Pass ``check_values=False`` inside
+CUDA graph capture or ``torch.compile``: then only metadata (device, dtype, shape, contiguity) is
+checked; kernels still never read or write outside their arrays, but results for invalid values
+are undefined.
 """
 
 from __future__ import annotations
@@ -70,10 +72,43 @@ def kernels():
                     wp.config.kernel_cache_dir = str(cache_dir())
                 if wp.config.log_level == wp.LOG_INFO:  # no banner or per-module load lines
                     wp.config.log_level = wp.LOG_WARNING
-                wp.init()
+                _init_without_driver_warning(wp)
                 from fastv2c.voxel import _warp_kernels
                 _kernels = _warp_kernels
     return _kernels
+
+
+#: The line Warp's native init prints to fd 2 on every machine without a CUDA driver (no option turns it off).
+_NO_DRIVER_LINE = b"Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_without_driver_warning(wp) -> None:
+    """``wp.init()`` with its no-CUDA-driver warning dropped and any other output on fd 2 written back.
+
+    Warp 1.x prints that line from C (``fprintf(stderr)``) whenever ``libcuda`` does not load, with no
+    config setting or init option against it, so fd 2 itself is redirected for the call. A CUDA
+    tensor later still gets a clear error (:func:`_wp_device_and_stream`).
+    """
+    import sys
+    import tempfile
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):  # no fd 2 (a daemon) or a stderr without one
+        wp.init()
+        return
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            sys.stderr.flush()  # Python's own writes during init belong to the capture too
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            kept = [line for line in captured.read().splitlines(keepends=True) if _NO_DRIVER_LINE not in line]
+            if kept:
+                os.write(2, b"".join(kept))
 
 
 def _warp_lib():
@@ -94,6 +129,9 @@ def _wp_device_and_stream(device: torch.device):
     key = (device.index, ts.cuda_stream)
     stream = _streams.get(key)
     if stream is None:
+        if not wp.is_cuda_available():
+            raise RuntimeError(f"depth is on {device} but Warp could not load the NVIDIA CUDA driver (libcuda); "
+                               "fix the driver install, or pass CPU tensors for Warp's CPU device")
         stream = _streams[key] = wp.stream_from_torch(ts)
     return stream.device, stream
 
@@ -106,18 +144,23 @@ def _wp(t: torch.Tensor, dtype=None):
 # ---------------------------------------------------------------------------------------- inputs
 
 def _depth_tensor(depth, ndim: int) -> torch.Tensor:
-    """``depth`` as a float32 torch tensor (uint16 widened exactly), dtype/shape/contiguity checked."""
+    """``depth`` as a float32 torch tensor (uint16 widened exactly), dtype/shape/contiguity/size checked."""
     if not isinstance(depth, torch.Tensor):
         arr = check.check_depth("depth", depth)
         if arr.ndim != ndim:
             raise ValueError(_depth_shape_message(ndim, arr.shape))
-        return torch.from_numpy(arr.astype(np.float32, copy=False))
+        depth = torch.from_numpy(arr.astype(np.float32, copy=False))
     check.check_tensor("depth", depth, dtypes=DEPTH_DTYPES)
     if depth.dim() != ndim:
         raise ValueError(_depth_shape_message(ndim, tuple(depth.shape)))
-    if depth.numel() > _INT32_MAX:  # kernels index pixels with int32
+    if depth.numel() > _INT32_MAX:  # kernels index pixels with int32 (NumPy input too)
         raise ValueError(f"depth has {depth.numel()} pixels, more than the 2**31 - 1 one launch can address; split the batch")
     return depth if depth.dtype == torch.float32 else depth.to(torch.float32)
+
+
+def _for_caller(result: torch.Tensor, depth):
+    """``result`` in the caller's type: a NumPy array (no copy, CPU) when ``depth`` was not a tensor."""
+    return result if isinstance(depth, torch.Tensor) else result.numpy()
 
 
 def _depth_shape_message(ndim: int, shape) -> str:
@@ -178,6 +221,8 @@ def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, int
     work stays on the GPU: values are checked on a host copy only with ``check_values``, and the
     maps come from :func:`fastv2c.voxel.torch_spec.affine_maps_torch` (same float64 formula).
     """
+    check.check_grid(grid)
+    check.check_intrinsics(intrinsics)  # also on the unchecked path: _cam would take a 4-tuple as pixel constants
     device = depth_t.device
     given = {"boxes": boxes, "offsets": offsets, "refs": refs, "aug": aug}
     for name, value in given.items():
@@ -264,13 +309,17 @@ def _out_dtype(dtype) -> torch.dtype:
     return t
 
 
-def _out_tensor(out, n: int, grid: VoxelGrid, dtype, device):
-    """``(out tensor, value to return)``: a caller's grid (tensor or NumPy array) checked, or a new one."""
+def _out_tensor(out, n: int, grid: VoxelGrid, dtype, device, numpy_result: bool = False):
+    """``(out tensor, value to return)``: a caller's grid (tensor or NumPy array) checked, or a new one
+    (its NumPy view when ``numpy_result``; TypeError for bfloat16 then, which NumPy lacks)."""
     g = grid.grid
     _check_cells(n, g)  # before allocating a new grid; the launches check again for a caller's ``out``
     if out is None:
         t = torch.empty((n, 1, g, g, g), dtype=_out_dtype(dtype), device=device)
-        return t, t
+        if numpy_result and t.dtype == torch.bfloat16:
+            raise TypeError("dtype bfloat16 has no NumPy equivalent: pass depth as a torch tensor for a bfloat16 "
+                            "grid, or dtype=np.uint8 / np.float32")
+        return t, (t.numpy() if numpy_result else t)
     given = out
     if isinstance(out, np.ndarray):
         if device.type != "cpu":
@@ -314,13 +363,8 @@ def _raise_bad_depth(flag: torch.Tensor, depth_flat: torch.Tensor, offsets_t) ->
     first = int(flag.item())
     if first == _INT32_MAX:
         return
-    where = f"flat index {first}"
-    if offsets_t is not None:
-        offs = offsets_t.cpu().numpy()
-        frame = int(np.searchsorted(offs, first, side="right") - 1)
-        where = f"frame {frame}, pixel {first - int(offs[frame])}"
-    value = float(depth_flat[first].item())
-    raise ValueError(f"depth must hold finite, non-negative depths (0 = no data); found {value} at {where}")
+    where = check.pixel_location(first, None if offsets_t is None else offsets_t.cpu().numpy())
+    raise check.depth_error("depth", float(depth_flat[first].item()), where)
 
 
 # ------------------------------------------------------------------------------------ voxelizers
@@ -388,13 +432,15 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
         check_values: check values (syncs a GPU); see the module docstring.
 
     Returns:
-        ``out`` (a new torch tensor when ``out`` is ``None``).
+        ``out``; when ``None``, a new torch tensor on ``depth``'s device, or a NumPy array when
+        ``depth`` is one (then ``dtype`` bfloat16 is a TypeError).
     """
+    check.require("refs", refs)
     depth_t = _depth_tensor(depth, 1)
     device = depth_t.device
     boxes_t, offsets_t, affine_t, n = _frame_inputs(depth_t, boxes, offsets, refs, aug, check_values=check_values,
                                                     intrinsics=intrinsics, grid=grid)
-    out_t, result = _out_tensor(out, n, grid, dtype, device)
+    out_t, result = _out_tensor(out, n, grid, dtype, device, not isinstance(depth, torch.Tensor))
     flag = _bad_flag(device)
     launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
     if check_values:
@@ -407,8 +453,9 @@ def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: Voxel
     """:func:`voxelize_depth` for a fixed-shape ``(N, H, W)`` batch: crop i is ``depth[i, :h_i, :w_i]``.
 
     The form for CUDA graphs and ``torch.compile`` (shapes do not depend on the crops); values
-    outside each crop are padding and never read as depth.
+    outside each crop are padding and never read as depth. Returns as :func:`voxelize_depth`.
     """
+    check.require("refs", refs)
     depth_t = _depth_tensor(depth, 3)
     device = depth_t.device
     boxes_t, _, affine_t, n = _frame_inputs(depth_t, boxes, None, refs, aug, check_values=check_values,
@@ -416,7 +463,7 @@ def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: Voxel
     if n != depth_t.shape[0]:
         raise ValueError(f"boxes must have shape ({depth_t.shape[0]}, 4) for depth of shape {tuple(depth_t.shape)}, "
                          f"got {tuple(boxes_t.shape)}")
-    out_t, result = _out_tensor(out, n, grid, dtype, device)
+    out_t, result = _out_tensor(out, n, grid, dtype, device, not isinstance(depth, torch.Tensor))
     flag = _bad_flag(device)
     launch_padded(depth_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
     if check_values:
@@ -429,22 +476,27 @@ def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid =
     """Compact grids: per frame the sorted unique int32 linear voxel indices, and int64 offsets ``(N + 1,)``.
 
     Voxelizes into a uint8 grid on the device and compacts it there (one sync, for the count).
+    Returns ``(indices (K,) int32, index_offsets (N + 1,) int64)``, tensors on ``depth``'s device or
+    NumPy arrays when ``depth`` is one; an empty batch gives no indices and offsets ``[0]``.
     """
-    grids = voxelize_depth(depth, boxes, offsets, refs, aug, grid=grid, intrinsics=intrinsics,
+    check.require("refs", refs)
+    depth_t = _depth_tensor(depth, 1)
+    grids = voxelize_depth(depth_t, boxes, offsets, refs, aug, grid=grid, intrinsics=intrinsics,
                            dtype=torch.uint8, check_values=check_values)
-    flat = grids.view(grids.shape[0], -1)
+    flat = grids.view(grids.shape[0], grid.voxels)  # not -1: an empty batch has no size to infer
     frame, index = torch.nonzero(flat, as_tuple=True)  # row-major: sorted by frame, then index
     counts = torch.bincount(frame, minlength=flat.shape[0])
     index_offsets = torch.zeros(flat.shape[0] + 1, dtype=torch.int64, device=flat.device)
     index_offsets[1:] = torch.cumsum(counts, 0)
-    return index.to(torch.int32), index_offsets
+    return _for_caller(index.to(torch.int32), depth), _for_caller(index_offsets, depth)
 
 
 # ----------------------------------------------------------------------------- reference points
 
 def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                     cube_mm: float = DEFAULT_GRID.cube_mm, check_values: bool = True) -> torch.Tensor:
-    """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 tensor, mm.
+                     cube_mm: float = DEFAULT_GRID.cube_mm, check_values: bool = True):
+    """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 mm: a tensor on
+    ``depth``'s device, or a NumPy array when ``depth`` is one.
 
     Float64 and a fixed reduction (each thread sums ``REFINE_CHUNK`` pixels of one frame in
     order, then one thread per frame sums its chunks in order), so the result is deterministic.
@@ -458,11 +510,10 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
     device = depth_t.device
     boxes_t, offsets_t, _, n = _frame_inputs(depth_t, boxes, offsets, None, None, check_values=check_values,
                                              intrinsics=intrinsics, grid=DEFAULT_GRID)
-    if not (np.isfinite(cube_mm) and cube_mm > 0):
-        raise ValueError(f"cube_mm must be a positive finite number, got {cube_mm!r}")
+    cube_mm = check.check_cube(cube_mm)
     refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
     if n == 0:
-        return refs
+        return _for_caller(refs, depth)
     wdev, stream = _wp_device_and_stream(device)
     flag = _bad_flag(device)
     if check_values:
@@ -491,4 +542,4 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
         frame = int(empty.item())
         if frame != _INT32_MAX:
             raise ValueError(f"reference_points: frame {frame} has no valid (non-zero) depth pixels")
-    return refs
+    return _for_caller(refs, depth)
