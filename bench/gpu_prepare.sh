@@ -8,7 +8,7 @@ if [ ! -d "$root/store" ]; then
   start=$(date +%s)
   python3 -m fastv2c synth "$root/msra" --full --no-progress > "$root/synth.log"
   mid=$(date +%s)
-  python3 -m fastv2c preprocess "$root/msra" "$root/store" --quiet
+  python3 -m fastv2c preprocess "$root/msra" "$root/store" --no-progress
   end=$(date +%s)
   echo "{\"synth_s\": $((mid - start)), \"preprocess_s\": $((end - mid)), \"cores\": $(nproc)}" > "$root/prepare.json"
 fi

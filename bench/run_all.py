@@ -94,7 +94,7 @@ def steps(args) -> list[Step]:
              quick=[_script("bench_synth", "--frames", 2, "--out", "{out}")]),
         Step("bench_heads", "bench_heads.py", full=heads_full,
              quick=[_fastv2c("synth", "{work}/msra", "--frames", 1, "--seed", 11, "--workers", 1, "--no-progress"),
-                    _fastv2c("preprocess", "{work}/msra", "{work}/store", "--workers", 1, "--overwrite", "--quiet"),
+                    _fastv2c("preprocess", "{work}/msra", "{work}/store", "--workers", 1, "--overwrite", "--no-progress"),
                     _script("bench_heads", "{work}/store", "--test-subject", 3, "--refs", "com", "--grid", 16,
                             "--batch", 4, "--steps", 3, "--warmup", 1, "--loss-tail", 2, "--runs", HEADS_RUN,
                             "--work", "{work}/runs", "--out", "{out}/bench_heads.json")],

@@ -117,6 +117,7 @@ def test_bad_frame_error_and_skip(tmp_path):
         preprocess(root, tmp_path / "a", workers=2, progress=False)
     s = FrameStore.open(preprocess(root, tmp_path / "b", skip_bad=True, workers=2, progress=False))
     assert len(s) == 9 * 17 * 2 - 1 and s.manifest["skipped"] == 1 and "000001_depth.bin" in s.manifest["skipped_items"][0]
+    assert s.manifest["skipped_files"] == [str(path)] and s.manifest["skipped_files_total"] == 1
     # an all-zero crop is refused too (it has no reference point)
     empty = root / "P0" / "1" / "000000_depth.bin"
     raw = bytearray(empty.read_bytes())
@@ -246,3 +247,30 @@ def test_centers_follow_skipped_frames(tmp_path):
     keep = np.delete(np.arange(n), gone)
     np.testing.assert_array_equal(s.refs[:, 2], 300.0 + keep)
     assert len(s) == n - 1 and s.manifest["skipped"] == 1
+
+
+def test_centers_follow_a_sequence_skipped_whole(tmp_path):
+    """A joint.txt whose count line (3) disagrees with its rows (2) leaves its sequence out; the three
+    center lines its count line claims are passed over, so every later frame keeps its own line.
+    (The old chunk counted such a sequence as 0 frames, shifting every later center by 3.)"""
+    root = write_tree(tmp_path / "MSRA", frames=2, seed=22)
+    path = root / "P0" / "3" / "joint.txt"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(["3"] + lines[1:]) + "\n")
+    n = 9 * 17 * 2 + 1  # the center file follows the count lines
+    (tmp_path / "centers.txt").write_text("".join(f"{i}.5 -{i}.25 {300 + i}\n" for i in range(n)))
+    s = FrameStore.open(preprocess(root, tmp_path / "store", centers=tmp_path / "centers.txt", skip_bad=True,
+                                   workers=2, progress=False), refs="centers")
+    keep = np.delete(np.arange(n), np.arange(2 * 2, 2 * 2 + 3))  # P0/3 (third gesture): lines 4, 5, 6
+    np.testing.assert_array_equal(s.refs[:, 2], 300.0 + keep)
+    assert s.manifest["skipped"] == 2 and s.manifest["skipped_files"] == [str(path)]
+
+
+def test_centers_refuse_to_skip_a_sequence_of_unknown_count(tmp_path):
+    """With --centers, a count line that cannot be read stays an error under --skip-bad: the center
+    lines are mapped by every sequence's count."""
+    root = write_tree(tmp_path / "MSRA", frames=1, seed=23)
+    (root / "P5" / "T" / "joint.txt").write_text("2.0\n")
+    with pytest.raises(ValueError, match=r"P5[/\\]T[/\\]joint.txt: line 1 .*cannot be skipped"):
+        preprocess(root, tmp_path / "store", centers=tmp_path / "centers.txt", skip_bad=True, progress=False)
+    assert not partial_path(tmp_path / "store").exists()

@@ -1,5 +1,7 @@
-"""The packed store: zero-copy reads, gather, splits, alternative reference sources, refusing bad stores."""
+"""The packed store: zero-copy reads, gather, splits, alternative reference sources, refusing bad stores,
+checksums and the shared lock an open store holds (the cross-process cases are in test_locks.py)."""
 
+import gc
 import json
 import pickle
 import shutil
@@ -10,6 +12,7 @@ import pytest
 from fastv2c.data.msra import read_msra
 from fastv2c.data.preprocess import preprocess
 from fastv2c.data.store import FrameStore, partial_path, splits
+from fastv2c.files import FolderLocked, file_checksum, folder_lock
 from test_msra_reader import write_tree
 
 
@@ -104,6 +107,8 @@ def test_save_refs(store_copy):
     train, test = splits(again, test_subject=0, valid_only=True)
     assert 2 not in train and 2 not in test
     assert not list(store_copy.glob("*.tmp"))
+    assert again.manifest["checksums"]["refs_loc-fold3.npy"] == file_checksum(store_copy / "refs_loc-fold3.npy")
+    FrameStore.open(store_copy, refs="loc-fold3", verify=True)
     np.testing.assert_array_equal(FrameStore.open(store_copy).refs, s.refs)  # "com" untouched
     with pytest.raises(ValueError, match="shape"):
         s.save_refs("x", refs[:3])
@@ -113,12 +118,37 @@ def test_save_refs(store_copy):
         FrameStore.open(store_copy, refs="nope")
 
 
-def test_pickle_reopens(built):
-    s = FrameStore.open(built[1])
+def test_pickle_reopens(store_copy):
+    s = FrameStore.open(store_copy)
     blob = pickle.dumps(s)
     assert len(blob) < 10_000  # the path, not the arrays
     t = pickle.loads(blob)
     np.testing.assert_array_equal(t.crop(4), s.crop(4))
+    s.close()
+    with folder_lock(store_copy, what="writer"):  # the copy (a DataLoader worker's) takes no lock of its own
+        np.testing.assert_array_equal(t.crop(4), np.asarray(s.crop(4)))
+
+
+def test_an_open_store_holds_a_shared_lock_until_closed(store_copy):
+    s = FrameStore.open(store_copy)
+    other = FrameStore.open(store_copy)  # readers share
+    with pytest.raises(FolderLocked, match="read the store, shared"):
+        folder_lock(store_copy, what="writer")
+    s.close()
+    s.close()  # idempotent
+    with pytest.raises(FolderLocked):
+        folder_lock(store_copy, what="writer")  # `other` still reads it
+    del other
+    gc.collect()  # garbage collection lets go too
+    with folder_lock(store_copy, what="writer"):
+        pass
+    with FrameStore.open(store_copy) as third:
+        assert len(third) == len(s)
+    with folder_lock(store_copy, what="writer"):
+        pass
+    unlocked = FrameStore.open(store_copy, lock=False)
+    with folder_lock(store_copy, what="writer"):
+        assert len(unlocked) == len(s)
 
 
 def test_incomplete_or_damaged_store(store_copy, tmp_path):

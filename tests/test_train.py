@@ -27,11 +27,12 @@ def make_trainer(tmp_path, hands, *, grid=16, train=range(24), test=range(24, 40
                  voxelize="loader", **kw):
     g = VoxelGrid(grid=grid)
     mode = "none" if voxelize == "step" else "cpu"
-    tr = TinyBatches(hands, np.array(list(train)), kw.pop("batch_size", 4), seed=kw.get("seed", 0), augment=augment,
+    batch_size = kw.pop("batch_size", 4)
+    tr = TinyBatches(hands, np.array(list(train)), batch_size, seed=kw.get("seed", 0), augment=augment,
                      grid=g, voxelize=mode)
     ev = TinyBatches(hands, np.array(list(test)), 8, augment=None, grid=g, voxelize=mode, shuffle=False, drop_last=False)
     cfg = TrainConfig(store="in-memory", test_subject=0, out=str(tmp_path), grid=grid, augment=augment,
-                      voxelize=voxelize, progress=False, **kw)
+                      voxelize=voxelize, progress=False, batch_size=batch_size, **kw)
     return Trainer(cfg, tr, ev)
 
 
@@ -165,6 +166,184 @@ def test_resume_refuses_a_different_run(tmp_path, hands):
         make_trainer(tmp_path, hands, gather_block=True, train=range(8), epochs=1, resume=True).run()
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         make_trainer(tmp_path / "empty", hands, train=range(8), epochs=1, resume=True).run()
+
+
+# ---- --resume with a changed config (issue 14, item 6) -------------------------------------------
+
+def _half_run(tmp_path, hands, **kw):
+    """A run stopped at step 4 (12 frames / batch 4: mid-epoch 1), its checkpoint in ``tmp_path``."""
+    base = dict(dict(train=range(12), epochs=3, checkpoint_every=4, eval_frames=0), **kw)
+    make_trainer(tmp_path, hands, **dict(base, max_steps=4)).run()
+    return base
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory, hands):
+    """``(folder, settings)`` of one run stopped at step 4, shared by the tests whose resume is refused
+    (a refused resume writes nothing)."""
+    folder = tmp_path_factory.mktemp("stopped_run")
+    return folder, _half_run(folder, hands)
+
+
+def _records(folder):
+    return [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("change, flag", [
+    (dict(lr=1e-3), "--lr 0.0003"), (dict(batch_size=2), "--batch-size 4"), (dict(schedule="cosine"), "--schedule constant"),
+    (dict(warmup_steps=5), "--warmup-steps 0"), (dict(dropout=0.0), "--dropout 0.5"),
+    (dict(augment=None), "--scale-range 0.7 1.2 --rotation-deg -40.0 40.0 --translation-vox -7.0 7.0"),
+    (dict(voxelize="step"), "--voxelize loader"), (dict(channels_last=True), "--no-channels-last"),
+    (dict(ref_source="loc-fold0"), "--refs com"), (dict(amp="bf16"), "--amp none"),
+])
+def test_resume_refuses_a_changed_setting_naming_the_flag(stopped_run, hands, change, flag):
+    """Before: a changed --lr or --batch-size resumed without a word. Now every setting that alters the run is
+    refused, naming the flag that continues it exactly and the --allow-change that accepts it."""
+    from fastv2c.train.config import ResumeMismatch
+    folder, base = stopped_run
+    with pytest.raises(ResumeMismatch, match="--resume") as exc:
+        make_trainer(folder, hands, **dict(base, resume=True, **change)).run()
+    message = str(exc.value)
+    name = next(iter(change))
+    assert flag in message and f"--allow-change {name}" in message, message
+    assert [c.field for c in exc.value.changes] == [name]
+
+
+def test_resume_never_changes_what_makes_the_run(stopped_run, hands):
+    """Grid, seed and test subject are the run itself: refused even when named in allow_change."""
+    from fastv2c.train.config import RESUME_FIXED, ResumeMismatch
+    folder, base = stopped_run
+    with pytest.raises(ResumeMismatch, match="--seed 0 to continue it, or train a new run"):
+        make_trainer(folder, hands, **dict(base, resume=True, seed=1, lr=1e-3, allow_change=("lr",))).run()
+    for name in ("seed", "grid", "test_subject"):
+        assert name in RESUME_FIXED
+        with pytest.raises(ValueError, match=f"{name} cannot change on resume"):
+            TrainConfig(store="s", test_subject=0, allow_change=(name,))
+    with pytest.raises(ValueError, match="unknown field 'speed'"):
+        TrainConfig(store="s", test_subject=0, allow_change="speed")
+
+
+def test_resume_takes_speed_and_logging_settings_freely(tmp_path, hands):
+    """RESUME_FREE settings (workers, logging, checkpoints, evaluation, device) change without a word and the
+    resumed run still ends where an uninterrupted one does."""
+    base = dict(train=range(12), epochs=3, checkpoint_every=4, eval_frames=0, lr=1e-3)
+    straight = make_trainer(tmp_path / "a", hands, **dict(base, max_steps=8))
+    straight.run()
+    _half_run(tmp_path / "b", hands, lr=1e-3)
+    free = dict(num_workers=2, pin_memory=True, log_every=3, checkpoint_every=5, eval_frames=4, device="cpu",
+                threads=1, max_steps=8)
+    resumed = make_trainer(tmp_path / "b", hands, **dict(base, resume=True, **free))
+    assert resumed.run().steps == 8
+    a, b = _state(straight), _state(resumed)
+    for name in a:
+        assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
+    assert not any(r.get("event") == "config_change" for r in _records(tmp_path / "b"))
+    assert "changes" not in load_checkpoint(tmp_path / "b" / "checkpoint.pt")["config"]
+
+
+def test_an_accepted_lr_change_is_applied_and_recorded(tmp_path, hands):
+    """Before: the saved config said 1e-3 while the optimizer kept 3e-4. Now --allow-change lr trains at the
+    new LR and records the change in the checkpoint's config, the final weights' config and the log."""
+    base = _half_run(tmp_path, hands, log_every=1)
+    resumed = make_trainer(tmp_path, hands, **dict(base, resume=True, lr=1e-3, allow_change=("lr",), max_steps=6))
+    resumed.run()
+    assert [g["lr"] for g in resumed.optimizer.param_groups] == [1e-3]
+    records = _records(tmp_path)
+    change = {"step": 4, "field": "lr", "was": 3e-4, "now": 1e-3}
+    assert [r["changes"] for r in records if r.get("event") == "config_change"] == [[change]]
+    assert [r["lr"] for r in records if "loss" in r and r["step"] > 4] == pytest.approx([1e-3] * 2)
+    saved = load_checkpoint(tmp_path / "checkpoint.pt")["config"]
+    assert saved["train"]["lr"] == 1e-3 and saved["changes"] == [change]
+    assert load_model(tmp_path / "model.safetensors")[1]["changes"] == [change]
+    # A later resume keeps the history and takes the new LR as the run's own.
+    again = make_trainer(tmp_path, hands, **dict(base, resume=True, lr=1e-3, max_steps=7))
+    again.run()
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["changes"] == [change]
+
+
+def test_an_accepted_batch_size_change_keeps_the_position_in_frames(tmp_path, hands):
+    """Step 2 of batch 4 is 8 frames into the epoch: with batch 8 the run goes on at batch 1 (frame 8)."""
+    base = dict(train=range(16), epochs=2, checkpoint_every=2, eval_frames=0)
+    make_trainer(tmp_path, hands, **dict(base, max_steps=2)).run()
+    with pytest.raises(ValueError, match="--batch-size 4"):
+        make_trainer(tmp_path, hands, **dict(base, batch_size=8, resume=True)).run()
+    resumed = make_trainer(tmp_path, hands, **dict(base, batch_size=8, resume=True, allow_change=("batch_size",),
+                                                   max_steps=3))
+    resumed.restore()
+    assert (resumed.step, resumed.epoch, resumed.batch, resumed.steps_per_epoch) == (2, 0, 1, 2)
+    assert resumed.run().steps == 3  # the last batch of epoch 0
+    # The new batch size is now the run's own; a later resume still runs every epoch to its end.
+    result = make_trainer(tmp_path, hands, **dict(base, batch_size=8, resume=True)).run()
+    assert (result.steps, result.epoch) == (5, 2)
+
+
+def test_resume_refuses_a_store_with_another_epoch_length(stopped_run, hands):
+    folder, base = stopped_run
+    with pytest.raises(ValueError, match="had 3 batches an epoch, this run's data has 2"):
+        make_trainer(folder, hands, **dict(base, resume=True, train=range(8))).run()
+
+
+def test_more_epochs_extend_a_constant_schedule_run_exactly(tmp_path, hands):
+    """--epochs is the run's length: under a constant schedule the steps taken are those of the longer run, so a
+    larger --epochs continues it (recorded); under cosine it would bend the LR of the steps to come: refused."""
+    base = dict(train=range(12), checkpoint_every=3, eval_frames=0, lr=1e-3)
+    straight = make_trainer(tmp_path / "a", hands, **dict(base, epochs=2))
+    straight.run()
+    short = make_trainer(tmp_path / "b", hands, **dict(base, epochs=1)).run()
+    assert short.steps == 3
+    longer = make_trainer(tmp_path / "b", hands, **dict(base, epochs=2, resume=True))
+    assert longer.run().steps == 6
+    a, b = _state(straight), _state(longer)
+    for name in a:
+        assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
+    assert [r["changes"] for r in _records(tmp_path / "b") if r.get("event") == "config_change"] == \
+        [[{"step": 3, "field": "epochs", "was": 1, "now": 2}]]
+    make_trainer(tmp_path / "c", hands, **dict(base, epochs=1, schedule="cosine")).run()
+    with pytest.raises(ValueError, match="--epochs 1 to continue it exactly, or --allow-change epochs"):
+        make_trainer(tmp_path / "c", hands, **dict(base, epochs=2, schedule="cosine", resume=True)).run()
+    cosine = make_trainer(tmp_path / "c", hands, **dict(base, epochs=2, schedule="cosine", resume=True,
+                                                        allow_change=("epochs",)))
+    assert cosine.run().steps == 6
+
+
+def test_resuming_a_finished_run_says_so(tmp_path, hands):
+    """Before: "trained 6 steps ..., last loss nan". Now: already finished at step N; nothing to do."""
+    from fastv2c.cli.train import summary_line
+    base = dict(train=range(12), epochs=1, checkpoint_every=3, eval_frames=0)
+    first = make_trainer(tmp_path, hands, **base)
+    assert not first.run().finished and summary_line(first.result, first.cfg).startswith("trained 3 steps to step 3 (")
+    written = {name: (tmp_path / name).read_bytes() for name in ("metrics.jsonl", "model.safetensors", "checkpoint.pt")}
+    again = make_trainer(tmp_path, hands, **dict(base, resume=True))
+    assert again.run().finished and again.result.losses == [] and again.result.steps == 3
+    line = summary_line(again.result, again.cfg)
+    assert line.startswith("already finished at step 3") and "nothing to do" in line and "nan" not in line
+    assert "a larger --epochs continues it" in line
+    assert all((tmp_path / name).read_bytes() == data for name, data in written.items())  # nothing to do: nothing written
+    stopped = make_trainer(tmp_path, hands, **dict(base, resume=True, epochs=2, max_steps=3))
+    assert "a larger --max-steps continues it" in summary_line(stopped.run(), stopped.cfg)
+
+
+def test_cli_resume_with_a_changed_lr_names_the_flags(tmp_path, tiny_store, capsys):
+    from fastv2c.cli import main
+    common = [str(tiny_store), "--test-subject", "2", "--out", str(tmp_path), "--grid", "16", "--epochs", "1",
+              "--batch-size", "4", "--checkpoint-every", "2", "--eval-frames", "0", "--threads", "2", "--no-progress"]
+    assert main(["train", *common, "--max-steps", "2"]) == 0
+    capsys.readouterr()
+    assert main(["train", *common, "--max-steps", "4", "--resume", "--lr", "1e-3", "--batch-size", "8"]) == 2
+    err = capsys.readouterr().err
+    assert "--batch-size 4 --lr 0.0003 to continue it exactly" in err and "--allow-change batch_size,lr" in err
+    assert main(["train", *common, "--max-steps", "4", "--resume", "--lr", "1e-3", "--allow-change", "lr"]) == 0
+    assert "trained 2 steps to step 4 (resumed at step 2)" in capsys.readouterr().err
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["changes"][0]["field"] == "lr"
+
+
+def test_allow_change_flag_takes_flag_or_field_names():
+    import argparse
+    from fastv2c.cli.train import add_arguments
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    cfg = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--allow-change", "lr, batch-size,refs,--scale-range"]))
+    assert cfg.allow_change == ("lr", "batch_size", "ref_source", "augment")
 
 
 def test_load_model_from_pt_and_safetensors(tmp_path, hands):

@@ -11,6 +11,10 @@ import importlib
 import os
 import sys
 
+from fastv2c.files import FolderLocked
+
+DESCRIPTION = "fastv2c: 3D hand pose from one depth image; one sub-command per job"
+
 #: name -> (module, one-line help)
 COMMANDS = {
     "synth": ("fastv2c.cli.synth", "write a synthetic MSRA-format data set"),
@@ -21,12 +25,13 @@ COMMANDS = {
     "evaluate": ("fastv2c.cli.evaluate", "mean joint error, per-joint error and success-frame curves"),
     "predict": ("fastv2c.cli.predict", "predict 21 joints (mm) for depth files"),
     "export": ("fastv2c.cli.export", "export the network to ONNX"),
+    "check": ("fastv2c.cli.check", "verify a store's array files against the checksums in its manifest"),
     "demo": ("fastv2c.cli.demo", "the whole pipeline end to end on a small built-in default"),
 }
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="fastv2c", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="fastv2c", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -50,8 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError, ImportError) as exc:
-        # Bad input gets one line naming the problem; FASTV2C_DEBUG=1 shows the traceback.
+    except (FileNotFoundError, FileExistsError, NotADirectoryError, ValueError, TypeError, ImportError,
+            FolderLocked) as exc:
+        # Bad input or a locked folder: one line naming the problem; FASTV2C_DEBUG=1 shows the traceback.
         if os.environ.get("FASTV2C_DEBUG"):
             raise
         print(f"fastv2c {args.command}: error: {exc}", file=sys.stderr)

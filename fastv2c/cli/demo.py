@@ -4,8 +4,10 @@
 2. preprocess it into a packed store (reference points by the C++ core)
 3. time the voxelizer back ends on the store's frames
 4. train FastV2CNet briefly at a SMALL grid (the 88^3 network is too slow to train on a CPU in a demo)
-5. evaluate on at most 100 held-out frames, write the paper's plots
-6. predict a few held-out frames at full size (88^3) with the checkpoint that ships in the package
+5. evaluate on at most 100 held-out frames, write the paper's plots; evaluate the full-size (88^3)
+   checkpoint that ships in the package on the same frames (fold 3, its LocalizationNet's refs) and
+   draw both success curves in one figure, ``eval/success_compare.png``
+6. predict a few held-out frames at full size (88^3) with the shipped checkpoint
 
 Every step reuses what an earlier run left in ``--out``, so a second ``make demo`` is quick.
 """
@@ -18,7 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fastv2c.cli.progress import add_progress_flag
 from fastv2c.nn.weights import SHIPPED_MODEL as DEFAULT_CHECKPOINT
+
+#: Held-out frames evaluated in step 5 (both networks, the same frames).
+EVAL_FRAMES = 100
 
 
 def add_arguments(parser) -> None:
@@ -30,7 +36,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--test-subject", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
-                        help="full-size checkpoint used for step 6 (default: the one shipped in the package)")
+                        help="full-size checkpoint evaluated in step 5 and used in step 6 (default: the one shipped "
+                             "in the package)")
+    add_progress_flag(parser)
 
 
 def _say(step: str, text: str) -> None:
@@ -60,6 +68,85 @@ def voxelizer_throughput(store, n: int = 64) -> dict:
     return rates
 
 
+def evaluate_full_size(checkpoint: Path, store_dir: Path, test_subject: int, out_dir: Path, progress: bool):
+    """Evaluate the full-size ``checkpoint`` on ``test_subject``'s frames with the refs it trained with.
+
+    Those refs (``loc-fold{k}``) come from the LocalizationNet saved beside the checkpoint when the store
+    lacks them. Returns ``(results, note)``; results is None (and note says why) when the checkpoint
+    held out another subject, whose frames here were its training data.
+    """
+    from fastv2c.eval.evaluate import evaluate_fold, store_ref_sources
+    from fastv2c.nn.weights import load_model
+    from fastv2c.train.localizer import apply_localizer
+
+    _, config = load_model(checkpoint)
+    fold = config.get("test_subject")
+    if fold is not None and int(fold) != int(test_subject):
+        return None, (f"{checkpoint.name} held out subject {fold}, not {test_subject}: pass --test-subject {fold} "
+                      "to compare the two on its held-out frames")
+    source, refs = str(config.get("ref_source", "com")), None
+    weights = checkpoint.parent / f"{source}.safetensors"
+    if source not in (store_ref_sources(store_dir) or []):
+        if weights.is_file():
+            apply_localizer(store_dir, weights, test_subject=int(test_subject))
+        else:
+            refs = "com"  # no saved localizer: the centre of mass, said in the note
+    # the fastest inference path: about 3x faster on a CPU, errors within a fraction of a mm (JSON: "fast")
+    res = evaluate_fold(checkpoint, store_dir, test_subject, out_dir=out_dir, refs=refs, max_frames=EVAL_FRAMES,
+                        progress=progress, fast=True)
+    return res, f"refs {res['ref_source']!r}" + (f" (no {weights.name}: larger errors)" if refs else "")
+
+
+def plot_success_comparison(curves: list, path: Path, title: str) -> Path:
+    """Success-frame curves ``(label, thresholds_mm, fraction)`` of several networks in one PNG."""
+    import matplotlib
+    matplotlib.use("Agg", force=True)  # headless, as fastv2c.eval.plots
+    import matplotlib.pyplot as plt
+
+    from fastv2c.files import atomic_write
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for label, d, f in curves:
+        ax.plot(np.asarray(d), 100.0 * np.asarray(f), lw=2, label=label)
+    ax.set_xlabel("maximum allowed distance to ground truth D (mm)")
+    ax.set_ylabel("fraction of frames with all joints within D (%)")
+    ax.set_xlim(0, max(float(np.max(d)) for _, d, _ in curves))
+    ax.set_ylim(0, 100)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
+
+
+def compare_full_size(checkpoint: Path, store_dir: Path, small: dict, args, eval_dir: Path) -> dict | None:
+    """Step 5, second half: the full-size checkpoint on the small run's frames, both curves in one figure.
+
+    Prints what it did and where the figure went; returns the full-size results (None if not comparable).
+    """
+    full, note = evaluate_full_size(checkpoint, store_dir, args.test_subject, eval_dir / "full_size", progress=False)
+    if full is None:
+        _say("5 evaluate", f"FULL SIZE {checkpoint.name}: not evaluated; {note}")
+        return None
+    same = full["frames_evaluated"] == small["frames_evaluated"] and not (
+        full["frames_invalid_refs"] or small["frames_invalid_refs"])
+    figure = plot_success_comparison(
+        [_curve(f"small grid {args.grid}^3, trained here", small),
+         _curve(f"full size {full['grid']}^3, {checkpoint.name} ({note})", full)],
+        eval_dir / "success_compare.png",
+        title=f"Success frames, subject {args.test_subject} held out, {'the same ' if same else ''}"
+              f"{full['frames_evaluated']} frames")
+    _say("5 evaluate", f"FULL SIZE {full['grid']}^3 {checkpoint.name} ({note}) on {'the same ' if same else ''}"
+                       f"{full['frames_evaluated']} frames: mean joint error {full['mean_error_mm']:.1f} mm; "
+                       f"both success curves in {figure}")
+    return full
+
+
+def _curve(label: str, res: dict) -> tuple:
+    return (f"{label}: mean {res['mean_error_mm']:.1f} mm", res["success_thresholds_mm"], res["success_fraction"])
+
+
 def run(args) -> int:
     import torch
 
@@ -76,13 +163,14 @@ def run(args) -> int:
     t_start = time.perf_counter()
 
     data = out / "msra"
-    summary = generate(data, SynthOptions(seed=args.seed, frames_per_sequence=args.frames), progress=True)
+    progress = not args.no_progress
+    summary = generate(data, SynthOptions(seed=args.seed, frames_per_sequence=args.frames), progress=progress)
     _say("1 synth", f"{data}: {summary['frames_written'] + summary['frames_skipped']} frames in MSRA format "
                     f"({summary['frames_written']} written now)")
 
     store_dir = out / "store"
     if not (store_dir / "manifest.json").is_file():
-        preprocess(data, store_dir, progress=True)
+        preprocess(data, store_dir, progress=progress)
     store = FrameStore.open(store_dir)
     _say("2 preprocess", f"{store_dir}: {len(store)} frames, depth {store.depth.dtype}, refs: centre of mass")
 
@@ -97,7 +185,7 @@ def run(args) -> int:
                           eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu",
                           # bf16 autocast + channels_last where this CPU has bf16 instructions (faster there:
                           # docs/benchmarks.md), float32 elsewhere
-                          amp="bf16" if cpu_has_bf16() else "none", channels_last=cpu_has_bf16())
+                          amp="bf16" if cpu_has_bf16() else "none", channels_last=cpu_has_bf16(), progress=progress)
         result = train(cfg)
         weights = result.weights
         first, last = result.losses[0][1], float(np.mean([v for _, v in result.losses[-20:]]))
@@ -107,11 +195,13 @@ def run(args) -> int:
     else:
         _say("4 train", f"reusing {weights} (SMALL GRID {args.grid}^3); delete it to train again")
 
-    res = evaluate_fold(weights, store_dir, args.test_subject, out_dir=out / "eval", max_frames=100, progress=False)
+    res = evaluate_fold(weights, store_dir, args.test_subject, out_dir=out / "eval", max_frames=EVAL_FRAMES,
+                        progress=False)
     _say("5 evaluate", f"SMALL GRID {args.grid}^3, subject {args.test_subject} held out, {res['frames_evaluated']} frames: "
                        f"mean joint error {res['mean_error_mm']:.1f} mm; plots and JSON in {out / 'eval'}")
 
     ckpt = Path(args.checkpoint)
+    full = compare_full_size(ckpt, store_dir, res, args, out / "eval") if ckpt.is_file() else None
     if ckpt.is_file():
         from fastv2c.runtime.estimator import HandPoseEstimator
         from fastv2c.cli.predict import predict_files
@@ -121,7 +211,7 @@ def run(args) -> int:
         picks = test[np.linspace(0, len(test) - 1, 4).astype(int)]
         files = [data / f"P{store.subject[i]}" / _gesture(store, i) / f"{int(store.frame[i]):06d}_depth.bin"
                  for i in picks]
-        pred = predict_files(est, files, out=out / "predict" / "joints.json", plot=True)
+        pred = predict_files(est, files, out=out / "predict" / "joints.json", plot=True, overwrite=True)
         errs = [float(np.linalg.norm(np.array(f["joints_mm"]) - store.joints[i], axis=-1).mean())
                 for f, i in zip(pred["frames"], picks)]
         _say("6 predict", f"full size {est.grid.grid}^3 with {ckpt.name} (refs: {est.ref_source}): "
@@ -129,8 +219,11 @@ def run(args) -> int:
                           f"{out / 'predict' / 'joints.json'} and {len(pred.get('plots', []))} skeleton PNGs")
     else:
         _say("6 predict", f"no full-size checkpoint at {ckpt}; skipped")
-    (out / "demo.json").write_text(json.dumps({"voxelizer_frames_per_s": rates, "eval": {
-        k: res[k] for k in ("frames_evaluated", "mean_error_mm", "median_error_mm") if k in res}}, indent=1) + "\n")
+    keys = ("frames_evaluated", "mean_error_mm", "median_error_mm", "ref_source", "grid")
+    (out / "demo.json").write_text(json.dumps({"voxelizer_frames_per_s": rates,
+                                               "eval": {k: res[k] for k in keys if k in res},
+                                               "eval_full_size": {k: full[k] for k in keys if k in full} if full else None},
+                                              indent=1) + "\n")
     _say("done", f"{time.perf_counter() - t_start:.0f} s; everything is under {out}/")
     return 0
 

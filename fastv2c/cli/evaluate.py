@@ -4,6 +4,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from fastv2c.cli.progress import add_progress_flag
 from fastv2c.eval.evaluate import evaluate_fold
 from fastv2c.eval.folds import evaluate_all_folds, format_table
 
@@ -32,7 +33,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--localize", action="store_true",
                         help="with --train: train LocalizationNet per fold and train/test with its refs")
     parser.add_argument("--localize-epochs", type=int, default=10)
-    parser.add_argument("--no-progress", action="store_true")
+    add_progress_flag(parser)
 
 
 def _train_config(args):

@@ -5,6 +5,8 @@ here, NOTES §3). ``joints.json`` holds, per file, the 21 joints ``[x, y, z]`` i
 order, :data:`fastv2c.eval.metrics.JOINT_NAMES`), the hand's box and the reference point used, with the
 reference source named once at the top. ``--plot`` writes ``<stem>.png`` per file beside the JSON
 (or into ``--plot-dir``): the skeleton projected with the camera intrinsics over the depth image.
+The JSON names each PNG (``"plots"``, and ``"plot"`` per frame); PNGs that already exist are not
+replaced without ``--overwrite``, and two inputs with the same name get ``-2``, ``-3``... suffixes.
 """
 
 from __future__ import annotations
@@ -38,13 +40,47 @@ def load_frame(estimator, path: Path):
     return crop, box
 
 
-def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None) -> dict:
-    """Predict every file, write ``out`` (JSON, atomically) and optional PNGs; returns the JSON dict."""
+def plot_paths(files: list, folder: Path) -> list:
+    """One PNG path per input file in ``folder``, all different.
+
+    ``<stem>.png`` when the files share a folder, else ``<folder name>_<stem>.png`` for files outside
+    the first one's; a name already taken gets ``-2``, ``-3``... so no plot overwrites another of the same call.
+    """
+    paths, taken = [], set()
+    for f in files:
+        base = f.stem if f.parent == files[0].parent else f"{f.parent.name}_{f.stem}"
+        name, n = base, 1
+        while name in taken:
+            n += 1
+            name = f"{base}-{n}"
+        taken.add(name)
+        paths.append(folder / f"{name}.png")
+    return paths
+
+
+def refuse_existing(paths: list) -> None:
+    """FileExistsError naming the PNGs that a plot would replace."""
+    existing = [p for p in paths if p.exists()]
+    if existing:
+        shown = ", ".join(str(p) for p in existing[:3]) + (f" and {len(existing) - 3} more" if len(existing) > 3 else "")
+        raise FileExistsError(f"--plot would overwrite {len(existing)} existing PNG(s): {shown}; pass --overwrite "
+                              "to replace them, or --plot-dir another folder")
+
+
+def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None, overwrite: bool = False) -> dict:
+    """Predict every file, write optional PNGs and then ``out`` (JSON, atomically); returns the JSON dict.
+
+    With ``plot``, PNGs that exist already are refused before any work unless ``overwrite``.
+    """
     from fastv2c.eval.metrics import JOINT_NAMES
 
     files = [Path(f) for f in files]
     if not files:
         raise ValueError("no input files given")
+    out = Path(out)
+    pngs = plot_paths(files, Path(plot_dir) if plot_dir else out.parent) if plot else []
+    if not overwrite:
+        refuse_existing(pngs)
     frames = [load_frame(estimator, f) for f in files]
     crops, boxes = [c for c, _ in frames], np.stack([b for _, b in frames])
     flat, boxes, offsets = estimator.to_crops(crops, boxes)
@@ -57,17 +93,14 @@ def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None) -
         "frames": [{"file": str(f), "box": [int(x) for x in b], "ref_mm": [float(x) for x in r],
                     "joints_mm": j.astype(float).round(3).tolist()} for f, b, r, j in zip(files, boxes, refs, joints)],
     }
-    out = Path(out)
-    write_json_atomic(out, result, indent=1, sort_keys=False)
     if plot:
         from fastv2c.eval.plots import plot_skeleton
-        folder = Path(plot_dir) if plot_dir else out.parent
-        pngs = []
-        for f, (crop, box), j in zip(files, frames, joints):
-            name = f.stem if f.parent == files[0].parent else f"{f.parent.name}_{f.stem}"
-            pngs.append(str(plot_skeleton(crop, j, folder / f"{name}.png", box=box, intrinsics=estimator.intrinsics,
-                                          title=f"{f.name} (refs: {estimator.ref_source})")))
-        result["plots"] = pngs
+        for frame, f, (crop, box), j, png in zip(result["frames"], files, frames, joints, pngs):
+            plot_skeleton(crop, j, png, box=box, intrinsics=estimator.intrinsics,
+                          title=f"{f.name} (refs: {estimator.ref_source})")
+            frame["plot"] = str(png)
+        result["plots"] = [str(p) for p in pngs]
+    write_json_atomic(out, result, indent=1, sort_keys=False)  # last: it names the PNGs, which exist by now
     return result
 
 
@@ -77,6 +110,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="joints.json", help="output JSON (default joints.json)")
     parser.add_argument("--plot", action="store_true", help="also write a skeleton PNG per frame")
     parser.add_argument("--plot-dir", default=None, help="folder of the PNGs (default: beside --out)")
+    parser.add_argument("--overwrite", action="store_true", help="with --plot: replace PNGs that already exist")
     parser.add_argument("--localizer", default="auto",
                         help="LocalizationNet weights, 'none' for the centre of mass, or 'auto' (default)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
@@ -91,7 +125,8 @@ def run(args) -> int:
     localizer = None if args.localizer == "none" else args.localizer
     est = HandPoseEstimator.from_checkpoint(args.checkpoint, device=args.device, localizer=localizer, fast=args.fast)
     est.config["checkpoint_path"] = str(args.checkpoint)
-    result = predict_files(est, args.files, out=args.out, plot=args.plot, plot_dir=args.plot_dir)
+    result = predict_files(est, args.files, out=args.out, plot=args.plot, plot_dir=args.plot_dir,
+                           overwrite=args.overwrite)
     print(f"{len(result['frames'])} frame(s): joints (mm) written to {args.out}; reference points from "
           f"{est.ref_source!r}")
     for png in result.get("plots", []):

@@ -6,6 +6,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from fastv2c.cli.progress import add_progress_flag
 from fastv2c.data.store import MANIFEST, partial_path
 
 from fastv2c.data.preprocess import preprocess
@@ -26,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing store")
     parser.add_argument("--max-sequences", type=int, default=None,
                         help="stop after this many sequences (the partial store resumes on the next run)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_progress_flag(parser)
 
 
 def run(args) -> int:
@@ -34,7 +35,7 @@ def run(args) -> int:
     try:
         out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
                          workers=args.workers, backend=args.backend, overwrite=args.overwrite,
-                         max_sequences=args.max_sequences, progress=not args.quiet, segment=args.segment)
+                         max_sequences=args.max_sequences, progress=not args.no_progress, segment=args.segment)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
         print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ import argparse
 import json
 import time
 
+from fastv2c.cli.progress import add_progress_flag
 from fastv2c.data import synth
 
 
@@ -24,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     parser.add_argument("--subjects", nargs="+", default=None, metavar="P", help="only these subjects (e.g. P0 P3)")
     parser.add_argument("--gestures", nargs="+", default=None, metavar="G", help="only these gestures (e.g. 1 TIP)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_progress_flag(parser)
 
 
 def run(args: argparse.Namespace) -> int:

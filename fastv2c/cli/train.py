@@ -7,7 +7,8 @@ import sys
 from fastv2c.nn.model import HEADS
 from fastv2c.spec import PAPER_AUGMENTATION, AugmentRanges
 
-from fastv2c.train.config import AMP_MODES, VOXELIZE_MODES, TrainConfig, fast_profile
+from fastv2c.cli.progress import add_progress_flag
+from fastv2c.train.config import AMP_MODES, RESUME_FIXED, RESUME_FREE, VOXELIZE_MODES, TrainConfig, fast_profile
 from fastv2c.train.trainer import train
 
 
@@ -52,9 +53,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--log-every", type=int, default=20, help="steps between log records")
     parser.add_argument("--eval-frames", type=int, default=256, help="held-out frames evaluated at each epoch end (0: none)")
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this many steps in total")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from OUT/checkpoint.pt exactly; a setting that would alter the run is refused "
+                             "(the error names the flags that continue it) unless --allow-change names it")
+    parser.add_argument("--allow-change", default="", metavar="FIELDS",
+                        help="with --resume: accept these changed settings, comma-separated (e.g. lr,batch_size); "
+                             "recorded in the checkpoint's config and metrics.jsonl. Free to change without it: "
+                             f"{', '.join(sorted(RESUME_FREE - {'resume', 'allow_change', 'profile'}))}, and "
+                             "--epochs under a constant schedule (the run's length; recorded); never: "
+                             f"{', '.join(sorted(RESUME_FIXED))}")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    add_progress_flag(parser)
 
 
 def config_from_args(args) -> TrainConfig:
@@ -73,8 +82,19 @@ def config_from_args(args) -> TrainConfig:
                        out=args.out or f"runs/fold{args.test_subject}", grid=args.grid, head=args.head,
                        epochs=args.epochs, seed=args.seed, augment=augment, ref_source=args.refs, device=args.device,
                        checkpoint_every=args.checkpoint_every, log_every=args.log_every, eval_frames=args.eval_frames,
-                       max_steps=args.max_steps, resume=args.resume, threads=args.threads,
-                       progress=not args.no_progress, **settings)
+                       max_steps=args.max_steps, resume=args.resume, allow_change=args.allow_change,
+                       threads=args.threads, progress=not args.no_progress, **settings)
+
+
+def summary_line(result, cfg: TrainConfig) -> str:
+    """What the run did, in one line: the steps trained now and the last loss, or that it had finished."""
+    if result.finished:
+        flag = "--max-steps" if cfg.max_steps and result.steps >= cfg.max_steps else "--epochs"
+        return f"already finished at step {result.steps} (epoch {result.epoch}); nothing to do (a larger {flag} continues it)"
+    resumed = f" (resumed at step {result.start_step})" if result.start_step else ""
+    done = result.steps - result.start_step
+    last = f", last loss {result.losses[-1][1]:.5g}" if result.losses else ""
+    return f"trained {done} steps to step {result.steps}{resumed} ({result.parameters:,} parameters){last}"
 
 
 def run(args) -> int:
@@ -85,8 +105,7 @@ def run(args) -> int:
         print(f"fastv2c train: error: {exc}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
-        last = result.losses[-1][1] if result.losses else float("nan")
-        print(f"trained {result.steps} steps ({result.parameters:,} parameters), last loss {last:.5g}", file=sys.stderr)
+        print(summary_line(result, cfg), file=sys.stderr)
         for epoch, mm in result.eval_mm:
             print(f"  held-out mean joint error after epoch {epoch}: {mm:.2f} mm", file=sys.stderr)
         print(f"checkpoint: {result.checkpoint}\nweights:    {result.weights}\nlog:        {result.out / 'metrics.jsonl'}")

@@ -5,6 +5,7 @@ import argparse
 import sys
 import time
 from fastv2c.spec import MARGIN, GRID, VoxelGrid
+from fastv2c.cli.progress import add_progress_flag
 from fastv2c.data.store import FrameStore
 
 from fastv2c.data.voxelize_store import FORMATS, voxelize_store
@@ -25,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="C++ threads (default: all cores)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--max-chunks", type=int, default=None, help="stop after this many chunks (rerun resumes)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_progress_flag(parser)
 
 
 def run(args) -> int:
@@ -35,7 +36,7 @@ def run(args) -> int:
         grid = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid, margin=args.margin)
         out = voxelize_store(store, args.out, fmt=args.format, grid=grid, augment=args.augment, seed=args.seed,
                              epoch=args.epoch, chunk=args.chunk, threads=args.threads, overwrite=args.overwrite,
-                             max_chunks=args.max_chunks, progress=not args.quiet)
+                             max_chunks=args.max_chunks, progress=not args.no_progress)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
         print(f"fastv2c voxelize: error: {exc}", file=sys.stderr)
         return 2

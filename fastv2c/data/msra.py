@@ -6,10 +6,16 @@ number. A sequence's frame count is the count on line 1 of its ``joint.txt``; it
 hold exactly the ``000000_depth.bin ... (N-1)_depth.bin`` files that count implies.
 
 Bad data (a missing folder or file, a count line that disagrees with the rows, a truncated
-or too long ``.bin``, a box outside the 320 x 240 image, NaN) raises an error naming the file
-and the problem. With ``skip_bad=True`` a bad frame is logged and left out instead (a bad
-``joint.txt`` count line leaves out its whole sequence, since no row can be trusted), and
-:attr:`SequenceData.bad` / :attr:`MSRAData.bad` say what was skipped.
+or too long ``.bin``, a box outside the 320 x 240 image, NaN, a "file" that is a directory, a
+FIFO, a device or a link loop, a file over the limits of :mod:`~fastv2c.data.msra_format`)
+raises an error naming the file and the problem: FileNotFoundError for what is missing,
+ValueError for the rest. With ``skip_bad=True`` a bad frame is logged and left out instead; a
+bad ``joint.txt`` (its count line missing, empty, not digits, negative or too large, a BOM,
+binary, disagreeing with the rows; the file missing or unreadable) leaves out its whole
+sequence, since no row can be trusted, and so does an empty gesture folder.
+:attr:`SequenceData.skipped` / :attr:`MSRAData.skipped` say what was left out (files and
+frames), :attr:`~SequenceData.bad` gives the messages. A missing gesture or subject folder
+stays an error: it means a wrong root, not a bad sequence.
 """
 
 from __future__ import annotations
@@ -24,12 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
-from fastv2c.data.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, NUM_JOINTS, SUBJECTS, decode_depth_bin,
-                          depth_bin_name, parse_joint_txt)
+from fastv2c.data.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, MAX_DEPTH_BIN_BYTES,
+                                      NUM_JOINTS, SUBJECTS, depth_bin_name, open_regular_file, parse_count_line,
+                                      parse_joint_txt, read_depth_bin, read_joint_count, read_joint_text,
+                                      read_regular_file, read_up_to)
 
 log = logging.getLogger(__name__)
 
-_BIN_RE = re.compile(r"^(\d{6})_depth\.bin$")
+_BIN_RE = re.compile(r"([0-9]{6})_depth\.bin")
 
 
 @dataclass(frozen=True)
@@ -45,15 +53,30 @@ class Sequence:
         return f"{SUBJECTS[self.subject]}/{GESTURES[self.gesture]}"
 
 
+@dataclass(frozen=True)
+class Skipped:
+    """One thing ``skip_bad`` left out: the files at fault, the frames it cost, a message naming both.
+
+    ``files`` are paths: the bad ``_depth.bin``, the ``joint.txt`` of a bad line or of a sequence
+    left out whole, the folder of an empty sequence, or depth files beyond the count (0 frames:
+    joint.txt does not list them). ``frames`` counts frames of the data set not read: one for a
+    bad frame, every depth file of a sequence left out whole.
+    """
+
+    files: tuple[str, ...]
+    frames: int
+    message: str
+
+
 @dataclass
 class SequenceData:
     """The frames of one sequence that were read, as a ragged batch.
 
     ``depth`` (P,) float32 mm, every crop row-major and concatenated; ``offsets`` (n+1,) int64;
     ``boxes`` (n, 4) int64 (left, top, right, bottom); ``joints`` (n, 21, 3) float32 mm, z
-    positive; ``frame`` (n,) int32 frame numbers; ``rows`` (n,) int64 positions in joint.txt
-    (the same as ``frame``; kept apart so center files map onto kept frames); ``count`` the
-    frame count joint.txt gives; ``bad`` one message per skipped frame (or sequence).
+    positive; ``frame`` (n,) int32 frame numbers (their positions in joint.txt, so center files
+    map onto kept frames); ``count`` the frame count joint.txt gives (0 when its count line
+    cannot be read); ``skipped`` what was left out (:class:`Skipped`).
     """
 
     sequence: Sequence
@@ -63,10 +86,15 @@ class SequenceData:
     joints: np.ndarray
     frame: np.ndarray
     count: int
-    bad: list[str] = field(default_factory=list)
+    skipped: list[Skipped] = field(default_factory=list)
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
+
+    @property
+    def bad(self) -> list[str]:
+        """One message per thing skipped (a frame, a line, or the whole sequence)."""
+        return [s.message for s in self.skipped]
 
 
 def sequences(root) -> list[Sequence]:
@@ -89,24 +117,40 @@ def sequences(root) -> list[Sequence]:
     return out
 
 
-def joint_count(seq: Sequence) -> int:
-    """The frame count on line 1 of a sequence's joint.txt (reads only that line)."""
-    path = seq.path / JOINT_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing joint.txt")
-    with open(path, "r", encoding="ascii", errors="replace") as f:
-        first = f.readline().strip()
+def _folder_names(folder: Path) -> list[str]:
+    """The names in a gesture folder; an unreadable folder is a ValueError naming it."""
     try:
-        count = int(first)
-    except ValueError:
-        raise ValueError(f"{path}: line 1 must be the frame count (an integer), got {first[:40]!r}") from None
-    if count < 0:
-        raise ValueError(f"{path}: line 1 gives a negative frame count {count}")
-    return count
+        with os.scandir(folder) as it:
+            return [entry.name for entry in it]
+    except OSError as exc:
+        raise ValueError(f"{folder}: cannot list the gesture folder: {exc.strerror or exc}") from None
 
 
-def _joint_rows_tolerant(text: str, name: str) -> tuple[np.ndarray, list[str]]:
-    """Per-row parse for skip_bad: bad rows (not 63 finite numbers) become NaN plus a message."""
+def _depth_file_numbers(folder: Path) -> list[int]:
+    """Frame numbers of the ``NNNNNN_depth.bin`` names in a folder (whatever kind of file each is)."""
+    return [int(m.group(1)) for m in map(_BIN_RE.fullmatch, _folder_names(folder)) if m]
+
+
+def _missing_joint_file(seq: Sequence) -> FileNotFoundError:
+    if not _folder_names(seq.path):
+        return FileNotFoundError(f"{seq.path}: empty gesture folder (no joint.txt, no depth files)")
+    return FileNotFoundError(f"{seq.path / JOINT_FILE}: missing joint.txt")
+
+
+def joint_count(seq: Sequence) -> int:
+    """The frame count on line 1 of a sequence's joint.txt (reads only that line).
+
+    Raises FileNotFoundError for a missing joint.txt or an empty folder, ValueError naming the
+    file for a bad count line or a joint.txt that is not a regular file.
+    """
+    try:
+        return read_joint_count(seq.path / JOINT_FILE)
+    except FileNotFoundError:
+        raise _missing_joint_file(seq) from None
+
+
+def _joint_rows_tolerant(text: str, name: str) -> tuple[np.ndarray, list[Skipped]]:
+    """Per-row parse for skip_bad: bad rows (not 63 finite numbers) become NaN plus a :class:`Skipped`."""
     rows = text.splitlines()[1:]
     while rows and not rows[-1].strip():
         rows.pop()
@@ -119,86 +163,123 @@ def _joint_rows_tolerant(text: str, name: str) -> tuple[np.ndarray, list[str]]:
         except ValueError:
             values = np.zeros(0)
         if values.size != 3 * NUM_JOINTS or not np.all(np.isfinite(values)):
-            bad.append(f"{name}: line {i + 2} is not 63 finite numbers")
+            bad.append(Skipped((name,), 1, f"{name}: line {i + 2} is not 63 finite numbers (frame {i} skipped)"))
             continue
         out[i] = values.reshape(NUM_JOINTS, 3)
         out[i, :, 2] *= -1
     return out, bad
 
 
-def _read_joints(seq: Sequence, skip_bad: bool) -> tuple[np.ndarray | None, list[str]]:
-    path = seq.path / JOINT_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing joint.txt")
-    with open(path, "r", encoding="ascii", errors="replace") as f:
-        text = f.read()
+def _skip_whole_sequence(seq: Sequence, exc: Exception) -> Skipped:
+    """The record of a sequence left out whole: its frames are the depth files its folder holds."""
     try:
-        return parse_joint_txt(text, str(path)), []
+        names = _folder_names(seq.path)
+    except ValueError:
+        names = []
+    frames = sum(1 for name in names if _BIN_RE.fullmatch(name))
+    where = seq.path / JOINT_FILE if names else seq.path  # an empty folder has no joint.txt to blame
+    return Skipped((str(where),), frames, f"{exc} (whole sequence skipped, {frames} frame(s))")
+
+
+def _joint_text(seq: Sequence) -> str:
+    try:
+        return read_joint_text(seq.path / JOINT_FILE)
+    except FileNotFoundError:
+        raise _missing_joint_file(seq) from None
+
+
+def _rows_match_count(text: str, name: str) -> bool:
+    """Whether the data lines of a joint.txt are as many as its (already checked) count line says."""
+    lines = text.splitlines()
+    rows = lines[1:]
+    while rows and not rows[-1].strip():
+        rows.pop()
+    try:
+        return parse_count_line(lines[0], name) == len(rows)
+    except (ValueError, IndexError):
+        return False
+
+
+def _read_joints(seq: Sequence, skip_bad: bool) -> tuple[np.ndarray | None, list[Skipped]]:
+    """``(joints (count, 21, 3), skipped)``, NaN rows for bad lines; ``None`` joints: skip the whole sequence."""
+    path = str(seq.path / JOINT_FILE)
+    try:
+        text = _joint_text(seq)
+    except (ValueError, FileNotFoundError) as exc:  # no file, not a regular one, or a bad count line
+        if not skip_bad:
+            raise
+        return None, [_skip_whole_sequence(seq, exc)]
+    try:
+        return parse_joint_txt(text, path), []
     except ValueError as exc:
         if not skip_bad:
             raise
-        lines = [ln for ln in text.splitlines()[1:]]
-        while lines and not lines[-1].strip():
-            lines.pop()
-        try:
-            count = int(text.splitlines()[0].strip())
-        except (ValueError, IndexError):
-            count = -1
-        if count != len(lines):
-            return None, [f"{exc} (whole sequence skipped)"]
-        return _joint_rows_tolerant(text, str(path))
+        if not _rows_match_count(text, path):
+            return None, [_skip_whole_sequence(seq, exc)]
+    return _joint_rows_tolerant(text, path)
 
 
-def _check_bin_files(seq: Sequence, count: int, skip_bad: bool) -> list[str]:
+def _check_bin_files(seq: Sequence, count: int, skip_bad: bool) -> list[Skipped]:
     """The .bin files must be exactly 000000..count-1; extra ones are errors too."""
-    present = set()
-    extra = []
-    with os.scandir(seq.path) as it:
-        for entry in it:
-            m = _BIN_RE.match(entry.name)
-            if m:
-                k = int(m.group(1))
-                (present.add(k) if k < count else extra.append(entry.name))
-    messages = []
+    numbers = _depth_file_numbers(seq.path)
+    present = {k for k in numbers if k < count}
+    extra = sorted(depth_bin_name(k) for k in numbers if k >= count)
+    skipped = []
     if extra:
         msg = (f"{seq.path}: {len(extra)} depth file(s) beyond the {count} frames joint.txt lists, "
-               f"first {sorted(extra)[0]}")
+               f"first {extra[0]}")
         if not skip_bad:
             raise ValueError(msg)
-        messages.append(msg + " (ignored)")
-    if len(present) != count:
+        skipped.append(Skipped(tuple(str(seq.path / name) for name in extra), 0, msg + " (ignored)"))
+    if len(present) != count and not skip_bad:
         missing = next(k for k in range(count) if k not in present)
-        if not skip_bad:
-            raise FileNotFoundError(f"{seq.path / depth_bin_name(missing)}: missing depth file "
-                                    f"(joint.txt lists {count} frames, found {len(present)} .bin files)")
-    return messages
+        raise FileNotFoundError(f"{seq.path / depth_bin_name(missing)}: missing depth file "
+                                f"(joint.txt lists {count} frames, found {len(present)} .bin files)")
+    return skipped
+
+
+def _count_or_zero(seq: Sequence) -> int:
+    """The count line of a sequence left out whole, when it can still be read (center files map by it)."""
+    try:
+        return joint_count(seq)
+    except (ValueError, FileNotFoundError):
+        return 0
+
+
+def _empty_sequence(seq: Sequence, skipped: list[Skipped]) -> SequenceData:
+    return SequenceData(seq, np.zeros(0, np.float32), np.zeros(1, np.int64), np.zeros((0, 4), np.int64),
+                        np.zeros((0, NUM_JOINTS, 3), np.float32), np.zeros(0, np.int32), _count_or_zero(seq),
+                        skipped)
 
 
 def read_sequence(seq: Sequence, skip_bad: bool = False, intrinsics: Intrinsics = MSRA_INTRINSICS) -> SequenceData:
     """Read every frame of one sequence (see the module docstring for errors and ``skip_bad``)."""
-    joints, bad = _read_joints(seq, skip_bad)
+    joints, skipped = _read_joints(seq, skip_bad)
     if joints is None:  # the count line cannot be trusted: the whole sequence is skipped
-        log.warning("skipped %s: %s", seq.name, bad[0])
-        empty = np.zeros(0, np.float32)
-        return SequenceData(seq, empty, np.zeros(1, np.int64), np.zeros((0, 4), np.int64),
-                            np.zeros((0, NUM_JOINTS, 3), np.float32), np.zeros(0, np.int32), 0, bad)
+        log.warning("skipped %s: %s", seq.name, skipped[0].message)
+        return _empty_sequence(seq, skipped)
     count = joints.shape[0]
-    bad = bad + _check_bin_files(seq, count, skip_bad)
+    try:
+        skipped = skipped + _check_bin_files(seq, count, skip_bad)
+    except ValueError as exc:  # the folder cannot be listed
+        if not skip_bad:
+            raise
+        return _empty_sequence(seq, [_skip_whole_sequence(seq, exc)])
     joints_ok = np.isfinite(joints).all(axis=(1, 2))
     fast = _read_bins_fast(seq, count, intrinsics) if joints_ok.all() else None
     if fast is not None:
         depth, boxes = fast
         frames = list(range(count))
     else:  # something is off: the frame-by-frame path names it (or skips it)
-        depth, boxes, frames = _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, bad)
-    for msg in bad:
-        log.warning("skipped: %s", msg)
+        depth, boxes, frames = _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, skipped)
+    for item in skipped:
+        log.warning("skipped: %s", item.message)
     keep = np.asarray(frames, dtype=np.int64)
     boxes = np.asarray(boxes, np.int64).reshape(-1, 4)
     offsets = np.zeros(boxes.shape[0] + 1, dtype=np.int64)
     np.cumsum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]), out=offsets[1:])
     return SequenceData(seq, depth, offsets, boxes, np.ascontiguousarray(joints[keep]), keep.astype(np.int32),
-                        count, bad)
+                        count, skipped)
 
 
 _HEADER = struct.Struct("<6I")
@@ -207,28 +288,35 @@ _HEADER = struct.Struct("<6I")
 _WINDOW = 64
 
 
+def _open_depth_file(path: str) -> int:
+    """An fd of a regular depth file within the size limit, or -1 (the checked path then names the problem)."""
+    try:
+        return open_regular_file(path, MAX_DEPTH_BIN_BYTES, "depth file")[0]
+    except (OSError, ValueError):
+        return -1
+
+
 def _read_files(paths):
-    """Yield each file's bytes (None if it cannot be read), asking the kernel for the next
-    ``_WINDOW`` files at once (POSIX_FADV_WILLNEED), so a cold disk serves many reads in parallel."""
+    """Yield each file's bytes (None if it cannot be read, or is no regular file within the size limit),
+    asking the kernel for the next ``_WINDOW`` files at once (POSIX_FADV_WILLNEED), so a cold disk
+    serves many reads in parallel."""
     advise = getattr(os, "posix_fadvise", None)
     for start in range(0, len(paths), _WINDOW):
-        fds = []
-        for path in paths[start:start + _WINDOW]:
-            try:
-                fd = os.open(path, os.O_RDONLY)
-            except OSError:
-                fd = -1
-            if fd >= 0 and advise is not None:
-                advise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
-            fds.append(fd)
+        fds = [_open_depth_file(path) for path in paths[start:start + _WINDOW]]
+        if advise is not None:
+            for fd in fds:
+                if fd >= 0:
+                    advise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
         try:
-            for i, fd in enumerate(fds):
+            for fd in fds:
                 if fd < 0:
                     yield None
                     continue
-                size = os.fstat(fd).st_size
-                data = os.read(fd, size + 1)  # one byte more: a file that grew is caught by the length check
-                yield data
+                try:
+                    # one byte more: a file that grew is caught by the length check
+                    yield read_up_to(fd, os.fstat(fd).st_size + 1)
+                except OSError:
+                    yield None
         finally:
             for fd in fds:
                 if fd >= 0:
@@ -262,28 +350,35 @@ def _read_bins_fast(seq: Sequence, count: int, intrinsics: Intrinsics):
     return depth, boxes
 
 
-def _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, bad):
-    """Frame by frame with named errors; with ``skip_bad`` a bad frame is logged in ``bad`` and left out."""
+def _read_frame(path: str, count: int, intrinsics: Intrinsics):
+    """``(crop, box)`` of one depth file, checked against the camera; errors name the file."""
+    try:
+        crop, box, size = read_depth_bin(path)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"{exc} (joint.txt lists {count} frames)") from None
+    if size != (intrinsics.width, intrinsics.height):
+        raise ValueError(f"{path}: header gives a {size[0]} x {size[1]} image, expected "
+                         f"{intrinsics.width} x {intrinsics.height}")
+    return crop, box
+
+
+def _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, skipped):
+    """Frame by frame with named errors; with ``skip_bad`` a bad frame goes to ``skipped`` and is left out.
+
+    A frame whose joint.txt line is bad (``joints_ok`` False) is left out without a second record.
+    """
     crops, boxes, frames = [], [], []
     folder = str(seq.path)
     for k in range(count):
-        path = os.path.join(folder, f"{k:06d}_depth.bin")
+        if not joints_ok[k]:  # its joint.txt line is already recorded in skipped
+            continue
+        path = os.path.join(folder, depth_bin_name(k))
         try:
-            if not joints_ok[k]:
-                raise ValueError(f"{seq.path / JOINT_FILE}: frame {k} has no valid joints")
-            try:
-                with open(path, "rb") as f:
-                    data = f.read()
-            except FileNotFoundError:
-                raise FileNotFoundError(f"{path}: missing depth file (joint.txt lists {count} frames)") from None
-            crop, box, size = decode_depth_bin(data, path)
-            if size != (intrinsics.width, intrinsics.height):
-                raise ValueError(f"{path}: header gives a {size[0]} x {size[1]} image, expected "
-                                 f"{intrinsics.width} x {intrinsics.height}")
+            crop, box = _read_frame(path, count, intrinsics)
         except (ValueError, FileNotFoundError) as exc:
             if not skip_bad:
                 raise
-            bad.append(str(exc))
+            skipped.append(Skipped((path,), 1, str(exc)))
             continue
         crops.append(crop.reshape(-1))
         boxes.append(box)
@@ -298,6 +393,7 @@ class MSRAData:
 
     ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32; the rest as in :class:`SequenceData`.
     ``counts`` is each sequence's joint.txt count (153 entries), so center files can be mapped.
+    ``skipped`` is what ``skip_bad`` left out, in order (:class:`Skipped`).
     """
 
     depth: np.ndarray
@@ -308,10 +404,20 @@ class MSRAData:
     gesture: np.ndarray
     frame: np.ndarray
     counts: np.ndarray
-    bad: list[str]
+    skipped: list[Skipped] = field(default_factory=list)
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
+
+    @property
+    def bad(self) -> list[str]:
+        """One message per thing skipped (a frame, a line, or a whole sequence)."""
+        return [s.message for s in self.skipped]
+
+    @property
+    def skipped_frames(self) -> int:
+        """Frames of the data set left out (see :class:`Skipped`)."""
+        return sum(s.frames for s in self.skipped)
 
     def crop(self, i: int) -> np.ndarray:
         left, top, right, bottom = self.boxes[i]
@@ -343,15 +449,16 @@ def concat_sequences(parts: list[SequenceData]) -> MSRAData:
         gesture=np.repeat(np.array([p.sequence.gesture for p in parts], np.int16), sizes),
         frame=np.concatenate([p.frame for p in parts]).astype(np.int32) if parts else np.zeros(0, np.int32),
         counts=np.array([p.count for p in parts], np.int64),
-        bad=[m for p in parts for m in p.bad],
+        skipped=[item for p in parts for item in p.skipped],
     )
 
 
 def read_msra(root, skip_bad: bool = False, intrinsics: Intrinsics = MSRA_INTRINSICS) -> MSRAData:
     """Read a whole MSRA tree into memory, one process (``fastv2c preprocess`` is the fast path)."""
     data = concat_sequences([read_sequence(s, skip_bad, intrinsics) for s in sequences(root)])
-    if data.bad:
-        log.warning("read_msra: skipped %d bad item(s) in %s", len(data.bad), root)
+    if data.skipped:
+        log.warning("read_msra: skipped %d frame(s) (%d bad item(s)) in %s", data.skipped_frames, len(data.skipped),
+                    root)
     return data
 
 
@@ -388,29 +495,39 @@ class MSRADataset:
         k = self.sequences.index(seq)
         if k not in self._joints:
             self._joints[k], _ = _read_joints(seq, False)
-        path = seq.path / depth_bin_name(frame)
-        with open(path, "rb") as f:
-            crop, box, size = decode_depth_bin(f.read(), str(path))
-        if size != (self.intrinsics.width, self.intrinsics.height):
-            raise ValueError(f"{path}: header gives a {size[0]} x {size[1]} image, expected "
-                             f"{self.intrinsics.width} x {self.intrinsics.height}")
+        crop, box = _read_frame(str(seq.path / depth_bin_name(frame)), int(self.counts[k]), self.intrinsics)
         return crop, box, self._joints[k][frame]
 
 
 # ---------------------------------------------------------------------------------------------
 # V2V-PoseNet-style reference-point ("center") files
 
+#: Longest line of a center file ("x y z" in mm or "invalid"; V2V-PoseNet's are about 30 bytes).
+MAX_CENTER_LINE_BYTES = 256
+#: Largest center file read when the caller does not say how many frames it covers (some 8 M lines).
+MAX_CENTER_FILE_BYTES = 256 * 2**20
+
+
+def _center_file_limit(expected: int | None) -> tuple[int, str, str]:
+    """``(max_bytes, what, why)`` for :func:`~fastv2c.data.msra_format.read_regular_file`."""
+    if expected is None:
+        return MAX_CENTER_FILE_BYTES, "center file", "MAX_CENTER_FILE_BYTES"
+    return ((int(expected) + 1) * MAX_CENTER_LINE_BYTES, "center file",
+            f"{expected} frames of at most {MAX_CENTER_LINE_BYTES} bytes a line")
+
+
 def read_centers(path, expected: int | None = None) -> np.ndarray:
     """One ``x y z`` line (mm, camera coordinates, z positive) per frame, or the word ``invalid``.
 
     Returns ``(N, 3)`` float64 with NaN rows for ``invalid``. ``expected`` (the frame count the
-    file must cover) gives a count-mismatch error naming the file.
+    file must cover) gives a count-mismatch error naming the file, and bounds the file to
+    :data:`MAX_CENTER_LINE_BYTES` a frame before it is read (:data:`MAX_CENTER_FILE_BYTES` without it).
+    Raises FileNotFoundError for a missing file, ValueError naming it for one that is not a
+    regular file (a FIFO, a device, a directory, a link loop), too large, or has a bad line.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: center file not found")
-    with open(path, "r", encoding="ascii", errors="replace") as f:
-        lines = f.read().splitlines()
+    data = read_regular_file(path, *_center_file_limit(expected))
+    lines = data.decode("ascii", errors="replace").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if expected is not None and len(lines) != expected:
@@ -437,7 +554,7 @@ def read_centers(path, expected: int | None = None) -> np.ndarray:
 
 def _center_file(directory: Path, kind: str, k: int) -> Path | None:
     for name in (f"center_{kind}_{k}_refined.txt", f"center_{kind}_{k}.txt"):
-        if (directory / name).is_file():
+        if os.path.lexists(directory / name):  # not is_file(): a FIFO or a bad link gets its own error
             return directory / name
     return None
 
@@ -457,11 +574,9 @@ def read_center_dir(directory, subject_counts) -> tuple[np.ndarray, dict[int, np
     directory = Path(directory)
     counts = np.asarray(subject_counts, dtype=np.int64)
     total = int(counts.sum())
-    if directory.is_file():
+    if not directory.is_dir():  # one file; read_centers names what is wrong with it
         return read_centers(directory, total), {}
-    if not directory.is_dir():
-        raise FileNotFoundError(f"--centers {directory}: not a file or folder")
-    if (directory / "centers.txt").is_file():
+    if os.path.lexists(directory / "centers.txt"):
         return read_centers(directory / "centers.txt", total), {}
     starts = np.concatenate([[0], np.cumsum(counts)])
     tests = {}

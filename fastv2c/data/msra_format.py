@@ -15,7 +15,10 @@ Tree layout: ``<root>/P0..P8/<gesture>/`` with the gestures of :data:`GESTURES`.
 
 from __future__ import annotations
 
+import errno
 import os
+import re
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +41,109 @@ HEADER_DTYPE = np.dtype("<u4")
 DEPTH_DTYPE = np.dtype("<f4")
 HEADER_BYTES = 6 * HEADER_DTYPE.itemsize
 JOINT_FILE = "joint.txt"
+
+# Limits on what a reader takes from disk, so that a hostile or broken file (a link to /dev/zero,
+# a header claiming a huge image, a joint.txt of gigabytes) is refused before it is read.
+
+#: Largest image (width x height pixels) a ``_depth.bin`` header may declare: 4096 x 4096 is beyond
+#: every depth camera (MSRA's is 320 x 240), and bounds one crop to 64 MiB of float32.
+MAX_IMAGE_PIXELS = 4096 * 4096
+#: Largest ``_depth.bin`` file: the header and a crop of a whole :data:`MAX_IMAGE_PIXELS` image.
+MAX_DEPTH_BIN_BYTES = HEADER_BYTES + MAX_IMAGE_PIXELS * DEPTH_DTYPE.itemsize
+#: Most frames one sequence can hold: depth file names have six digits (000000 .. 999999).
+MAX_FRAMES = 1_000_000
+#: Longest line 1 (the frame count) of a ``joint.txt``.
+MAX_COUNT_LINE_BYTES = 64
+#: Bytes a ``joint.txt`` may spend per frame its count line gives (a data line as written here is
+#: about 700 bytes); a file larger than its count allows is refused before it is read.
+MAX_JOINT_LINE_BYTES = 4096
+
+
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _kind(mode: int) -> str:
+    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
+
+
+def _named(path: str) -> str:
+    """``path``, followed by its target when it is a symbolic link (so an error names both)."""
+    return f"{path} (a link to {os.path.realpath(path)})" if os.path.islink(path) else path
+
+
+def _os_error(path: str, exc: OSError, what: str) -> Exception:
+    """One clear error naming the file: FileNotFoundError when it is missing, ValueError otherwise."""
+    if exc.errno == errno.ENOENT:
+        dangling = " (a link to a file that does not exist)" if os.path.islink(path) else ""
+        return FileNotFoundError(f"{path}: missing {what}{dangling}")
+    if exc.errno == errno.ELOOP:
+        return ValueError(f"{path}: cannot read the {what}: a loop of symbolic links")
+    return ValueError(f"{path}: cannot read the {what}: {exc.strerror or exc}")
+
+
+def _check_regular(path: str, st: os.stat_result, max_bytes: int, what: str, why: str) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{_named(path)}: the {what} is {_kind(st.st_mode)}, not a regular file")
+    if st.st_size > max_bytes:
+        raise ValueError(f"{_named(path)}: the {what} is {st.st_size:,} bytes, more than the {max_bytes:,} "
+                         f"it may have{f' ({why})' if why else ''}")
+
+
+def open_regular_file(path, max_bytes: int, what: str = "file", why: str = "") -> tuple[int, int]:
+    """Open ``path`` to read, only if it (or the file its links lead to) is a regular file of at most ``max_bytes``.
+
+    Returns ``(fd, size in bytes)``; the caller closes ``fd``. It never blocks: a FIFO is refused
+    before it is opened, and the open is non-blocking in case one is swapped in meanwhile (the
+    type and size are checked again on the open file). Links are followed; a loop is an error.
+    Raises FileNotFoundError for a missing file or a dangling link, and ValueError naming the
+    file (and ``what`` it should be; ``why`` explains the limit) for a directory, FIFO, device or
+    socket, a link loop, a file over ``max_bytes``, or any other OS error (permission, I/O).
+    """
+    path = os.fspath(path)
+    try:
+        _check_regular(path, os.stat(path), max_bytes, what, why)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise _os_error(path, exc, what) from None
+    try:
+        st = os.fstat(fd)
+        _check_regular(path, st, max_bytes, what, why)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, int(st.st_size)
+
+
+def read_up_to(fd: int, n: int) -> bytes:
+    """Up to ``n`` bytes from ``fd``, a regular file: fewer only at its end.
+
+    A read that returns less than asked ends it (for a regular file that is the end of the file;
+    a read cut short otherwise shows up in the callers' length checks, never as silent data).
+    """
+    parts, left = [], n
+    while left > 0:
+        asked = min(left, 1 << 30)  # os.read takes at most about 2 GiB at once
+        part = os.read(fd, asked)
+        parts.append(part)
+        left -= len(part)
+        if len(part) < asked:
+            break
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+def read_regular_file(path, max_bytes: int, what: str = "file", why: str = "") -> bytes:
+    """The bytes of a regular file of at most ``max_bytes`` (see :func:`open_regular_file` for the errors)."""
+    fd, size = open_regular_file(path, max_bytes, what, why)
+    try:
+        data = read_up_to(fd, size + 1)  # one byte more: a file that grew meanwhile is caught
+    except OSError as exc:
+        raise _os_error(os.fspath(path), exc, what) from None
+    finally:
+        os.close(fd)
+    if len(data) != size:
+        raise ValueError(f"{os.fspath(path)}: the {what} changed size while it was read")
+    return data
 
 
 def depth_bin_name(frame: int) -> str:
@@ -64,6 +170,8 @@ def encode_depth_bin(depth_crop, box, width: int = WIDTH, height: int = HEIGHT) 
     if isinstance(width, bool) or isinstance(height, bool) or int(width) != width or int(height) != height \
             or not (0 < width < 2**31 and 0 < height < 2**31):
         raise ValueError(f"width and height must be positive integers, got {width!r} x {height!r}")
+    if int(width) * int(height) > MAX_IMAGE_PIXELS:  # never write what the reader refuses
+        raise ValueError(f"a {width} x {height} image exceeds MAX_IMAGE_PIXELS = {MAX_IMAGE_PIXELS:,} pixels")
     box = np.asarray(box)
     if box.shape != (4,) or not np.issubdtype(box.dtype, np.integer):
         raise ValueError(f"box must be 4 integers (left, top, right, bottom), got {box!r}")
@@ -90,6 +198,32 @@ def write_depth_bin(path, depth_crop, box, width: int = WIDTH, height: int = HEI
         f.write(data)
 
 
+def _depth_bin_layout(header, nbytes: int, name: str) -> tuple[int, int, tuple[int, int, int, int]]:
+    """Check a ``_depth.bin`` header against the file's length ``nbytes``: ``(width, height, box)``.
+
+    Raises ValueError naming ``name`` for a short header, an empty or too large image (over
+    :data:`MAX_IMAGE_PIXELS`), a box outside the image, or a length other than the box implies.
+    """
+    if nbytes < HEADER_BYTES or len(header) < HEADER_BYTES:
+        raise ValueError(f"{name}: truncated: {nbytes} bytes, shorter than the {HEADER_BYTES}-byte header")
+    width, height, left, top, right, bottom = (int(x) for x in np.frombuffer(header, HEADER_DTYPE, 6))
+    if width == 0 or height == 0:
+        raise ValueError(f"{name}: header gives an empty image {width} x {height}")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ValueError(f"{name}: header gives a {width} x {height} image, more than the "
+                         f"{MAX_IMAGE_PIXELS:,} pixels (4096 x 4096) a depth file may have; is it a _depth.bin at all?")
+    box = _check_box((left, top, right, bottom), width, height, name)
+    h, w = bottom - top, right - left
+    want = HEADER_BYTES + h * w * DEPTH_DTYPE.itemsize
+    if nbytes < want:
+        raise ValueError(f"{name}: truncated: {nbytes} bytes, but the header's box {box} "
+                         f"needs {want} ({h} x {w} float32 after the header)")
+    if nbytes > want:
+        raise ValueError(f"{name}: too long: {nbytes} bytes, but the header's box {box} "
+                         f"needs exactly {want} ({nbytes - want} extra bytes)")
+    return width, height, box
+
+
 def decode_depth_bin(data, name: str = "<bytes>") -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Parse the bytes of one ``_depth.bin``; errors name ``name`` and the problem.
 
@@ -97,20 +231,8 @@ def decode_depth_bin(data, name: str = "<bytes>") -> tuple[np.ndarray, np.ndarra
     (a read-only view of ``data`` when it is a bytes object), ``box`` int64 ``(4,)``.
     """
     buf = memoryview(data).cast("B")
-    if buf.nbytes < HEADER_BYTES:
-        raise ValueError(f"{name}: truncated: {buf.nbytes} bytes, shorter than the {HEADER_BYTES}-byte header")
-    width, height, left, top, right, bottom = (int(x) for x in np.frombuffer(buf, HEADER_DTYPE, 6))
-    if width == 0 or height == 0:
-        raise ValueError(f"{name}: header gives an empty image {width} x {height}")
-    _check_box((left, top, right, bottom), width, height, name)
+    width, height, (left, top, right, bottom) = _depth_bin_layout(buf[:HEADER_BYTES], buf.nbytes, name)
     h, w = bottom - top, right - left
-    want = HEADER_BYTES + h * w * DEPTH_DTYPE.itemsize
-    if buf.nbytes < want:
-        raise ValueError(f"{name}: truncated: {buf.nbytes} bytes, but the header's box {(left, top, right, bottom)} "
-                         f"needs {want} ({h} x {w} float32 after the header)")
-    if buf.nbytes > want:
-        raise ValueError(f"{name}: too long: {buf.nbytes} bytes, but the header's box {(left, top, right, bottom)} "
-                         f"needs exactly {want} ({buf.nbytes - want} extra bytes)")
     crop = np.frombuffer(buf, DEPTH_DTYPE, h * w, HEADER_BYTES).reshape(h, w)
     bad = ~np.isfinite(crop) | (crop < 0)
     if np.any(bad):
@@ -125,12 +247,23 @@ def decode_depth_bin(data, name: str = "<bytes>") -> tuple[np.ndarray, np.ndarra
 def read_depth_bin(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Read one ``_depth.bin``: ``(crop float32 (h, w), box int64 (4,), (width, height))``.
 
-    Raises FileNotFoundError for a missing file and ValueError naming the file for a
-    truncated or too long file, a box outside the image, or a NaN/inf/negative depth.
+    Only a regular file (links followed) of at most :data:`MAX_DEPTH_BIN_BYTES` is opened, and its
+    header is checked against its size before the pixels are read. Raises FileNotFoundError for a
+    missing file and ValueError naming the file for anything else: a directory, FIFO, device, link
+    loop or unreadable file, a truncated or too long file, an image over :data:`MAX_IMAGE_PIXELS`,
+    a box outside the image, or a NaN/inf/negative depth.
     """
     path = os.fspath(path)
-    with open(path, "rb") as f:
-        data = f.read()
+    fd, size = open_regular_file(path, MAX_DEPTH_BIN_BYTES, "depth file",
+                                 "a header and a crop of at most 4096 x 4096 float32")
+    try:
+        header = read_up_to(fd, HEADER_BYTES)
+        _depth_bin_layout(header, size, path)
+        data = header + read_up_to(fd, size - HEADER_BYTES + 1)  # one byte more: growth shows as "too long"
+    except OSError as exc:
+        raise _os_error(path, exc, "depth file") from None
+    finally:
+        os.close(fd)
     return decode_depth_bin(data, path)
 
 
@@ -160,6 +293,111 @@ def write_joint_txt(path, joints) -> None:
         f.write(f"{np.asarray(joints).shape[0]}\n{rows}")
 
 
+_DIGITS = re.compile(r"[0-9]+")
+
+
+_UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def _decode_ascii(data: bytes) -> str:
+    """ASCII text with every other byte replaced (U+FFFD), except a leading UTF-8 byte-order mark,
+    which stays U+FEFF so that errors can name it."""
+    if data.startswith(_UTF8_BOM):
+        return "\ufeff" + data[len(_UTF8_BOM):].decode("ascii", errors="replace")
+    return data.decode("ascii", errors="replace")
+
+
+def _non_ascii_hint(text: str) -> str:
+    if text.startswith("\ufeff"):
+        return "; it starts with a UTF-8 byte-order mark (save the file as plain ASCII)"
+    return "; it holds non-ASCII bytes (a binary file?)" if "\ufffd" in text else ""
+
+
+def parse_count_line(line: str, name: str = "<text>") -> int:
+    """The frame count on line 1 of a ``joint.txt``: ASCII digits (spaces around allowed), at most
+    :data:`MAX_FRAMES`. Raises ValueError naming ``name`` for anything else: empty, ``2.0``, ``-1``,
+    ``+3``, a byte-order mark, binary, or a count too large for six-digit file names.
+    """
+    if len(line) > MAX_COUNT_LINE_BYTES:
+        raise ValueError(f"{name}: line 1 must be the frame count, but it is longer than {MAX_COUNT_LINE_BYTES} "
+                         f"characters (starts {line[:40]!r}){_non_ascii_hint(line)}")
+    text = line.strip()
+    if _DIGITS.fullmatch(text) is None:
+        if text.startswith("-") and _DIGITS.fullmatch(text[1:]):
+            raise ValueError(f"{name}: line 1 gives a negative frame count {text}")
+        raise ValueError(f"{name}: line 1 must be the frame count (digits only), got {text[:40]!r}"
+                         f"{_non_ascii_hint(text)}")
+    digits = text.lstrip("0") or "0"
+    if len(digits) > len(str(MAX_FRAMES)) or int(digits) > MAX_FRAMES:
+        raise ValueError(f"{name}: line 1 gives {digits[:40]} frames, more than the {MAX_FRAMES:,} that six-digit "
+                         "depth file names (000000 .. 999999) allow")
+    return int(digits)
+
+
+def _read_count_line(fd: int, name: str) -> int:
+    """The count on line 1 of an open ``joint.txt``, reading at most :data:`MAX_COUNT_LINE_BYTES` + 1 bytes."""
+    head = read_up_to(fd, MAX_COUNT_LINE_BYTES + 1)
+    text = _decode_ascii(head)
+    if not text.strip():
+        raise ValueError(f"{name}: empty file; expected a frame count on line 1")
+    lines = text.splitlines(keepends=True)
+    ended = len(lines) > 1 or lines[0].splitlines()[0] != lines[0] or len(head) <= MAX_COUNT_LINE_BYTES
+    return parse_count_line(lines[0].splitlines()[0] if ended else text, name)
+
+
+def _check_joint_txt_size(size: int, count: int, name: str) -> None:
+    """A ``joint.txt`` may hold line 1 and :data:`MAX_JOINT_LINE_BYTES` a frame (one line of slack)."""
+    allowed = MAX_COUNT_LINE_BYTES + (count + 1) * MAX_JOINT_LINE_BYTES
+    if size > allowed:
+        raise ValueError(f"{name}: {size:,} bytes is more than a joint.txt of {count} frames may have "
+                         f"({allowed:,}: {MAX_JOINT_LINE_BYTES} bytes a frame)")
+
+
+#: Largest ``joint.txt`` of all (the count line at :data:`MAX_FRAMES`).
+MAX_JOINT_TXT_BYTES = MAX_COUNT_LINE_BYTES + (MAX_FRAMES + 1) * MAX_JOINT_LINE_BYTES
+
+
+def read_joint_count(path) -> int:
+    """The frame count on line 1 of a ``joint.txt``, reading no more than that line.
+
+    Raises FileNotFoundError for a missing file and ValueError naming the file for one that is
+    not a regular file (a FIFO, a device, a directory, a link loop), whose count line is bad
+    (see :func:`parse_count_line`), or that is too large for its count.
+    """
+    path = os.fspath(path)
+    fd, size = open_regular_file(path, MAX_JOINT_TXT_BYTES, JOINT_FILE)
+    try:
+        count = _read_count_line(fd, path)
+        _check_joint_txt_size(size, count, path)
+        return count
+    except OSError as exc:
+        raise _os_error(path, exc, JOINT_FILE) from None
+    finally:
+        os.close(fd)
+
+
+def read_joint_text(path) -> str:
+    """The text of a ``joint.txt`` (non-ASCII bytes replaced), read only once its count line is
+    good and its size fits that count (:data:`MAX_JOINT_LINE_BYTES` a frame).
+
+    Raises FileNotFoundError for a missing file and ValueError naming the file as
+    :func:`read_joint_count` does, and for a file too large for its count.
+    """
+    path = os.fspath(path)
+    fd, size = open_regular_file(path, MAX_JOINT_TXT_BYTES, JOINT_FILE)
+    try:
+        _check_joint_txt_size(size, _read_count_line(fd, path), path)
+        os.lseek(fd, 0, os.SEEK_SET)
+        data = read_up_to(fd, size + 1)
+    except OSError as exc:
+        raise _os_error(path, exc, JOINT_FILE) from None
+    finally:
+        os.close(fd)
+    if len(data) != size:
+        raise ValueError(f"{path}: the joint.txt changed size while it was read")
+    return _decode_ascii(data)
+
+
 def parse_joint_txt(text: str, name: str = "<text>") -> np.ndarray:
     """Parse the text of a ``joint.txt`` into ``(N, 21, 3)`` float32 with z positive."""
     lines = text.splitlines()
@@ -167,12 +405,7 @@ def parse_joint_txt(text: str, name: str = "<text>") -> np.ndarray:
         lines.pop()
     if not lines:
         raise ValueError(f"{name}: empty file; expected a frame count on line 1")
-    try:
-        count = int(lines[0].strip())
-    except ValueError:
-        raise ValueError(f"{name}: line 1 must be the frame count (an integer), got {lines[0].strip()[:40]!r}") from None
-    if count < 0:
-        raise ValueError(f"{name}: line 1 gives a negative frame count {count}")
+    count = parse_count_line(lines[0], name)
     rows = lines[1:]
     if len(rows) != count:
         raise ValueError(f"{name}: line 1 says {count} frames but the file has {len(rows)} data lines")
@@ -205,11 +438,11 @@ def read_joint_txt(path) -> np.ndarray:
     """Read ``joint.txt``: ``(N, 21, 3)`` float32 mm camera coordinates, z positive again.
 
     Raises FileNotFoundError for a missing file and ValueError naming the file (and line)
-    for a count line that disagrees with the rows, a row without 63 numbers, or NaN/inf.
+    for a file that is not a regular one or too large for its count (:func:`read_joint_text`),
+    a bad count line or one that disagrees with the rows, a row without 63 numbers, or NaN/inf.
     """
     path = os.fspath(path)
-    with open(path, "r", encoding="ascii", errors="replace") as f:
-        return parse_joint_txt(f.read(), path)
+    return parse_joint_txt(read_joint_text(path), path)
 
 
 def sequence_dir(root, subject: str, gesture: str) -> Path:

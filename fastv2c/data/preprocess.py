@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
@@ -29,7 +28,9 @@ from fastv2c import __version__
 from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 from fastv2c.data import msra
 from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
-from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, write_json_atomic
+from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, store_files, write_json_atomic
+from fastv2c.files import file_checksum
+from fastv2c.data.workers import dies_with_parent
 
 JOB = "job.json"
 CHUNKS = "chunks"
@@ -96,7 +97,7 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
         data.depth, data.boxes, data.offsets = segment_crops(data.depth, data.boxes, data.offsets, intrinsics,
                                                              cube_mm, backend)
     depth = data.depth
-    bad = list(data.bad)
+    skipped = list(data.skipped)
     keep = np.ones(len(data), dtype=bool)
     if len(data):
         keep = np.logical_or.reduceat(depth > 0, data.offsets[:-1])  # any hand pixel per frame
@@ -104,7 +105,7 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
             empty = [str(seq.path / f"{int(data.frame[i]):06d}_depth.bin") for i in np.flatnonzero(~keep)]
             if not skip_bad:
                 raise ValueError(f"{empty[0]}: the crop has no hand pixels (every depth is 0)")
-            bad += [f"{p}: the crop has no hand pixels (every depth is 0)" for p in empty]
+            skipped += [msra.Skipped((p,), 1, f"{p}: the crop has no hand pixels (every depth is 0)") for p in empty]
     if not keep.all():
         sizes = np.diff(data.offsets)[keep]
         pieces = [depth[data.offsets[i]:data.offsets[i + 1]] for i in np.flatnonzero(keep)]
@@ -121,8 +122,9 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
     else:
         refs = np.zeros((0, 3), np.float64)
     meta = {"name": _chunk_name(seq), "subject": seq.subject, "gesture": seq.gesture, "frames": int(boxes.shape[0]),
-            "count": data.count, "pixels": int(stored.size), "depth_dtype": stored.dtype.name, "bad": bad,
-            "raw_bytes": raw_bytes}
+            "count": data.count, "pixels": int(stored.size), "depth_dtype": stored.dtype.name,
+            "bad": [item.message for item in skipped], "skipped_frames": sum(item.frames for item in skipped),
+            "skipped_files": [path for item in skipped for path in item.files], "raw_bytes": raw_bytes}
     final = Path(chunk_root) / meta["name"]
     tmp = Path(chunk_root) / f"{meta['name']}.tmp{os.getpid()}"
     if tmp.exists():
@@ -168,9 +170,49 @@ def _workers(workers) -> int:
     return workers
 
 
+def _frame_counts(seqs: list[msra.Sequence], skip_bad: bool, centers) -> np.ndarray:
+    """(S,) int64 joint.txt count of each sequence, read up front (for progress and center files).
+
+    With ``skip_bad`` a sequence whose count cannot be read counts 0 (its worker then skips it
+    whole), unless ``centers`` are given: their lines are mapped by these counts, so it stays an error.
+    """
+    counts = []
+    for seq in seqs:
+        try:
+            counts.append(msra.joint_count(seq))
+        except (ValueError, FileNotFoundError) as exc:
+            if not skip_bad:
+                raise
+            if centers is not None:
+                raise ValueError(f"{exc}; --centers maps its lines onto frames by every sequence's count, "
+                                 "so this sequence cannot be skipped") from None
+            counts.append(0)
+    return np.array(counts, dtype=np.int64)
+
+
+#: Most skipped messages and files a manifest lists (the counts cover them all).
+MAX_LISTED_SKIPS = 1000
+
+
+def _skip_summary(metas: list[dict]) -> dict:
+    """The manifest's account of what ``skip_bad`` left out.
+
+    ``skipped``: frames of the data set left out (one per bad frame, every depth file of a sequence
+    left out whole); ``skipped_items``: the messages; ``skipped_files``: the files at fault, each
+    once (both lists cut at :data:`MAX_LISTED_SKIPS`); ``skipped_files_total``: how many files.
+    """
+    messages = [msg for m in metas for msg in m["bad"]]
+    files = list(dict.fromkeys(path for m in metas for path in m.get("skipped_files", [])))
+    return {"skipped": sum(m.get("skipped_frames", len(m["bad"])) for m in metas),
+            "skipped_items": messages[:MAX_LISTED_SKIPS], "skipped_files": files[:MAX_LISTED_SKIPS],
+            "skipped_files_total": len(files)}
+
+
 def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, progress: bool) -> dict:
     """Phase 2: chunks -> store arrays, manifest last."""
     from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
 
     chunk_root = partial / CHUNKS
     metas = [json.loads((chunk_root / _chunk_name(s) / "meta.json").read_text(encoding="utf-8")) for s in seqs]
@@ -181,7 +223,7 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
     parts = {k: [] for k in ("boxes", "joints", "frame", "refs_com")}
     sizes = []
     pos = 0
-    for meta in tqdm(metas, desc="assemble", unit="seq", disable=not progress, file=sys.stderr):
+    for meta in tqdm(metas, desc="assemble", unit="seq", **bar_options(progress)):
         folder = chunk_root / meta["name"]
         chunk = np.load(folder / "depth.npy", mmap_mode="r")
         depth[pos:pos + chunk.size] = chunk  # uint16 -> float32 is exact
@@ -220,7 +262,6 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
                                      + (f" (fold {name[12:]}: train + test files)" if name != "centers" else "")}
     for name, arr in arrays.items():
         np.save(partial / f"{name}.npy", arr, allow_pickle=False)
-    bad = [msg for m in metas for msg in m["bad"]]
     files = {name: {"shape": list(arr.shape), "dtype": arr.dtype.name} for name, arr in arrays.items()}
     files["depth"] = {"shape": [p], "dtype": np.dtype(dtype).name}
     return {
@@ -231,7 +272,7 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
         "segmented": job["spec"]["segment"],
         "subjects": list(SUBJECTS), "gestures": list(GESTURES),
         "frames_per_subject": [int(x) for x in np.bincount(arrays["subject"], minlength=len(SUBJECTS))],
-        "skipped": len(bad), "skipped_items": bad[:1000], "raw_bin_bytes": sum(m["raw_bytes"] for m in metas),
+        **_skip_summary(metas), "raw_bin_bytes": sum(m["raw_bytes"] for m in metas),
         "files": files,
     }
 
@@ -247,8 +288,26 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
 
     ``max_sequences`` stops after that many sequences of phase 1 and returns ``None`` (the
     partial store stays; a rerun resumes): a hook for tests and for splitting long jobs.
+
+    The whole run, resume and ``overwrite`` included, holds an exclusive lock on ``store``
+    (:func:`fastv2c.files.folder_lock`): a second run, or ``overwrite`` of a store a job has open,
+    raises :class:`fastv2c.files.FolderLocked` naming the holder and touches nothing. The finished
+    store's manifest records the checksum of each array file.
     """
+    from fastv2c.files import folder_lock
+
+    with folder_lock(store, what="preprocess"):
+        return _preprocess_locked(data_dir, store, centers=centers, skip_bad=skip_bad, workers=workers,
+                                  backend=backend, overwrite=overwrite, max_sequences=max_sequences,
+                                  progress=progress, intrinsics=intrinsics, cube_mm=cube_mm, segment=segment)
+
+
+def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, overwrite, max_sequences, progress,
+                       intrinsics, cube_mm, segment):
+    """:func:`preprocess` once the store's lock is held."""
     from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
 
     data_dir, store = Path(data_dir), Path(store)
     if (store / MANIFEST).is_file():
@@ -260,7 +319,7 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     backend = resolve_backend(backend)
     n_workers = _workers(workers)
     seqs = msra.sequences(data_dir)
-    counts = np.array([msra.joint_count(s) for s in seqs], dtype=np.int64)
+    counts = _frame_counts(seqs, skip_bad, centers)
     center_data = None
     if centers is not None:
         center_data = msra.read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
@@ -276,15 +335,15 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     stop = max_sequences is not None and max_sequences < len(todo)
     if max_sequences is not None:
         todo = todo[:max(0, int(max_sequences))]
-    bar = tqdm(total=sum(c for _, c in todo), desc="preprocess", unit="frame", disable=not progress,
-               file=sys.stderr, smoothing=0.1)
+    bar = tqdm(total=sum(c for _, c in todo), desc="preprocess", unit="frame", smoothing=0.1,
+               **bar_options(progress))
     args = (str(chunk_root), skip_bad, backend, intrinsics, cube_mm, segment)
     if n_workers == 1 or len(todo) <= 1:
         for seq, c in todo:
             process_sequence(seq, *args)
             bar.update(c)
     else:
-        with ProcessPoolExecutor(max_workers=min(n_workers, len(todo))) as pool:
+        with ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), **dies_with_parent()) as pool:
             futures = {pool.submit(process_sequence, seq, *args): c for seq, c in todo}
             try:
                 for fut in as_completed(futures):
@@ -298,6 +357,8 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     if stop:
         return None
     manifest = _assemble(partial, seqs, job, center_data, progress)
+    # Checksums go in with the manifest, before the rename: a finished store always has them.
+    manifest["checksums"] = {name: file_checksum(partial / name) for name in store_files(manifest)}
     write_json_atomic(partial / MANIFEST, manifest)
     shutil.rmtree(chunk_root)
     os.replace(partial / JOB, partial / "job.done.json")

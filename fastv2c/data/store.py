@@ -15,6 +15,11 @@ Layout: a folder of ``.npy`` files plus ``manifest.json`` (written last)::
 Frames are in the data set's order (subject, gesture, frame number). A store is written to
 ``STORE.partial/`` and renamed to ``STORE`` at the end, so a folder without a manifest is never
 taken for a complete store. Opening maps the files read-only: reading a frame copies nothing.
+
+The manifest's ``checksums`` maps each array file to ``"sha256:<hex>"`` (stores written before
+checksums existed have none); ``FrameStore.open(path, verify=True)`` and ``fastv2c check STORE``
+compare them. Jobs that write a store hold an exclusive :func:`fastv2c.files.folder_lock` on it, and
+an open :class:`FrameStore` a shared one, so ``preprocess --overwrite`` cannot delete a store in use.
 """
 
 from __future__ import annotations
@@ -22,12 +27,13 @@ from __future__ import annotations
 import json
 import mmap
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from fastv2c import files
-from fastv2c.files import save_npy_atomic
+from fastv2c.files import file_checksum, file_lock, folder_lock, lock_file_for, save_npy_atomic
 from fastv2c.spec import Intrinsics
 from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
 
@@ -36,6 +42,8 @@ VERSION = 1
 MANIFEST = "manifest.json"
 ARRAYS = ("depth", "offsets", "boxes", "joints", "subject", "gesture", "frame")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+#: How long ``save_refs`` waits for another ``save_refs`` on the same store (they take milliseconds).
+MANIFEST_LOCK_WAIT_S = 120.0
 
 
 def partial_path(path) -> Path:
@@ -54,6 +62,84 @@ def refs_file(name: str) -> str:
         raise ValueError(f"reference source name must be 1-64 characters of letters, digits, '_', '-', '.', "
                          f"starting with a letter or digit; got {name!r}")
     return f"refs_{name}.npy"
+
+
+def read_manifest(path) -> dict:
+    """The manifest of the complete store at ``path``, checked for format and version.
+
+    FileNotFoundError for a missing or unfinished store (naming ``STORE.partial`` when one exists),
+    ValueError for a manifest that is not JSON, not a store's or of another format version.
+    """
+    path = Path(path)
+    manifest_path = path / MANIFEST
+    if not manifest_path.is_file():
+        hint = ""
+        if partial_path(path).exists():
+            hint = f"; {partial_path(path)} is an unfinished run: rerun `fastv2c preprocess` to finish it"
+        if path.is_dir():
+            raise FileNotFoundError(f"{path} is not a complete store: no {MANIFEST}{hint}")
+        raise FileNotFoundError(f"store {path} not found{hint}")
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{manifest_path}: not valid JSON: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ValueError(f"{manifest_path}: not a fastv2c store (format "
+                         f"{manifest.get('format') if isinstance(manifest, dict) else None!r})")
+    if manifest.get("version") != VERSION:
+        raise ValueError(f"{manifest_path}: store format version {manifest.get('version')!r}, this fastv2c "
+                         f"reads version {VERSION}; rerun `fastv2c preprocess`")
+    return manifest
+
+
+def store_files(manifest: dict) -> list[str]:
+    """Every array file the manifest lists: the fixed arrays, then each reference source's file (sorted)."""
+    refs = sorted({str(source["file"]) for source in manifest.get("ref_sources", {}).values()})
+    return [f"{name}.npy" for name in ARRAYS] + refs
+
+
+def record_checksums(path) -> Path:
+    """Write the checksum of every array file into the manifest of the store at ``path`` (atomically).
+
+    For the job that has just written the store and still holds its exclusive lock; returns ``path``.
+    """
+    path = Path(path)
+    manifest = read_manifest(path)
+    manifest["checksums"] = {name: file_checksum(path / name) for name in store_files(manifest)}
+    write_json_atomic(path / MANIFEST, manifest)
+    return path
+
+
+#: verify_checksums statuses; the first two fail a check.
+MISMATCH, MISSING, OK, UNRECORDED = "MISMATCH", "MISSING", "OK", "UNRECORDED"
+
+
+def verify_checksums(path, manifest: dict) -> list[tuple[str, str, str]]:
+    """``(file, status, detail)`` for each array file of the store at ``path``, in :func:`store_files` order.
+
+    Status ``OK``; ``MISMATCH`` (detail: recorded vs actual checksum); ``MISSING`` (the file is gone);
+    ``UNRECORDED`` (the manifest holds no checksum for it: a store written before checksums existed).
+    Reads every file once, start to end.
+    """
+    path = Path(path)
+    recorded = manifest.get("checksums") or {}
+    results = []
+    for name in store_files(manifest):
+        want = recorded.get(name)
+        if not (path / name).is_file():
+            results.append((name, MISSING, "the manifest lists it but the file is gone"))
+        elif not isinstance(want, str) or not want.startswith(f"{files.CHECKSUM_ALGORITHM}:"):
+            results.append((name, UNRECORDED, "no checksum recorded"))
+        else:
+            have = file_checksum(path / name)
+            results.append((name, OK, want) if have == want else
+                           (name, MISMATCH, f"manifest {want}, file {have}"))
+    return results
+
+
+def manifest_lock_file(path) -> Path:
+    """The lock that orders manifest updates of an existing store (``<parent>/.<name>.lock.manifest``)."""
+    return lock_file_for(path, "manifest")
 
 
 def _load(path: Path, name: str, shape: tuple, dtype) -> np.ndarray:
@@ -77,9 +163,13 @@ class FrameStore:
     ``joints`` (N, 21, 3) float32, ``refs`` (N, 3) float64 (the chosen ``ref_source``),
     ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32, ``intrinsics``, ``cube_mm``,
     ``manifest`` (dict), ``path``.
+
+    An opened store holds a shared folder lock until :meth:`close` (or ``with``, or garbage
+    collection), so no job rebuilds or deletes it meanwhile.
     """
 
-    def __init__(self, path: Path, manifest: dict, refs: str):
+    def __init__(self, path: Path, manifest: dict, refs: str, lock=None):
+        self._lock = lock  # first: close() and __del__ paths must find it even if loading fails
         self.path = path
         self.manifest = manifest
         n, p = int(manifest["frames"]), int(manifest["pixels"])
@@ -120,34 +210,64 @@ class FrameStore:
                 self._mm.madvise(mmap.MADV_WILLNEED, lo, self._base + b * size - lo)
 
     @classmethod
-    def open(cls, path, refs: str = "com") -> "FrameStore":
-        """Open a complete store; FileNotFoundError/ValueError say what is missing or wrong."""
-        path = Path(path)
-        manifest_path = path / MANIFEST
-        if not manifest_path.is_file():
-            hint = ""
-            if partial_path(path).exists():
-                hint = f"; {partial_path(path)} is an unfinished run: rerun `fastv2c preprocess` to finish it"
-            if path.is_dir():
-                raise FileNotFoundError(f"{path} is not a complete store: no {MANIFEST}{hint}")
-            raise FileNotFoundError(f"store {path} not found{hint}")
-        try:
-            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise ValueError(f"{manifest_path}: not valid JSON: {exc}") from None
-        if manifest.get("format") != FORMAT:
-            raise ValueError(f"{manifest_path}: not a fastv2c store (format {manifest.get('format')!r})")
-        if manifest.get("version") != VERSION:
-            raise ValueError(f"{manifest_path}: store format version {manifest.get('version')!r}, this fastv2c "
-                             f"reads version {VERSION}; rerun `fastv2c preprocess`")
-        return cls(path, manifest, refs)
+    def open(cls, path, refs: str = "com", *, verify: bool = False, lock: bool = True) -> "FrameStore":
+        """Open a complete store; FileNotFoundError/ValueError say what is missing or wrong.
 
-    # Pickled (e.g. into DataLoader workers) as a path, re-mapped on the other side.
+        ``lock`` (default): hold a shared lock on the store while this object lives
+        (:class:`fastv2c.files.FolderLocked` when a job is rewriting it). ``verify``: first compare
+        every array file with its checksum in the manifest (reads the whole store): ValueError
+        naming the file that differs; a store without checksums opens with a warning.
+        """
+        path = Path(path)
+        read_manifest(path)  # a missing store is named before any lock file is made beside it
+        held = folder_lock(path, shared=True, what="read the store") if lock else None
+        try:
+            store = cls(path, read_manifest(path), refs, lock=held)  # read again under the lock
+            if verify:
+                store.verify()
+            return store
+        except BaseException:
+            if held is not None:
+                held.release()
+            raise
+
+    def verify(self) -> list[tuple[str, str, str]]:
+        """Check every array file against the manifest's checksums; returns :func:`verify_checksums`' rows.
+
+        ValueError (FileNotFoundError for a vanished file) naming the first file that differs;
+        a store written before checksums existed passes with a warning that nothing was verified.
+        """
+        results = verify_checksums(self.path, self.manifest)
+        for name, status, detail in results:
+            if status == MISSING:
+                raise FileNotFoundError(f"store {self.path}: missing {name} (the manifest lists it)")
+            if status == MISMATCH:
+                raise ValueError(f"store {self.path}: {name} differs from its checksum in the manifest ({detail}): "
+                                 "the file is damaged; rebuild the store with `fastv2c preprocess --overwrite`")
+        unrecorded = [name for name, status, _ in results if status == UNRECORDED]
+        if unrecorded:
+            warnings.warn(f"store {self.path}: no checksum recorded for {', '.join(unrecorded)} (written before "
+                          "fastv2c recorded checksums); those files were not verified", stacklevel=2)
+        return results
+
+    def close(self) -> None:
+        """Let go of the shared lock (idempotent). The arrays stay readable, but a job may now rebuild the store."""
+        if self._lock is not None:
+            self._lock.release()
+
+    def __enter__(self) -> FrameStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # Pickled (e.g. into DataLoader workers) as a path, re-mapped on the other side without a lock of
+    # its own: the process that opened the store holds it for them.
     def __getstate__(self):
         return {"path": str(self.path), "refs": self.ref_source}
 
     def __setstate__(self, state):
-        other = FrameStore.open(state["path"], refs=state["refs"])
+        other = FrameStore.open(state["path"], refs=state["refs"], lock=False)
         self.__dict__.update(other.__dict__)
 
     def __len__(self) -> int:
@@ -211,7 +331,11 @@ class FrameStore:
         """Store an alternative reference-point array (e.g. LocalizationNet refs of one fold).
 
         ``refs`` (N, 3) float64 mm, NaN rows allowed (invalid frames). Written atomically (temp +
-        rename), the manifest updated last, so a reader sees the old or the new state, never half.
+        rename), the manifest updated last with the file's checksum, so a reader sees the old or
+        the new state, never half. Concurrent ``save_refs`` on one store, from any processes, take
+        turns on the store's manifest lock (waiting up to :data:`MANIFEST_LOCK_WAIT_S`) and each
+        re-reads the manifest inside it, so none loses another's source; readers are not blocked.
+        FolderLocked when a job such as ``preprocess`` holds the store exclusively.
         """
         file = refs_file(name)
         arr = np.asarray(refs, dtype=np.float64)
@@ -220,11 +344,27 @@ class FrameStore:
         rows_nan = np.isnan(arr).any(axis=1)
         if np.any(np.isnan(arr[rows_nan]).sum(axis=1) != 3) or np.any(np.isinf(arr)):
             raise ValueError("refs must be finite (a frame may be all NaN to mark it invalid)")
+        what = f"add reference points {name!r}"
+        # A shared hold keeps preprocess --overwrite off the store; an open store already has one.
+        reading = None if self._lock is not None and self._lock.held else \
+            folder_lock(self.path, shared=True, what=what)
+        try:
+            with file_lock(manifest_lock_file(self.path), what=what, folder=self.path, wait=MANIFEST_LOCK_WAIT_S):
+                self.manifest = self._add_ref_source(name, file, arr, note, int(rows_nan.sum()))
+        finally:
+            if reading is not None:
+                reading.release()
+
+    def _add_ref_source(self, name: str, file: str, arr: np.ndarray, note: str, invalid: int) -> dict:
+        """Under the manifest lock: write the refs file, then the manifest re-read from disk plus this source."""
         save_npy_atomic(self.path / file, arr)
-        manifest = json.loads((self.path / MANIFEST).read_text(encoding="utf-8"))
-        manifest["ref_sources"][name] = {"file": file, "note": str(note), "invalid": int(rows_nan.sum())}
+        manifest = read_manifest(self.path)  # not self.manifest: another job may have added a source since
+        manifest["ref_sources"][name] = {"file": file, "note": str(note), "invalid": invalid}
+        checksums = manifest.get("checksums")
+        manifest["checksums"] = dict(checksums) if isinstance(checksums, dict) else {}
+        manifest["checksums"][file] = file_checksum(self.path / file)
         write_json_atomic(self.path / MANIFEST, manifest)
-        self.manifest = manifest
+        return manifest
 
 
 def splits(store_or_n_subjects, test_subject: int | None = None, valid_only: bool = False):
@@ -256,4 +396,5 @@ def splits(store_or_n_subjects, test_subject: int | None = None, valid_only: boo
     return np.flatnonzero(~is_test & keep).astype(np.int64), np.flatnonzero(is_test & keep).astype(np.int64)
 
 
-__all__ = ["FrameStore", "splits", "partial_path", "GESTURES", "SUBJECTS", "FORMAT", "VERSION"]
+__all__ = ["FrameStore", "splits", "partial_path", "read_manifest", "record_checksums", "verify_checksums",
+           "GESTURES", "SUBJECTS", "FORMAT", "VERSION"]

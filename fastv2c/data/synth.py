@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.files import write_json_atomic
+from fastv2c.files import folder_lock, write_json_atomic
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
 from fastv2c.data import hand_model as hm
 from fastv2c.data import msra_format as mf
@@ -359,8 +359,18 @@ def generate(out_dir, options: SynthOptions = SynthOptions(), workers: int | Non
 
     ``subjects``/``gestures`` restrict the work to some sequences (names or indices); by
     default all 9 x 17. ``workers`` processes (default: all cores) each write whole sequences.
+    The run holds an exclusive lock on ``out_dir`` (:func:`fastv2c.files.folder_lock`): a second
+    run into it raises :class:`fastv2c.files.FolderLocked` naming the holder.
     """
+    with folder_lock(out_dir, what="synth"):
+        return _generate_locked(out_dir, options, workers, progress, subjects, gestures)
+
+
+def _generate_locked(out_dir, options: SynthOptions, workers, progress: bool, subjects, gestures) -> dict:
+    """:func:`generate` once ``out_dir``'s lock is held."""
     from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
 
     root = Path(out_dir)
     if root.exists() and not root.is_dir():
@@ -389,7 +399,7 @@ def generate(out_dir, options: SynthOptions = SynthOptions(), workers: int | Non
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     workers = min(int(workers), max(1, len(todo)))
     written = 0
-    bar = tqdm(total=total, unit="frame", desc="synth", disable=not progress)
+    bar = tqdm(total=total, unit="frame", desc="synth", **bar_options(progress))
     try:
         if workers == 1:
             results = map(_write_task, todo)
@@ -398,7 +408,8 @@ def generate(out_dir, options: SynthOptions = SynthOptions(), workers: int | Non
                 bar.update(n)
         else:
             import multiprocessing as mp
-            with mp.get_context("spawn").Pool(workers) as pool:
+            from fastv2c.data.workers import dies_with_parent
+            with mp.get_context("spawn").Pool(workers, **dies_with_parent()) as pool:
                 for _, _, n, _ in pool.imap_unordered(_write_task, todo):
                     written += n
                     bar.update(n)

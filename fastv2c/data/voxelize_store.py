@@ -9,7 +9,7 @@ and ``manifest.json`` last.
 
 Built in ``OUT.partial`` chunk by chunk (each chunk's result committed atomically), so a killed
 run resumes where it stopped, and renamed to ``OUT`` at the end; the result is byte-identical to
-an uninterrupted run.
+an uninterrupted run. A run holds an exclusive lock on ``OUT`` throughout, so two never share it.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.spec import MARGIN, GRID, PAPER_AUGMENTATION, VoxelGrid, augmentation_params
+from fastv2c.files import folder_lock
 from fastv2c.data.store import FrameStore, partial_path, write_json_atomic
 
 FORMAT = "fastv2c-voxels"
@@ -47,9 +47,22 @@ def voxelize_store(store, out, *, fmt: str = "compact", grid: VoxelGrid | None =
     ``grid`` defaults to G = 88, margin 4 with the store's cube; ``augment`` uses the paper's ranges
     with :func:`fastv2c.spec.augmentation_params` of ``(seed, epoch, frame index)``;
     ``max_chunks`` stops after that many chunks (a rerun resumes).
+
+    The run holds an exclusive lock on ``out`` (:func:`fastv2c.files.folder_lock`; a second run into
+    it raises :class:`fastv2c.files.FolderLocked` naming the holder) and a shared one on the store.
     """
+    with folder_lock(out, what="voxelize"):
+        return _voxelize_locked(store, out, fmt=fmt, grid=grid, augment=augment, seed=seed, epoch=epoch, refs=refs,
+                                chunk=chunk, threads=threads, overwrite=overwrite, max_chunks=max_chunks,
+                                progress=progress)
+
+
+def _voxelize_locked(store, out, *, fmt, grid, augment, seed, epoch, refs, chunk, threads, overwrite, max_chunks,
+                     progress):
+    """:func:`voxelize_store` once ``out``'s lock is held."""
     from tqdm import tqdm
 
+    from fastv2c.progress import bar_options
     from fastv2c.voxel import occupied_indices, voxelize_depth
 
     if fmt not in FORMATS:
@@ -96,7 +109,7 @@ def voxelize_store(store, out, *, fmt: str = "compact", grid: VoxelGrid | None =
     if max_chunks is not None:
         todo = todo[:max(0, int(max_chunks))]
     bar = tqdm(total=sum(min(chunk, n - starts[k]) for k in todo), desc=f"voxelize ({fmt})", unit="frame",
-               disable=not progress, file=sys.stderr)
+               **bar_options(progress))
     for k in todo:
         a, b = starts[k], min(starts[k] + chunk, n)
         batch = store.gather(np.arange(a, b))

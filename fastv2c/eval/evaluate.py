@@ -19,6 +19,7 @@ missing is first trained (``fastv2c train`` with ``--train-args``), after Locali
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,45 @@ def _pick(indices: np.ndarray, max_frames: int | None) -> np.ndarray:
     if max_frames < 1:
         raise ValueError(f"max_frames must be a positive integer or None, got {max_frames!r}")
     return indices[np.linspace(0, indices.size - 1, max_frames).round().astype(np.int64)]
+
+
+def store_ref_sources(store_path: Path) -> list | None:
+    """The reference sources the store's manifest lists, or None when the manifest cannot be read."""
+    from fastv2c.data.store import MANIFEST
+    try:
+        sources = json.loads((Path(store_path) / MANIFEST).read_text(encoding="utf-8")).get("ref_sources")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return sorted(sources) if isinstance(sources, dict) else None
+
+
+def missing_refs_hint(store_path: Path, source: str, checkpoint: Path, *, chosen: bool = False) -> str | None:
+    """What to run when ``store_path`` lacks the reference source ``source``; None if it has it.
+
+    LocalizationNet sources (``loc-fold{k}``) are made by ``fastv2c localize``: from saved weights
+    when a ``loc-fold{k}.safetensors`` lies beside the checkpoint or in the store, else by training;
+    the store's own sources are offered through ``--refs`` either way.
+    """
+    have = store_ref_sources(store_path)
+    if have is None or source in have:
+        return None
+    from fastv2c.nn.localization import ref_source_name
+    steps = []
+    folds = [k for k in range(N_FOLDS) if ref_source_name(k) == source]
+    if folds:
+        k = folds[0]
+        found = [p for p in (Path(checkpoint).parent / f"{source}.safetensors", Path(store_path) / f"{source}.safetensors")
+                 if p.is_file()]
+        if found:
+            steps.append(f"add them from the saved LocalizationNet with `fastv2c localize {store_path} "
+                         f"--test-subject {k} --weights {found[0]}`")
+        else:
+            steps.append(f"train LocalizationNet for them with `fastv2c localize {store_path} --test-subject {k}`")
+    elif source == "centers" or source.startswith("centers_fold"):
+        steps.append(f"rebuild the store with `fastv2c preprocess DATA {store_path} --centers PATH --overwrite`")
+    trained = "" if chosen else f" (the network trained with {source!r} refs, so expect larger errors)"
+    steps.append(f"evaluate with one the store has: {' or '.join(f'--refs {s}' for s in have)}{trained}")
+    return "To evaluate, " + "; or ".join(steps)
 
 
 def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", refs: str | None = None,
@@ -76,7 +116,13 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
                          "(or pass --allow-fold-mismatch to do it anyway)")
     source = refs or str(config.get("ref_source", "com"))
     store_path = Path(getattr(store, "path", store))
-    store = FrameStore.open(store_path, refs=source)
+    try:
+        store = FrameStore.open(store_path, refs=source)
+    except ValueError as exc:
+        hint = missing_refs_hint(store_path, source, checkpoint, chosen=refs is not None)
+        if hint is None:
+            raise
+        raise ValueError(f"{exc}. {hint}") from None
     grid, intrinsics = grid_from_config(config), intrinsics_from_config(config)
     if abs(float(store.cube_mm) - grid.cube_mm) > 1e-9:
         raise ValueError(f"store {store_path} uses a {store.cube_mm} mm cube but {checkpoint} was trained with {grid.cube_mm} mm")

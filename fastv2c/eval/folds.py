@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.eval.evaluate import N_FOLDS, TABLE_THRESHOLDS, evaluate_fold
-from fastv2c.files import write_json_atomic
+from fastv2c.files import folder_lock, write_json_atomic
 from fastv2c.nn.localization import ref_source_name
 from fastv2c.train import TrainConfig, train
 
@@ -97,9 +97,18 @@ def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=range(
 
     ``pattern``: the checkpoint path with ``{k}`` for the fold. ``train_config``: train the folds whose
     checkpoint is missing with this recipe (see :func:`train_fold`); ``None``: report them missing.
-    ``fold_kwargs`` go to :func:`fastv2c.eval.evaluate.evaluate_fold`.
+    ``fold_kwargs`` go to :func:`fastv2c.eval.evaluate.evaluate_fold`. The run holds an exclusive
+    lock on ``out_dir`` (:func:`fastv2c.files.folder_lock`): a second run into it raises
+    :class:`fastv2c.files.FolderLocked` naming the holder.
     """
-    out = Path(out_dir)
+    with folder_lock(out_dir, what="evaluate --all-folds"):
+        return _evaluate_all_folds_locked(pattern, store, Path(out_dir), folds, train_config, localize,
+                                          localize_epochs, fold_kwargs)
+
+
+def _evaluate_all_folds_locked(pattern: str, store, out: Path, folds, train_config, localize: bool,
+                               localize_epochs: int, fold_kwargs: dict) -> dict:
+    """:func:`evaluate_all_folds` once ``out``'s lock is held."""
     rows, missing = [], []
     for k in folds:
         done = out / f"fold{k}.json"

@@ -60,6 +60,8 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
     """
     from tqdm.auto import tqdm
 
+    from fastv2c.progress import bar_options
+
     device = torch.device(device)
     if backend is None:
         backend = default_backend(device)
@@ -73,7 +75,8 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
     model = model.eval().to(device)
     forward = model if predictor is None else predictor
     out = np.empty((n, int(getattr(model, "joints", 21)), 3), dtype=np.float64)
-    for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", disable=not progress, dynamic_ncols=True):
+    for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", dynamic_ncols=True,
+                  **bar_options(progress)):
         e = min(s + batch_size, n)
         lo, hi = int(offsets[s]), int(offsets[e])
         x = _voxelize(depth[lo:hi], boxes[s:e], offsets[s:e + 1] - lo, refs[s:e], grid, intrinsics, device, backend)

@@ -1,6 +1,9 @@
 """What one training run depends on: :class:`TrainConfig`, the ``--fast`` profile and the autocast policy.
 
 Saved in every checkpoint (:func:`model_config`), so a run can be resumed, evaluated and reproduced.
+:func:`resume_changes` compares a checkpoint's config with a resumed run's, field by field:
+:data:`RESUME_FREE` fields may change, :data:`RESUME_FIXED` ones never, any other change must be
+accepted by name (``allow_change``, ``--allow-change``) and is then recorded in the config.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ class TrainConfig:
     eval_frames: int = 256              # held-out frames evaluated (mm error) at each epoch end; 0 = none
     max_steps: int | None = None
     resume: bool = False
+    allow_change: tuple = ()           # fields --resume may change (recorded); see resume_changes
     threads: int | None = None
     progress: bool = True
     profile: str = "paper"
@@ -84,6 +88,7 @@ class TrainConfig:
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be positive or None, got {self.max_steps!r}")
+        self.allow_change = check_allow_change(self.allow_change)
 
 
 def fast_profile(world_size: int = 1, batch_size: int | None = None, *, device: str = "auto",
@@ -138,3 +143,128 @@ def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float) -> di
     return json.loads(json.dumps(config))  # plain JSON types, so .pt and .safetensors give the same dict
 
 
+
+
+# ---- what --resume may change ------------------------------------------------------------------
+
+#: Fields that change only speed, logging, bookkeeping or the machine a run is on: ``--resume`` takes a
+#: new value without a word. (``device``, ``threads``: a run moved to another machine is the same run,
+#: rounded by that machine; its autocast dtype is still checked. ``max_steps`` only says where to stop;
+#: ``eval_frames`` only what is reported; ``store`` is a path, and a moved store is the same store: a
+#: store whose training split changed is caught by the epoch length.)
+RESUME_FREE = frozenset({"num_workers", "pin_memory", "progress", "log_every", "checkpoint_every", "threads", "device",
+                         "eval_frames", "max_steps", "resume", "allow_change", "profile", "store", "out"})
+#: Fields that make a run the run it is (network shape, held-out fold, initialisation, the store's
+#: geometry): never changed on resume, ``allow_change`` or not. A different value is a new run.
+RESUME_FIXED = frozenset({"grid", "head", "margin", "test_subject", "seed", "cube_mm", "intrinsics"})
+#: Config keys compared on resume that live at the config's top level, not in its ``train`` dict.
+_TOP_LEVEL = ("augment", "cube_mm", "intrinsics")
+#: Command-line flags whose name is not the field's (``--batch-size`` is ``batch_size``).
+_FLAGS = {"ref_source": "--refs", "num_workers": "--workers"}
+#: ``--allow-change`` spellings that name a field by its flag.
+_ALIASES = {"refs": "ref_source", "workers": "num_workers", "scale_range": "augment", "rotation_deg": "augment",
+            "translation_vox": "augment", "no_augment": "augment"}
+_AUGMENT_FLAGS = (("scale", "--scale-range"), ("rotation_deg", "--rotation-deg"), ("translation_vox", "--translation-vox"))
+
+
+@dataclass(frozen=True)
+class ConfigChange:
+    """One field a resumed run asks to change: its checkpoint value ``was``, the asked value ``now``.
+
+    ``kind``: ``"fixed"`` (never allowed), ``"length"`` (``epochs`` under a constant schedule: the steps
+    taken are those of a run of the new length, so it is accepted and recorded) or ``"alters"``.
+    """
+
+    field: str
+    was: object
+    now: object
+    kind: str
+
+    def record(self, step: int) -> dict:
+        """The JSON record kept in the config's ``"changes"`` list and the metrics log."""
+        return {"step": int(step), "field": self.field, "was": self.was, "now": self.now}
+
+
+class ResumeMismatch(ValueError):
+    """``--resume`` asked for a run other than the checkpoint's; ``changes`` lists what differs."""
+
+    def __init__(self, checkpoint, changes: list, profile_was: str | None = None):
+        self.changes = list(changes)
+        super().__init__(_mismatch_message(checkpoint, self.changes, profile_was))
+
+
+def check_allow_change(names) -> tuple:
+    """``allow_change`` as a tuple of field names; unknown names and :data:`RESUME_FIXED` fields refused."""
+    if isinstance(names, str):
+        names = [n for n in names.split(",") if n.strip()]
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    out = []
+    for raw in names:
+        name = str(raw).strip().lstrip("-").replace("-", "_")
+        name = _ALIASES.get(name, name)
+        if name in RESUME_FIXED:
+            raise ValueError(f"allow_change: {name} cannot change on resume (it makes the run what it is); "
+                             "train a new run in another --out instead")
+        if name not in known:
+            raise ValueError(f"allow_change: unknown field {raw!r}; choose from "
+                             f"{sorted(known - RESUME_FREE - RESUME_FIXED)}")
+        if name not in out:
+            out.append(name)
+    return tuple(out)
+
+
+def run_settings(config: dict) -> dict:
+    """What of a model config (:func:`model_config`) a resume compares: every field outside
+    :data:`RESUME_FREE`; a field a checkpoint predates reads as its :class:`TrainConfig` default."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+    defaults["augment"] = dataclasses.asdict(PAPER_AUGMENTATION)
+    settings = {k: v for k, v in defaults.items() if k not in RESUME_FREE}
+    settings.update({k: v for k, v in config.get("train", {}).items() if k not in RESUME_FREE})
+    settings.update({k: config[k] for k in _TOP_LEVEL if k in config})
+    return json.loads(json.dumps(settings))  # tuples -> lists, as a saved config has them
+
+
+def resume_changes(saved: dict, now: dict) -> list:
+    """The :class:`ConfigChange` of every compared field where the config ``now`` differs from ``saved``."""
+    was, asked = run_settings(saved), run_settings(now)
+    constant = was.get("schedule") == asked.get("schedule") == "constant"
+    changes = []
+    for name in sorted(set(was) | set(asked)):
+        if was.get(name) == asked.get(name):
+            continue
+        kind = "fixed" if name in RESUME_FIXED else ("length" if name == "epochs" and constant else "alters")
+        changes.append(ConfigChange(name, was.get(name), asked.get(name), kind))
+    return changes
+
+
+def flag_for(name: str, value) -> str:
+    """The command-line flag that asks for ``value`` of field ``name`` (``--batch-size 4``, ``--no-compile``)."""
+    if name == "augment":
+        if value is None:
+            return "--no-augment"
+        return " ".join(f"{flag} {value[key][0]!r} {value[key][1]!r}" for key, flag in _AUGMENT_FLAGS)
+    if name in ("margin", "cube_mm", "intrinsics"):
+        return f"{name}={value!r} (set by the store or the library, not a flag)"
+    flag = _FLAGS.get(name, "--" + name.replace("_", "-"))
+    if isinstance(value, bool):
+        return flag if value else "--no-" + flag[2:]
+    return f"{flag} {value!r}" if isinstance(value, float) else f"{flag} {value}"
+
+
+def _mismatch_message(checkpoint, changes: list, profile_was: str | None) -> str:
+    """One paragraph: what differs, the flags that continue the run exactly, and how to accept the change."""
+    was = ", ".join(f"{c.field}={c.was!r}" for c in changes)
+    now = ", ".join(f"{c.field}={c.now!r}" for c in changes)
+    back = " ".join(flag_for(c.field, c.was) for c in changes)
+    text = f"--resume: checkpoint {checkpoint} was trained with {was}; this run asks for {now}. "
+    fixed = [c.field for c in changes if c.kind == "fixed"]
+    if fixed:
+        text += (f"{', '.join(fixed)} make the run what it is: pass {back} to continue it, or train a new run "
+                 "in another --out")
+    else:
+        names = ",".join(c.field for c in changes)
+        text += (f"Pass {back} to continue it exactly, or --allow-change {names} to accept the change "
+                 "(recorded in the checkpoint's config and metrics.jsonl)")
+    if profile_was == "fast":
+        text += "; the checkpoint's run used --fast"
+    return text + "."

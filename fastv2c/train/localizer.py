@@ -45,6 +45,8 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
     """
     from tqdm.auto import tqdm
 
+    from fastv2c.progress import bar_options
+
     boxes = check.check_boxes(boxes, None, intrinsics)
     n = boxes.shape[0]
     if n == 0:
@@ -65,8 +67,8 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     half = cube_mm / 2.0
     losses = []
-    bar = tqdm(total=epochs * ((n + batch_size - 1) // batch_size), desc="localizer", disable=not progress,
-               unit="batch", dynamic_ncols=True)
+    bar = tqdm(total=epochs * ((n + batch_size - 1) // batch_size), desc="localizer", unit="batch",
+               dynamic_ncols=True, **bar_options(progress))
     for _ in range(epochs):
         jittered = centres + rng.uniform(-jitter_mm, jitter_mm, size=centres.shape)
         crops = localization_crops(depth, boxes, offsets, jittered, size=crop, cube_mm=cube_mm, intrinsics=intrinsics)

@@ -11,7 +11,11 @@ crops sent in pinned memory with non-blocking copies, dropout 0 in the dense hea
 
 Checkpoints (``OUT/checkpoint.pt``) are written atomically every ``--checkpoint-every`` steps and at
 each epoch end with model, optimizer, scaler, scheduler, every rank's RNG state and the data
-position; ``--resume`` continues exactly. The final weights also go to ``OUT/model.safetensors``.
+position; ``--resume`` continues exactly. A resume that asks for another setting which alters the run
+(batch size, LR, schedule, augmentation, ...) is refused with the flags that continue it exactly,
+unless ``--allow-change`` names the setting: then the change is applied and recorded in the config
+(``"changes"``) and the log (:data:`fastv2c.train.config.RESUME_FREE` lists the settings that may
+change freely). The final weights also go to ``OUT/model.safetensors``.
 Metrics go to ``OUT/metrics.jsonl`` (and TensorBoard when installed). Under
 ``torchrun --nproc_per_node N`` the same command trains with DistributedDataParallel, each rank
 reading its own shard of every epoch's batches.
@@ -34,7 +38,7 @@ from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.model import JOINTS, FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
-from fastv2c.train.config import TrainConfig, amp_dtype, model_config
+from fastv2c.train.config import ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics, VoxelGrid
 
 @dataclass
@@ -46,6 +50,8 @@ class TrainResult:
     weights: Path
     steps: int
     epoch: int
+    start_step: int = 0                              # where this process began (the checkpoint's step on --resume)
+    finished: bool = False                           # the run had reached its last step before this process
     losses: list = field(default_factory=list)       # (step, loss) of every step on this rank
     eval_mm: list = field(default_factory=list)      # (epoch, mean joint error mm) per epoch end
     digest: str = ""                                 # sha256 of the final state_dict
@@ -185,6 +191,7 @@ class Trainer:
             self.voxelizer = StepVoxelizer(self.grid, intrinsics, self.device,
                                            torch.bfloat16 if self.amp_dtype is torch.bfloat16 else torch.float32)
         self.step, self.epoch, self.batch = 0, 0, 0
+        self._new_changes = []  # accepted config changes of this resume, logged once training starts
         self.result = TrainResult(out=self.out, checkpoint=self.ckpt_path, weights=self.weights_path, steps=0, epoch=0,
                                   parameters=parameter_count(model))
         self._tb = None
@@ -203,25 +210,59 @@ class Trainer:
                 "config": self.config, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scaler": self.scaler.state_dict(), "scheduler": self.scheduler.state_dict(), "rng": rngs,
                 "position": {"epoch": self.epoch, "batch": self.batch, "step": self.step,
-                             "world_size": self.info.world_size},
+                             "world_size": self.info.world_size, "steps_per_epoch": self.steps_per_epoch},
                 "autocast": self.autocast,  # --resume keeps it
             }
             ckpt.save_checkpoint(self.ckpt_path, state)
         dd.barrier()
 
     def restore(self) -> None:
+        """Load the checkpoint into this trainer; refuses a config that would make it another run.
+
+        Fields are compared one by one (:func:`fastv2c.train.config.resume_changes`): speed and
+        logging settings may change, the run's identity never, and any other change only when
+        ``cfg.allow_change`` names it; accepted changes are applied here and recorded.
+        """
         state = load_checkpoint(self.ckpt_path, map_location="cpu")
-        saved, now = state["config"], self.config
-        for key in ("grid", "head", "dropout", "margin", "cube_mm", "test_subject", "seed"):
-            if saved.get(key) != now.get(key):
-                raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={saved.get(key)!r}, "
-                                 f"this run asks for {key}={now.get(key)!r}")
-        # The first block's path (same function, other rounding): an exact resume keeps it.
-        for key, flag in (("gather_block", "gather-block"),):
-            was, asked = bool(saved.get("train", {}).get(key, False)), bool(now["train"].get(key, False))
-            if was != asked:
-                raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained with {key}={was}, this run asks "
-                                 f"for {key}={asked}; pass --{'' if was else 'no-'}{flag} to continue it exactly")
+        saved, pos = state["config"], state["position"]
+        accepted = self._check_config(saved)
+        self._check_autocast(state, accepted)
+        self._check_position(pos, accepted, saved)
+        self.model.load_state_dict(upgrade_state_dict(state["model"], int(saved.get("layout", 1))))
+        self.optimizer.load_state_dict(state["optimizer"])
+        if state["scaler"]:  # empty from a run without fp16: one that turns fp16 on starts a fresh scaler
+            self.scaler.load_state_dict(state["scaler"])
+        if state.get("scheduler") is not None:
+            self.scheduler.load_state_dict(state["scheduler"])
+        rng = state["rng"][self.info.rank]
+        ckpt.set_rng_state(rng)
+        self.step_rng.state = rng["step"]
+        self.step, self.epoch, self.batch = int(pos["step"]), int(pos["epoch"]), int(pos["batch"])
+        fields = {c.field for c in accepted}
+        if "batch_size" in fields:
+            self._rescale_position(int(saved["train"]["batch_size"]))
+        planned = self._steps_planned()
+        if planned != self.total_steps or fields & {"lr", "schedule", "warmup_steps"}:
+            self.total_steps = planned
+            self._reset_schedule()
+        if self.info.is_main and self.log_path.exists():
+            self._truncate_log(self.step)
+        self._record_changes(saved, accepted)
+
+    def _check_config(self, saved: dict) -> list:
+        """The accepted :class:`~fastv2c.train.config.ConfigChange` list; raises ResumeMismatch on the rest."""
+        changes = resume_changes(saved, self.config)
+        refused = [c for c in changes if c.kind == "fixed"]
+        if not refused:
+            refused = [c for c in changes if c.kind == "alters" and c.field not in self.cfg.allow_change]
+        if refused:
+            raise ResumeMismatch(self.ckpt_path, refused, saved.get("train", {}).get("profile"))
+        return changes
+
+    def _check_autocast(self, state: dict, accepted: list) -> None:
+        """The same --amp can mean bf16 on one CPU and float32 on another: refuse a silent precision change."""
+        if "amp" in {c.field for c in accepted}:
+            return
         now_autocast = self.autocast
         # Checkpoints from before the key never autocast on a CPU (amp was CUDA-only then).
         was_autocast = state.get("autocast", now_autocast if self.device.type == "cuda" else "float32")
@@ -229,22 +270,51 @@ class Trainer:
             hint = "--amp none" if was_autocast == "float32" else f"--amp {'bf16' if was_autocast == 'bfloat16' else 'fp16'}"
             raise ValueError(f"--resume: checkpoint {self.ckpt_path} trained with {was_autocast} autocast, this run "
                              f"would use {now_autocast} (amp={self.cfg.amp!r} on {self.device}); pass {hint} to "
-                             "continue it exactly")
-        pos = state["position"]
+                             "continue it exactly, or --allow-change amp to accept the change")
+
+    def _check_position(self, pos: dict, accepted: list, saved: dict) -> None:
+        """The data position must mean the same frames: same process count and the same epoch length."""
         if pos.get("world_size", 1) != self.info.world_size:
             raise ValueError(f"--resume: checkpoint {self.ckpt_path} was written by {pos.get('world_size')} processes, "
                              f"this run has {self.info.world_size}; the data position would not match")
-        self.model.load_state_dict(upgrade_state_dict(state["model"], int(saved.get("layout", 1))))
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scaler.load_state_dict(state["scaler"])
-        if state.get("scheduler") is not None:
-            self.scheduler.load_state_dict(state["scheduler"])
-        rng = state["rng"][self.info.rank]
-        ckpt.set_rng_state(rng)
-        self.step_rng.state = rng["step"]
-        self.step, self.epoch, self.batch = int(pos["step"]), int(pos["epoch"]), int(pos["batch"])
-        if self.info.is_main and self.log_path.exists():
-            self._truncate_log(self.step)
+        was = pos.get("steps_per_epoch")  # absent in checkpoints written before it was saved
+        if was is None or "batch_size" in {c.field for c in accepted} or int(was) == self.steps_per_epoch:
+            return
+        raise ValueError(f"--resume: checkpoint {self.ckpt_path} had {was} batches an epoch, this run's data has "
+                         f"{self.steps_per_epoch}: the store {saved.get('store')!r} -> {self.cfg.store!r} or its "
+                         "training split changed, so the data position would not mean the same frames")
+
+    def _reset_schedule(self) -> None:
+        """Apply an accepted change of lr or schedule: the optimizer state kept the checkpoint's LR."""
+        step = self.scheduler.last_epoch
+        self.scheduler.lr_lambdas = [_lr_lambda(self.cfg, self.total_steps)] * len(self.optimizer.param_groups)
+        self.scheduler.base_lrs = [float(self.cfg.lr)] * len(self.optimizer.param_groups)
+        for group, factor in zip(self.optimizer.param_groups, self.scheduler.lr_lambdas):
+            group["initial_lr"] = float(self.cfg.lr)
+            group["lr"] = float(self.cfg.lr) * factor(step)
+
+    def _rescale_position(self, saved_batch_size: int) -> None:
+        """An accepted batch-size change keeps the epoch's position in frames, rounded down to a whole batch."""
+        frames_done = self.batch * saved_batch_size
+        self.batch = frames_done // int(self.cfg.batch_size)
+        if self.batch >= self.steps_per_epoch:
+            self.epoch, self.batch = self.epoch + 1, 0
+
+    def _steps_planned(self) -> int:
+        """The run's last step: the steps taken plus the batches left in its epochs.
+
+        ``epochs x steps_per_epoch`` for a run that kept its batch size; after an accepted batch-size
+        change the steps before it were of another size, so the rest is counted from the position.
+        """
+        left = max(0, self.cfg.epochs - self.epoch) * self.steps_per_epoch - self.batch
+        return self.step + max(0, left)
+
+    def _record_changes(self, saved: dict, accepted: list) -> None:
+        """Keep the run's history of accepted changes in the config (checkpoint and weights); run() logs the new."""
+        history = list(saved.get("changes", []))
+        self._new_changes = [c.record(self.step) for c in accepted]
+        if history or self._new_changes:
+            self.config["changes"] = history + self._new_changes
 
     def _truncate_log(self, step: int) -> None:
         """Drop log records of steps after the checkpoint (a killed run logged them, they will be redone)."""
@@ -331,16 +401,24 @@ class Trainer:
             self.restore()
         elif self.info.is_main and self.log_path.exists():
             self.log_path.unlink()  # a fresh run starts a fresh log
+        limit = min(self.total_steps, cfg.max_steps or self.total_steps)
+        self.result.start_step = self.step
+        if self.step >= limit and self.weights_path.is_file():
+            return self._already_finished()
         if self.info.is_main:
             self._open_tensorboard()
             self.log({"event": "start", "step": self.step, "epoch": self.epoch, "batch": self.batch,
                       "parameters": self.result.parameters, "world_size": self.info.world_size,
                       "device": str(self.device), "config": self.config})
-        limit = min(self.total_steps, cfg.max_steps or self.total_steps)
+            if self._new_changes:
+                self.log({"event": "config_change", "step": self.step, "changes": self._new_changes})
         bar = None
         if self.info.is_main and cfg.progress:
             from tqdm import tqdm
-            bar = tqdm(total=limit, initial=min(self.step, limit), desc="train", unit="step", dynamic_ncols=True)
+
+            from fastv2c.progress import bar_options
+            bar = tqdm(total=limit, initial=min(self.step, limit), desc="train", unit="step", dynamic_ncols=True,
+                       **bar_options())
         frames, t0, window = 0, time.perf_counter(), []
         stop = self.step >= limit
         while self.epoch < cfg.epochs and not stop:
@@ -367,8 +445,9 @@ class Trainer:
                            "lr": self.scheduler.get_last_lr()[0], "frames_per_s": frames / dt if dt > 0 else None}
                     self.log(rec)
                     if bar is not None:
+                        # drawn with the next update, so a log gets no line per record
                         bar.set_postfix(loss=f"{mean_loss:.4g}", mm=f"{rec['train_mm']:.1f}",
-                                        fps=f"{rec['frames_per_s'] or 0:.1f}")
+                                        fps=f"{rec['frames_per_s'] or 0:.1f}", refresh=False)
                     frames, t0 = 0, time.perf_counter()
                 if bar is not None:
                     bar.update(1)
@@ -388,6 +467,13 @@ class Trainer:
         if bar is not None:
             bar.close()
         return self._finish()
+
+    def _already_finished(self) -> TrainResult:
+        """A resumed run that had reached its last step: nothing to train, so nothing is written either."""
+        self.result.finished = True
+        self.result.steps, self.result.epoch = self.step, self.epoch
+        self.result.digest = dd.state_digest(self.model)
+        return self.result
 
     def _end_epoch(self) -> None:
         self.save()
@@ -447,18 +533,48 @@ def _store_cube(store) -> float:
 
 
 def train(config: TrainConfig) -> TrainResult:
-    """Train one fold from ``config.store``; returns a :class:`TrainResult` (see the module docstring)."""
+    """Train one fold from ``config.store``; returns a :class:`TrainResult` (see the module docstring).
+
+    Rank 0 holds an exclusive lock on the run folder ``config.out`` for the whole run, and the store
+    stays open (a shared lock) throughout: a second run into the same folder raises
+    :class:`fastv2c.files.FolderLocked` on every rank, naming the holder.
+    """
     if config.threads:
         torch.set_num_threads(int(config.threads))
     info = dd.setup(config.device)
     try:
-        store, train_batches, eval_batches, make_loader = open_data(config, info)
-        intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
-        trainer = Trainer(config, train_batches, eval_batches, intrinsics=intrinsics, cube_mm=_store_cube(store),
-                          make_loader=make_loader, info=info)
-        return trainer.run()
+        with _lock_run_folder(config, info):
+            store, train_batches, eval_batches, make_loader = open_data(config, info)
+            intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
+            trainer = Trainer(config, train_batches, eval_batches, intrinsics=intrinsics,
+                              cube_mm=_store_cube(store), make_loader=make_loader, info=info)
+            return trainer.run()
     finally:
         dd.teardown()
+
+
+def _lock_run_folder(config: TrainConfig, info: dd.DistInfo):
+    """Rank 0's exclusive :func:`~fastv2c.files.folder_lock` on ``config.out`` (a null context elsewhere).
+
+    Rank 0's outcome is shared with every rank before anyone goes on: a rank that went ahead alone
+    would wait forever in a collective that rank 0 never joins.
+    """
+    import contextlib
+
+    from fastv2c.files import FolderLocked, folder_lock
+
+    lock, error = contextlib.nullcontext(), None
+    if info.is_main:
+        try:
+            lock = folder_lock(config.out, what="train")
+        except Exception as exc:  # any failure: the other ranks must hear of it too
+            error = exc
+    message = dd.all_gather_object(None if error is None else str(error))[0]
+    if error is not None:
+        raise error
+    if message is not None:
+        raise FolderLocked(f"rank 0: {message}")
+    return lock
 
 
 # ---- command line ------------------------------------------------------------------------------
