@@ -91,3 +91,20 @@ def random_folded_net(grid: int, head: str = "dense", seed: int = 0, fold: bool 
             m.weight.data.uniform_(0.5, 1.5)
             m.bias.data.normal_(0.0, 0.3)
     return fold_batchnorm(net.eval()) if fold else net.eval()
+
+
+def as_layout_1(state_dict: dict) -> dict:
+    """A FastV2CNet state dict under fastv2c 0.1.0's key names (one ``features`` Sequential: the first
+    block at 0-6, the trunk from 7): what a 0.1.0 checkpoint holds, for tests of the key map."""
+    first = {"conv1": 0, "bn1": 1, "conv2": 3, "bn2": 4}
+    out = {}
+    for key, value in state_dict.items():
+        part, rest = key.split(".", 1)
+        if part == "stem":
+            name, tail = rest.split(".", 1)
+            key = f"features.{first[name]}.{tail}"
+        elif part == "trunk":
+            i, tail = rest.split(".", 1)
+            key = f"features.{int(i) + 7}.{tail}"
+        out[key] = value
+    return out

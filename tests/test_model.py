@@ -164,18 +164,10 @@ def test_soft_argmax_stays_float32_under_bf16_autocast():
 def test_a_0_1_0_state_dict_loads_through_the_layout_map():
     """0.1.0 files name the layers features.0-19; layout 2 names stem / trunk, with the same tensors."""
     from fastv2c.nn.model import LAYOUT, upgrade_state_dict
+    from fastv2c.testing import as_layout_1
     torch.manual_seed(0)
     net = FastV2CNet(16, head="dense")
-    old = {}
-    for key, value in net.state_dict().items():
-        part, rest = key.split(".", 1)
-        if part == "stem":
-            name, tail = rest.split(".", 1)
-            key = f"features.{ {'conv1': 0, 'bn1': 1, 'conv2': 3, 'bn2': 4}[name] }.{tail}"
-        elif part == "trunk":
-            i, tail = rest.split(".", 1)
-            key = f"features.{int(i) + 7}.{tail}"
-        old[key] = value
+    old = as_layout_1(net.state_dict())
     assert any(k.startswith("features.26.") for k in old) and not any(k.startswith("stem") for k in old)
     fresh = FastV2CNet(16, head="dense")
     fresh.load_state_dict(upgrade_state_dict(old, 1))

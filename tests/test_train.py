@@ -11,6 +11,7 @@ from fastv2c.nn.weights import CONFIG_KEYS, load_checkpoint, load_model
 from fastv2c.voxel import reference as ref
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params
 from fastv2c.cli.train import config_from_args
+from fastv2c.testing import as_layout_1
 from fastv2c.train.config import TrainConfig, fast_profile
 from fastv2c.train.trainer import StepVoxelizer, Trainer
 from train_helpers import TinyBatches, TinyHands
@@ -91,22 +92,6 @@ def test_resume_continues_exactly(tmp_path, hands):
     assert steps == sorted(set(steps)) and steps[-1] == 8
 
 
-def _as_layout_1(state_dict: dict) -> dict:
-    """A state dict under fastv2c 0.1.0's key names (one ``features`` Sequential)."""
-    first = {"conv1": 0, "bn1": 1, "conv2": 3, "bn2": 4}
-    out = {}
-    for key, value in state_dict.items():
-        part, rest = key.split(".", 1)
-        if part == "stem":
-            name, tail = rest.split(".", 1)
-            key = f"features.{first[name]}.{tail}"
-        elif part == "trunk":
-            i, tail = rest.split(".", 1)
-            key = f"features.{int(i) + 7}.{tail}"
-        out[key] = value
-    return out
-
-
 def test_resume_of_a_0_1_0_checkpoint_continues_exactly(tmp_path, hands):
     """A checkpoint written before the network's parts had names (layout 1, no "layout" in its config)
     resumes through the key map to the same weights as an uninterrupted run."""
@@ -116,7 +101,7 @@ def test_resume_of_a_0_1_0_checkpoint_continues_exactly(tmp_path, hands):
     make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=4)).run()
     path = tmp_path / "b" / "checkpoint.pt"
     state = load_checkpoint(path)
-    state["model"] = _as_layout_1(state["model"])
+    state["model"] = as_layout_1(state["model"])
     del state["config"]["layout"]
     torch.save(state, path)
     assert any(k.startswith("features.26.") for k in load_checkpoint(path)["model"])

@@ -110,11 +110,7 @@ def localization_crops(depth, boxes, offsets, centres, *, size: int = CROP_SIZE,
         centres: ``(N, 3)`` mm, the centre of each cube (normally the centre of mass); z > 0.
         size: output side in pixels.
     """
-    depth = check.check_depth("depth", depth)
-    if depth.ndim != 1:
-        raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}")
-    boxes = check.check_boxes(boxes, None, intrinsics)
-    offsets = check.check_offsets(offsets, boxes, depth.size)
+    depth, boxes, offsets = check.check_crops(depth, boxes, offsets, intrinsics)
     n = boxes.shape[0]
     centres = check_centres(centres, n)
     check.check_depth_values("depth", depth, offsets)

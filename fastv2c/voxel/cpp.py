@@ -76,11 +76,7 @@ def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid =
 def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
                      cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None) -> np.ndarray:
     """Centre-of-mass reference point of every crop (NOTES §3), ``(N, 3)`` float64 mm."""
-    depth = check.check_depth("depth", depth)
-    if depth.ndim != 1:
-        raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}")
-    boxes = check.check_boxes(boxes, None, intrinsics)
-    offsets = check.check_offsets(offsets, boxes, depth.size)
+    depth, boxes, offsets = check.check_crops(depth, boxes, offsets, intrinsics)
     cube_mm = check.check_cube(cube_mm)
     threads = check.check_threads(threads)
     refs, bad, empty = _core.reference_points(depth, boxes, offsets, _camera(intrinsics), cube_mm, threads)

@@ -83,11 +83,7 @@ def reference_points(depth, boxes, offsets, intrinsics: Intrinsics = MSRA_INTRIN
 
     Raises ValueError for a bad argument or depth value, and naming the frame that has no valid pixel.
     """
-    depth = check.check_depth("depth", depth)
-    if depth.ndim != 1:
-        raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}")
-    boxes = check.check_boxes(boxes, None, intrinsics)
-    offsets = check.check_offsets(offsets, boxes, depth.size)
+    depth, boxes, offsets = check.check_crops(depth, boxes, offsets, intrinsics)
     cube_mm = check.check_cube(cube_mm)
     check.check_depth_values("depth", depth, offsets)
     out = np.empty((boxes.shape[0], 3), dtype=np.float64)
