@@ -97,29 +97,6 @@ def evaluate_full_size(checkpoint: Path, store_dir: Path, test_subject: int, out
     return res, f"refs {res['ref_source']!r}" + (f" (no {weights.name}: larger errors)" if refs else "")
 
 
-def plot_success_comparison(curves: list, path: Path, title: str) -> Path:
-    """Success-frame curves ``(label, thresholds_mm, fraction)`` of several networks in one PNG."""
-    import matplotlib
-    matplotlib.use("Agg", force=True)  # headless, as fastv2c.eval.plots
-    import matplotlib.pyplot as plt
-
-    from fastv2c.files import atomic_write
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    for label, d, f in curves:
-        ax.plot(np.asarray(d), 100.0 * np.asarray(f), lw=2, label=label)
-    ax.set_xlabel("maximum allowed distance to ground truth D (mm)")
-    ax.set_ylabel("fraction of frames with all joints within D (%)")
-    ax.set_xlim(0, max(float(np.max(d)) for _, d, _ in curves))
-    ax.set_ylim(0, 100)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(title, fontsize=10)
-    try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight"))
-    finally:
-        plt.close(fig)
-
-
 def compare_full_size(checkpoint: Path, store_dir: Path, small: dict, args, eval_dir: Path) -> dict | None:
     """Step 5, second half: the full-size checkpoint on the small run's frames, both curves in one figure.
 
@@ -131,7 +108,8 @@ def compare_full_size(checkpoint: Path, store_dir: Path, small: dict, args, eval
         return None
     same = full["frames_evaluated"] == small["frames_evaluated"] and not (
         full["frames_invalid_refs"] or small["frames_invalid_refs"])
-    figure = plot_success_comparison(
+    from fastv2c.eval.plots import plot_success_curves
+    figure = plot_success_curves(
         [_curve(f"small grid {args.grid}^3, trained here", small),
          _curve(f"full size {full['grid']}^3, {checkpoint.name} ({note})", full)],
         eval_dir / "success_compare.png",

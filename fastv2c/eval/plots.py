@@ -1,7 +1,7 @@
 """Figures of the evaluation (matplotlib, Agg back end, written straight to PNG files).
 
 * :func:`plot_per_joint_error`: mean error per joint, a bar chart (the paper's Fig. 4);
-* :func:`plot_success_curve`: fraction of frames with max joint error below D (Fig. 5);
+* :func:`plot_success_curve` / :func:`plot_success_curves`: fraction of frames with max joint error below D (Fig. 5);
 * :func:`plot_skeleton`: the 21-joint skeleton projected over the depth image.
 """
 
@@ -60,22 +60,34 @@ def plot_per_joint_error(per_joint_mm, path, names=None, title: str = "Mean erro
 
 def plot_success_curve(thresholds_mm, fraction, path, title: str = "Success frames", label: str | None = None) -> Path:
     """Fraction of frames (0..1) whose maximum joint error is below D, against D in mm, to PNG."""
-    d = check.as_array("thresholds_mm", thresholds_mm, dtype=np.float64, ndim=1)
-    f = check.as_array("fraction", fraction, dtype=np.float64, ndim=1)
-    if d.shape != f.shape:
-        raise ValueError(f"thresholds_mm and fraction must have the same shape, got {d.shape} and {f.shape}")
-    check.check_finite("thresholds_mm", d)
-    check.check_finite("fraction", f)
+    return plot_success_curves([(label, thresholds_mm, fraction)], path, title, figsize=(5, 4))
+
+
+def plot_success_curves(curves, path, title: str = "Success frames", figsize=(6, 4.5)) -> Path:
+    """Success-frame curves ``(label, thresholds_mm, fraction)`` of one or more networks in one PNG
+    (a legend when any curve has a label); ``fraction`` in 0..1 per threshold."""
+    checked = []
+    for label, thresholds_mm, fraction in curves:
+        d = check.as_array("thresholds_mm", thresholds_mm, dtype=np.float64, ndim=1)
+        f = check.as_array("fraction", fraction, dtype=np.float64, ndim=1)
+        if d.shape != f.shape:
+            raise ValueError(f"thresholds_mm and fraction must have the same shape, got {d.shape} and {f.shape}")
+        check.check_finite("thresholds_mm", d)
+        check.check_finite("fraction", f)
+        checked.append((label, d, f))
+    if not checked:
+        raise ValueError("plot_success_curves needs at least one curve")
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4))
-    ax.plot(d, f * 100.0, color="tab:blue", lw=2, label=label)
+    fig, ax = plt.subplots(figsize=figsize)
+    for label, d, f in checked:
+        ax.plot(d, f * 100.0, lw=2, label=label)
     ax.set_xlabel("maximum allowed distance to ground truth D (mm)")
     ax.set_ylabel("fraction of frames with all joints within D (%)")
-    ax.set_xlim(float(d.min()), float(d.max()))
+    ax.set_xlim(min(float(d.min()) for _, d, _ in checked), max(float(d.max()) for _, d, _ in checked))
     ax.set_ylim(0, 100)
     ax.grid(True, alpha=0.3)
-    if label:
-        ax.legend(loc="lower right")
+    if any(label for label, _, _ in checked):
+        ax.legend(loc="lower right", fontsize=8)
     ax.set_title(title)
     try:
         return _save(fig, path)
