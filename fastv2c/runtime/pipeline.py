@@ -30,21 +30,16 @@ def intrinsics_from_config(config: dict) -> Intrinsics:
     return Intrinsics(**cam) if isinstance(cam, dict) else Intrinsics()
 
 
-def cpu_backend() -> str:
-    """The host back end of segmentation and centre of mass: the C++ core when built, else NumPy."""
-    return default_backend()
-
-
 def segment(images: np.ndarray, cube_mm: float, *, threads: int | None = None):
     """Full ``(N, H, W)`` depth images -> the segmented hands as a ragged batch ``(depth, boxes, offsets)``
-    (NOTES §3; :func:`fastv2c.voxel.segment_hands`)."""
-    return segment_hands(images, cube_mm=cube_mm, backend=cpu_backend(), threads=threads)
+    (NOTES §3; :func:`fastv2c.voxel.segment_hands` on the host back end, even when Warp voxelizes)."""
+    return segment_hands(images, cube_mm=cube_mm, backend=default_backend(), threads=threads)
 
 
 def centre_of_mass(depth, boxes, offsets, intrinsics: Intrinsics, cube_mm: float, *,
                    threads: int | None = None) -> np.ndarray:
     """``(N, 3)`` float64 mm: each crop's centre of mass refined in the cube (NOTES §3)."""
-    return reference_points(depth, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=cpu_backend(),
+    return reference_points(depth, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=default_backend(),
                             threads=threads)
 
 
