@@ -8,6 +8,8 @@
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
+#   bash bench/gpu_suite.sh realism-integral  # (with the stash call) issue 15: new set, old shipped pair on it, new
+#                                           # LocalizationNet, integral head; then realism-dense (the finish call)
 #   MACHINE=h100 bash bench/gpu_suite.sh all  # a GPU box without the device tool's 10-minute limit (warp installed):
 #                                           # torch, train-e2e, more, cpu in turn, then bench/collect.py into
 #                                           # docs/results/$MACHINE and bench/report.py (the one command)
@@ -19,7 +21,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|train-integral) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
+case "$phase" in torch|train-integral|realism-integral) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -85,6 +87,36 @@ case "$phase" in
     step prepare 200 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
     step train_integral "$(left 5)" bash bench/gpu_train.sh "$res" 3 integral integral
+    ;;
+  realism-integral)
+    # Issue 15 on a fresh machine with the stash call (no Warp; C++ voxels in the loader): the new
+    # synthetic set and its realism figures; the old shipped pair (model + its LocalizationNet)
+    # scored on it; a LocalizationNet trained on it (its refs replace the old ones); the integral head.
+    export FASTV2C_VOXELIZE=loader
+    step prepare 250 bash bench/gpu_prepare.sh
+    cp /tmp/fastv2c-data/prepare.json /tmp/fastv2c-data/msra/synth.json "$res/" 2>/dev/null
+    st=/tmp/fastv2c-data/store
+    step realism 90 python3 bench/bench_realism.py /tmp/fastv2c-data/msra --out "$res" --label "v2 full set" --max-frames 6000
+    step old_loc 90 python3 -m fastv2c localize "$st" --test-subject 3 --weights fastv2c/weights/loc-fold3.safetensors --no-progress
+    step eval_old_shipped 120 python3 -m fastv2c evaluate fastv2c/weights/model.safetensors "$st" --test-subject 3 \
+      --out "$res/eval-old-shipped" --backend cpp --no-progress
+    step localize 200 python3 -m fastv2c localize "$st" --test-subject 3 --no-progress
+    cp "$st/loc-fold3.safetensors" "$res/" 2>/dev/null
+    step train_integral "$(left 5)" bash bench/gpu_train.sh "$res" 3 integral integral
+    ;;
+  realism-dense)
+    # The finish call (Warp): the Warp/CUDA tests, then the dense head (dropout 0) with Warp in the
+    # step on the new set, refs from the LocalizationNet the integral call trained; then the old
+    # shipped model with those refs.
+    step tests_gpu 170 python3 -m pytest -q -rs -p no:cacheprovider tests/test_warp.py tests/test_torch_ops.py \
+      tests/test_compact.py tests/test_estimator.py tests/test_realtime.py tests/test_train.py \
+      -k "(cuda or gpu or warp or compact or torch_ops) and not autotune"
+    grep -q "passed" "$res/tests_gpu.log" && ! grep -q "failed\|error" "$res/tests_gpu.log" || export FASTV2C_VOXELIZE=loader
+    echo "voxelize: ${FASTV2C_VOXELIZE:-step}" | tee "$res/voxelize_mode.txt"
+    step prepare 250 bash bench/gpu_prepare.sh
+    step eval_old_newrefs 90 python3 -m fastv2c evaluate fastv2c/weights/model.safetensors /tmp/fastv2c-data/store \
+      --test-subject 3 --out "$res/eval-old-newrefs" --no-progress
+    step train_dense_d0 "$(left 5)" bash bench/gpu_train.sh "$res" 3 dense dense-d0 --dropout 0
     ;;
   train-dense)
     # The paper's head layers with dropout 0 (dropout 0.5 gave 20.7 mm in session 1); Warp in the

@@ -99,19 +99,80 @@ def test_capsule_hit_lies_on_the_hull_and_is_the_first_hit(ra, rb):
         assert _hull_distance(dirs[k][None] * ts[:, None], cap).min() > -0.03
 
 
-def test_cut_capsule_keeps_the_uncut_surface_up_to_the_cut():
-    a, b = np.array([0.0, -20.0, 300.0]), np.array([0.0, -120.0, 380.0])
-    whole, cut = hm.Capsule(a, b, 27.0, 33.0), hm.Capsule(a, b, 27.0, 33.0, cut=40.0)
-    box = render.project_boxes(*render.primitive_bounds(hm.HandGeometry(np.zeros((21, 3)), [whole], [])))[0]
-    rays = render.RayGrid.for_box(box)
-    tw = render.capsule_hit(rays.X, rays.Y, rays.DD, whole)
-    tc = render.capsule_hit(rays.X, rays.Y, rays.DD, cut)
-    e = (b - a) / np.linalg.norm(b - a)
-    t0 = np.where(np.isfinite(tw), tw, 0.0)
-    h = ((np.stack([rays.X, rays.Y, np.ones_like(rays.X)], axis=-1) * t0[..., None]) - a) @ e
-    keep = np.isfinite(tw) & (h <= 40.0)
-    np.testing.assert_array_equal(tc[keep], tw[keep])
-    assert np.all(np.isinf(tc[~keep])) and keep.sum() > 200 and (~keep & np.isfinite(tw)).sum() > 200
+def _plane_scene(depth_left: float, depth_right: float, size=(120, 160)) -> np.ndarray:
+    """A frontal step: the left half at ``depth_left`` mm, the right half at ``depth_right``."""
+    d = np.full(size, float(depth_left))
+    d[:, size[1] // 2:] = depth_right
+    return d
+
+
+def test_sensor_noise_grows_with_depth_squared():
+    rng = np.random.default_rng(0)
+    sds = {}
+    for z in (250.0, 450.0):
+        exact = np.full((200, 200), z + 0.5)  # half-way between whole mm: rounding alone adds no bias
+        img = render.sensor_effects(exact, rng, holes_per_kpixel=0.0)
+        seen = img[img > 0]
+        np.testing.assert_array_equal(seen, np.round(seen))
+        sds[z] = float(np.std(seen - exact[0, 0]))
+    # Rounding adds a uniform error of sd 0.29 mm; the rest grows as depth squared.
+    ratio = np.sqrt(max(sds[450.0] ** 2 - 1 / 12, 0)) / np.sqrt(max(sds[250.0] ** 2 - 1 / 12, 0))
+    assert abs(ratio - (450 / 250) ** 2) < 0.5, sds
+    assert abs(np.sqrt(sds[450.0] ** 2 - 1 / 12) - render.NOISE_MM * (450 / 320) ** 2) < 0.2
+
+
+def test_flying_pixels_lie_between_the_surfaces_of_a_depth_jump():
+    rng = np.random.default_rng(1)
+    img = render.sensor_effects(_plane_scene(300.0, 420.0), rng, noise_mm=0.0, holes_per_kpixel=0.0)
+    between = (img > 305) & (img < 415)
+    cols = np.flatnonzero(between.any(axis=0))
+    assert set(cols) <= {79, 80}, cols  # only at the jump, on both sides of it
+    frac = between[:, 79:81].mean()
+    assert 0.05 < frac < 0.3, frac  # flying (0.3) x kept after the grazing-angle drop
+    # A mix takes at most half of the other side's depth.
+    assert img[:, 79][between[:, 79]].max() <= 360 and img[:, 80][between[:, 80]].min() >= 360
+    none = render.sensor_effects(_plane_scene(300.0, 420.0), np.random.default_rng(1), noise_mm=0.0,
+                                 holes_per_kpixel=0.0, flying=0.0)
+    assert not ((none > 305) & (none < 415)).any()
+
+
+def _component_sizes(mask: np.ndarray) -> list[int]:
+    """Sizes of the 4-connected components of ``mask`` (a small flood fill)."""
+    seen = np.zeros_like(mask)
+    sizes = []
+    for start in zip(*np.nonzero(mask)):
+        if seen[start]:
+            continue
+        stack, n = [start], 0
+        seen[start] = True
+        while stack:
+            y, x = stack.pop()
+            n += 1
+            for q in ((y - 1, x), (y + 1, x), (y, x - 1), (y, x + 1)):
+                if 0 <= q[0] < mask.shape[0] and 0 <= q[1] < mask.shape[1] and mask[q] and not seen[q]:
+                    seen[q] = True
+                    stack.append(q)
+        sizes.append(n)
+    return sizes
+
+
+def test_small_holes_are_small_and_about_as_many_as_asked():
+    rng = np.random.default_rng(2)
+    img = render.sensor_effects(np.full((200, 200), 320.0), rng, holes_per_kpixel=0.5)
+    sizes = _component_sizes(img[2:-2, 2:-2] == 0)
+    assert 8 <= len(sizes) <= 35, sizes  # 0.5 per 1,000 of 40,000 pixels: about 20
+    assert max(sizes) <= 25  # discs of radius <= 2.5 pixels (two may touch)
+    assert not (render.sensor_effects(np.full((50, 50), 320.0), rng, holes_per_kpixel=0.0) == 0).any()
+
+
+def test_silhouettes_against_nothing_lose_some_pixels():
+    exact = np.full((100, 100), np.inf)
+    exact[20:80, 20:80] = 320.0
+    img = render.sensor_effects(exact, np.random.default_rng(3), holes_per_kpixel=0.0)
+    assert not img[:20].any() and not img[80:].any()
+    rim = np.concatenate([img[20, 21:79], img[79, 21:79], img[21:79, 20], img[21:79, 79]])
+    assert 0.15 < np.mean(rim == 0) < 0.45  # drop_edge 0.3
+    assert (img[22:78, 22:78] > 0).all()
 
 
 def test_ellipsoid_hit_is_on_the_surface():
@@ -131,7 +192,7 @@ def test_ellipsoid_hit_is_on_the_surface():
 
 def test_strided_preview_samples_the_full_render():
     plan = synth.plan_sequence(0, 0, 4, 6)
-    geom = synth._crop_geometry(plan, 0).transformed(synth._frame_rotation(plan, 0), np.array([0.0, 0.0, 320.0]))
+    geom = synth._hand_geometry(plan, 0).transformed(synth._frame_rotation(plan, 0), np.array([0.0, 0.0, 320.0]))
     box = render.union_box([b for _, _, b in render.primitive_boxes(geom)])
     full, _ = render.render_depth(geom, box)
     coarse, _ = render.render_depth(geom, box, stride=4)
@@ -167,14 +228,17 @@ def test_depth_statistics_match_msra(sample_frames):
     pixels = np.array([s["pixels"] for s in stats])
     steps = np.concatenate([s["steps"] for s in stats])
     centres = np.array([reference_point(depth_to_points(f.crop, f.box))[2] for f in sample_frames])
-    # NOTES §4: ~5,000-12,000 hand pixels; steps median 1 mm, p90 4 mm; centre median ~320 (5-95%: 236-426).
-    # The NOTES §6 hand at NOTES §4 depths gives a median near 4,600: the low end of the real range.
-    assert 4000 <= np.median(pixels) <= 12000, np.percentile(pixels, [5, 50, 95])
-    assert np.percentile(pixels, 5) >= 2000
+    rows = np.array([points_to_pixels(reference_point(depth_to_points(f.crop, f.box))[None])[0, 1]
+                     for f in sample_frames])
+    # NOTES §4: 5,000-12,000 hand pixels; steps median 1 mm, p90 4 mm; centre median ~320 (5-95%: 236-426).
+    inside = np.mean((pixels >= 5000) & (pixels <= 12000))
+    assert inside >= 0.8, (inside, np.percentile(pixels, [5, 10, 50, 90, 95]))
     assert np.median(steps) == 1.0
-    assert 3.0 <= np.percentile(steps, 90) <= 5.0
-    assert 290 <= np.median(centres) <= 350
+    assert np.percentile(steps, 90) == 4.0
+    assert 300 <= np.median(centres) <= 340
     assert np.mean((centres >= 220) & (centres <= 440)) >= 0.95
+    # The hand centre's image row: about 135 (5-95%: 106-168) in the real set's centre files.
+    assert 128 <= np.median(rows) <= 142 and np.percentile(rows, 5) >= 85 and np.percentile(rows, 95) <= 180
 
 
 def test_viewpoint_distributions_follow_msra():
@@ -184,7 +248,8 @@ def test_viewpoint_distributions_follow_msra():
     depth = np.concatenate([p.depth for p in plans])
     assert abs(yaw.mean() - (-9)) < 8 and 22 < yaw.std() < 40
     assert abs(pitch.mean() - 36) < 7 and 15 < pitch.std() < 29
-    assert depth.min() >= 230 and depth.max() <= 430 and 300 <= np.median(depth) <= 340
+    lo, hi = synth.DEPTH_MM[2:]
+    assert depth.min() >= lo and depth.max() <= hi and 300 <= np.median(depth) <= 345
     # Smooth sweep: consecutive frames differ by a fraction of a degree.
     assert max(np.abs(np.diff(p.yaw)).max() for p in plans) < 3.0
 

@@ -116,7 +116,6 @@ class Capsule:
     b: np.ndarray
     ra: float
     rb: float
-    cut: float | None = None  # keep only surface hits within ``cut`` mm of ``a`` along the axis (a cut forearm)
 
 
 @dataclass
@@ -138,7 +137,7 @@ class HandGeometry:
 
     def transformed(self, R: np.ndarray, t: np.ndarray) -> "HandGeometry":
         """The geometry moved by ``p -> R p + t`` (hand frame -> camera frame)."""
-        caps = [Capsule(R @ c.a + t, R @ c.b + t, c.ra, c.rb, c.cut) for c in self.capsules]
+        caps = [Capsule(R @ c.a + t, R @ c.b + t, c.ra, c.rb) for c in self.capsules]
         ells = [Ellipsoid(R @ e.c + t, R @ e.R, e.s) for e in self.ellipsoids]
         return HandGeometry(self.joints @ R.T + t, caps, ells)
 
@@ -198,11 +197,10 @@ def finger_joints(shape: HandShape, finger: int, angles) -> np.ndarray:
     return np.array(_chain(mcp, forward, _PALMAR, lengths, [flex, pip, dip]))
 
 
-def pose_hand(shape: HandShape, pose: Pose, forearm: bool = False, forearm_cut: float | None = None) -> HandGeometry:
+def pose_hand(shape: HandShape, pose: Pose) -> HandGeometry:
     """Forward kinematics: the joints ``(21, 3)`` and primitives of ``shape`` in ``pose`` (hand frame, mm).
 
-    ``forearm`` adds a forearm capsule from the wrist; ``forearm_cut`` keeps only its first
-    ``forearm_cut`` mm (the wrist stub a segmented crop shows).
+    The hand ends at the wrist; :func:`forearm` adds the arm in camera coordinates.
     """
     s = shape.scale
     joints = [np.zeros(3)]
@@ -224,13 +222,16 @@ def pose_hand(shape: HandShape, pose: Pose, forearm: bool = False, forearm_cut: 
         capsules.append(Capsule(tpts[k], tpts[k + 1], tradii[k], tradii[k + 1]))
     # Thenar eminence: the thumb's fleshy base over the palm.
     capsules.append(Capsule(np.array([6.0, 12.0, -2.0]) * s, 0.5 * (tpts[0] + tpts[1]), 14.0 * s * th, 11.5 * s * th))
-    if forearm:
-        elbow = np.array([0.0, -FOREARM_LENGTH, 0.0]) * s
-        capsules.append(Capsule(np.array([0.0, 4.0, 0.0]) * s, elbow, FOREARM_RADII[0] * s * th,
-                                FOREARM_RADII[1] * s * th, cut=None if forearm_cut is None else forearm_cut * s))
     semi = np.array(PALM_SEMI_AXES) * np.array([shape.palm_width, 1.0, th]) * s
     palm = Ellipsoid(np.array(PALM_CENTRE) * s, np.eye(3), semi)
     return HandGeometry(np.array(joints), capsules, [palm])
+
+
+def forearm(shape: HandShape, wrist: np.ndarray, axis: np.ndarray) -> Capsule:
+    """The forearm: a tapered capsule from ``wrist`` along the unit ``axis`` toward the elbow."""
+    s, th = shape.scale, shape.thickness
+    return Capsule(wrist, wrist + np.asarray(axis) * FOREARM_LENGTH * s, FOREARM_RADII[0] * s * th,
+                   FOREARM_RADII[1] * s * th)
 
 
 # --- gestures -------------------------------------------------------------------------------

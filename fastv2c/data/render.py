@@ -4,7 +4,7 @@ Camera rays pass through pixel centres: ``d = ((u - cx) / fx, (cy - v) / fy, 1)`
 parameter ``t`` of a hit IS its depth z (mm). Each primitive (tapered capsule = convex hull
 of two spheres; ellipsoid; background plane) is intersected only over the pixels of its own
 projected bounding box and the depth image keeps the nearest hit. Sensor effects (noise,
-whole millimetres, dropped pixels on steep silhouettes) are applied by :func:`sensor_effects`.
+whole millimetres, lost and mixed pixels at edges, holes) are applied by :func:`sensor_effects`.
 """
 
 from __future__ import annotations
@@ -65,9 +65,6 @@ def primitive_bounds(geom: HandGeometry) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = [], []
     for c in geom.capsules:
         a, b = c.a, c.b
-        if c.cut is not None:  # only the first ``cut`` mm along the axis can be hit
-            L = np.linalg.norm(b - a)
-            b = a + min(1.0, (c.cut + c.ra) / max(L, 1e-9)) * (b - a)
         r = max(c.ra, c.rb)
         lo.append(np.minimum(a, b) - r)
         hi.append(np.maximum(a, b) + r)
@@ -122,10 +119,6 @@ def capsule_hit(X, Y, DD, c: Capsule) -> np.ndarray:
             best[ok] = t[ok]
     best = np.minimum(best, _sphere_hit(X, Y, DD, c.a, c.ra))
     best = np.minimum(best, _sphere_hit(X, Y, DD, c.b, c.rb))
-    if c.cut is not None:
-        # A segmented crop keeps the visible surface up to the cut and nothing behind it.
-        with np.errstate(invalid="ignore"):
-            best[we + best * de > c.cut] = np.inf
     return best
 
 
@@ -184,6 +177,8 @@ def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSI
 
 #: Farthest depth the sensor reports (mm); beyond it a pixel has no data.
 MAX_RANGE_MM = 1500.0
+#: Depth noise (sd, mm) at 320 mm: with it the neighbour-pixel depth steps match NOTES §4 (median 1, p90 4 mm).
+NOISE_MM = 0.8
 
 
 def plane_depth(box, normal, offset: float, intrinsics: Intrinsics = MSRA_INTRINSICS,
@@ -197,39 +192,77 @@ def plane_depth(box, normal, offset: float, intrinsics: Intrinsics = MSRA_INTRIN
     return np.where(np.isfinite(t) & (t > 0) & (t <= max_range), t, np.inf)
 
 
-def sensor_effects(depth: np.ndarray, rng: np.random.Generator, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                   noise_mm: float = 0.7, noise_ref_mm: float = 320.0, steep_start_deg: float = 75.0, steep_full_deg: float = 88.0,
-                   drop_steep: float = 0.7, drop_edge: float = 0.3, slope_noise: float = 0.5) -> np.ndarray:
-    """Exact depth (inf = nothing) -> what a depth sensor reports: float32 whole mm, 0 = no data.
+def _neighbour_steps(d: np.ndarray, valid: np.ndarray):
+    """Per pixel: the largest depth step to a valid 4-neighbour, that neighbour's depth, and
+    whether any 4-neighbour has no return (the pixel lies on a silhouette against nothing)."""
+    h, w = d.shape
+    step = np.zeros_like(d)
+    other = d.copy()
+    edge = np.zeros(d.shape, dtype=bool)
+    # Beyond the image border is not "nothing": pad with the border pixels themselves.
+    pd = np.pad(d, 1, mode="edge")
+    pv = np.pad(valid, 1, mode="edge")
+    for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nd = pd[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        nv = pv[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        mag = np.where(nv & valid, np.abs(nd - d), 0.0)
+        larger = mag > step
+        step = np.where(larger, mag, step)
+        other = np.where(larger, nd, other)
+        edge |= valid & ~nv
+    return step, other, edge
 
-    Adds Gaussian noise (``noise_mm`` at ``noise_ref_mm``, growing with depth squared as a
-    structured-light sensor's does, and by ``slope_noise`` per unit of surface slope), rounds to whole millimetres and drops pixels where the
-    surface turns away from the camera (slope angle from ``steep_start_deg`` up to
-    ``steep_full_deg``, with up to ``drop_steep`` probability) and, with ``drop_edge``
-    probability, pixels on the silhouette.
+
+def _small_holes(valid: np.ndarray, rng: np.random.Generator, per_kpixel: float) -> np.ndarray:
+    """Mask of small discs (radius 1-2.5 pixels), about ``per_kpixel`` per 1,000 valid pixels,
+    centred on valid pixels."""
+    h, w = valid.shape
+    holes = np.zeros(valid.shape, dtype=bool)
+    ys, xs = np.nonzero(valid)
+    n = min(int(rng.poisson(per_kpixel * ys.size / 1000.0)), ys.size)
+    for k in (rng.choice(ys.size, size=n, replace=False) if n else ()):
+        r = rng.uniform(1.0, 2.5)
+        ri = int(np.ceil(r))
+        t, b, l, rr = max(ys[k] - ri, 0), min(ys[k] + ri + 1, h), max(xs[k] - ri, 0), min(xs[k] + ri + 1, w)
+        yy, xx = np.ogrid[t:b, l:rr]
+        holes[t:b, l:rr] |= (yy - ys[k]) ** 2 + (xx - xs[k]) ** 2 <= r * r
+    return holes
+
+
+def sensor_effects(depth: np.ndarray, rng: np.random.Generator, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                   noise_mm: float = NOISE_MM, noise_ref_mm: float = 320.0, slope_noise: float = 0.5,
+                   steep_start_deg: float = 75.0, steep_full_deg: float = 88.0, drop_steep: float = 0.7,
+                   drop_edge: float = 0.3, jump_mm: float = 10.0, flying: float = 0.3,
+                   holes_per_kpixel: float = 0.2) -> np.ndarray:
+    """Exact depth (inf = nothing) -> what a time-of-flight sensor such as MSRA's reports:
+    float32 whole millimetres, 0 = no data. Each effect and why:
+
+    - Noise: Gaussian, ``noise_mm`` at ``noise_ref_mm``, growing with depth squared (the returned
+      light falls as 1/d^2 and the phase noise as 1/signal) and by ``slope_noise`` per unit of
+      surface slope (a tilted surface returns less light).
+    - Grazing angles: pixels whose surface turns away from the camera (slope angle from
+      ``steep_start_deg`` to ``steep_full_deg``) are lost with up to ``drop_steep`` probability
+      (too little light comes back).
+    - Silhouettes against nothing: a pixel next to one with no return is lost with ``drop_edge``
+      probability (its footprint is partly empty and the sensor's confidence test rejects it).
+    - Flying pixels: at a depth jump of more than ``jump_mm`` (an occluding edge: finger over
+      palm, hand over background) a pixel's footprint sees both surfaces and, with ``flying``
+      probability, reports a depth between them: a mix with up to half of the far side's.
+    - Small holes: about ``holes_per_kpixel`` discs of 1-2.5 pixels per 1,000 with no data (dark or
+      specular spots that return too little light).
+    - Whole millimetres, as the data set stores them.
     """
     valid = np.isfinite(depth)
     d = np.where(valid, depth, 0.0)
-    # Largest depth step to a valid 4-neighbour, per mm of pixel footprint, gives the slope.
-    step = np.zeros_like(d)
-    edge = np.zeros(d.shape, dtype=bool)
-    for axis in (0, 1):
-        diff = np.diff(d, axis=axis)
-        both = np.logical_and(np.delete(valid, -1, axis=axis), np.delete(valid, 0, axis=axis))
-        one = np.logical_xor(np.delete(valid, -1, axis=axis), np.delete(valid, 0, axis=axis))
-        mag = np.where(both, np.abs(diff), 0.0)
-        pad_lo = [(0, 0), (0, 0)]
-        pad_hi = [(0, 0), (0, 0)]
-        pad_lo[axis] = (1, 0)
-        pad_hi[axis] = (0, 1)
-        step = np.maximum(step, np.maximum(np.pad(mag, pad_lo), np.pad(mag, pad_hi)))
-        edge |= np.pad(one, pad_lo) | np.pad(one, pad_hi)
+    step, other, edge = _neighbour_steps(d, valid)
     footprint = np.maximum(d, 1.0) / intrinsics.fx
     angle = np.degrees(np.arctan(step / footprint))
     p_drop = drop_steep * np.clip((angle - steep_start_deg) / (steep_full_deg - steep_start_deg), 0.0, 1.0)
     p_drop = np.maximum(p_drop, np.where(edge, drop_edge, 0.0))
     keep = valid & (rng.random(d.shape) >= p_drop)
-    # Noise grows with depth squared (structured light) and on surfaces seen at a grazing angle.
+    mixed = keep & (step > jump_mm) & (rng.random(d.shape) < flying)
+    d = np.where(mixed, d + rng.uniform(0.0, 0.5, d.shape) * (other - d), d)
+    keep &= ~_small_holes(keep, rng, holes_per_kpixel)
     slope = np.minimum(step / footprint, 4.0)
     sigma = noise_mm * np.square(d / noise_ref_mm) * (1.0 + slope_noise * slope)
     noisy = np.round(d + sigma * rng.standard_normal(d.shape))

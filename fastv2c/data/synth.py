@@ -28,18 +28,27 @@ from fastv2c.data import render
 FULL_SUBJECT_FRAMES = (8499, 8499, 8406, 8498, 8500, 8497, 8498, 8499, 8496)
 DEFAULT_FRAMES_PER_SEQUENCE = 20
 MANIFEST = "synth.json"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 YAW_DEG = (-9.0, 31.0)
 PITCH_DEG = (36.0, 22.0)
 ROLL_DEG = (0.0, 15.0)
-DEPTH_MM = (320.0, 58.0, 230.0, 430.0)  # mean, sd, low, high of the hand centre depth
+DEPTH_MM = (326.0, 58.0, 230.0, 440.0)  # mean, sd, low, high of the visible hand surface depth
 #: A sequence sweeps through one more control point every FRAMES_PER_SWEEP frames; the eased
 #: path between points has a smaller spread than the points, so they are drawn wider.
 FRAMES_PER_SWEEP = 120
 CONTROL_WIDEN = 1.25
 KEYFRAME_STEP = 8
-FOREARM_STUB_MM = 40.0  # how much wrist a pre-segmented crop keeps
+#: Where the joints' centroid projects: u ~ N(160, 30), v ~ N(CENTRE_V_MM...) pixels; with the
+#: forearm below the hand the measured hand centre lands at v about 135, as in the real set.
+CENTRE_U = (160.0, 30.0, 70.0, 250.0)
+CENTRE_V = (96.0, 17.0, 40.0, 170.0)
+#: A segmented crop keeps what lies within this many mm in depth of the hand's centre (the
+#: 200 mm cube the pipeline crops): the forearm down to there, and mixed pixels at its edges.
+SEGMENT_HALF_DEPTH_MM = 100.0
+#: The forearm recedes from the camera at least this steeply (tan of its angle to the image
+#: plane), as an arm holding a hand out toward a sensor does.
+FOREARM_RECEDE = 0.45
 
 
 @dataclass(frozen=True)
@@ -49,7 +58,7 @@ class SynthOptions:
     seed: int = 0
     frames_per_sequence: int | None = DEFAULT_FRAMES_PER_SEQUENCE  # None: the real set's sizes
     full_frame: bool = False
-    noise_mm: float = 0.7
+    noise_mm: float = render.NOISE_MM
 
     def sequence_lengths(self) -> np.ndarray:
         """``(9, 17)`` frames per (subject, gesture)."""
@@ -131,8 +140,8 @@ def plan_sequence(seed: int, subject: int, gesture: int, n: int) -> SequencePlan
     roll = _smooth_path(rng, n, *ROLL_DEG)
     mean, sd, lo, hi = DEPTH_MM
     depth = _smooth_path(rng, n, mean, sd, lo + 2.0, hi - 2.0)
-    cu = _smooth_path(rng, n, 160.0, 30.0, 70.0, 250.0)
-    cv = _smooth_path(rng, n, 120.0, 20.0, 60.0, 180.0)
+    cu = _smooth_path(rng, n, *CENTRE_U)
+    cv = _smooth_path(rng, n, *CENTRE_V)
     return SequencePlan(
         shape=shape, target=target, yaw=yaw, pitch=pitch, roll=roll, depth=depth,
         centre_uv=np.stack([cu, cv], axis=1),
@@ -152,9 +161,9 @@ def _frame_rotation(plan: SequencePlan, i: int) -> np.ndarray:
     return _rotation(plan.yaw[i], plan.pitch[i], plan.roll[i])
 
 
-def _crop_geometry(plan: SequencePlan, i: int) -> hm.HandGeometry:
-    """Frame ``i``'s hand with the wrist stub a segmented crop keeps (hand frame)."""
-    return hm.pose_hand(plan.shape, frame_pose(plan, i), forearm=True, forearm_cut=FOREARM_STUB_MM)
+def _hand_geometry(plan: SequencePlan, i: int) -> hm.HandGeometry:
+    """Frame ``i``'s hand up to the wrist (hand frame)."""
+    return hm.pose_hand(plan.shape, frame_pose(plan, i))
 
 
 @dataclass
@@ -170,7 +179,7 @@ def _surface_offset(plan: SequencePlan, i: int, intrinsics: Intrinsics) -> float
     """How far (mm) the joints' centroid lies behind the mean visible depth in frame ``i``:
     measured on a coarse preview (every 4th ray), memoised per plan."""
     if i not in plan.offsets:
-        hand = _crop_geometry(plan, i)
+        hand = _hand_geometry(plan, i)
         R = _frame_rotation(plan, i)
         centre = hand.joints.mean(axis=0)
         T = _fit_in_image(hand, R, centre, *plan.centre_uv[i], plan.depth[i] + 30.0, intrinsics)
@@ -204,8 +213,7 @@ def _place(plan: SequencePlan, i: int, hand: hm.HandGeometry, R: np.ndarray, int
 def _fit_in_image(geom, R, centre, u, v, z, intrinsics: Intrinsics, margin: int = 3):
     """Translation putting ``centre`` at depth ``z`` on the ray through ``(u, v)``, moved
     parallel to the image until every primitive's box lies inside it with ``margin`` pixels."""
-    moved = geom.transformed(R, np.zeros(3))
-    lo0, hi0 = render.primitive_bounds(moved)
+    lo0, hi0 = render.primitive_bounds(geom.transformed(R, np.zeros(3)))
     c = R @ centre
     for _ in range(40):
         T = np.array([(u - intrinsics.cx) * z / intrinsics.fx, (intrinsics.cy - v) * z / intrinsics.fy, z]) - c
@@ -229,47 +237,46 @@ def _fit_in_image(geom, R, centre, u, v, z, intrinsics: Intrinsics, margin: int 
 
 
 def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: int, full_frame: bool = False,
-                 noise_mm: float = 0.7, intrinsics: Intrinsics = MSRA_INTRINSICS) -> Frame:
-    """Frame ``i`` of a planned sequence, a pure function of its keys."""
+                 noise_mm: float = render.NOISE_MM, intrinsics: Intrinsics = MSRA_INTRINSICS) -> Frame:
+    """Frame ``i`` of a planned sequence, a pure function of its keys.
+
+    The scene is the hand, its forearm and a wall or table behind; the sensor model sees all of
+    it (so mixed pixels form against the real background). ``full_frame`` returns the whole
+    image; otherwise the crop is segmented as the data set's are: the pixels within
+    SEGMENT_HALF_DEPTH_MM of the hand centre's depth, cut to their bounding box.
+    """
     R = _frame_rotation(plan, i)
-    # Placed as a pre-segmented crop (hand + wrist stub) in both modes, so the depth statistics agree.
-    hand = _crop_geometry(plan, i)
+    hand = _hand_geometry(plan, i)
     T = _place(plan, i, hand, R, intrinsics)
     geom = hand.transformed(R, T)
-    if full_frame:
-        geom.capsules.append(_forearm(plan, geom, R))
+    geom.capsules.append(_forearm(plan, geom, R))
     prims = render.primitive_boxes(geom, intrinsics)
     rng = _rng(seed, subject, gesture, 2, i)
     if full_frame:
         box = (0, 0, intrinsics.width, intrinsics.height)
-        depth, _ = render.render_depth(geom, box, intrinsics, prims)
-        depth = np.minimum(depth, _background(plan, geom, box, intrinsics))
     else:
         box = render.union_box([b for _, _, b in prims], intrinsics)
-        depth, _ = render.render_depth(geom, box, intrinsics, prims)
+    depth, _ = render.render_depth(geom, box, intrinsics, prims)
+    depth = np.minimum(depth, _background(plan, geom, box, intrinsics))
     img = render.sensor_effects(depth, rng, intrinsics, noise_mm=noise_mm)
     if full_frame:
-        crop, out_box = img, np.array(box, dtype=np.int64)
-    else:
-        rows = np.flatnonzero(img.any(axis=1))
-        cols = np.flatnonzero(img.any(axis=0))
-        t, b, l, r = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-        crop = np.ascontiguousarray(img[t:b, l:r])
-        out_box = np.array([box[0] + l, box[1] + t, box[0] + r, box[1] + b], dtype=np.int64)
+        return Frame(crop=img, box=np.array(box, dtype=np.int64), joints=geom.joints.astype(np.float32))
+    centre_z = float(geom.joints[:, 2].mean())
+    img[np.abs(img - centre_z) > SEGMENT_HALF_DEPTH_MM] = 0.0
+    rows = np.flatnonzero(img.any(axis=1))
+    cols = np.flatnonzero(img.any(axis=0))
+    t, b, l, r = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    crop = np.ascontiguousarray(img[t:b, l:r])
+    out_box = np.array([box[0] + l, box[1] + t, box[0] + r, box[1] + b], dtype=np.int64)
     return Frame(crop=crop, box=out_box, joints=geom.joints.astype(np.float32))
 
 
 def _forearm(plan: SequencePlan, geom: hm.HandGeometry, R: np.ndarray) -> hm.Capsule:
     """The forearm from the wrist (camera frame): along the hand's axis but bent at the wrist to
-    recede from the camera, as an arm holding a hand out toward a sensor does, so the hand stays
-    the nearest thing in the image."""
+    recede from the camera (FOREARM_RECEDE), so the hand stays the nearest thing in the image."""
     axis = R @ np.array([0.0, -1.0, 0.0])
-    axis = axis + np.array([0.0, 0.0, max(0.0, 0.6 - axis[2])])  # at least ~30 deg away from the lens
-    axis /= np.linalg.norm(axis)
-    s, th = plan.shape.scale, plan.shape.thickness
-    wrist = geom.joints[0]
-    return hm.Capsule(wrist, wrist + axis * hm.FOREARM_LENGTH * s, hm.FOREARM_RADII[0] * s * th,
-                      hm.FOREARM_RADII[1] * s * th)
+    axis = axis + np.array([0.0, 0.0, max(0.0, FOREARM_RECEDE - axis[2])])
+    return hm.forearm(plan.shape, geom.joints[0], axis / np.linalg.norm(axis))
 
 
 def _background(plan: SequencePlan, geom: hm.HandGeometry, box, intrinsics: Intrinsics) -> np.ndarray:
@@ -287,7 +294,7 @@ def _background(plan: SequencePlan, geom: hm.HandGeometry, box, intrinsics: Intr
 
 
 def render_sequence(seed: int, subject: int, gesture: int, n: int, full_frame: bool = False,
-                    noise_mm: float = 0.7, start: int = 0, stop: int | None = None):
+                    noise_mm: float = render.NOISE_MM, start: int = 0, stop: int | None = None):
     """Yield the frames ``start..stop`` of sequence ``(subject, gesture)`` (indices) of ``n`` frames."""
     plan = plan_sequence(seed, subject, gesture, n)
     for i in range(start, n if stop is None else stop):
