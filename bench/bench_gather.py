@@ -1,7 +1,9 @@
 """The gather stem and the training-mode gather block against the dense first block, side by side.
 
-MSRA-like frames (``fastv2c.testing.msra_like_batch``) voxelized at 88^3 by the C++ core; the
-first block of a paper-initialised FastV2CNet, timed as the median of warm calls:
+Frames voxelized at 88^3 by the C++ core (crops from the synthetic generator, bench/frames.py
+``generator_batch``, 64 distinct, tiled; or with ``--workload blobs`` the MSRA-like blobs of
+``fastv2c.testing.msra_like_batch``, the earlier workload); the first block of a paper-initialised
+FastV2CNet, timed as the median of warm calls:
 
 1. inference (BatchNorm folded): the dense ``stem`` against ``GatherStem`` (tile 2);
 2. training (BatchNorm with batch statistics): forward + backward of the dense ``stem`` against
@@ -9,7 +11,7 @@ first block of a paper-initialised FastV2CNet, timed as the median of warm calls
 
 Both are checked for equal outputs before they are timed. Runs on the CPU (this machine) or a GPU.
 
-    python bench/bench_gather.py [--frames 16] [--device cpu] [--out DIR]
+    python bench/bench_gather.py [--frames 16] [--device cpu] [--workload generator|blobs] [--out DIR]
 """
 
 from __future__ import annotations
@@ -22,11 +24,12 @@ import sys
 import time
 
 import torch
+from frames import add_workload_argument, make_workload, summary_line  # bench/frames.py
 
 from fastv2c.nn.folding import fold_batchnorm
 from fastv2c.nn.gather import GatherStem, gather_first_block
 from fastv2c.nn.model import FastV2CNet
-from fastv2c.testing import msra_like_batch
+from fastv2c.spec import VoxelGrid
 from fastv2c.voxel import reference_points, voxelize_depth
 
 
@@ -51,11 +54,13 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--out", default=None, help="folder for bench_gather.json")
+    add_workload_argument(ap)
     args = ap.parse_args()
     dev = torch.device(args.device)
-    b = msra_like_batch(args.frames, seed=1)
+    b, workload = make_workload(args.workload, args.frames, blob_seed=1)
     refs = reference_points(b.depth, b.boxes, b.offsets)
-    x = torch.from_numpy(voxelize_depth(b.depth, b.boxes, b.offsets, refs, backend="cpp")).float().to(dev)
+    x = torch.from_numpy(voxelize_depth(b.depth, b.boxes, b.offsets, refs, backend="cpp",
+                                      grid=VoxelGrid(grid=args.grid))).float().to(dev)
     torch.manual_seed(0)
     net = FastV2CNet(grid=args.grid, dropout=0.0).to(dev)
     per_frame = {}
@@ -89,6 +94,7 @@ def main() -> int:
     card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
     print(f"{card}, torch {torch.__version__}, {torch.get_num_threads()} threads, {args.frames} frames at "
           f"{args.grid}^3, {100 * float((x != 0).float().mean()):.2f}% occupied; ms per frame, median of {args.repeats}")
+    print(f"  {summary_line(workload)}")
     print(f"  inference  dense {1e3 * per_frame['inference_dense']:8.2f}   gather stem  "
           f"{1e3 * per_frame['inference_gather_stem']:8.2f}   x{ratios['inference_dense_over_gather_stem']:.2f}"
           f"   (max |diff| {err:.1e})")
@@ -99,7 +105,7 @@ def main() -> int:
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, "bench_gather.json"), "w") as fh:
             json.dump(dict(bench="gather", card=card, torch=torch.__version__, threads=torch.get_num_threads(),
-                           frames=args.frames, grid=args.grid, repeats=args.repeats,
+                           frames=args.frames, grid=args.grid, repeats=args.repeats, workload=workload,
                            ms_per_frame={k: 1e3 * v for k, v in per_frame.items()}, ratios=ratios,
                            max_abs_diff=dict(inference=err, training=train_err)), fh, indent=1)
     return 0

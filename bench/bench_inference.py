@@ -12,7 +12,9 @@ experiment now: ``bench/experiments/warp_stem/bench_warp_stem.py``.)
     python bench/bench_inference.py --out DIR            # on the GPU machine
     python bench/bench_inference.py --quick --device cpu  # smoke run here
 
-Inputs are real voxelized MSRA-like frames (several sets, rotated, so no run hits a cached input).
+Inputs are real voxelized frames (several sets, rotated, so no run hits a cached input): crops from the
+synthetic generator (bench/frames.py generator_batch, 64 distinct, tiled, each copy augmented
+differently), or with ``--workload blobs`` the MSRA-like blobs of fastv2c.testing.msra_like_batch.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fastv2c import spec  # noqa: E402
 from fastv2c.runtime.predictor import FastPredictor, cpu_has_bf16, flops_per_frame  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
-from fastv2c.testing import msra_like_batch  # noqa: E402
+from frames import add_workload_argument, make_workload, summary_line  # noqa: E402  (bench/frames.py)
 
 #: Dense peak rates of the cards this project is lent (TFLOP/s, SXM datasheets).
 PEAK_TFLOPS = {"H100": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0},
@@ -53,8 +55,9 @@ def peak_for(card: str, precision: str) -> float | None:
     return None
 
 
-def real_inputs(batch: int, grid: int, sets: int, device) -> list[torch.Tensor]:
-    """``sets`` different batches of voxelized MSRA-like frames (C++ voxelizer if built, else NumPy)."""
+def real_inputs(batch: int, grid: int, sets: int, device, workload: str = "generator"):
+    """``sets`` different batches of voxelized frames of ``workload`` (C++ voxelizer if built, else
+    NumPy), and the workload's summary."""
     from fastv2c.voxel import voxelize_depth
     try:
         import fastv2c.voxel.cpp  # noqa: F401
@@ -62,12 +65,12 @@ def real_inputs(batch: int, grid: int, sets: int, device) -> list[torch.Tensor]:
     except ImportError:
         backend = "numpy"
     g = spec.VoxelGrid(grid=grid)
-    frames = msra_like_batch(batch * sets, seed=7)
+    frames, summary = make_workload(workload, batch * sets, blob_seed=7)
     aug = spec.augmentation_params(0, 0, np.arange(frames.n))
     grids = voxelize_depth(frames.depth, frames.boxes, frames.offsets, frames.refs, aug, grid=g,
                            dtype=np.float32, backend=backend)
     t = torch.from_numpy(grids).to(device)
-    return [t[i * batch:(i + 1) * batch] for i in range(sets)]
+    return [t[i * batch:(i + 1) * batch] for i in range(sets)], summary
 
 
 def time_per_batch(fn, inputs, device, warmup: int, repeats: int) -> float:
@@ -104,6 +107,7 @@ def main() -> int:
                     help="batch 64: the eager fp32 baseline, the bf16 + channels_last + cudnn.benchmark row, and the "
                          "torch.compile rows (whole network; the gather stem with the rest compiled); "
                          "writes inference_compile.json")
+    add_workload_argument(ap)
     args = ap.parse_args()
     device = torch.device(args.device)
     if args.quick:
@@ -133,13 +137,14 @@ def main() -> int:
         steps.append((f"+ gather stem (FastPredictor.fastest, {'bf16' if dtype == torch.bfloat16 else 'fp32'})",
                       dict(fold_bn=True, dtype=dtype, channels_last=True, gather_stem=True)))
     rows = []
+    workloads = {}
 
     def save() -> None:  # after every row: a run cut short at its time limit keeps what it measured
         if not args.out:
             return
         result = dict(card=card, device=str(device), torch=torch.__version__, cuda=torch.version.cuda,
                       cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
-                      repeats=repeats, rows=rows)
+                      repeats=repeats, workload=args.workload, workloads=workloads, rows=rows)
         os.makedirs(args.out, exist_ok=True)
         path = os.path.join(args.out, "inference_compile.json" if args.only_compile else "inference.json")
         with open(path + ".tmp", "w") as f:
@@ -147,7 +152,8 @@ def main() -> int:
         os.replace(path + ".tmp", path)
 
     for batch in batches:
-        inputs = real_inputs(batch, args.grid, 3, device)
+        inputs, workloads[str(batch)] = real_inputs(batch, args.grid, 3, device, args.workload)
+        print(f"batch {batch:4d}  inputs: {summary_line(workloads[str(batch)])}", flush=True)
         base = None
         variants = [steps[0], steps[4 if len(steps) > 4 else -1]] if args.only_compile else list(steps)
         if batch == 64 and not args.no_compile and device.type == "cuda":

@@ -7,10 +7,13 @@
         (and the bare native call, without the Python argument checks)
     (e) the floor: out.fill(0) on the same out buffer
 
-Frames come from fastv2c.testing.msra_like_batch. Batches of 64 (out = 43 MB, memory bound)
-and 8 (in cache). Every method's grid is checked against the NumPy reference first.
+Frames come from the synthetic generator (bench/frames.py generator_batch: fastv2c.data.synth crops,
+64 distinct, tiled) or, with ``--workload blobs``, from fastv2c.testing.msra_like_batch (the lumpy
+ellipses of earlier results). Batches of 64 (out = 43 MB, memory bound) and 8 (in cache). Every
+method's grid is checked against the NumPy reference first. The workload and its pixel counts are
+printed with each batch and recorded in the JSON.
 
-    .venv/bin/python bench/bench_voxelize_cpu.py [--quick] [--out DIR]
+    .venv/bin/python bench/bench_voxelize_cpu.py [--quick] [--workload generator|blobs] [--out DIR]
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from fastv2c.voxel import reference
 from fastv2c.checks import check_threads
 from fastv2c.voxel.compact import compact_nbytes
 from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, affine_maps, augmentation_params, pack_affine)
-from fastv2c.testing import msra_like_batch
+from frames import add_workload_argument, make_workload, summary_line
 
 G, C, M = DEFAULT_GRID.grid, DEFAULT_GRID.cube_mm, DEFAULT_GRID.margin
 INTR = MSRA_INTRINSICS
@@ -154,8 +157,8 @@ def time_methods(methods, reps):
             {name: float(np.min(ts)) for name, ts in times.items()})
 
 
-def run_case(n, reps, numba_kernel, threads_all):
-    batch = msra_like_batch(n, seed=2024)
+def run_case(n, reps, numba_kernel, threads_all, workload="generator"):
+    batch, summary = make_workload(workload, n, blob_seed=2024)
     aug = augmentation_params(0, 0, np.arange(n))
     A, b = affine_maps(batch.refs, aug, DEFAULT_GRID)
     packed = pack_affine(A, b)
@@ -202,7 +205,7 @@ def run_case(n, reps, numba_kernel, threads_all):
     median, best = time_methods(methods, reps)
     per_frame = lambda d: {k: v / n * 1e6 for k, v in d.items()}  # noqa: E731
     idx, off = _cpp.occupied_indices(batch.depth, batch.boxes, batch.offsets, batch.refs, aug)
-    return per_frame(median), per_frame(best), exact, compact_nbytes(idx, off)
+    return per_frame(median), per_frame(best), exact, compact_nbytes(idx, off), summary
 
 
 def ratios(t):
@@ -226,19 +229,23 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
     parser.add_argument("--out", type=Path, default=None, help="directory for bench_voxelize_cpu.json")
+    add_workload_argument(parser)
     args = parser.parse_args(argv)
     reps = 3 if args.quick else 15
     threads_all = check_threads(None)
     kernel = make_numba()
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads_all": threads_all,
-                           "loadavg": os.getloadavg()}, "cases": {}}
+                           "loadavg": os.getloadavg()}, "workload": args.workload, "cases": {}}
     for n in (64, 8):
-        t, tmin, exact, nbytes = run_case(n, reps if n == 64 else reps * 4, kernel, threads_all)
+        t, tmin, exact, nbytes, summary = run_case(n, reps if n == 64 else reps * 4, kernel, threads_all,
+                                                   args.workload)
         r, rmin = ratios(t), ratios(tmin)
         results["cases"][f"batch{n}"] = {"us_per_frame_median": t, "us_per_frame_min": tmin, "ratios_median": r,
                                          "ratios_min": rmin, "voxels_differing_from_reference": exact,
-                                         "compact_bytes_per_frame": nbytes, "dense_bytes_per_frame": G ** 3}
+                                         "compact_bytes_per_frame": nbytes, "dense_bytes_per_frame": G ** 3,
+                                         "workload": summary}
         print(f"\nbatch {n}  (us per frame: median, min; threads_all = {threads_all})")
+        print(f"  {summary_line(summary)}")
         for k in sorted(t):
             print(f"  {k:22s} {t[k]:10.1f} {tmin[k]:10.1f}")
         for k in r:

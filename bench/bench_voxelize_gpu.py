@@ -1,7 +1,10 @@
 """Depth crops -> augmented (N, 1, 88, 88, 88) grid on the GPU: Warp against torch, C++ + copy, and the floor.
 
-Rows, for batches of 64 and 256 MSRA-like frames uploaded once as flat depth crops, and for the
-float32, bfloat16 and uint8 grids (all measured side by side in one run):
+Rows, for batches of 64 and 256 frames uploaded once as flat depth crops, and for the
+float32, bfloat16 and uint8 grids (all measured side by side in one run). Frames: crops from the
+synthetic generator (bench/frames.py generator_batch: fastv2c.data.synth, 64 distinct, tiled), or
+with ``--workload blobs`` the MSRA-like blobs of fastv2c.testing.msra_like_batch (earlier results);
+the workload and its pixel counts are printed and recorded in the JSON.
 
 (d) floor        ``out.zero_()`` on the same output tensor: the grid write alone
 (c) warp kernel  zero + the fused Warp kernel on device tensors (maps precomputed on the device)
@@ -42,7 +45,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fastv2c.voxel import reference  # noqa: E402
 from fastv2c.voxel import warp as _warp  # noqa: E402
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, pack_affine  # noqa: E402
-from fastv2c.testing import msra_like_batch  # noqa: E402
+from frames import add_workload_argument, make_workload, summary_line  # noqa: E402  (bench/frames.py)
 
 DTYPES = {"float32": torch.float32, "bf16": torch.bfloat16, "uint8": torch.uint8}
 
@@ -153,9 +156,10 @@ def card(device) -> str:
     return torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or "cpu")
 
 
-def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatter, grid: VoxelGrid) -> dict:
+def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatter, grid: VoxelGrid,
+              workload: str = "generator") -> dict:
     g = grid.grid
-    frames = msra_like_batch(n, seed=100 + n)
+    frames, summary = make_workload(workload, n, blob_seed=100 + n)
     aug = augmentation_params(0, 0, np.arange(n))
     cam = tuple(float(c) for c in MSRA_INTRINSICS.pixel_constants())
     depth = torch.from_numpy(frames.depth).to(device)
@@ -167,7 +171,8 @@ def run_batch(n: int, device, reps: int, warmup: int, compile_torch: bool, scatt
     expected = reference.voxelize_depth(frames.depth, frames.boxes, frames.offsets, frames.refs, aug, grid=grid)
     flag = torch.full((1,), 2**31 - 1, dtype=torch.int32, device=device)
     occupied = int(expected.sum())
-    result = {"frames": n, "pixels": int(frames.depth.size), "occupied_voxels": occupied, "rows": {}}
+    result = {"frames": n, "pixels": int(frames.depth.size), "occupied_voxels": occupied, "workload": summary,
+              "rows": {}}
     hw = (int((frames.boxes[:, 3] - frames.boxes[:, 1]).max()), int((frames.boxes[:, 2] - frames.boxes[:, 0]).max()))
     padded = torch.zeros((n, *hw))
     for i in range(n):
@@ -279,6 +284,7 @@ def main(argv=None) -> int:
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile row")
     ap.add_argument("--quick", action="store_true", help="tiny smoke run (batch 4, 2 reps)")
+    add_workload_argument(ap)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     if args.quick:
@@ -301,12 +307,14 @@ def main(argv=None) -> int:
         "device": str(device), "card": card(device), "torch": torch.__version__, "cuda": torch.version.cuda,
         "warp": wp.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),
         "first_warp_call_s": first_call, "warp_cache": str(_warp.cache_dir()), "scatter": scatter_name,
-        "reps": args.reps, "warmup": args.warmup, "batches": {},
+        "reps": args.reps, "warmup": args.warmup, "workload": args.workload, "batches": {},
     }
     print(f"{report['card']} | torch {torch.__version__} cuda {torch.version.cuda} | warp {wp.__version__} | "
-          f"first Warp call {first_call:.2f} s | scatter: {scatter_name}")
+          f"first Warp call {first_call:.2f} s | scatter: {scatter_name} | workload {args.workload}")
     for n in args.batches:
-        res = report["batches"][str(n)] = run_batch(n, device, args.reps, args.warmup, compile_torch, scatter, grid)
+        res = report["batches"][str(n)] = run_batch(n, device, args.reps, args.warmup, compile_torch, scatter, grid,
+                                                    args.workload)
+        print(f"\nbatch {n}: {summary_line(res['workload'])}")
         for dname, rows in res["rows"].items():
             print(f"\nbatch {n}, {dname} grid ({res['occupied_voxels']} occupied voxels)")
             print(f"  {'row':<15}{'ms':>10}{'us/frame':>11}{'x warp':>9}{'diff':>8}")
