@@ -178,7 +178,7 @@ def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSI
 #: Farthest depth the sensor reports (mm); beyond it a pixel has no data.
 MAX_RANGE_MM = 1500.0
 #: Depth noise (sd, mm) at 320 mm: with it the neighbour-pixel depth steps match NOTES §4 (median 1, p90 4 mm).
-NOISE_MM = 0.8
+NOISE_MM = 0.75
 
 
 def plane_depth(box, normal, offset: float, intrinsics: Intrinsics = MSRA_INTRINSICS,

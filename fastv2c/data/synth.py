@@ -37,7 +37,7 @@ DEPTH_MM = (326.0, 58.0, 230.0, 440.0)  # mean, sd, low, high of the visible han
 #: A sequence sweeps through one more control point every FRAMES_PER_SWEEP frames; the eased
 #: path between points has a smaller spread than the points, so they are drawn wider.
 FRAMES_PER_SWEEP = 120
-CONTROL_WIDEN = 1.25
+CONTROL_WIDEN = 1.1547  # 1 / sqrt(3/4): a cosine-eased segment keeps 3/4 of its end points' variance
 KEYFRAME_STEP = 8
 #: Where the joints' centroid projects: u ~ N(160, 30), v ~ N(CENTRE_V_MM...) pixels; with the
 #: forearm below the hand the measured hand centre lands at v about 135, as in the real set.
@@ -48,7 +48,7 @@ CENTRE_V = (96.0, 17.0, 40.0, 170.0)
 SEGMENT_HALF_DEPTH_MM = 100.0
 #: The forearm recedes from the camera at least this steeply (tan of its angle to the image
 #: plane), as an arm holding a hand out toward a sensor does.
-FOREARM_RECEDE = 0.45
+FOREARM_RECEDE = 0.35
 
 
 @dataclass(frozen=True)
