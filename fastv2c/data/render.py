@@ -84,8 +84,8 @@ def _sphere_hit(X, Y, DD, c: np.ndarray, r: float) -> np.ndarray:
     return t
 
 
-def capsule_hit(X, Y, DD, c: Capsule) -> np.ndarray:
-    """Nearest ``t`` on the tapered capsule (two end spheres + the cone tangent to both); inf on a miss.
+def cone_hit(X, Y, DD, c: Capsule) -> np.ndarray:
+    """Nearest ``t`` on the cone part of the tapered capsule ``c`` (tangent to both end spheres); inf on a miss.
 
     Cone: with axis ``e`` from ``a`` to ``b`` (length L) and ``sin(phi) = (ra - rb) / L``, a point at
     axial height ``h`` and distance ``rho`` from the axis is on it when
@@ -117,9 +117,13 @@ def capsule_hit(X, Y, DD, c: Capsule) -> np.ndarray:
             h = we + t * de
             ok = hit & (t > 0) & (h >= h_lo) & (h <= h_hi) & (t < best)
             best[ok] = t[ok]
-    best = np.minimum(best, _sphere_hit(X, Y, DD, c.a, c.ra))
-    best = np.minimum(best, _sphere_hit(X, Y, DD, c.b, c.rb))
     return best
+
+
+def capsule_hit(X, Y, DD, c: Capsule) -> np.ndarray:
+    """Nearest ``t`` on the tapered capsule (two end spheres + the cone tangent to both); inf on a miss."""
+    best = np.minimum(cone_hit(X, Y, DD, c), _sphere_hit(X, Y, DD, c.a, c.ra))
+    return np.minimum(best, _sphere_hit(X, Y, DD, c.b, c.rb))
 
 
 def ellipsoid_hit(X, Y, DD, e: Ellipsoid) -> np.ndarray:
@@ -138,10 +142,42 @@ def ellipsoid_hit(X, Y, DD, e: Ellipsoid) -> np.ndarray:
 
 
 def primitive_boxes(geom: HandGeometry, intrinsics: Intrinsics = MSRA_INTRINSICS):
-    """``[(kind, primitive, pixel box)]`` for every primitive (boxes unclipped)."""
-    boxes = project_boxes(*primitive_bounds(geom), intrinsics)
-    prims = [("capsule", c) for c in geom.capsules] + [("ellipsoid", e) for e in geom.ellipsoids]
-    return [(kind, prim, tuple(int(x) for x in box)) for (kind, prim), box in zip(prims, boxes)]
+    """``[(kind, part, pixel box)]`` (boxes unclipped) of the surfaces the renderer intersects.
+
+    Each capsule is split into its cone (``"cone"``, the Capsule) and its end spheres
+    (``"sphere"``, ``(centre, radius)``), each over its own box: a sphere's box is much smaller
+    than its capsule's, and a sphere shared by two capsules of a finger is cast once.
+    """
+    parts, lo, hi = [], [], []
+    seen = set()
+    for c in geom.capsules:
+        parts.append(("cone", c))
+        r = max(c.ra, c.rb)
+        lo.append(np.minimum(c.a, c.b) - r)
+        hi.append(np.maximum(c.a, c.b) + r)
+        for centre, radius in ((c.a, c.ra), (c.b, c.rb)):
+            key = (*centre.tolist(), float(radius))
+            if key in seen:
+                continue
+            seen.add(key)
+            parts.append(("sphere", (centre, float(radius))))
+            lo.append(centre - radius)
+            hi.append(centre + radius)
+    for e in geom.ellipsoids:
+        parts.append(("ellipsoid", e))
+        half = np.abs(e.R) @ e.s  # extent of the box around the rotated ellipsoid
+        lo.append(e.c - half)
+        hi.append(e.c + half)
+    boxes = project_boxes(np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3), intrinsics)
+    return [(kind, part, tuple(int(x) for x in box)) for (kind, part), box in zip(parts, boxes)]
+
+
+def _part_hit(kind: str, part, X, Y, DD) -> np.ndarray:
+    if kind == "cone":
+        return cone_hit(X, Y, DD, part)
+    if kind == "sphere":
+        return _sphere_hit(X, Y, DD, *part)
+    return ellipsoid_hit(X, Y, DD, part)
 
 
 def union_box(boxes, intrinsics: Intrinsics = MSRA_INTRINSICS) -> tuple[int, int, int, int]:
@@ -156,7 +192,7 @@ def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSI
     """Exact depth (float64 mm, inf = no hit) of ``geom`` (camera frame) over pixel ``box``.
 
     Returns ``(depth (h, w), label (h, w) int16)``; ``label`` is the index of the nearest
-    primitive in ``prims`` order (-1 where nothing is hit). ``stride`` > 1 casts only every
+    part in ``prims`` order (:func:`primitive_boxes`; -1 where nothing is hit). ``stride`` > 1 casts only every
     ``stride``-th ray in each direction.
     """
     rays = RayGrid.for_box(box, intrinsics, stride)
@@ -168,7 +204,7 @@ def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSI
             sl, X, Y, DD = rays.sub(pbox)
             if X.size == 0:
                 continue
-            t = capsule_hit(X, Y, DD, prim) if kind == "capsule" else ellipsoid_hit(X, Y, DD, prim)
+            t = _part_hit(kind, prim, X, Y, DD)
             nearer = t < depth[sl]
             depth[sl][nearer] = t[nearer]
             label[sl][nearer] = i
