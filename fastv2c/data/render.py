@@ -9,6 +9,7 @@ whole millimetres, lost and mixed pixels at edges, holes) are applied by :func:`
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +33,11 @@ class RayGrid:
     def for_box(box, intrinsics: Intrinsics = MSRA_INTRINSICS, stride: int = 1) -> "RayGrid":
         """Rays of every ``stride``-th pixel of ``box`` (``stride > 1``: a coarse preview)."""
         left, top, right, bottom = (int(x) for x in box)
+        if stride == 1 and 0 <= left <= right <= intrinsics.width and 0 <= top <= bottom <= intrinsics.height:
+            # Inside the image: views of the whole image's rays (the same values, computed once).
+            X, Y, DD = _image_rays(intrinsics)
+            sl = (slice(top, bottom), slice(left, right))
+            return RayGrid(left, top, 1, X[sl], Y[sl], DD[sl])
         u = (np.arange(left, right, stride, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
         v = (intrinsics.cy - np.arange(top, bottom, stride, dtype=np.float64)) / intrinsics.fy
         X, Y = np.meshgrid(u, v)
@@ -45,6 +51,18 @@ class RayGrid:
         sl = (slice(max(-(-(t - self.top) // s), 0), min(-(-(b - self.top) // s), h)),
               slice(max(-(-(l - self.left) // s), 0), min(-(-(r - self.left) // s), w)))
         return sl, self.X[sl], self.Y[sl], self.DD[sl]
+
+
+@functools.lru_cache(maxsize=8)
+def _image_rays(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``X, Y, DD`` of every pixel of the image (read-only), as :meth:`RayGrid.for_box` computes them."""
+    u = (np.arange(0, intrinsics.width, dtype=np.float64) - intrinsics.cx) / intrinsics.fx
+    v = (intrinsics.cy - np.arange(0, intrinsics.height, dtype=np.float64)) / intrinsics.fy
+    X, Y = np.meshgrid(u, v)
+    out = (X, Y, X * X + Y * Y + 1.0)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 def project_boxes(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
