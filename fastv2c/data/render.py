@@ -126,15 +126,20 @@ def cone_hit(X, Y, DD, c: Capsule) -> np.ndarray:
     B = c2 * (wd - we * de) + k * m
     C = c2 * (w @ w - we * we) - k * k
     disc = B * B - A * C
-    hit = disc >= 0
-    sq = np.sqrt(np.where(hit, disc, 0.0))
+    best = np.full(X.shape, np.inf)
+    hit = np.flatnonzero(disc >= 0)  # the roots only where the ray meets the infinite cone
+    if hit.size == 0:
+        return best
+    A, B, de = A.reshape(-1)[hit], B.reshape(-1)[hit], de.reshape(-1)[hit]
+    sq = np.sqrt(disc.reshape(-1)[hit])
     h_lo, h_hi = c.ra * sphi, L + c.rb * sphi
+    near = np.full(hit.size, np.inf)
     with np.errstate(divide="ignore", invalid="ignore"):
-        best = np.full(X.shape, np.inf)
         for t in ((-B - sq) / A, (-B + sq) / A):
             h = we + t * de
-            ok = hit & (t > 0) & (h >= h_lo) & (h <= h_hi) & (t < best)
-            best[ok] = t[ok]
+            ok = (t > 0) & (h >= h_lo) & (h <= h_hi) & (t < near)
+            near[ok] = t[ok]
+    best.reshape(-1)[hit] = near
     return best
 
 
@@ -206,16 +211,16 @@ def union_box(boxes, intrinsics: Intrinsics = MSRA_INTRINSICS) -> tuple[int, int
 
 
 def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                 prims=None, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                 prims=None, stride: int = 1, labels: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """Exact depth (float64 mm, inf = no hit) of ``geom`` (camera frame) over pixel ``box``.
 
     Returns ``(depth (h, w), label (h, w) int16)``; ``label`` is the index of the nearest
     part in ``prims`` order (:func:`primitive_boxes`; -1 where nothing is hit). ``stride`` > 1 casts only every
-    ``stride``-th ray in each direction.
+    ``stride``-th ray in each direction. ``labels=False`` skips the labels (returns None for them).
     """
     rays = RayGrid.for_box(box, intrinsics, stride)
     depth = np.full(rays.X.shape, np.inf)
-    label = np.full(rays.X.shape, -1, dtype=np.int16)
+    label = np.full(rays.X.shape, -1, dtype=np.int16) if labels else None
     prims = primitive_boxes(geom, intrinsics) if prims is None else prims
     with np.errstate(divide="ignore", invalid="ignore"):
         for i, (kind, prim, pbox) in enumerate(prims):
@@ -223,6 +228,9 @@ def render_depth(geom: HandGeometry, box, intrinsics: Intrinsics = MSRA_INTRINSI
             if X.size == 0:
                 continue
             t = _part_hit(kind, prim, X, Y, DD)
+            if label is None:
+                np.minimum(depth[sl], t, out=depth[sl])
+                continue
             nearer = t < depth[sl]
             depth[sl][nearer] = t[nearer]
             label[sl][nearer] = i

@@ -186,7 +186,7 @@ def _surface_offset(plan: SequencePlan, i: int, intrinsics: Intrinsics) -> float
         moved = hand.transformed(R, T)
         prims = render.primitive_boxes(moved, intrinsics)
         preview, _ = render.render_depth(moved, render.union_box([b for _, _, b in prims], intrinsics),
-                                         intrinsics, prims, stride=4)
+                                         intrinsics, prims, stride=4, labels=False)
         seen = preview[np.isfinite(preview)]
         z_centre = float((R @ centre + T)[2])
         plan.offsets[i] = z_centre - float(seen.mean()) if seen.size else 30.0
@@ -256,7 +256,10 @@ def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: i
         box = (0, 0, intrinsics.width, intrinsics.height)
     else:
         box = render.union_box([b for _, _, b in prims], intrinsics)
-    depth, _ = render.render_depth(geom, box, intrinsics, prims)
+    depth, _ = render.render_depth(geom, box, intrinsics, prims, labels=False)
+    if not full_frame:
+        # The sensor model needs the hand and one pixel around it: farther background is cut anyway.
+        box, depth = _around_hits(box, depth)
     depth = np.minimum(depth, _background(plan, geom, box, intrinsics))
     img = render.sensor_effects(depth, rng, intrinsics, noise_mm=noise_mm)
     if full_frame:
@@ -269,6 +272,15 @@ def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: i
     crop = np.ascontiguousarray(img[t:b, l:r])
     out_box = np.array([box[0] + l, box[1] + t, box[0] + r, box[1] + b], dtype=np.int64)
     return Frame(crop=crop, box=out_box, joints=geom.joints.astype(np.float32))
+
+
+def _around_hits(box, depth: np.ndarray):
+    """The part of ``depth`` (over pixel ``box``) holding its hits plus a one-pixel margin, and its box."""
+    rows = np.flatnonzero(np.isfinite(depth).any(axis=1))
+    cols = np.flatnonzero(np.isfinite(depth).any(axis=0))
+    t, b = max(rows[0] - 1, 0), min(rows[-1] + 2, depth.shape[0])
+    l, r = max(cols[0] - 1, 0), min(cols[-1] + 2, depth.shape[1])
+    return (box[0] + l, box[1] + t, box[0] + r, box[1] + b), depth[t:b, l:r]
 
 
 def _forearm(plan: SequencePlan, geom: hm.HandGeometry, R: np.ndarray) -> hm.Capsule:
