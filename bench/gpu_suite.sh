@@ -90,16 +90,12 @@ case "$phase" in
     ;;
   realism-integral)
     # Issue 15 on a fresh machine with the stash call (no Warp; C++ voxels in the loader): the new
-    # synthetic set and its realism figures; the old shipped pair (model + its LocalizationNet)
-    # scored on it; a LocalizationNet trained on it (its refs replace the old ones); the integral head.
+    # synthetic set, a LocalizationNet trained on it for fold 3, the integral head. (The old shipped
+    # pair is scored on the new set on the CPU: it needs no GPU.)
     export FASTV2C_VOXELIZE=loader
     step prepare 250 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json /tmp/fastv2c-data/msra/synth.json "$res/" 2>/dev/null
     st=/tmp/fastv2c-data/store
-    step realism 90 python3 bench/bench_realism.py /tmp/fastv2c-data/msra --out "$res" --label "v2 full set" --max-frames 6000
-    step old_loc 90 python3 -m fastv2c localize "$st" --test-subject 3 --weights fastv2c/weights/loc-fold3.safetensors --no-progress
-    step eval_old_shipped 120 python3 -m fastv2c evaluate fastv2c/weights/model.safetensors "$st" --test-subject 3 \
-      --out "$res/eval-old-shipped" --backend cpp --no-progress
     step localize 200 python3 -m fastv2c localize "$st" --test-subject 3 --no-progress
     cp "$st/loc-fold3.safetensors" "$res/" 2>/dev/null
     step train_integral "$(left 5)" bash bench/gpu_train.sh "$res" 3 integral integral
