@@ -12,6 +12,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 from tqdm import tqdm
 
@@ -146,13 +147,23 @@ def test_the_hint_without_saved_localizer_weights(tiny_store, tmp_path):
 def test_demo_evaluates_the_full_size_model_on_the_same_frames(tiny_store, tmp_path, monkeypatch, capsys):
     """Before: `make demo`'s one evaluation figure was the 24^3 toy's. Now the shipped 88^3 model is evaluated on
     the same held-out frames (its LocalizationNet's refs, added to the store as the evaluate hint says) and both
-    success curves share one figure, whose path is printed."""
+    success curves share one figure, whose path is printed.
+
+    The shipped weights were trained on generator version 1 and these frames are version 2's (harder, and new
+    to them): the model must still be far better than every joint at its reference point (a broken path is
+    not); its accuracy on the data it was trained on is tests/test_shipped_weights.py's."""
     from fastv2c.cli import demo
+    from fastv2c.data.store import FrameStore
     store = shutil.copytree(tiny_store, tmp_path / "store")
     monkeypatch.setattr(demo, "EVAL_FRAMES", 3)
     full, note = demo.evaluate_full_size(SHIPPED_MODEL, store, 3, tmp_path / "full", progress=False)
     assert (full["grid"], full["ref_source"], full["frames_evaluated"]) == (88, "loc-fold3", 3)
-    assert full["mean_error_mm"] < 20 and "loc-fold3" in note
+    opened = FrameStore.open(store, refs="loc-fold3")
+    test = np.flatnonzero(np.asarray(opened.subject) == 3)
+    chosen = test[np.linspace(0, test.size - 1, 3).round().astype(np.int64)]
+    baseline = float(np.linalg.norm(np.asarray(opened.refs)[chosen][:, None] - np.asarray(opened.joints)[chosen],
+                                    axis=-1).mean())
+    assert full["mean_error_mm"] < 0.5 * baseline and "loc-fold3" in note, (full["mean_error_mm"], baseline)
     small = dict(full, mean_error_mm=44.0)
     args = argparse.Namespace(grid=24, test_subject=3)
     assert demo.compare_full_size(SHIPPED_MODEL, store, small, args, tmp_path / "eval")["grid"] == 88

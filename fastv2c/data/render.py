@@ -119,13 +119,31 @@ def cone_hit(X, Y, DD, c: Capsule) -> np.ndarray:
     w = -c.a  # ray origin (camera) minus a
     we = float(w @ e)
     k = c.ra - we * sphi
-    de = e[0] * X + e[1] * Y + e[2]
-    wd = w[0] * X + w[1] * Y + w[2]
+    # The quadratic's coefficients, in place (the same arithmetic as the formulas, fewer temporaries):
+    # de = e.d, wd = w.d, m = de sin(phi), A = c2 (d.d - de^2) - m^2, B = c2 (wd - we de) + k m.
+    tmp = np.multiply(Y, e[1])
+    de = np.multiply(X, e[0])
+    de += tmp
+    de += e[2]
+    wd = np.multiply(X, w[0])
+    np.multiply(Y, w[1], out=tmp)
+    wd += tmp
+    wd += w[2]
     m = de * sphi
-    A = c2 * (DD - de * de) - m * m
-    B = c2 * (wd - we * de) + k * m
+    A = np.multiply(de, de)
+    np.subtract(DD, A, out=A)
+    A *= c2
+    np.multiply(m, m, out=tmp)
+    A -= tmp
+    B = np.multiply(de, we)
+    np.subtract(wd, B, out=B)
+    B *= c2
+    np.multiply(m, k, out=tmp)
+    B += tmp
     C = c2 * (w @ w - we * we) - k * k
-    disc = B * B - A * C
+    disc = np.multiply(B, B)
+    np.multiply(A, C, out=tmp)
+    disc -= tmp
     best = np.full(X.shape, np.inf)
     hit = np.flatnonzero(disc >= 0)  # the roots only where the ray meets the infinite cone
     if hit.size == 0:
@@ -318,14 +336,19 @@ def sensor_effects(depth: np.ndarray, rng: np.random.Generator, intrinsics: Intr
     d = np.where(valid, depth, 0.0)
     step, other, edge = _neighbour_steps(d, valid)
     footprint = np.maximum(d, 1.0) / intrinsics.fx
-    angle = np.degrees(np.arctan(step / footprint))
-    p_drop = drop_steep * np.clip((angle - steep_start_deg) / (steep_full_deg - steep_start_deg), 0.0, 1.0)
+    ratio = step / footprint
+    p_drop = np.zeros_like(d)
+    # Only surfaces steeper than steep_start_deg can be lost (the arctan of the rest is not needed).
+    steep = np.flatnonzero(ratio.reshape(-1) > np.tan(np.radians(steep_start_deg)) * (1 - 1e-9))
+    angle = np.degrees(np.arctan(ratio.reshape(-1)[steep]))
+    p_drop.reshape(-1)[steep] = drop_steep * np.clip((angle - steep_start_deg) / (steep_full_deg - steep_start_deg),
+                                                     0.0, 1.0)
     p_drop = np.maximum(p_drop, np.where(edge, drop_edge, 0.0))
     keep = valid & (rng.random(d.shape) >= p_drop)
     mixed = keep & (step > jump_mm) & (rng.random(d.shape) < flying)
     d = np.where(mixed, d + rng.uniform(0.0, 0.5, d.shape) * (other - d), d)
     keep &= ~_small_holes(keep, rng, holes_per_kpixel)
-    slope = np.minimum(step / footprint, 4.0)
+    slope = np.minimum(ratio, 4.0)
     sigma = noise_mm * np.square(d / noise_ref_mm) * (1.0 + slope_noise * slope)
     noisy = np.round(d + sigma * rng.standard_normal(d.shape))
     return np.where(keep & (noisy > 0), noisy, 0.0).astype(np.float32)
