@@ -71,7 +71,9 @@ def render_voxelize_gpu(d: dict) -> str:
 
 def render_voxelize_cpu(d: dict) -> str:
     m = d["machine"]
-    parts = [f"CPU voxelizer, 88^3 uint8, MSRA-like frames; {m.get('threads_all')} threads available, "
+    workload = d.get("workload", "blobs")  # results from before bench/frames.py timed MSRA-like blobs
+    what = "synthetic generator frames" if workload == "generator" else "MSRA-like blob frames"
+    parts = [f"CPU voxelizer, 88^3 uint8, {what}; {m.get('threads_all')} threads available, "
              f"load average at start {m.get('loadavg')}. us per frame (median, min); ratios from the medians."]
     for case, c in d["cases"].items():
         rows = [(k, c["us_per_frame_median"][k], c["us_per_frame_min"][k],
