@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -43,6 +42,7 @@ from fastv2c.data import msra
 from fastv2c.data import msra_format as mf
 from fastv2c.spec import MSRA_INTRINSICS
 from fastv2c.voxel.reference import depth_to_points, reference_point
+from fastv2c.files import write_json_atomic
 
 STEP_BIN_MM = 0.1  # resolution of the depth-step histogram (exact for whole-mm depths)
 STEP_CAP_MM = 1000.0  # larger steps go into the last bin
@@ -431,10 +431,7 @@ def main(argv=None) -> int:
     print()
     print(table([report], [report["label"]]))
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        tmp_path = args.out / ".bench_realism.json.tmp"
-        tmp_path.write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(tmp_path, args.out / "bench_realism.json")
+        write_json_atomic(args.out / "bench_realism.json", report, indent=1, sort_keys=False)
     return 0
 
 

@@ -12,7 +12,6 @@ set's time on idle cores: on a machine shared with other jobs the wall time over
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
@@ -23,6 +22,7 @@ from pathlib import Path
 
 from fastv2c.data import msra_format as mf
 from fastv2c.data import synth
+from fastv2c.files import write_json_atomic
 
 
 def _cpu_seconds() -> float:
@@ -82,10 +82,7 @@ def main(argv=None) -> int:
               "machine": platform.platform(), "python": platform.python_version(), "results": results,
               "speedup": round(speedup, 2), "full_set_frames": full_total}
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        tmp_path = args.out / ".bench_synth.json.tmp"
-        tmp_path.write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(tmp_path, args.out / "bench_synth.json")
+        write_json_atomic(args.out / "bench_synth.json", report, indent=1, sort_keys=False)
     return 0
 
 

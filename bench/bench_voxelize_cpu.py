@@ -19,7 +19,6 @@ printed with each batch and recorded in the JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -33,6 +32,7 @@ from fastv2c.voxel import reference
 from fastv2c.checks import check_threads
 from fastv2c.voxel.compact import compact_nbytes
 from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, affine_maps, augmentation_params, pack_affine)
+from fastv2c.files import write_json_atomic
 from frames import add_workload_argument, make_workload, summary_line
 
 G, C, M = DEFAULT_GRID.grid, DEFAULT_GRID.cube_mm, DEFAULT_GRID.margin
@@ -254,10 +254,7 @@ def main(argv=None):
         print(f"  V2V float64 chain: {exact['a_v2v_numpy']} voxels differ from the float32 spec")
     results["machine"]["loadavg_end"] = os.getloadavg()
     if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        tmp = args.out / "bench_voxelize_cpu.json.tmp"
-        tmp.write_text(json.dumps(results, indent=2))
-        tmp.replace(args.out / "bench_voxelize_cpu.json")
+        write_json_atomic(args.out / "bench_voxelize_cpu.json", results, sort_keys=False)
     return results
 
 

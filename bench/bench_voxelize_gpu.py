@@ -29,7 +29,6 @@ wall clock with synchronize where the host takes part.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -45,6 +44,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fastv2c.voxel import reference  # noqa: E402
 from fastv2c.voxel import warp as _warp  # noqa: E402
 from fastv2c.spec import MSRA_INTRINSICS, VoxelGrid, affine_maps, augmentation_params, pack_affine  # noqa: E402
+from fastv2c.files import write_json_atomic  # noqa: E402
 from frames import add_workload_argument, make_workload, summary_line  # noqa: E402  (bench/frames.py)
 
 DTYPES = {"float32": torch.float32, "bf16": torch.bfloat16, "uint8": torch.uint8}
@@ -337,10 +337,7 @@ def main(argv=None) -> int:
     else:
         print(f"\ntraining step: {train}")
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / "bench_voxelize_gpu.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out_dir / "bench_voxelize_gpu.json")
+    write_json_atomic(out_dir / "bench_voxelize_gpu.json", report, sort_keys=False)
     print(f"\nwrote {out_dir / 'bench_voxelize_gpu.json'}")
     return 0
 
