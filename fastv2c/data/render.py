@@ -78,19 +78,20 @@ def project_boxes(lo: np.ndarray, hi: np.ndarray, intrinsics: Intrinsics = MSRA_
                      np.ceil(us.max(1) + 0.5) + 1, np.ceil(vs.max(1) + 0.5) + 1], axis=1).astype(np.int64)
 
 
+def _capsule_bounds(c: Capsule) -> tuple[np.ndarray, np.ndarray]:
+    r = max(c.ra, c.rb)
+    return np.minimum(c.a, c.b) - r, np.maximum(c.a, c.b) + r
+
+
+def _ellipsoid_bounds(e: Ellipsoid) -> tuple[np.ndarray, np.ndarray]:
+    half = np.abs(e.R) @ e.s  # extent of the box around the rotated ellipsoid
+    return e.c - half, e.c + half
+
+
 def primitive_bounds(geom: HandGeometry) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned 3D boxes ``lo, hi`` ``(P, 3)`` of the primitives: capsules first, then ellipsoids."""
-    lo, hi = [], []
-    for c in geom.capsules:
-        a, b = c.a, c.b
-        r = max(c.ra, c.rb)
-        lo.append(np.minimum(a, b) - r)
-        hi.append(np.maximum(a, b) + r)
-    for e in geom.ellipsoids:
-        half = np.abs(e.R) @ e.s  # extent of the box around the rotated ellipsoid
-        lo.append(e.c - half)
-        hi.append(e.c + half)
-    return np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3)
+    bounds = [_capsule_bounds(c) for c in geom.capsules] + [_ellipsoid_bounds(e) for e in geom.ellipsoids]
+    return (np.array([lo for lo, _ in bounds]).reshape(-1, 3), np.array([hi for _, hi in bounds]).reshape(-1, 3))
 
 
 def _sphere_hit(X, Y, DD, c: np.ndarray, r: float) -> np.ndarray:
@@ -189,27 +190,23 @@ def primitive_boxes(geom: HandGeometry, intrinsics: Intrinsics = MSRA_INTRINSICS
     (``"sphere"``, ``(centre, radius)``), each over its own box: a sphere's box is much smaller
     than its capsule's, and a sphere shared by two capsules of a finger is cast once.
     """
-    parts, lo, hi = [], [], []
+    parts, bounds = [], []
     seen = set()
     for c in geom.capsules:
         parts.append(("cone", c))
-        r = max(c.ra, c.rb)
-        lo.append(np.minimum(c.a, c.b) - r)
-        hi.append(np.maximum(c.a, c.b) + r)
+        bounds.append(_capsule_bounds(c))
         for centre, radius in ((c.a, c.ra), (c.b, c.rb)):
             key = (*centre.tolist(), float(radius))
             if key in seen:
                 continue
             seen.add(key)
             parts.append(("sphere", (centre, float(radius))))
-            lo.append(centre - radius)
-            hi.append(centre + radius)
+            bounds.append((centre - radius, centre + radius))
     for e in geom.ellipsoids:
         parts.append(("ellipsoid", e))
-        half = np.abs(e.R) @ e.s  # extent of the box around the rotated ellipsoid
-        lo.append(e.c - half)
-        hi.append(e.c + half)
-    boxes = project_boxes(np.array(lo).reshape(-1, 3), np.array(hi).reshape(-1, 3), intrinsics)
+        bounds.append(_ellipsoid_bounds(e))
+    boxes = project_boxes(np.array([lo for lo, _ in bounds]).reshape(-1, 3),
+                          np.array([hi for _, hi in bounds]).reshape(-1, 3), intrinsics)
     return [(kind, part, tuple(int(x) for x in box)) for (kind, part), box in zip(parts, boxes)]
 
 

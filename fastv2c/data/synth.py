@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.files import folder_lock, write_json_atomic
-from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
+from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 from fastv2c.data import hand_model as hm
 from fastv2c.data import msra_format as mf
 from fastv2c.data import render
@@ -39,13 +39,13 @@ DEPTH_MM = (326.0, 58.0, 230.0, 440.0)  # mean, sd, low, high of the visible han
 FRAMES_PER_SWEEP = 120
 CONTROL_WIDEN = 1.1547  # 1 / sqrt(3/4): a cosine-eased segment keeps 3/4 of its end points' variance
 KEYFRAME_STEP = 8
-#: Where the joints' centroid projects: u ~ N(160, 30), v ~ N(CENTRE_V_MM...) pixels; with the
-#: forearm below the hand the measured hand centre lands at v about 135, as in the real set.
+#: Where the joints' centroid projects (mean, sd, low, high, pixels): with the forearm below the
+#: hand, the measured hand centre lands at v about 135, as in the real set.
 CENTRE_U = (160.0, 30.0, 70.0, 250.0)
 CENTRE_V = (96.0, 17.0, 40.0, 170.0)
 #: A segmented crop keeps what lies within this many mm in depth of the hand's centre (the
 #: 200 mm cube the pipeline crops): the forearm down to there, and mixed pixels at its edges.
-SEGMENT_HALF_DEPTH_MM = 100.0
+SEGMENT_HALF_DEPTH_MM = CUBE_MM / 2
 #: The forearm recedes from the camera at least this steeply (tan of its angle to the image
 #: plane), as an arm holding a hand out toward a sensor does.
 FOREARM_RECEDE = 0.35
@@ -266,21 +266,23 @@ def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: i
         return Frame(crop=img, box=np.array(box, dtype=np.int64), joints=geom.joints.astype(np.float32))
     centre_z = float(geom.joints[:, 2].mean())
     img[np.abs(img - centre_z) > SEGMENT_HALF_DEPTH_MM] = 0.0
-    rows = np.flatnonzero(img.any(axis=1))
-    cols = np.flatnonzero(img.any(axis=0))
-    t, b, l, r = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    crop = np.ascontiguousarray(img[t:b, l:r])
-    out_box = np.array([box[0] + l, box[1] + t, box[0] + r, box[1] + b], dtype=np.int64)
-    return Frame(crop=crop, box=out_box, joints=geom.joints.astype(np.float32))
+    out_box, crop = _around(box, img, img > 0)
+    return Frame(crop=np.ascontiguousarray(crop), box=np.array(out_box, dtype=np.int64),
+                 joints=geom.joints.astype(np.float32))
 
 
 def _around_hits(box, depth: np.ndarray):
     """The part of ``depth`` (over pixel ``box``) holding its hits plus a one-pixel margin, and its box."""
-    rows = np.flatnonzero(np.isfinite(depth).any(axis=1))
-    cols = np.flatnonzero(np.isfinite(depth).any(axis=0))
-    t, b = max(rows[0] - 1, 0), min(rows[-1] + 2, depth.shape[0])
-    l, r = max(cols[0] - 1, 0), min(cols[-1] + 2, depth.shape[1])
-    return (box[0] + l, box[1] + t, box[0] + r, box[1] + b), depth[t:b, l:r]
+    return _around(box, depth, np.isfinite(depth), margin=1)
+
+
+def _around(box, image: np.ndarray, mask: np.ndarray, margin: int = 0):
+    """The bounding box of ``mask`` grown by ``margin`` pixels (inside ``image``, which covers pixel
+    ``box``): that box in image coordinates, and the view of ``image`` it holds."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    t, b = max(rows[0] - margin, 0), min(rows[-1] + 1 + margin, image.shape[0])
+    l, r = max(cols[0] - margin, 0), min(cols[-1] + 1 + margin, image.shape[1])
+    return (box[0] + l, box[1] + t, box[0] + r, box[1] + b), image[t:b, l:r]
 
 
 def _forearm(plan: SequencePlan, geom: hm.HandGeometry, R: np.ndarray) -> hm.Capsule:
