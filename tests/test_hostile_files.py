@@ -27,6 +27,7 @@ import pytest
 
 from fastv2c.cli import main
 from fastv2c.data import msra
+from fastv2c.data.centers import read_center_dir, read_centers
 from fastv2c.data import msra_format as mf
 from fastv2c.data.msra_format import GESTURES, SUBJECTS
 from fastv2c.data.preprocess import preprocess
@@ -310,16 +311,16 @@ def test_hostile_center_file_is_named(tmp_path, case):
     CENTER_CASES[case][0](path)
     with unblocking(path):
         with pytest.raises(ValueError, match=re.escape(str(path)) + ".*" + CENTER_CASES[case][1]):
-            msra.read_centers(path, expected=2)
+            read_centers(path, expected=2)
         with pytest.raises(ValueError, match=re.escape(str(path)) + ".*" + CENTER_CASES[case][1]):
-            msra.read_center_dir(tmp_path, [1, 1])  # the folder's centers.txt
+            read_center_dir(tmp_path, [1, 1])  # the folder's centers.txt
 
 
 def test_center_file_linked_to_dev_zero(tmp_path):
     path = tmp_path / "centers.txt"
     os.symlink("/dev/zero", path)
     with pytest.raises(ValueError, match=re.escape(str(path)) + ".*" + HOSTILE["dev-zero"][2]):
-        msra.read_centers(path)
+        read_centers(path)
 
 
 # ---------------------------------------------------------------------------------------------

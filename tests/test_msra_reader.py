@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fastv2c.data import msra
+from fastv2c.data.centers import read_center_dir, read_centers
 from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
 from fastv2c.voxel.reference import depth_to_points
 
@@ -179,7 +180,7 @@ def test_center_files(tree, tmp_path):
         (folder / f"center_test_{k}_refined.txt").write_text(lines(rows))
     train0 = np.arange(starts[1], starts[-1])
     (folder / "center_train_0_refined.txt").write_text(lines(train0))
-    centers, folds = msra.read_center_dir(folder, counts)
+    centers, folds = read_center_dir(folder, counts)
     expect = truth.copy()
     expect[invalid] = np.nan
     np.testing.assert_array_equal(centers, expect)
@@ -188,17 +189,17 @@ def test_center_files(tree, tmp_path):
     # count mismatch names the file
     (folder / "center_test_3_refined.txt").write_text(lines(np.arange(starts[3], starts[4] - 1)))
     with pytest.raises(ValueError, match=r"center_test_3_refined.txt: center file has 33 lines but the data set has 34"):
-        msra.read_center_dir(folder, counts)
+        read_center_dir(folder, counts)
     (folder / "center_test_3_refined.txt").unlink()
     with pytest.raises(FileNotFoundError, match="center_test_3"):
-        msra.read_center_dir(folder, counts)
+        read_center_dir(folder, counts)
     bad = tmp_path / "bad.txt"
     bad.write_text("1 2\n")
     with pytest.raises(ValueError, match=r"line 1 must be 'x y z'"):
-        msra.read_centers(bad)
+        read_centers(bad)
     bad.write_text("1 2 -300\n")
     with pytest.raises(ValueError, match="z must be > 0"):
-        msra.read_centers(bad)
+        read_centers(bad)
 
 
 from hypothesis import given, settings, strategies as st  # noqa: E402

@@ -1,4 +1,4 @@
-"""Reader of the MSRA hand gesture data set (MSRA15) as published, and of V2V-style center files.
+"""Reader of the MSRA hand gesture data set (MSRA15) as published (center files: :mod:`fastv2c.data.centers`).
 
 Frame order (stable, documented, the order V2V-PoseNet's center files follow): subject
 ``P0..P8``, then gesture in :data:`~fastv2c.data.msra_format.GESTURES` order, then frame
@@ -33,7 +33,7 @@ from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
 from fastv2c.data.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, MAX_DEPTH_BIN_BYTES,
                                       NUM_JOINTS, SUBJECTS, depth_bin_name, open_regular_file, parse_count_line,
                                       parse_joint_txt, read_depth_bin, read_joint_count, read_joint_text,
-                                      read_regular_file, read_up_to)
+                                      read_up_to)
 
 log = logging.getLogger(__name__)
 
@@ -498,105 +498,3 @@ class MSRADataset:
         crop, box = _read_frame(str(seq.path / depth_bin_name(frame)), int(self.counts[k]), self.intrinsics)
         return crop, box, self._joints[k][frame]
 
-
-# ---------------------------------------------------------------------------------------------
-# V2V-PoseNet-style reference-point ("center") files
-
-#: Longest line of a center file ("x y z" in mm or "invalid"; V2V-PoseNet's are about 30 bytes).
-MAX_CENTER_LINE_BYTES = 256
-#: Largest center file read when the caller does not say how many frames it covers (some 8 M lines).
-MAX_CENTER_FILE_BYTES = 256 * 2**20
-
-
-def _center_file_limit(expected: int | None) -> tuple[int, str, str]:
-    """``(max_bytes, what, why)`` for :func:`~fastv2c.data.msra_format.read_regular_file`."""
-    if expected is None:
-        return MAX_CENTER_FILE_BYTES, "center file", "MAX_CENTER_FILE_BYTES"
-    return ((int(expected) + 1) * MAX_CENTER_LINE_BYTES, "center file",
-            f"{expected} frames of at most {MAX_CENTER_LINE_BYTES} bytes a line")
-
-
-def read_centers(path, expected: int | None = None) -> np.ndarray:
-    """One ``x y z`` line (mm, camera coordinates, z positive) per frame, or the word ``invalid``.
-
-    Returns ``(N, 3)`` float64 with NaN rows for ``invalid``. ``expected`` (the frame count the
-    file must cover) gives a count-mismatch error naming the file, and bounds the file to
-    :data:`MAX_CENTER_LINE_BYTES` a frame before it is read (:data:`MAX_CENTER_FILE_BYTES` without it).
-    Raises FileNotFoundError for a missing file, ValueError naming it for one that is not a
-    regular file (a FIFO, a device, a directory, a link loop), too large, or has a bad line.
-    """
-    path = Path(path)
-    data = read_regular_file(path, *_center_file_limit(expected))
-    lines = data.decode("ascii", errors="replace").splitlines()
-    while lines and not lines[-1].strip():
-        lines.pop()
-    if expected is not None and len(lines) != expected:
-        raise ValueError(f"{path}: center file has {len(lines)} lines but the data set has {expected} frames "
-                         "for it (one 'x y z' or 'invalid' line per frame, in the data set's order)")
-    out = np.full((len(lines), 3), np.nan, dtype=np.float64)
-    for i, line in enumerate(lines):
-        parts = line.split()
-        if len(parts) == 1 and parts[0].lower() == "invalid":
-            continue
-        try:
-            values = [float(x) for x in parts]
-        except ValueError:
-            values = []
-        if len(values) != 3 or not all(np.isfinite(values)):
-            raise ValueError(f"{path}: line {i + 1} must be 'x y z' (three finite numbers, mm) or 'invalid', "
-                             f"got {line.strip()[:60]!r}")
-        if values[2] <= 0:
-            raise ValueError(f"{path}: line {i + 1} has z = {values[2]}; center files give camera coordinates "
-                             "with z positive (the depth), so z must be > 0")
-        out[i] = values
-    return out
-
-
-def _center_file(directory: Path, kind: str, k: int) -> Path | None:
-    for name in (f"center_{kind}_{k}_refined.txt", f"center_{kind}_{k}.txt"):
-        if os.path.lexists(directory / name):  # not is_file(): a FIFO or a bad link gets its own error
-            return directory / name
-    return None
-
-
-def read_center_dir(directory, subject_counts) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-    """V2V-PoseNet's per-fold center files for MSRA, mapped onto the full frame order.
-
-    ``directory`` holds ``center_test_{k}_refined.txt`` for k = 0..8 (subject k's frames, the
-    model of fold k) and optionally ``center_train_{k}_refined.txt`` (the other subjects' frames
-    in order, the same model). A single file ``centers.txt`` covering all frames is also
-    accepted. ``subject_counts`` is the joint.txt frame count of each subject.
-
-    Returns ``(centers (N, 3), folds)``: ``centers`` joins the 9 test files (each frame once);
-    ``folds[k]`` is the full ``(N, 3)`` array of fold k where train and test files both exist.
-    NaN rows mean ``invalid``.
-    """
-    directory = Path(directory)
-    counts = np.asarray(subject_counts, dtype=np.int64)
-    total = int(counts.sum())
-    if not directory.is_dir():  # one file; read_centers names what is wrong with it
-        return read_centers(directory, total), {}
-    if os.path.lexists(directory / "centers.txt"):
-        return read_centers(directory / "centers.txt", total), {}
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    tests = {}
-    for k in range(counts.size):
-        path = _center_file(directory, "test", k)
-        if path is None:
-            raise FileNotFoundError(f"--centers {directory}: missing center_test_{k}_refined.txt "
-                                    f"(expected one per subject 0..{counts.size - 1}, or a single centers.txt)")
-        tests[k] = read_centers(path, int(counts[k]))
-    centers = np.concatenate([tests[k] for k in range(counts.size)])
-    folds = {}
-    for k in range(counts.size):
-        path = _center_file(directory, "train", k)
-        if path is None:
-            continue
-        train = read_centers(path, total - int(counts[k]))
-        fold = np.empty((total, 3), dtype=np.float64)
-        mask = np.ones(total, dtype=bool)
-        mask[starts[k]:starts[k + 1]] = False
-        fold[mask] = train
-        fold[~mask] = tests[k]
-        folds[k] = fold
-    return centers, folds

@@ -27,6 +27,7 @@ import numpy as np
 from fastv2c import __version__
 from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 from fastv2c.data import msra
+from fastv2c.data.centers import read_center_dir
 from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
 from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, store_files, write_json_atomic
 from fastv2c.files import file_checksum
@@ -322,7 +323,7 @@ def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, 
     counts = _frame_counts(seqs, skip_bad, centers)
     center_data = None
     if centers is not None:
-        center_data = msra.read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
+        center_data = read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
     partial = partial_path(store)
     job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment))
     if (partial / MANIFEST).is_file():  # killed between the manifest and the rename
