@@ -44,10 +44,10 @@ def test_success_fraction_uses_the_maximum_joint_error():
     d, frac = metrics.success_fraction(pred, gt)
     np.testing.assert_array_equal(d, np.arange(81.0))
     worst = [3.0, 4.0, np.sqrt(1000.0)]  # 31.6 mm: the far joint decides frame 2
-    np.testing.assert_allclose(frac, [np.mean([w < t for w in worst]) for t in d])
-    assert frac[3] == 0.0          # strict: an error of exactly 3 mm is not below 3 mm
-    assert frac[4] == pytest.approx(1 / 3)
-    assert frac[5] == pytest.approx(2 / 3)
+    np.testing.assert_allclose(frac, [np.mean([w <= t for w in worst]) for t in d])
+    assert frac[2] == 0.0
+    assert frac[3] == pytest.approx(1 / 3)  # the field's "<=": an error of exactly 3 mm counts at D = 3
+    assert frac[4] == pytest.approx(2 / 3)  # and exactly 4 mm at D = 4
     assert frac[31] == pytest.approx(2 / 3) and frac[32] == 1.0
     assert np.all(np.diff(frac) >= 0)
 
@@ -56,7 +56,7 @@ def test_exact_prediction():
     gt = np.random.default_rng(0).normal(size=(4, 21, 3)) * 50 + [0, 0, 300]
     assert metrics.mean_joint_error(gt, gt) == 0.0
     d, frac = metrics.success_fraction(gt, gt, thresholds=[0.0, 1.0])
-    np.testing.assert_array_equal(frac, [0.0, 1.0])
+    np.testing.assert_array_equal(frac, [1.0, 1.0])  # every error is 0 <= 0
 
 
 def test_single_frame_accepted():
@@ -74,6 +74,19 @@ def test_summary_is_json_ready():
     assert set(s["per_joint_error_mm"]) == set(metrics.JOINT_NAMES)
     assert s["mean_error_mm"] == pytest.approx(metrics.mean_joint_error(pred, gt))
     assert len(s["success_fraction"]) == 81
+    assert s["success_definition"] == "fraction of frames whose maximum joint error is <= D mm"
+
+
+def test_summary_takes_the_data_sets_joint_names():
+    from fastv2c.datasets import NYU
+    gt = np.zeros((2, NYU.joints, 3)) + [0, 0, 500.0]
+    pred = gt + [1.0, 0, 0]
+    s = metrics.summary(pred, gt, names=NYU.joint_names)
+    assert list(s["per_joint_error_mm"]) == list(NYU.joint_names)
+    assert list(metrics.summary(pred, gt)["per_joint_error_mm"]) == [f"joint{j}" for j in range(NYU.joints)]
+    with pytest.raises(ValueError, match="one entry per joint"):
+        metrics.summary(pred, gt, names=NYU.joint_names[:3])
+    assert metrics.success_at(pred, gt, (0, 1, 2)) == {"0": 0.0, "1": 1.0, "2": 1.0}
 
 
 @pytest.mark.parametrize("pred, gt, match", [
@@ -127,6 +140,35 @@ def test_projection_matches_the_camera_model():
     np.testing.assert_allclose(plots.project_joints(pts), points_to_pixels(pts)[:, :2])
     with pytest.raises(ValueError, match="in front of the camera"):
         plots.project_joints([[0.0, 0.0, -1.0]])
+
+
+def test_skeleton_of_any_data_set(tmp_path):
+    from fastv2c.datasets import DATASETS
+    img = np.zeros((240, 320), np.float32)
+    for info in DATASETS.values():
+        joints = np.zeros((info.joints, 3))
+        joints[:, 0] = np.linspace(-20, 20, info.joints)
+        joints[:, 2] = 300.0
+        assert _is_png(plots.plot_skeleton(img, joints, tmp_path / f"{info.name}.png", edges=info.edges,
+                                           gt_mm=joints + 1.0))
+        colours = plots.edge_colours(info.edges)
+        assert len(colours) == len(info.edges)
+        # the bones of one chain share a colour: an edge whose parent has one child takes its parent edge's
+        into = {b: i for i, (_, b) in enumerate(info.edges)}
+        for i, (a, _) in enumerate(info.edges):
+            if a in into and sum(p == a for p, _ in info.edges) == 1:
+                assert colours[i] == colours[into[a]]
+    assert len(set(plots.edge_colours(plots.SKELETON_EDGES))) == 5  # MSRA: one colour per finger
+
+
+def test_grouped_per_joint_plot(tmp_path):
+    from fastv2c.datasets import ICVL
+    a, b = np.linspace(5, 20, ICVL.joints), np.linspace(8, 12, ICVL.joints)
+    assert _is_png(plots.plot_per_joint_errors([("a", a), ("b", b)], tmp_path / "pj.png", names=ICVL.joint_names))
+    with pytest.raises(ValueError, match="same number of joints"):
+        plots.plot_per_joint_errors([("a", a), ("b", b[:3])], tmp_path / "bad.png")
+    with pytest.raises(ValueError, match="one entry per joint"):
+        plots.plot_per_joint_errors([("a", a)], tmp_path / "bad.png", names=["x"])
 
 
 def test_skeleton_edges_form_a_tree():

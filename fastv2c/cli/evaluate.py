@@ -26,6 +26,10 @@ def add_arguments(parser) -> None:
                         help="fastest inference path (CUDA: bf16, gather stem, compiled tail; errors move by "
                              "a fraction of a mm); default: the model in float32")
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most N held-out frames (evenly spread)")
+    parser.add_argument("--results-out", default=None, metavar="FILE",
+                        help="one fold only: also write the predictions in the field's results format (one line "
+                             "of u v d per frame, the data set's camera) to FILE, and the ground truth to FILE "
+                             "with _gt before its suffix (results.txt -> results_gt.txt), for `fastv2c score`")
     parser.add_argument("--allow-fold-mismatch", action="store_true",
                         help="evaluate a network on a subject it was trained on")
     parser.add_argument("--train", action="store_true", help="with --all-folds: train folds whose checkpoint is missing")
@@ -51,6 +55,8 @@ def _train_config(args):
 
 
 def run(args) -> int:
+    if args.all_folds and args.results_out is not None:
+        raise ValueError("--results-out writes one fold's results file: use it with --test-subject, not --all-folds")
     import torch
     on_cuda = str(args.device).startswith("cuda") or (args.device is None and torch.cuda.is_available())
     batch_size = args.batch_size if args.batch_size is not None else (64 if args.fast and on_cuda else 32)
@@ -67,7 +73,7 @@ def run(args) -> int:
             print(f"missing folds (no checkpoint): {summary['missing_folds']}", file=sys.stderr)
             return 1
         return 0
-    r = evaluate_fold(args.checkpoint, args.store, args.test_subject, **common)
+    r = evaluate_fold(args.checkpoint, args.store, args.test_subject, results_out=args.results_out, **common)
     print(format_table([r]))
     note = " (a subset)" if r["subset"] else ""
     print(f"subject {r['test_subject']}: {r['frames_evaluated']} frames{note}, mean joint error "

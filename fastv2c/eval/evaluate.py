@@ -5,9 +5,16 @@ the public code dropped it) with identity augmentation, from the reference point
 source the network was trained with (its config's ``ref_source``), and mapped back to world mm
 by the exact inverse transform. Written to ``--out`` (default ``runs/eval``), each atomically:
 
-* ``fold{K}.json``: mean / median joint error, per-joint error, success-frame curve, timing;
+* ``fold{K}.json``: mean / median joint error, per-joint error (named by the store's data set),
+  success-frame curve (fraction of frames whose maximum joint error is <= D), timing;
 * ``fold{K}_per_joint.png`` (the paper's Fig. 4) and ``fold{K}_success.png`` (Fig. 5);
-* ``fold{K}_joints.npy``: the predictions ``(N, 21, 3)`` float32 mm, in store order.
+* ``fold{K}_joints.npy``: the predictions ``(N, J, 3)`` float32 mm, in store order (J: the store's
+  data set's joints).
+
+``--results-out FILE`` (one fold only) also writes the predictions in the field's results format
+(:mod:`fastv2c.eval.results`: one line of ``u v d`` per frame, with the data set's
+``results_camera``), and the matching ground truth beside it as ``FILE`` with ``_gt`` before its
+suffix (``results.txt`` -> ``results_gt.txt``), for ``fastv2c score`` or the comparison repository.
 
 ``--all-folds``: the 9-fold leave-one-subject-out protocol, one fold at a time. CHECKPOINT is a
 pattern with ``{k}`` (e.g. ``runs/fold{k}/model.safetensors``). A fold whose ``fold{k}.json``
@@ -84,9 +91,18 @@ def missing_refs_hint(store_path: Path, source: str, checkpoint: Path, *, chosen
     return "To evaluate, " + "; or ".join(steps)
 
 
+def results_gt_path(results_out) -> Path:
+    """Where ``--results-out FILE`` puts the matching ground truth: ``results.txt`` -> ``results_gt.txt``."""
+    path = Path(results_out)
+    if not path.name or path.name in (".", ".."):
+        raise ValueError(f"--results-out must name a file, got {str(results_out)!r}")
+    return path.with_name(f"{path.stem}_gt{path.suffix}")
+
+
 def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", refs: str | None = None,
                   device=None, backend: str | None = None, batch_size: int = 32, max_frames: int | None = None,
-                  allow_fold_mismatch: bool = False, progress: bool = True, fast: bool = False) -> dict:
+                  allow_fold_mismatch: bool = False, progress: bool = True, fast: bool = False,
+                  results_out=None) -> dict:
     """Evaluate ``checkpoint`` on subject ``test_subject`` of ``store``; writes the files above, returns the results.
 
     Args:
@@ -100,6 +116,9 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
         fast: the fastest inference path (:meth:`fastv2c.runtime.predictor.FastPredictor.fastest`; bf16 on CUDA
             and on CPUs with bf16 instructions, so the errors move by a fraction of a mm); the JSON records it as ``"fast"``, and the
             predictor's first call (compilation) as ``"warmup_s"``, outside ``seconds``.
+        results_out: also write the predictions to this file in the field's ``u v d`` results format
+            (:func:`fastv2c.eval.results.write_results`, the store's data set's camera), and the
+            ground truth of the same frames to :func:`results_gt_path` of it.
     """
     import torch
 
@@ -108,6 +127,10 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
     from fastv2c.runtime.estimator import grid_from_config, intrinsics_from_config, predict_crops
 
     checkpoint = Path(checkpoint)
+    if results_out is not None:
+        results_gt = results_gt_path(results_out)
+        if Path(results_out).is_dir():
+            raise ValueError(f"--results-out must name a file, but {results_out} is a folder")
     model, config = load_model(checkpoint, device="cpu")
     trained_on = config.get("test_subject")
     if trained_on is not None and int(trained_on) != int(test_subject) and not allow_fold_mismatch:
@@ -124,6 +147,11 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
             raise
         raise ValueError(f"{exc}. {hint}") from None
     grid, intrinsics = grid_from_config(config), intrinsics_from_config(config)
+    dataset = store.dataset
+    joints = int(getattr(model, "joints", config.get("joints", dataset.joints)))
+    if joints != dataset.joints:
+        raise ValueError(f"{checkpoint} predicts {joints} joints but store {store_path} holds {dataset.title} "
+                         f"with {dataset.joints}")
     if abs(float(store.cube_mm) - grid.cube_mm) > 1e-9:
         raise ValueError(f"store {store_path} uses a {store.cube_mm} mm cube but {checkpoint} was trained with {grid.cube_mm} mm")
     _, test_idx = store.split(test_subject)
@@ -138,7 +166,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
               f"in source {source!r} and cannot be evaluated", file=sys.stderr)
     chosen = _pick(test_idx[valid], max_frames)
     dev = torch.device(device if device else ("cuda" if torch.cuda.is_available() else "cpu"))
-    pred = np.empty((chosen.size, 21, 3), dtype=np.float64)
+    pred = np.empty((chosen.size, dataset.joints, 3), dtype=np.float64)
     gt = np.asarray(store.joints[chosen], dtype=np.float64)
     predictor, warmup_s = None, 0.0
     if fast:  # built once; its first call (cuDNN autotuning, compilation) is kept out of the timing
@@ -155,31 +183,37 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
                                           intrinsics=intrinsics, device=dev, backend=backend,
                                           batch_size=batch_size, progress=progress, predictor=predictor)
     seconds = time.perf_counter() - t0
-    result = metrics.summary(pred, gt)
+    result = metrics.summary(pred, gt, names=dataset.joint_names)
     errors = metrics.joint_errors(pred, gt)
     result.update({
         "checkpoint": str(checkpoint), "store": str(store_path), "test_subject": int(test_subject),
         "trained_test_subject": None if trained_on is None else int(trained_on),
-        "ref_source": source, "ref_source_note": store.manifest["ref_sources"].get(source, {}).get("note", ""),
+        "dataset": dataset.name, "ref_source": source, "ref_source_note": store.manifest["ref_sources"].get(source, {}).get("note", ""),
         "grid": grid.grid, "cube_mm": grid.cube_mm, "head": config.get("head"),
         "frames_in_fold": int(test_idx.size), "frames_invalid_refs": invalid,
         "frames_evaluated": int(chosen.size), "subset": bool(chosen.size < test_idx[valid].size),
         "max_joint_error_mm_mean": float(errors.max(axis=1).mean()),
         "seconds": seconds, "ms_per_frame": 1000.0 * seconds / max(chosen.size, 1), "device": str(dev),
         "fast": bool(fast), "warmup_s": warmup_s,
-        "success_at_mm": {str(d): float(np.mean(errors.max(axis=1) < d)) for d in TABLE_THRESHOLDS},
+        "success_at_mm": metrics.success_at(pred, gt, TABLE_THRESHOLDS),
     })
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     k = int(test_subject)
     label = f"subject {k}, {chosen.size} frames, refs {source}, grid {grid.grid}"
     plots.plot_per_joint_error(np.array(list(result["per_joint_error_mm"].values())), out / f"fold{k}_per_joint.png",
-                               title=f"Mean error per joint ({label})")
+                               names=list(result["per_joint_error_mm"]), title=f"Mean error per joint ({label})")
     plots.plot_success_curve(np.array(result["success_thresholds_mm"]), np.array(result["success_fraction"]),
                              out / f"fold{k}_success.png", title=f"Success frames ({label})",
                              label=f"mean {result['mean_error_mm']:.1f} mm")
     save_npy_atomic(out / f"fold{k}_joints.npy", pred.astype(np.float32))
     result["files"] = {name: str(out / f"fold{k}{suffix}") for name, suffix in
                        (("per_joint_png", "_per_joint.png"), ("success_png", "_success.png"), ("joints_npy", "_joints.npy"))}
+    if results_out is not None:
+        from fastv2c.eval.results import write_results
+        write_results(results_gt, gt, dataset)
+        write_results(results_out, pred, dataset)
+        result["files"].update(results_txt=str(results_out), results_gt_txt=str(results_gt))
+        result["results_camera"] = list(dataset.results_camera)
     write_json_atomic(out / f"fold{k}.json", result)  # last: its presence marks the fold as done
     return result

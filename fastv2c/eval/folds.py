@@ -71,7 +71,7 @@ def train_fold(config: TrainConfig, k: int, checkpoint: Path, *, localize: bool 
 def format_table(rows: list[dict]) -> str:
     """The per-fold table (paper Section 5) with a mean row; ``rows`` are fold results."""
     head = (f"{'fold':>4}  {'test':>4}  {'frames':>7}  {'mean mm':>8}  {'median':>7}  "
-            + "  ".join(f"{'<' + str(d) + 'mm':>6}" for d in TABLE_THRESHOLDS) + f"  {'ms/frame':>8}  refs")
+            + "  ".join(f"{'<=' + str(d) + 'mm':>6}" for d in TABLE_THRESHOLDS) + f"  {'ms/frame':>8}  refs")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(f"{r['test_subject']:>4}  P{r['test_subject']:<3}  {r['frames_evaluated']:>7}  "

@@ -3,7 +3,11 @@
 * mean 3D joint error: the Euclidean error averaged over every joint of every frame;
 * per-joint mean error (the paper's Fig. 4);
 * success frames (the paper's Fig. 5): the fraction of frames whose MAXIMUM joint error is
-  below a threshold D, for D in 0..80 mm.
+  at most a threshold D (``max error <= D``, the field's definition, as the comparison repository
+  of published results computes it), for D in 0..80 mm.
+
+Joint names come from the data set (:attr:`fastv2c.datasets.DatasetInfo.joint_names`); MSRA's
+21 are the default where none are given.
 """
 
 from __future__ import annotations
@@ -22,6 +26,14 @@ JOINT_NAMES = ("wrist",
 
 #: Thresholds (mm) of the success-frame curve: 0, 1, ..., 80.
 DEFAULT_THRESHOLDS_MM = np.arange(0.0, 81.0, 1.0)
+
+#: What the success curve counts, as the JSON of :func:`summary` states it.
+SUCCESS_DEFINITION = "fraction of frames whose maximum joint error is <= D mm"
+
+
+def default_joint_names(joints: int) -> tuple[str, ...]:
+    """MSRA's :data:`JOINT_NAMES` for 21 joints, else ``joint0, joint1, ...``."""
+    return JOINT_NAMES if joints == len(JOINT_NAMES) else tuple(f"joint{j}" for j in range(joints))
 
 
 def joint_errors(pred, gt) -> np.ndarray:
@@ -62,9 +74,10 @@ def max_joint_error(pred, gt) -> np.ndarray:
 
 
 def success_fraction(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM) -> tuple[np.ndarray, np.ndarray]:
-    """``(thresholds, fraction)``: fraction of frames whose maximum joint error is below each D.
+    """``(thresholds, fraction)``: fraction of frames whose maximum joint error is at most each D.
 
-    "Below" is strict (``max error < D``), so D = 0 gives 0 unless a frame is exact.
+    The field's definition (:data:`SUCCESS_DEFINITION`): a frame counts at D when ``max error <= D``,
+    so a frame whose worst joint is exactly D mm off counts at D, and D = 0 counts exact frames.
     Both arrays are float64 ``(T,)``; ``fraction`` is non-decreasing in D.
     """
     d = check.as_array("thresholds", thresholds, dtype=np.float64)
@@ -72,15 +85,32 @@ def success_fraction(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM) -> tuple[np.nda
         raise ValueError(f"thresholds must be a non-empty 1-D array of mm, got shape {d.shape}")
     check.check_finite("thresholds", d)
     worst = max_joint_error(pred, gt)
-    fraction = (worst[None, :] < d[:, None]).mean(axis=1)
+    fraction = (worst[None, :] <= d[:, None]).mean(axis=1)
     return d, fraction
 
 
-def summary(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM) -> dict:
-    """All the metrics as a JSON-ready dict (floats and lists)."""
+def success_at(pred, gt, thresholds_mm) -> dict:
+    """``{str(D): fraction}`` of frames whose maximum joint error is ``<= D``, for a few thresholds."""
+    d, fraction = success_fraction(pred, gt, thresholds_mm)
+    return {f"{t:g}": float(f) for t, f in zip(d, fraction)}
+
+
+def summary(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM, names=None) -> dict:
+    """All the metrics as a JSON-ready dict (floats and lists).
+
+    ``names``: the J joint names of the per-joint errors, in order (callers pass the data set's
+    ``joint_names``); default :func:`default_joint_names`. The dict states the success curve's
+    definition under ``"success_definition"``.
+    """
     errors = joint_errors(pred, gt)
     d, fraction = success_fraction(pred, gt, thresholds)
-    names = JOINT_NAMES if errors.shape[1] == len(JOINT_NAMES) else tuple(f"joint{j}" for j in range(errors.shape[1]))
+    if names is None:
+        names = default_joint_names(errors.shape[1])
+    names = tuple(str(n) for n in names)
+    if len(names) != errors.shape[1]:
+        raise ValueError(f"names must have one entry per joint ({errors.shape[1]}), got {len(names)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"joint names must be unique, got {names}")
     return {
         "frames": int(errors.shape[0]),
         "mean_error_mm": float(errors.mean()),
@@ -88,4 +118,5 @@ def summary(pred, gt, thresholds=DEFAULT_THRESHOLDS_MM) -> dict:
         "per_joint_error_mm": {name: float(e) for name, e in zip(names, errors.mean(axis=0))},
         "success_thresholds_mm": d.tolist(),
         "success_fraction": fraction.tolist(),
+        "success_definition": SUCCESS_DEFINITION,
     }

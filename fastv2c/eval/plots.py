@@ -1,8 +1,13 @@
 """Figures of the evaluation (matplotlib, Agg back end, written straight to PNG files).
 
 * :func:`plot_per_joint_error`: mean error per joint, a bar chart (the paper's Fig. 4);
-* :func:`plot_success_curve` / :func:`plot_success_curves`: fraction of frames with max joint error below D (Fig. 5);
-* :func:`plot_skeleton`: the 21-joint skeleton projected over the depth image.
+* :func:`plot_per_joint_errors`: the same for several result sets, grouped bars per joint;
+* :func:`plot_success_curve` / :func:`plot_success_curves`: fraction of frames whose max joint error is
+  <= D, against D (Fig. 5);
+* :func:`plot_skeleton`: a data set's skeleton (its ``edges``) projected over the depth image.
+
+Joint names and skeleton edges are arguments (a data set's ``joint_names`` and ``edges``,
+:mod:`fastv2c.datasets`); MSRA's 21 joints are only the defaults.
 """
 
 from __future__ import annotations
@@ -13,14 +18,58 @@ import numpy as np
 
 from fastv2c import checks as check
 from fastv2c.files import atomic_write
-from fastv2c.eval.metrics import JOINT_NAMES
+from fastv2c.eval.metrics import default_joint_names
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
 
 #: Bones as (parent, child) joint indices in MSRA order: wrist to each finger's base, then along it.
 SKELETON_EDGES = tuple((0, 1 + 4 * f) for f in range(5)) + tuple(
     (1 + 4 * f + k, 2 + 4 * f + k) for f in range(5) for k in range(3))
 
-_FINGER_COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple")
+#: Colours of the skeleton's chains (fingers), cycled when a skeleton has more chains.
+_CHAIN_COLOURS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple", "tab:brown", "tab:pink",
+                  "tab:olive", "tab:cyan", "tab:gray")
+#: Line styles cycled (with the default colour cycle) once a figure has more curves than colours.
+_LINE_STYLES = ("-", "--", "-.", ":")
+
+#: Label of the success curves' y axis (the field's definition: max joint error <= D).
+SUCCESS_YLABEL = "frames with max joint error <= D (%)"
+
+
+def edge_colours(edges) -> list[str]:
+    """One colour per edge: a chain of edges (each child the next edge's only-child parent) shares a colour.
+
+    A new colour starts at every edge whose parent is the root, a branching joint or no edge's child;
+    chains take the colours of :data:`_CHAIN_COLOURS` in edge order, cycling. For MSRA's skeleton the
+    five fingers get five colours.
+    """
+    edges = [(int(a), int(b)) for a, b in edges]
+    children: dict[int, int] = {}
+    into: dict[int, int] = {}  # child joint -> index of the edge that ends there
+    for i, (a, b) in enumerate(edges):
+        children[a] = children.get(a, 0) + 1
+        into.setdefault(b, i)
+    colour: dict[int, str] = {}
+    chains = 0
+
+    def of(i: int, seen=()) -> str:
+        nonlocal chains
+        if i in colour:
+            return colour[i]
+        a = edges[i][0]
+        up = into.get(a)
+        if up is not None and children.get(a) == 1 and up not in seen and up != i:
+            colour[i] = of(up, seen + (i,))
+        else:
+            colour[i] = _CHAIN_COLOURS[chains % len(_CHAIN_COLOURS)]
+            chains += 1
+        return colour[i]
+
+    # Chains get their colours in the order of their first edge.
+    for i, (a, _) in enumerate(edges):
+        up = into.get(a)
+        if not (up is not None and children.get(a) == 1 and up != i):
+            of(i)
+    return [of(i) for i in range(len(edges))]
 
 
 def _pyplot():
@@ -40,7 +89,7 @@ def plot_per_joint_error(per_joint_mm, path, names=None, title: str = "Mean erro
     err = check.as_array("per_joint_mm", per_joint_mm, dtype=np.float64, ndim=1)
     check.check_finite("per_joint_mm", err)
     if names is None:
-        names = JOINT_NAMES if err.size == len(JOINT_NAMES) else [f"joint{j}" for j in range(err.size)]
+        names = default_joint_names(err.size)
     if len(names) != err.size:
         raise ValueError(f"names must have one entry per joint ({err.size}), got {len(names)}")
     plt = _pyplot()
@@ -58,14 +107,18 @@ def plot_per_joint_error(per_joint_mm, path, names=None, title: str = "Mean erro
         plt.close(fig)
 
 
-def plot_success_curve(thresholds_mm, fraction, path, title: str = "Success frames", label: str | None = None) -> Path:
-    """Fraction of frames (0..1) whose maximum joint error is below D, against D in mm, to PNG."""
+def plot_success_curve(thresholds_mm, fraction, path, title: str = "Success frames (max joint error <= D)",
+                       label: str | None = None) -> Path:
+    """Fraction of frames (0..1) whose maximum joint error is <= D, against D in mm, to PNG."""
     return plot_success_curves([(label, thresholds_mm, fraction)], path, title, figsize=(5, 4))
 
 
-def plot_success_curves(curves, path, title: str = "Success frames", figsize=(6, 4.5)) -> Path:
-    """Success-frame curves ``(label, thresholds_mm, fraction)`` of one or more networks in one PNG
-    (a legend when any curve has a label); ``fraction`` in 0..1 per threshold."""
+def plot_success_curves(curves, path, title: str = "Success frames (max joint error <= D)", figsize=(6, 4.5)) -> Path:
+    """Success-frame curves ``(label, thresholds_mm, fraction)`` of one or more networks or results
+    files in one PNG (a legend when any curve has a label); ``fraction`` in 0..1 per threshold, the
+    fraction of frames whose maximum joint error is <= D. Past ten curves the line styles cycle too,
+    so every curve stays told apart.
+    """
     checked = []
     for label, thresholds_mm, fraction in curves:
         d = check.as_array("thresholds_mm", thresholds_mm, dtype=np.float64, ndim=1)
@@ -79,15 +132,67 @@ def plot_success_curves(curves, path, title: str = "Success frames", figsize=(6,
         raise ValueError("plot_success_curves needs at least one curve")
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=figsize)
-    for label, d, f in checked:
-        ax.plot(d, f * 100.0, lw=2, label=label)
+    n_colours = len(plt.rcParams["axes.prop_cycle"].by_key().get("color", [None])) or 1
+    for i, (label, d, f) in enumerate(checked):
+        ax.plot(d, f * 100.0, lw=2, ls=_LINE_STYLES[(i // n_colours) % len(_LINE_STYLES)], label=label)
     ax.set_xlabel("maximum allowed distance to ground truth D (mm)")
-    ax.set_ylabel("fraction of frames with all joints within D (%)")
+    ax.set_ylabel(SUCCESS_YLABEL)
     ax.set_xlim(min(float(d.min()) for _, d, _ in checked), max(float(d.max()) for _, d, _ in checked))
     ax.set_ylim(0, 100)
     ax.grid(True, alpha=0.3)
     if any(label for label, _, _ in checked):
         ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(title)
+    try:
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def plot_per_joint_errors(series, path, names=None, title: str = "Mean error per joint",
+                          with_mean: bool = True) -> Path:
+    """Grouped bars: one group per joint (named by ``names``), one bar per ``(label, per_joint_mm)`` series.
+
+    Every series is ``(J,)`` mean errors in mm over the same J joints; ``names`` defaults to
+    :func:`~fastv2c.eval.metrics.default_joint_names`. ``with_mean`` adds a last group "mean" (each
+    series' mean over the joints). Writes the PNG ``path`` and returns it.
+    """
+    checked = []
+    for label, per_joint_mm in series:
+        err = check.as_array("per_joint_mm", per_joint_mm, dtype=np.float64, ndim=1)
+        check.check_finite("per_joint_mm", err)
+        if err.size == 0:
+            raise ValueError("per_joint_mm must hold at least one joint")
+        if checked and err.size != checked[0][1].size:
+            raise ValueError(f"every series must have the same number of joints, got {checked[0][1].size} "
+                             f"({checked[0][0]}) and {err.size} ({label})")
+        checked.append((label, err))
+    if not checked:
+        raise ValueError("plot_per_joint_errors needs at least one series")
+    j = checked[0][1].size
+    names = list(default_joint_names(j) if names is None else names)
+    if len(names) != j:
+        raise ValueError(f"names must have one entry per joint ({j}), got {len(names)}")
+    if with_mean:
+        names.append("mean")
+        checked = [(label, np.append(err, err.mean())) for label, err in checked]
+    plt = _pyplot()
+    groups = len(names)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.2 * groups * (len(checked) + 1) + 2.0), 4.5))
+    width = 0.8 / len(checked)
+    x = np.arange(groups)
+    for i, (label, err) in enumerate(checked):
+        ax.bar(x - 0.4 + width * (i + 0.5), err, width=width, label=label,
+               hatch=None if i < 10 else "//")
+    ax.set_xticks(x)
+    ax.set_xticklabels(names, rotation=60, ha="right", fontsize=8)
+    ax.set_xlim(-0.6, groups - 0.4)
+    ax.set_ylabel("mean error (mm)")
+    ax.grid(True, axis="y", alpha=0.3)
+    top = max(float(err.max()) for _, err in checked)
+    if any(label for label, _ in checked):  # room above the bars for the legend
+        ax.set_ylim(0, top * (1.15 + 0.08 * ((len(checked) + 3) // 4)) if top > 0 else 1.0)
+        ax.legend(loc="upper left", fontsize=8, ncol=min(len(checked), 4))
     ax.set_title(title)
     try:
         return _save(fig, path)
@@ -107,17 +212,29 @@ def project_joints(joints_mm, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.nd
 
 
 def plot_skeleton(depth, joints_mm, path, box=None, gt_mm=None, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                  title: str | None = None) -> Path:
-    """Draw the 21-joint skeleton over a depth image and write a PNG.
+                  title: str | None = None, edges=SKELETON_EDGES) -> Path:
+    """Draw a hand skeleton over a depth image and write a PNG.
 
-    ``depth`` is a full ``(H, W)`` image, or an MSRA crop with its ``box = (left, top, right, bottom)``
+    ``depth`` is a full ``(H, W)`` image, or a crop with its ``box = (left, top, right, bottom)``
     (drawn at its place in image coordinates). ``joints_mm`` (and optional ground truth ``gt_mm``,
-    dashed) are ``(21, 3)`` world mm, projected with ``intrinsics``.
+    dashed, the same shape) are ``(J, 3)`` world mm, projected with ``intrinsics``; ``edges`` are the
+    skeleton's ``(parent, child)`` joint indices (a data set's ``edges``; default MSRA's 21-joint
+    :data:`SKELETON_EDGES`), each chain of bones in its own colour (:func:`edge_colours`).
     """
     img = check.as_array("depth", depth, dtype=np.float32, ndim=2)
     uv = project_joints(joints_mm, intrinsics)
-    if uv.shape[0] != len(JOINT_NAMES):
-        raise ValueError(f"joints_mm must have shape ({len(JOINT_NAMES)}, 3), got {np.shape(joints_mm)}")
+    edges = tuple((int(a), int(b)) for a, b in edges)
+    need = 1 + max((max(a, b) for a, b in edges), default=-1)
+    if any(a < 0 or b < 0 for a, b in edges):
+        raise ValueError(f"skeleton edges must be non-negative joint indices, got {edges}")
+    if uv.shape[0] < max(need, 1):
+        raise ValueError(f"joints_mm must have shape ({need}, 3) (or more joints) for these skeleton edges, "
+                         f"got {np.shape(joints_mm)}")
+    gt_uv = None
+    if gt_mm is not None:
+        gt_uv = project_joints(gt_mm, intrinsics)
+        if gt_uv.shape != uv.shape:
+            raise ValueError(f"gt_mm must have the shape of joints_mm {np.shape(joints_mm)}, got {np.shape(gt_mm)}")
     if box is None:
         left, top = 0, 0
     else:
@@ -125,19 +242,19 @@ def plot_skeleton(depth, joints_mm, path, box=None, gt_mm=None, intrinsics: Intr
         if img.shape != (bottom - top, right - left):
             raise ValueError(f"depth must have shape {(bottom - top, right - left)} for box {tuple(box)}, got {img.shape}")
     shown = np.where(img > 0, img, np.nan)  # no-data pixels stay blank instead of darkest
+    colours = edge_colours(edges)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5, 5 * img.shape[0] / max(img.shape[1], 1) + 0.5))
     extent = (left - 0.5, left + img.shape[1] - 0.5, top + img.shape[0] - 0.5, top - 0.5)
     ax.imshow(shown, cmap="gray_r", extent=extent, interpolation="nearest")
 
     def draw(points, style, alpha):
-        for parent, child in SKELETON_EDGES:
-            colour = _FINGER_COLOURS[(child - 1) // 4]
+        for (parent, child), colour in zip(edges, colours):
             ax.plot(points[[parent, child], 0], points[[parent, child], 1], style, color=colour, lw=2, alpha=alpha)
         ax.scatter(points[:, 0], points[:, 1], s=12, c="black", zorder=3, alpha=alpha)
 
-    if gt_mm is not None:
-        draw(project_joints(gt_mm, intrinsics), "--", 0.5)
+    if gt_uv is not None:
+        draw(gt_uv, "--", 0.5)
     draw(uv, "-", 1.0)
     # Keep the whole skeleton in view even where it leaves the crop.
     ax.set_xlim(min(extent[0], uv[:, 0].min() - 5), max(extent[1], uv[:, 0].max() + 5))
