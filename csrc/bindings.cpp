@@ -1,5 +1,5 @@
 // The only file that includes pybind11: converts arrays, checks shapes, releases the GIL, calls the core.
-// The Python wrapper (fastv2c/_cpp.py) validates arguments first; these checks guard the native
+// The Python wrapper (fastv2c/voxel/cpp.py) validates arguments first; these checks guard the native
 // code on their own, so a direct caller gets ValueError/TypeError, never a crash.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
@@ -79,39 +79,63 @@ bool is_u16(const py::array& depth) {
   throw py::type_error("depth must be float32 or uint16, got " + std::string(py::str(depth.dtype())));
 }
 
-template <class D, class O>
+void check_out_flags(const py::array& out) {
+  if (!(out.flags() & py::array::c_style)) throw std::invalid_argument("out must be C-contiguous");
+  if (!out.writeable()) throw std::invalid_argument("out must be writeable");
+}
+
+// Checks that out holds n grids of grid^3 values and calls fill(O* data) for its dtype O (uint8
+// or float32) with the GIL released: the one output path of voxelize and voxelize_points.
+template <class Fill>
+BadPixel fill_out(py::array& out, std::int64_t n, int grid, Fill&& fill) {
+  if (grid < 1 || grid > 1024) throw std::invalid_argument("grid must be in [1, 1024]");
+  const auto voxels = static_cast<py::ssize_t>(grid) * grid * grid;
+  if (out.size() != n * voxels || out.ndim() < 1 || out.shape(0) != n)
+    throw std::invalid_argument("out has " + std::to_string(out.size()) + " values for " + std::to_string(n) +
+                                " frames of " + std::to_string(grid) + "^3");
+  if (py::isinstance<py::array_t<std::uint8_t>>(out)) {
+    auto* o = static_cast<std::uint8_t*>(out.mutable_data());
+    py::gil_scoped_release release;
+    return fill(o);
+  }
+  if (py::isinstance<py::array_t<float>>(out)) {
+    auto* o = static_cast<float*>(out.mutable_data());
+    py::gil_scoped_release release;
+    return fill(o);
+  }
+  throw py::type_error("out must be uint8 or float32, got " + std::string(py::str(out.dtype())));
+}
+
+template <class D>
 BadPixel voxelize_typed(const py::array& depth, const py::array& boxes, const py::array& offsets,
                         const py::array& affine, py::array& out, int grid, const Camera& cam, unsigned threads) {
   const RaggedBatch<D> batch = ragged<D>(depth, boxes, offsets);
   const float* A = affine_input(affine, batch.n);
-  if (grid < 1 || grid > 1024) throw std::invalid_argument("grid must be in [1, 1024]");
-  const auto voxels = static_cast<py::ssize_t>(grid) * grid * grid;
-  if (out.size() != batch.n * voxels || out.ndim() < 1 || out.shape(0) != batch.n)
-    throw std::invalid_argument("out has " + std::to_string(out.size()) + " values for " + std::to_string(batch.n) +
-                                " frames of " + std::to_string(grid) + "^3");
-  O* o = static_cast<O*>(out.mutable_data());
-  py::gil_scoped_release release;
-  return fastv2c::voxelize_batch<D, O>(batch, A, grid, cam, o, threads);
+  return fill_out(out, batch.n, grid,
+                  [&](auto* o) { return fastv2c::voxelize_batch(batch, A, grid, cam, o, threads); });
 }
 
 py::object voxelize(const py::array& depth, const py::array& boxes, const py::array& offsets,
                     const py::array& affine, py::array out, int grid, py::tuple cam, int threads) {
   const Camera c = camera(cam);
   const unsigned t = thread_count(threads);
-  if (!(out.flags() & py::array::c_style)) throw std::invalid_argument("out must be C-contiguous");
-  if (!out.writeable()) throw std::invalid_argument("out must be writeable");
-  const bool u16 = is_u16(depth);
-  BadPixel bad;
-  if (py::isinstance<py::array_t<std::uint8_t>>(out)) {
-    bad = u16 ? voxelize_typed<std::uint16_t, std::uint8_t>(depth, boxes, offsets, affine, out, grid, c, t)
-              : voxelize_typed<float, std::uint8_t>(depth, boxes, offsets, affine, out, grid, c, t);
-  } else if (py::isinstance<py::array_t<float>>(out)) {
-    bad = u16 ? voxelize_typed<std::uint16_t, float>(depth, boxes, offsets, affine, out, grid, c, t)
-              : voxelize_typed<float, float>(depth, boxes, offsets, affine, out, grid, c, t);
-  } else {
-    throw py::type_error("out must be uint8 or float32, got " + std::string(py::str(out.dtype())));
-  }
-  return bad_tuple(bad);
+  check_out_flags(out);
+  return bad_tuple(is_u16(depth) ? voxelize_typed<std::uint16_t>(depth, boxes, offsets, affine, out, grid, c, t)
+                                 : voxelize_typed<float>(depth, boxes, offsets, affine, out, grid, c, t));
+}
+
+py::object voxelize_points(const py::array& points, const py::array& offsets, const py::array& affine,
+                           py::array out, int grid, int threads) {
+  const unsigned t = thread_count(threads);
+  check_out_flags(out);
+  const float* p = input<float>(points, "points", {-1, 3});
+  const auto* off = input<std::int64_t>(offsets, "offsets", {-1});
+  if (offsets.shape(0) < 1) throw std::invalid_argument("offsets must have shape (N + 1,), got (0,)");
+  const std::int64_t n = offsets.shape(0) - 1;
+  fastv2c::check_point_offsets(points.shape(0), off, n);
+  const fastv2c::PointBatch batch{p, points.shape(0), off, n};
+  const float* A = affine_input(affine, n);
+  return bad_tuple(fill_out(out, n, grid, [&](auto* o) { return fastv2c::voxelize_points_batch(batch, A, grid, o, t); }));
 }
 
 template <class D>
@@ -218,6 +242,10 @@ PYBIND11_MODULE(_core, m) {
         py::arg("out"), py::arg("grid"), py::arg("camera"), py::arg("threads"),
         "Fused depth -> grid into out (N*G^3 uint8/float32, C-contiguous). Returns None or the first "
         "invalid depth as (frame, pixel, value).");
+  m.def("voxelize_points", &voxelize_points, py::arg("points"), py::arg("offsets"), py::arg("affine"), py::arg("out"),
+        py::arg("grid"), py::arg("threads"),
+        "Point clouds (P,3) float32 mm, ragged by offsets (N+1,) -> grids into out (N*G^3 uint8/float32, "
+        "C-contiguous). Returns None or the first non-finite point as (cloud, point, value).");
   m.def("occupied_indices", &occupied_indices, py::arg("depth"), py::arg("boxes"), py::arg("offsets"),
         py::arg("affine"), py::arg("grid"), py::arg("camera"), py::arg("threads"),
         "Compact grids: (int32 indices, int64 offsets (N+1,), bad pixel or None).");

@@ -28,4 +28,13 @@ void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64
   if (offsets[n] != size) throw std::invalid_argument("offsets[-1] must equal the number of depth values");
 }
 
+void check_point_offsets(std::int64_t size, const std::int64_t* offsets, std::int64_t n) {
+  if (n < 0) throw std::invalid_argument("batch size must be non-negative");
+  if (offsets[0] != 0) throw std::invalid_argument("offsets[0] must be 0");
+  for (std::int64_t i = 0; i < n; ++i)
+    if (offsets[i + 1] < offsets[i] || offsets[i + 1] > size)
+      throw std::invalid_argument("offsets must be non-decreasing and at most the number of points");
+  if (offsets[n] != size) throw std::invalid_argument("offsets[-1] must equal the number of points");
+}
+
 }  // namespace fastv2c

@@ -17,7 +17,8 @@ struct Box {
   std::int64_t height() const { return bottom - top; }
 };
 
-// First invalid depth (NaN, inf, negative) of a batch; frame < 0 means none.
+// First invalid depth (NaN, inf, negative) of a batch, or first non-finite point (frame = cloud,
+// pixel = point index within it); frame < 0 means none.
 struct BadPixel {
   std::int64_t frame = -1;
   std::int64_t pixel = -1;
@@ -38,6 +39,18 @@ struct RaggedBatch {
 
 // Throws std::invalid_argument unless boxes and offsets describe `size` values exactly.
 void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64_t* offsets, std::int64_t n);
+
+// A ragged batch of point clouds: points[3 * offsets[i] .. 3 * offsets[i+1]) are cloud i's points,
+// each (x, y, z) float32 mm in camera coordinates, interleaved.
+struct PointBatch {
+  const float* points;
+  std::int64_t size;           // total number of points
+  const std::int64_t* offsets; // (n + 1)
+  std::int64_t n;
+};
+
+// Throws std::invalid_argument unless offsets run from 0 to `size` without falling (empty clouds are fine).
+void check_point_offsets(std::int64_t size, const std::int64_t* offsets, std::int64_t n);
 
 // Farthest depth (mm) a crop may hold; beyond it a full frame's pixel is no data. Equals
 // fastv2c.spec.MAX_DEPTH_MM (exported as _core.max_depth_mm; a test compares the two).
@@ -61,5 +74,12 @@ inline bool invalid_depth(float d) {
   return ((bits & 0x7fffffffu) > kMaxDepthBits) | (bits > 0x80000000u);
 }
 inline bool invalid_depth(std::uint16_t d) { return kMaxDepthMm < 65535.0f && d > kMaxDepthMm; }  // false today
+
+// True for NaN and +-inf, on the bits and branch-free (a point coordinate must be finite).
+inline bool nonfinite(float v) {
+  std::uint32_t bits;
+  std::memcpy(&bits, &v, sizeof bits);
+  return (bits & 0x7f800000u) == 0x7f800000u;
+}
 
 }  // namespace fastv2c

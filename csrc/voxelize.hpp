@@ -1,6 +1,6 @@
 #pragma once
-// Fused voxelization (NOTES §3): depth crop -> augmented occupancy grid in one pass per frame,
-// and the compact form (sorted unique linear indices of the occupied voxels).
+// Fused voxelization (NOTES §3): depth crop (or point cloud) -> augmented occupancy grid in one
+// pass per frame, and the compact form (sorted unique linear indices of the occupied voxels).
 #include <cstdint>
 #include <vector>
 
@@ -18,6 +18,12 @@ constexpr int kAffineStride = 12;
 template <class D, class O>
 BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam,
                         O* out, unsigned threads);
+
+// The same scatter for a ragged batch of point clouds (x, y, z float32 mm each): zeroes out[i] and
+// marks every voxel a point of cloud i lands in; an empty cloud gives an empty grid. Stops at and
+// returns the first point with a NaN or infinite coordinate (frame = cloud, pixel = point index).
+template <class O>
+BadPixel voxelize_points_batch(const PointBatch& batch, const float* affine, int grid, O* out, unsigned threads);
 
 // Compact form: per frame the sorted unique int32 linear indices (iz*G + iy)*G + ix.
 template <class D>

@@ -6,21 +6,22 @@ The public API, layer by layer (``import fastv2c`` loads NumPy only; the torch-f
 torch on first use)::
 
     the spec        VoxelGrid, Intrinsics, augmentation_params, affine_maps   (fastv2c.spec)
-    voxels          voxelize_depth, reference_points, available_backends      (fastv2c.voxel)
+    voxels          voxelize_depth, voxelize_points, reference_points,        (fastv2c.voxel)
+                    available_backends
     the network     FastV2CNet, load_model                                     (fastv2c.nn)
     prediction      HandPoseEstimator (batches), RealtimeEstimator (one frame) (fastv2c.runtime)
 """
 
 from fastv2c.spec import (AUG_FIELDS, DEFAULT_GRID, MSRA_INTRINSICS, PAPER_AUGMENTATION, AugmentRanges, Intrinsics,
                           VoxelGrid, affine_maps, augmentation_params, identity_augmentation)
-from fastv2c.voxel import available_backends, occupied_indices, reference_points, voxelize_depth
+from fastv2c.voxel import available_backends, occupied_indices, reference_points, voxelize_depth, voxelize_points
 
 __version__ = "0.2.0"
 
 __all__ = [
     "AUG_FIELDS", "DEFAULT_GRID", "MSRA_INTRINSICS", "PAPER_AUGMENTATION", "AugmentRanges", "Intrinsics",
     "VoxelGrid", "affine_maps", "augmentation_params", "identity_augmentation",
-    "voxelize_depth", "reference_points", "occupied_indices", "available_backends",
+    "voxelize_depth", "voxelize_points", "reference_points", "occupied_indices", "available_backends",
     "FastV2CNet", "load_model", "HandPoseEstimator", "RealtimeEstimator",
 ]
 

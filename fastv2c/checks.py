@@ -1,9 +1,10 @@
 """Argument checks shared by every back end: each message names the argument and what was expected.
 
 Structural checks only (dtype, shape, boxes, offsets, finite parameters): they cost O(N)
-per batch. Depth *values* (NaN, inf, negative, beyond :data:`fastv2c.spec.MAX_DEPTH_MM`) are
-checked by each back end while it reads the pixels, so the fast paths do not pay a second pass
-over the data; :func:`depth_error` gives all of them one wording.
+per batch. Depth *values* (NaN, inf, negative, beyond :data:`fastv2c.spec.MAX_DEPTH_MM`) and
+point coordinates (NaN, inf) are checked by each back end while it reads them, so the fast
+paths do not pay a second pass over the data; :func:`depth_error` and :func:`point_error` give
+all of them one wording.
 """
 
 from __future__ import annotations
@@ -219,19 +220,25 @@ def check_offsets(offsets, boxes: np.ndarray, total: int) -> np.ndarray:
     if offsets[0] == 0 and offsets[-1] == total and int(offsets.view(np.uint64).max()) <= total \
             and np.array_equal(offsets[1:] - offsets[:-1], areas):
         return offsets
-    if offsets[0] != 0:
-        raise ValueError(f"offsets[0] must be 0, got {int(offsets[0])}")
-    if offsets[-1] != total:
-        raise ValueError(f"offsets[-1] must equal depth.size = {total}, got {int(offsets[-1])}")
-    falling = offsets[1:] < offsets[:-1]
-    if np.any(falling):
-        i = int(np.flatnonzero(falling)[0])
-        raise ValueError(f"offsets must be non-decreasing; offsets[{i + 1}] = {int(offsets[i + 1])} < offsets[{i}] = {int(offsets[i])}")
+    _check_offset_bounds(offsets, total, "depth.size")
     sizes = np.diff(offsets)  # exact now: every offset lies in [0, total]
     if np.any(sizes != areas):
         i = int(np.flatnonzero(sizes != areas)[0])
         raise ValueError(f"frame {i}: offsets give {int(sizes[i])} pixels but boxes[{i}] has area {int(areas[i])}")
     return offsets
+
+
+def _check_offset_bounds(offsets: np.ndarray, total: int, total_name: str) -> None:
+    """What every ragged batch's offsets share: start at 0, end at ``total``, never fall (comparisons
+    only, so nothing wraps); ValueError naming the first offset that does not."""
+    if offsets[0] != 0:
+        raise ValueError(f"offsets[0] must be 0, got {int(offsets[0])}")
+    if offsets[-1] != total:
+        raise ValueError(f"offsets[-1] must equal {total_name} = {total}, got {int(offsets[-1])}")
+    falling = offsets[1:] < offsets[:-1]
+    if np.any(falling):
+        i = int(np.flatnonzero(falling)[0])
+        raise ValueError(f"offsets must be non-decreasing; offsets[{i + 1}] = {int(offsets[i + 1])} < offsets[{i}] = {int(offsets[i])}")
 
 
 def check_refs(refs, n: int) -> np.ndarray:
@@ -337,6 +344,105 @@ def check_batch(depth, boxes, offsets, refs, aug, intrinsics: Intrinsics):
     depth, boxes, offsets = check_crops(depth, boxes, offsets, intrinsics)
     n = boxes.shape[0]
     return depth, boxes, offsets, check_refs(refs, n), check_aug(aug, n)
+
+
+# ---- point clouds ----------------------------------------------------------------------------
+
+POINT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def points_array(name: str, points) -> np.ndarray:
+    """``(P, 3)`` float32 or float64 points as given (a torch tensor comes to the host), shape and
+    dtype checked: TypeError for another dtype, ValueError for another shape. No conversion yet."""
+    if hasattr(points, "detach") and hasattr(points, "cpu"):
+        points = points.detach().cpu().numpy()
+    require(name, points)
+    try:
+        arr = np.asarray(points)
+    except Exception as exc:  # ragged lists and the like
+        raise TypeError(f"{name} must be array-like, got {type(points).__name__}: {exc}") from None
+    if arr.dtype not in POINT_DTYPES:
+        raise points_dtype_error(name, arr.dtype)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise points_shape_error(name, arr.shape)
+    return arr
+
+
+def points_dtype_error(name: str, dtype) -> TypeError:
+    """The wording of a points array of another dtype than float32/float64 (NumPy or torch)."""
+    return TypeError(f"{name} must be float32 (or float64, rounded to float32) points in mm, "
+                     f"got dtype {str(dtype).replace('torch.', '')}")
+
+
+def points_shape_error(name: str, shape) -> ValueError:
+    """The wording of a points array that is not ``(P, 3)`` (NumPy or torch)."""
+    shape = tuple(int(s) for s in shape)
+    hint = "; concatenate the N clouds into one (P, 3) array and pass offsets" if len(shape) == 3 and shape[2] == 3 else ""
+    return ValueError(f"{name} must have shape (P, 3) as (x, y, z) in mm, got {shape}{hint}")
+
+
+def point_location(flat: int, offsets: np.ndarray) -> str:
+    """``"cloud c, point p (points[flat])"`` of row ``flat`` of a ragged batch of point clouds."""
+    cloud = int(np.searchsorted(offsets, flat, side="right") - 1)  # skips empty clouds ending at flat
+    return f"cloud {cloud}, point {flat - int(offsets[cloud])} (points[{flat}])"
+
+
+def point_error(name: str, point, where: str) -> ValueError:
+    """The one wording of a refused point, for every back end: ``point`` is the row as the caller gave
+    it, so a finite float64 row is one that float32 cannot hold (it rounded to infinity)."""
+    row = np.asarray(point).reshape(-1)
+    as_str = (lambda v: str(np.float32(v))) if row.dtype == np.float32 else (lambda v: str(float(v)))  # shortest forms
+    shown = "(" + ", ".join(as_str(v) for v in row) + ")"
+    if np.all(np.isfinite(row)):
+        return ValueError(f"{name} must fit float32 (they are rounded to float32 once); "
+                          f"found {shown}, beyond the float32 range, at {where}")
+    return ValueError(f"{name} must be finite (x, y, z) in mm; found {shown} at {where}")
+
+
+def check_point_offsets(offsets, total: int) -> np.ndarray:
+    """``(N + 1,)`` int64 offsets of N clouds in ``total`` points: from 0 to ``total``, non-decreasing
+    (equal neighbours are an empty cloud). ValueError naming the first offset that is not."""
+    offsets = as_array("offsets", offsets, dtype=np.int64, ndim=1)
+    if offsets.shape[0] == 0:
+        raise ValueError("offsets must have shape (N + 1,) for N clouds, got (0,); an empty batch has offsets [0]")
+    if offsets[0] == 0 and offsets[-1] == total and bool(np.all(offsets[1:] >= offsets[:-1])):
+        return offsets
+    _check_offset_bounds(offsets, total, "len(points)")
+    return offsets
+
+
+def check_point_values(name: str, points: np.ndarray, offsets: np.ndarray) -> None:
+    """NaN and inf coordinates are errors: the :func:`point_error` of the first bad point."""
+    if points.size == 0:
+        return
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        flat = int(np.flatnonzero(~finite)[0])
+        raise point_error(name, points[flat], point_location(flat, offsets))
+
+
+def points_float32(name: str, arr: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """:func:`points_array`'s result as C-contiguous float32: float64 rounded to nearest once; a finite
+    float64 coordinate beyond the float32 range is a ValueError naming cloud and point."""
+    if arr.dtype == np.float32:
+        return np.ascontiguousarray(arr)
+    with np.errstate(over="ignore"):
+        as32 = np.ascontiguousarray(arr, dtype=np.float32)
+    overflow = np.isinf(as32).any(axis=1) & np.isfinite(arr).all(axis=1)
+    if np.any(overflow):
+        flat = int(np.flatnonzero(overflow)[0])
+        raise point_error(name, arr[flat], point_location(flat, offsets))
+    return as32
+
+
+def check_point_batch(points, offsets, refs, aug):
+    """All structural checks of a ragged batch of point clouds, in argument order; returns
+    ``(points (P, 3) float32, offsets (N + 1,) int64, refs (N, 3), aug (N, 5))``. Coordinate values
+    are the back ends' (:func:`check_point_values`)."""
+    arr = points_array("points", points)
+    offsets = check_point_offsets(offsets, arr.shape[0])
+    n = offsets.shape[0] - 1
+    return points_float32("points", arr, offsets), offsets, check_refs(refs, n), check_aug(aug, n)
 
 
 def check_tensor(name: str, t, *, device=None, dtypes=None, shape: tuple | None = None):

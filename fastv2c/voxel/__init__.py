@@ -118,6 +118,72 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     return mod.voxelize_depth(depth, boxes, offsets, refs, aug, out, **kwargs)
 
 
+def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
+                    backend: str = "cpp", threads: int | None = None, check_values: bool = True):
+    """Ragged batch of 3D point clouds -> occupancy grids ``(N, 1, G, G, G)``, augmentation fused in.
+
+    For data that already are points in mm in camera coordinates (Open3D clouds, ITOP, other
+    sensors): the transform of :mod:`fastv2c.spec` from step 1 on, with no camera or pixels. Per
+    point, in float32 and in exactly this order (no fused multiply-add)::
+
+        w_k = ((A_k0 * x + A_k1 * y) + A_k2 * z) + b_k      # A, b = fastv2c.spec.affine_maps(refs, aug, grid)
+
+    and voxel ``floor(w)`` is occupied when ``0 <= floor(w) < G`` on every axis; points outside
+    the grid are dropped. Every back end gives the same grids bit for bit, and
+    ``voxelize_points(depth_to_points(crop, box), ...)`` equals :func:`voxelize_depth` of the crop.
+
+    Args:
+        points: ``(P, 3)`` float32 ``(x, y, z)`` in mm (x right, y up, z away from the camera, as
+            :func:`fastv2c.voxel.reference.depth_to_points` gives them), the N clouds concatenated.
+            float64 is accepted and rounded to float32 once (to nearest), before any arithmetic; a
+            float64 value beyond the float32 range is an error. Every point counts: there is no
+            "no data" value (drop invalid points before the call). NaN and inf are errors naming the
+            cloud and point.
+        offsets: ``(N + 1,)`` integers, cloud ``i`` is ``points[offsets[i]:offsets[i + 1]]``: from 0
+            to P, non-decreasing; equal neighbours are an empty cloud, which gives an empty grid.
+        refs: ``(N, 3)`` reference points in mm (centre of each cube), e.g. the mean of the cloud
+            (:func:`fastv2c.voxel.reference.reference_point` refines it as for depth crops).
+        aug: ``(N, 5)`` rows ``(scale, theta_rad, tx, ty, tz)`` (see
+            :func:`fastv2c.spec.augmentation_params`), or ``None`` for identity.
+        out: optional ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` uint8/float32 array (or tensor for
+            ``"warp"``), zeroed and filled in place and returned; reuse it across batches.
+        grid: cube size, grid side and margin, a :class:`~fastv2c.spec.VoxelGrid` (TypeError otherwise).
+        dtype: dtype of a newly allocated ``out``.
+        backend: ``"numpy"``, ``"cpp"`` or ``"warp"`` (torch tensors on any one device, CUDA or CPU).
+        threads: CPU threads for ``"cpp"`` (default: all cores, at most
+            :data:`fastv2c.checks.MAX_THREADS`); results never depend on it.
+        check_values: ``"warp"`` only: check offsets and point values (syncs a GPU); ``False`` under
+            CUDA graph capture (the other back ends always check).
+
+    Returns:
+        ``out``, with voxel ``out[n, 0, iz, iy, ix] = 1`` where a point of cloud n lands; a new one
+        when ``None``: a NumPy array, or for ``"warp"`` with tensor ``points`` a tensor on its device.
+        An empty batch (``offsets = [0]``, N = 0) gives ``(0, 1, G, G, G)``.
+
+    Raises:
+        TypeError for a points dtype other than float32/float64, a missing ``refs``, a ``grid`` that
+        is not a :class:`~fastv2c.spec.VoxelGrid`, or a bad ``out`` dtype; ValueError for a wrong
+        shape (points not ``(P, 3)``, refs not ``(N, 3)``, aug not ``(N, 5)``, ``out``), offsets that
+        do not start at 0, fall, or do not end at P, and for NaN or inf points (naming cloud and point).
+
+    Example::
+
+        pts = np.concatenate([cloud_a, cloud_b]).astype(np.float32)       # (P, 3) mm
+        offsets = np.array([0, len(cloud_a), len(pts)])
+        refs = np.stack([cloud_a.mean(0), cloud_b.mean(0)])
+        grids = fastv2c.voxelize_points(pts, offsets, refs)                 # (2, 1, 88, 88, 88) uint8
+    """
+    mod = backend_module(backend)
+    kwargs = dict(grid=grid, dtype=dtype)
+    if backend == "cpp":
+        kwargs["threads"] = threads
+    if backend == "warp":
+        kwargs["check_values"] = check_values
+    elif not check_values:
+        raise ValueError(f"check_values=False is a backend='warp' option (the {backend!r} back end always checks)")
+    return mod.voxelize_points(points, offsets, refs, aug, out, **kwargs)
+
+
 def padded_to_ragged(depth, boxes):
     """``(N, H, W)`` padded crops (crop i in ``depth[i, :h_i, :w_i]``) -> flat depth and offsets."""
     depth = check.check_depth("depth", depth)

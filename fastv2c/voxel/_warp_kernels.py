@@ -121,13 +121,33 @@ def voxelize_padded(depth: wp.array3d(dtype=float), boxes: wp.array2d(dtype=wp.i
         out[idx] = one
 
 
+@wp.kernel
+def voxelize_points_ragged(points: wp.array(dtype=wp.vec3), offsets: wp.array(dtype=wp.int32),
+                           affine: wp.array2d(dtype=float), clouds: int, grid: int, one: Any,
+                           out: wp.array(dtype=Any), bad: wp.array(dtype=wp.int32)):
+    """One thread per point of the ragged clouds (``(x, y, z)`` mm); ``out`` is the flat ``N * G**3`` grid.
+    A NaN or infinite coordinate lowers ``bad`` to the point's row."""
+    i = wp.tid()
+    p = points[i]
+    if not (wp.isfinite(p[0]) and wp.isfinite(p[1]) and wp.isfinite(p[2])):
+        wp.atomic_min(bad, 0, i)
+        return
+    if clouds <= 0:  # unchecked offsets [0] with points: no cloud to write into
+        return
+    idx = voxel_of(affine, find_segment(offsets, clouds, i), p, grid)
+    if idx >= 0:
+        out[idx] = one
+
+
 #: Output element type -> the concrete overloads (declared up front so the module compiles once).
 #: int16 carries the bits of bfloat16, written through a view (bf16 1.0 = 0x3F80, exact).
 RAGGED = {}
 PADDED = {}
+POINTS = {}
 for _dtype in (wp.uint8, wp.float32, wp.int16):
     RAGGED[_dtype] = wp.overload(voxelize_ragged, {"one": _dtype, "out": wp.array(dtype=_dtype)})
     PADDED[_dtype] = wp.overload(voxelize_padded, {"one": _dtype, "out": wp.array(dtype=_dtype)})
+    POINTS[_dtype] = wp.overload(voxelize_points_ragged, {"one": _dtype, "out": wp.array(dtype=_dtype)})
 
 
 @wp.kernel

@@ -15,7 +15,7 @@ from fastv2c import checks as check
 from fastv2c.voxel.reference import points_to_pixels  # per-point and tiny: the NumPy version is the one
 from fastv2c.spec import DEFAULT_GRID, MSRA_INTRINSICS, Intrinsics, VoxelGrid, affine_maps, pack_affine
 
-__all__ = ["voxelize_depth", "reference_points", "occupied_indices", "depth_to_points", "segment_hand",
+__all__ = ["voxelize_depth", "voxelize_points", "reference_points", "occupied_indices", "depth_to_points", "segment_hand",
            "segment_hands", "points_to_pixels"]
 
 
@@ -53,6 +53,28 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     threads = check.check_threads(threads)
     bad = _core.voxelize(depth, boxes, offsets, _affine(refs, aug, grid), out, grid.grid, _camera(intrinsics), threads)
     _raise_bad("depth", bad)
+    return out
+
+
+def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
+                    threads: int | None = None) -> np.ndarray:
+    """Ragged batch of point clouds -> occupancy grids, one native pass per cloud (the depth path's scatter).
+
+    Args: as :func:`fastv2c.voxel.voxelize_points`: ``points`` ``(P, 3)`` float32 mm (float64 rounded
+    to float32 once), ``offsets`` ``(N + 1,)``, ``refs`` ``(N, 3)``, ``aug`` ``(N, 5)`` or ``None``.
+    NaN and inf coordinates are found in the native loop, which reports the first such point.
+
+    Returns:
+        ``out`` (a new ``(N, 1, G, G, G)`` array of ``dtype`` when ``None``), each grid zeroed then filled.
+    """
+    points, offsets, refs, aug = check.check_point_batch(points, offsets, refs, aug)
+    out = check.check_out(out, offsets.shape[0] - 1, grid, dtype)
+    threads = check.check_threads(threads)
+    bad = _core.voxelize_points(points, offsets, _affine(refs, aug, grid), out, grid.grid, threads)
+    if bad is not None:
+        cloud, point, _ = bad
+        flat = int(offsets[cloud]) + int(point)
+        raise check.point_error("points", points[flat], check.point_location(flat, offsets))
     return out
 
 

@@ -152,14 +152,22 @@ def segment_hand(image: np.ndarray, cube_mm: float = DEFAULT_GRID.cube_mm):
     return crop, np.array([left, top, right, bottom], dtype=np.int64)
 
 
+def map_points(points: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Continuous grid coordinates ``w`` (float32 ``(M, 3)``) of world points ``(M, 3)`` mm under one
+    frame's float32 map: the spec's ``w_k = ((A_k0 * x + A_k1 * y) + A_k2 * z) + b_k`` in float32 and
+    in that order, the one NumPy copy of it (depth crops and point clouds both come here)."""
+    p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    A = np.asarray(A, dtype=np.float32)
+    b = np.asarray(b, dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # a far point's w may overflow: inf or NaN, outside the grid
+        return np.stack([((A[k, 0] * x + A[k, 1] * y) + A[k, 2] * z) + b[k] for k in range(3)], axis=1)
+
+
 def grid_coordinates(crop: np.ndarray, box, A: np.ndarray, b: np.ndarray,
                      intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
     """Continuous grid coordinates ``w`` (float32 ``(M, 3)``) of a crop's pixels under the float32 map."""
-    pts = depth_to_points(crop, box, intrinsics)
-    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    A = np.asarray(A, dtype=np.float32)
-    b = np.asarray(b, dtype=np.float32)
-    return np.stack([((A[k, 0] * x + A[k, 1] * y) + A[k, 2] * z) + b[k] for k in range(3)], axis=1)
+    return map_points(depth_to_points(crop, box, intrinsics), A, b)
 
 
 def occupied_linear(w: np.ndarray, grid: int) -> np.ndarray:
@@ -184,6 +192,25 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     flat[...] = 0
     for i, crop, box in frames(depth, boxes, offsets):
         flat[i, occupied_linear(grid_coordinates(crop, box, A[i], b[i], intrinsics), grid.grid)] = 1
+    return out
+
+
+def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                    dtype=np.uint8) -> np.ndarray:
+    """Ragged batch of point clouds (mm, camera coordinates) -> occupancy grids ``(N, 1, G, G, G)``
+    (the reference back end): spec step 1 on, per point :func:`map_points` then :func:`occupied_linear`.
+
+    Arguments and errors as :func:`fastv2c.voxel.voxelize_points`; returns ``out`` (new when ``None``).
+    """
+    points, offsets, refs, aug = check.check_point_batch(points, offsets, refs, aug)
+    n = offsets.shape[0] - 1
+    out = check.check_out(out, n, grid, dtype)
+    check.check_point_values("points", points, offsets)
+    A, b = affine_maps(refs, aug, grid)
+    flat = out.reshape(n, grid.voxels)  # not -1: an empty batch has no size to infer
+    flat[...] = 0
+    for i in range(n):
+        flat[i, occupied_linear(map_points(points[offsets[i]:offsets[i + 1]], A[i], b[i]), grid.grid)] = 1
     return out
 
 

@@ -1,9 +1,10 @@
 """``backend="warp"``: the voxel transform as NVIDIA Warp kernels on torch tensors, CUDA or CPU.
 
 Same functions and arguments as :mod:`fastv2c.voxel.reference`; inputs may be torch tensors (all on
-one device: the device of ``depth``) or NumPy arrays (moved to a torch CPU tensor, or, for the
-small per-frame arrays, to ``depth``'s device). Results follow ``depth``: torch tensors on its
-device for a tensor, NumPy arrays for a NumPy array (a caller's ``out`` is returned as given).
+one device: the device of ``depth``, or of ``points`` for :func:`voxelize_points`) or NumPy arrays
+(moved to a torch CPU tensor, or, for the small per-frame arrays, to ``depth``'s device). Results
+follow ``depth`` (``points``): torch tensors on its device for a tensor, NumPy arrays for a NumPy
+array (a caller's ``out`` is returned as given).
 Tensors are shared with Warp without copies and kernels run on torch's current CUDA stream,
 so the calls compose with torch code; the grid is written straight into ``out``.
 
@@ -468,6 +469,93 @@ def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, *, grid: Voxel
     launch_padded(depth_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
     if check_values:
         _raise_bad_depth(flag, depth_t.view(-1), None)
+    return result
+
+
+# ---------------------------------------------------------------------------------- point clouds
+
+POINT_DTYPES = (torch.float32, torch.float64)
+
+
+def _points_tensor(points: torch.Tensor) -> torch.Tensor:
+    """A ``(P, 3)`` points tensor as float32 (float64 rounded once, on its device); metadata checked, no sync."""
+    if points.dtype not in POINT_DTYPES:
+        raise check.points_dtype_error("points", points.dtype)
+    if points.dim() != 2 or points.shape[1] != 3:
+        raise check.points_shape_error("points", points.shape)
+    check.check_tensor("points", points)
+    if points.shape[0] > _INT32_MAX:  # one thread per point, int32 offsets
+        raise ValueError(f"points has {points.shape[0]} rows, more than the 2**31 - 1 one launch can address; split the batch")
+    return points if points.dtype == torch.float32 else points.to(torch.float32)
+
+
+def _cloud_offsets(offsets, total: int, device, *, check_values: bool):
+    """``(offsets int32 (N + 1,) on device, N)``: host arrays always checked, a GPU tensor only with
+    ``check_values`` (a sync); unchecked, only its metadata."""
+    if isinstance(offsets, torch.Tensor) and offsets.device != device:
+        raise ValueError(f"offsets is on {offsets.device} but points is on {device}; put all inputs on one device")
+    on_device = isinstance(offsets, torch.Tensor) and device.type != "cpu"
+    if not on_device or check_values:
+        offsets_h = check.check_point_offsets(_numpy(offsets), total)
+        if not on_device:
+            return _upload(device, [offsets_h.astype(np.int32)])[0], offsets_h.shape[0] - 1
+    else:
+        _metadata("offsets", offsets, device, (None,))
+        if offsets.shape[0] == 0:
+            raise ValueError("offsets must have shape (N + 1,) for N clouds, got (0,); an empty batch has offsets [0]")
+    return _on_device(offsets, device, torch.int32), int(offsets.shape[0]) - 1
+
+
+def launch_points(points_t, offsets_t, affine_t, out, grid: int, flag) -> None:
+    """Zero ``out`` and launch the point kernel on checked device tensors (no sync; graph-capturable).
+
+    ``points_t`` float32 ``(P, 3)``, ``offsets_t`` int32 ``(N + 1,)``, ``affine_t`` float32 ``(N, 12)``,
+    ``flag`` int32 ``(1,)`` preset to ``2**31 - 1`` (lowered to the first non-finite point's row).
+    """
+    wp = _warp_lib()
+    n = offsets_t.shape[0] - 1
+    launch = _zero_and_prepare(points_t, out, n, grid)
+    if launch is None:
+        return
+    k, device, stream, target, one, wtype = launch
+    wp.launch(k.POINTS[wtype], dim=points_t.shape[0], device=device, stream=stream,
+              inputs=[_wp(points_t, dtype=wp.vec3), _wp(offsets_t), _wp(affine_t), n, grid, one, target, _wp(flag)])
+
+
+def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
+                    check_values: bool = True):
+    """Ragged batch of point clouds -> occupancy grids ``(N, 1, G, G, G)`` on ``points``' device.
+
+    Args:
+        points: ``(P, 3)`` float32 (or float64, rounded to float32 once) tensor/array, mm, the clouds concatenated.
+        offsets: ``(N + 1,)`` integer, cloud i is ``points[offsets[i]:offsets[i + 1]]``.
+        refs, aug, out, dtype, check_values: as :func:`voxelize_depth` (``check_values`` also covers the
+            NaN/inf flag the kernel sets).
+
+    Returns:
+        ``out``; when ``None``, a new torch tensor on ``points``' device, or a NumPy array when ``points`` is one.
+    """
+    check.require("refs", refs)
+    check.check_grid(grid)
+    if isinstance(points, torch.Tensor):
+        given = points
+        points_t = _points_tensor(points)
+        offsets_t, n = _cloud_offsets(offsets, points_t.shape[0], points_t.device, check_values=check_values)
+    else:  # NumPy: the host checks, float64 rounded (and its overflow refused) as the other back ends do
+        given = check.points_array("points", points)
+        offsets_t, n = _cloud_offsets(offsets, given.shape[0], torch.device("cpu"), check_values=check_values)
+        points_t = _points_tensor(torch.from_numpy(check.points_float32("points", given, offsets_t.numpy())))
+    device = points_t.device
+    affine_t = _maps(refs, aug, n, device, check_values=check_values, grid=grid)
+    out_t, result = _out_tensor(out, n, grid, dtype, device, not isinstance(points, torch.Tensor))
+    flag = _bad_flag(device)
+    launch_points(points_t, offsets_t, affine_t, out_t, grid.grid, flag)
+    if check_values:
+        first = int(flag.item())
+        if first != _INT32_MAX:  # the row as the caller gave it (a float64 one that overflowed float32 reads so)
+            row = given[first]
+            row = row.detach().cpu().numpy() if isinstance(row, torch.Tensor) else row
+            raise check.point_error("points", row, check.point_location(first, offsets_t.cpu().numpy()))
     return result
 
 
