@@ -17,13 +17,15 @@ DESCRIPTION = "fastv2c: 3D hand pose from one depth image; one sub-command per j
 
 #: name -> (module, one-line help)
 COMMANDS = {
-    "synth": ("fastv2c.cli.synth", "write a synthetic MSRA-format data set"),
-    "preprocess": ("fastv2c.cli.preprocess", "pack an MSRA-format tree into a memory-mappable store"),
+    "synth": ("fastv2c.cli.synth", "write a synthetic data set in MSRA's, NYU's, ICVL's or HANDS2017's layout"),
+    "preprocess": ("fastv2c.cli.preprocess", "pack an MSRA, NYU, ICVL or HANDS2017 tree into a memory-mappable store"),
     "voxelize": ("fastv2c.cli.voxelize", "write a store's voxel grids to disk (compact or dense)"),
     "localize": ("fastv2c.cli.localize", "train LocalizationNet for one fold and store its reference points"),
     "train": ("fastv2c.cli.train", "train FastV2CNet on a store (leave-one-subject-out)"),
     "evaluate": ("fastv2c.cli.evaluate", "mean joint error, per-joint error and success-frame curves"),
-    "predict": ("fastv2c.cli.predict", "predict 21 joints (mm) for depth files"),
+    "score": ("fastv2c.cli.score", "score results files of the field's (u, v, d) format against ground truth"),
+    "export-centers": ("fastv2c.cli.export_centers", "write a store's reference points as V2V-PoseNet center files"),
+    "predict": ("fastv2c.cli.predict", "predict hand joints (mm) for depth files"),
     "export": ("fastv2c.cli.export", "export the network to ONNX"),
     "check": ("fastv2c.cli.check", "verify a store's array files against the checksums in its manifest"),
     "demo": ("fastv2c.cli.demo", "the whole pipeline end to end on a small built-in default"),

@@ -1,4 +1,8 @@
-"""``fastv2c preprocess DATA_DIR STORE``: pack an MSRA-format tree into a :mod:`~fastv2c.data.store`.
+"""``fastv2c preprocess DATA_DIR STORE``: pack an MSRA, NYU, ICVL or HANDS2017 tree into a :mod:`~fastv2c.data.store`.
+
+MSRA trees are read one gesture folder at a time (:mod:`fastv2c.data.msra`); NYU, ICVL and
+HANDS2017 trees as parts of up to 1,000 full frames, each frame cut down to the hand as its data
+set's descriptor says (:mod:`fastv2c.data.full_frames`).
 
 Two phases, both resumable:
 
@@ -25,10 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c import __version__
-from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
-from fastv2c.data import msra
+from fastv2c.datasets import DatasetInfo, get_dataset
+from fastv2c.spec import Intrinsics
+from fastv2c.data import full_frames, msra
 from fastv2c.data.centers import read_center_dir
-from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
+from fastv2c.data.msra_format import GESTURES, SUBJECTS
 from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, store_files, write_json_atomic
 from fastv2c.files import file_checksum
 from fastv2c.data.workers import dies_with_parent
@@ -55,7 +60,9 @@ def as_store_depth(depth: np.ndarray) -> np.ndarray:
     return depth.astype(np.float32)
 
 
-def _chunk_name(seq: msra.Sequence) -> str:
+def _chunk_name(seq) -> str:
+    if isinstance(seq, full_frames.Part):
+        return seq.chunk
     return f"{seq.subject}_{seq.gesture:02d}"
 
 
@@ -87,13 +94,18 @@ def segment_crops(depth: np.ndarray, boxes: np.ndarray, offsets: np.ndarray, int
     return (np.concatenate(out_depth) if out_depth else depth[:0]), boxes, offsets
 
 
-def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backend: str,
+def process_sequence(seq, chunk_root: str, skip_bad: bool, backend: str,
                      intrinsics: Intrinsics, cube_mm: float, segment: bool = False) -> dict:
-    """Phase 1 for one sequence: read, check, reference points, write the chunk. Returns its meta."""
+    """Phase 1 for one sequence (an MSRA gesture folder or a :class:`~fastv2c.data.full_frames.Part`):
+    read, check, reference points, write the chunk. Returns its meta."""
     from fastv2c.voxel import reference_points
 
-    data = msra.read_sequence(seq, skip_bad, intrinsics)
-    raw_bytes = int(len(data) * 24 + 4 * data.depth.size)
+    if isinstance(seq, full_frames.Part):
+        data = full_frames.read_part(seq, skip_bad, cube_mm, backend)
+        raw_bytes = sum(os.stat(f).st_size for f in seq.files if os.path.exists(f))
+    else:
+        data = msra.read_sequence(seq, skip_bad, intrinsics)
+        raw_bytes = int(len(data) * 24 + 4 * data.depth.size)
     if segment and len(data):
         data.depth, data.boxes, data.offsets = segment_crops(data.depth, data.boxes, data.offsets, intrinsics,
                                                              cube_mm, backend)
@@ -142,8 +154,9 @@ def process_sequence(seq: msra.Sequence, chunk_root: str, skip_bad: bool, backen
 
 
 def _job_spec(data_dir: Path, centers, skip_bad: bool, backend: str, intrinsics: Intrinsics, cube_mm: float,
-              segment: bool) -> dict:
+              segment: bool, dataset: DatasetInfo) -> dict:
     return {"format": FORMAT, "version": VERSION, "source": str(data_dir.resolve()), "segment": bool(segment),
+            "dataset": dataset.name,
             "centers": None if centers is None else str(Path(centers).resolve()), "skip_bad": bool(skip_bad),
             "ref_backend": backend, "intrinsics": asdict(intrinsics), "cube_mm": float(cube_mm)}
 
@@ -171,7 +184,7 @@ def _workers(workers) -> int:
     return workers
 
 
-def _frame_counts(seqs: list[msra.Sequence], skip_bad: bool, centers) -> np.ndarray:
+def _frame_counts(seqs: list, skip_bad: bool, centers) -> np.ndarray:
     """(S,) int64 joint.txt count of each sequence, read up front (for progress and center files).
 
     With ``skip_bad`` a sequence whose count cannot be read counts 0 (its worker then skips it
@@ -179,6 +192,9 @@ def _frame_counts(seqs: list[msra.Sequence], skip_bad: bool, centers) -> np.ndar
     """
     counts = []
     for seq in seqs:
+        if isinstance(seq, full_frames.Part):
+            counts.append(seq.count)
+            continue
         try:
             counts.append(msra.joint_count(seq))
         except (ValueError, FileNotFoundError) as exc:
@@ -209,7 +225,8 @@ def _skip_summary(metas: list[dict]) -> dict:
             "skipped_files_total": len(files)}
 
 
-def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, progress: bool) -> dict:
+def _assemble(partial: Path, seqs: list, job: dict, centers, progress: bool, dataset: DatasetInfo,
+              sequence_names: list[str]) -> dict:
     """Phase 2: chunks -> store arrays, manifest last."""
     from tqdm import tqdm
 
@@ -242,7 +259,7 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
     arrays = {
         "offsets": offsets,
         "boxes": np.concatenate(parts["boxes"]).astype(np.int64).reshape(n, 4),
-        "joints": np.concatenate(parts["joints"]).astype(np.float32).reshape(n, NUM_JOINTS, 3),
+        "joints": np.concatenate(parts["joints"]).astype(np.float32).reshape(n, dataset.joints, 3),
         "subject": np.repeat(np.array([m["subject"] for m in metas], np.int16), counts),
         "gesture": np.repeat(np.array([m["gesture"] for m in metas], np.int16), counts),
         "frame": np.concatenate(parts["frame"]).astype(np.int32),
@@ -270,9 +287,10 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
         "frames": n, "pixels": p, "depth_dtype": np.dtype(dtype).name,
         "intrinsics": job["spec"]["intrinsics"], "cube_mm": job["spec"]["cube_mm"],
         "ref_sources": sources, "source": job["spec"]["source"], "skip_bad": job["spec"]["skip_bad"],
-        "segmented": job["spec"]["segment"],
-        "subjects": list(SUBJECTS), "gestures": list(GESTURES),
-        "frames_per_subject": [int(x) for x in np.bincount(arrays["subject"], minlength=len(SUBJECTS))],
+        "segmented": job["spec"]["segment"] or dataset.segmentation != "none",
+        "dataset": dataset.name, "joints": dataset.joints, "joint_names": list(dataset.joint_names),
+        "subjects": list(dataset.groups), "gestures": list(sequence_names),
+        "frames_per_subject": [int(x) for x in np.bincount(arrays["subject"], minlength=len(dataset.groups))],
         **_skip_summary(metas), "raw_bin_bytes": sum(m["raw_bytes"] for m in metas),
         "files": files,
     }
@@ -280,14 +298,18 @@ def _assemble(partial: Path, seqs: list[msra.Sequence], job: dict, centers, prog
 
 def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers: int | None = None,
                backend: str = "auto", overwrite: bool = False, max_sequences: int | None = None,
-               progress: bool = True, intrinsics: Intrinsics = MSRA_INTRINSICS, cube_mm: float = CUBE_MM,
-               segment: bool = False):
-    """Build the store ``store`` from the MSRA tree ``data_dir``; returns its path.
+               progress: bool = True, intrinsics: Intrinsics | None = None, cube_mm: float | None = None,
+               segment: bool = False, dataset="msra"):
+    """Build the store ``store`` from the tree ``data_dir`` of data set ``dataset``; returns its path.
 
-    ``segment`` cuts the hand out of each frame first (:func:`segment_crops`), for trees of full
-    320 x 240 frames with forearm and background; MSRA's own crops come segmented already.
+    ``dataset``: ``"msra"`` (default), ``"nyu"``, ``"icvl"`` or ``"hands2017"`` (or a
+    :class:`~fastv2c.datasets.DatasetInfo`); its descriptor gives the layout, the camera (unless
+    ``intrinsics`` is given), the cube (unless ``cube_mm``), the joints and how frames are cut down
+    to the hand. ``segment`` cuts the hand out of each MSRA frame first (:func:`segment_crops`), for
+    trees of full 320 x 240 frames with forearm and background; MSRA's own crops come segmented
+    already, and the full-frame data sets are always segmented.
 
-    ``max_sequences`` stops after that many sequences of phase 1 and returns ``None`` (the
+    ``max_sequences`` stops after that many sequences (parts) of phase 1 and returns ``None`` (the
     partial store stays; a rerun resumes): a hook for tests and for splitting long jobs.
 
     The whole run, resume and ``overwrite`` included, holds an exclusive lock on ``store``
@@ -295,16 +317,20 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     raises :class:`fastv2c.files.FolderLocked` naming the holder and touches nothing. The finished
     store's manifest records the checksum of each array file.
     """
+    info = get_dataset(dataset)
+    intrinsics = info.intrinsics if intrinsics is None else intrinsics
+    cube_mm = info.cube_mm if cube_mm is None else cube_mm
     from fastv2c.files import folder_lock
 
     with folder_lock(store, what="preprocess"):
         return _preprocess_locked(data_dir, store, centers=centers, skip_bad=skip_bad, workers=workers,
                                   backend=backend, overwrite=overwrite, max_sequences=max_sequences,
-                                  progress=progress, intrinsics=intrinsics, cube_mm=cube_mm, segment=segment)
+                                  progress=progress, intrinsics=intrinsics, cube_mm=cube_mm, segment=segment,
+                                  dataset=info)
 
 
 def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, overwrite, max_sequences, progress,
-                       intrinsics, cube_mm, segment):
+                       intrinsics, cube_mm, segment, dataset: DatasetInfo):
     """:func:`preprocess` once the store's lock is held."""
     from tqdm import tqdm
 
@@ -319,13 +345,24 @@ def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, 
         raise FileExistsError(f"{store} exists and is not a store; remove it or pick another STORE path")
     backend = resolve_backend(backend)
     n_workers = _workers(workers)
-    seqs = msra.sequences(data_dir)
+    if dataset.name == "msra":
+        seqs, sequence_names = msra.sequences(data_dir), list(GESTURES)
+    else:
+        if centers is not None:
+            raise ValueError(f"--centers reads MSRA's per-fold center files; for {dataset.title} store them after "
+                             "preprocessing (FrameStore.save_refs)")
+        if segment:
+            raise ValueError(f"--segment is for MSRA trees of full frames; {dataset.title} frames are always "
+                             f"segmented ({dataset.segmentation!r}, see fastv2c.datasets)")
+        if intrinsics != dataset.intrinsics:
+            raise ValueError(f"{dataset.title} trees are read with the data set's own camera; intrinsics cannot be changed")
+        seqs, sequence_names = full_frames.parts(dataset, data_dir, skip_bad)
     counts = _frame_counts(seqs, skip_bad, centers)
     center_data = None
     if centers is not None:
         center_data = read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
     partial = partial_path(store)
-    job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment))
+    job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment, dataset))
     if (partial / MANIFEST).is_file():  # killed between the manifest and the rename
         shutil.rmtree(partial / CHUNKS, ignore_errors=True)
         os.rename(partial, store)
@@ -357,7 +394,7 @@ def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, 
     bar.close()
     if stop:
         return None
-    manifest = _assemble(partial, seqs, job, center_data, progress)
+    manifest = _assemble(partial, seqs, job, center_data, progress, dataset, sequence_names)
     # Checksums go in with the manifest, before the rename: a finished store always has them.
     manifest["checksums"] = {name: file_checksum(partial / name) for name in store_files(manifest)}
     write_json_atomic(partial / MANIFEST, manifest)

@@ -5,14 +5,17 @@ Layout: a folder of ``.npy`` files plus ``manifest.json`` (written last)::
     depth.npy     (P,)       uint16 mm when every depth is a whole millimetre, else float32
     offsets.npy   (N + 1,)   int64, crop i is depth[offsets[i]:offsets[i + 1]]
     boxes.npy     (N, 4)     int64 (left, top, right, bottom), half-open
-    joints.npy    (N, 21, 3) float32 mm, camera coordinates, z positive
-    subject.npy   (N,)       int16 0..8
-    gesture.npy   (N,)       int16 index into GESTURES
+    joints.npy    (N, J, 3)  float32 mm, camera coordinates (x right, y up, z positive), the data
+                             set's J joints in its order (:mod:`fastv2c.datasets`)
+    subject.npy   (N,)       int16 group: MSRA's subject 0..8, or 0 train / 1 test
+    gesture.npy   (N,)       int16 sequence: index into the manifest's ``gestures`` names
     frame.npy     (N,)       int32 frame number within its sequence
     refs_<name>.npy (N, 3)   float64 mm, one file per reference source ("com", "centers", ...);
                              NaN rows mark frames a source calls invalid
 
-Frames are in the data set's order (subject, gesture, frame number). A store is written to
+The manifest's ``dataset`` names the data set (``"msra"`` when absent: stores written before other
+data sets existed), whose :class:`~fastv2c.datasets.DatasetInfo` gives the joints, the groups and
+the split rule. Frames are in the data set's order (group, sequence, frame number). A store is written to
 ``STORE.partial/`` and renamed to ``STORE`` at the end, so a folder without a manifest is never
 taken for a complete store. Opening maps the files read-only: reading a frame copies nothing.
 
@@ -34,8 +37,9 @@ import numpy as np
 
 from fastv2c import files
 from fastv2c.files import file_checksum, file_lock, folder_lock, lock_file_for, save_npy_atomic
+from fastv2c.datasets import DatasetInfo, dataset_of
 from fastv2c.spec import Intrinsics
-from fastv2c.data.msra_format import GESTURES, NUM_JOINTS, SUBJECTS
+from fastv2c.data.msra_format import GESTURES, SUBJECTS
 
 FORMAT = "fastv2c-store"
 VERSION = 1
@@ -160,7 +164,7 @@ class FrameStore:
     """Read-only, memory-mapped view of a preprocessed store. Open with :meth:`open`.
 
     Attributes: ``depth`` (P,) uint16 or float32, ``offsets`` (N+1,) int64, ``boxes`` (N, 4) int64,
-    ``joints`` (N, 21, 3) float32, ``refs`` (N, 3) float64 (the chosen ``ref_source``),
+    ``joints`` (N, J, 3) float32, ``dataset`` (:class:`~fastv2c.datasets.DatasetInfo`), ``refs`` (N, 3) float64 (the chosen ``ref_source``),
     ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32, ``intrinsics``, ``cube_mm``,
     ``manifest`` (dict), ``path``.
 
@@ -173,8 +177,9 @@ class FrameStore:
         self.path = path
         self.manifest = manifest
         n, p = int(manifest["frames"]), int(manifest["pixels"])
+        self.dataset: DatasetInfo = dataset_of(manifest)
         shapes = {"depth": ((p,), manifest["depth_dtype"]), "offsets": ((n + 1,), np.int64),
-                  "boxes": ((n, 4), np.int64), "joints": ((n, NUM_JOINTS, 3), np.float32),
+                  "boxes": ((n, 4), np.int64), "joints": ((n, self.dataset.joints, 3), np.float32),
                   "subject": ((n,), np.int16), "gesture": ((n,), np.int16), "frame": ((n,), np.int32)}
         for name, (shape, dtype) in shapes.items():
             setattr(self, name, _load(path, name, shape, dtype))
@@ -306,7 +311,7 @@ class FrameStore:
 
         Returns numpy arrays: ``index`` (B,) int64, ``depth`` (P_b,) store dtype (crops concatenated),
         ``offsets`` (B + 1,) int64, ``boxes`` (B, 4) int64, ``refs`` (B, 3) float64, ``joints``
-        (B, 21, 3) float32.
+        (B, J, 3) float32.
         """
         idx = self.check_indices(indices)
         starts, ends = self.offsets[idx], self.offsets[idx + 1]
@@ -320,7 +325,11 @@ class FrameStore:
                 "refs": np.array(self.refs[idx]), "joints": np.array(self.joints[idx])}
 
     def split(self, test_subject: int) -> tuple[np.ndarray, np.ndarray]:
-        """Leave-one-subject-out: ``(train_indices, test_indices)`` int64, each in store order."""
+        """``(train_indices, test_indices)`` int64, each in store order, holding out group ``test_subject``.
+
+        MSRA: leave one subject out. NYU, ICVL, HANDS2017: the data set's fixed split, so the held-out
+        group must be 1 (its test or held-out part); ValueError otherwise.
+        """
         return splits(self, test_subject=test_subject)
 
     def valid(self) -> np.ndarray:
@@ -368,11 +377,13 @@ class FrameStore:
 
 
 def splits(store_or_n_subjects, test_subject: int | None = None, valid_only: bool = False):
-    """Leave-one-subject-out splits.
+    """Train/test splits by group.
 
     Given a :class:`FrameStore`: ``(train_indices, test_indices)`` int64 arrays for ``test_subject``
-    (``valid_only`` drops frames whose reference point is NaN). Given a number of subjects:
-    ``(train_subjects, [test_subject])``. With ``test_subject=None``: the list of all folds.
+    (``valid_only`` drops frames whose reference point is NaN); the data set's split rule says which
+    groups may be held out (every subject of MSRA; only group 1 of a fixed or hold-out split). Given a
+    number of subjects: ``(train_subjects, [test_subject])``. With ``test_subject=None``: the list of
+    all folds.
     """
     if isinstance(store_or_n_subjects, (int, np.integer)) and not isinstance(store_or_n_subjects, bool):
         n = int(store_or_n_subjects)
@@ -380,14 +391,18 @@ def splits(store_or_n_subjects, test_subject: int | None = None, valid_only: boo
             raise ValueError(f"leave-one-subject-out needs at least 2 subjects, got {n}")
         subjects = np.arange(n)
         keep = None
+        folds = tuple(range(n))
     elif isinstance(store_or_n_subjects, FrameStore):
-        n = len(SUBJECTS)
         subjects = np.asarray(store_or_n_subjects.subject)
         keep = store_or_n_subjects.valid() if valid_only else None
+        folds = store_or_n_subjects.dataset.test_groups
+        if test_subject is not None and not isinstance(test_subject, bool) and isinstance(test_subject, (int, np.integer)):
+            store_or_n_subjects.dataset.check_test_group(test_subject)
+        n = len(store_or_n_subjects.dataset.groups)
     else:
         raise TypeError(f"splits takes a FrameStore or a number of subjects, got {type(store_or_n_subjects).__name__}")
     if test_subject is None:
-        return [splits(store_or_n_subjects, k, valid_only) for k in range(n)]
+        return [splits(store_or_n_subjects, k, valid_only) for k in folds]
     if isinstance(test_subject, bool) or not isinstance(test_subject, (int, np.integer)) or not 0 <= test_subject < n:
         raise ValueError(f"test_subject must be an integer in [0, {n}), got {test_subject!r}")
     is_test = subjects == test_subject

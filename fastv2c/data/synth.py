@@ -182,7 +182,7 @@ def _surface_offset(plan: SequencePlan, i: int, intrinsics: Intrinsics) -> float
         hand = _hand_geometry(plan, i)
         R = _frame_rotation(plan, i)
         centre = hand.joints.mean(axis=0)
-        T = _fit_in_image(hand, R, centre, *plan.centre_uv[i], plan.depth[i] + 30.0, intrinsics)
+        T = _fit_in_image(hand, R, centre, *_centre_pixel(plan, i, intrinsics), plan.depth[i] + 30.0, intrinsics)
         moved = hand.transformed(R, T)
         prims = render.primitive_boxes(moved, intrinsics)
         preview, _ = render.render_depth(moved, render.union_box([b for _, _, b in prims], intrinsics),
@@ -207,7 +207,18 @@ def _place(plan: SequencePlan, i: int, hand: hm.HandGeometry, R: np.ndarray, int
         off = (1 - w) * off0 + w * _surface_offset(plan, k1, intrinsics)
     else:
         off = off0
-    return _fit_in_image(hand, R, hand.joints.mean(axis=0), *plan.centre_uv[i], plan.depth[i] + off, intrinsics)
+    return _fit_in_image(hand, R, hand.joints.mean(axis=0), *_centre_pixel(plan, i, intrinsics), plan.depth[i] + off,
+                         intrinsics)
+
+
+def _centre_pixel(plan: SequencePlan, i: int, intrinsics: Intrinsics) -> tuple[float, float]:
+    """Where frame ``i``'s hand centre projects: the plan's MSRA pixel, or for another camera the
+    pixel of the same ray, so every camera sees the same scene (cropped by its own field of view)."""
+    u, v = plan.centre_uv[i]
+    if intrinsics == MSRA_INTRINSICS:
+        return u, v
+    m = MSRA_INTRINSICS
+    return (intrinsics.cx + (u - m.cx) * intrinsics.fx / m.fx, intrinsics.cy + (v - m.cy) * intrinsics.fy / m.fy)
 
 
 def _fit_in_image(geom, R, centre, u, v, z, intrinsics: Intrinsics, margin: int = 3):
@@ -237,11 +248,13 @@ def _fit_in_image(geom, R, centre, u, v, z, intrinsics: Intrinsics, margin: int 
 
 
 def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: int, full_frame: bool = False,
-                 noise_mm: float = render.NOISE_MM, intrinsics: Intrinsics = MSRA_INTRINSICS) -> Frame:
+                 noise_mm: float = render.NOISE_MM, intrinsics: Intrinsics = MSRA_INTRINSICS,
+                 background_gap_mm: float = 0.0) -> Frame:
     """Frame ``i`` of a planned sequence, a pure function of its keys.
 
     The scene is the hand, its forearm and a wall or table behind; the sensor model sees all of
-    it (so mixed pixels form against the real background). ``full_frame`` returns the whole
+    it (so mixed pixels form against the real background), at least ``background_gap_mm`` behind the
+    hand's nearest joint (a data set with a larger cube needs it farther). ``full_frame`` returns the whole
     image; otherwise the crop is segmented as the data set's are: the pixels within
     SEGMENT_HALF_DEPTH_MM of the hand centre's depth, cut to their bounding box.
     """
@@ -260,7 +273,7 @@ def render_frame(plan: SequencePlan, seed: int, subject: int, gesture: int, i: i
     if not full_frame:
         # The sensor model needs the hand and one pixel around it: farther background is cut anyway.
         box, depth = _around_hits(box, depth)
-    depth = np.minimum(depth, _background(plan, geom, box, intrinsics))
+    depth = np.minimum(depth, _background(plan, geom, box, intrinsics, background_gap_mm))
     img = render.sensor_effects(depth, rng, intrinsics, noise_mm=noise_mm)
     if full_frame:
         return Frame(crop=img, box=np.array(box, dtype=np.int64), joints=geom.joints.astype(np.float32))
@@ -293,26 +306,28 @@ def _forearm(plan: SequencePlan, geom: hm.HandGeometry, R: np.ndarray) -> hm.Cap
     return hm.forearm(plan.shape, geom.joints[0], axis / np.linalg.norm(axis))
 
 
-def _background(plan: SequencePlan, geom: hm.HandGeometry, box, intrinsics: Intrinsics) -> np.ndarray:
+def _background(plan: SequencePlan, geom: hm.HandGeometry, box, intrinsics: Intrinsics, gap_mm: float = 0.0) -> np.ndarray:
     """A wall behind the hand or a table far below it, always more than a cube (200 mm) away,
     so the segmentation's depth window around the hand never reaches it."""
     near = float(geom.joints[:, 2].min())
     if plan.background == "wall":
         normal = np.array([0.08, -0.05, 1.0])
         normal /= np.linalg.norm(normal)
-        offset = (near + plan.background_mm) * normal[2]
+        offset = (near + max(plan.background_mm, gap_mm)) * normal[2]
         return render.plane_depth(box, normal, offset, intrinsics)
     # A horizontal table below: seen only at depth >= 2 * drop (rows below the centre), far behind.
-    drop = max(340.0, plan.background_mm * 0.6)
+    drop = max(340.0, plan.background_mm * 0.6, gap_mm)
     return render.plane_depth(box, np.array([0.0, -1.0, 0.0]), drop, intrinsics)
 
 
 def render_sequence(seed: int, subject: int, gesture: int, n: int, full_frame: bool = False,
-                    noise_mm: float = render.NOISE_MM, start: int = 0, stop: int | None = None):
-    """Yield the frames ``start..stop`` of sequence ``(subject, gesture)`` (indices) of ``n`` frames."""
+                    noise_mm: float = render.NOISE_MM, start: int = 0, stop: int | None = None,
+                    intrinsics: Intrinsics = MSRA_INTRINSICS, background_gap_mm: float = 0.0):
+    """Yield the frames ``start..stop`` of sequence ``(subject, gesture)`` (indices) of ``n`` frames,
+    seen by the camera ``intrinsics`` (see :func:`render_frame`)."""
     plan = plan_sequence(seed, subject, gesture, n)
     for i in range(start, n if stop is None else stop):
-        yield render_frame(plan, seed, subject, gesture, i, full_frame, noise_mm)
+        yield render_frame(plan, seed, subject, gesture, i, full_frame, noise_mm, intrinsics, background_gap_mm)
 
 
 # --- writing the tree --------------------------------------------------------------------------

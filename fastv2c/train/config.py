@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import torch
 
-from fastv2c.nn.model import HEADS, JOINTS, LAYOUT
+from fastv2c.datasets import MSRA, DatasetInfo
+from fastv2c.nn.model import HEADS, LAYOUT
 from fastv2c.spec import PAPER_AUGMENTATION, AugmentRanges, Intrinsics
 
 PAPER_LR = 3e-4
@@ -132,14 +133,17 @@ def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
 _AMP_NOTED: set = set()  # (amp, device type) pairs already reported by amp_dtype
 
 
-def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float) -> dict:
-    """The JSON config stored with the weights (what :func:`fastv2c.nn.weights.load_model` returns)."""
+def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float, dataset: DatasetInfo = MSRA) -> dict:
+    """The JSON config stored with the weights (what :func:`fastv2c.nn.weights.load_model` returns).
+
+    It names the data set and its joints, so a checkpoint says which joints it predicts, in what order.
+    """
     aug = None if cfg.augment is None else dataclasses.asdict(cfg.augment)
     train = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("augment", "store", "out")}
-    config = dict(layout=LAYOUT, grid=cfg.grid, cube_mm=float(cube_mm), margin=cfg.margin, joints=JOINTS, head=cfg.head,
+    config = dict(layout=LAYOUT, grid=cfg.grid, cube_mm=float(cube_mm), margin=cfg.margin, joints=dataset.joints, head=cfg.head,
                   dropout=cfg.dropout, intrinsics=dataclasses.asdict(intrinsics), ref_source=cfg.ref_source,
                   test_subject=int(cfg.test_subject), augment=aug, seed=int(cfg.seed), store=str(cfg.store),
-                  train=train)
+                  train=train, dataset=dataset.name, joint_names=list(dataset.joint_names))
     return json.loads(json.dumps(config))  # plain JSON types, so .pt and .safetensors give the same dict
 
 

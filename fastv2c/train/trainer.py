@@ -36,9 +36,10 @@ from torch import nn
 from fastv2c.files import write_text_atomic
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
-from fastv2c.nn.model import JOINTS, FastV2CNet, parameter_count, upgrade_state_dict
+from fastv2c.nn.model import FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
 from fastv2c.train.config import ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
+from fastv2c.datasets import MSRA, DatasetInfo
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics, VoxelGrid
 
 @dataclass
@@ -146,8 +147,10 @@ class Trainer:
     """One training run; :func:`train` is the entry point. Separate so tests can feed in-memory batches."""
 
     def __init__(self, cfg: TrainConfig, train_batches, eval_batches=None, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                 cube_mm: float = 200.0, make_loader=None, info: dd.DistInfo | None = None):
+                 cube_mm: float = 200.0, make_loader=None, info: dd.DistInfo | None = None,
+                 dataset: DatasetInfo = MSRA):
         self.cfg = cfg
+        self.dataset = dataset
         self.info = info or dd.DistInfo(0, 1, 0, dd.resolve_device(cfg.device))
         self.device = self.info.device
         self.grid = VoxelGrid(cube_mm=cube_mm, grid=cfg.grid, margin=cfg.margin)
@@ -158,12 +161,12 @@ class Trainer:
         self.ckpt_path = self.out / "checkpoint.pt"
         self.weights_path = self.out / "model.safetensors"
         self.log_path = self.out / "metrics.jsonl"
-        self.config = model_config(cfg, intrinsics, cube_mm)
+        self.config = model_config(cfg, intrinsics, cube_mm, dataset)
 
         if self.device.type == "cuda" and cfg.profile == "fast":
             torch.backends.cudnn.benchmark = True  # fixed input shapes (the gather block buckets its own): let cuDNN pick
         torch.manual_seed(cfg.seed)  # identical init on every rank
-        model = FastV2CNet(grid=cfg.grid, joints=JOINTS, head=cfg.head, dropout=cfg.dropout,
+        model = FastV2CNet(grid=cfg.grid, joints=dataset.joints, head=cfg.head, dropout=cfg.dropout,
                            gather_block=cfg.gather_block).to(self.device)
         if cfg.channels_last:
             model = model.to(memory_format=torch.channels_last_3d)
@@ -547,7 +550,8 @@ def train(config: TrainConfig) -> TrainResult:
             store, train_batches, eval_batches, make_loader = open_data(config, info)
             intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
             trainer = Trainer(config, train_batches, eval_batches, intrinsics=intrinsics,
-                              cube_mm=_store_cube(store), make_loader=make_loader, info=info)
+                              cube_mm=_store_cube(store), make_loader=make_loader, info=info,
+                              dataset=getattr(store, "dataset", MSRA))
             return trainer.run()
     finally:
         dd.teardown()

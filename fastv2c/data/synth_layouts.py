@@ -1,0 +1,247 @@
+"""Synthetic NYU, ICVL and HANDS2017 trees: the generator's hand written in each data set's files.
+
+The same sequences as the synthetic MSRA set (:mod:`fastv2c.data.synth`: 9 subjects x 17
+gestures, each a pure function of its keys), rendered as whole frames (forearm, wall or table)
+with the data set's camera and written in its layout (:mod:`fastv2c.data.layouts`), with the
+generator's 21 joints mapped onto the data set's joints (:func:`joint_map`). The whole pipeline
+(preprocess, train, evaluate, predict) therefore runs on each layout in the tests and benchmarks.
+
+Splits: NYU and ICVL put the last subject written into their test group (ICVL: its first half of
+gestures in ``test_seq_1``, the rest in ``test_seq_2``), the others into training; HANDS2017 has
+one training annotation, whose held-out part the reader takes (:mod:`fastv2c.data.layouts`).
+
+Each sequence's images are written (atomically) by a worker, which then records the sequence's
+joints in ``OUT/.synth/``; the label files are written last, from those records, so a killed run
+resumes where it stopped and a tree with its label files is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from fastv2c.datasets import NYU, NYU_EVAL_JOINTS, get_dataset
+from fastv2c.files import folder_lock, save_npy_atomic, write_json_atomic, write_text_atomic
+from fastv2c.data import layouts, synth
+from fastv2c.data import msra_format as mf
+from fastv2c.data.depth_png import write_depth_png
+from fastv2c.data.full_frames import ENCODING
+
+FORMATS = ("msra", "nyu", "icvl", "hands2017")
+RECORDS = ".synth"
+
+# The generator's joints (MSRA order): wrist 0; index 1-4, middle 5-8, ring 9-12, little 13-16,
+# thumb 17-20, each mcp, pip, dip, tip.
+_W, _MCP, _PIP, _DIP, _TIP = 0, 0, 1, 2, 3
+_FINGER = {"index": 1, "middle": 5, "ring": 9, "little": 13, "thumb": 17}
+
+
+def _j(finger: str, part: int) -> int:
+    return _FINGER[finger] + part
+
+
+def joint_map(dataset) -> np.ndarray:
+    """``(J, 21)`` weights taking the generator's 21 joints to the data set's J (rows sum to 1).
+
+    Joints a data set has and the generator has too are copied (HANDS2017: all 21; ICVL: root, mid
+    and tip = mcp, pip and tip; NYU: tips, middles = pip, thumb root/mid = pip/dip). Palm points
+    the generator lacks are fixed blends of its joints: a consistent stand-in, not anatomy.
+    """
+    info = get_dataset(dataset)
+    rows = []
+    if info.name == "msra":
+        return np.eye(21)
+    if info.name == "hands2017":
+        order = [_W] + [_j(f, _MCP) for f in ("thumb", "index", "middle", "ring", "little")]
+        order += [_j(f, p) for f in ("thumb", "index", "middle", "ring", "little") for p in (_PIP, _DIP, _TIP)]
+        return np.eye(21)[order]
+    if info.name == "icvl":
+        rows.append({_W: 0.5, _j("middle", _MCP): 0.5})  # palm
+        for f in ("thumb", "index", "middle", "ring", "little"):
+            rows += [{_j(f, _MCP): 1.0}, {_j(f, _PIP): 1.0}, {_j(f, _TIP): 1.0}]
+    elif info.name == "nyu":
+        for f in ("little", "ring", "middle", "index"):
+            rows += [{_j(f, _TIP): 1.0}, {_j(f, _PIP): 1.0}]
+        rows += [{_j("thumb", _TIP): 1.0}, {_j("thumb", _DIP): 1.0}, {_j("thumb", _PIP): 1.0},
+                 {_W: 0.75, _j("thumb", _MCP): 0.25},   # back of the wrist, toward the thumb
+                 {_W: 0.75, _j("little", _MCP): 0.25},  # wrist, toward the little finger
+                 {_W: 0.5, _j("middle", _MCP): 0.5}]    # palm
+    else:
+        raise ValueError(f"no joint map for {info.name!r}")
+    out = np.zeros((len(rows), 21))
+    for r, weights in enumerate(rows):
+        for j, w in weights.items():
+            out[r, j] = w
+    if out.shape[0] != info.joints:
+        raise AssertionError(f"{info.name}: joint map has {out.shape[0]} rows, the data set {info.joints} joints")
+    return out
+
+
+def nyu_all_joints(joints14: np.ndarray) -> np.ndarray:
+    """``(N, 36, 3)`` for ``joint_data.mat`` from the 14 evaluated joints: each of the 22 joints the field
+    does not evaluate copies the evaluated joint before it in NYU's order (they are never read back)."""
+    out = np.empty((joints14.shape[0], layouts.NYU_ALL_JOINTS, 3))
+    src = np.searchsorted(np.asarray(NYU_EVAL_JOINTS), np.arange(layouts.NYU_ALL_JOINTS), side="right") - 1
+    out[:] = joints14[:, np.maximum(src, 0)]
+    return out
+
+
+def _group_of(fmt: str, subject: int, gesture: int, last_subject: int, position: int, gestures: int) -> tuple[int, str]:
+    """``(group, sequence label)`` of a generator sequence in layout ``fmt``; ``position`` is the
+    gesture's place among the ``gestures`` written."""
+    if fmt == "hands2017" or subject != last_subject:
+        return 0, f"P{subject}_{mf.GESTURES[gesture]}"
+    if fmt == "icvl":
+        return 1, layouts.ICVL_TEST_SEQUENCES[0 if position < (gestures + 1) // 2 else 1]
+    return 1, "test"
+
+
+def plan_layout(fmt: str, lengths: np.ndarray, subjects: list[int], gestures: list[int]) -> list[dict]:
+    """One task per generator sequence, in writing order, with where its frames go: group, the
+    sequence label, and the first frame's index within its group (and within its ICVL sequence)."""
+    last = max(subjects) if fmt != "hands2017" and len(subjects) > 1 else -1
+    tasks, next_in_group, next_in_seq = [], {}, {}
+    for s in subjects:
+        for position, g in enumerate(gestures):
+            group, label = _group_of(fmt, s, g, last, position, len(gestures))
+            n = int(lengths[s, g])
+            tasks.append({"subject": s, "gesture": g, "n": n, "group": group, "label": label,
+                          "first": next_in_group.get(group, 0), "first_in_seq": next_in_seq.get(label, 0)})
+            next_in_group[group] = next_in_group.get(group, 0) + n
+            next_in_seq[label] = next_in_seq.get(label, 0) + n
+    return tasks
+
+
+def _image_path(root: Path, fmt: str, task: dict, i: int) -> Path:
+    """Where frame ``i`` of ``task`` goes."""
+    k = task["first"] + i
+    if fmt == "nyu":
+        return root / layouts.NYU_GROUP_FOLDERS[task["group"]] / layouts.nyu_image_name(k)
+    if fmt == "hands2017":
+        return root / layouts.HANDS2017_IMAGES / layouts.hands2017_image_name(k)
+    return layouts.icvl_depth_folder(root, task["group"]) / layouts.icvl_image_name(task["label"], task["first_in_seq"] + i)
+
+
+def _record(root: Path, task: dict) -> Path:
+    return root / RECORDS / f"{task['subject']}_{task['gesture']:02d}.npy"
+
+
+def write_task(root: str, fmt: str, options: synth.SynthOptions, task: dict) -> int:
+    """Render and write one sequence's images, then record its joints; returns the frame count."""
+    root = Path(root)
+    info = get_dataset(fmt)
+    record = _record(root, task)
+    if record.exists():
+        return task["n"]
+    weights = joint_map(info)
+    joints = np.zeros((task["n"], info.joints, 3))
+    # The background beyond the data set's cube, as the MSRA set keeps it beyond its 200 mm one.
+    frames = synth.render_sequence(options.seed, task["subject"], task["gesture"], task["n"], True,
+                                   options.noise_mm, intrinsics=info.intrinsics, background_gap_mm=info.cube_mm)
+    for i, frame in enumerate(frames):
+        image = np.nan_to_num(frame.crop, nan=0.0, posinf=0.0, neginf=0.0)
+        image[(image < 0) | (image > 65535)] = 0
+        write_depth_png(_image_path(root, fmt, task, i), image, ENCODING[fmt])
+        joints[i] = weights @ frame.joints.astype(np.float64)
+    save_npy_atomic(record, joints)
+    return task["n"]
+
+
+def _write_labels(root: Path, fmt: str, tasks: list[dict]) -> None:
+    """The layout's label files from every sequence's record (atomically, each)."""
+    by_group: dict[int, list] = {}
+    for t in tasks:
+        by_group.setdefault(t["group"], []).append((t, np.load(_record(root, t))))
+    if fmt == "nyu":
+        for group, items in by_group.items():
+            joints = np.concatenate([j for _, j in items])
+            layouts.write_nyu_joints(root / layouts.NYU_GROUP_FOLDERS[group], nyu_all_joints(joints), NYU)
+    elif fmt == "hands2017":
+        items = by_group[0]
+        joints = np.concatenate([j for _, j in items])
+        names = [layouts.hands2017_image_name(k) for k in range(joints.shape[0])]
+        write_text_atomic(root / layouts.HANDS2017_LABELS, layouts.hands2017_label_text(names, joints))
+    else:
+        lines: dict[Path, list[str]] = {}
+        for group, items in sorted(by_group.items()):
+            for t, joints in items:
+                names = [layouts.icvl_image_name(t["label"], t["first_in_seq"] + i) for i in range(t["n"])]
+                label_file = (layouts.icvl_label_file(root, 0)[0] if group == 0 else
+                              root / "Testing" / f"{t['label']}.txt")
+                lines.setdefault(label_file, []).append(layouts.icvl_label_text(names, joints))
+        for path, texts in lines.items():
+            write_text_atomic(path, "".join(texts))
+        for missing in layouts.icvl_label_file(root, 1):  # a test file with no sequence: an empty sequence
+            if missing not in lines:
+                raise ValueError(f"ICVL layout: no sequence went to {missing.name}; write at least two gestures "
+                                 "of the last subject")
+
+
+def generate_layout(out_dir, fmt: str, options: synth.SynthOptions = synth.SynthOptions(), workers: int | None = None,
+                    progress: bool = True, subjects=None, gestures=None) -> dict:
+    """Write (or finish) a synthetic tree in layout ``fmt`` (``"nyu"``, ``"icvl"``, ``"hands2017"``).
+
+    Arguments as :func:`fastv2c.data.synth.generate` (``options.full_frame`` is implied). Holds an
+    exclusive lock on ``out_dir``; returns a summary dict.
+    """
+    if fmt not in FORMATS or fmt == "msra":
+        raise ValueError(f"generate_layout writes nyu, icvl or hands2017, got {fmt!r} (msra: synth.generate)")
+    with folder_lock(out_dir, what="synth"):
+        return _generate_locked(Path(out_dir), fmt, options, workers, progress, subjects, gestures)
+
+
+def _generate_locked(root: Path, fmt: str, options, workers, progress, subjects, gestures) -> dict:
+    from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
+
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"out_dir {root} exists and is not a folder")
+    s_idx = synth._indices(subjects, mf.SUBJECTS, "subjects")
+    g_idx = synth._indices(gestures, mf.GESTURES, "gestures")
+    if fmt in ("nyu", "icvl") and len(s_idx) < 2:
+        raise ValueError(f"the {fmt} layout needs at least two subjects: the last one is its test set")
+    lengths = options.sequence_lengths()
+    want = {"format": f"fastv2c-synthetic-{fmt}", "version": synth.FORMAT_VERSION, "seed": options.seed,
+            "frames_per_sequence": options.frames_per_sequence, "noise_mm": options.noise_mm,
+            "subjects": s_idx, "gestures": g_idx}
+    manifest = root / synth.MANIFEST
+    if manifest.exists():
+        have = json.loads(manifest.read_text(encoding="utf-8"))
+        if have != want:
+            diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
+            raise ValueError(f"{root} holds a synthetic set made with other settings {diff} (have, want); "
+                             "use another folder or the same options to resume")
+    else:
+        root.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(manifest, want, indent=1, sort_keys=False)
+    tasks = plan_layout(fmt, lengths, s_idx, g_idx)
+    todo = [t for t in tasks if not _record(root, t).exists()]
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    workers = min(int(workers), max(1, len(todo)))
+    bar = tqdm(total=sum(t["n"] for t in todo), unit="frame", desc=f"synth {fmt}", **bar_options(progress))
+    try:
+        if workers == 1:
+            for t in todo:
+                bar.update(write_task(str(root), fmt, options, t))
+        else:
+            import multiprocessing as mp
+
+            from fastv2c.data.workers import dies_with_parent
+            with mp.get_context("spawn").Pool(workers, **dies_with_parent()) as pool:
+                for n in pool.starmap(write_task, [(str(root), fmt, options, t) for t in todo], chunksize=1):
+                    bar.update(n)
+    finally:
+        bar.close()
+    _write_labels(root, fmt, tasks)
+    return {"out_dir": str(root), "format": fmt, "sequences_written": len(todo),
+            "frames_written": sum(t["n"] for t in todo), "frames": sum(t["n"] for t in tasks), "workers": workers}
+
+
+__all__ = ["FORMATS", "generate_layout", "joint_map", "nyu_all_joints", "plan_layout"]
