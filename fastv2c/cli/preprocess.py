@@ -1,4 +1,5 @@
-"""``fastv2c preprocess DATA_DIR STORE``: the command line of :func:`fastv2c.data.preprocess.preprocess`."""
+"""``fastv2c preprocess DATA_DIR STORE [--dataset msra|nyu|icvl|hands2017]``: the command line of
+:func:`fastv2c.data.preprocess.preprocess`."""
 
 from __future__ import annotations
 import argparse
@@ -7,13 +8,18 @@ import sys
 import time
 from pathlib import Path
 from fastv2c.cli.progress import add_progress_flag
+from fastv2c.datasets import DATASETS
 from fastv2c.data.store import MANIFEST, partial_path
 
 from fastv2c.data.preprocess import preprocess
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("data_dir", metavar="DATA_DIR", help="MSRA-format tree (P0..P8/<gesture>/)")
+    parser.add_argument("data_dir", metavar="DATA_DIR",
+                        help="the data set's tree: MSRA P0..P8/<gesture>/; NYU train/ test/; ICVL Training/ Testing/; "
+                             "HANDS2017 Training_Annotation.txt + images/")
+    parser.add_argument("--dataset", default="msra", choices=sorted(DATASETS),
+                        help="layout, camera and joints of DATA_DIR (default msra; see fastv2c.datasets)")
     parser.add_argument("store", metavar="STORE", help="output store folder (built in STORE.partial, then renamed)")
     parser.add_argument("--centers", metavar="PATH", default=None,
                         help="V2V-PoseNet-style center files: a folder with center_test_{k}_refined.txt "
@@ -35,8 +41,9 @@ def run(args) -> int:
     try:
         out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
                          workers=args.workers, backend=args.backend, overwrite=args.overwrite,
-                         max_sequences=args.max_sequences, progress=not args.no_progress, segment=args.segment)
-    except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
+                         max_sequences=args.max_sequences, progress=not args.no_progress, segment=args.segment,
+                         dataset=args.dataset)
+    except (FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as exc:
         print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
         return 2
     if out is None:

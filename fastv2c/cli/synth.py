@@ -1,4 +1,4 @@
-"""``fastv2c synth OUT_DIR``: write a synthetic data set in the MSRA15 on-disk format."""
+"""``fastv2c synth OUT_DIR [--format msra|nyu|icvl|hands2017]``: write a synthetic data set in a data set's layout."""
 
 from __future__ import annotations
 
@@ -7,11 +7,14 @@ import json
 import time
 
 from fastv2c.cli.progress import add_progress_flag
-from fastv2c.data import synth
+from fastv2c.data import synth, synth_layouts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write P0..P8/<gesture>/ into (resumable)")
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write the tree into (resumable)")
+    parser.add_argument("--format", default="msra", choices=synth_layouts.FORMATS,
+                        help="on-disk layout, camera and joints (default msra: P0..P8/<gesture>/; nyu, icvl and "
+                             "hands2017 write whole frames as PNGs with that data set's label files)")
     size = parser.add_mutually_exclusive_group()
     size.add_argument("--frames", type=int, default=synth.DEFAULT_FRAMES_PER_SEQUENCE, metavar="N",
                       help="frames per sequence (default %(default)s: 9 x 17 x N frames in all)")
@@ -37,9 +40,16 @@ def run(args: argparse.Namespace) -> int:
                                  full_frame=bool(args.full_frame), noise_mm=float(args.noise_mm))
     start = time.perf_counter()
     try:
-        summary = synth.generate(args.out_dir, options, workers=args.workers, progress=not args.no_progress,
-                                 subjects=args.subjects, gestures=args.gestures)
-    except ValueError as exc:
+        if args.format == "msra":
+            summary = synth.generate(args.out_dir, options, workers=args.workers, progress=not args.no_progress,
+                                     subjects=args.subjects, gestures=args.gestures)
+        else:
+            if args.full_frame:
+                raise ValueError(f"--full-frame is implied by --format {args.format} (whole frames are its layout)")
+            summary = synth_layouts.generate_layout(args.out_dir, args.format, options, workers=args.workers,
+                                                    progress=not args.no_progress, subjects=args.subjects,
+                                                    gestures=args.gestures)
+    except (ValueError, ImportError) as exc:
         raise SystemExit(f"fastv2c synth: {exc}") from None
     summary["seconds"] = round(time.perf_counter() - start, 2)
     print(json.dumps(summary))
