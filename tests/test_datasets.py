@@ -226,6 +226,15 @@ def test_the_pipeline_runs_on_each_layout(store, tmp_path):
                  "--out", str(tmp_path / "score")]) == 0
     scored = json.loads((tmp_path / "score" / "score.json").read_text())
     assert abs(scored["files"][0]["mean_error_mm"] - fold["mean_error_mm"]) < 0.01
+    png = {"nyu": root / "test" / layouts.nyu_image_name(0),
+           "icvl": root / "Testing" / "Depth" / layouts.icvl_image_name("test_seq_1", 0),
+           "hands2017": root / "images" / layouts.hands2017_image_name(23)}[fmt]
+    assert main(["predict", str(run / "model.safetensors"), str(png), "--out", str(tmp_path / "joints.json"),
+                 "--plot"]) == 0
+    predicted = json.loads((tmp_path / "joints.json").read_text())
+    assert predicted["dataset"] == fmt and predicted["joint_names"] == list(info.joint_names)
+    assert np.array(predicted["frames"][0]["joints_mm"]).shape == (info.joints, 3)
+    assert (tmp_path / f"{png.stem}.png").is_file()
 
 
 def test_a_wrong_or_damaged_layout_gets_one_clear_error(tree, tmp_path):

@@ -1,9 +1,11 @@
-"""``fastv2c predict CHECKPOINT FILES... --out joints.json [--plot]``: 21 joints (mm) per depth file.
+"""``fastv2c predict CHECKPOINT FILES... --out joints.json [--plot]``: hand joints (mm) per depth file.
 
-FILES are MSRA ``*_depth.bin`` crops, or ``.npy`` full depth images ``(H, W)`` in mm (segmented
-here, NOTES §3). ``joints.json`` holds, per file, the 21 joints ``[x, y, z]`` in camera mm (MSRA
-order, :data:`fastv2c.eval.metrics.JOINT_NAMES`), the hand's box and the reference point used, with the
-reference source named once at the top. ``--plot`` writes ``<stem>.png`` per file beside the JSON
+FILES are MSRA ``*_depth.bin`` crops, ``.npy`` full depth images ``(H, W)`` in mm, or the data
+set's depth ``.png`` files (NYU's RGB-packed or 16-bit greyscale, as the checkpoint's data set
+stores them); full images are segmented here (the nearest blob, NOTES §3). ``joints.json`` holds,
+per file, the joints ``[x, y, z]`` in camera mm in the checkpoint's data set's order (its
+``joint_names``, MSRA's for checkpoints that predate them), the hand's box and the reference point
+used, with the reference source named once at the top. ``--plot`` writes ``<stem>.png`` per file beside the JSON
 (or into ``--plot-dir``): the skeleton projected with the camera intrinsics over the depth image.
 The JSON names each PNG (``"plots"``, and ``"plot"`` per frame); PNGs that already exist are not
 replaced without ``--overwrite``, and two inputs with the same name get ``-2``, ``-3``... suffixes.
@@ -20,14 +22,22 @@ from fastv2c.files import write_json_atomic
 
 
 def load_frame(estimator, path: Path):
-    """``(crop, box)`` of one file: a ``*_depth.bin`` as stored, a ``.npy`` full image segmented."""
+    """``(crop, box)`` of one file: a ``*_depth.bin`` as stored, a ``.npy`` or ``.png`` full image segmented."""
     if not path.is_file():
         raise FileNotFoundError(f"depth file not found: {path}")
-    if path.suffix == ".npy":
-        try:
-            image = np.load(path, allow_pickle=False)
-        except Exception as exc:
-            raise ValueError(f"{path}: not a readable .npy depth image: {exc}") from None
+    if path.suffix.lower() in (".npy", ".png"):
+        if path.suffix.lower() == ".png":
+            from fastv2c.data.depth_png import read_depth_png
+            from fastv2c.datasets import dataset_of
+            info = dataset_of(estimator.config)
+            image = read_depth_png(path, "nyu" if info.name == "nyu" else "gray16")
+            if info.depth_unit_mm != 1.0:
+                image = image.astype(np.float32) * np.float32(info.depth_unit_mm)
+        else:
+            try:
+                image = np.load(path, allow_pickle=False)
+            except Exception as exc:
+                raise ValueError(f"{path}: not a readable .npy depth image: {exc}") from None
         if image.ndim != 2:
             raise ValueError(f"{path}: a .npy input must be one (H, W) depth image in mm, got shape {image.shape}")
         try:
@@ -72,8 +82,9 @@ def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None, o
 
     With ``plot``, PNGs that exist already are refused before any work unless ``overwrite``.
     """
-    from fastv2c.eval.metrics import JOINT_NAMES
+    from fastv2c.datasets import dataset_of
 
+    info = dataset_of(estimator.config)
     files = [Path(f) for f in files]
     if not files:
         raise ValueError("no input files given")
@@ -89,14 +100,14 @@ def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None, o
     result = {
         "checkpoint": estimator.config.get("checkpoint_path"), "units": "mm (camera coordinates, z away from the camera)",
         "ref_source": estimator.ref_source, "grid": estimator.grid.grid, "fast": bool(getattr(estimator, "fast", False)),
-        "joint_names": list(JOINT_NAMES),
+        "dataset": info.name, "joint_names": list(estimator.config.get("joint_names", info.joint_names)),
         "frames": [{"file": str(f), "box": [int(x) for x in b], "ref_mm": [float(x) for x in r],
                     "joints_mm": j.astype(float).round(3).tolist()} for f, b, r, j in zip(files, boxes, refs, joints)],
     }
     if plot:
         from fastv2c.eval.plots import plot_skeleton
         for frame, f, (crop, box), j, png in zip(result["frames"], files, frames, joints, pngs):
-            plot_skeleton(crop, j, png, box=box, intrinsics=estimator.intrinsics,
+            plot_skeleton(crop, j, png, box=box, intrinsics=estimator.intrinsics, edges=info.edges,
                           title=f"{f.name} (refs: {estimator.ref_source})")
             frame["plot"] = str(png)
         result["plots"] = [str(p) for p in pngs]
