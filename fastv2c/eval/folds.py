@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.eval.evaluate import N_FOLDS, TABLE_THRESHOLDS, evaluate_fold
+from fastv2c.eval.evaluate import TABLE_THRESHOLDS, evaluate_fold
 from fastv2c.files import folder_lock, write_json_atomic
 from fastv2c.nn.localization import ref_source_name
 from fastv2c.train import TrainConfig, train
@@ -90,10 +90,13 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=range(N_FOLDS),
+def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=None,
                        train_config: TrainConfig | None = None, localize: bool = False, localize_epochs: int = 10,
                        **fold_kwargs) -> dict:
     """Run the leave-one-subject-out protocol fold by fold, skipping folds already done; returns the summary.
+
+    ``folds``: default every fold the store's data set has (MSRA's nine subjects; the one test split
+    of NYU, ICVL and HANDS2017).
 
     ``pattern``: the checkpoint path with ``{k}`` for the fold. ``train_config``: train the folds whose
     checkpoint is missing with this recipe (see :func:`train_fold`); ``None``: report them missing.
@@ -101,6 +104,10 @@ def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=range(
     lock on ``out_dir`` (:func:`fastv2c.files.folder_lock`): a second run into it raises
     :class:`fastv2c.files.FolderLocked` naming the holder.
     """
+    if folds is None:
+        from fastv2c.data.store import read_manifest
+        from fastv2c.datasets import dataset_of
+        folds = dataset_of(read_manifest(store)).test_groups
     with folder_lock(out_dir, what="evaluate --all-folds"):
         return _evaluate_all_folds_locked(pattern, store, Path(out_dir), folds, train_config, localize,
                                           localize_epochs, fold_kwargs)
