@@ -213,6 +213,10 @@ def test_the_pipeline_runs_on_each_layout(store, tmp_path):
     run = tmp_path / "run"
     assert main(["train", str(path), "--test-subject", "1", "--out", str(run), "--grid", "16", "--epochs", "1",
                  "--batch-size", "4", "--no-progress", "--eval-frames", "0", "--device", "cpu"]) == 0
+    assert main(["localize", str(path), "--test-subject", "1", "--epochs", "1", "--batch-size", "8", "--crop", "32",
+                 "--no-progress", "--device", "cpu"]) == 0
+    with FrameStore.open(path, refs="loc-fold1") as s:
+        assert s.valid().all()
     from fastv2c.nn.weights import load_model
     model, cfg = load_model(run / "model.safetensors")
     assert model.joints == info.joints and cfg["dataset"] == fmt and cfg["joint_names"] == list(info.joint_names)

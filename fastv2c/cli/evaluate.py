@@ -13,7 +13,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("checkpoint", help="trained model (.pt/.safetensors); with --all-folds a pattern with {k}")
     parser.add_argument("store", help="preprocessed store folder")
     group = parser.add_mutually_exclusive_group(required=True)
-    group.add_argument("--test-subject", type=int, help="held-out subject 0..8")
+    group.add_argument("--test-subject", type=int, help="held-out group: MSRA subject 0..8; 1 for NYU, ICVL, HANDS2017")
     group.add_argument("--all-folds", action="store_true", help="all 9 leave-one-subject-out folds, resumable")
     parser.add_argument("--out", default="runs/eval", help="output folder (default runs/eval)")
     parser.add_argument("--refs", default=None, help="reference source (default: the one the network trained with)")

@@ -9,7 +9,7 @@ from fastv2c.train.localizer import apply_localizer, train_localizer
 
 def add_arguments(parser) -> None:
     parser.add_argument("store", help="preprocessed store folder (fastv2c preprocess)")
-    parser.add_argument("--test-subject", type=int, required=True, help="held-out subject 0..8 (not trained on)")
+    parser.add_argument("--test-subject", type=int, required=True, help="held-out group, not trained on: MSRA subject 0..8; 1 for NYU, ICVL, HANDS2017")
     parser.add_argument("--weights", default=None,
                         help="apply these trained localizer weights instead of training (must be for this fold)")
     parser.add_argument("--epochs", type=int, default=10)

@@ -14,7 +14,7 @@ from fastv2c.train.trainer import train
 
 def add_arguments(parser) -> None:
     parser.add_argument("store", help="preprocessed store (from `fastv2c preprocess`)")
-    parser.add_argument("--test-subject", type=int, required=True, help="held-out subject (0-8)")
+    parser.add_argument("--test-subject", type=int, required=True, help="held-out group: MSRA subject 0..8; 1 (the test set) for NYU, ICVL, HANDS2017")
     parser.add_argument("--out", default=None, help="output folder (default: runs/fold<K>)")
     parser.add_argument("--fast", action="store_true",
                         help="GPU profile: batch 64, sqrt-scaled LR with warm-up + cosine, bf16, channels_last_3d, "
