@@ -27,6 +27,7 @@ COMMANDS = {
     "export-centers": ("fastv2c.cli.export_centers", "write a store's reference points as V2V-PoseNet center files"),
     "predict": ("fastv2c.cli.predict", "predict hand joints (mm) for depth files"),
     "export": ("fastv2c.cli.export", "export the network to ONNX"),
+    "live": ("fastv2c.cli.live", "the pipeline on a live or recorded depth stream (RealSense, PNGs, synthetic)"),
     "check": ("fastv2c.cli.check", "verify a store's array files against the checksums in its manifest"),
     "demo": ("fastv2c.cli.demo", "the whole pipeline end to end on a small built-in default"),
 }

@@ -1,0 +1,234 @@
+"""The live pipeline: frames from any camera in, joints with a per-frame status out.
+
+:class:`LivePipeline` takes one :class:`~fastv2c.live.sources.Frame` at a time: the tracker finds
+or follows the hand, a :class:`~fastv2c.runtime.realtime.RealtimeEstimator` built for *that
+frame's camera* (intrinsics and resolution from the frame, one estimator kept per camera) predicts
+the joints, the One Euro filter smooths them, and a left hand is mirrored in and out. Each call
+returns a :class:`LiveResult`: the joints (or ``None``), whether a hand was found, a confidence,
+the status in words and the per-stage latency, so a caller can drop bad frames.
+
+:func:`run_live` drives a source through the pipeline, writing JSON lines and an optional view
+(:mod:`fastv2c.live.view`), and keeps going through frames with no hand, a camera that drops out
+(it reconnects) and changes of resolution or depth unit; Ctrl-C ends it with its files complete.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from fastv2c.live.sources import Frame
+from fastv2c.live.tracking import HandTracker, OneEuroFilter, mirror_frame, mirror_joints
+from fastv2c.spec import Intrinsics
+
+HANDS = ("right", "left", "auto")
+
+
+@dataclass
+class LiveResult:
+    """One frame's outcome. ``joints`` ``(J, 3)`` mm (camera coordinates; smoothed when the filter is
+    on) or ``None``; ``raw_joints`` before the filter; ``found``; ``confidence`` in [0, 1];
+    ``status`` ("tracking", "found", "no hand", "too near", "too far", "no depth", "camera lost",
+    "error: ..."); ``hand`` ("right"/"left"); ``ref`` the reference point (mm); ``timings`` ms per
+    stage (``track``, the estimator's stages, ``filter``, ``total``)."""
+
+    index: int
+    timestamp_s: float
+    found: bool
+    status: str
+    confidence: float
+    joints: np.ndarray | None = None
+    raw_joints: np.ndarray | None = None
+    hand: str = "right"
+    ref: np.ndarray | None = None
+    timings: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict (one line of ``--out joints.jsonl``)."""
+        out = {"index": self.index, "timestamp_s": round(self.timestamp_s, 6), "found": self.found,
+               "status": self.status, "confidence": round(float(self.confidence), 4), "hand": self.hand,
+               "timings_ms": {k: round(float(v), 4) for k, v in self.timings.items()}}
+        if self.joints is not None:
+            out["joints_mm"] = np.round(self.joints, 3).tolist()
+        if self.ref is not None:
+            out["ref_mm"] = np.round(self.ref, 3).tolist()
+        return out
+
+
+def _fit_error(joints: np.ndarray, depth_mm: np.ndarray, intr: Intrinsics) -> float:
+    """How badly ``joints`` fit the observed surface: the median over joints of the gap (mm) between a
+    joint's depth and the depth seen at its pixel, a joint off the hand counting as a 100 mm gap.
+    A right-hand model on an unmirrored left hand fits worse than on the mirrored one."""
+    u = np.rint(intr.cx + joints[:, 0] * intr.fx / joints[:, 2]).astype(int)
+    v = np.rint(intr.cy - joints[:, 1] * intr.fy / joints[:, 2]).astype(int)
+    inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    gaps = np.full(joints.shape[0], 100.0)
+    seen = depth_mm[v[inside], u[inside]].astype(np.float64)
+    gaps[np.flatnonzero(inside)] = np.where(seen > 0, np.minimum(np.abs(seen - joints[inside, 2]), 100.0), 100.0)
+    return float(np.median(gaps))
+
+
+class LivePipeline:
+    """Frame -> :class:`LiveResult`, for any camera.
+
+    Args:
+        model, config, localizer: a trained network, its checkpoint config and its LocalizationNet
+            (or ``None``), as :func:`fastv2c.runtime.pipeline.load_trained` returns them; or use
+            :meth:`from_checkpoint`.
+        device: ``"cpu"`` or ``"cuda"``.
+        hand: ``"right"`` (the model's own), ``"left"`` (mirror in and out) or ``"auto"`` (both, each
+            frame, keeping the one whose joints fit the observed surface better; twice the network cost).
+        smooth: the One Euro filter on the joints (``min_cutoff``, ``beta`` as :class:`OneEuroFilter`).
+        estimator_options: keyword arguments of :class:`~fastv2c.runtime.realtime.RealtimeEstimator`.
+    """
+
+    def __init__(self, model, config: dict, localizer=None, *, device="cpu", hand: str = "right",
+                 smooth: bool = True, min_cutoff: float = 1.0, beta: float = 0.02, **estimator_options):
+        if hand not in HANDS:
+            raise ValueError(f"hand must be one of {HANDS}, got {hand!r}")
+        self.model, self.config, self.localizer = model, dict(config), localizer
+        self.device, self.hand = device, hand
+        self.estimator_options = estimator_options
+        self.cube_mm = float(config.get("cube_mm", 200.0))
+        self.tracker = HandTracker(self.cube_mm)
+        self.filter = OneEuroFilter(min_cutoff, beta) if smooth else None
+        self._estimators: dict = {}
+
+    @classmethod
+    def from_checkpoint(cls, path, *, localizer="auto", **kwargs) -> "LivePipeline":
+        """Load a trained network (and its LocalizationNet, as :meth:`HandPoseEstimator.from_checkpoint` finds it)."""
+        from fastv2c.runtime import pipeline
+        model, config, loc = pipeline.load_trained(path, localizer)
+        return cls(model, config, loc, **kwargs)
+
+    def estimator(self, intr: Intrinsics):
+        """The :class:`RealtimeEstimator` for camera ``intr`` (built on first use, then kept)."""
+        est = self._estimators.get(intr)
+        if est is None:
+            from fastv2c.runtime.realtime import RealtimeEstimator
+            config = {**self.config, "intrinsics": asdict(intr)}
+            est = RealtimeEstimator(self.model, config, localizer=self.localizer, device=self.device,
+                                    **self.estimator_options)
+            self._estimators[intr] = est
+        return est
+
+    def reset(self) -> None:
+        """Forget the track and the filter's state (a new scene, a new camera)."""
+        self.tracker.reset()
+        if self.filter is not None:
+            self.filter.reset()
+
+    def _predict(self, image: np.ndarray, intr: Intrinsics, hand: str, timings: dict):
+        if hand == "left":
+            image, intr = mirror_frame(image, intr)
+        joints = self.estimator(intr).predict(image, timings=timings).astype(np.float64)
+        return mirror_joints(joints) if hand == "left" else joints
+
+    def process(self, frame: Frame) -> LiveResult:
+        """One frame through the tracker, the network and the filter."""
+        t0 = time.perf_counter()
+        depth = frame.depth_mm()
+        sighting = self.tracker.look(depth, frame.intrinsics)
+        t1 = time.perf_counter()
+        base = dict(index=frame.index, timestamp_s=frame.timestamp_s, confidence=sighting.confidence)
+        if not sighting.found:
+            if self.filter is not None:
+                self.filter.reset()
+            return LiveResult(found=False, status=sighting.status,
+                              timings={"track": (t1 - t0) * 1e3, "total": (time.perf_counter() - t0) * 1e3}, **base)
+        timings: dict = {}
+        hands = ("right", "left") if self.hand == "auto" else (self.hand,)
+        best = None
+        for hand in hands:
+            stage: dict = {}
+            joints = self._predict(sighting.image, frame.intrinsics, hand, stage)
+            fit = _fit_error(joints, depth, frame.intrinsics) if len(hands) > 1 else 0.0
+            if best is None or fit < best[0]:
+                best = (fit, hand, joints, stage)
+            for k, v in stage.items():
+                timings[k] = timings.get(k, 0.0) + v
+        _, hand, raw, _ = best
+        t2 = time.perf_counter()
+        joints = self.filter(raw, frame.timestamp_s) if self.filter is not None else raw
+        t3 = time.perf_counter()
+        ref = (raw.min(axis=0) + raw.max(axis=0)) / 2
+        self.tracker.update(ref)
+        timings.pop("total", None)
+        timings.update(track=(t1 - t0) * 1e3, network_total=(t2 - t1) * 1e3, filter=(t3 - t2) * 1e3,
+                       total=(t3 - t0) * 1e3)
+        return LiveResult(found=True, status=sighting.status, joints=joints, raw_joints=raw, hand=hand, ref=ref,
+                          timings=timings, **base)
+
+
+def run_live(source, pipeline: LivePipeline, *, out_jsonl=None, view=None, max_frames: int | None = None,
+             reconnect_tries: int = 5, on_result=None) -> dict:
+    """Drive ``source`` through ``pipeline`` until it ends, ``max_frames`` frames, or Ctrl-C.
+
+    ``out_jsonl``: a path; one JSON line per frame (:meth:`LiveResult.to_json`), flushed as it goes.
+    ``view``: a :class:`fastv2c.live.view.LiveView` (window and/or video). A camera that drops out
+    (:class:`fastv2c.live.sources.CameraLost`) is reconnected up to ``reconnect_tries`` times in a
+    row, each logged as a "camera lost" line. Returns a summary (frames, found, per-stage medians).
+    Files are closed (complete) however the loop ends; Ctrl-C ends it like the end of the stream
+    (the summary's ``ended`` says ``"interrupted"``).
+    """
+    from fastv2c.live.sources import CameraLost
+
+    frames = found = 0
+    stage_ms: dict = {}
+    out = open(out_jsonl, "w", encoding="utf-8") if out_jsonl is not None else None
+    lost_in_a_row = 0
+    try:
+        while True:
+            try:
+                for frame in source:
+                    lost_in_a_row = 0
+                    try:
+                        result = pipeline.process(frame)
+                    except ValueError as exc:  # a frame the pipeline cannot use: say so, keep going
+                        pipeline.reset()
+                        result = LiveResult(frame.index, frame.timestamp_s, False, f"error: {exc}", 0.0)
+                    frames += 1
+                    found += int(result.found)
+                    for k, v in result.timings.items():
+                        stage_ms.setdefault(k, []).append(v)
+                    if out is not None:
+                        out.write(json.dumps(result.to_json()) + "\n")
+                        out.flush()
+                    if view is not None:
+                        view.show(frame, result)
+                    if on_result is not None:
+                        on_result(frame, result)
+                    if max_frames is not None and frames >= max_frames:
+                        return _summary(frames, found, stage_ms, "max frames")
+                return _summary(frames, found, stage_ms, "end of stream")
+            except CameraLost as exc:
+                lost_in_a_row += 1
+                pipeline.reset()
+                if out is not None:
+                    out.write(json.dumps({"index": frames, "status": "camera lost", "found": False,
+                                          "error": str(exc)}) + "\n")
+                    out.flush()
+                if lost_in_a_row > reconnect_tries or not hasattr(source, "reconnect"):
+                    return _summary(frames, found, stage_ms, f"camera lost: {exc}")
+                time.sleep(min(2.0, 0.2 * lost_in_a_row))
+                source.reconnect()
+    except KeyboardInterrupt:  # Ctrl-C: a normal end of a live session, with every file complete
+        return _summary(frames, found, stage_ms, "interrupted")
+    finally:
+        if out is not None:
+            out.close()
+        if view is not None:
+            view.close()
+        source.close()
+
+
+def _summary(frames: int, found: int, stage_ms: dict, ended: str) -> dict:
+    return {"frames": frames, "found": found, "ended": ended,
+            "median_ms": {k: float(np.median(v)) for k, v in stage_ms.items()},
+            "p99_ms": {k: float(np.percentile(v, 99)) for k, v in stage_ms.items()}}
+
+
+__all__ = ["LivePipeline", "LiveResult", "run_live", "HANDS"]

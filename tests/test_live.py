@@ -1,0 +1,246 @@
+"""The live pipeline without hardware: frame sources, the tracker, the One Euro filter, handedness,
+the loop's robustness, and accuracy against the renderer's ground truth at several cameras."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fastv2c
+from fastv2c.data.depth_png import write_depth_png
+from fastv2c.live.loop import LivePipeline, LiveResult, run_live
+from fastv2c.live.source_spec import open_source
+from fastv2c.live.sources import (CameraLost, Frame, FrameSource, PngFolderSource, SyntheticSource, read_intrinsics_file,
+                                  write_intrinsics_file)
+from fastv2c.live.tracking import HandTracker, OneEuroFilter, mirror_frame, mirror_joints
+from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
+
+WEIGHTS = Path(fastv2c.__file__).parent / "weights" / "model.safetensors"
+REALSENSE_LIKE = Intrinsics(fx=421.0, fy=421.0, cx=424.0, cy=240.0, width=848, height=480)
+VGA = Intrinsics(fx=475.0, fy=475.0, cx=320.0, cy=240.0, width=640, height=480)
+
+
+@pytest.fixture(scope="module")
+def pipeline_parts():
+    from fastv2c.runtime import pipeline
+    return pipeline.load_trained(WEIGHTS, "auto")
+
+
+def new_pipeline(parts, **kw):
+    model, config, loc = parts
+    return LivePipeline(model, config, loc, device="cpu", **kw)
+
+
+def frames_of(intr, n=6, gestures=(0, 7), **kw):
+    return list(SyntheticSource(intr, gestures=gestures, frames_per_gesture=n, **kw))
+
+
+# --- sources ---------------------------------------------------------------------------------------
+
+def test_frames_check_what_they_carry():
+    with pytest.raises(ValueError, match="uint16"):
+        Frame(np.zeros((240, 320), np.float32), 1.0, MSRA_INTRINSICS, 0.0, 0)
+    with pytest.raises(ValueError, match="640 x 480 but its intrinsics say 320 x 240"):
+        Frame(np.zeros((480, 640), np.uint16), 1.0, MSRA_INTRINSICS, 0.0, 0)
+    f = Frame(np.full((240, 320), 5000, np.uint16), 0.1, MSRA_INTRINSICS, 0.0, 0)
+    assert f.depth_mm().dtype == np.float32 and float(f.depth_mm()[0, 0]) == pytest.approx(500.0)
+
+
+def test_synthetic_source_renders_any_camera_with_truth():
+    for intr in (MSRA_INTRINSICS, REALSENSE_LIKE):
+        frames = frames_of(intr, n=2, gestures=(0,))
+        assert [f.index for f in frames] == [0, 1] and frames[0].depth.shape == (intr.height, intr.width)
+        f = frames[0]
+        uv = f.truth[:, :2] / f.truth[:, 2:] * [intr.fx, -intr.fy] + [intr.cx, intr.cy]
+        assert np.all((uv > 0) & (uv < [intr.width, intr.height]))  # the hand is in view
+    tenth = frames_of(MSRA_INTRINSICS, n=1, gestures=(0,), depth_unit_mm=0.1)[0]
+    mm = frames_of(MSRA_INTRINSICS, n=1, gestures=(0,))[0]
+    assert np.abs(tenth.depth_mm() - mm.depth_mm().astype(np.float32)).max() <= 0.5
+
+
+def test_png_folder_source_round_trip(tmp_path):
+    frames = frames_of(VGA, n=2, gestures=(0,))
+    for f in frames:
+        write_depth_png(tmp_path / f"{f.index:06d}.png", f.depth, "gray16")
+    write_intrinsics_file(tmp_path / "intrinsics.json", VGA, 1.0)
+    assert read_intrinsics_file(tmp_path / "intrinsics.json") == (VGA, 1.0)
+    src = open_source(f"pngs:{tmp_path}", fps=15.0)
+    got = list(src)
+    assert [g.timestamp_s for g in got] == [0.0, 1 / 15]
+    assert all(np.array_equal(a.depth, b.depth) and a.intrinsics == VGA for a, b in zip(got, frames))
+    (tmp_path / "intrinsics.json").write_text('{"fx": 1}')
+    with pytest.raises(ValueError, match="missing fy, cx, cy, width, height"):
+        PngFolderSource(tmp_path)
+    with pytest.raises(ValueError, match="unknown --source 'kinect'"):
+        open_source("kinect")
+
+
+# --- the One Euro filter ---------------------------------------------------------------------------
+
+def test_one_euro_smooths_noise_at_rest_without_lag_in_motion():
+    rng = np.random.default_rng(0)
+    t = np.arange(300) / 30.0
+    f = OneEuroFilter(min_cutoff=1.0, beta=0.02)
+    still = np.array([f(np.array([100.0 + rng.normal(0, 2.0)]), ti)[0] for ti in t])
+    assert np.std(still[30:]) < 2.0 / 2  # noise (sd 2 mm) at least halved at rest
+    assert abs(np.mean(still[30:]) - 100.0) < 0.5                        # and no bias
+    f.reset()
+    ramp = 500.0 * t                                                     # 500 mm/s
+    out = np.array([f(np.array([x]), ti)[0] for x, ti in zip(ramp, t)])
+    slow = OneEuroFilter(min_cutoff=1.0, beta=0.0)
+    out_slow = np.array([slow(np.array([x]), ti)[0] for x, ti in zip(ramp, t)])
+    assert np.mean(ramp[60:] - out[60:]) < 0.3 * np.mean(ramp[60:] - out_slow[60:])  # beta cuts the lag
+    assert f(np.array([1.0]), t[-1])[0] == out[-1]  # a repeated timestamp holds the output
+    with pytest.raises(ValueError, match="min_cutoff"):
+        OneEuroFilter(min_cutoff=0)
+
+
+# --- tracking and handedness -----------------------------------------------------------------------
+
+def test_tracker_finds_follows_loses_and_finds_again():
+    frames = frames_of(MSRA_INTRINSICS, n=3, gestures=(0,))
+    tracker = HandTracker(200.0)
+    first = tracker.look(frames[0].depth_mm(), MSRA_INTRINSICS)
+    assert first.found and first.status == "found" and first.confidence > 0.5
+    tracker.update(first.centre)
+    second = tracker.look(frames[1].depth_mm(), MSRA_INTRINSICS)
+    assert second.found and second.status == "tracking"
+    # something nearer to the camera outside the search box does not steal the track
+    cluttered = frames[2].depth_mm().copy()
+    cluttered[200:236, 280:316] = 150 + 40
+    tracker.update(second.centre)
+    third = tracker.look(cluttered, MSRA_INTRINSICS)
+    assert third.found and third.status == "tracking"
+    assert np.linalg.norm(third.centre - second.centre) < 60
+    empty = np.zeros_like(cluttered)
+    assert tracker.look(empty, MSRA_INTRINSICS).status == "no depth" and tracker.last_ref is None
+    again = tracker.look(frames[0].depth_mm(), MSRA_INTRINSICS)
+    assert again.found and again.status == "found"
+    far = np.zeros_like(cluttered)
+    far[100:140, 100:140] = 2000
+    assert tracker.look(far, MSRA_INTRINSICS).status == "too far"
+    near = np.zeros_like(cluttered)
+    near[100:200, 100:200] = 100
+    assert tracker.look(near, MSRA_INTRINSICS).status == "too near"
+    speck = np.zeros_like(cluttered)
+    speck[100:103, 100:103] = 400
+    assert tracker.look(speck, MSRA_INTRINSICS).status == "no hand"
+
+
+def test_mirroring_is_exact():
+    f = frames_of(VGA, n=1, gestures=(0,))[0]
+    image, intr = mirror_frame(f.depth, VGA)
+    back, intr2 = mirror_frame(image, intr)
+    assert np.array_equal(back, f.depth) and intr2 == VGA
+    # a joint's pixel in the mirrored image is its mirrored pixel, with x negated
+    j = f.truth[0]
+    u = VGA.cx + j[0] * VGA.fx / j[2]
+    m = mirror_joints(j[None])[0]
+    u_m = intr.cx + m[0] * intr.fx / m[2]
+    assert u_m == pytest.approx(VGA.width - 1 - u)
+
+
+# --- accuracy and the loop -------------------------------------------------------------------------
+
+def _errors(results, frames, mirror=False):
+    pred = np.stack([r.raw_joints for r in results])
+    truth = np.stack([f.truth for f in frames])
+    if mirror:
+        truth = mirror_joints(truth)
+    error = np.linalg.norm(pred - truth, axis=2).mean()
+    baseline = np.linalg.norm(truth - truth.mean(axis=1, keepdims=True), axis=2).mean()  # joints at the centre
+    return error, baseline
+
+
+@pytest.mark.parametrize("intr", [MSRA_INTRINSICS, VGA, REALSENSE_LIKE], ids=["msra", "640x480", "848x480"])
+def test_live_joints_match_the_renderers_truth_at_each_camera(pipeline_parts, intr):
+    frames = frames_of(intr, n=4)
+    pipe = new_pipeline(pipeline_parts, smooth=False)
+    results = [pipe.process(f) for f in frames]
+    assert all(r.found and r.joints.shape == (21, 3) and r.confidence > 0.3 for r in results)
+    error, baseline = _errors(results, frames)
+    # The shipped weights were trained on generator-v1 frames at MSRA's camera (13.6 mm on v2 frames).
+    assert error < 0.5 * baseline, (error, baseline)
+
+
+def test_left_hands_are_mirrored_in_and_out(pipeline_parts):
+    frames = frames_of(MSRA_INTRINSICS, n=3, gestures=(0,))
+    left = [Frame(*mirror_frame(f.depth, f.intrinsics)[:1], f.depth_unit_mm, f.intrinsics, f.timestamp_s, f.index,
+                  truth=f.truth) for f in frames]
+    # the mirrored image seen by the real camera holds a left hand whose joints are the truth mirrored about cx
+    for f in left:
+        t = f.truth.copy()
+        u = MSRA_INTRINSICS.cx + t[:, 0] * MSRA_INTRINSICS.fx / t[:, 2]
+        t[:, 0] = (MSRA_INTRINSICS.width - 1 - u - MSRA_INTRINSICS.cx) * t[:, 2] / MSRA_INTRINSICS.fx
+        f.truth = t
+    pipe = new_pipeline(pipeline_parts, hand="left", smooth=False)
+    results = [pipe.process(f) for f in left]
+    error, baseline = _errors(results, left)
+    assert error < 0.5 * baseline
+    auto = new_pipeline(pipeline_parts, hand="auto", smooth=False)
+    picked = [auto.process(f).hand for f in left]
+    assert picked.count("left") >= 2
+
+
+class _Flaky(FrameSource):
+    """Frames, an empty frame, a camera drop-out (then reconnect), a change of camera, then Ctrl-C."""
+
+    def __init__(self, frames_a, frames_b):
+        self.parts = [frames_a, "empty", "lost", frames_b, "interrupt"]
+        self.reconnects = 0
+        self.closed = False
+
+    def __iter__(self):
+        while self.parts:
+            part = self.parts.pop(0)
+            if part == "lost":
+                raise CameraLost("USB device gone")
+            if part == "interrupt":
+                raise KeyboardInterrupt
+            if part == "empty":
+                f = self.last
+                yield Frame(np.zeros_like(f.depth), 1.0, f.intrinsics, f.timestamp_s + 0.03, f.index + 1)
+                continue
+            for f in part:
+                self.last = f
+                yield f
+
+    def reconnect(self):
+        self.reconnects += 1
+
+    def close(self):
+        self.closed = True
+
+
+def test_the_loop_keeps_going_and_ends_with_its_files_complete(pipeline_parts, tmp_path):
+    a, b = frames_of(MSRA_INTRINSICS, n=2, gestures=(0,)), frames_of(VGA, n=2, gestures=(3,))
+    src = _Flaky(a, b)
+    out = tmp_path / "joints.jsonl"
+    seen: list[LiveResult] = []
+    summary = run_live(src, new_pipeline(pipeline_parts), out_jsonl=out, on_result=lambda f, r: seen.append(r))
+    assert summary["ended"] == "interrupted" and src.closed and src.reconnects == 1
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    statuses = [line["status"] for line in lines]
+    assert statuses[:2] == ["found", "tracking"] and statuses[2] == "no depth" and statuses[3] == "camera lost"
+    assert statuses[4:] == ["found", "tracking"]  # the new camera's frames: the track found afresh
+    assert all(("joints_mm" in line) == line["found"] for line in lines)
+    assert seen[3].joints.shape == (21, 3) and np.all(seen[3].joints[:, 2] > 0)
+    assert summary["frames"] == 5 and summary["found"] == 4
+
+
+def test_fastv2c_live_on_the_command_line(tmp_path):
+    from fastv2c.cli import main
+
+    pytest.importorskip("cv2", reason="--record needs OpenCV (the test extra has opencv-python-headless)")
+    out, video = tmp_path / "j.jsonl", tmp_path / "view.mp4"
+    assert main(["live", "--source", "synthetic", "--frames", "3", "--out", str(out), "--record", str(video)]) == 0
+    assert len(out.read_text().splitlines()) == 3 and video.stat().st_size > 1000
+    import cv2
+    cap = cv2.VideoCapture(str(video))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    assert n == 3
