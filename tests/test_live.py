@@ -244,3 +244,23 @@ def test_fastv2c_live_on_the_command_line(tmp_path):
     while cap.read()[0]:
         n += 1
     assert n == 3
+
+
+@pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
+def test_cpu_engines_give_torchs_joints(pipeline_parts, engine):
+    pytest.importorskip(engine, reason=f"{engine} is not installed (the test extra has it)")
+    frames = frames_of(VGA, n=2, gestures=(5,))
+    torch_pipe = new_pipeline(pipeline_parts, smooth=False, network="torch")
+    other = new_pipeline(pipeline_parts, smooth=False, network=engine)
+    for f in frames:
+        a, b = torch_pipe.process(f), other.process(f)
+        assert np.abs(a.joints - b.joints).max() < 0.01  # mm
+    assert next(iter(other._estimators.values())).network == engine
+
+
+def test_auto_engine_takes_the_fastest_installed():
+    from fastv2c.runtime import cpu_engines
+    expected = next(e for e in cpu_engines.AUTO_ORDER if cpu_engines.installed(e))
+    assert cpu_engines.resolve("auto") == expected
+    with pytest.raises(ValueError, match="network engine must be"):
+        cpu_engines.resolve("tensorrt")

@@ -27,6 +27,10 @@ from fastv2c.spec import Intrinsics
 HANDS = ("right", "left", "auto")
 
 
+def torch_device_type(device) -> str:
+    return str(device).split(":")[0]
+
+
 @dataclass
 class LiveResult:
     """One frame's outcome. ``joints`` ``(J, 3)`` mm (camera coordinates; smoothed when the filter is
@@ -82,16 +86,21 @@ class LivePipeline:
         hand: ``"right"`` (the model's own), ``"left"`` (mirror in and out) or ``"auto"`` (both, each
             frame, keeping the one whose joints fit the observed surface better; twice the network cost).
         smooth: the One Euro filter on the joints (``min_cutoff``, ``beta`` as :class:`OneEuroFilter`).
-        estimator_options: keyword arguments of :class:`~fastv2c.runtime.realtime.RealtimeEstimator`.
+        network: the CPU's network engine (``"auto"``: the fastest installed of OpenVINO, ONNX Runtime,
+            torch; see :mod:`fastv2c.runtime.cpu_engines`); ignored on CUDA.
+        estimator_options: other keyword arguments of :class:`~fastv2c.runtime.realtime.RealtimeEstimator`.
     """
 
     def __init__(self, model, config: dict, localizer=None, *, device="cpu", hand: str = "right",
-                 smooth: bool = True, min_cutoff: float = 1.0, beta: float = 0.02, **estimator_options):
+                 smooth: bool = True, min_cutoff: float = 1.0, beta: float = 0.02, network: str = "auto",
+                 **estimator_options):
         if hand not in HANDS:
             raise ValueError(f"hand must be one of {HANDS}, got {hand!r}")
         self.model, self.config, self.localizer = model, dict(config), localizer
         self.device, self.hand = device, hand
-        self.estimator_options = estimator_options
+        self.estimator_options = dict(estimator_options)
+        if str(torch_device_type(device)) == "cpu":
+            self.estimator_options.setdefault("network", network)
         self.cube_mm = float(config.get("cube_mm", 200.0))
         self.tracker = HandTracker(self.cube_mm)
         self.filter = OneEuroFilter(min_cutoff, beta) if smooth else None

@@ -60,7 +60,10 @@ class RealtimeEstimator:
             capture fails the stages run eagerly, with a warning; :attr:`graphs` says which.
         voxelizer: ``"warp"`` (required on CUDA) or ``"cpp"`` (default on the CPU when built).
         channels_last: ``channels_last_3d`` activations; ``None``: on CUDA only.
-        threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
+        threads: threads of the native segmentation and centre of mass (1 is fastest for one image),
+            and of a CPU ``network`` engine.
+        network: the CPU's network engine: ``"torch"`` (default), ``"onnxruntime"``, ``"openvino"`` or
+            ``"auto"`` (the fastest installed, :mod:`fastv2c.runtime.cpu_engines`); CUDA always runs torch.
 
     :meth:`predict` takes a ``(H, W)`` float32 or uint16 image in host memory (mm, 0 = no data) and
     returns ``(21, 3)`` float32 joints in mm on the host, the same as
@@ -69,7 +72,7 @@ class RealtimeEstimator:
 
     def __init__(self, model: torch.nn.Module, config: dict, localizer=None, device="cuda", dtype=None,
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
-                 threads: int = 1):
+                 threads: int = 1, network: str = "torch"):
         from fastv2c.runtime.predictor import FastPredictor
 
         self.device = torch.device(device)
@@ -106,6 +109,15 @@ class RealtimeEstimator:
         self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
                                        fold_bn=True, cudnn_benchmark=on_cuda)
         self.joints = int(getattr(model, "joints", 21))
+        self.engine = None
+        if not on_cuda:
+            from fastv2c.runtime.cpu_engines import make_engine
+            if network != "torch" and voxelizer != "cpp":
+                raise ValueError(f"network={network!r} takes the C++ voxelizer's host grid; pass voxelizer='cpp'")
+            self.engine = make_engine(network, model, self.grid.grid, threads=max(1, torch.get_num_threads()))
+        elif network not in ("torch", "auto"):
+            raise ValueError(f"network={network!r} is a CPU engine; on CUDA the network runs in torch")
+        self.network = "torch" if self.engine is None else self.engine.name
         self._allocate()
         self.graphs = False
         self._events = None
@@ -183,6 +195,10 @@ class RealtimeEstimator:
                       self._flag)
 
     def _network(self) -> None:
+        if self.engine is not None:
+            self._result[:-3].copy_(torch.from_numpy(self.engine(self._vox_np)).reshape(-1))
+            self._result[-3:].copy_(self._refs.reshape(-1))
+            return
         x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
         with cudnn_autotune(self.predictor.cudnn_benchmark):
             y = self.predictor.forward(x)
