@@ -11,13 +11,13 @@ import time
 import numpy as np
 import pytest
 
-try:
-    import pyrealsense2 as rs
-except ImportError as exc:  # not installed, or installed without its libusb-1.0
-    pytest.skip(f"pyrealsense2 (the 'realsense' extra) is not importable: {exc}", allow_module_level=True)
-
 from fastv2c.live.realsense import (CameraLost, RealSenseSource, frame_from_realsense, import_pyrealsense2,
                                     record_bag, recording_suffix)
+
+try:  # the way the source imports it: with the packaged libusb-1.0 where the system has none
+    rs = import_pyrealsense2()
+except ImportError as exc:  # not installed, or installed without any libusb-1.0
+    pytest.skip(f"pyrealsense2 (the 'realsense' extra) is not importable: {exc}", allow_module_level=True)
 from fastv2c.live import sources
 from fastv2c.live.source_spec import open_source
 from fastv2c.live.sources import Frame, SyntheticSource

@@ -73,6 +73,22 @@ class CameraLost(sources.CameraLost):
     (it reconnects and goes on)."""
 
 
+def _preload_packaged_libusb() -> bool:
+    """Load the libusb-1.0 that the ``libusb-package`` wheel ships, under its soname, so that
+    pyrealsense2 finds it on a Linux without the system library; False when that package is absent."""
+    import ctypes
+
+    try:
+        import libusb_package
+    except ImportError:
+        return False
+    path = libusb_package.get_library_path()
+    if path is None:
+        return False
+    ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+    return True
+
+
 def import_pyrealsense2():
     """The ``pyrealsense2`` module, or ImportError with the install hint."""
     try:
@@ -81,8 +97,12 @@ def import_pyrealsense2():
         raise ImportError("RealSense cameras and recordings need pyrealsense2: pip install 'fastv2c[realsense]' "
                           "(or pip install pyrealsense2)") from None
     except ImportError as exc:  # installed, but a shared library is missing (libusb-1.0 on a bare Linux)
-        raise ImportError(f"pyrealsense2 is installed but cannot be imported ({exc}); on Debian or Ubuntu "
-                          "apt-get install libusb-1.0-0, then pip install 'fastv2c[realsense]' again if needed") from exc
+        if "libusb" in str(exc) and _preload_packaged_libusb():
+            import pyrealsense2 as rs
+            return rs
+        raise ImportError(f"pyrealsense2 is installed but cannot be imported ({exc}); pip install 'fastv2c[realsense]' "
+                          "(its libusb-package ships the library), or on Debian or Ubuntu apt-get install "
+                          "libusb-1.0-0") from exc
     return rs
 
 
