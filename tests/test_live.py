@@ -264,3 +264,18 @@ def test_auto_engine_takes_the_fastest_installed():
     assert cpu_engines.resolve("auto") == expected
     with pytest.raises(ValueError, match="network engine must be"):
         cpu_engines.resolve("tensorrt")
+
+
+def test_cut_at_wrist_removes_only_what_lies_behind_the_wrist():
+    from fastv2c.live.tracking import cut_at_wrist
+
+    intr = MSRA_INTRINSICS
+    depth = np.zeros((intr.height, intr.width), np.uint16)
+    depth[100:140, 100:220] = 400                     # a bar along x at 400 mm
+    u_wrist = 160
+    wrist = np.array([(u_wrist - intr.cx) * 400 / intr.fx, (intr.cy - 120) * 400 / intr.fy, 400.0])
+    out = cut_at_wrist(depth, intr, wrist, np.array([1.0, 0.0, 0.0]), margin_mm=10.0)
+    cut_u = u_wrist - 10.0 * intr.fx / 400           # 10 mm behind the wrist, in pixels
+    kept = np.flatnonzero(out[120] > 0)
+    assert kept.min() == int(np.ceil(cut_u - 1e-9)) and kept.max() == 219
+    assert np.array_equal(out[:, 200:], depth[:, 200:])

@@ -27,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hand", choices=("right", "left", "auto"), default="right",
                         help="the hand in view (the model knows right hands: left is mirrored; auto tries both)")
     parser.add_argument("--no-smooth", action="store_true", help="turn the One Euro filter off")
+    parser.add_argument("--no-forearm-cut", action="store_true",
+                        help="keep the forearm (by default it is cut at the previous frame's wrist while tracking)")
     parser.add_argument("--min-cutoff", type=float, default=1.0, help="One Euro cut-off at rest, Hz (default 1)")
     parser.add_argument("--beta", type=float, default=0.02, help="One Euro speed coefficient (default 0.02)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
@@ -48,7 +50,8 @@ def run(args) -> int:
     kwargs = {"fps": args.fps} if args.source.startswith(("pngs:", "synthetic")) else {}
     source = open_source(args.source, **kwargs)
     pipeline = LivePipeline.from_checkpoint(checkpoint, device=args.device, hand=args.hand,
-                                            smooth=not args.no_smooth, min_cutoff=args.min_cutoff, beta=args.beta)
+                                            smooth=not args.no_smooth, min_cutoff=args.min_cutoff, beta=args.beta,
+                                            cut_forearm=not args.no_forearm_cut)
     view = None
     if args.window or args.record:
         from fastv2c.datasets import dataset_of

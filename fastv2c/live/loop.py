@@ -21,14 +21,22 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from fastv2c.live.sources import Frame
-from fastv2c.live.tracking import HandTracker, OneEuroFilter, mirror_frame, mirror_joints
+from fastv2c.live.tracking import HandTracker, OneEuroFilter, cut_at_wrist, mirror_frame, mirror_joints
 from fastv2c.spec import Intrinsics
 
 HANDS = ("right", "left", "auto")
+#: The forearm is cut at the previous frame's wrist only while the blob's centre of mass moved less
+#: than this since, and only when the cut keeps at least this share of the blob's pixels.
+CUT_MAX_MOVE_MM, CUT_MIN_KEPT = 40.0, 0.4
 
 
 def torch_device_type(device) -> str:
     return str(device).split(":")[0]
+
+
+def _msra_names():
+    from fastv2c.datasets import MSRA
+    return MSRA.joint_names
 
 
 @dataclass
@@ -86,6 +94,8 @@ class LivePipeline:
         hand: ``"right"`` (the model's own), ``"left"`` (mirror in and out) or ``"auto"`` (both, each
             frame, keeping the one whose joints fit the observed surface better; twice the network cost).
         smooth: the One Euro filter on the joints (``min_cutoff``, ``beta`` as :class:`OneEuroFilter`).
+        cut_forearm: while tracking, cut the forearm off at the previous frame's wrist (the joints
+            named ``wrist`` and ``middle_mcp`` give the plane) before the network sees the hand.
         network: the CPU's network engine (``"auto"``: the fastest installed of OpenVINO, ONNX Runtime,
             torch; see :mod:`fastv2c.runtime.cpu_engines`); ignored on CUDA.
         estimator_options: other keyword arguments of :class:`~fastv2c.runtime.realtime.RealtimeEstimator`.
@@ -93,7 +103,7 @@ class LivePipeline:
 
     def __init__(self, model, config: dict, localizer=None, *, device="cpu", hand: str = "right",
                  smooth: bool = True, min_cutoff: float = 1.0, beta: float = 0.02, network: str = "auto",
-                 **estimator_options):
+                 cut_forearm: bool = True, **estimator_options):
         if hand not in HANDS:
             raise ValueError(f"hand must be one of {HANDS}, got {hand!r}")
         self.model, self.config, self.localizer = model, dict(config), localizer
@@ -105,6 +115,10 @@ class LivePipeline:
         self.tracker = HandTracker(self.cube_mm)
         self.filter = OneEuroFilter(min_cutoff, beta) if smooth else None
         self._estimators: dict = {}
+        names = list(config.get("joint_names") or _msra_names())
+        self._wrist_axis = (names.index("wrist"), names.index("middle_mcp")) \
+            if cut_forearm and "wrist" in names and "middle_mcp" in names else None
+        self._last: tuple | None = None  # (raw joints, blob centre) of the previous frame, while tracking
 
     @classmethod
     def from_checkpoint(cls, path, *, localizer="auto", **kwargs) -> "LivePipeline":
@@ -126,6 +140,7 @@ class LivePipeline:
 
     def reset(self) -> None:
         """Forget the track and the filter's state (a new scene, a new camera)."""
+        self._last = None
         self.tracker.reset()
         if self.filter is not None:
             self.filter.reset()
@@ -144,16 +159,27 @@ class LivePipeline:
         t1 = time.perf_counter()
         base = dict(index=frame.index, timestamp_s=frame.timestamp_s, confidence=sighting.confidence)
         if not sighting.found:
+            self._last = None
             if self.filter is not None:
                 self.filter.reset()
             return LiveResult(found=False, status=sighting.status,
                               timings={"track": (t1 - t0) * 1e3, "total": (time.perf_counter() - t0) * 1e3}, **base)
         timings: dict = {}
+        image = sighting.image
+        if self._wrist_axis is not None and self._last is not None and sighting.status == "tracking":
+            # Only while the hand is where it was: a wrist plane from another place would cut the hand.
+            last_joints, last_centre = self._last
+            if np.linalg.norm(sighting.centre - last_centre) < CUT_MAX_MOVE_MM:
+                w, m = last_joints[self._wrist_axis[0]], last_joints[self._wrist_axis[1]]
+                cut = cut_at_wrist(image, frame.intrinsics, w, m - w)
+                if np.count_nonzero(cut) >= CUT_MIN_KEPT * np.count_nonzero(image):
+                    image = cut
+        t_cut = time.perf_counter()
         hands = ("right", "left") if self.hand == "auto" else (self.hand,)
         best = None
         for hand in hands:
             stage: dict = {}
-            joints = self._predict(sighting.image, frame.intrinsics, hand, stage)
+            joints = self._predict(image, frame.intrinsics, hand, stage)
             fit = _fit_error(joints, depth, frame.intrinsics) if len(hands) > 1 else 0.0
             if best is None or fit < best[0]:
                 best = (fit, hand, joints, stage)
@@ -165,9 +191,10 @@ class LivePipeline:
         t3 = time.perf_counter()
         ref = (raw.min(axis=0) + raw.max(axis=0)) / 2
         self.tracker.update(ref)
+        self._last = (raw, sighting.centre)
         timings.pop("total", None)
-        timings.update(track=(t1 - t0) * 1e3, network_total=(t2 - t1) * 1e3, filter=(t3 - t2) * 1e3,
-                       total=(t3 - t0) * 1e3)
+        timings.update(track=(t1 - t0) * 1e3, cut=(t_cut - t1) * 1e3, network_total=(t2 - t_cut) * 1e3,
+                       filter=(t3 - t2) * 1e3, total=(t3 - t0) * 1e3)
         return LiveResult(found=True, status=sighting.status, joints=joints, raw_joints=raw, hand=hand, ref=ref,
                           timings=timings, **base)
 

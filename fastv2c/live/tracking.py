@@ -171,6 +171,26 @@ class OneEuroFilter:
         return self._x.copy()
 
 
+def cut_at_wrist(depth_mm: np.ndarray, intr: Intrinsics, wrist, toward_fingers, margin_mm: float = 30.0) -> np.ndarray:
+    """``depth_mm`` without the forearm: the pixels whose 3D point lies more than ``margin_mm`` behind
+    the plane through ``wrist`` (mm) facing ``toward_fingers`` (a direction) are set to 0. The live
+    pipeline cuts with the previous frame's joints, so the network sees the hand as it was trained."""
+    n = np.asarray(toward_fingers, np.float64)
+    norm = np.linalg.norm(n)
+    if not norm > 0:
+        return depth_mm
+    n = n / norm
+    rows, cols = np.nonzero(depth_mm)
+    z = depth_mm[rows, cols].astype(np.float64)
+    x = (cols - intr.cx) * z / intr.fx
+    y = (intr.cy - rows) * z / intr.fy
+    w = np.asarray(wrist, np.float64)
+    behind = (x - w[0]) * n[0] + (y - w[1]) * n[1] + (z - w[2]) * n[2] < -margin_mm
+    out = depth_mm.copy()
+    out[rows[behind], cols[behind]] = 0
+    return out
+
+
 def mirrored_intrinsics(intr: Intrinsics) -> Intrinsics:
     """The camera of a left-right mirrored image: the principal point mirrored (pixel u -> W - 1 - u)."""
     return replace(intr, cx=intr.width - 1 - intr.cx)
@@ -189,5 +209,5 @@ def mirror_joints(joints) -> np.ndarray:
     return out
 
 
-__all__ = ["HandTracker", "Sighting", "OneEuroFilter", "mirror_frame", "mirror_joints", "mirrored_intrinsics",
+__all__ = ["HandTracker", "Sighting", "OneEuroFilter", "cut_at_wrist", "mirror_frame", "mirror_joints", "mirrored_intrinsics",
            "MIN_RANGE_MM", "MAX_RANGE_MM", "TYPICAL_HAND_AREA_MM2"]
