@@ -5,6 +5,7 @@ conversion of SDK depth frames; the live path's CameraLost / reconnect with a st
 from __future__ import annotations
 
 import re
+from pathlib import Path
 import sys
 import time
 
@@ -301,3 +302,21 @@ def test_live_camera_absent_at_start():
         RealSenseSource(pipeline_factory=lambda: FakePipeline([], fail_start=True))
     with pytest.raises(ValueError, match="positive"):
         RealSenseSource(width=0, pipeline_factory=lambda: FakePipeline([]))
+
+
+def test_recorded_stream_through_the_live_pipeline_matches_the_renderer(recording):
+    """The joints of a recording played back through the live camera's code path, against the truth."""
+    import fastv2c
+    from fastv2c.live.loop import LivePipeline
+
+    path, recorded = recording
+    pipe = LivePipeline.from_checkpoint(Path(fastv2c.__file__).parent / "weights" / "model.safetensors",
+                                        device="cpu", smooth=False)
+    with RealSenseSource(bag=path) as source:
+        results = [pipe.process(frame) for frame in source]
+    assert all(r.found for r in results)
+    pred = np.stack([r.raw_joints for r in results])
+    truth = np.stack([f.truth for f in recorded])
+    error = np.linalg.norm(pred - truth, axis=2).mean()
+    baseline = np.linalg.norm(truth - truth.mean(axis=1, keepdims=True), axis=2).mean()
+    assert error < 0.5 * baseline, (error, baseline)
