@@ -195,12 +195,14 @@ def crop_around_joints(image: np.ndarray, joints: np.ndarray, dataset: DatasetIn
     if right <= left or bottom <= top:
         return None
     crop = image[top:bottom, left:right]
-    box = np.array([left, top, right, bottom], np.int64)
-    d = crop.astype(np.float64)
-    x = (np.arange(left, right) - c.cx)[None, :] * d / c.fx
-    y = (c.cy - np.arange(top, bottom))[:, None] * d / c.fy
-    mask = (d > 0) & (np.abs(x - centre[0]) <= half) & (np.abs(y - centre[1]) <= half) & (np.abs(d - centre[2]) <= half)
-    if not mask.any():
+    # The depth band first (a compare on the raw values), then x and y only for the pixels in it.
+    rows, cols = np.nonzero((crop >= max(centre[2] - half, 1e-3)) & (crop <= centre[2] + half))
+    d = crop[rows, cols].astype(np.float64)
+    inside = (np.abs((cols + left - c.cx) * d / c.fx - centre[0]) <= half) & \
+             (np.abs((c.cy - (rows + top)) * d / c.fy - centre[1]) <= half)
+    mask = np.zeros(crop.shape, bool)
+    mask[rows[inside], cols[inside]] = True
+    if not inside.any():
         return None
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     t, b, l, r = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
