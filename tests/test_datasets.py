@@ -278,4 +278,4 @@ def test_parts_split_long_sequences(monkeypatch, tree):
     ps, _ = parts(fmt, root)
     assert all(p.count <= 5 for p in ps) and sum(p.count for p in ps) == 24
     assert len({p.chunk for p in ps}) == len(ps)
-    assert PART_FRAMES == 1000
+    assert PART_FRAMES == 250

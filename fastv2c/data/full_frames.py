@@ -25,8 +25,9 @@ from fastv2c.data.msra import SequenceData, Skipped
 
 log = logging.getLogger(__name__)
 
-#: Frames per part: the crops of one part stay in a worker's memory until its chunk is written.
-PART_FRAMES = 1000
+#: Frames per part: the crops of one part stay in a worker's memory until its chunk is written, and
+#: small parts keep every core busy to the end (HANDS2017: 3,829 parts).
+PART_FRAMES = 250
 #: The PNG encoding of each data set's depth images.
 ENCODING = {"nyu": "nyu", "icvl": "gray16", "hands2017": "gray16"}
 

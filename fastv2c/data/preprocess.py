@@ -1,7 +1,7 @@
 """``fastv2c preprocess DATA_DIR STORE``: pack an MSRA, NYU, ICVL or HANDS2017 tree into a :mod:`~fastv2c.data.store`.
 
 MSRA trees are read one gesture folder at a time (:mod:`fastv2c.data.msra`); NYU, ICVL and
-HANDS2017 trees as parts of up to 1,000 full frames, each frame cut down to the hand as its data
+HANDS2017 trees as parts of up to 250 full frames, each frame cut down to the hand as its data
 set's descriptor says (:mod:`fastv2c.data.full_frames`).
 
 Two phases, both resumable:
