@@ -140,24 +140,18 @@ def read_labels(path, values: int, named: bool = True) -> tuple[list[str], np.nd
 
 def uvd_to_xyz(uvd: np.ndarray, dataset: DatasetInfo) -> np.ndarray:
     """``(..., 3)`` pixels + depth mm -> camera mm (y up) with the data set's camera."""
-    c = dataset.intrinsics
+    from fastv2c.voxel.reference import pixels_to_points
+
     uvd = np.asarray(uvd, np.float64)
-    out = np.empty_like(uvd)
-    out[..., 0] = (uvd[..., 0] - c.cx) * uvd[..., 2] / c.fx
-    out[..., 1] = (c.cy - uvd[..., 1]) * uvd[..., 2] / c.fy
-    out[..., 2] = uvd[..., 2]
-    return out
+    return pixels_to_points(uvd.reshape(-1, 3), dataset.intrinsics).reshape(uvd.shape)
 
 
 def xyz_to_uvd(xyz: np.ndarray, dataset: DatasetInfo) -> np.ndarray:
     """Inverse of :func:`uvd_to_xyz`."""
-    c = dataset.intrinsics
+    from fastv2c.voxel.reference import points_to_pixels
+
     xyz = np.asarray(xyz, np.float64)
-    out = np.empty_like(xyz)
-    out[..., 0] = c.cx + xyz[..., 0] * c.fx / xyz[..., 2]
-    out[..., 1] = c.cy - xyz[..., 1] * c.fy / xyz[..., 2]
-    out[..., 2] = xyz[..., 2]
-    return out
+    return points_to_pixels(xyz.reshape(-1, 3), dataset.intrinsics).reshape(xyz.shape)
 
 
 # --- NYU -----------------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ import numpy as np
 
 from fastv2c import checks as check
 from fastv2c.data.msra_format import read_regular_file
+from fastv2c.spec import Intrinsics
 from fastv2c.datasets import DatasetInfo, get_dataset
 from fastv2c.eval import metrics
 from fastv2c.files import write_text_atomic
@@ -57,6 +58,12 @@ def _camera(camera) -> tuple[float, float, float, float]:
     return fx, abs(fy), cx, cy
 
 
+def _intrinsics(camera) -> Intrinsics:
+    """The pinhole camera of :func:`_camera` (the image size plays no part in the conversions)."""
+    fx, fy, cx, cy = _camera(camera)
+    return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=1, height=1)
+
+
 def uvd_to_mm(uvd, camera) -> np.ndarray:
     """``(..., 3)`` pixel ``(u, v, d)`` -> float64 ``(..., 3)`` camera mm (x right, y up, z = d).
 
@@ -64,13 +71,12 @@ def uvd_to_mm(uvd, camera) -> np.ndarray:
     ``x = (u - cx) * d / fx``, ``y = (cy - v) * d / |fy|``: the sign of ``fy`` is ignored, since the
     comparison repository's negative NYU ``fy`` only mirrors y and leaves every distance unchanged.
     """
-    fx, fy, cx, cy = _camera(camera)
+    from fastv2c.voxel.reference import pixels_to_points
+
     a = check.as_array("uvd", uvd, dtype=np.float64)
     if a.ndim < 1 or a.shape[-1] != 3:
         raise ValueError(f"uvd must have shape (..., 3), got {a.shape}")
-    check.check_finite("uvd", a)
-    u, v, d = a[..., 0], a[..., 1], a[..., 2]
-    return np.stack([(u - cx) * d / fx, (cy - v) * d / fy, d], axis=-1)
+    return pixels_to_points(a.reshape(-1, 3), _intrinsics(camera)).reshape(a.shape)
 
 
 def mm_to_uvd(xyz, camera) -> np.ndarray:
@@ -79,15 +85,15 @@ def mm_to_uvd(xyz, camera) -> np.ndarray:
     The inverse of :func:`uvd_to_mm`: ``u = cx + x * fx / z``, ``v = cy - y * |fy| / z``, ``d = z``
     (the sign of ``fy`` ignored, as there). ValueError for a point not in front of the camera.
     """
-    fx, fy, cx, cy = _camera(camera)
+    from fastv2c.voxel.reference import points_to_pixels
+
     a = check.as_array("xyz", xyz, dtype=np.float64)
     if a.ndim < 1 or a.shape[-1] != 3:
         raise ValueError(f"xyz must have shape (..., 3), got {a.shape}")
     check.check_finite("xyz", a)
-    x, y, z = a[..., 0], a[..., 1], a[..., 2]
-    if np.any(z <= 0):
-        raise ValueError(f"xyz must lie in front of the camera (z > 0); {int(np.sum(z <= 0))} points do not")
-    return np.stack([cx + x * fx / z, cy - y * fy / z, z], axis=-1)
+    if np.any(a[..., 2] <= 0):
+        raise ValueError(f"xyz must lie in front of the camera (z > 0); {int(np.sum(a[..., 2] <= 0))} points do not")
+    return points_to_pixels(a.reshape(-1, 3), _intrinsics(camera)).reshape(a.shape)
 
 
 def format_results(joints_mm, dataset) -> str:

@@ -47,6 +47,18 @@ def points_to_pixels(points: np.ndarray, intrinsics: Intrinsics = MSRA_INTRINSIC
     return np.stack([u, v, p[:, 2]], axis=1)
 
 
+def pixels_to_points(uvd: np.ndarray, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.ndarray:
+    """``(M, 3)`` float64 ``(u, v, depth)`` -> ``(M, 3)`` float64 world points, the inverse of
+    :func:`points_to_pixels` (the spec's back-projection, in float64: for labels, not voxels)."""
+    a = check.as_array("uvd", uvd, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"uvd must have shape (M, 3), got {a.shape}")
+    check.check_finite("uvd", a)
+    x = (a[:, 0] - intrinsics.cx) * a[:, 2] / intrinsics.fx
+    y = (intrinsics.cy - a[:, 1]) * a[:, 2] / intrinsics.fy
+    return np.stack([x, y, a[:, 2]], axis=1)
+
+
 def reference_point(points: np.ndarray, cube_mm: float = DEFAULT_GRID.cube_mm) -> np.ndarray:
     """Centre of mass refined in a cube (NOTES §3), float64 ``(3,)``.
 
