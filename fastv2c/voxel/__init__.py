@@ -77,6 +77,19 @@ def segment_hands(images, *, cube_mm: float = DEFAULT_GRID.cube_mm, backend: str
     return flat, boxes, offsets
 
 
+def _backend_options(backend: str, threads, check_values: bool, **common) -> dict:
+    """The keyword arguments a back end's voxelizer takes: ``threads`` for C++, ``check_values`` for Warp."""
+    backend_module(backend)  # names the back ends when this one is unknown
+    kwargs = dict(common)
+    if backend == "cpp":
+        kwargs["threads"] = threads
+    if backend == "warp":
+        kwargs["check_values"] = check_values
+    elif not check_values:
+        raise ValueError(f"check_values=False is a backend='warp' option (the {backend!r} back end always checks)")
+    return kwargs
+
+
 def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
                    intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, backend: str = "cpp",
                    threads: int | None = None, check_values: bool = True):
@@ -107,15 +120,8 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
         when ``None``: a NumPy array, or for ``"warp"`` with tensor ``depth`` a tensor on its device.
         An empty batch (N = 0) gives ``(0, 1, G, G, G)``.
     """
-    mod = backend_module(backend)
-    kwargs = dict(grid=grid, intrinsics=intrinsics, dtype=dtype)
-    if backend == "cpp":
-        kwargs["threads"] = threads
-    if backend == "warp":
-        kwargs["check_values"] = check_values
-    elif not check_values:
-        raise ValueError(f"check_values=False is a backend='warp' option (the {backend!r} back end always checks)")
-    return mod.voxelize_depth(depth, boxes, offsets, refs, aug, out, **kwargs)
+    kwargs = _backend_options(backend, threads, check_values, grid=grid, intrinsics=intrinsics, dtype=dtype)
+    return backend_module(backend).voxelize_depth(depth, boxes, offsets, refs, aug, out, **kwargs)
 
 
 def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
@@ -173,15 +179,8 @@ def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGri
         refs = np.stack([cloud_a.mean(0), cloud_b.mean(0)])
         grids = fastv2c.voxelize_points(pts, offsets, refs)                 # (2, 1, 88, 88, 88) uint8
     """
-    mod = backend_module(backend)
-    kwargs = dict(grid=grid, dtype=dtype)
-    if backend == "cpp":
-        kwargs["threads"] = threads
-    if backend == "warp":
-        kwargs["check_values"] = check_values
-    elif not check_values:
-        raise ValueError(f"check_values=False is a backend='warp' option (the {backend!r} back end always checks)")
-    return mod.voxelize_points(points, offsets, refs, aug, out, **kwargs)
+    kwargs = _backend_options(backend, threads, check_values, grid=grid, dtype=dtype)
+    return backend_module(backend).voxelize_points(points, offsets, refs, aug, out, **kwargs)
 
 
 def padded_to_ragged(depth, boxes):
