@@ -1,9 +1,15 @@
 """The live pipeline without hardware: frame sources, the tracker, the One Euro filter, handedness,
-the loop's robustness, and accuracy against the renderer's ground truth at several cameras."""
+the loop's robustness, and accuracy against the renderer's ground truth at several cameras.
+
+The pipelines here run the network in torch; ONNX Runtime, OpenVINO and the OpenCV view run in child
+processes, so their thread pools and libraries never share the test process with torch's.
+"""
 
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +37,7 @@ def pipeline_parts():
 
 def new_pipeline(parts, **kw):
     model, config, loc = parts
+    kw.setdefault("network", "torch")
     return LivePipeline(model, config, loc, device="cpu", **kw)
 
 
@@ -232,30 +239,40 @@ def test_the_loop_keeps_going_and_ends_with_its_files_complete(pipeline_parts, t
 
 
 def test_fastv2c_live_on_the_command_line(tmp_path):
-    from fastv2c.cli import main
-
     pytest.importorskip("cv2", reason="--record needs OpenCV (the test extra has opencv-python-headless)")
     out, video = tmp_path / "j.jsonl", tmp_path / "view.mp4"
-    assert main(["live", "--source", "synthetic", "--frames", "3", "--out", str(out), "--record", str(video)]) == 0
+    script = (f"from fastv2c.cli import main; import sys; sys.exit(main(['live', '--source', 'synthetic', '--frames', "
+              f"'3', '--out', {str(out)!r}, '--record', {str(video)!r}]))")
+    assert subprocess.run([sys.executable, "-c", script]).returncode == 0
     assert len(out.read_text().splitlines()) == 3 and video.stat().st_size > 1000
-    import cv2
-    cap = cv2.VideoCapture(str(video))
-    n = 0
-    while cap.read()[0]:
-        n += 1
-    assert n == 3
+    count = ("import cv2, sys; cap = cv2.VideoCapture(sys.argv[1]); n = 0\n"
+             "while cap.read()[0]: n += 1\nprint(n)")
+    frames = subprocess.run([sys.executable, "-c", count, str(video)], capture_output=True, text=True).stdout
+    assert frames.strip() == "3"
+
+
+_ENGINE_CHECK = """
+import sys, numpy as np
+from fastv2c.live.loop import LivePipeline
+from fastv2c.live.sources import SyntheticSource
+from fastv2c.spec import Intrinsics
+engine, weights = sys.argv[1], sys.argv[2]
+frames = list(SyntheticSource(Intrinsics(fx=475.0, fy=475.0, cx=320.0, cy=240.0, width=640, height=480),
+                              gestures=[5], frames_per_gesture=2))
+a = LivePipeline.from_checkpoint(weights, device="cpu", smooth=False, network="torch")
+b = LivePipeline.from_checkpoint(weights, device="cpu", smooth=False, network=engine)
+diff = max(float(np.abs(a.process(f).joints - b.process(f).joints).max()) for f in frames)
+print(next(iter(b._estimators.values())).network, diff)
+"""
 
 
 @pytest.mark.parametrize("engine", ["onnxruntime", "openvino"])
-def test_cpu_engines_give_torchs_joints(pipeline_parts, engine):
+def test_cpu_engines_give_torchs_joints(engine):
     pytest.importorskip(engine, reason=f"{engine} is not installed (the test extra has it)")
-    frames = frames_of(VGA, n=2, gestures=(5,))
-    torch_pipe = new_pipeline(pipeline_parts, smooth=False, network="torch")
-    other = new_pipeline(pipeline_parts, smooth=False, network=engine)
-    for f in frames:
-        a, b = torch_pipe.process(f), other.process(f)
-        assert np.abs(a.joints - b.joints).max() < 0.01  # mm
-    assert next(iter(other._estimators.values())).network == engine
+    done = subprocess.run([sys.executable, "-c", _ENGINE_CHECK, engine, str(WEIGHTS)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    name, diff = done.stdout.split()
+    assert name == engine and float(diff) < 0.01  # mm
 
 
 def test_auto_engine_takes_the_fastest_installed():

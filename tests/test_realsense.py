@@ -311,7 +311,7 @@ def test_recorded_stream_through_the_live_pipeline_matches_the_renderer(recordin
 
     path, recorded = recording
     pipe = LivePipeline.from_checkpoint(Path(fastv2c.__file__).parent / "weights" / "model.safetensors",
-                                        device="cpu", smooth=False)
+                                        device="cpu", smooth=False, network="torch")
     with RealSenseSource(bag=path) as source:
         results = [pipe.process(frame) for frame in source]
     assert all(r.found for r in results)
