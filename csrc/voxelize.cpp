@@ -4,11 +4,12 @@
 #include <cmath>
 #include <cstring>
 #include <stdexcept>
+#include <type_traits>
 
 #include "threads.hpp"
 
 #if defined(__SSE2__)
-#include <emmintrin.h>
+#include <immintrin.h>
 #endif
 
 namespace fastv2c {
@@ -333,6 +334,296 @@ BadPixel scatter_batch(const Source& src, int grid, O* out, unsigned threads) {
   return first_of(bad);
 }
 
+// ---- the depth path: marks in per-thread bitmaps, expanded straight into out -------------------
+//
+// Per row, the span of non-zero depths is found first (outside it every pixel is +-0, no data, and
+// the arithmetic is skipped: a hand fills about half its box); the span's voxel indices mark bits of
+// G^3-bit map (85 KB at G = 88: it stays in L2), and the map is then expanded into the frame, one
+// store of every output byte: the zeroing and the scatter are one pass. Neighbouring pixels mostly
+// land in one 64-bit word, and marking them in order would chain every pixel's read-modify-write on
+// the one before through memory: a row's span is marked in kLanes interleaved quarters instead.
+// Spare words past the last take the marks of empty and out-of-grid pixels (one per quarter, so
+// they do not chain either), and the marking has no branch.
+
+constexpr int kLanes = 4;
+
+// The map of one worker: nwords words, then kLanes spare ones. The expansion leaves it clear.
+struct Marks {
+  std::vector<std::uint64_t> words;
+  std::size_t nwords = 0;
+
+  explicit Marks(std::size_t n) : words(n + kLanes, 0), nwords(n) {}
+  std::uint64_t* map() { return words.data(); }
+  const unsigned char* bytes() const { return reinterpret_cast<const unsigned char*>(words.data()); }
+  // The 64 marks of voxels [v, v + 64) (v a multiple of 8, v + 64 <= voxels): one unaligned 8-byte
+  // load (little-endian: voxel v is bit v % 8 of byte v / 8); zero(v) clears them.
+  std::uint64_t at(std::size_t v) const {
+    std::uint64_t x;
+    std::memcpy(&x, bytes() + v / 8, sizeof x);
+    return x;
+  }
+  void zero(std::size_t v) const {
+    const std::uint64_t x = 0;
+    std::memcpy(const_cast<unsigned char*>(bytes()) + v / 8, &x, sizeof x);
+  }
+  std::uint8_t bit(std::size_t v) const { return static_cast<std::uint8_t>((bytes()[v >> 3] >> (v & 7)) & 1u); }
+  void clear() { std::memset(words.data(), 0, nwords * sizeof(std::uint64_t)); }  // the spare words need not be
+};
+
+inline bool empty_depth(float d) {
+  std::uint32_t bits;
+  std::memcpy(&bits, &d, sizeof bits);
+  return (bits & 0x7fffffffu) == 0u;
+}
+inline bool empty_depth(std::uint16_t d) { return d == 0; }
+
+struct RowMarks {
+  std::uint64_t* map;
+};
+
+// One row: true when it holds an invalid depth (then nothing is marked); else marks the voxel of
+// every valid pixel (map.sentinel + 64 q, a spare word, where none).
+template <bool Planar, class D>
+[[gnu::always_inline]] inline bool row_bits(const D* __restrict row, std::int64_t w, const float* __restrict colx,
+                                            float rowy, const FrameMap& map, std::int32_t* __restrict idx,
+                                            RowMarks& marks) {
+  // The span's ends, 16 pixels at a time first (a branch per block, not per pixel). Outside the span
+  // every value is +-0 (valid: no data), so only the span is checked for invalid depths.
+  std::int64_t c0 = 0, c1 = w;
+  for (; c0 + 16 <= c1; c0 += 16) {
+    int any = 0;
+    for (int j = 0; j < 16; ++j) any |= !empty_depth(row[c0 + j]);
+    if (any) break;
+  }
+  while (c0 < c1 && empty_depth(row[c0])) ++c0;
+  for (; c1 - 16 >= c0; c1 -= 16) {
+    int any = 0;
+    for (int j = 1; j <= 16; ++j) any |= !empty_depth(row[c1 - j]);
+    if (any) break;
+  }
+  while (c1 > c0 && empty_depth(row[c1 - 1])) --c1;
+  const FrameMap m = map;
+  const std::int64_t len = c1 - c0;
+  const D* __restrict r = row + c0;
+  const float* __restrict cx = colx + c0;
+  const std::int32_t sentinel = m.sentinel;
+  int bad = 0;
+  for (std::int64_t c = 0; c < len; ++c) {
+    const float d = static_cast<float>(r[c]);
+    bad |= invalid_depth(r[c]);
+    idx[c] = voxel_index<Planar>(cx[c] * d, rowy * d, d, d > 0.0f, m);
+  }
+  if (bad) return true;
+  std::uint64_t* __restrict bits = marks.map;
+  // Quarter q's non-voxels go to spare word nwords + q (sentinel = 64 * nwords).
+  const auto mark = [bits, sentinel](std::int32_t k, std::uint32_t q) {
+    const auto u = static_cast<std::uint32_t>(k == sentinel ? k + 64 * q : k);
+    bits[u >> 6] |= std::uint64_t(1) << (u & 63u);
+  };
+  const std::int64_t q = len / 4;
+  const std::int32_t* __restrict i1 = idx + q;
+  const std::int32_t* __restrict i2 = idx + 2 * q;
+  const std::int32_t* __restrict i3 = idx + 3 * q;
+  for (std::int64_t c = 0; c < q; ++c) {
+    mark(idx[c], 0);
+    mark(i1[c], 1);
+    mark(i2[c], 2);
+    mark(i3[c], 3);
+  }
+  for (std::int64_t c = 4 * q; c < len; ++c) mark(idx[c], 0);
+  return false;
+}
+static_assert(kLanes == 4, "row_bits marks in four quarters");
+
+using RowBitsFn = bool (*)(const void*, std::int64_t, const float*, float, const FrameMap&, std::int32_t*, RowMarks&);
+
+template <bool Planar, class D>
+__attribute__((target("avx2"))) bool row_bits_avx2(const void* row, std::int64_t w, const float* colx, float rowy,
+                                                    const FrameMap& map, std::int32_t* idx, RowMarks& marks) {
+  return row_bits<Planar>(static_cast<const D*>(row), w, colx, rowy, map, idx, marks);
+}
+
+template <bool Planar, class D>
+bool row_bits_base(const void* row, std::int64_t w, const float* colx, float rowy, const FrameMap& map,
+                   std::int32_t* idx, RowMarks& marks) {
+  return row_bits<Planar>(static_cast<const D*>(row), w, colx, rowy, map, idx, marks);
+}
+
+template <class D>
+RowBitsFn pick_row_bits_fn(bool planar) {
+  if (kHasAvx2) return planar ? &row_bits_avx2<true, D> : &row_bits_avx2<false, D>;
+  return planar ? &row_bits_base<true, D> : &row_bits_base<false, D>;
+}
+
+// Marks frame i's voxels in `marks` (clear on entry). Returns the first invalid pixel of the
+// frame, or -1.
+template <class D>
+std::int64_t depth_bits(const RaggedBatch<D>& batch, std::int64_t i, const float* affine, int grid, const Camera& cam,
+                        Scratch& s, Marks& marks) {
+  const Box box = batch.box(i);
+  const std::int64_t w = box.width(), h = box.height();
+  const D* crop = batch.depth + batch.offsets[i];
+  FrameMap map(affine + kAffineStride * i, grid);
+  map.sentinel = static_cast<std::int32_t>(marks.nwords * 64);  // bit 0 of the first spare word
+  s.colx.resize(static_cast<std::size_t>(w));
+  s.idx.resize(static_cast<std::size_t>(w));
+  for (std::int64_t c = 0; c < w; ++c) s.colx[c] = (static_cast<float>(box.left + c) - cam.cx) * cam.ifx;
+  // |colx|, |rowy| <= 1 keep x, y finite for every finite depth (a precondition of the planar form).
+  float span = std::fabs((cam.cy - static_cast<float>(box.top)) * cam.ify);
+  span = std::max(span, std::fabs((cam.cy - static_cast<float>(box.bottom - 1)) * cam.ify));
+  span = std::max(span, std::max(std::fabs(s.colx.front()), std::fabs(s.colx.back())));
+  const RowBitsFn fn = pick_row_bits_fn<D>(rotates_about_z(map) && span <= 1.0f);
+  RowMarks rm{marks.map()};
+  std::int64_t bad = -1;
+  for (std::int64_t r = 0; r < h; ++r) {
+    const D* row = crop + r * w;
+    const float rowy = (cam.cy - static_cast<float>(box.top + r)) * cam.ify;
+    if (fn(row, w, s.colx.data(), rowy, map, s.idx.data(), rm)) {
+      bad = r * w + first_invalid(row, w);
+      break;
+    }
+  }
+  return bad;
+}
+
+// marks (one per voxel, `voxels` of them) -> out[0 .. voxels) as 0/1 values.
+// `stream`: non-temporal stores (a batch far larger than the caches goes to memory without the
+// read-for-ownership a normal store costs).
+template <class O>
+void expand_bits_base(Marks& marks, std::size_t voxels, O* out, bool stream) {
+  constexpr std::size_t kChunk = 4096;  // values staged at a time for the streaming copy
+  O stage[kChunk];
+  for (std::size_t v0 = 0; v0 < voxels; v0 += kChunk) {
+    const std::size_t count = std::min(kChunk, voxels - v0);
+    O* dst = stream ? stage : out + v0;
+    std::size_t j = 0;
+    for (; j + 64 <= count; j += 64) {
+      const std::uint64_t m = marks.at(v0 + j);
+      for (std::size_t b = 0; b < 64; ++b) dst[j + b] = static_cast<O>((m >> b) & 1u);
+    }
+    for (; j < count; ++j) dst[j] = static_cast<O>(marks.bit(v0 + j));
+    if (stream) stream_copy(out + v0, stage, count * sizeof(O));
+  }
+  marks.clear();
+}
+
+#if defined(__SSE2__)
+// 32 bits -> 32 bytes of 0/1 (bit j -> byte j).
+__attribute__((target("avx2"), always_inline)) inline __m256i half(std::uint32_t m) {
+  const __m256i shuf = _mm256_setr_epi8(0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2, 3, 3, 3,
+                                        3, 3, 3, 3, 3);
+  const __m256i sel = _mm256_set1_epi64x(static_cast<long long>(0x8040201008040201ull));
+  const __m256i v = _mm256_shuffle_epi8(_mm256_set1_epi32(static_cast<int>(m)), shuf);
+  return _mm256_and_si256(_mm256_cmpeq_epi8(_mm256_and_si256(v, sel), sel), _mm256_set1_epi8(1));
+}
+
+// The 64 values of voxels [v, v + 64) at out + v: two 32-byte stores (Store says how). Most of a
+// hand's grid is empty: outside the marked range, and for a zero word, the stores are of zeros.
+template <class Store>
+__attribute__((target("avx2"), always_inline)) inline void expand_at(const Marks& marks, std::size_t v, std::uint8_t* out,
+                                                                     Store&& store) {
+  const std::uint64_t m = marks.at(v);
+  if (m == 0) {
+    store(out + v, _mm256_setzero_si256());
+    store(out + v + 32, _mm256_setzero_si256());
+  } else {
+    store(out + v, half(static_cast<std::uint32_t>(m)));
+    store(out + v + 32, half(static_cast<std::uint32_t>(m >> 32)));
+    marks.zero(v);
+  }
+}
+
+__attribute__((target("avx2"))) void expand_bits_u8_avx2(Marks& marks, std::size_t voxels, std::uint8_t* out,
+                                                          bool stream) {
+  // Stores aligned to 32 bytes (an unaligned 32-byte store that splits a cache line costs about
+  // twice): the 64 values at any voxel that is a multiple of 8 come from one load of the map.
+  const std::size_t head = std::min(voxels, (32 - reinterpret_cast<std::uintptr_t>(out) % 32) % 32);
+  if (head % 8 != 0) {  // an out not even 8-byte aligned (a view): the portable loop
+    expand_bits_base(marks, voxels, out, stream);
+    return;
+  }
+  for (std::size_t v = 0; v < head; ++v) out[v] = marks.bit(v);
+  std::memset(marks.map(), 0, head / 8);
+  std::size_t v = head;
+  if (stream) {
+    const auto store = [](std::uint8_t* o, __m256i x) __attribute__((target("avx2"))) {
+      _mm256_stream_si256(reinterpret_cast<__m256i*>(o), x);
+    };
+    for (; v + 64 <= voxels; v += 64) expand_at(marks, v, out, store);
+  } else {
+    const auto store = [](std::uint8_t* o, __m256i x) __attribute__((target("avx2"))) {
+      _mm256_store_si256(reinterpret_cast<__m256i*>(o), x);
+    };
+    for (; v + 64 <= voxels; v += 64) expand_at(marks, v, out, store);
+  }
+  const std::size_t tail = v;
+  for (; v < voxels; ++v) out[v] = marks.bit(v);
+  std::memset(reinterpret_cast<unsigned char*>(marks.map()) + tail / 8, 0, (voxels + 7) / 8 - tail / 8);
+  if (stream) _mm_sfence();
+}
+
+#endif
+
+template <class O>
+void expand_bits(Marks& marks, std::size_t voxels, O* out, bool stream) {
+#if defined(__SSE2__)
+  if constexpr (std::is_same_v<O, std::uint8_t>) {
+    if (kHasAvx2) return expand_bits_u8_avx2(marks, voxels, out, stream);
+  }
+#endif
+  expand_bits_base(marks, voxels, out, stream);
+}
+
+// Frame slices balanced by work, not by frame count: a frame costs its box's pixels plus the
+// expansion of its grid (kVoxelsPerPixel voxels cost about one pixel's arithmetic). Thread t gets
+// the frames whose cost midpoints fall in [t, t + 1) / threads of the total.
+constexpr std::int64_t kVoxelsPerPixel = 32;
+
+template <class D>
+std::vector<std::size_t> balanced_bounds(const RaggedBatch<D>& batch, std::size_t voxels, unsigned threads) {
+  const std::int64_t n = batch.n;
+  const std::int64_t frame_cost = static_cast<std::int64_t>(voxels) / kVoxelsPerPixel + 1;
+  const auto cost_before = [&](std::int64_t i) { return batch.offsets[i] + frame_cost * i; };
+  const std::int64_t total = cost_before(n);
+  std::vector<std::size_t> bounds(threads + 1, 0);
+  std::int64_t i = 0;
+  for (unsigned t = 1; t < threads; ++t) {
+    // first frame whose midpoint lies at or past t/threads of the total
+    const double cut = static_cast<double>(total) * t / threads;
+    while (i < n && 0.5 * static_cast<double>(cost_before(i) + cost_before(i + 1)) < cut) ++i;
+    bounds[t] = static_cast<std::size_t>(i);
+  }
+  bounds[threads] = static_cast<std::size_t>(n);
+  return bounds;
+}
+
+template <class D, class O>
+BadPixel scatter_depth(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam, O* out,
+                       unsigned threads) {
+  const std::size_t voxels = static_cast<std::size_t>(grid) * grid * grid;
+  const std::size_t n = static_cast<std::size_t>(batch.n);
+  const std::size_t nwords = (voxels + 63) / 64;
+  const bool stream = n * voxels * sizeof(O) > kStreamBytes;
+  threads = std::max(1u, std::min({threads, kMaxThreads, static_cast<unsigned>(std::max<std::size_t>(n, 1))}));
+  std::vector<BadPixel> bad(threads);
+  parallel_bounds(balanced_bounds(batch, voxels, threads), [&](std::size_t begin, std::size_t end, unsigned t) {
+    if (begin == end) return;
+    Scratch s;
+    Marks marks(nwords);
+    for (std::size_t i = begin; i < end; ++i) {
+      O* frame = out + i * voxels;
+      const std::int64_t p = depth_bits(batch, static_cast<std::int64_t>(i), affine, grid, cam, s, marks);
+      if (p >= 0) {
+        std::memset(frame, 0, voxels * sizeof(O));
+        bad[t] = DepthSource<D>{batch, affine, grid, cam}.bad(static_cast<std::int64_t>(i), p);
+        return;
+      }
+      expand_bits(marks, voxels, frame, stream);  // leaves marks clear
+    }
+  });
+  return first_of(bad);
+}
+
 // Per frame of `src` the sorted unique linear indices of its occupied voxels.
 template <class Source>
 BadPixel compact_batch(const Source& src, int grid, std::vector<std::vector<std::int32_t>>& indices,
@@ -378,12 +669,36 @@ BadPixel compact_batch(const Source& src, int grid, std::vector<std::vector<std:
 
 }  // namespace
 
+void affine_maps(const double* refs, const double* aug, const double* cos_theta, const double* sin_theta,
+                 std::int64_t n, int grid, double cube_mm, float* packed) {
+  const double g_over_c = static_cast<double>(grid) / cube_mm;
+  const double half = static_cast<double>(grid) / 2.0;
+  for (std::int64_t i = 0; i < n; ++i) {
+    const double* r = refs + 3 * i;
+    const double scale = aug ? aug[5 * i] : 1.0;
+    const double c = aug ? cos_theta[i] : 1.0, s = aug ? sin_theta[i] : 0.0;
+    const double k = scale * g_over_c;
+    const double a[3][3] = {{k * c, -(k * s), 0.0}, {k * s, k * c, 0.0}, {0.0, 0.0, k}};
+    float* o = packed + kAffineStride * i;
+    for (int row = 0; row < 3; ++row) {
+      // NumPy's einsum order for "nij,nj->ni": ((0 + a0 r0) + a1 r1) + a2 r2, then (G/2 + t) - that.
+      double dot = 0.0;
+      dot += a[row][0] * r[0];
+      dot += a[row][1] * r[1];
+      dot += a[row][2] * r[2];
+      const double t = aug ? aug[5 * i + 2 + row] : 0.0;
+      for (int j = 0; j < 3; ++j) o[4 * row + j] = static_cast<float>(a[row][j]);
+      o[4 * row + 3] = static_cast<float>((half + t) - dot);
+    }
+  }
+}
+
 template <class D, class O>
 BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam, O* out,
                         unsigned threads) {
   check_grid(grid);
   check_ragged(batch.size, batch.boxes, batch.offsets, batch.n);
-  return scatter_batch(DepthSource<D>{batch, affine, grid, cam}, grid, out, threads);
+  return scatter_depth(batch, affine, grid, cam, out, threads);
 }
 
 template <class O>

@@ -11,6 +11,14 @@ namespace fastv2c {
 // Per-frame affine map packed as 12 float32: A00 A01 A02 b0 A10 A11 A12 b1 A20 A21 A22 b2.
 constexpr int kAffineStride = 12;
 
+// The spec's per-frame maps (fastv2c.spec.affine_maps, then pack_affine) for n frames, bit for bit:
+// A = s * (G / C) * Rz(theta) and b = (G / 2 + t) - A r in float64, rounded to float32 once. refs
+// (n, 3) and aug (n, 5) float64, or aug = nullptr for the identity; cos_theta and sin_theta (n)
+// are NumPy's float64 cos/sin of aug[:, 1] (a libm's may differ in the last bit), ignored when aug
+// is null. Writes n rows of kAffineStride floats to packed.
+void affine_maps(const double* refs, const double* aug, const double* cos_theta, const double* sin_theta,
+                 std::int64_t n, int grid, double cube_mm, float* packed);
+
 // Zeroes out[i] (grid^3 values each) and marks every voxel a valid pixel of frame i lands in,
 // (batches over 16 MB: built in a cached per-thread grid, streamed out with non-temporal stores),
 // for all frames, on `threads` threads. Stops at and returns the first invalid depth (then the
