@@ -4,6 +4,8 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include <algorithm>
+#include <cmath>
 #include <cstring>
 #include <stdexcept>
 #include <string>
@@ -230,6 +232,137 @@ py::tuple segment_hands(const py::array& images, double cube_mm, int threads) {
   throw py::type_error("images must be float32 or uint16, got " + std::string(py::str(images.dtype())));
 }
 
+// ---- the public call's fast path: every structural check of fastv2c.checks, natively --------------
+
+// a is an ndarray of dtype T, C-contiguous, of exactly this shape.
+template <class T>
+bool is_exact(const py::handle& h, std::initializer_list<py::ssize_t> shape) {
+  if (!py::isinstance<py::array_t<T>>(h)) return false;
+  const auto a = py::reinterpret_borrow<py::array>(h);
+  if (!(a.flags() & py::array::c_style) || a.ndim() != static_cast<py::ssize_t>(shape.size())) return false;
+  py::ssize_t k = 0;
+  for (py::ssize_t want : shape)
+    if (a.shape(k++) != want) return false;
+  return true;
+}
+
+bool all_finite(const double* p, std::int64_t count) {
+  for (std::int64_t i = 0; i < count; ++i)
+    if (!std::isfinite(p[i])) return false;
+  return true;
+}
+
+py::array_t<float> affine_maps(py::array_t<double, py::array::c_style | py::array::forcecast> refs, py::object aug,
+                               py::object cos_theta, py::object sin_theta, int grid, double cube_mm) {
+  const std::int64_t n = refs.ndim() == 2 && refs.shape(1) == 3 ? refs.shape(0) : -1;
+  if (n < 0) throw std::invalid_argument("refs must have shape (N, 3)");
+  const double *a = nullptr, *c = nullptr, *s = nullptr;
+  if (!aug.is_none()) {
+    if (!is_exact<double>(aug, {n, 5}) || !is_exact<double>(cos_theta, {n}) || !is_exact<double>(sin_theta, {n}))
+      throw std::invalid_argument("aug must be float64 (N, 5), cos_theta and sin_theta float64 (N,), C-contiguous");
+    a = static_cast<const double*>(py::reinterpret_borrow<py::array>(aug).data());
+    c = static_cast<const double*>(py::reinterpret_borrow<py::array>(cos_theta).data());
+    s = static_cast<const double*>(py::reinterpret_borrow<py::array>(sin_theta).data());
+  }
+  py::array_t<float> packed({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(fastv2c::kAffineStride)});
+  fastv2c::affine_maps(refs.data(), a, c, s, n, grid, cube_mm, packed.mutable_data());
+  return packed;
+}
+
+// fastv2c.voxel.cpp.voxelize_depth's fast path: when every argument is already what the Python
+// checks would return unchanged (exact dtypes, C-contiguous, shapes, boxes inside the image,
+// offsets matching them, finite refs and aug, positive scales, a writeable out of the grid's shape),
+// the maps are built here and the batch voxelized; returns None or the first invalid depth as
+// (frame, pixel, value). Returns False, having touched nothing, when any check fails: the caller
+// then runs the Python checks, which raise the one wording of each error (or convert the input).
+py::object voxelize_checked(const py::object& depth, const py::object& boxes, const py::object& offsets,
+                            const py::object& refs, const py::object& aug, const py::object& cos_theta,
+                            const py::object& sin_theta, py::object out, int grid, double cube_mm, py::tuple cam,
+                            std::int64_t width, std::int64_t height, int threads) {
+  const py::object slow = py::bool_(false);
+  if (threads < 1 || grid < 1 || grid > 1024 || !(cube_mm > 0.0)) return slow;
+  const bool u16 = py::isinstance<py::array_t<std::uint16_t>>(depth);
+  if (!u16 && !py::isinstance<py::array_t<float>>(depth)) return slow;
+  const auto d = py::reinterpret_borrow<py::array>(depth);
+  if (d.ndim() != 1 || !(d.flags() & py::array::c_style)) return slow;
+  if (!py::isinstance<py::array_t<std::int64_t>>(boxes)) return slow;
+  const auto bx = py::reinterpret_borrow<py::array>(boxes);
+  if (bx.ndim() != 2 || bx.shape(1) != 4) return slow;
+  const std::int64_t n = bx.shape(0);
+  if (!is_exact<std::int64_t>(boxes, {n, 4}) || !is_exact<std::int64_t>(offsets, {n + 1}) ||
+      !is_exact<double>(refs, {n, 3}))
+    return slow;
+  if (!aug.is_none() &&
+      (!is_exact<double>(aug, {n, 5}) || !is_exact<double>(cos_theta, {n}) || !is_exact<double>(sin_theta, {n})))
+    return slow;
+  const bool out_u8 = py::isinstance<py::array_t<std::uint8_t>>(out);
+  if (!out_u8 && !py::isinstance<py::array_t<float>>(out)) return slow;
+  auto o = py::reinterpret_borrow<py::array>(out);
+  if (!(o.flags() & py::array::c_style) || !o.writeable()) return slow;
+  const py::ssize_t g = grid;
+  const bool shape5 = o.ndim() == 5 && o.shape(0) == n && o.shape(1) == 1 && o.shape(2) == g && o.shape(3) == g &&
+                      o.shape(4) == g;
+  const bool shape4 = o.ndim() == 4 && o.shape(0) == n && o.shape(1) == g && o.shape(2) == g && o.shape(3) == g;
+  if (!shape5 && !shape4) return slow;
+  const auto* b = static_cast<const std::int64_t*>(bx.data());
+  const auto* off = static_cast<const std::int64_t*>(py::reinterpret_borrow<py::array>(offsets).data());
+  const std::int64_t w = std::min<std::int64_t>(width, std::int64_t(1) << 24);
+  const std::int64_t h = std::min<std::int64_t>(height, std::int64_t(1) << 24);
+  if (off[0] != 0) return slow;
+  for (std::int64_t i = 0; i < n; ++i) {
+    const std::int64_t l = b[4 * i], t = b[4 * i + 1], r = b[4 * i + 2], bt = b[4 * i + 3];
+    if (l < 0 || t < 0 || r > w || bt > h || r <= l || bt <= t) return slow;
+    if (off[i + 1] != off[i] + (r - l) * (bt - t)) return slow;  // off[i] <= i * 2^48 here: no overflow
+  }
+  if (off[n] != d.shape(0)) return slow;
+  const auto* rf = static_cast<const double*>(py::reinterpret_borrow<py::array>(refs).data());
+  if (!all_finite(rf, 3 * n)) return slow;
+  const double *a = nullptr, *c = nullptr, *s = nullptr;
+  if (!aug.is_none()) {
+    a = static_cast<const double*>(py::reinterpret_borrow<py::array>(aug).data());
+    if (!all_finite(a, 5 * n)) return slow;
+    for (std::int64_t i = 0; i < n; ++i)
+      if (!(a[5 * i] > 0.0)) return slow;
+    c = static_cast<const double*>(py::reinterpret_borrow<py::array>(cos_theta).data());
+    s = static_cast<const double*>(py::reinterpret_borrow<py::array>(sin_theta).data());
+  }
+  const Camera cm = camera(cam);
+  std::vector<float> packed(static_cast<std::size_t>(n * fastv2c::kAffineStride));
+  fastv2c::affine_maps(rf, a, c, s, n, grid, cube_mm, packed.data());
+  const auto t = static_cast<unsigned>(threads);
+  BadPixel bad;
+  void* data = o.mutable_data();
+  {
+    py::gil_scoped_release release;
+    if (u16) {
+      const RaggedBatch<std::uint16_t> batch{static_cast<const std::uint16_t*>(d.data()), d.shape(0), b, off, n};
+      bad = out_u8 ? fastv2c::voxelize_batch(batch, packed.data(), grid, cm, static_cast<std::uint8_t*>(data), t)
+                   : fastv2c::voxelize_batch(batch, packed.data(), grid, cm, static_cast<float*>(data), t);
+    } else {
+      const RaggedBatch<float> batch{static_cast<const float*>(d.data()), d.shape(0), b, off, n};
+      bad = out_u8 ? fastv2c::voxelize_batch(batch, packed.data(), grid, cm, static_cast<std::uint8_t*>(data), t)
+                   : fastv2c::voxelize_batch(batch, packed.data(), grid, cm, static_cast<float*>(data), t);
+    }
+  }
+  return bad_tuple(bad);
+}
+
+// out.fill(0) on `threads` threads of the pool, each zeroing an equal slice (memset): the
+// multi-threaded floor the benchmarks set the voxelizer against.
+void zero_fill(py::array out, int threads) {
+  const unsigned t = thread_count(threads);
+  check_out_flags(out);
+  auto* o = static_cast<unsigned char*>(out.mutable_data());
+  const std::size_t bytes = static_cast<std::size_t>(out.nbytes());
+  py::gil_scoped_release release;
+  fastv2c::parallel_slices(t, t, [&](std::size_t begin, std::size_t end, unsigned) {
+    for (std::size_t k = begin; k < end; ++k) {
+      const std::size_t lo = bytes * k / t, hi = bytes * (k + 1) / t;
+      std::memset(o + lo, 0, hi - lo);
+    }
+  });
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_core, m) {
@@ -238,6 +371,17 @@ PYBIND11_MODULE(_core, m) {
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");
   m.def("pool_workers", &fastv2c::detail::pool_workers,
         "Worker threads the persistent pool of this process holds (0 until a multi-threaded call)");
+  m.def("affine_maps", &affine_maps, py::arg("refs"), py::arg("aug"), py::arg("cos_theta"), py::arg("sin_theta"),
+        py::arg("grid"), py::arg("cube_mm"),
+        "pack_affine(*spec.affine_maps(refs, aug)) natively, bit for bit, with NumPy's cos/sin of aug[:, 1] given "
+        "(aug None: the identity).");
+  m.def("voxelize_checked", &voxelize_checked, py::arg("depth"), py::arg("boxes"), py::arg("offsets"), py::arg("refs"),
+        py::arg("aug"), py::arg("cos_theta"), py::arg("sin_theta"), py::arg("out"), py::arg("grid"), py::arg("cube_mm"),
+        py::arg("camera"), py::arg("width"), py::arg("height"), py::arg("threads"),
+        "voxelize_depth's fast path: False (nothing done) unless every structural check passes; else None or "
+        "the first invalid depth (frame, pixel, value).");
+  m.def("zero_fill", &zero_fill, py::arg("out"), py::arg("threads"),
+        "Zeroes out (C-contiguous) on `threads` threads, an equal slice each: a benchmark floor.");
   m.def("voxelize", &voxelize, py::arg("depth"), py::arg("boxes"), py::arg("offsets"), py::arg("affine"),
         py::arg("out"), py::arg("grid"), py::arg("camera"), py::arg("threads"),
         "Fused depth -> grid into out (N*G^3 uint8/float32, C-contiguous). Returns None or the first "

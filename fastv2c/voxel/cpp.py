@@ -8,6 +8,8 @@ the native loops, which report the first bad pixel; the error is :func:`fastv2c.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from fastv2c.voxel import _core
@@ -37,6 +39,50 @@ def _affine(refs: np.ndarray, aug: np.ndarray, grid: VoxelGrid) -> np.ndarray:
     return pack_affine(A, b)
 
 
+@functools.lru_cache(maxsize=16)
+def _camera_of(intrinsics: Intrinsics) -> tuple[float, float, float, float]:
+    return _camera(intrinsics)
+
+
+def _fast_voxelize(depth, boxes, offsets, refs, aug, out, grid, intrinsics, dtype, threads):
+    """The common call (NumPy arrays already of the right dtypes and shapes) in one native call that
+    makes every structural check of the slow path itself; ``None`` when it does not apply, so that
+    the Python checks run and raise their one wording of the error. The maps are built natively;
+    their float64 cos/sin stay NumPy's (a libm's ``std::cos`` may differ in the last bit)."""
+    if type(grid) is not VoxelGrid or type(intrinsics) is not Intrinsics:
+        return None
+    if threads is None:
+        threads = check.check_threads(None)
+    elif type(threads) is not int or not 1 <= threads <= check.MAX_THREADS:
+        return None
+    if out is None:
+        try:
+            dtype = np.dtype(dtype)
+        except TypeError:
+            return None
+        if type(boxes) is not np.ndarray or boxes.ndim != 2 or dtype not in check.OUT_DTYPES:
+            return None
+        g = grid.grid
+        out = np.zeros((boxes.shape[0], 1, g, g, g), dtype=dtype)
+    elif type(out) is not np.ndarray:
+        return None
+    if aug is None:
+        cos = sin = None
+    elif type(aug) is np.ndarray and aug.dtype == np.float64 and aug.ndim == 2 and aug.shape[1] == 5:
+        theta = aug[:, 1]
+        with np.errstate(invalid="ignore"):  # inf is refused by the checks: no warning first
+            cos, sin = np.cos(theta), np.sin(theta)
+    else:
+        return None
+    bad = _core.voxelize_checked(depth, boxes, offsets, refs, aug, cos, sin, out, grid.grid, float(grid.cube_mm),
+                                 _camera_of(intrinsics), intrinsics.width, intrinsics.height, threads)
+    if bad is False:
+        return None
+    if bad is not None:
+        _raise_bad("depth", bad)
+    return out
+
+
 def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
                    intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, threads: int | None = None) -> np.ndarray:
     """Ragged batch of depth crops -> occupancy grids, fused in one native pass per frame.
@@ -48,6 +94,9 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     Returns:
         ``out`` (a new ``(N, 1, G, G, G)`` array of ``dtype`` when ``None``), each frame zeroed then filled.
     """
+    done = _fast_voxelize(depth, boxes, offsets, refs, aug, out, grid, intrinsics, dtype, threads)
+    if done is not None:
+        return done
     depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
     out = check.check_out(out, boxes.shape[0], grid, dtype)
     threads = check.check_threads(threads)
