@@ -48,29 +48,4 @@ void parallel_slices(std::size_t n, unsigned threads, Body&& body) {
     if (e) std::rethrow_exception(e);
 }
 
-// Runs body(begin, end, worker) on the slices [bounds[t], bounds[t + 1]) of a partition the caller
-// chose (non-decreasing, bounds.size() - 1 slices; e.g. balanced by pixels rather than by frames):
-// worker t always gets slice t. The first exception (by slice) is rethrown after every slice.
-template <class Body>
-void parallel_bounds(const std::vector<std::size_t>& bounds, Body&& body) {
-  const unsigned threads = bounds.size() < 2 ? 1u : static_cast<unsigned>(bounds.size() - 1);
-  std::vector<std::exception_ptr> errors(threads);
-  auto run = [&](unsigned t) {
-    try {
-      if (bounds.size() < 2) body(std::size_t(0), std::size_t(0), t);
-      else body(bounds[t], bounds[t + 1], t);
-    } catch (...) {
-      errors[t] = std::current_exception();
-    }
-  };
-  if (threads == 1) {
-    run(0);
-  } else {
-    using Run = decltype(run);
-    detail::run_tasks(threads, [](void* ctx, unsigned t) { (*static_cast<Run*>(ctx))(t); }, &run);
-  }
-  for (auto& e : errors)
-    if (e) std::rethrow_exception(e);
-}
-
 }  // namespace fastv2c

@@ -1,6 +1,7 @@
 #include "voxelize.hpp"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <stdexcept>
@@ -574,29 +575,6 @@ void expand_bits(Marks& marks, std::size_t voxels, O* out, bool stream) {
   expand_bits_base(marks, voxels, out, stream);
 }
 
-// Frame slices balanced by work, not by frame count: a frame costs its box's pixels plus the
-// expansion of its grid (kVoxelsPerPixel voxels cost about one pixel's arithmetic). Thread t gets
-// the frames whose cost midpoints fall in [t, t + 1) / threads of the total.
-constexpr std::int64_t kVoxelsPerPixel = 32;
-
-template <class D>
-std::vector<std::size_t> balanced_bounds(const RaggedBatch<D>& batch, std::size_t voxels, unsigned threads) {
-  const std::int64_t n = batch.n;
-  const std::int64_t frame_cost = static_cast<std::int64_t>(voxels) / kVoxelsPerPixel + 1;
-  const auto cost_before = [&](std::int64_t i) { return batch.offsets[i] + frame_cost * i; };
-  const std::int64_t total = cost_before(n);
-  std::vector<std::size_t> bounds(threads + 1, 0);
-  std::int64_t i = 0;
-  for (unsigned t = 1; t < threads; ++t) {
-    // first frame whose midpoint lies at or past t/threads of the total
-    const double cut = static_cast<double>(total) * t / threads;
-    while (i < n && 0.5 * static_cast<double>(cost_before(i) + cost_before(i + 1)) < cut) ++i;
-    bounds[t] = static_cast<std::size_t>(i);
-  }
-  bounds[threads] = static_cast<std::size_t>(n);
-  return bounds;
-}
-
 template <class D, class O>
 BadPixel scatter_depth(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam, O* out,
                        unsigned threads) {
@@ -604,24 +582,36 @@ BadPixel scatter_depth(const RaggedBatch<D>& batch, const float* affine, int gri
   const std::size_t n = static_cast<std::size_t>(batch.n);
   const std::size_t nwords = (voxels + 63) / 64;
   const bool stream = n * voxels * sizeof(O) > kStreamBytes;
-  threads = std::max(1u, std::min({threads, kMaxThreads, static_cast<unsigned>(std::max<std::size_t>(n, 1))}));
+  threads = static_cast<unsigned>(std::max<std::size_t>(1, std::min<std::size_t>({threads, kMaxThreads, n})));
   std::vector<BadPixel> bad(threads);
-  parallel_bounds(balanced_bounds(batch, voxels, threads), [&](std::size_t begin, std::size_t end, unsigned t) {
-    if (begin == end) return;
+  // Frames are claimed one at a time, in order, by whichever worker is free: the work balances by
+  // what each frame costs (its pixels), not by frame count, and a worker the OS holds back (another
+  // process on the core) does not hold the batch up. Each frame's grid depends on that frame
+  // alone, so the results never depend on who took which.
+  std::atomic<std::size_t> next{0};
+  std::atomic<bool> stop{false};
+  parallel_slices(threads, threads, [&](std::size_t, std::size_t, unsigned t) {
     Scratch s;
     Marks marks(nwords);
-    for (std::size_t i = begin; i < end; ++i) {
+    for (;;) {
+      if (stop.load(std::memory_order_relaxed)) return;
+      const std::size_t i = next.fetch_add(1, std::memory_order_relaxed);
+      if (i >= n) return;
       O* frame = out + i * voxels;
       const std::int64_t p = depth_bits(batch, static_cast<std::int64_t>(i), affine, grid, cam, s, marks);
       if (p >= 0) {
         std::memset(frame, 0, voxels * sizeof(O));
         bad[t] = DepthSource<D>{batch, affine, grid, cam}.bad(static_cast<std::int64_t>(i), p);
+        stop.store(true, std::memory_order_relaxed);
         return;
       }
       expand_bits(marks, voxels, frame, stream);  // leaves marks clear
     }
   });
-  return first_of(bad);
+  BadPixel first;  // the lowest frame's: frames are claimed in order, so every earlier one was voxelized
+  for (const BadPixel& b : bad)
+    if (b.found() && (!first.found() || b.frame < first.frame)) first = b;
+  return first;
 }
 
 // Per frame of `src` the sorted unique linear indices of its occupied voxels.

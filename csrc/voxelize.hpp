@@ -19,10 +19,11 @@ constexpr int kAffineStride = 12;
 void affine_maps(const double* refs, const double* aug, const double* cos_theta, const double* sin_theta,
                  std::int64_t n, int grid, double cube_mm, float* packed);
 
-// Zeroes out[i] (grid^3 values each) and marks every voxel a valid pixel of frame i lands in,
-// (batches over 16 MB: built in a cached per-thread grid, streamed out with non-temporal stores),
-// for all frames, on `threads` threads. Stops at and returns the first invalid depth (then the
-// grids of that frame and later frames of its slice are not filled).
+// Zeroes out[i] (grid^3 values each) and marks every voxel a valid pixel of frame i lands in, for
+// all frames, on `threads` threads (a frame at a time, to whichever is free); each grid is written
+// once, from a bitmap of its marks (batches over 16 MB with non-temporal stores). Stops at and
+// returns the first invalid depth (then the grids of that frame and of frames not yet begun are
+// not filled).
 template <class D, class O>
 BadPixel voxelize_batch(const RaggedBatch<D>& batch, const float* affine, int grid, const Camera& cam,
                         O* out, unsigned threads);
