@@ -498,9 +498,10 @@ void expand_bits_base(Marks& marks, std::size_t voxels, O* out, bool stream) {
     const std::size_t count = std::min(kChunk, voxels - v0);
     O* dst = stream ? stage : out + v0;
     std::size_t j = 0;
-    for (; j + 64 <= count; j += 64) {
-      const std::uint64_t m = marks.at(v0 + j);
-      for (std::size_t b = 0; b < 64; ++b) dst[j + b] = static_cast<O>((m >> b) & 1u);
+    for (; j + 64 <= count; j += 64) {  // zeros (a vector fill), then the few ones bit by bit
+      std::uint64_t m = marks.at(v0 + j);
+      std::fill(dst + j, dst + j + 64, O(0));
+      for (; m != 0; m &= m - 1) dst[j + static_cast<std::size_t>(__builtin_ctzll(m))] = O(1);
     }
     for (; j < count; ++j) dst[j] = static_cast<O>(marks.bit(v0 + j));
     if (stream) stream_copy(out + v0, stage, count * sizeof(O));
@@ -563,6 +564,47 @@ __attribute__((target("avx2"))) void expand_bits_u8_avx2(Marks& marks, std::size
   if (stream) _mm_sfence();
 }
 
+
+// float32 grids: the same bits -> 0.0f/1.0f, 64 values (256 bytes) a word; zero words are plain
+// zero stores. Needs out 16-byte aligned (non-temporal 16-byte stores when streaming).
+__attribute__((target("avx2"))) void expand_bits_f32_avx2(Marks& marks, std::size_t voxels, float* out, bool stream) {
+  if (reinterpret_cast<std::uintptr_t>(out) % 16 != 0) {
+    expand_bits_base(marks, voxels, out, stream);
+    return;
+  }
+  const std::size_t nfull = voxels / 64;
+  alignas(32) std::uint8_t bytes[64];
+  for (std::size_t wd = 0; wd < nfull; ++wd) {
+    const std::size_t v = 64 * wd;
+    const std::uint64_t m = marks.at(v);
+    float* o = out + v;
+    if (m == 0) {
+      const __m128 z = _mm_setzero_ps();
+      if (stream)
+        for (int k = 0; k < 16; ++k) _mm_stream_ps(o + 4 * k, z);
+      else
+        for (int k = 0; k < 16; ++k) _mm_store_ps(o + 4 * k, z);
+      continue;
+    }
+    marks.zero(v);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(bytes), half(static_cast<std::uint32_t>(m)));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(bytes + 32), half(static_cast<std::uint32_t>(m >> 32)));
+    for (int q = 0; q < 8; ++q) {
+      const __m256 f = _mm256_cvtepi32_ps(
+          _mm256_cvtepu8_epi32(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(bytes + 8 * q))));
+      if (stream) {
+        _mm_stream_ps(o + 8 * q, _mm256_castps256_ps128(f));
+        _mm_stream_ps(o + 8 * q + 4, _mm256_extractf128_ps(f, 1));
+      } else {
+        _mm256_storeu_ps(o + 8 * q, f);
+      }
+    }
+  }
+  const std::size_t tail = 64 * nfull;
+  for (std::size_t v = tail; v < voxels; ++v) out[v] = static_cast<float>(marks.bit(v));
+  std::memset(reinterpret_cast<unsigned char*>(marks.map()) + tail / 8, 0, (voxels + 7) / 8 - tail / 8);
+  if (stream) _mm_sfence();
+}
 #endif
 
 template <class O>
@@ -570,6 +612,8 @@ void expand_bits(Marks& marks, std::size_t voxels, O* out, bool stream) {
 #if defined(__SSE2__)
   if constexpr (std::is_same_v<O, std::uint8_t>) {
     if (kHasAvx2) return expand_bits_u8_avx2(marks, voxels, out, stream);
+  } else if constexpr (std::is_same_v<O, float>) {
+    if (kHasAvx2) return expand_bits_f32_avx2(marks, voxels, out, stream);
   }
 #endif
   expand_bits_base(marks, voxels, out, stream);
