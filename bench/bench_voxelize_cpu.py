@@ -5,7 +5,8 @@
     (c) numba, the same fused loop as ours (@njit, warmed up first)
     (d) our C++ fused path through the public function, 1 thread and all threads
         (and the bare native call, without the Python argument checks)
-    (e) the floor: out.fill(0) on the same out buffer
+    (e) the floor: out.fill(0) on the same out buffer, and on all threads (_core.zero_fill: each
+        thread memsets an equal slice of out, through the same pool as (d)), the floor of (d)'s all-thread row
 
 Frames come from the synthetic generator (bench/frames.py generator_batch: fastv2c.data.synth crops,
 64 distinct, tiled) or, with ``--workload blobs``, from fastv2c.testing.msra_like_batch (the lumpy
@@ -178,6 +179,7 @@ def run_case(n, reps, numba_kernel, threads_all, workload="generator"):
         "d_cpp_core_all": lambda: _core.voxelize(batch.depth, batch.boxes, batch.offsets, packed, out, G, camera,
                                                  threads_all),
         "e_fill_floor": lambda: out.fill(0),
+        "e_fill_floor_all": lambda: _core.zero_fill(out, threads_all),
     }
     try:  # Warp's CPU device (one thread): the CI back end of the GPU kernels
         from fastv2c.voxel import warp as _warp
@@ -195,7 +197,7 @@ def run_case(n, reps, numba_kernel, threads_all, workload="generator"):
     exact = {}
     for name, fn in methods.items():
         fn()
-        if name == "e_fill_floor":
+        if name.startswith("e_fill_floor"):
             continue
         exact[name] = int(np.count_nonzero(out != want))
     for name, diff in exact.items():
@@ -216,6 +218,8 @@ def ratios(t):
         "numpy_vec_over_cpp_1t": t["b_numpy_vectorised"] / t["d_cpp_1t"],
         "cpp_1t_over_all": t["d_cpp_1t"] / t["d_cpp_all"],
         "cpp_core_1t_over_all": t["d_cpp_core_1t"] / t["d_cpp_core_all"],
+        "cpp_all_over_floor_all": t["d_cpp_all"] / t["e_fill_floor_all"],
+        "cpp_core_all_over_floor_all": t["d_cpp_core_all"] / t["e_fill_floor_all"],
     }
     if "f_warp_cpu" in t:
         r["warp_cpu_over_cpp_1t"] = t["f_warp_cpu"] / t["d_cpp_1t"]
@@ -223,6 +227,29 @@ def ratios(t):
         r["numba_over_cpp_1t"] = t["c_numba"] / t["d_cpp_1t"]
         r["numba_over_cpp_core_1t"] = t["c_numba"] / t["d_cpp_core_1t"]
     return r
+
+
+def cpu_model() -> str:
+    """The CPU's "model name" from /proc/cpuinfo (Linux), else platform.processor(): results are per CPU model."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def targets(cases: dict) -> dict:
+    """Issue 18's CPU targets, from the medians of this run: each (value, bound, met)."""
+    r64, r8 = cases["batch64"]["ratios_median"], cases["batch8"]["ratios_median"]
+    t8 = cases["batch8"]["us_per_frame_median"]
+    rows = {"one thread / out.fill(0), batch 64": (r64["cpp_1t_over_floor"], 1.5, "<="),
+            "all threads / all-thread fill floor, batch 64": (r64["cpp_all_over_floor_all"], 1.3, "<="),
+            "one thread / all threads (speed-up), batch 8": (r8["cpp_1t_over_all"], 1.8, ">="),
+            "public call, all threads, batch 8 (us/frame)": (t8["d_cpp_all"], 45.0, "<=")}
+    return {k: {"value": v, "bound": f"{op} {b}", "met": bool(v <= b if op == "<=" else v >= b)}
+            for k, (v, b, op) in rows.items()}
 
 
 def main(argv=None):
@@ -234,8 +261,9 @@ def main(argv=None):
     reps = 3 if args.quick else 15
     threads_all = check_threads(None)
     kernel = make_numba()
-    results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads_all": threads_all,
-                           "loadavg": os.getloadavg()}, "workload": args.workload, "cases": {}}
+    results = {"machine": {"cpu": platform.processor() or platform.machine(), "cpu_model": cpu_model(),
+                           "threads_all": threads_all, "loadavg": os.getloadavg()},
+               "workload": args.workload, "cases": {}}
     for n in (64, 8):
         t, tmin, exact, nbytes, summary = run_case(n, reps if n == 64 else reps * 4, kernel, threads_all,
                                                    args.workload)
@@ -252,6 +280,10 @@ def main(argv=None):
             print(f"  {k:26s} {r[k]:8.2f}x {rmin[k]:8.2f}x")
         print(f"  compact bytes/frame      {nbytes:10.0f}  (dense {G ** 3})")
         print(f"  V2V float64 chain: {exact['a_v2v_numpy']} voxels differ from the float32 spec")
+    results["targets"] = targets(results["cases"])
+    print(f"\n{results['machine']['cpu_model']}: issue 18's targets (medians)")
+    for k, v in results["targets"].items():
+        print(f"  {k:48s} {v['value']:8.2f}  {v['bound']:8s} {'met' if v['met'] else 'NOT met'}")
     results["machine"]["loadavg_end"] = os.getloadavg()
     if args.out is not None:
         write_json_atomic(args.out / "bench_voxelize_cpu.json", results, sort_keys=False)
