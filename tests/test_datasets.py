@@ -279,3 +279,25 @@ def test_parts_split_long_sequences(monkeypatch, tree):
     assert all(p.count <= 5 for p in ps) and sum(p.count for p in ps) == 24
     assert len({p.chunk for p in ps}) == len(ps)
     assert PART_FRAMES == 250
+
+
+def test_icvl_rotated_copies_only_when_asked(tmp_path):
+    fmt, bad = "icvl", tmp_path / "icvl"
+    synth_layouts.generate_layout(bad, fmt, synth.SynthOptions(frames_per_sequence=2), workers=1, progress=False,
+                                  subjects=[0, 1], gestures=[0, 1])
+    labels = bad / "Training" / "labels.txt"
+    first = labels.read_text().splitlines()[0]
+    name, rest = first.split(None, 1)
+    rotated = f"45/{name}"  # ICVL's rotated copies: <rotation>/<sequence>/image_NNNN.png
+    (bad / "Training" / "Depth" / rotated).parent.mkdir(parents=True)
+    shutil.copy(bad / "Training" / "Depth" / name, bad / "Training" / "Depth" / rotated)
+    labels.write_text(labels.read_text() + f"{rotated} {rest}\n")
+    count = lambda ps: sum(p.count for p in ps)  # noqa: E731
+    plain, _ = parts(fmt, bad)
+    with_rotated, names = parts(fmt, bad, icvl_rotated=True)
+    assert count(with_rotated) == count(plain) + 1 and "45/" + name.split("/")[0] in names
+    with pytest.raises(ValueError, match="an ICVL option"):
+        parts("nyu", bad, icvl_rotated=True)
+    out = preprocess(bad, tmp_path / "store", dataset=fmt, workers=1, progress=False, icvl_rotated=True)
+    with FrameStore.open(out) as s:
+        assert len(s) == count(plain) + 1

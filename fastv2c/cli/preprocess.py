@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="V2V-PoseNet-style center files: a folder with center_test_{k}_refined.txt "
                              "(and optionally center_train_{k}_refined.txt), or one file with a line per frame")
     parser.add_argument("--skip-bad", action="store_true", help="log and skip bad frames instead of stopping")
+    parser.add_argument("--icvl-rotated", action="store_true",
+                        help="ICVL: also the rotated training copies (331,006 lines), as V2V-PoseNet and A2J train on")
     parser.add_argument("--segment", action="store_true",
                         help="segment the hand out of each frame first (full 320x240 frames with background)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: two per core)")
@@ -42,7 +44,7 @@ def run(args) -> int:
         out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
                          workers=args.workers, backend=args.backend, overwrite=args.overwrite,
                          max_sequences=args.max_sequences, progress=not args.no_progress, segment=args.segment,
-                         dataset=args.dataset)
+                         dataset=args.dataset, icvl_rotated=args.icvl_rotated)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as exc:
         print(f"fastv2c preprocess: error: {exc}", file=sys.stderr)
         return 2

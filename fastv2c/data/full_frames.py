@@ -161,8 +161,11 @@ def _hands2017_parts(root: Path, skip_bad: bool) -> tuple[list[Part], list[str]]
     return parts, ["train", "holdout"]
 
 
-def parts(dataset, root, skip_bad: bool = False) -> tuple[list[Part], list[str]]:
+def parts(dataset, root, skip_bad: bool = False, icvl_rotated: bool = False) -> tuple[list[Part], list[str]]:
     """``(parts, sequence names)`` of a NYU, ICVL or HANDS2017 tree, its label files read and checked.
+
+    ``icvl_rotated``: also ICVL's rotated training copies (label paths of three parts; 331,006 training
+    lines in all, as V2V-PoseNet and A2J train on); by default only its original frames.
 
     FileNotFoundError for a missing folder or label file (saying which layout the tree looks like),
     ValueError naming the file and line of a bad label, or when labels and images do not match.
@@ -174,6 +177,10 @@ def parts(dataset, root, skip_bad: bool = False) -> tuple[list[Part], list[str]]
     readers = {"nyu": _nyu_parts, "icvl": _icvl_parts, "hands2017": _hands2017_parts}
     if info.name not in readers:
         raise ValueError(f"full_frames reads {', '.join(readers)}, not {info.name!r}")
+    if icvl_rotated and info.name != "icvl":
+        raise ValueError(f"icvl_rotated is an ICVL option; {info.title} has no rotated copies")
+    if info.name == "icvl":
+        return _icvl_parts(root, skip_bad, icvl_rotated)
     return readers[info.name](root, skip_bad)
 
 

@@ -299,15 +299,16 @@ def _assemble(partial: Path, seqs: list, job: dict, centers, progress: bool, dat
 def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers: int | None = None,
                backend: str = "auto", overwrite: bool = False, max_sequences: int | None = None,
                progress: bool = True, intrinsics: Intrinsics | None = None, cube_mm: float | None = None,
-               segment: bool = False, dataset="msra"):
+               segment: bool = False, dataset="msra", icvl_rotated: bool = False):
     """Build the store ``store`` from the tree ``data_dir`` of data set ``dataset``; returns its path.
 
     ``dataset``: ``"msra"`` (default), ``"nyu"``, ``"icvl"`` or ``"hands2017"`` (or a
     :class:`~fastv2c.datasets.DatasetInfo`); its descriptor gives the layout, the camera (unless
     ``intrinsics`` is given), the cube (unless ``cube_mm``), the joints and how frames are cut down
-    to the hand. ``segment`` cuts the hand out of each MSRA frame first (:func:`segment_crops`), for
-    trees of full 320 x 240 frames with forearm and background; MSRA's own crops come segmented
-    already, and the full-frame data sets are always segmented.
+    to the hand; ``icvl_rotated`` adds ICVL's rotated training copies. ``segment`` cuts the hand out
+    of each MSRA frame first (:func:`segment_crops`), for trees of full 320 x 240 frames with forearm
+    and background; MSRA's own crops come segmented already, and the full-frame data sets are always
+    segmented.
 
     ``max_sequences`` stops after that many sequences (parts) of phase 1 and returns ``None`` (the
     partial store stays; a rerun resumes): a hook for tests and for splitting long jobs.
@@ -326,11 +327,11 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
         return _preprocess_locked(data_dir, store, centers=centers, skip_bad=skip_bad, workers=workers,
                                   backend=backend, overwrite=overwrite, max_sequences=max_sequences,
                                   progress=progress, intrinsics=intrinsics, cube_mm=cube_mm, segment=segment,
-                                  dataset=info)
+                                  dataset=info, icvl_rotated=icvl_rotated)
 
 
 def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, overwrite, max_sequences, progress,
-                       intrinsics, cube_mm, segment, dataset: DatasetInfo):
+                       intrinsics, cube_mm, segment, dataset: DatasetInfo, icvl_rotated: bool = False):
     """:func:`preprocess` once the store's lock is held."""
     from tqdm import tqdm
 
@@ -356,13 +357,16 @@ def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, 
                              f"segmented ({dataset.segmentation!r}, see fastv2c.datasets)")
         if intrinsics != dataset.intrinsics:
             raise ValueError(f"{dataset.title} trees are read with the data set's own camera; intrinsics cannot be changed")
-        seqs, sequence_names = full_frames.parts(dataset, data_dir, skip_bad)
+        seqs, sequence_names = full_frames.parts(dataset, data_dir, skip_bad, icvl_rotated)
     counts = _frame_counts(seqs, skip_bad, centers)
     center_data = None
     if centers is not None:
         center_data = read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
     partial = partial_path(store)
-    job = _start_job(partial, _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment, dataset))
+    spec = _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment, dataset)
+    if icvl_rotated:
+        spec["icvl_rotated"] = True
+    job = _start_job(partial, spec)
     if (partial / MANIFEST).is_file():  # killed between the manifest and the rename
         shutil.rmtree(partial / CHUNKS, ignore_errors=True)
         os.rename(partial, store)
