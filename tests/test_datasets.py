@@ -301,3 +301,10 @@ def test_icvl_rotated_copies_only_when_asked(tmp_path):
     out = preprocess(bad, tmp_path / "store", dataset=fmt, workers=1, progress=False, icvl_rotated=True)
     with FrameStore.open(out) as s:
         assert len(s) == count(plain) + 1
+
+
+def test_an_icvl_layout_too_small_for_its_two_test_files_is_refused_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="at least two gestures"):
+        synth_layouts.generate_layout(tmp_path / "icvl", "icvl", OPTIONS, workers=1, progress=False,
+                                      subjects=[0, 1], gestures=[0])
+    assert not (tmp_path / "icvl" / "Training").exists()

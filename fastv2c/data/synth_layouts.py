@@ -174,10 +174,6 @@ def _write_labels(root: Path, fmt: str, tasks: list[dict]) -> None:
                 lines.setdefault(label_file, []).append(layouts.icvl_label_text(names, joints))
         for path, texts in lines.items():
             write_text_atomic(path, "".join(texts))
-        for missing in layouts.icvl_label_file(root, 1):  # a test file with no sequence: an empty sequence
-            if missing not in lines:
-                raise ValueError(f"ICVL layout: no sequence went to {missing.name}; write at least two gestures "
-                                 "of the last subject")
 
 
 def generate_layout(out_dir, fmt: str, options: synth.SynthOptions = synth.SynthOptions(), workers: int | None = None,
@@ -204,6 +200,9 @@ def _generate_locked(root: Path, fmt: str, options, workers, progress, subjects,
     g_idx = synth._indices(gestures, mf.GESTURES, "gestures")
     if fmt in ("nyu", "icvl") and len(s_idx) < 2:
         raise ValueError(f"the {fmt} layout needs at least two subjects: the last one is its test set")
+    if fmt == "icvl" and len(g_idx) < 2:  # checked before any frame is rendered
+        raise ValueError("the icvl layout needs at least two gestures: the last subject's are split between "
+                         "test_seq_1 and test_seq_2")
     lengths = options.sequence_lengths()
     want = {"format": f"fastv2c-synthetic-{fmt}", "version": synth.FORMAT_VERSION, "seed": options.seed,
             "frames_per_sequence": options.frames_per_sequence, "noise_mm": options.noise_mm,
