@@ -23,9 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from fastv2c.data import synth, synth_layouts
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore
+from fastv2c.synth import generator as synth, layout_writers as synth_layouts
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore
 from fastv2c.files import write_json_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -2,7 +2,7 @@
 
 Times :class:`fastv2c.runtime.realtime.RealtimeEstimator` (segment -> centre of mass -> LocalizationNet ->
 Warp voxelization -> FastV2CNet bf16 in CUDA graphs -> inverse transform) on full 320 x 240
-synthetic frames (hand + forearm + wall/table, from ``fastv2c.data.synth`` in full-frame mode),
+synthetic frames (hand + forearm + wall/table, from ``fastv2c.synth.generator`` in full-frame mode),
 each frame a different pose, median and p99 of the total over ``--frames`` frames; then the same
 frames with the per-stage breakdown (CUDA events between the device stages, which cost a little,
 so the total is timed in its own pass); then ``HandPoseEstimator.predict`` (the general path) on
@@ -38,7 +38,7 @@ PAPER_MS = {"FastV2C-HandNet (network only, paper)": 0.185, "V2V-PoseNet (paper)
 def render_frames(n: int, seed: int = 0) -> list[np.ndarray]:
     """``n`` full frames, cycling over subjects and gestures, each a different frame of its sequence."""
     from tqdm.auto import tqdm
-    from fastv2c.data import synth
+    from fastv2c.synth import generator as synth
     plans, out = {}, []
     per_seq = max(1, -(-n // (9 * 17)))
     for i in tqdm(range(n), desc="render", unit="frame", dynamic_ncols=True):

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from fastv2c.eval import metrics
-from fastv2c.data.store import FrameStore, write_json_atomic
+from fastv2c.store.frame_store import FrameStore, write_json_atomic
 from fastv2c.eval.evaluate import evaluate_fold
 from fastv2c.train.config import TrainConfig
 from fastv2c.train.trainer import train

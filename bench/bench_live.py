@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 import fastv2c
-from fastv2c.data.depth_png import write_depth_png
+from fastv2c.datasets.depth_png import write_depth_png
 from fastv2c.files import write_json_atomic
 from fastv2c.live.loop import LivePipeline, run_live
 from fastv2c.live.sources import PngFolderSource, SyntheticSource, write_intrinsics_file

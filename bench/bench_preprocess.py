@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.data import msra
-from fastv2c.data.msra_format import GESTURES, SUBJECTS, read_joint_txt
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore
+from fastv2c.datasets import msra
+from fastv2c.datasets.msra_format import GESTURES, SUBJECTS, read_joint_txt
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore
 from fastv2c.voxel.reference import reference_point
 from fastv2c.spec import MSRA_INTRINSICS
 
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     data = args.data
     if data is None:
-        from fastv2c.data.synth import SynthOptions, generate
+        from fastv2c.synth.generator import SynthOptions, generate
         per_seq = max(1, -(-(args.frames or 1530) // SEQUENCES))
         data = work / f"synth_{per_seq}"
         print(f"generating a synthetic tree of {per_seq} frames a sequence in {data}", file=sys.stderr)

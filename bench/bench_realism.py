@@ -1,8 +1,8 @@
 """How real a synthetic MSRA15 tree looks: every statistic of docs/design.md §4, beside the real set's figure.
 
 Reads a tree in the MSRA15 format (``fastv2c synth OUT ...`` writes one) with the package's
-reader, one sequence at a time (:func:`fastv2c.data.msra.read_sequence`, the reader that
-:func:`~fastv2c.data.msra.read_msra` runs for each sequence, so a 76k-frame tree never sits in
+reader, one sequence at a time (:func:`fastv2c.datasets.msra.read_sequence`, the reader that
+:func:`~fastv2c.datasets.msra.read_msra` runs for each sequence, so a 76k-frame tree never sits in
 memory whole, and a tree of only some subjects can be read), and measures with its own NumPy
 code (an independent check of the generator; it does not call ``synth.frame_stats``):
 
@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 import fastv2c
-from fastv2c.data import msra
-from fastv2c.data import msra_format as mf
+from fastv2c.datasets import msra
+from fastv2c.datasets import msra_format as mf
 from fastv2c.spec import MSRA_INTRINSICS
 from fastv2c.voxel.reference import depth_to_points, reference_point
 from fastv2c.files import write_json_atomic
@@ -413,7 +413,7 @@ def main(argv=None) -> int:
         return 0
 
     if args.generate is not None:
-        from fastv2c.data import synth
+        from fastv2c.synth import generator as synth
         with tempfile.TemporaryDirectory(prefix="bench_realism_") as tmp:
             tree = Path(tmp) / "tree"
             start = time.perf_counter()

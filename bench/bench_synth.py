@@ -20,8 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from fastv2c.data import msra_format as mf
-from fastv2c.data import synth
+from fastv2c.datasets import msra_format as mf
+from fastv2c.synth import generator as synth
 from fastv2c.files import write_json_atomic
 
 

@@ -11,7 +11,7 @@ out=$1; k=${2:-3}; head=${3:-dense}; tag=${4:-$head}; shift 4 || true
 root=/tmp/fastv2c-data
 bash bench/gpu_prepare.sh "$root"
 mkdir -p "$out"
-if ! python3 -c "from fastv2c.data.store import FrameStore; FrameStore.open('$root/store', refs='loc-fold$k')" 2>/dev/null; then
+if ! python3 -c "from fastv2c.store.frame_store import FrameStore; FrameStore.open('$root/store', refs='loc-fold$k')" 2>/dev/null; then
   t=$SECONDS
   shipped=fastv2c/weights/loc-fold$k.safetensors; wts=""; [ -f "$shipped" ] && wts="--weights $shipped"
   python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts 2>&1 | tail -4 | tee "$out/localize.log"

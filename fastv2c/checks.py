@@ -343,11 +343,16 @@ def check_out(out, n: int, grid: VoxelGrid, dtype=np.uint8) -> np.ndarray:
     return out
 
 
-def check_threads(threads) -> int:
-    """``None`` means all cores; otherwise an int in ``[1, MAX_THREADS]`` (ValueError otherwise)."""
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS has one, else the CPU count), at least 1."""
     import os
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+def check_threads(threads) -> int:
+    """``None`` means all cores (:func:`usable_cores`); otherwise an int in ``[1, MAX_THREADS]`` (ValueError otherwise)."""
     if threads is None:
-        return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+        return usable_cores()
     if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS:
         raise ValueError(f"threads must be a positive integer of at most {MAX_THREADS}, or None for all cores; "
                          f"got {threads!r}")

@@ -123,8 +123,8 @@ def small_batch():
 @pytest.fixture(scope="session")
 def tiny_store(tmp_path_factory):
     """A real preprocessed store of synthetic frames: 9 subjects x 17 gestures x 1 frame (about 15 s once)."""
-    from fastv2c.data.preprocess import preprocess
-    from fastv2c.data.synth import SynthOptions, generate
+    from fastv2c.store.build import preprocess
+    from fastv2c.synth.generator import SynthOptions, generate
     root = tmp_path_factory.mktemp("tiny_store")
     generate(root / "msra", SynthOptions(seed=11, frames_per_sequence=1), workers=1, progress=False)
     return preprocess(root / "msra", root / "store", workers=1, progress=False)

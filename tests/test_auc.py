@@ -105,7 +105,7 @@ def _read_uvd_mm(path, camera):
 def evaluated(tmp_path_factory):
     """``fastv2c evaluate --results-out`` of a tiny network on a tiny store (subject 2), at 80 and 500 mm
     (the untrained network's worst joints are 150 to 500 mm off: at 80 mm the AUC is 0)."""
-    from fastv2c.data.preprocess import preprocess
+    from fastv2c.store.build import preprocess
     from fastv2c.nn.weights import save_safetensors
     from test_evaluate import tiny_config, tiny_model
     from test_msra_reader import write_tree
@@ -126,7 +126,7 @@ def evaluated(tmp_path_factory):
 
 @pytest.mark.parametrize("max_mm", ["80", "500"])
 def test_score_and_evaluate_give_the_auc_computed_here(evaluated, tmp_path, capsys, max_mm):
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
 
     store, runs = evaluated
     out = runs[max_mm]

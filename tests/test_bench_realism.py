@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fastv2c.data import hand_model as hm
-from fastv2c.data import synth
+from fastv2c.synth import hand_model as hm
+from fastv2c.synth import generator as synth
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("bench_realism", ROOT / "bench" / "bench_realism.py")

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data.centers import (FIXED_SPLIT_FILES, MSRA_SUBJECT_FRAMES_76391, MSRA_SUBJECT_FRAMES_76392,
+from fastv2c.store.centers import (FIXED_SPLIT_FILES, MSRA_SUBJECT_FRAMES_76391, MSRA_SUBJECT_FRAMES_76392,
                                   format_centers, read_center_dir, read_centers, write_center_dir)
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore
 from test_msra_reader import write_tree
 
 FOLD_FILES = sorted(f"center_{kind}_{k}_refined.txt" for kind in ("train", "test") for k in range(9))

@@ -14,8 +14,8 @@ import torch
 
 import fastv2c
 from fastv2c import cli
-from fastv2c.data import synth, synth_layouts
-from fastv2c.data.msra_format import write_depth_bin
+from fastv2c.synth import generator as synth, layout_writers as synth_layouts
+from fastv2c.datasets.msra_format import write_depth_bin
 from fastv2c.datasets import HANDS2017, MSRA, NYU
 from fastv2c.nn.weights import SHIPPED_MODEL
 
@@ -163,7 +163,7 @@ OPTIONS = synth.SynthOptions(frames_per_sequence=3)
 def layout_stores(tmp_path_factory):
     """Tiny synthetic NYU and HANDS2017 trees and their stores (24 frames each)."""
     pytest.importorskip("scipy", reason="NYU's joint_data.mat needs SciPy (the test extra has it)")
-    from fastv2c.data.preprocess import preprocess
+    from fastv2c.store.build import preprocess
     out = {}
     for fmt in ("nyu", "hands2017"):
         root = tmp_path_factory.mktemp(fmt) / "tree"
@@ -216,7 +216,7 @@ def test_evaluate_refuses_another_data_set_of_the_same_joint_count(layout_stores
 
 
 def test_predict_names_the_network_when_the_image_is_of_another_camera(layout_stores, tmp_path, capsys):
-    from fastv2c.data import layouts
+    from fastv2c.datasets import layouts
     root, _ = layout_stores["nyu"]
     png = root / "test" / layouts.nyu_image_name(0)
     assert cli.main(["predict", str(SHIPPED_MODEL), str(png), "--out", str(tmp_path / "j.json")]) == 2
@@ -231,9 +231,9 @@ def _damage(path) -> None:
 
 
 def test_preprocess_first_bad_file_error_mentions_skip_bad(layout_stores, tmp_path, capsys, monkeypatch):
-    from fastv2c.data import layouts
-    from fastv2c.data.msra import SkippableError
-    from fastv2c.data.preprocess import preprocess
+    from fastv2c.datasets import layouts
+    from fastv2c.datasets.msra import SkippableError
+    from fastv2c.store.build import preprocess
     monkeypatch.delenv("FASTV2C_DEBUG", raising=False)
     root, _ = layout_stores["nyu"]
     tree = tmp_path / "tree"
@@ -252,9 +252,9 @@ def test_preprocess_first_bad_file_error_mentions_skip_bad(layout_stores, tmp_pa
     assert cli.main(["preprocess", str(tmp_path / "nowhere"), str(tmp_path / "store2"), "--dataset", "nyu"]) == 2
     assert "--skip-bad" not in capsys.readouterr().err
     # and the hint works: the rerun with --skip-bad resumes the stopped run, keeping the parts it finished
-    from fastv2c.data import preprocess as preprocess_module
-    from fastv2c.data.full_frames import parts
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store import build as preprocess_module
+    from fastv2c.datasets.full_frames import parts
+    from fastv2c.store.frame_store import FrameStore
     done = len(list((tmp_path / "store.partial" / "chunks").iterdir()))
     assert done >= 1, "the stopped run finished no part: nothing to keep"
     calls = []
@@ -269,7 +269,7 @@ def test_preprocess_first_bad_file_error_mentions_skip_bad(layout_stores, tmp_pa
 
 def test_a_skip_bad_run_is_not_resumed_without_it(layout_stores, tmp_path):
     """Chunks written with skip_bad may lack frames: a resume without it would hide them, so it is refused."""
-    from fastv2c.data.preprocess import preprocess
+    from fastv2c.store.build import preprocess
     root, _ = layout_stores["nyu"]
     assert preprocess(root, tmp_path / "store", dataset="nyu", workers=1, progress=False, skip_bad=True,
                       max_sequences=1) is None
@@ -280,7 +280,7 @@ def test_a_skip_bad_run_is_not_resumed_without_it(layout_stores, tmp_path):
 def test_msra_bad_frames_raise_skippable_errors(tmp_path):
     from test_msra_reader import write_tree
 
-    from fastv2c.data import msra
+    from fastv2c.datasets import msra
     root = write_tree(tmp_path / "msra", frames=2)
     seq = msra.Sequence(0, 0, root / "P0" / "1")
     _damage(seq.path / "000001_depth.bin")

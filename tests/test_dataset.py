@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from fastv2c.data.dataset import StoreBatches, make_loader
-from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore
+from fastv2c.store.torch_dataset import StoreBatches, make_loader
+from fastv2c.datasets.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore
 from fastv2c.voxel.reference import depth_to_points, joints_to_target, voxelize_depth
 from fastv2c.spec import AugmentRanges, VoxelGrid, augmentation_params
 from test_msra_reader import write_tree

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data import layouts, synth, synth_layouts
-from fastv2c.data.depth_png import decode_depth_png, encode_depth_png, read_depth_png, write_depth_png
-from fastv2c.data.full_frames import PART_FRAMES, crop_around_joints, parts
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore, splits
+from fastv2c.datasets import layouts
+from fastv2c.synth import generator as synth, layout_writers as synth_layouts
+from fastv2c.datasets.depth_png import decode_depth_png, encode_depth_png, read_depth_png, write_depth_png
+from fastv2c.datasets.full_frames import PART_FRAMES, crop_around_joints, parts
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore, splits
 from fastv2c.datasets import DATASETS, HANDS2017, ICVL, MSRA, NYU, NYU_EVAL_JOINTS, DatasetInfo, get_dataset
 
 pytest.importorskip("scipy", reason="NYU's joint_data.mat needs SciPy (the test extra has it)")
@@ -273,7 +274,7 @@ def test_a_wrong_or_damaged_layout_gets_one_clear_error(tree, tmp_path):
 
 def test_parts_split_long_sequences(monkeypatch, tree):
     fmt, root = tree
-    import fastv2c.data.full_frames as ff
+    import fastv2c.datasets.full_frames as ff
     monkeypatch.setattr(ff, "PART_FRAMES", 5)
     ps, _ = parts(fmt, root)
     assert all(p.count <= 5 for p in ps) and sum(p.count for p in ps) == 24

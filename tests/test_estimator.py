@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from fastv2c.nn.weights import save_safetensors
-from fastv2c.data.msra_format import write_depth_bin
+from fastv2c.datasets.msra_format import write_depth_bin
 from fastv2c.runtime.estimator import HandPoseEstimator
 from fastv2c.voxel.reference import reference_points
 from fastv2c.testing import msra_like_batch

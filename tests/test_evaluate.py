@@ -13,8 +13,8 @@ from fastv2c.eval import folds as F
 from fastv2c.train import TrainConfig
 from fastv2c.eval import metrics
 from fastv2c.nn.weights import save_safetensors
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore
 from fastv2c.nn.model import FastV2CNet
 from fastv2c.voxel.reference import target_to_joints, voxelize_depth
 from fastv2c.spec import VoxelGrid

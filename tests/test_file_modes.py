@@ -51,8 +51,8 @@ def test_every_file_of_a_store_and_a_run_follows_the_umask(tmp_path, mask):
     script = f"""
 import os
 os.umask({mask:#o})
-from fastv2c.data.synth import SynthOptions, generate
-from fastv2c.data.preprocess import preprocess
+from fastv2c.synth.generator import SynthOptions, generate
+from fastv2c.store.build import preprocess
 from fastv2c.cli import main
 root = {str(tmp_path)!r}
 generate(root + "/msra", SynthOptions(seed=3, frames_per_sequence=1), workers=1, progress=False)

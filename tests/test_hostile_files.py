@@ -26,12 +26,12 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data import msra
-from fastv2c.data.centers import read_center_dir, read_centers
-from fastv2c.data import msra_format as mf
-from fastv2c.data.msra_format import GESTURES, SUBJECTS
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore, partial_path
+from fastv2c.datasets import msra
+from fastv2c.store.centers import read_center_dir, read_centers
+from fastv2c.datasets import msra_format as mf
+from fastv2c.datasets.msra_format import GESTURES, SUBJECTS
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore, partial_path
 from test_msra_reader import write_tree
 
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="FIFOs, /dev/zero and /proc are Linux's")
@@ -50,7 +50,7 @@ def tree(tmp_path_factory):
 
 
 def copy_sequence(tree: Path, tmp_path: Path, subject: int = 3, gesture: int = 10) -> msra.Sequence:
-    """A copy of one gesture folder of ``tree`` under ``tmp_path``, as a :class:`~fastv2c.data.msra.Sequence`."""
+    """A copy of one gesture folder of ``tree`` under ``tmp_path``, as a :class:`~fastv2c.datasets.msra.Sequence`."""
     folder = tmp_path / "seq"
     shutil.copytree(tree / SUBJECTS[subject] / GESTURES[gesture], folder)
     return msra.Sequence(subject, gesture, folder)
@@ -172,7 +172,7 @@ def test_depth_file_linked_to_dev_zero(tree, tmp_path):
     code = f"""
 import json
 from pathlib import Path
-from fastv2c.data import msra, msra_format as mf
+from fastv2c.datasets import msra, msra_format as mf
 seq = msra.Sequence(3, 10, Path({str(seq.path)!r}))
 out = {{}}
 for name, call in [("bin", lambda: mf.read_depth_bin({str(path)!r})), ("seq", lambda: msra.read_sequence(seq))]:
@@ -398,7 +398,7 @@ def test_pool_workers_get_the_parent_death_signal():
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from fastv2c.data.workers import dies_with_parent, parent_death_signal
+    from fastv2c.workers import dies_with_parent, parent_death_signal
 
     with ProcessPoolExecutor(max_workers=1, **dies_with_parent()) as pool:  # preprocess's pool (fork)
         assert pool.submit(parent_death_signal).result() == signal.SIGKILL
@@ -410,11 +410,11 @@ def test_pool_workers_get_the_parent_death_signal():
 
 
 def test_a_worker_whose_parent_is_already_gone_exits():
-    from fastv2c.data.workers import end_with_parent
+    from fastv2c.workers import end_with_parent
 
     gone = subprocess.Popen(["true"])
     gone.wait()  # a parent that has died (and been reaped) before its worker started
-    code = f"from fastv2c.data.workers import end_with_parent; end_with_parent({gone.pid}); print('still running')"
+    code = f"from fastv2c.workers import end_with_parent; end_with_parent({gone.pid}); print('still running')"
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 1 and "still running" not in done.stdout
     end_with_parent(os.getppid())  # the right parent: returns (and arms the signal here, harmlessly)
@@ -461,7 +461,7 @@ def _survivors(children: dict[int, int]) -> list[str]:
 #: The real command line, its preprocess workers slowed to 0.2 s a sequence so that phase 1 is still
 #: running when a test kills something.
 SLOW_PREPROCESS = ("import sys, time\n"
-                   "import fastv2c.data.preprocess as p\n"
+                   "import fastv2c.store.build as p\n"
                    "real = p.process_sequence\n"
                    "def slow(*args):\n"
                    "    time.sleep(0.2)\n"

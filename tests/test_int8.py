@@ -13,7 +13,7 @@ import sys, numpy as np, torch
 sys.path.insert(0, sys.argv[1])
 from test_inference import trained_like
 from test_evaluate import tiny_config
-from fastv2c.data import synth
+from fastv2c.synth import generator as synth
 from fastv2c.runtime import cpu_engines
 from fastv2c.runtime.realtime import RealtimeEstimator
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import fastv2c
-from fastv2c.data.depth_png import write_depth_png
+from fastv2c.datasets.depth_png import write_depth_png
 from fastv2c.live.loop import LivePipeline, LiveResult, run_live
 from fastv2c.live.source_spec import open_source
 from fastv2c.live.sources import (CameraLost, Frame, FrameSource, PngFolderSource, SyntheticSource, read_intrinsics_file,

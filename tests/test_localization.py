@@ -142,7 +142,7 @@ def test_fit_argument_errors():
 
 @pytest.fixture(scope="module")
 def tiny_store(tmp_path_factory):
-    from fastv2c.data.preprocess import preprocess
+    from fastv2c.store.build import preprocess
     from test_msra_reader import write_tree
     base = tmp_path_factory.mktemp("loc_store")
     return preprocess(write_tree(base / "MSRA", frames=1, seed=5), base / "store", workers=1, progress=False)
@@ -151,7 +151,7 @@ def tiny_store(tmp_path_factory):
 def test_train_localizer_on_a_store(tiny_store, tmp_path, monkeypatch):
     """Trained on the training subjects only; refs of every frame stored under loc-fold{k} with a note."""
     import shutil
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     local = tmp_path / "store"
     shutil.copytree(tiny_store, local)
     seen = {}
@@ -191,7 +191,7 @@ def test_localize_cli_applies_existing_weights(tiny_store, tmp_path, capsys):
     """--weights refines with a trained localizer (no training): same refs as the run that trained it."""
     import shutil
     from fastv2c.cli import main
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     trained, applied = tmp_path / "a", tmp_path / "b"
     shutil.copytree(tiny_store, trained)
     shutil.copytree(tiny_store, applied)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data.store import FrameStore, partial_path
+from fastv2c.store.frame_store import FrameStore, partial_path
 from fastv2c.files import FolderLocked, file_checksum, folder_lock, lock_file_for
 
 FORK = mp.get_context("fork")
@@ -171,7 +171,7 @@ def test_a_forked_child_does_not_keep_the_lock(store):
 def _save_refs_child(path: str, name: str, first: bool, events: dict) -> None:
     """Child: add reference source ``name``. The first pauses between reading the manifest and
     writing it until the second has either finished or queued for the manifest lock."""
-    import fastv2c.data.store as store_module
+    import fastv2c.store.frame_store as store_module
     from fastv2c import files
 
     store = store_module.FrameStore.open(path)
@@ -241,13 +241,13 @@ def test_locks_are_reentrant_in_a_thread_and_refused_across_threads(store):
 # --- every writing job refuses a folder another process holds -------------------------------------
 
 def _voxelize(tiny_store, out):
-    from fastv2c.data.voxelize_store import voxelize_store
+    from fastv2c.store.voxelize import voxelize_store
     from fastv2c.spec import VoxelGrid
     voxelize_store(tiny_store, out, grid=VoxelGrid(grid=16), progress=False)
 
 
 def _synth(tiny_store, out):
-    from fastv2c.data.synth import SynthOptions, generate
+    from fastv2c.synth.generator import SynthOptions, generate
     generate(out, SynthOptions(frames_per_sequence=1), workers=1, progress=False, subjects=[0], gestures=[0])
 
 
@@ -300,7 +300,7 @@ def test_open_verify_finds_a_flipped_byte(store):
 
 def test_a_store_without_checksums_says_so_and_is_not_passed(store, capsys):
     """Issue 24 item 5: such a store is unverifiable (rc 1), not good (it passed with rc 0)."""
-    from fastv2c.data.store import StoreUnverifiable
+    from fastv2c.store.frame_store import StoreUnverifiable
     manifest = json.loads((store / "manifest.json").read_text())
     del manifest["checksums"]
     (store / "manifest.json").write_text(json.dumps(manifest))

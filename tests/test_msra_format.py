@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fastv2c.data import msra_format as mf
+from fastv2c.datasets import msra_format as mf
 
 
 def _crop(rng, h, w):

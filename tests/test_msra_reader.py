@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fastv2c.data import msra
-from fastv2c.data.centers import read_center_dir, read_centers
-from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
+from fastv2c.datasets import msra
+from fastv2c.store.centers import read_center_dir, read_centers
+from fastv2c.datasets.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
 from fastv2c.voxel.reference import depth_to_points
 
 
@@ -52,7 +52,7 @@ def test_order_and_contents(tree):
     assert np.all(np.diff(data.subject.astype(int) * 17 + data.gesture) >= 0)  # subject, then gesture order
     assert list(data.frame[:4]) == [0, 1, 0, 1]
     # frame 3 is P0/2/000001_depth.bin
-    from fastv2c.data.msra_format import read_depth_bin, read_joint_txt
+    from fastv2c.datasets.msra_format import read_depth_bin, read_joint_txt
     crop, box, _ = read_depth_bin(tree / "P0" / "2" / "000001_depth.bin")
     np.testing.assert_array_equal(data.crop(3), crop)
     np.testing.assert_array_equal(data.boxes[3], box)

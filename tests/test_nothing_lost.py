@@ -32,7 +32,7 @@ import pytest
 import torch
 
 from fastv2c.cli import main
-from fastv2c.data.store import FrameStore, partial_path, read_manifest
+from fastv2c.store.frame_store import FrameStore, partial_path, read_manifest
 from fastv2c.files import FolderLocked, file_checksum, folder_lock, lock_file_for
 from fastv2c.nn.weights import load_checkpoint
 
@@ -191,7 +191,7 @@ def test_a_replacement_killed_between_its_renames_is_finished_by_a_rerun(store, 
     monkeypatch.setattr(files.os, "rename", killed_after_the_first_rename)
     old_created = read_manifest(store)["created"]
     with pytest.raises(KeyboardInterrupt):
-        from fastv2c.data.preprocess import preprocess
+        from fastv2c.store.build import preprocess
         preprocess(msra_tree(tiny_store), store, overwrite=True, workers=1, progress=False)
     monkeypatch.setattr(files.os, "rename", real_rename)
     assert not store.exists()
@@ -613,8 +613,8 @@ def _caller_init(worker_id: int) -> None:
 def test_loader_workers_are_armed_with_the_parent_death_signal(tiny_store):
     """The workers' own view: parent-death signal SIGKILL, Ctrl-C ignored (the parent stops the run),
     and a worker_init_fn of the caller still runs. Before: no signal armed, Ctrl-C ended the worker."""
-    from fastv2c.data.dataset import StoreBatches, make_loader
-    from fastv2c.data.workers import parent_death_signal
+    from fastv2c.store.torch_dataset import StoreBatches, make_loader
+    from fastv2c.workers import parent_death_signal
     from fastv2c.spec import VoxelGrid
 
     class Probe(StoreBatches):

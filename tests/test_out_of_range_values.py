@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data import layouts, msra
-from fastv2c.data import msra_format as mf
-from fastv2c.data.store import FrameStore, record_checksums
+from fastv2c.datasets import layouts, msra
+from fastv2c.datasets import msra_format as mf
+from fastv2c.store.frame_store import FrameStore, record_checksums
 MAX_JOINT_MM = 10_000.0  # fastv2c.spec.MAX_JOINT_MM (a literal, so the old code can run this file)
 from test_msra_reader import write_tree
 

@@ -150,7 +150,7 @@ def test_demo_evaluates_the_full_size_model_on_the_same_frames(tiny_store, tmp_p
     success curves share one figure, whose path is printed. The shipped weights were trained on generator
     version 2, as these frames are: under 20 mm and far better than every joint at its reference point."""
     from fastv2c.cli import demo
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     store = shutil.copytree(tiny_store, tmp_path / "store")
     monkeypatch.setattr(demo, "EVAL_FRAMES", 3)
     full, note = demo.evaluate_full_size(SHIPPED_MODEL, store, 3, tmp_path / "full", progress=False)

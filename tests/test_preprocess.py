@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data.msra import read_msra
-from fastv2c.data.preprocess import CHUNKS, preprocess
-from fastv2c.data.store import FrameStore, partial_path
+from fastv2c.datasets.msra import read_msra
+from fastv2c.store.build import CHUNKS, preprocess
+from fastv2c.store.frame_store import FrameStore, partial_path
 from fastv2c.voxel.reference import reference_points
 from test_msra_reader import write_tree
 
@@ -75,7 +75,7 @@ def test_stop_and_resume_is_byte_identical(tree, baseline, tmp_path):
 def test_sigkill_then_resume_is_byte_identical(tree, baseline, tmp_path):
     out = tmp_path / "store"
     # A child that sleeps 20 ms a sequence, so the kill lands partway through phase 1.
-    code = ("import sys, time; import fastv2c.data.preprocess as p; f = p.process_sequence;"
+    code = ("import sys, time; import fastv2c.store.build as p; f = p.process_sequence;"
             "p.process_sequence = lambda *a: (time.sleep(0.02), f(*a))[1];"
             f"p.preprocess({str(tree)!r}, {str(out)!r}, workers=1, progress=False)")
     child = subprocess.Popen([sys.executable, "-c", code], cwd=REPO)
@@ -161,7 +161,7 @@ def test_cli_missing_folder(tmp_path, capsys):
 # ---------------------------------------------------------------------------------------------
 # `fastv2c voxelize STORE OUT`: grids on disk
 
-from fastv2c.data.voxelize_store import VoxelFile, voxelize_store  # noqa: E402
+from fastv2c.store.voxelize import VoxelFile, voxelize_store  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params  # noqa: E402
 from fastv2c.voxel.reference import voxelize_depth  # noqa: E402
 
@@ -205,7 +205,7 @@ def test_voxelize_cli(baseline, tmp_path):
 
 def test_segment_full_frames(tmp_path):
     """--segment: full 320 x 240 frames (hand + a far wall + a speck) -> the reference segmentation."""
-    from fastv2c.data.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
+    from fastv2c.datasets.msra_format import GESTURES, SUBJECTS, write_depth_bin, write_joint_txt
     from fastv2c.voxel.reference import segment_hand
 
     rng = np.random.default_rng(8)

@@ -67,7 +67,7 @@ def test_from_pretrained_in_a_folder_outside_the_repository(tmp_path):
 
 def test_predict_without_a_checkpoint_uses_the_pretrained_pair(tiny_store, tmp_path):
     from fastv2c.cli import main
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     store = FrameStore.open(tiny_store)
     i = int(np.flatnonzero(np.asarray(store.subject) == 3)[0])
     left, top, right, bottom = (int(v) for v in np.asarray(store.boxes)[i])

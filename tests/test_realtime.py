@@ -7,7 +7,7 @@ import torch
 
 from fastv2c.voxel import reference as R
 from fastv2c.nn.weights import save_safetensors
-from fastv2c.data import synth
+from fastv2c.synth import generator as synth
 from fastv2c.runtime.estimator import HandPoseEstimator
 from fastv2c.nn.localization import LocalizationNet, localization_crops
 from fastv2c.runtime.realtime import STAGES, RealtimeEstimator

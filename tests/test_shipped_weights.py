@@ -53,7 +53,7 @@ def test_predicts_held_out_frames_far_better_than_the_reference_point(estimator,
     full synthetic set on a GPU, 4.85 mm on `make demo`'s 100 frames on a CPU; a broken loader, config or
     transform gives errors of 40-100 mm (the reference-point baseline is about 45-50 mm).
     """
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     store = FrameStore.open(tiny_store)
     idx = np.flatnonzero(np.asarray(store.subject) == 3)[:6]
     crops = [np.asarray(store.crop(i)) for i in idx]
@@ -96,7 +96,7 @@ def test_fastest_cpu_path_moves_the_trained_networks_joints_by_a_fraction_of_a_m
 def test_fast_estimator_and_predict_cli_agree_with_the_exact_one(estimator, tiny_store, tmp_path):
     """HandPoseEstimator(fast=True) and `fastv2c predict --fast`: the same joints up to bf16 rounding."""
     from fastv2c.cli import main
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     from fastv2c.runtime.estimator import HandPoseEstimator
     store = FrameStore.open(tiny_store)
     idx = np.flatnonzero(np.asarray(store.subject) == 3)[:4]

@@ -138,7 +138,7 @@ def test_frames_are_described_from_their_paths():
 
 
 def _msra_sequence(folder: Path, frames=3):
-    from fastv2c.data.msra_format import write_joint_txt
+    from fastv2c.datasets.msra_format import write_joint_txt
     folder.mkdir(parents=True)
     joints = np.stack([_hand(MSRA) + k for k in range(frames)]).astype(np.float32)
     write_joint_txt(folder / "joint.txt", joints)
@@ -177,8 +177,8 @@ def recorded(monkeypatch):
 
 def test_predict_plot_overlays_msra_truth_and_titles_the_frame(tmp_path, recorded):
     from fastv2c.cli import main
-    from fastv2c.data.msra_format import write_depth_bin
-    from fastv2c.data.synth import SynthOptions, generate
+    from fastv2c.datasets.msra_format import write_depth_bin
+    from fastv2c.synth.generator import SynthOptions, generate
     from fastv2c.nn.weights import save_safetensors
     from test_evaluate import tiny_config, tiny_model
     from test_msra_reader import write_tree
@@ -189,7 +189,7 @@ def test_predict_plot_overlays_msra_truth_and_titles_the_frame(tmp_path, recorde
              gestures=["TIP"])
     ckpt = tmp_path / "model.safetensors"
     save_safetensors(ckpt, tiny_model().state_dict(), tiny_config(3))
-    from fastv2c.data.msra_format import read_depth_bin
+    from fastv2c.datasets.msra_format import read_depth_bin
     crop, box, _ = read_depth_bin(root / "P3" / "TIP" / "000001_depth.bin")
     image = np.zeros((240, 320), np.float32)
     left, top, right, bottom = box
@@ -214,7 +214,7 @@ def test_predict_plot_overlays_msra_truth_and_titles_the_frame(tmp_path, recorde
 
 
 def test_evaluate_plots_best_median_worst_over_the_truth(tmp_path, recorded):
-    from fastv2c.data.preprocess import preprocess
+    from fastv2c.store.build import preprocess
     from fastv2c.eval.evaluate import evaluate_fold
     from fastv2c.nn.weights import save_safetensors
     from test_evaluate import tiny_config, tiny_model

@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore, partial_path
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore, partial_path
 from fastv2c.files import FolderLocked, file_checksum, folder_lock
 from fastv2c.nn.weights import SHIPPED_MODEL
 from test_hostile_files import _children, _cmdline, _survivors, reaped, start_slow_preprocess
@@ -134,7 +134,7 @@ def test_predict_says_what_a_special_file_is(tmp_path, capsys, kind, message, su
 def test_a_reader_that_opened_a_store_six_times_is_one_process(tiny_store, tmp_path):
     store = Path(shutil.copytree(tiny_store, tmp_path / "S"))
     code = ("import sys\n"
-            "from fastv2c.data.store import FrameStore\n"
+            "from fastv2c.store.frame_store import FrameStore\n"
             "for _ in range(5):\n"
             "    FrameStore.open(sys.argv[1]).close()\n"
             "held = FrameStore.open(sys.argv[1])\n"
@@ -157,7 +157,7 @@ def test_a_reader_that_opened_a_store_six_times_is_one_process(tiny_store, tmp_p
 # --- synth into a store ---------------------------------------------------------------------------
 
 def test_synth_refuses_to_write_into_a_store_folder(tiny_store, tmp_path):
-    from fastv2c.data.synth import SynthOptions, generate
+    from fastv2c.synth.generator import SynthOptions, generate
     store = Path(shutil.copytree(tiny_store, tmp_path / "S"))
     before = {p.name: file_checksum(p) for p in store.iterdir()}
     with pytest.raises(ValueError, match=f"out_dir {store} holds a fastv2c store \\(manifest.json\\)"):

@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
-from fastv2c.data.msra import read_msra
-from fastv2c.data.preprocess import preprocess
-from fastv2c.data.store import FrameStore, partial_path, splits
+from fastv2c.datasets.msra import read_msra
+from fastv2c.store.build import preprocess
+from fastv2c.store.frame_store import FrameStore, partial_path, splits
 from fastv2c.files import FolderLocked, file_checksum, folder_lock
 from test_msra_reader import write_tree
 

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from fastv2c.cli import main
-from fastv2c.data.store import FrameStore, record_checksums
+from fastv2c.store.frame_store import FrameStore, record_checksums
 
 RUN = ["--grid", "16", "--epochs", "1", "--batch-size", "4", "--eval-frames", "0", "--threads", "2", "--no-progress"]
 

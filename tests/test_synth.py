@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from fastv2c.data import hand_model as hm
-from fastv2c.data import msra_format as mf
-from fastv2c.data import render, synth
+from fastv2c.synth import hand_model as hm
+from fastv2c.datasets import msra_format as mf
+from fastv2c.synth import render, generator as synth
 from fastv2c.voxel.reference import depth_to_points, points_to_pixels, reference_point, segment_hand
 
 
@@ -322,7 +322,7 @@ def test_written_tree_round_trips_exactly(tmp_path):
 
 
 def test_the_data_set_reader_reads_the_generated_tree(tmp_path):
-    from fastv2c.data.msra import read_msra
+    from fastv2c.datasets.msra import read_msra
     synth.generate(tmp_path, synth.SynthOptions(seed=6, frames_per_sequence=1), workers=2, progress=False)
     data = read_msra(tmp_path)
     assert len(data) == 153 and list(data.counts) == [1] * 153

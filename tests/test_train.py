@@ -483,8 +483,8 @@ def test_cli_trains_on_a_real_store_with_step_voxelization(tmp_path, tiny_store,
 
 def test_data_path_target_agrees_with_its_voxels(tiny_store):
     """Through the real StoreBatches: each joint's target cell, projected to a depth pixel, is occupied nearby."""
-    from fastv2c.data.dataset import StoreBatches
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.torch_dataset import StoreBatches
+    from fastv2c.store.frame_store import FrameStore
     store = FrameStore.open(tiny_store)
     g = VoxelGrid(grid=32)
     batch = next(iter(StoreBatches(store, np.arange(8), 8, seed=4, grid=g, voxelize="cpu")))
@@ -519,8 +519,8 @@ cuda = pytest.mark.cuda
 @cuda
 def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
     """--fast on the GPU: Warp voxels in the step equal the C++ loader voxels; a few bf16 steps; resume works."""
-    from fastv2c.data.dataset import StoreBatches
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.torch_dataset import StoreBatches
+    from fastv2c.store.frame_store import FrameStore
     from fastv2c.train.trainer import train
     store = FrameStore.open(tiny_store)
     g = VoxelGrid(grid=32)

@@ -16,7 +16,7 @@ import importlib
 import os
 import sys
 
-from fastv2c.data.workers import WorkerDied
+from fastv2c.workers import WorkerDied
 from fastv2c.files import WRITE_ERRNOS, FolderLocked
 
 DESCRIPTION = "fastv2c: 3D hand pose from one depth image; one sub-command per job"

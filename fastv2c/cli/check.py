@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from fastv2c.data.store import (
+    from fastv2c.store import (
         MISMATCH,
         MISSING,
         UNRECORDED,
@@ -53,7 +53,7 @@ def run(args) -> int:
 
 def _structure_problem(path, manifest: dict) -> str | None:
     """What is wrong with the arrays' shapes or dtypes (every reference source tried), or ``None``."""
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store import FrameStore
 
     try:
         for source in sorted(manifest["ref_sources"]):

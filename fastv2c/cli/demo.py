@@ -49,8 +49,7 @@ def _say(step: str, text: str) -> None:
 
 def voxelizer_throughput(store, n: int = 64) -> dict:
     """Frames per second of each CPU back end on ``n`` store frames at 88^3, uint8, identity augmentation."""
-    import os
-
+    from fastv2c.checks import usable_cores
     from fastv2c.spec import augmentation_params
     from fastv2c.voxel import voxelize_depth
 
@@ -59,7 +58,7 @@ def voxelizer_throughput(store, n: int = 64) -> dict:
     aug = augmentation_params(0, 0, idx)
     out = np.empty((n, 1, 88, 88, 88), np.uint8)
     rates = {}
-    for backend, threads, repeats in (("numpy", None, 1), ("cpp", 1, 5), ("cpp", os.cpu_count(), 5)):
+    for backend, threads, repeats in (("numpy", None, 1), ("cpp", 1, 5), ("cpp", usable_cores(), 5)):
         voxelize_depth(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, out=out, backend=backend, threads=threads)
         t0 = time.perf_counter()
         for _ in range(repeats):
@@ -130,9 +129,8 @@ def _curve(label: str, res: dict) -> tuple:
 def run(args) -> int:
     import torch
 
-    from fastv2c.data.preprocess import preprocess
-    from fastv2c.data.store import FrameStore
-    from fastv2c.data.synth import SynthOptions, generate
+    from fastv2c.store import FrameStore, preprocess
+    from fastv2c.synth import SynthOptions, generate
     from fastv2c.eval.evaluate import evaluate_fold
     from fastv2c.runtime.predictor import cpu_has_bf16
     from fastv2c.train.trainer import TrainConfig, train
@@ -211,5 +209,5 @@ def run(args) -> int:
 
 
 def _gesture(store, i: int) -> str:
-    from fastv2c.data.msra_format import GESTURES
+    from fastv2c.datasets import GESTURES
     return GESTURES[int(store.gesture[i])]

@@ -1,6 +1,6 @@
 """``fastv2c export-centers STORE --refs SOURCE OUT/``: a store's reference points as V2V-PoseNet center files.
 
-The command line of :func:`fastv2c.data.centers.write_center_dir`: MSRA stores get
+The command line of :func:`fastv2c.store.centers.write_center_dir`: MSRA stores get
 ``center_{train,test}_{k}_refined.txt`` for every subject k, other data sets
 ``center_{train,test}_refined.txt``. ``fastv2c preprocess --centers OUT/`` reads the MSRA files back.
 """
@@ -22,15 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from fastv2c.data.centers import INVALID, write_center_dir
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store import FrameStore, centers, write_center_dir
 
     with FrameStore.open(args.store, refs=args.refs) as store:
         paths = write_center_dir(store, args.refs, args.out, overwrite=args.overwrite, allow_gaps=args.allow_gaps)
         n = len(store)
     for path in paths:
         data = path.read_bytes()
-        lines, invalid = data.count(b"\n"), data.count(INVALID.encode())
+        lines, invalid = data.count(b"\n"), data.count(centers.INVALID.encode())
         print(f"wrote {path}: {lines} lines" + (f", {invalid} invalid" if invalid else ""))
     print(f"{len(paths)} center files from reference source {args.refs!r} of {args.store} ({n} frames) in {args.out}")
     return 0

@@ -73,9 +73,8 @@ def _read_image(estimator, path: Path) -> np.ndarray:
     """A ``.npy`` or ``.png`` full depth image in mm (the checkpoint's data set's PNG encoding), its
     size checked against the checkpoint's camera before anything else of it."""
     if path.suffix.lower() == ".png":
-        from fastv2c.data.depth_png import MAX_PNG_BYTES, decode_depth_png
-        from fastv2c.data.msra_format import read_regular_file
-        from fastv2c.datasets import dataset_of
+        from fastv2c.datasets import MAX_PNG_BYTES, dataset_of, decode_depth_png
+        from fastv2c.files import read_regular_file
         info = dataset_of(estimator.config)
         data = read_regular_file(str(path), MAX_PNG_BYTES, "depth PNG")
         size = _png_size(data)
@@ -97,7 +96,8 @@ def _read_image(estimator, path: Path) -> np.ndarray:
 def check_input_file(path: Path) -> None:
     """FileNotFoundError for a missing input, ValueError saying what it is when it is no regular file
     (a directory, a FIFO, a device such as a link to /dev/zero), before anything opens it."""
-    from fastv2c.data.msra_format import MAX_DEPTH_BIN_BYTES, open_regular_file
+    from fastv2c.datasets import MAX_DEPTH_BIN_BYTES
+    from fastv2c.files import open_regular_file
 
     if not os.path.lexists(path):
         raise FileNotFoundError(f"depth file not found: {path}")
@@ -121,7 +121,7 @@ def load_frame(estimator, path: Path) -> InputFrame:
         if image.dtype == np.float32 and not (np.isfinite(image).all() and (image >= 0).all()):
             raise ValueError(f"{path}: depths must be finite and non-negative mm (0 = no data)")
         return InputFrame(path, image)
-    from fastv2c.data.msra_format import read_depth_bin
+    from fastv2c.datasets import read_depth_bin
     crop, box, (w, h) = read_depth_bin(path)
     _check_camera(estimator, path, w, h, "an MSRA depth file")
     left, top, right, bottom = (int(x) for x in box)

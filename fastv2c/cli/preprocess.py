@@ -1,5 +1,5 @@
 """``fastv2c preprocess DATA_DIR STORE [--dataset msra|nyu|icvl|hands2017]``: the command line of
-:func:`fastv2c.data.preprocess.preprocess`."""
+:func:`fastv2c.store.build.preprocess`."""
 
 from __future__ import annotations
 import argparse
@@ -8,11 +8,9 @@ import sys
 import time
 from pathlib import Path
 from fastv2c.cli.progress import add_progress_flag
-from fastv2c.datasets import DATASETS
-from fastv2c.data.store import MANIFEST, partial_path
+from fastv2c.datasets import DATASETS, SkippableError
+from fastv2c.store import MANIFEST, partial_path, preprocess
 
-from fastv2c.data.msra import SkippableError
-from fastv2c.data.preprocess import preprocess
 
 #: Added to the first bad-frame error: the flag that would have left the frame out.
 SKIP_BAD_HINT = ("; rerun with --skip-bad to log and leave out bad frames instead of stopping (the store's "

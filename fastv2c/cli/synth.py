@@ -7,7 +7,7 @@ import json
 import time
 
 from fastv2c.cli.progress import add_progress_flag
-from fastv2c.data import synth, synth_layouts
+from fastv2c import synth
 
 
 def _at_least(minimum: float, cast):
@@ -25,7 +25,7 @@ def _at_least(minimum: float, cast):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write the tree into (resumable)")
-    parser.add_argument("--format", default="msra", choices=synth_layouts.FORMATS,
+    parser.add_argument("--format", default="msra", choices=synth.FORMATS,
                         help="on-disk layout, camera and joints (default msra: P0..P8/<gesture>/; nyu, icvl and "
                              "hands2017 write whole frames as PNGs with that data set's label files)")
     size = parser.add_mutually_exclusive_group()
@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         summary = synth.generate(args.out_dir, options, workers=args.workers, progress=not args.no_progress,
                                  subjects=args.subjects, gestures=args.gestures)
     else:
-        summary = synth_layouts.generate_layout(args.out_dir, args.format, options, workers=args.workers,
+        summary = synth.generate_layout(args.out_dir, args.format, options, workers=args.workers,
                                                 progress=not args.no_progress, subjects=args.subjects,
                                                 gestures=args.gestures)
     summary["seconds"] = round(time.perf_counter() - start, 2)

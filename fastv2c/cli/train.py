@@ -9,7 +9,7 @@ from fastv2c.spec import PAPER_AUGMENTATION, AugmentRanges
 
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
-from fastv2c.data.store import StoreUnverifiable
+from fastv2c.store import StoreUnverifiable
 from fastv2c.train.config import AMP_MODES, RESUME_FIXED, RESUME_FREE, VOXELIZE_MODES, TrainConfig, fast_profile
 from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 

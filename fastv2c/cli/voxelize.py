@@ -1,4 +1,4 @@
-"""``fastv2c voxelize STORE OUT``: the command line of :func:`fastv2c.data.voxelize_store.voxelize_store`."""
+"""``fastv2c voxelize STORE OUT``: the command line of :func:`fastv2c.store.voxelize.voxelize_store`."""
 
 from __future__ import annotations
 import argparse
@@ -6,15 +6,14 @@ import sys
 import time
 from fastv2c.spec import MARGIN, GRID, VoxelGrid
 from fastv2c.cli.progress import add_progress_flag
-from fastv2c.data.store import FrameStore
+from fastv2c.store import VOXEL_FORMATS, FrameStore, voxelize_store
 
-from fastv2c.data.voxelize_store import FORMATS, voxelize_store
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("store", metavar="STORE", help="store made by `fastv2c preprocess`")
     parser.add_argument("out", metavar="OUT", help="output folder (built in OUT.partial, then renamed)")
-    parser.add_argument("--format", choices=FORMATS, default="compact",
+    parser.add_argument("--format", choices=VOXEL_FORMATS, default="compact",
                         help="compact: ragged int32 voxel indices + int64 offsets; dense: uint8 (N,1,G,G,G) .npy")
     parser.add_argument("--augment", action="store_true", help="apply the paper's augmentation of (seed, epoch, frame)")
     parser.add_argument("--seed", type=int, default=0, help="augmentation seed (with --augment)")

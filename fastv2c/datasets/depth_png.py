@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.data.msra_format import read_regular_file
-from fastv2c.files import atomic_write
+from fastv2c.files import atomic_write, read_regular_file
 
 ENCODINGS = ("gray16", "nyu")
 #: Largest PNG read (bytes): a 16-bit 4096 x 4096 image stored raw, with room for the container.

@@ -1,7 +1,7 @@
 """The on-disk layouts of NYU, ICVL and HANDS2017, read and written in one place.
 
-The synthetic writers (:mod:`fastv2c.data.synth_layouts`) write with these functions and the
-readers (:mod:`fastv2c.data.full_frames`) parse with them, so both share one definition of each
+The synthetic writers (:mod:`fastv2c.synth.layout_writers`) write with these functions and the
+readers (:mod:`fastv2c.datasets.full_frames`) parse with them, so both share one definition of each
 data set's files. Joints come out in fastv2c's camera frame (mm, x right, y up, z positive;
 :mod:`fastv2c.datasets`), in the data set's joint order.
 
@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.checks import bad_joint_row
-from fastv2c.datasets import HANDS2017, ICVL, NYU, NYU_EVAL_JOINTS, DatasetInfo
-from fastv2c.data.msra_format import read_regular_file
+from fastv2c.datasets.descriptors import HANDS2017, ICVL, NYU, NYU_EVAL_JOINTS, DatasetInfo
+from fastv2c.files import read_regular_file
 
 #: Largest label file read (bytes): HANDS2017's 957,032 lines of 63 numbers are about 600 MB.
 MAX_LABEL_BYTES = 2 * 2**30

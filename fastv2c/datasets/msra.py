@@ -1,14 +1,14 @@
-"""Reader of the MSRA hand gesture data set (MSRA15) as published (center files: :mod:`fastv2c.data.centers`).
+"""Reader of the MSRA hand gesture data set (MSRA15) as published (center files: :mod:`fastv2c.store.centers`).
 
 Frame order (stable, documented, the order V2V-PoseNet's center files follow): subject
-``P0..P8``, then gesture in :data:`~fastv2c.data.msra_format.GESTURES` order, then frame
+``P0..P8``, then gesture in :data:`~fastv2c.datasets.msra_format.GESTURES` order, then frame
 number. A sequence's frame count is the count on line 1 of its ``joint.txt``; its folder must
 hold exactly the ``000000_depth.bin ... (N-1)_depth.bin`` files that count implies.
 
 Bad data (a missing folder or file, a count line that disagrees with the rows, a truncated
 or too long ``.bin``, a box outside the 320 x 240 image, NaN, a depth beyond 65535 mm, a joint
 coordinate beyond 10 m (or float32's range, as 1e300), a "file" that is a directory, a FIFO, a
-device or a link loop, a file over the limits of :mod:`~fastv2c.data.msra_format`)
+device or a link loop, a file over the limits of :mod:`~fastv2c.datasets.msra_format`)
 raises an error naming the file and the problem: FileNotFoundError for what is missing,
 ValueError for the rest. With ``skip_bad=True`` a bad frame is logged and left out instead; a
 bad ``joint.txt`` (its count line missing, empty, not digits, negative or too large, a BOM,
@@ -32,10 +32,12 @@ import numpy as np
 
 from fastv2c.checks import bad_joint_row
 from fastv2c.spec import MAX_DEPTH_MM, MSRA_INTRINSICS, Intrinsics
-from fastv2c.data.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, MAX_DEPTH_BIN_BYTES,
-                                      NUM_JOINTS, SUBJECTS, depth_bin_name, open_regular_file, parse_count_line,
-                                      parse_joint_txt, read_depth_bin, read_joint_count, read_joint_text,
-                                      read_up_to)
+from fastv2c.files import open_regular_file, read_up_to
+from fastv2c.datasets.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, MAX_DEPTH_BIN_BYTES,
+                                          NUM_JOINTS, SUBJECTS, depth_bin_name, parse_count_line, parse_joint_txt,
+                                          read_depth_bin, read_joint_count, read_joint_text)
+from fastv2c.datasets.types import (BadFrameError, MissingFrameError, SequenceData, SkippableError, Skipped,
+                                    skippable)
 
 log = logging.getLogger(__name__)
 
@@ -53,70 +55,6 @@ class Sequence:
     @property
     def name(self) -> str:
         return f"{SUBJECTS[self.subject]}/{GESTURES[self.gesture]}"
-
-
-class SkippableError(Exception):
-    """Mixed into the error of one bad frame, label file or sequence that ``skip_bad=True`` would
-    have logged and left out instead of stopping (:func:`skippable`)."""
-
-
-class BadFrameError(SkippableError, ValueError):
-    """A bad frame or label file: what ``skip_bad=True`` leaves out."""
-
-
-class MissingFrameError(SkippableError, FileNotFoundError):
-    """A frame's file that is missing: what ``skip_bad=True`` leaves out."""
-
-
-def skippable(exc: Exception) -> SkippableError:
-    """``exc`` as the :class:`SkippableError` of its kind, with the same message."""
-    if isinstance(exc, SkippableError):
-        return exc
-    return (MissingFrameError if isinstance(exc, FileNotFoundError) else BadFrameError)(str(exc))
-
-
-@dataclass(frozen=True)
-class Skipped:
-    """One thing ``skip_bad`` left out: the files at fault, the frames it cost, a message naming both.
-
-    ``files`` are paths: the bad ``_depth.bin``, the ``joint.txt`` of a bad line or of a sequence
-    left out whole, the folder of an empty sequence, or depth files beyond the count (0 frames:
-    joint.txt does not list them). ``frames`` counts frames of the data set not read: one for a
-    bad frame, every depth file of a sequence left out whole.
-    """
-
-    files: tuple[str, ...]
-    frames: int
-    message: str
-
-
-@dataclass
-class SequenceData:
-    """The frames of one sequence that were read, as a ragged batch.
-
-    ``depth`` (P,) float32 mm, every crop row-major and concatenated; ``offsets`` (n+1,) int64;
-    ``boxes`` (n, 4) int64 (left, top, right, bottom); ``joints`` (n, 21, 3) float32 mm, z
-    positive; ``frame`` (n,) int32 frame numbers (their positions in joint.txt, so center files
-    map onto kept frames); ``count`` the frame count joint.txt gives (0 when its count line
-    cannot be read); ``skipped`` what was left out (:class:`Skipped`).
-    """
-
-    sequence: Sequence
-    depth: np.ndarray
-    offsets: np.ndarray
-    boxes: np.ndarray
-    joints: np.ndarray
-    frame: np.ndarray
-    count: int
-    skipped: list[Skipped] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.boxes.shape[0])
-
-    @property
-    def bad(self) -> list[str]:
-        """One message per thing skipped (a frame, a line, or the whole sequence)."""
-        return [s.message for s in self.skipped]
 
 
 def sequences(root) -> list[Sequence]:
@@ -356,7 +294,7 @@ def _read_bins_fast(seq: Sequence, count: int, intrinsics: Intrinsics):
     Checks each header (image size, box inside it, file length) with ``struct`` and every depth
     (finite, non-negative, at most :data:`~fastv2c.spec.MAX_DEPTH_MM`) once over the joined array;
     any doubt returns None so that the frame-by-frame path
-    (:func:`~fastv2c.data.msra_format.decode_depth_bin`) names the problem.
+    (:func:`~fastv2c.datasets.msra_format.decode_depth_bin`) names the problem.
     """
     folder = str(seq.path)
     pieces, boxes = [], []

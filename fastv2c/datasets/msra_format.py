@@ -15,15 +15,15 @@ Tree layout: ``<root>/P0..P8/<gesture>/`` with the gestures of :data:`GESTURES`.
 
 from __future__ import annotations
 
-import errno
 import os
 import re
-import stat
 from pathlib import Path
 
 import numpy as np
 
 from fastv2c.checks import bad_joint_row
+from fastv2c.files import open_regular_file, read_regular_file, read_up_to
+from fastv2c.files import read_error as _os_error
 from fastv2c.spec import MAX_DEPTH_MM
 
 #: The 9 subjects, in the data set's order.
@@ -60,93 +60,6 @@ MAX_COUNT_LINE_BYTES = 64
 #: Bytes a ``joint.txt`` may spend per frame its count line gives (a data line as written here is
 #: about 700 bytes); a file larger than its count allows is refused before it is read.
 MAX_JOINT_LINE_BYTES = 4096
-
-
-_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
-          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-
-
-def _kind(mode: int) -> str:
-    return next((kind for test, kind in _KINDS if test(mode)), "not a regular file")
-
-
-def _named(path: str) -> str:
-    """``path``, followed by its target when it is a symbolic link (so an error names both)."""
-    return f"{path} (a link to {os.path.realpath(path)})" if os.path.islink(path) else path
-
-
-def _os_error(path: str, exc: OSError, what: str) -> Exception:
-    """One clear error naming the file: FileNotFoundError when it is missing, ValueError otherwise."""
-    if exc.errno == errno.ENOENT:
-        dangling = " (a link to a file that does not exist)" if os.path.islink(path) else ""
-        return FileNotFoundError(f"{path}: missing {what}{dangling}")
-    if exc.errno == errno.ELOOP:
-        return ValueError(f"{path}: cannot read the {what}: a loop of symbolic links")
-    return ValueError(f"{path}: cannot read the {what}: {exc.strerror or exc}")
-
-
-def _check_regular(path: str, st: os.stat_result, max_bytes: int, what: str, why: str) -> None:
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{_named(path)}: the {what} is {_kind(st.st_mode)}, not a regular file")
-    if st.st_size > max_bytes:
-        raise ValueError(f"{_named(path)}: the {what} is {st.st_size:,} bytes, more than the {max_bytes:,} "
-                         f"it may have{f' ({why})' if why else ''}")
-
-
-def open_regular_file(path, max_bytes: int, what: str = "file", why: str = "") -> tuple[int, int]:
-    """Open ``path`` to read, only if it (or the file its links lead to) is a regular file of at most ``max_bytes``.
-
-    Returns ``(fd, size in bytes)``; the caller closes ``fd``. It never blocks: a FIFO is refused
-    before it is opened, and the open is non-blocking in case one is swapped in meanwhile (the
-    type and size are checked again on the open file). Links are followed; a loop is an error.
-    Raises FileNotFoundError for a missing file or a dangling link, and ValueError naming the
-    file (and ``what`` it should be; ``why`` explains the limit) for a directory, FIFO, device or
-    socket, a link loop, a file over ``max_bytes``, or any other OS error (permission, I/O).
-    """
-    path = os.fspath(path)
-    try:
-        _check_regular(path, os.stat(path), max_bytes, what, why)
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise _os_error(path, exc, what) from None
-    try:
-        st = os.fstat(fd)
-        _check_regular(path, st, max_bytes, what, why)
-    except BaseException:
-        os.close(fd)
-        raise
-    return fd, int(st.st_size)
-
-
-def read_up_to(fd: int, n: int) -> bytes:
-    """Up to ``n`` bytes from ``fd``, a regular file: fewer only at its end.
-
-    A read that returns less than asked ends it (for a regular file that is the end of the file;
-    a read cut short otherwise shows up in the callers' length checks, never as silent data).
-    """
-    parts, left = [], n
-    while left > 0:
-        asked = min(left, 1 << 30)  # os.read takes at most about 2 GiB at once
-        part = os.read(fd, asked)
-        parts.append(part)
-        left -= len(part)
-        if len(part) < asked:
-            break
-    return parts[0] if len(parts) == 1 else b"".join(parts)
-
-
-def read_regular_file(path, max_bytes: int, what: str = "file", why: str = "") -> bytes:
-    """The bytes of a regular file of at most ``max_bytes`` (see :func:`open_regular_file` for the errors)."""
-    fd, size = open_regular_file(path, max_bytes, what, why)
-    try:
-        data = read_up_to(fd, size + 1)  # one byte more: a file that grew meanwhile is caught
-    except OSError as exc:
-        raise _os_error(os.fspath(path), exc, what) from None
-    finally:
-        os.close(fd)
-    if len(data) != size:
-        raise ValueError(f"{os.fspath(path)}: the {what} changed size while it was read")
-    return data
 
 
 def depth_bin_name(frame: int) -> str:

@@ -57,7 +57,7 @@ def _pick(indices: np.ndarray, max_frames: int | None) -> np.ndarray:
 
 def store_ref_sources(store_path: Path) -> list | None:
     """The reference sources the store's manifest lists, or None when the manifest cannot be read."""
-    from fastv2c.data.store import MANIFEST
+    from fastv2c.store import MANIFEST
     try:
         sources = json.loads((Path(store_path) / MANIFEST).read_text(encoding="utf-8")).get("ref_sources")
     except (OSError, ValueError, AttributeError):
@@ -145,7 +145,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
 
     Args:
         checkpoint: ``.pt`` or ``.safetensors`` from ``fastv2c train``.
-        store: store folder (or an open :class:`~fastv2c.data.store.FrameStore`; it is reopened with
+        store: store folder (or an open :class:`~fastv2c.store.frame_store.FrameStore`; it is reopened with
             the right reference source).
         refs: reference source to use; default the network's training source (``config["ref_source"]``).
         max_frames: evaluate at most this many held-out frames, evenly spread (default: all of them).
@@ -165,12 +165,12 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
     A network of another data set, joint count or cube than the store's is refused before anything
     else is checked (:class:`fastv2c.datasets.ModelDataMismatch`, naming both sides).
         verify: first check the arrays read against the store's checksums
-            (:meth:`~fastv2c.data.store.FrameStore.open`): a damaged or unverifiable store is refused.
+            (:meth:`~fastv2c.store.frame_store.FrameStore.open`): a damaged or unverifiable store is refused.
     """
     import torch
 
     from fastv2c.nn.weights import load_model
-    from fastv2c.data.store import FrameStore, read_manifest
+    from fastv2c.store import FrameStore, read_manifest
     from fastv2c.datasets import check_model_fits, dataset_of
     from fastv2c.runtime.estimator import grid_from_config, intrinsics_from_config, predict_crops
 

@@ -34,7 +34,7 @@ def localizer_refs(store, k: int, folder: Path, *, device: str = "auto", epochs:
     retraining); otherwise, with ``train_missing``, a LocalizationNet is trained for the fold and saved
     there, and without it ``FileNotFoundError`` says what is missing.
     """
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store import FrameStore
     from fastv2c.train.localizer import apply_localizer, train_localizer
 
     source = ref_source_name(k)
@@ -126,7 +126,7 @@ def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=None,
     :class:`fastv2c.files.FolderLocked` naming the holder.
     """
     if folds is None:
-        from fastv2c.data.store import read_manifest
+        from fastv2c.store import read_manifest
         from fastv2c.datasets import dataset_of
         folds = dataset_of(read_manifest(store)).test_groups
     with folder_lock(out_dir, what="evaluate --all-folds"):

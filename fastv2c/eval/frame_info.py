@@ -18,9 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.datasets import DatasetInfo, get_dataset
-from fastv2c.data import layouts
-from fastv2c.data.msra_format import JOINT_FILE, SUBJECTS, read_joint_txt
+from fastv2c.datasets import JOINT_FILE, SUBJECTS, DatasetInfo, get_dataset, layouts, read_joint_txt
 
 _MSRA_BIN = re.compile(r"^([0-9]+)_depth\.bin$")
 _NYU_PNG = re.compile(r"^depth_[0-9]+_([0-9]+)\.png$")

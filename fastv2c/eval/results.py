@@ -30,11 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c import checks as check
-from fastv2c.data.msra_format import open_regular_file, read_up_to
 from fastv2c.spec import Intrinsics
 from fastv2c.datasets import DatasetInfo, get_dataset
 from fastv2c.eval import metrics
-from fastv2c.files import write_text_atomic
+from fastv2c.files import open_regular_file, read_up_to, write_text_atomic
 
 #: Largest results file read (bytes): HANDS2017's 295,510 test frames x 63 numbers at about 10
 #: bytes each are about 190 MB; anything over this is refused before it is read.
@@ -131,7 +130,7 @@ def _line_blocks(path) -> Iterator[tuple[int, list[bytes]]]:
     """``(number of the first line, lines)`` of a results file, about :data:`CHUNK_BYTES` at a time.
 
     Lines end at ``\n``, ``\r\n`` or ``\r`` (as ``splitlines`` splits them); only a regular file of
-    at most :data:`MAX_RESULTS_BYTES` is read (:func:`~fastv2c.data.msra_format.open_regular_file`'s errors).
+    at most :data:`MAX_RESULTS_BYTES` is read (:func:`~fastv2c.datasets.msra_format.open_regular_file`'s errors).
     """
     name = os.fspath(path)
     fd, _ = open_regular_file(path, MAX_RESULTS_BYTES, what="results file",

@@ -89,7 +89,7 @@ class FrameSource:
 
 def read_intrinsics_file(path) -> tuple[Intrinsics, float]:
     """``(intrinsics, depth_unit_mm)`` of an ``intrinsics.json``; ValueError naming the file and key."""
-    from fastv2c.data.msra_format import read_regular_file
+    from fastv2c.files import read_regular_file
 
     path = Path(path)
     try:
@@ -146,7 +146,7 @@ class PngFolderSource(FrameSource):
         return f"pngs:{self.folder} ({len(self.files)} frames, {c.width}x{c.height}, fx {c.fx:g})"
 
     def __iter__(self) -> Iterator[Frame]:
-        from fastv2c.data.depth_png import read_depth_png
+        from fastv2c.datasets import read_depth_png
 
         index = 0
         while True:
@@ -174,7 +174,7 @@ class SyntheticSource(FrameSource):
     def __init__(self, intrinsics: Intrinsics = MSRA_INTRINSICS, *, subject: int = 3, gestures=range(17),
                  frames_per_gesture: int = 60, seed: int = 0, fps: float = 30.0, realtime: bool = False,
                  depth_unit_mm: float = 1.0, noise_mm: float | None = None):
-        from fastv2c.data import render
+        from fastv2c.synth import render
 
         self.intrinsics = intrinsics
         self.subject, self.gestures = int(subject), [int(g) for g in gestures]
@@ -195,7 +195,7 @@ class SyntheticSource(FrameSource):
         return len(self.gestures) * self.frames_per_gesture
 
     def __iter__(self) -> Iterator[Frame]:
-        from fastv2c.data import synth
+        from fastv2c import synth
 
         index, start = 0, time.perf_counter()
         for g in self.gestures:

@@ -248,7 +248,7 @@ class HandPoseEstimator:
 
     def read_file(self, bin_path):
         """``(crop, box, (width, height))`` of an MSRA ``*_depth.bin``, checked against this camera."""
-        from fastv2c.data.msra_format import read_depth_bin
+        from fastv2c.datasets import read_depth_bin
 
         path = Path(bin_path)
         if not path.is_file():

@@ -223,7 +223,8 @@ class RealtimeEstimator:
         camera (subjects and gestures in turn), made by this estimator's segmentation, reference point
         and voxelizer: the network's inputs as the live loop gives them. ``seed`` 1 keeps them apart
         from the seed-0 streams of the synthetic source (``fastv2c live``, ``bench/bench_live.py``)."""
-        from fastv2c.data import msra_format, synth
+        from fastv2c import synth
+        from fastv2c.datasets import msra_format
 
         grids = []
         for k in range(frames):

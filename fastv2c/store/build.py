@@ -1,8 +1,8 @@
-"""``fastv2c preprocess DATA_DIR STORE``: pack an MSRA, NYU, ICVL or HANDS2017 tree into a :mod:`~fastv2c.data.store`.
+"""``fastv2c preprocess DATA_DIR STORE``: pack an MSRA, NYU, ICVL or HANDS2017 tree into a :mod:`~fastv2c.store.frame_store`.
 
-MSRA trees are read one gesture folder at a time (:mod:`fastv2c.data.msra`); NYU, ICVL and
+MSRA trees are read one gesture folder at a time (:mod:`fastv2c.datasets.msra`); NYU, ICVL and
 HANDS2017 trees as parts of up to 250 full frames, each frame cut down to the hand as its data
-set's descriptor says (:mod:`fastv2c.data.full_frames`).
+set's descriptor says (:mod:`fastv2c.datasets.full_frames`).
 
 Two phases, both resumable:
 
@@ -30,14 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c import __version__
-from fastv2c.datasets import DatasetInfo, get_dataset
+from fastv2c.checks import usable_cores
+from fastv2c.datasets import GESTURES, SUBJECTS, DatasetInfo, full_frames, get_dataset, msra
 from fastv2c.spec import Intrinsics
-from fastv2c.data import full_frames, msra
-from fastv2c.data.centers import read_center_dir
-from fastv2c.data.msra_format import GESTURES, SUBJECTS
-from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, store_files, write_json_atomic
+from fastv2c.store.centers import read_center_dir
+from fastv2c.store.frame_store import FORMAT, MANIFEST, VERSION, partial_path, store_files, write_json_atomic
 from fastv2c.files import NpyWriter, check_writable, file_checksum, replace_folder, save_npy, writing
-from fastv2c.data.workers import WorkerDied, dies_with_parent
+from fastv2c.workers import WorkerDied, dies_with_parent
 
 JOB = "job.json"
 CHUNKS = "chunks"
@@ -97,7 +96,7 @@ def segment_crops(depth: np.ndarray, boxes: np.ndarray, offsets: np.ndarray, int
 
 def process_sequence(seq, chunk_root: str, skip_bad: bool, backend: str,
                      intrinsics: Intrinsics, cube_mm: float, segment: bool = False) -> dict:
-    """Phase 1 for one sequence (an MSRA gesture folder or a :class:`~fastv2c.data.full_frames.Part`):
+    """Phase 1 for one sequence (an MSRA gesture folder or a :class:`~fastv2c.datasets.full_frames.Part`):
     read, check, reference points, write the chunk. Returns its meta."""
     from fastv2c.voxel import reference_points
 
@@ -186,7 +185,7 @@ def _start_job(partial: Path, spec: dict) -> dict:
 
 def _workers(workers) -> int:
     if workers is None:  # two per core: while one waits on the disk the other computes
-        return 2 * max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+        return 2 * usable_cores()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     return workers

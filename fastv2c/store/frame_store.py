@@ -39,9 +39,8 @@ import numpy as np
 
 from fastv2c import files
 from fastv2c.files import file_checksum, file_lock, folder_lock, lock_file_for, save_npy_atomic
-from fastv2c.datasets import DatasetInfo, dataset_of
+from fastv2c.datasets import GESTURES, SUBJECTS, DatasetInfo, dataset_of
 from fastv2c.spec import Intrinsics
-from fastv2c.data.msra_format import GESTURES, SUBJECTS
 
 FORMAT = "fastv2c-store"
 VERSION = 1

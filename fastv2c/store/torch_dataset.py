@@ -1,4 +1,4 @@
-"""Training batches from a :class:`~fastv2c.data.store.FrameStore`: a torch IterableDataset of whole batches.
+"""Training batches from a :class:`~fastv2c.store.frame_store.FrameStore`: a torch IterableDataset of whole batches.
 
 The frame order of an epoch is a pure function of ``(seed, epoch)``: a permutation of the given
 indices, cut to a multiple of ``world_size * batch_size`` (``drop_last``) or padded by wrapping
@@ -24,8 +24,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from fastv2c.voxel.reference import joints_to_target
 from fastv2c.spec import DEFAULT_GRID, PAPER_AUGMENTATION, AugmentRanges, VoxelGrid, augmentation_params
-from fastv2c.data.store import FrameStore
-from fastv2c.data.workers import end_with_parent
+from fastv2c.store.frame_store import FrameStore
+from fastv2c.workers import end_with_parent
 
 log = logging.getLogger(__name__)
 
@@ -180,7 +180,7 @@ def make_loader(batches: StoreBatches, num_workers: int = 0, pin_memory: bool = 
     The output order is identical to ``num_workers=0``. Workers are not persistent, so
     :meth:`StoreBatches.set_epoch` / ``set_start_batch`` before each ``iter(loader)`` take effect.
     Each worker ends with the process that made the loader, even on a ``kill -9``
-    (:func:`fastv2c.data.workers.end_with_parent`), and ignores Ctrl-C, which the parent handles
+    (:func:`fastv2c.workers.end_with_parent`), and ignores Ctrl-C, which the parent handles
     (a ``worker_init_fn`` given here runs after that).
     """
     if not isinstance(batches, StoreBatches):

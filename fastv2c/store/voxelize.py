@@ -26,7 +26,7 @@ import numpy as np
 
 from fastv2c.spec import MARGIN, GRID, PAPER_AUGMENTATION, VoxelGrid, augmentation_params
 from fastv2c.files import NpyWriter, check_writable, folder_lock, replace_folder, reserve, save_npy
-from fastv2c.data.store import FrameStore, partial_path, write_json_atomic
+from fastv2c.store.frame_store import FrameStore, partial_path, write_json_atomic
 
 FORMAT = "fastv2c-voxels"
 VERSION = 1

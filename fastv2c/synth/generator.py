@@ -18,11 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from fastv2c.checks import usable_cores
 from fastv2c.files import check_writable, folder_lock, write_json_atomic, writing
 from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
-from fastv2c.data import hand_model as hm
-from fastv2c.data import msra_format as mf
-from fastv2c.data import render
+from fastv2c.synth import hand_model as hm
+from fastv2c.datasets import msra_format as mf
+from fastv2c.synth import render
 
 #: Frames per subject in the current MSRA15 release (docs/design.md §4); they add up to 76,392.
 FULL_SUBJECT_FRAMES = (8499, 8499, 8406, 8498, 8500, 8497, 8498, 8499, 8496)
@@ -446,7 +447,7 @@ def _generate_locked(out_dir, options: SynthOptions, workers, progress: bool, su
     todo.sort(key=lambda t: -t[4])
     total = sum(t[4] for t in todo)
     if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = usable_cores()
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     workers = min(int(workers), max(1, len(todo)))
@@ -459,7 +460,7 @@ def _generate_locked(out_dir, options: SynthOptions, workers, progress: bool, su
                 written += n
                 bar.update(n)
         else:
-            from fastv2c.data.workers import results_of_workers
+            from fastv2c.workers import results_of_workers
             for _, _, n, _ in results_of_workers(_write_task, [(t,) for t in todo], workers, f"synth {root}",
                                                  "the finished sequences are kept: rerun the same synth to finish"):
                 written += n

@@ -2,7 +2,7 @@
 
 Hand frame (mm): origin at the wrist joint, ``x`` toward the thumb, ``y`` toward the middle
 knuckle, ``z = x cross y`` toward the back of the hand; fingers curl toward the palm, ``-z``.
-Joint order is MSRA's (:data:`fastv2c.data.msra_format.JOINT_NAMES`): wrist; index, middle,
+Joint order is MSRA's (:data:`fastv2c.datasets.msra_format.JOINT_NAMES`): wrist; index, middle,
 ring, little, thumb, each mcp, pip, dip, tip (for the thumb: base, mcp, ip, tip).
 
 The joints are the axis points of the finger capsules, so they sit about one radius behind

@@ -1,14 +1,14 @@
 """Synthetic NYU, ICVL and HANDS2017 trees: the generator's hand written in each data set's files.
 
-The same sequences as the synthetic MSRA set (:mod:`fastv2c.data.synth`: 9 subjects x 17
+The same sequences as the synthetic MSRA set (:mod:`fastv2c.synth.generator`: 9 subjects x 17
 gestures, each a pure function of its keys), rendered as whole frames (forearm, wall or table)
-with the data set's camera and written in its layout (:mod:`fastv2c.data.layouts`), with the
+with the data set's camera and written in its layout (:mod:`fastv2c.datasets.layouts`), with the
 generator's 21 joints mapped onto the data set's joints (:func:`joint_map`). The whole pipeline
 (preprocess, train, evaluate, predict) therefore runs on each layout in the tests and benchmarks.
 
 Splits: NYU and ICVL put the last subject written into their test group (ICVL: its first half of
 gestures in ``test_seq_1``, the rest in ``test_seq_2``), the others into training; HANDS2017 has
-one training annotation, whose held-out part the reader takes (:mod:`fastv2c.data.layouts`).
+one training annotation, whose held-out part the reader takes (:mod:`fastv2c.datasets.layouts`).
 
 Each sequence's images are written (atomically) by a worker, which then records the sequence's
 joints in ``OUT/.synth/``; the label files are written last, from those records, so a killed run
@@ -18,17 +18,15 @@ resumes where it stopped and a tree with its label files is complete.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
-from fastv2c.datasets import NYU, NYU_EVAL_JOINTS, get_dataset
+from fastv2c.checks import usable_cores
+from fastv2c.datasets import ENCODING, NYU, NYU_EVAL_JOINTS, get_dataset, layouts, write_depth_png
 from fastv2c.files import check_writable, folder_lock, save_npy_atomic, write_json_atomic, write_text_atomic
-from fastv2c.data import layouts, synth
-from fastv2c.data import msra_format as mf
-from fastv2c.data.depth_png import write_depth_png
-from fastv2c.data.full_frames import ENCODING
+from fastv2c.synth import generator as synth
+from fastv2c.datasets import msra_format as mf
 
 FORMATS = ("msra", "nyu", "icvl", "hands2017")
 RECORDS = ".synth"
@@ -180,7 +178,7 @@ def generate_layout(out_dir, fmt: str, options: synth.SynthOptions = synth.Synth
                     progress: bool = True, subjects=None, gestures=None) -> dict:
     """Write (or finish) a synthetic tree in layout ``fmt`` (``"nyu"``, ``"icvl"``, ``"hands2017"``).
 
-    Arguments as :func:`fastv2c.data.synth.generate` (``options.full_frame`` is implied). Holds an
+    Arguments as :func:`fastv2c.synth.generator.generate` (``options.full_frame`` is implied). Holds an
     exclusive lock on ``out_dir``; returns a summary dict.
     """
     if fmt not in FORMATS or fmt == "msra":
@@ -222,7 +220,7 @@ def _generate_locked(root: Path, fmt: str, options, workers, progress, subjects,
     tasks = plan_layout(fmt, lengths, s_idx, g_idx)
     todo = [t for t in tasks if not _record(root, t).exists()]
     if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = usable_cores()
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     workers = min(int(workers), max(1, len(todo)))
@@ -232,7 +230,7 @@ def _generate_locked(root: Path, fmt: str, options, workers, progress, subjects,
             for t in todo:
                 bar.update(write_task(str(root), fmt, options, t))
         else:
-            from fastv2c.data.workers import results_of_workers
+            from fastv2c.workers import results_of_workers
             for n in results_of_workers(write_task, [(str(root), fmt, options, t) for t in todo], workers,
                                         f"synth {root}", "the finished parts are kept: rerun the same synth to finish"):
                 bar.update(n)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
-from fastv2c.data.hand_model import Capsule, Ellipsoid, HandGeometry
+from fastv2c.synth.hand_model import Capsule, Ellipsoid, HandGeometry
 
 
 @dataclass

@@ -98,7 +98,7 @@ def _open_com_store(store, verify: bool = True):
     """The store opened with the centre-of-mass refs (the localizer's input centres), its arrays
     checked against their checksums first unless ``verify`` is False."""
     if isinstance(store, (str, os.PathLike)):
-        from fastv2c.data.store import FrameStore
+        from fastv2c.store import FrameStore
         return FrameStore.open(store, refs="com", verify=verify)
     if getattr(store, "ref_source", "com") != "com":
         raise ValueError(f"train_localizer needs the store opened with refs='com' (its input is the centre of mass), "
@@ -146,7 +146,7 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
     """Train LocalizationNet on fold ``test_subject``'s training subjects; refine and store every frame's ref.
 
     Args:
-        store: a :class:`fastv2c.data.store.FrameStore` opened with ``refs="com"``, or its path (opened
+        store: a :class:`fastv2c.store.frame_store.FrameStore` opened with ``refs="com"``, or its path (opened
             and, unless ``verify`` is False, checked against its checksums first).
         test_subject: the held-out subject (0..8); its frames are never trained on.
         save: write the refs with ``store.save_refs("loc-fold{k}", refs, note)`` and the weights to

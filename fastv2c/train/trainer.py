@@ -325,7 +325,7 @@ class Trainer:
 
     def _check_store(self, saved: dict) -> None:
         """The store must hold the frames and labels the checkpoint trained on: the same identity
-        (:func:`fastv2c.data.store.store_identity`), wherever it lies. A checkpoint that predates the
+        (:func:`fastv2c.store.frame_store.store_identity`), wherever it lies. A checkpoint that predates the
         record is not compared."""
         was, now = saved.get("store_identity"), self.config.get("store_identity")
         if was is None or was == now:
@@ -628,8 +628,7 @@ class Trainer:
 
 def open_data(cfg: TrainConfig, info: dd.DistInfo):
     """``(store, train_batches, eval_batches, make_loader)`` from the data path for this rank."""
-    from fastv2c.data.dataset import StoreBatches, make_loader
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store import FrameStore, StoreBatches, make_loader
     path = Path(cfg.store)
     if not path.exists():
         raise FileNotFoundError(f"store {path} does not exist (make one with `fastv2c preprocess DATA STORE`)")

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.data.msra_format import read_regular_file
+from fastv2c.files import read_regular_file
 
 #: Longest line of a center file ("x y z" in mm or "invalid"; V2V-PoseNet's are about 30 bytes).
 MAX_CENTER_LINE_BYTES = 256
@@ -67,7 +67,7 @@ def center_file_name(kind: str, k: int | None = None) -> str:
 
 
 def _center_file_limit(expected: int | None) -> tuple[int, str, str]:
-    """``(max_bytes, what, why)`` for :func:`~fastv2c.data.msra_format.read_regular_file`."""
+    """``(max_bytes, what, why)`` for :func:`~fastv2c.datasets.msra_format.read_regular_file`."""
     if expected is None:
         return MAX_CENTER_FILE_BYTES, "center file", "MAX_CENTER_FILE_BYTES"
     return ((int(expected) + 1) * MAX_CENTER_LINE_BYTES, "center file",
@@ -270,7 +270,7 @@ def _msra_positions(store, sequence_counts) -> tuple[np.ndarray, int]:
 
 def _tree_sequence_counts(store) -> np.ndarray:
     """Each sequence's joint.txt count, read from the tree the store was built from (its manifest's ``source``)."""
-    from fastv2c.data import msra
+    from fastv2c.datasets import msra
 
     source = store.manifest.get("source")
     try:
@@ -340,7 +340,7 @@ def write_center_dir(store, source: str, out_dir, *, overwrite: bool = False, al
                      sequence_counts=None) -> list[Path]:
     """Write a store's reference source ``source`` as V2V-PoseNet center files in ``out_dir``; returns their paths.
 
-    ``store`` is a :class:`~fastv2c.data.store.FrameStore` or a store's path. MSRA (a ``"subjects"``
+    ``store`` is a :class:`~fastv2c.store.frame_store.FrameStore` or a store's path. MSRA (a ``"subjects"``
     split): ``center_train_{k}_refined.txt`` and ``center_test_{k}_refined.txt`` for every subject
     k, the test file holding subject k's frames and the train file every other subject's, in the
     data set's order. Other data sets: ``center_train_refined.txt`` (group 0) and
@@ -357,7 +357,7 @@ def write_center_dir(store, source: str, out_dir, *, overwrite: bool = False, al
     FileExistsError, before anything is written, when a file to write exists and ``overwrite`` is
     off, or when ``out_dir`` holds a ``centers.txt`` (:func:`read_center_dir` would read that instead).
     """
-    from fastv2c.data.store import FrameStore
+    from fastv2c.store.frame_store import FrameStore
     from fastv2c.files import folder_lock, write_text_atomic
 
     if not isinstance(store, FrameStore):
