@@ -15,7 +15,6 @@ MSRA's files are hand crops; NYU's, ICVL's and HANDS2017's are whole frames (640
 from __future__ import annotations
 
 import argparse
-import os
 import platform
 import shutil
 import sys
@@ -23,9 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from fastv2c.synth import generator as synth, layout_writers as synth_layouts
-from fastv2c.store.build import preprocess
-from fastv2c.store.frame_store import FrameStore
+from fastv2c import synth
+from fastv2c.checks import usable_cores
+from fastv2c.store import FrameStore, preprocess
 from fastv2c.files import write_json_atomic
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -49,7 +48,7 @@ def run_one(fmt: str, work: Path, options: synth.SynthOptions, workers: int | No
     if fmt == "msra":
         synth.generate(tree, options, workers=workers, progress=False)
     else:
-        synth_layouts.generate_layout(tree, fmt, options, workers=workers, progress=False)
+        synth.generate_layout(tree, fmt, options, workers=workers, progress=False)
     generate_s = time.perf_counter() - t0
     files = tree_files(tree)
     raw = sum(p.stat().st_size for p in files)
@@ -72,7 +71,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames-per-sequence", type=int, default=10,
                     help="frames of each of the 153 generator sequences (default 10: 1,530 a layout; 66 for 10K)")
-    ap.add_argument("--formats", nargs="+", default=list(synth_layouts.FORMATS), choices=synth_layouts.FORMATS)
+    ap.add_argument("--formats", nargs="+", default=list(synth.FORMATS), choices=synth.FORMATS)
     ap.add_argument("--workers", type=int, default=None, help="processes (default: the commands' defaults)")
     ap.add_argument("--work", default=None, help="scratch folder (default: a temp folder, removed at the end)")
     ap.add_argument("--out", default=None, help="write bench_datasets.json into this folder")
@@ -95,7 +94,7 @@ def main(argv=None) -> int:
               f"{r['pixels_per_frame']:>9.0f} {r['store_over_raw']:>10.3f} {r['real_frames']:>10,} "
               f"{r['extrapolated_real_s'] / 60:>10.1f} min")
     result = {"benchmark": "bench_datasets", "cpu": platform.processor() or platform.machine(),
-              "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+              "cores": usable_cores(),
               "frames_per_sequence": args.frames_per_sequence, "rows": rows,
               "note": "synthetic trees of the same generator sequences in each layout; preprocess with the C++ "
                       "back end, page cache dropped first; extrapolated_real_s = the real set's frames / frames_per_s"}

@@ -38,7 +38,7 @@ PAPER_MS = {"FastV2C-HandNet (network only, paper)": 0.185, "V2V-PoseNet (paper)
 def render_frames(n: int, seed: int = 0) -> list[np.ndarray]:
     """``n`` full frames, cycling over subjects and gestures, each a different frame of its sequence."""
     from tqdm.auto import tqdm
-    from fastv2c.synth import generator as synth
+    from fastv2c import synth
     plans, out = {}, []
     per_seq = max(1, -(-n // (9 * 17)))
     for i in tqdm(range(n), desc="render", unit="frame", dynamic_ncols=True):

@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 import fastv2c
-from fastv2c.datasets.depth_png import write_depth_png
+from fastv2c.checks import usable_cores
+from fastv2c.datasets import write_depth_png
 from fastv2c.files import write_json_atomic
 from fastv2c.live.loop import LivePipeline, run_live
 from fastv2c.live.sources import PngFolderSource, SyntheticSource, write_intrinsics_file
@@ -177,7 +178,7 @@ def main(argv=None) -> int:
     result = {"benchmark": "bench_live", "device": args.device, "cpu": platform.processor() or platform.machine(),
               "cpu_model": cpu["model"], "cpu_flags": cpu["flags"],
               "load_average_before": load_before, "load_average_after": os.getloadavg(), "repeats": args.repeats,
-              "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+              "cores": usable_cores(),
               "torch_threads": torch.get_num_threads(), "checkpoint": args.checkpoint,
               "latency_camera": args.latency_camera,
               "frames_per_stream": len(truths[args.latency_camera]), "latency": latency, "fastest_engine": best,

@@ -28,10 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.datasets import msra
-from fastv2c.datasets.msra_format import GESTURES, SUBJECTS, read_joint_txt
-from fastv2c.store.build import preprocess
-from fastv2c.store.frame_store import FrameStore
+from fastv2c.datasets import GESTURES, SUBJECTS, msra, read_joint_txt
+from fastv2c.checks import usable_cores
+from fastv2c.store import FrameStore, preprocess
 from fastv2c.voxel.reference import reference_point
 from fastv2c.spec import MSRA_INTRINSICS
 
@@ -134,7 +133,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     data = args.data
     if data is None:
-        from fastv2c.synth.generator import SynthOptions, generate
+        from fastv2c.synth import SynthOptions, generate
         per_seq = max(1, -(-(args.frames or 1530) // SEQUENCES))
         data = work / f"synth_{per_seq}"
         print(f"generating a synthetic tree of {per_seq} frames a sequence in {data}", file=sys.stderr)
@@ -149,7 +148,7 @@ def main(argv=None) -> int:
     bins = [p for p in tree.rglob("*_depth.bin")]
     raw_bytes = sum(p.stat().st_size for p in bins)
     n = len(bins)
-    result = {"frames": n, "raw_bin_bytes": raw_bytes, "cpu_cores": len(os.sched_getaffinity(0)),
+    result = {"frames": n, "raw_bin_bytes": raw_bytes, "cpu_cores": usable_cores(),
               "load_average_start": os.getloadavg()}
 
     store_path = work / "store"

@@ -413,7 +413,7 @@ def main(argv=None) -> int:
         return 0
 
     if args.generate is not None:
-        from fastv2c.synth import generator as synth
+        from fastv2c import synth
         with tempfile.TemporaryDirectory(prefix="bench_realism_") as tmp:
             tree = Path(tmp) / "tree"
             start = time.perf_counter()

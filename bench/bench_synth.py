@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 from fastv2c.datasets import msra_format as mf
-from fastv2c.synth import generator as synth
+from fastv2c import synth
+from fastv2c.checks import usable_cores
 from fastv2c.files import write_json_atomic
 
 
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="write bench_synth.json into this folder")
     args = parser.parse_args(argv)
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     workers = args.workers or cores
     # Every gesture, so that each one's cost is sampled.
     subjects, gestures = list(mf.SUBJECTS[:max(1, min(args.subjects, 9))]), list(mf.GESTURES)

@@ -42,8 +42,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from fastv2c.store.torch_dataset import StoreBatches, make_loader  # noqa: E402
-from fastv2c.store.frame_store import FrameStore  # noqa: E402
+from fastv2c.store import FrameStore, StoreBatches, make_loader  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from fastv2c.runtime.predictor import cpu_has_bf16  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
@@ -58,8 +57,8 @@ def sync(device: torch.device) -> None:
 
 def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
     """A synthetic store under ``work`` (reused when it is already there)."""
-    from fastv2c.store.build import preprocess
-    from fastv2c.synth.generator import SynthOptions, generate
+    from fastv2c.store import preprocess
+    from fastv2c.synth import SynthOptions, generate
     store = work / f"store_f{frames_per_sequence}"
     if (store / "manifest.json").is_file():
         return store

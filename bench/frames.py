@@ -35,7 +35,7 @@ def _frame(seed: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Subject ``k % 9`` and gesture ``k % 17`` (9 and 17 are coprime, so the first 153 frames are 153
     different sequences), at a frame of its sequence drawn from ``(seed, k)``: a pure function of
     ``(seed, k)``, so a batch with fewer distinct frames is a prefix of one with more."""
-    from fastv2c.synth import generator as synth
+    from fastv2c import synth
     from fastv2c.voxel.reference import depth_to_points, reference_point
 
     subject, gesture = k % _SUBJECTS, k % _GESTURES

@@ -233,6 +233,65 @@ def test_no_private_imports_across_subpackages():
                     + "\n  ".join(problems), pytrace=False)
 
 
+#: Rooms whose public names are their package's ``__all__``: other rooms import only those.
+ROOMS = ("datasets", "synth", "store")
+
+
+def _literal_all(package_init: Path) -> list[str]:
+    """The literal ``__all__ = [...]`` of a package's ``__init__.py``."""
+    for node in ast.parse(package_init.read_text(encoding="utf-8")).body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+            return list(ast.literal_eval(node.value))
+    raise AssertionError(f"{package_init} has no literal __all__")
+
+
+def _internal_room_imports():
+    """Imports, from outside a room, of anything its ``__init__`` does not export, as readable lines."""
+    public = {room: set(_literal_all(SOURCE / room / "__init__.py")) for room in ROOMS}
+    problems = []
+    for module, path, is_package in _modules():
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for line, target in _import_targets(module, is_package, tree):
+            parts = target.split(".")
+            if len(parts) < 3 or parts[1] not in ROOMS or _unit(target) == _unit(module):
+                continue
+            if parts[2] not in public[parts[1]]:
+                problems.append(f"{path.relative_to(ROOT)}:{line}: {module} imports {target}; "
+                                f"{parts[2]!r} is not in {_unit(target)}.__all__")
+    return problems
+
+
+def test_rooms_are_entered_through_their_public_names():
+    """Outside a room, only the names (or public modules) its ``__init__.__all__`` lists are imported."""
+    problems = _internal_room_imports()
+    if problems:
+        pytest.fail("imports of a room's internals (import from the room, or export the name):\n  "
+                    + "\n  ".join(problems), pytrace=False)
+
+
+def test_room_walker_flags_internal_modules(tmp_path):
+    """The walker's rule on two imports: the room's public name passes, its internal module does not."""
+    tree = ast.parse("from fastv2c.store import FrameStore\nfrom fastv2c.store.frame_store import FrameStore\n")
+    targets = [t for _, t in _import_targets("fastv2c.eval.x", False, tree)]
+    public = set(_literal_all(SOURCE / "store" / "__init__.py"))
+    assert [t.split(".")[2] in public for t in targets] == [True, False]
+
+
+def test_nothing_imports_the_deprecated_data_paths():
+    """No module of the package (the root and __main__ included) imports fastv2c.data, and the
+    import-linter contract that says so lists every top-level module but fastv2c.data."""
+    import tomllib
+    users = [f"{path.relative_to(ROOT)}:{line}" for module, path, is_package in _modules()
+             if _unit(module) != "fastv2c.data"
+             for line, target in _import_targets(module, is_package, ast.parse(path.read_text(encoding="utf-8")))
+             if _unit(target) == "fastv2c.data"]
+    assert not users, users
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    sources = set(next(c for c in contracts if c["id"] == "no-deprecated-data")["source_modules"])
+    top_level = {_unit(m) for m, _, _ in _modules()} - {"fastv2c", "fastv2c.data"}
+    assert top_level <= sources, sorted(top_level - sources)
+
+
 def test_no_import_cycles():
     """No cycle among fastv2c modules, imports inside functions included."""
     grimp = pytest.importorskip("grimp", reason="grimp comes with import-linter (test extra)")
