@@ -2,7 +2,7 @@
 
 Times :class:`fastv2c.runtime.realtime.RealtimeEstimator` (segment -> centre of mass -> LocalizationNet ->
 Warp voxelization -> FastV2CNet bf16 in CUDA graphs -> inverse transform) on full 320 x 240
-synthetic frames (hand + forearm + wall/table, from ``fastv2c.synth.generator`` in full-frame mode),
+synthetic frames (hand + forearm + wall/table, from ``fastv2c.synth`` in full-frame mode),
 each frame a different pose, median and p99 of the total over ``--frames`` frames; then the same
 frames with the per-stage breakdown (CUDA events between the device stages, which cost a little,
 so the total is timed in its own pass); then ``HandPoseEstimator.predict`` (the general path) on

@@ -8,7 +8,7 @@
     (e) the floor: out.fill(0) on the same out buffer, and on all threads (_core.zero_fill: each
         thread memsets an equal slice of out, through the same pool as (d)), the floor of (d)'s all-thread row
 
-Frames come from the synthetic generator (bench/frames.py generator_batch: fastv2c.synth.generator crops,
+Frames come from the synthetic generator (bench/frames.py generator_batch: fastv2c.synth crops,
 64 distinct, tiled) or, with ``--workload blobs``, from fastv2c.testing.msra_like_batch (the lumpy
 ellipses of earlier results). Batches of 64 (out = 43 MB, memory bound) and 8 (in cache). Every
 method's grid is checked against the NumPy reference first. The workload and its pixel counts are

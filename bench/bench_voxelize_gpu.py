@@ -2,7 +2,7 @@
 
 Rows, for batches of 64 and 256 frames uploaded once as flat depth crops, and for the
 float32, bfloat16 and uint8 grids (all measured side by side in one run). Frames: crops from the
-synthetic generator (bench/frames.py generator_batch: fastv2c.synth.generator, 64 distinct, tiled), or
+synthetic generator (bench/frames.py generator_batch: fastv2c.synth, 64 distinct, tiled), or
 with ``--workload blobs`` the MSRA-like blobs of fastv2c.testing.msra_like_batch (earlier results);
 the workload and its pixel counts are printed and recorded in the JSON.
 

@@ -1,7 +1,7 @@
 """Benchmark workloads: frames from the synthetic generator, or the older MSRA-like blobs.
 
 ``generator_batch`` gives a :class:`fastv2c.testing.RaggedBatch` of hand crops rendered by
-:mod:`fastv2c.synth.generator` (the generator the training data comes from), with the spec's reference
+:mod:`fastv2c.synth` (the generator the training data comes from), with the spec's reference
 point of each crop; ``msra_like_batch`` (``fastv2c.testing``) the lumpy ellipses the voxelizer
 benchmarks timed before. ``make_workload`` picks one by name (``--workload generator|blobs``), and
 ``workload_summary`` / ``summary_line`` describe it (pixels per frame, box size) for the printed
@@ -51,7 +51,7 @@ def _frame(seed: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def generator_batch(n: int, seed: int = 0, dtype=np.float32, distinct: int = DISTINCT) -> RaggedBatch:
-    """``n`` hand crops from :mod:`fastv2c.synth.generator`, spread over subjects and gestures, as a
+    """``n`` hand crops from :mod:`fastv2c.synth`, spread over subjects and gestures, as a
     :class:`~fastv2c.testing.RaggedBatch` (depth float32 or uint16 whole mm, 0 = no hand; refs = the
     spec's reference point of each crop, ``reference_point(depth_to_points(crop, box))``).
 
@@ -87,7 +87,7 @@ def make_workload(workload: str, n: int, *, blob_seed: int, seed: int = 0, dtype
     benchmark used before, so its old numbers stay reproducible)."""
     if workload == "generator":
         batch = generator_batch(n, seed=seed, dtype=dtype, distinct=distinct)
-        info = {"source": "fastv2c.synth.generator (bench/frames.py generator_batch)", "seed": int(seed),
+        info = {"source": "fastv2c.synth (bench/frames.py generator_batch)", "seed": int(seed),
                 "distinct_frames": min(int(n), int(distinct))}
     elif workload == "blobs":
         batch = msra_like_batch(n, seed=blob_seed, dtype=dtype)
@@ -132,5 +132,5 @@ def summary_line(summary: dict) -> str:
 def add_workload_argument(parser) -> None:
     """``--workload generator|blobs`` (default generator) on an argparse parser."""
     parser.add_argument("--workload", choices=WORKLOADS, default=WORKLOADS[0],
-                        help=f"frames to time: 'generator' (fastv2c.synth.generator crops, {DISTINCT} distinct, "
+                        help=f"frames to time: 'generator' (fastv2c.synth crops, {DISTINCT} distinct, "
                              "tiled; default) or 'blobs' (fastv2c.testing.msra_like_batch, the earlier workload)")

@@ -1,5 +1,5 @@
 """``fastv2c preprocess DATA_DIR STORE [--dataset msra|nyu|icvl|hands2017]``: the command line of
-:func:`fastv2c.store.build.preprocess`."""
+:func:`fastv2c.store.preprocess`."""
 
 from __future__ import annotations
 import argparse

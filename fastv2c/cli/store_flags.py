@@ -1,7 +1,7 @@
 """``--no-verify``, the flag of every command that reads a store's arrays at its start (train, evaluate, localize).
 
 By default such a command first compares the arrays it reads with the checksums in the store's
-manifest (:meth:`fastv2c.store.frame_store.FrameStore.open` with ``verify=True``), so a damaged store, or
+manifest (:meth:`fastv2c.store.FrameStore.open` with ``verify=True``), so a damaged store, or
 one whose subject and gesture arrays were swapped, is refused before any work rather than trained on.
 """
 
@@ -23,13 +23,13 @@ def add_no_verify_flag(parser: argparse.ArgumentParser) -> None:
 
 
 def unverifiable_hint(exc: Exception) -> str:
-    """The message of a :class:`~fastv2c.store.frame_store.StoreUnverifiable` with the flag that gets past it."""
+    """The message of a :class:`~fastv2c.store.StoreUnverifiable` with the flag that gets past it."""
     return f"{exc}; or pass --no-verify to use it unchecked"
 
 
 @contextlib.contextmanager
 def with_unverifiable_hint():
-    """Re-raise a :class:`~fastv2c.store.frame_store.StoreUnverifiable` with :func:`unverifiable_hint`'s message."""
+    """Re-raise a :class:`~fastv2c.store.StoreUnverifiable` with :func:`unverifiable_hint`'s message."""
     from fastv2c.store import StoreUnverifiable
     try:
         yield

@@ -1,4 +1,4 @@
-"""``fastv2c voxelize STORE OUT``: the command line of :func:`fastv2c.store.voxelize.voxelize_store`."""
+"""``fastv2c voxelize STORE OUT``: the command line of :func:`fastv2c.store.voxelize_store`."""
 
 from __future__ import annotations
 import argparse

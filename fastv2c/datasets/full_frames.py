@@ -5,7 +5,7 @@ sequence: the unit of work of a ``fastv2c preprocess`` worker), having read and 
 files once; :func:`read_part` reads a part's PNGs and cuts each frame down to the hand with the
 data set's segmentation (:attr:`fastv2c.datasets.DatasetInfo.segmentation`), one frame at a time, so
 a worker holds one full frame at a time and a part's crops. The result is a
-:class:`fastv2c.datasets.msra.SequenceData`, the same as an MSRA sequence gives, so the store is built
+:class:`fastv2c.datasets.SequenceData`, the same as an MSRA sequence gives, so the store is built
 the same way for every data set.
 """
 
@@ -234,7 +234,7 @@ def _segment(image: np.ndarray, joints: np.ndarray, info: DatasetInfo, cube_mm: 
 
 
 def read_part(part: Part, skip_bad: bool, cube_mm: float, backend: str = "numpy") -> SequenceData:
-    """Read and segment every frame of ``part``: a :class:`~fastv2c.datasets.msra.SequenceData` of hand crops.
+    """Read and segment every frame of ``part``: a :class:`~fastv2c.datasets.SequenceData` of hand crops.
 
     A missing or bad PNG, a frame of the wrong size, or a frame with nothing in its cube raises
     ValueError/FileNotFoundError naming the file; with ``skip_bad`` the frame is left out and listed.

@@ -145,7 +145,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
 
     Args:
         checkpoint: ``.pt`` or ``.safetensors`` from ``fastv2c train``.
-        store: store folder (or an open :class:`~fastv2c.store.frame_store.FrameStore`; it is reopened with
+        store: store folder (or an open :class:`~fastv2c.store.FrameStore`; it is reopened with
             the right reference source).
         refs: reference source to use; default the network's training source (``config["ref_source"]``).
         max_frames: evaluate at most this many held-out frames, evenly spread (default: all of them).
@@ -165,7 +165,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
     A network of another data set, joint count or cube than the store's is refused before anything
     else is checked (:class:`fastv2c.datasets.ModelDataMismatch`, naming both sides).
         verify: first check the arrays read against the store's checksums
-            (:meth:`~fastv2c.store.frame_store.FrameStore.open`): a damaged or unverifiable store is refused.
+            (:meth:`~fastv2c.store.FrameStore.open`): a damaged or unverifiable store is refused.
     """
     import torch
 

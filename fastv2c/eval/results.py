@@ -130,7 +130,7 @@ def _line_blocks(path) -> Iterator[tuple[int, list[bytes]]]:
     """``(number of the first line, lines)`` of a results file, about :data:`CHUNK_BYTES` at a time.
 
     Lines end at ``\n``, ``\r\n`` or ``\r`` (as ``splitlines`` splits them); only a regular file of
-    at most :data:`MAX_RESULTS_BYTES` is read (:func:`~fastv2c.datasets.msra_format.open_regular_file`'s errors).
+    at most :data:`MAX_RESULTS_BYTES` is read (:func:`~fastv2c.files.open_regular_file`'s errors).
     """
     name = os.fspath(path)
     fd, _ = open_regular_file(path, MAX_RESULTS_BYTES, what="results file",

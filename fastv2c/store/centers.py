@@ -67,7 +67,7 @@ def center_file_name(kind: str, k: int | None = None) -> str:
 
 
 def _center_file_limit(expected: int | None) -> tuple[int, str, str]:
-    """``(max_bytes, what, why)`` for :func:`~fastv2c.datasets.msra_format.read_regular_file`."""
+    """``(max_bytes, what, why)`` for :func:`~fastv2c.files.read_regular_file`."""
     if expected is None:
         return MAX_CENTER_FILE_BYTES, "center file", "MAX_CENTER_FILE_BYTES"
     return ((int(expected) + 1) * MAX_CENTER_LINE_BYTES, "center file",

@@ -146,7 +146,7 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
     """Train LocalizationNet on fold ``test_subject``'s training subjects; refine and store every frame's ref.
 
     Args:
-        store: a :class:`fastv2c.store.frame_store.FrameStore` opened with ``refs="com"``, or its path (opened
+        store: a :class:`fastv2c.store.FrameStore` opened with ``refs="com"``, or its path (opened
             and, unless ``verify`` is False, checked against its checksums first).
         test_subject: the held-out subject (0..8); its frames are never trained on.
         save: write the refs with ``store.save_refs("loc-fold{k}", refs, note)`` and the weights to

@@ -325,7 +325,7 @@ class Trainer:
 
     def _check_store(self, saved: dict) -> None:
         """The store must hold the frames and labels the checkpoint trained on: the same identity
-        (:func:`fastv2c.store.frame_store.store_identity`), wherever it lies. A checkpoint that predates the
+        (:func:`fastv2c.store.store_identity`), wherever it lies. A checkpoint that predates the
         record is not compared."""
         was, now = saved.get("store_identity"), self.config.get("store_identity")
         if was is None or was == now:
