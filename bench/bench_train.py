@@ -42,6 +42,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from fastv2c.checks import usable_cores  # noqa: E402
 from fastv2c.store import FrameStore, StoreBatches, make_loader  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from fastv2c.runtime.predictor import cpu_has_bf16  # noqa: E402
@@ -184,7 +185,7 @@ def main(argv=None) -> int:
     args.batch = args.batch or (4 if q else 64)
     args.steps = args.steps or (6 if q else 30)
     args.warmup = args.warmup if args.warmup is not None else (2 if q else 5)
-    args.workers = args.workers if args.workers is not None else (1 if q else min(8, max(1, (os.cpu_count() or 2) - 2)))
+    args.workers = args.workers if args.workers is not None else (1 if q else min(8, max(1, usable_cores() - 2)))
     fps = args.frames_per_sequence or (1 if q else 20)
     device = torch.device(args.device)
     if device.type == "cpu":
