@@ -1,7 +1,8 @@
 """Import layering of the package: the import-linter contracts in pyproject.toml, no private names
-imported across subpackages, and no import cycles between fastv2c modules.
+imported across subpackages, rooms (datasets, synth, store) entered only through their public names,
+nothing importing the deprecated fastv2c.data, and no import cycles between fastv2c modules.
 
-All three read the source tree (``fastv2c/`` beside this folder); none imports the package's modules.
+All of them read the source tree (``fastv2c/`` beside this folder); none imports the package's modules.
 Imports made by string (``importlib.import_module("...")``) are invisible to import-linter and grimp;
 the private-name test checks literal ``importlib.import_module`` arguments as well.
 """
