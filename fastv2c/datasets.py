@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
+from fastv2c.spec import CUBE_MM, GRID, MARGIN, MSRA_INTRINSICS, Geometry, Intrinsics, VoxelGrid
 
 #: Ways a data set's frames are cut down to the hand before they enter the store.
 SEGMENTATIONS = ("none", "nearest", "joints")
@@ -94,6 +94,10 @@ class DatasetInfo:
     def joints(self) -> int:
         """Number of joints J."""
         return len(self.joint_names)
+
+    def geometry(self, grid: int = GRID, margin: int = MARGIN) -> Geometry:
+        """This data set's camera and cube at grid side ``grid`` with crop ``margin``."""
+        return Geometry(self.intrinsics, VoxelGrid(cube_mm=self.cube_mm, grid=grid, margin=margin))
 
     @property
     def test_groups(self) -> tuple[int, ...]:
@@ -184,6 +188,12 @@ def dataset_of(manifest_or_config: dict) -> DatasetInfo:
     return get_dataset(manifest_or_config.get("dataset", "msra"))
 
 
+def geometry_of(manifest_or_config: dict) -> Geometry:
+    """The :class:`~fastv2c.spec.Geometry` a store manifest or checkpoint config records; a key it lacks
+    (written before the key existed) is its data set's (:func:`dataset_of`)."""
+    return Geometry.from_config(manifest_or_config, default=dataset_of(manifest_or_config).geometry())
+
+
 class ModelDataMismatch(ValueError):
     """A trained network meets data it was not made for: another data set, joint count or cube.
 
@@ -209,4 +219,4 @@ def check_model_fits(config: dict, dataset: DatasetInfo, cube_mm: float, *, mode
 
 
 __all__ = ["DatasetInfo", "DATASETS", "MSRA", "NYU", "ICVL", "HANDS2017", "NYU_EVAL_JOINTS", "get_dataset",
-           "dataset_of", "SEGMENTATIONS", "SPLITS", "ModelDataMismatch", "check_model_fits"]
+           "dataset_of", "geometry_of", "SEGMENTATIONS", "SPLITS", "ModelDataMismatch", "check_model_fits"]

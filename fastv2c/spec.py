@@ -29,6 +29,7 @@ depend on worker count, world size or back end.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +110,65 @@ class VoxelGrid:
 
 
 DEFAULT_GRID = VoxelGrid()
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Where a depth pixel lands in the network's input: the camera that took it and the voxel grid
+    (cube side, grid side, margin) around its reference point, as one value.
+
+    It travels from a store (the camera and cube it was cut with; the grid side and margin are a
+    training run's choice, :meth:`with_grid`) or a checkpoint config to every stage that turns pixels
+    into voxels or network outputs into millimetres. Its JSON form (:meth:`to_config`) is the four
+    top-level keys every checkpoint config already holds, so no file format changes.
+    """
+
+    intrinsics: Intrinsics = MSRA_INTRINSICS
+    grid: VoxelGrid = DEFAULT_GRID
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.intrinsics, Intrinsics):
+            raise TypeError(f"Geometry.intrinsics must be an Intrinsics, got {type(self.intrinsics).__name__}")
+        if not isinstance(self.grid, VoxelGrid):
+            raise TypeError(f"Geometry.grid must be a VoxelGrid, got {type(self.grid).__name__}")
+
+    @property
+    def cube_mm(self) -> float:
+        """Side of the cube around the reference point (mm)."""
+        return self.grid.cube_mm
+
+    def with_grid(self, grid: int, margin: int | None = None) -> Geometry:
+        """The same camera and cube at grid side ``grid`` (and crop ``margin``, unchanged when ``None``)."""
+        margin = self.grid.margin if margin is None else margin
+        return Geometry(self.intrinsics, VoxelGrid(cube_mm=self.grid.cube_mm, grid=grid, margin=margin))
+
+    def to_config(self) -> dict:
+        """The checkpoint config's keys for this geometry: ``grid``, ``cube_mm``, ``margin``, ``intrinsics``."""
+        return {"grid": int(self.grid.grid), "cube_mm": float(self.grid.cube_mm), "margin": int(self.grid.margin),
+                "intrinsics": dataclasses.asdict(self.intrinsics)}
+
+    @classmethod
+    def from_config(cls, config, default: Geometry | None = None) -> Geometry:
+        """The geometry a checkpoint config or store manifest records (:meth:`to_config`'s keys).
+
+        A key it lacks (a file written before the key existed) is taken from ``default`` (the data set's
+        geometry: :func:`fastv2c.datasets.geometry_of` passes it); ValueError names a key of the wrong kind.
+        """
+        default = default or DEFAULT_GEOMETRY
+        cam = config.get("intrinsics")
+        if cam is not None and not isinstance(cam, dict):
+            raise ValueError(f"config['intrinsics'] must be a dict of fx, fy, cx, cy, width, height, got {cam!r}")
+        try:
+            intrinsics = default.intrinsics if cam is None else Intrinsics(**cam)
+        except TypeError as exc:
+            raise ValueError(f"config['intrinsics'] {cam!r} is not a camera: {exc}") from None
+        grid = VoxelGrid(cube_mm=float(config.get("cube_mm", default.grid.cube_mm)),
+                         grid=int(config.get("grid", default.grid.grid)),
+                         margin=int(config.get("margin", default.grid.margin)))
+        return cls(intrinsics, grid)
+
+
+DEFAULT_GEOMETRY = Geometry()
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,7 @@ import numpy as np
 
 from fastv2c import files
 from fastv2c.files import file_checksum, file_lock, folder_lock, lock_file_for, save_npy_atomic
-from fastv2c.datasets import DatasetInfo, dataset_of
-from fastv2c.spec import Intrinsics
+from fastv2c.datasets import DatasetInfo, dataset_of, geometry_of
 from fastv2c.data.msra_format import GESTURES, SUBJECTS
 
 FORMAT = "fastv2c-store"
@@ -227,7 +226,8 @@ class FrameStore:
 
     Attributes: ``depth`` (P,) uint16 or float32, ``offsets`` (N+1,) int64, ``boxes`` (N, 4) int64,
     ``joints`` (N, J, 3) float32, ``dataset`` (:class:`~fastv2c.datasets.DatasetInfo`), ``refs`` (N, 3) float64 (the chosen ``ref_source``),
-    ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32, ``intrinsics``, ``cube_mm``,
+    ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32, ``intrinsics``, ``cube_mm``, ``geometry`` (both as one
+    :class:`~fastv2c.spec.Geometry`),
     ``manifest`` (dict), ``path``.
 
     An opened store holds a shared folder lock until :meth:`close` (or ``with``, or garbage
@@ -248,8 +248,9 @@ class FrameStore:
         if self.offsets[0] != 0 or self.offsets[-1] != p:
             raise ValueError(f"store {path}: offsets.npy must run from 0 to {p} (the pixel count), "
                              f"got {int(self.offsets[0])} .. {int(self.offsets[-1])}")
-        self.intrinsics = Intrinsics(**manifest["intrinsics"])
-        self.cube_mm = float(manifest["cube_mm"])
+        # The camera and cube the crops were cut with (the grid side is a training run's choice).
+        self.geometry = geometry_of(manifest)
+        self.intrinsics, self.cube_mm = self.geometry.intrinsics, self.geometry.cube_mm
         sources = manifest["ref_sources"]
         if refs not in sources:
             raise ValueError(f"store {path} has no reference source {refs!r}; it has {sorted(sources)}")

@@ -14,20 +14,27 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.spec import Intrinsics, VoxelGrid
+from fastv2c.datasets import geometry_of
+from fastv2c.spec import Geometry, Intrinsics, VoxelGrid
 from fastv2c.voxel import default_backend, reference_points, segment_hands
 from fastv2c.voxel.reference import target_to_joints
 
 
+def geometry_from_config(config: dict) -> Geometry:
+    """The :class:`~fastv2c.spec.Geometry` (camera, cube, grid, margin) a checkpoint was trained with;
+    what its config lacks is its data set's (:func:`fastv2c.datasets.geometry_of`)."""
+    return geometry_of(config)
+
+
 def grid_from_config(config: dict) -> VoxelGrid:
-    """The :class:`VoxelGrid` a checkpoint was trained with."""
-    return VoxelGrid(cube_mm=float(config["cube_mm"]), grid=int(config["grid"]), margin=int(config["margin"]))
+    """The :class:`VoxelGrid` a checkpoint was trained with (:func:`geometry_from_config`'s grid)."""
+    return geometry_from_config(config).grid
 
 
 def intrinsics_from_config(config: dict) -> Intrinsics:
-    """The camera a checkpoint was trained with (MSRA's when the config has none)."""
-    cam = config.get("intrinsics")
-    return Intrinsics(**cam) if isinstance(cam, dict) else Intrinsics()
+    """The camera a checkpoint was trained with (:func:`geometry_from_config`'s; its data set's when the
+    config has none)."""
+    return geometry_from_config(config).intrinsics
 
 
 def segment(images: np.ndarray, cube_mm: float, *, threads: int | None = None):
