@@ -21,6 +21,8 @@ from collections import OrderedDict
 import torch
 from torch import nn
 
+from fastv2c.spec import GRID
+
 HEADS = ("dense", "integral")
 JOINTS = 21
 INIT_STD = 0.005
@@ -82,7 +84,7 @@ class FastV2CNet(nn.Module):
     """The FastV2C-HandNet 3D CNN: ``stem`` -> ``trunk`` -> ``head``.
 
     Args:
-        grid: input grid side G (88 in the paper); must be a positive multiple of 8.
+        grid: input grid side G (the paper's :data:`fastv2c.spec.GRID`); must be a positive multiple of 8.
         joints: number of joints F (21 for MSRA).
         head: ``"dense"`` (the paper's shared Dense 44-11-3) or ``"integral"`` (soft-argmax).
         dropout: dropout probability of the dense head (0.5 in the paper).
@@ -94,7 +96,7 @@ class FastV2CNet(nn.Module):
     Raises ``ValueError``/``TypeError`` for another shape or an integer grid.
     """
 
-    def __init__(self, grid: int = 88, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
+    def __init__(self, grid: int = GRID, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
                  gather_block: bool = False, gather_tile: int = 2):
         super().__init__()
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 8 or grid % 8:

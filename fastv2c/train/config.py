@@ -19,7 +19,7 @@ import torch
 from fastv2c.checks import check_threads
 from fastv2c.datasets import MSRA, DatasetInfo
 from fastv2c.nn.model import HEADS, LAYOUT
-from fastv2c.spec import PAPER_AUGMENTATION, AugmentRanges, Intrinsics
+from fastv2c.spec import GRID, MARGIN, PAPER_AUGMENTATION, AugmentRanges, Geometry
 
 PAPER_LR = 3e-4
 PAPER_BATCH = 4
@@ -40,8 +40,8 @@ class TrainConfig:
     store: str
     test_subject: int
     out: str = "runs/train"
-    grid: int = 88
-    margin: int = 4
+    grid: int = GRID
+    margin: int = MARGIN
     head: str = "dense"
     dropout: float = 0.5
     epochs: int = 3
@@ -97,20 +97,20 @@ class TrainConfig:
 
 
 def fast_profile(world_size: int = 1, batch_size: int | None = None, *, device: str = "auto",
-                 grid: int = 88) -> dict:
+                 grid: int = GRID) -> dict:
     """``--fast``: the GPU profile's settings, as :class:`TrainConfig` keyword arguments.
 
     Batch 64 a rank by default with the LR scaled by sqrt(global batch / 4) from the paper's
     recipe, warm-up + cosine decay, bf16 autocast, channels_last_3d, voxelization in the step, dense
     dropout 0, ``torch.compile`` on a GPU only (on the CPU it mostly costs start-up) and the gather
-    block at grids of 88 and above (on small grids the hand fills too much of the grid for gathering
+    block at the paper's grid side (:data:`fastv2c.spec.GRID`) and above (on small grids the hand fills too much of the grid for gathering
     to pay). The measured reasons for each choice are in docs/benchmarks.md.
     """
     batch = 64 if batch_size is None else int(batch_size)
     on_cuda = str(device).startswith("cuda") or (device == "auto" and torch.cuda.is_available())
     return dict(batch_size=batch, lr=PAPER_LR * math.sqrt(batch * world_size / PAPER_BATCH), schedule="cosine",
                 warmup_steps=200, amp="bf16", channels_last=True, voxelize="step", num_workers=4, pin_memory=True,
-                dropout=0.0, compile=on_cuda, gather_block=grid >= 88, profile="fast")
+                dropout=0.0, compile=on_cuda, gather_block=grid >= GRID, profile="fast")
 
 
 def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
@@ -137,15 +137,18 @@ def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
 _AMP_NOTED: set = set()  # (amp, device type) pairs already reported by amp_dtype
 
 
-def model_config(cfg: TrainConfig, intrinsics: Intrinsics, cube_mm: float, dataset: DatasetInfo = MSRA) -> dict:
+def model_config(cfg: TrainConfig, geometry: Geometry, dataset: DatasetInfo = MSRA) -> dict:
     """The JSON config stored with the weights (what :func:`fastv2c.nn.weights.load_model` returns).
 
-    It names the data set and its joints, so a checkpoint says which joints it predicts, in what order.
+    It names the data set and its joints, so a checkpoint says which joints it predicts, in what order,
+    and holds the run's geometry (:meth:`fastv2c.spec.Geometry.to_config`): ``geometry``'s camera and cube
+    at ``cfg``'s grid side and margin.
     """
     aug = None if cfg.augment is None else dataclasses.asdict(cfg.augment)
     train = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("augment", "store", "out")}
-    config = dict(layout=LAYOUT, grid=cfg.grid, cube_mm=float(cube_mm), margin=cfg.margin, joints=dataset.joints, head=cfg.head,
-                  dropout=cfg.dropout, intrinsics=dataclasses.asdict(intrinsics), ref_source=cfg.ref_source,
+    geo = geometry.with_grid(cfg.grid, cfg.margin).to_config()
+    config = dict(layout=LAYOUT, grid=geo["grid"], cube_mm=geo["cube_mm"], margin=geo["margin"], joints=dataset.joints,
+                  head=cfg.head, dropout=cfg.dropout, intrinsics=geo["intrinsics"], ref_source=cfg.ref_source,
                   test_subject=int(cfg.test_subject), augment=aug, seed=int(cfg.seed), store=str(cfg.store),
                   train=train, dataset=dataset.name, joint_names=list(dataset.joint_names))
     return json.loads(json.dumps(config))  # plain JSON types, so .pt and .safetensors give the same dict

@@ -6,7 +6,7 @@ The paper's recipe is the default (Adam 3e-4, batch 4, 3 epochs, constant LR). `
 GPU profile: batch 64 with the LR scaled by sqrt(global batch / 4), warm-up + cosine decay, bf16
 autocast, channels_last_3d, voxelization on the GPU inside the step (Warp) from compact depth
 crops sent in pinned memory with non-blocking copies, dropout 0 in the dense head, the gather block
-(the first block only near the hand) at grids of 88 and above and, on a GPU, ``torch.compile``
+(the first block only near the hand) at the paper's grid side and above and, on a GPU, ``torch.compile``
 (all measured: docs/benchmarks.md).
 
 Checkpoints (``OUT/checkpoint.pt``) are written atomically every ``--checkpoint-every`` steps, at
@@ -44,7 +44,7 @@ from fastv2c.nn.model import FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
 from fastv2c.train.config import ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
 from fastv2c.datasets import MSRA, DatasetInfo
-from fastv2c.spec import MSRA_INTRINSICS, Intrinsics, VoxelGrid
+from fastv2c.spec import Geometry, Intrinsics, VoxelGrid
 
 
 class LossNotFinite(ValueError):
@@ -190,25 +190,42 @@ def joint_error_mm(pred: torch.Tensor, batch: dict, grid: VoxelGrid) -> np.ndarr
     return np.linalg.norm(mm - _np(batch["joints"]).astype(np.float64), axis=-1).mean(axis=-1)
 
 
-class Trainer:
-    """One training run; :func:`train` is the entry point. Separate so tests can feed in-memory batches."""
+def run_geometry(cfg: TrainConfig, dataset: DatasetInfo, geometry: Geometry | None = None, *,
+                 intrinsics: Intrinsics | None = None, cube_mm: float | None = None) -> Geometry:
+    """The geometry a run trains with: ``geometry``'s camera and cube (``dataset``'s when ``None``) at
+    ``cfg``'s grid side and margin. ``intrinsics`` and ``cube_mm`` (the keywords :class:`Trainer` took
+    before :class:`~fastv2c.spec.Geometry`) replace the camera and the cube."""
+    geometry = geometry or dataset.geometry()
+    if intrinsics is not None:
+        geometry = Geometry(intrinsics, geometry.grid)
+    if cube_mm is not None:
+        geometry = Geometry(geometry.intrinsics, VoxelGrid(float(cube_mm), geometry.grid.grid, geometry.grid.margin))
+    return geometry.with_grid(cfg.grid, cfg.margin)
 
-    def __init__(self, cfg: TrainConfig, train_batches, eval_batches=None, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                 cube_mm: float = 200.0, make_loader=None, info: dd.DistInfo | None = None,
-                 dataset: DatasetInfo = MSRA, store_identity: str | None = None):
+
+class Trainer:
+    """One training run; :func:`train` is the entry point. Separate so tests can feed in-memory batches.
+
+    ``geometry``: the data's camera and cube (a store's :attr:`~fastv2c.data.store.FrameStore.geometry`;
+    ``dataset``'s when ``None``); the grid side and margin are ``cfg``'s (:func:`run_geometry`).
+    """
+
+    def __init__(self, cfg: TrainConfig, train_batches, eval_batches=None, *, geometry: Geometry | None = None,
+                 make_loader=None, info: dd.DistInfo | None = None, dataset: DatasetInfo = MSRA,
+                 store_identity: str | None = None, intrinsics: Intrinsics | None = None, cube_mm: float | None = None):
         self.cfg = cfg
         self.dataset = dataset
         self.info = info or dd.DistInfo(0, 1, 0, dd.resolve_device(cfg.device))
         self.device = self.info.device
-        self.grid = VoxelGrid(cube_mm=cube_mm, grid=cfg.grid, margin=cfg.margin)
-        self.intrinsics = intrinsics
+        self.geometry = run_geometry(cfg, dataset, geometry, intrinsics=intrinsics, cube_mm=cube_mm)
+        self.grid, self.intrinsics = self.geometry.grid, self.geometry.intrinsics
         self.train_batches, self.eval_batches = train_batches, eval_batches
         self.make_loader = make_loader or (lambda batches, workers, pin: batches)
         self.out = Path(cfg.out)
         self.ckpt_path = self.out / "checkpoint.pt"
         self.weights_path = self.out / "model.safetensors"
         self.log_path = self.out / "metrics.jsonl"
-        self.config = model_config(cfg, intrinsics, cube_mm, dataset)
+        self.config = model_config(cfg, self.geometry, dataset)
         if store_identity is not None:  # what --resume compares: the store's arrays, not its path
             self.config["store_identity"] = str(store_identity)
 
@@ -240,7 +257,7 @@ class Trainer:
         self.step_rng = StepRNG(cfg.seed * 1000003 + 7919 * self.info.rank + 1)
         self.voxelizer = None
         if cfg.voxelize == "step":
-            self.voxelizer = StepVoxelizer(self.grid, intrinsics, self.device,
+            self.voxelizer = StepVoxelizer(self.grid, self.intrinsics, self.device,
                                            torch.bfloat16 if self.amp_dtype is torch.bfloat16 else torch.float32)
         self.step, self.epoch, self.batch = 0, 0, 0
         self._saved_step = None  # the step checkpoint.pt holds (None: none written by this run yet)
@@ -637,7 +654,7 @@ def open_data(cfg: TrainConfig, info: dd.DistInfo):
     train_idx, test_idx = store.split(cfg.test_subject)
     if len(train_idx) == 0:
         raise ValueError(f"store {path}: no training frames when subject {cfg.test_subject} is held out")
-    grid = VoxelGrid(cube_mm=_store_cube(store), grid=cfg.grid, margin=cfg.margin)
+    grid = store.geometry.with_grid(cfg.grid, cfg.margin).grid
     mode = "none" if cfg.voxelize == "step" else "cpu"
     # Loader grids travel as uint8 (a quarter of float32 through worker IPC and PCIe); inputs() casts on the device.
     train_batches = StoreBatches(store, train_idx, cfg.batch_size, seed=cfg.seed, augment=cfg.augment, grid=grid,
@@ -650,10 +667,6 @@ def open_data(cfg: TrainConfig, info: dd.DistInfo):
         eval_batches = StoreBatches(store, np.unique(pick), max(cfg.batch_size, 8), seed=cfg.seed, augment=None, grid=grid,
                                     voxelize=mode, dtype=np.uint8, shuffle=False, drop_last=False, rank=0, world_size=1)
     return store, train_batches, eval_batches, make_loader
-
-
-def _store_cube(store) -> float:
-    return float(getattr(store, "cube_mm", 200.0))
 
 
 def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
@@ -678,10 +691,8 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             if info.is_main:  # under the run folder's lock: a killed run's temp files (a checkpoint, a log)
                 remove_stale_temps(config.out)
             store, train_batches, eval_batches, make_loader = open_data(config, info)
-            intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
-            trainer = Trainer(config, train_batches, eval_batches, intrinsics=intrinsics,
-                              cube_mm=_store_cube(store), make_loader=make_loader, info=info,
-                              dataset=getattr(store, "dataset", MSRA), store_identity=store.identity)
+            trainer = Trainer(config, train_batches, eval_batches, geometry=store.geometry, make_loader=make_loader,
+                              info=info, dataset=store.dataset, store_identity=store.identity)
             trainer.replaced_run = replaced
             return trainer.run()
     finally:
