@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from fastv2c.datasets import geometry_of
 from fastv2c.live.sources import Frame
 from fastv2c.live.tracking import (HandTracker, OneEuroFilter, cut_crop_at_wrist, mirror_crop, mirror_joints,
                                    mirrored_intrinsics)
-from fastv2c.spec import Intrinsics
+from fastv2c.spec import Geometry, Intrinsics
 
 HANDS = ("right", "left", "auto")
 #: The forearm is cut at the previous frame's wrist only while the blob's centre of mass moved less
@@ -117,6 +118,10 @@ class LivePipeline:
             pool, process-wide) and given to the engine of every camera's estimator; ``None``: every
             core this process may use.
         estimator_options: other keyword arguments of :class:`~fastv2c.runtime.realtime.RealtimeEstimator`.
+
+    ``geometry`` (:class:`~fastv2c.spec.Geometry`) is the checkpoint config's (what an old config lacks,
+    its data set's): the tracker segments with its cube, and each camera's estimator gets its cube, grid
+    and margin with that frame's camera.
     """
 
     def __init__(self, model, config: dict, localizer=None, *, device="cpu", hand: str = "right",
@@ -130,7 +135,9 @@ class LivePipeline:
         if str(torch_device_type(device)) == "cpu":
             self.estimator_options.setdefault("network", network)
             self.estimator_options.setdefault("network_threads", _set_network_threads(network_threads))
-        self.cube_mm = float(config.get("cube_mm", 200.0))
+        # One geometry for the tracker and every camera's estimator (an old config's gaps: its data set's).
+        self.geometry = geometry_of(self.config)
+        self.cube_mm = self.geometry.cube_mm
         self.tracker = HandTracker(self.cube_mm)
         self.filter = OneEuroFilter(min_cutoff, beta) if smooth else None
         self._estimators: dict = {}
@@ -151,7 +158,7 @@ class LivePipeline:
         est = self._estimators.get(intr)
         if est is None:
             from fastv2c.runtime.realtime import RealtimeEstimator
-            config = {**self.config, "intrinsics": asdict(intr)}
+            config = {**self.config, **Geometry(intr, self.geometry.grid).to_config()}
             est = RealtimeEstimator(self.model, config, localizer=self.localizer, device=self.device,
                                     **self.estimator_options)
             self._estimators[intr] = est
@@ -250,60 +257,94 @@ def run_live(source, pipeline: LivePipeline, *, out_jsonl=None, view=None, max_f
     and its ``precision`` and gives ``frames_per_s``: frames over the loop's wall time (reading the
     source included).
     """
+    record = _LoopRecord(pipeline, out_jsonl, view, on_result)
+    try:
+        return record.summary(_drive(source, record, max_frames, reconnect_tries))
+    except KeyboardInterrupt:  # Ctrl-C: a normal end of a live session, with every file complete
+        return record.summary("interrupted")
+    finally:
+        record.close()
+        source.close()
+
+
+class _LoopRecord:
+    """What :func:`run_live` keeps while it runs: counts, per-stage times, the JSON lines and the view."""
+
+    def __init__(self, pipeline, out_jsonl, view, on_result):
+        self.started = time.perf_counter()
+        self.pipeline, self.view, self.on_result = pipeline, view, on_result
+        self.frames = self.found = self.lost_in_a_row = 0
+        self.stage_ms: dict = {}
+        self.out = open(out_jsonl, "w", encoding="utf-8") if out_jsonl is not None else None
+
+    def write(self, line: dict) -> None:
+        """One JSON line, flushed, so a killed loop leaves every line before it whole."""
+        if self.out is not None:
+            self.out.write(json.dumps(line) + "\n")
+            self.out.flush()
+
+    def add(self, frame: Frame, result: LiveResult) -> None:
+        """Count one frame's result, write its line, show it and hand it to ``on_result``."""
+        self.frames += 1
+        self.found += int(result.found)
+        for k, v in result.timings.items():
+            self.stage_ms.setdefault(k, []).append(v)
+        self.write(result.to_json())
+        if self.view is not None:
+            self.view.show(frame, result)
+        if self.on_result is not None:
+            self.on_result(frame, result)
+
+    def summary(self, ended: str) -> dict:
+        return _loop_summary(self.frames, self.found, self.stage_ms, ended, time.perf_counter() - self.started,
+                             self.pipeline)
+
+    def close(self) -> None:
+        if self.out is not None:
+            self.out.close()
+        if self.view is not None:
+            self.view.close()
+
+
+def _drive(source, record: _LoopRecord, max_frames: int | None, reconnect_tries: int) -> str:
+    """The source's frames through the pipeline, reconnecting a lost camera; returns how the loop ended."""
     from fastv2c.live.sources import CameraLost
 
-    started = time.perf_counter()
+    while True:
+        try:
+            return _stream(source, record, max_frames)
+        except CameraLost as exc:
+            if not _reconnect(source, record, exc, reconnect_tries):
+                return f"camera lost: {exc}"
 
-    def _summary(frames_: int, found_: int, stage_ms_: dict, ended: str) -> dict:
-        return _loop_summary(frames_, found_, stage_ms_, ended, time.perf_counter() - started, pipeline)
 
-    frames = found = 0
-    stage_ms: dict = {}
-    out = open(out_jsonl, "w", encoding="utf-8") if out_jsonl is not None else None
-    lost_in_a_row = 0
-    try:
-        while True:
-            try:
-                for frame in source:
-                    lost_in_a_row = 0
-                    try:
-                        result = pipeline.process(frame)
-                    except ValueError as exc:  # a frame the pipeline cannot use: say so, keep going
-                        pipeline.reset()
-                        result = LiveResult(frame.index, frame.timestamp_s, False, f"error: {exc}", 0.0)
-                    frames += 1
-                    found += int(result.found)
-                    for k, v in result.timings.items():
-                        stage_ms.setdefault(k, []).append(v)
-                    if out is not None:
-                        out.write(json.dumps(result.to_json()) + "\n")
-                        out.flush()
-                    if view is not None:
-                        view.show(frame, result)
-                    if on_result is not None:
-                        on_result(frame, result)
-                    if max_frames is not None and frames >= max_frames:
-                        return _summary(frames, found, stage_ms, "max frames")
-                return _summary(frames, found, stage_ms, "end of stream")
-            except CameraLost as exc:
-                lost_in_a_row += 1
-                pipeline.reset()
-                if out is not None:
-                    out.write(json.dumps({"index": frames, "status": "camera lost", "found": False,
-                                          "error": str(exc)}) + "\n")
-                    out.flush()
-                if lost_in_a_row > reconnect_tries or not hasattr(source, "reconnect"):
-                    return _summary(frames, found, stage_ms, f"camera lost: {exc}")
-                time.sleep(min(2.0, 0.2 * lost_in_a_row))
-                source.reconnect()
-    except KeyboardInterrupt:  # Ctrl-C: a normal end of a live session, with every file complete
-        return _summary(frames, found, stage_ms, "interrupted")
-    finally:
-        if out is not None:
-            out.close()
-        if view is not None:
-            view.close()
-        source.close()
+def _stream(source, record: _LoopRecord, max_frames: int | None) -> str:
+    """Frames until the stream ends or ``max_frames`` are done; a frame the pipeline cannot use is said
+    in its line (``"error: ..."``) and the loop goes on."""
+    for frame in source:
+        record.lost_in_a_row = 0
+        try:
+            result = record.pipeline.process(frame)
+        except ValueError as exc:
+            record.pipeline.reset()
+            result = LiveResult(frame.index, frame.timestamp_s, False, f"error: {exc}", 0.0)
+        record.add(frame, result)
+        if max_frames is not None and record.frames >= max_frames:
+            return "max frames"
+    return "end of stream"
+
+
+def _reconnect(source, record: _LoopRecord, exc: Exception, tries: int) -> bool:
+    """Log a lost camera and reconnect it; ``False`` when it was lost more than ``tries`` times in a row
+    (or the source cannot reconnect)."""
+    record.lost_in_a_row += 1
+    record.pipeline.reset()
+    record.write({"index": record.frames, "status": "camera lost", "found": False, "error": str(exc)})
+    if record.lost_in_a_row > tries or not hasattr(source, "reconnect"):
+        return False
+    time.sleep(min(2.0, 0.2 * record.lost_in_a_row))
+    source.reconnect()
+    return True
 
 
 def _loop_summary(frames: int, found: int, stage_ms: dict, ended: str, wall_s: float, pipeline) -> dict:
