@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.cli.progress import add_progress_flag
+from fastv2c.spec import GRID
 from fastv2c.nn.weights import SHIPPED_MODEL as DEFAULT_CHECKPOINT
 
 #: Held-out frames evaluated in step 5 (both networks, the same frames).
@@ -48,7 +49,8 @@ def _say(step: str, text: str) -> None:
 
 
 def voxelizer_throughput(store, n: int = 64) -> dict:
-    """Frames per second of each CPU back end on ``n`` store frames at 88^3, uint8, identity augmentation."""
+    """Frames per second of each CPU back end on ``n`` store frames at the paper's grid side
+    (:data:`fastv2c.spec.GRID`) in the store's geometry, uint8, the paper's augmentation."""
     import os
 
     from fastv2c.spec import augmentation_params
@@ -57,14 +59,16 @@ def voxelizer_throughput(store, n: int = 64) -> dict:
     idx = np.linspace(0, len(store) - 1, n).astype(np.int64)
     b = store.gather(idx)
     aug = augmentation_params(0, 0, idx)
-    out = np.empty((n, 1, 88, 88, 88), np.uint8)
+    geometry = store.geometry.with_grid(GRID)
+    out = np.empty((n, 1, GRID, GRID, GRID), np.uint8)
+    args = (b["depth"], b["boxes"], b["offsets"], b["refs"], aug)
+    where = dict(grid=geometry.grid, intrinsics=geometry.intrinsics)
     rates = {}
     for backend, threads, repeats in (("numpy", None, 1), ("cpp", 1, 5), ("cpp", os.cpu_count(), 5)):
-        voxelize_depth(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, out=out, backend=backend, threads=threads)
+        voxelize_depth(*args, out=out, backend=backend, threads=threads, **where)
         t0 = time.perf_counter()
         for _ in range(repeats):
-            voxelize_depth(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, out=out, backend=backend,
-                           threads=threads)
+            voxelize_depth(*args, out=out, backend=backend, threads=threads, **where)
         sec = (time.perf_counter() - t0) / repeats
         rates[backend if threads is None else f"{backend} x{threads} threads"] = n / sec
     return rates
@@ -128,86 +132,115 @@ def _curve(label: str, res: dict) -> tuple:
 
 
 def run(args) -> int:
+    """The demo's six steps, each reusing what an earlier run left in ``--out``."""
     import torch
-
-    from fastv2c.data.preprocess import preprocess
-    from fastv2c.data.store import FrameStore
-    from fastv2c.data.synth import SynthOptions, generate
-    from fastv2c.eval.evaluate import evaluate_fold
-    from fastv2c.runtime.predictor import cpu_has_bf16
-    from fastv2c.train.trainer import TrainConfig, train
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-
-    data = out / "msra"
     progress = not args.no_progress
+    data = synthesize(out / "msra", args, progress)
+    store_dir = out / "store"
+    store = preprocessed(data, store_dir, progress)
+    rates = voxelizer_throughput(store)
+    _say("3 voxelize", f"{GRID}^3 uint8 grids, frames/s: " + ", ".join(f"{k} {v:,.0f}" for k, v in rates.items()))
+    weights = train_small(store_dir, out / f"train_grid{args.grid}", args, progress)
+    res = evaluate_small(weights, store_dir, out / "eval", args)
+    ckpt = Path(args.checkpoint)
+    full = compare_full_size(ckpt, store_dir, res, args, out / "eval") if ckpt.is_file() else None
+    if ckpt.is_file():
+        predict_full_size(ckpt, store, data, out / "predict" / "joints.json", args.test_subject)
+    else:
+        _say("6 predict", f"no full-size checkpoint at {ckpt}; skipped")
+    write_summary(out / "demo.json", rates, res, full)
+    _say("done", f"{time.perf_counter() - t_start:.0f} s; everything is under {out}/")
+    return 0
+
+
+def synthesize(data: Path, args, progress: bool) -> Path:
+    """Step 1: the small synthetic MSRA-format set (frames already there are kept)."""
+    from fastv2c.data.synth import SynthOptions, generate
+
     summary = generate(data, SynthOptions(seed=args.seed, frames_per_sequence=args.frames), progress=progress)
     _say("1 synth", f"{data}: {summary['frames_written'] + summary['frames_skipped']} frames in MSRA format "
                     f"({summary['frames_written']} written now)")
+    return data
 
-    store_dir = out / "store"
+
+def preprocessed(data: Path, store_dir: Path, progress: bool):
+    """Step 2: the packed store of ``data`` (made once), opened."""
+    from fastv2c.data.preprocess import preprocess
+    from fastv2c.data.store import FrameStore
+
     if not (store_dir / "manifest.json").is_file():
         preprocess(data, store_dir, progress=progress)
     store = FrameStore.open(store_dir)
     _say("2 preprocess", f"{store_dir}: {len(store)} frames, depth {store.depth.dtype}, refs: centre of mass")
+    return store
 
-    rates = voxelizer_throughput(store)
-    _say("3 voxelize", "88^3 uint8 grids, frames/s: " + ", ".join(f"{k} {v:,.0f}" for k, v in rates.items()))
 
-    run_dir = out / f"train_grid{args.grid}"
+def train_small(store_dir: Path, run_dir: Path, args, progress: bool) -> Path:
+    """Step 4: the brief small-grid training (continued if a killed demo left a checkpoint); its weights."""
+    from fastv2c.runtime.predictor import cpu_has_bf16
+    from fastv2c.train.trainer import TrainConfig, train
+
     weights = run_dir / "model.safetensors"
-    if not weights.is_file():
-        cfg = TrainConfig(store=str(store_dir), test_subject=args.test_subject, out=str(run_dir), grid=args.grid,
-                          batch_size=args.batch_size, epochs=1000, max_steps=args.steps, lr=1e-3, seed=args.seed,
-                          eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu",
-                          # bf16 autocast + channels_last where this CPU has bf16 instructions (faster there:
-                          # docs/benchmarks.md), float32 elsewhere
-                          amp="bf16" if cpu_has_bf16() else "none", channels_last=cpu_has_bf16(), progress=progress)
-        # The demo's own folder: a killed demo's run is continued, or its leftovers replaced.
-        resumable = (run_dir / "checkpoint.pt").is_file()
-        result = train(dataclasses.replace(cfg, resume=resumable), overwrite=not resumable)
-        weights = result.weights
-        first, last = result.losses[0][1], float(np.mean([v for _, v in result.losses[-20:]]))
-        _say("4 train", f"SMALL GRID {args.grid}^3, {result.steps} steps of {args.batch_size} "
-                        f"({'bf16 autocast' if cfg.amp == 'bf16' else 'float32'}): loss {first:.4f} -> "
-                        f"{last:.4f}; weights {weights}")
-    else:
+    if weights.is_file():
         _say("4 train", f"reusing {weights} (SMALL GRID {args.grid}^3); delete it to train again")
+        return weights
+    cfg = TrainConfig(store=str(store_dir), test_subject=args.test_subject, out=str(run_dir), grid=args.grid,
+                      batch_size=args.batch_size, epochs=1000, max_steps=args.steps, lr=1e-3, seed=args.seed,
+                      eval_frames=64, log_every=20, checkpoint_every=max(args.steps // 2, 1), device="cpu",
+                      # bf16 autocast + channels_last where this CPU has bf16 instructions (faster there:
+                      # docs/benchmarks.md), float32 elsewhere
+                      amp="bf16" if cpu_has_bf16() else "none", channels_last=cpu_has_bf16(), progress=progress)
+    # The demo's own folder: a killed demo's run is continued, or its leftovers replaced.
+    resumable = (run_dir / "checkpoint.pt").is_file()
+    result = train(dataclasses.replace(cfg, resume=resumable), overwrite=not resumable)
+    first, last = result.losses[0][1], float(np.mean([v for _, v in result.losses[-20:]]))
+    _say("4 train", f"SMALL GRID {args.grid}^3, {result.steps} steps of {args.batch_size} "
+                    f"({'bf16 autocast' if cfg.amp == 'bf16' else 'float32'}): loss {first:.4f} -> "
+                    f"{last:.4f}; weights {result.weights}")
+    return result.weights
 
-    res = evaluate_fold(weights, store_dir, args.test_subject, out_dir=out / "eval", max_frames=EVAL_FRAMES,
+
+def evaluate_small(weights: Path, store_dir: Path, eval_dir: Path, args) -> dict:
+    """Step 5, first half: the small network on at most :data:`EVAL_FRAMES` held-out frames, with plots."""
+    from fastv2c.eval.evaluate import evaluate_fold
+
+    res = evaluate_fold(weights, store_dir, args.test_subject, out_dir=eval_dir, max_frames=EVAL_FRAMES,
                         progress=False)
     _say("5 evaluate", f"SMALL GRID {args.grid}^3, subject {args.test_subject} held out, {res['frames_evaluated']} frames: "
-                       f"mean joint error {res['mean_error_mm']:.1f} mm; plots and JSON in {out / 'eval'}")
+                       f"mean joint error {res['mean_error_mm']:.1f} mm; plots and JSON in {eval_dir}")
+    return res
 
-    ckpt = Path(args.checkpoint)
-    full = compare_full_size(ckpt, store_dir, res, args, out / "eval") if ckpt.is_file() else None
-    if ckpt.is_file():
-        from fastv2c.runtime.estimator import HandPoseEstimator
-        from fastv2c.cli.predict import predict_files
 
-        est = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
-        test = np.flatnonzero(np.asarray(store.subject) == args.test_subject)
-        picks = test[np.linspace(0, len(test) - 1, 4).astype(int)]
-        files = [data / f"P{store.subject[i]}" / _gesture(store, i) / f"{int(store.frame[i]):06d}_depth.bin"
-                 for i in picks]
-        pred = predict_files(est, files, out=out / "predict" / "joints.json", plot=True, overwrite=True)
-        errs = [float(np.linalg.norm(np.array(f["joints_mm"]) - store.joints[i], axis=-1).mean())
-                for f, i in zip(pred["frames"], picks)]
-        _say("6 predict", f"full size {est.grid.grid}^3 with {ckpt.name} (refs: {est.ref_source}): "
-                          f"mean joint error on {len(files)} frames {np.mean(errs):.1f} mm; "
-                          f"{out / 'predict' / 'joints.json'} and {len(pred.get('plots', []))} skeleton PNGs")
-    else:
-        _say("6 predict", f"no full-size checkpoint at {ckpt}; skipped")
+def predict_full_size(ckpt: Path, store, data: Path, out_json: Path, test_subject: int) -> None:
+    """Step 6: ``fastv2c predict`` with the full-size checkpoint on four held-out frames' depth files."""
+    from fastv2c.cli.predict import predict_files
+    from fastv2c.runtime.estimator import HandPoseEstimator
+
+    est = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
+    test = np.flatnonzero(np.asarray(store.subject) == test_subject)
+    picks = test[np.linspace(0, len(test) - 1, 4).astype(int)]
+    files = [data / f"P{store.subject[i]}" / _gesture(store, i) / f"{int(store.frame[i]):06d}_depth.bin"
+             for i in picks]
+    pred = predict_files(est, files, out=out_json, plot=True, overwrite=True)
+    errs = [float(np.linalg.norm(np.array(f["joints_mm"]) - store.joints[i], axis=-1).mean())
+            for f, i in zip(pred["frames"], picks)]
+    _say("6 predict", f"full size {est.grid.grid}^3 with {ckpt.name} (refs: {est.ref_source}): "
+                      f"mean joint error on {len(files)} frames {np.mean(errs):.1f} mm; "
+                      f"{out_json} and {len(pred.get('plots', []))} skeleton PNGs")
+
+
+def write_summary(path: Path, rates: dict, res: dict, full: dict | None) -> None:
+    """``demo.json``: the voxelizer rates and both evaluations' headline numbers."""
     keys = ("frames_evaluated", "mean_error_mm", "median_error_mm", "ref_source", "grid")
-    (out / "demo.json").write_text(json.dumps({"voxelizer_frames_per_s": rates,
-                                               "eval": {k: res[k] for k in keys if k in res},
-                                               "eval_full_size": {k: full[k] for k in keys if k in full} if full else None},
-                                              indent=1) + "\n")
-    _say("done", f"{time.perf_counter() - t_start:.0f} s; everything is under {out}/")
-    return 0
+    path.write_text(json.dumps({"voxelizer_frames_per_s": rates,
+                                "eval": {k: res[k] for k in keys if k in res},
+                                "eval_full_size": {k: full[k] for k in keys if k in full} if full else None},
+                               indent=1) + "\n")
 
 
 def _gesture(store, i: int) -> str:

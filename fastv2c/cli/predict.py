@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.files import write_json_atomic
+from fastv2c.spec import GRID
 
 #: What ``confidence`` means, written once at the top of ``joints.json`` (with the tracker's threshold).
 CONFIDENCE_NOTE = ("the live loop's: the share of a typical hand's surface (mm^2 at its depth) found in the "
@@ -296,6 +297,6 @@ def run(args) -> int:
           f"{args.out}; reference points from {est.ref_source!r}")
     for png in result.get("plots", []):
         print(f"  plot: {png}")
-    if est.grid.grid != 88:
-        print(f"  note: a small-grid network (grid {est.grid.grid}), not the paper's 88^3", file=sys.stderr)
+    if est.grid.grid != GRID:
+        print(f"  note: a small-grid network (grid {est.grid.grid}), not the paper's {GRID}^3", file=sys.stderr)
     return 0

@@ -5,7 +5,7 @@ import argparse
 import os
 import sys
 from fastv2c.nn.model import HEADS
-from fastv2c.spec import PAPER_AUGMENTATION, AugmentRanges
+from fastv2c.spec import GRID, PAPER_AUGMENTATION, AugmentRanges
 
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
@@ -15,6 +15,16 @@ from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 
 
 def add_arguments(parser) -> None:
+    """``fastv2c train``'s flags, in the order --help lists them."""
+    _add_fold_and_network(parser)
+    _add_recipe(parser)
+    _add_speed(parser)
+    _add_data(parser)
+    _add_run_control(parser)
+
+
+def _add_fold_and_network(parser) -> None:
+    """The store, the held-out fold, the run folder and the network's shape."""
     parser.add_argument("store", help="preprocessed store (from `fastv2c preprocess`)")
     parser.add_argument("--test-subject", type=int, required=True, help="held-out group: MSRA subject 0..8; 1 (the test set) for NYU, ICVL, HANDS2017")
     parser.add_argument("--out", default=None, help="output folder (default: runs/fold<K>)")
@@ -22,10 +32,14 @@ def add_arguments(parser) -> None:
                         help="GPU profile: batch 64, sqrt-scaled LR with warm-up + cosine, bf16, channels_last_3d, "
                              "voxelization on the GPU in the step, dropout 0, the gather block; on a GPU also "
                              "torch.compile")
-    parser.add_argument("--grid", type=int, default=88, help="grid side G, a multiple of 8 (default 88)")
+    parser.add_argument("--grid", type=int, default=GRID, help=f"grid side G, a multiple of 8 (default {GRID})")
     parser.add_argument("--head", choices=HEADS, default="dense", help="dense (the paper's) or integral (soft-argmax)")
     parser.add_argument("--dropout", type=float, default=None,
                         help="dropout of the dense head (default: the paper's 0.5; 0 with --fast)")
+
+
+def _add_recipe(parser) -> None:
+    """The optimisation: epochs, batch size, learning rate and its schedule."""
     parser.add_argument("--epochs", type=int, default=3, help="passes over the training frames")
     parser.add_argument("--batch-size", type=int, default=None,
                         help="frames per process per step (default: the paper's 4; 64 with --fast)")
@@ -36,6 +50,10 @@ def add_arguments(parser) -> None:
                              "(default: constant; cosine with --fast)")
     parser.add_argument("--warmup-steps", type=int, default=None,
                         help="steps of linear warm-up of the cosine schedule (default: 0; 200 with --fast)")
+
+
+def _add_speed(parser) -> None:
+    """Settings of speed (precision, memory layout, the gather block, compile, where voxels are made)."""
     parser.add_argument("--amp", choices=AMP_MODES, default=None,
                         help="autocast: bf16/fp16 on CUDA, bf16 on CPUs with bf16 instructions (AMX/AVX512-BF16) "
                              "(default: none, float32; bf16 with --fast)")
@@ -43,7 +61,7 @@ def add_arguments(parser) -> None:
                         help="the channels_last_3d memory layout (default: off; on with --fast)")
     parser.add_argument("--gather-block", action=argparse.BooleanOptionalAction, default=None,
                         help="compute the first block (convs, BatchNorms, pool) only on the tiles near the hand "
-                             "(same function and weights) (default: off; on with --fast at grids of 88 and above)")
+                             f"(same function and weights) (default: off; on with --fast at grids of {GRID} and above)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
@@ -52,6 +70,10 @@ def add_arguments(parser) -> None:
                              "(default: loader; step with --fast)")
     parser.add_argument("--workers", type=int, default=None,
                         help="data loader worker processes (default: 0, loading in the training process; 4 with --fast)")
+
+
+def _add_data(parser) -> None:
+    """The seed, the augmentation's ranges and the reference points."""
     parser.add_argument("--seed", type=int, default=0, help="seed of the initialisation, frame order and augmentation")
     parser.add_argument("--no-augment", action="store_true", help="train without augmentation")
     parser.add_argument("--scale-range", type=float, nargs=2, default=PAPER_AUGMENTATION.scale, metavar=("LO", "HI"),
@@ -61,6 +83,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--translation-vox", type=float, nargs=2, default=PAPER_AUGMENTATION.translation_vox,
                         metavar=("LO", "HI"), help="augmentation: range of the shift per axis, voxels (the paper's)")
     parser.add_argument("--refs", default="com", help="reference-point source in the store (default: com)")
+
+
+def _add_run_control(parser) -> None:
+    """The device, checkpoints and logs, where to stop, resuming or replacing a run, threads, verify, progress."""
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N")
     parser.add_argument("--checkpoint-every", type=int, default=1000, help="steps between checkpoints")
     parser.add_argument("--log-every", type=int, default=20, help="steps between log records")
