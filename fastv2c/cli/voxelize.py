@@ -21,8 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epoch", type=int, default=0,
                         help="augmentation epoch (with --augment): each epoch draws other parameters")
     parser.add_argument("--refs", default="com", help="reference source of the store (default: com)")
-    parser.add_argument("--grid", type=int, default=GRID, help="grid side G (default 88)")
-    parser.add_argument("--margin", type=int, default=MARGIN, help="crop margin (default 4)")
+    parser.add_argument("--grid", type=int, default=GRID, help=f"grid side G (default {GRID})")
+    parser.add_argument("--margin", type=int, default=MARGIN, help=f"crop margin (default {MARGIN})")
     parser.add_argument("--chunk", type=int, default=512, help="frames per resumable chunk")
     parser.add_argument("--threads", type=int, default=None, help="C++ threads (default: all cores)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
