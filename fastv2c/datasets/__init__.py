@@ -17,7 +17,8 @@ MSRA15 tree), :mod:`~fastv2c.datasets.msra_format` (its two file formats),
 """
 
 from fastv2c.datasets.descriptors import (DATASETS, HANDS2017, ICVL, MSRA, NYU, NYU_EVAL_JOINTS, SEGMENTATIONS, SPLITS,
-                                          DatasetInfo, ModelDataMismatch, check_model_fits, dataset_of, get_dataset)
+                                          DatasetInfo, ModelDataMismatch, check_model_fits, dataset_of, geometry_of,
+                                          get_dataset)
 from fastv2c.datasets.types import (BadFrameError, MissingFrameError, SequenceData, SkippableError, Skipped,
                                     skippable)
 from fastv2c.datasets import depth_png, full_frames, layouts, msra, msra_format
@@ -31,7 +32,7 @@ from fastv2c.datasets.depth_png import MAX_PNG_BYTES, decode_depth_png, read_dep
 __all__ = [
     # descriptors
     "DATASETS", "HANDS2017", "ICVL", "MSRA", "NYU", "NYU_EVAL_JOINTS", "SEGMENTATIONS", "SPLITS", "DatasetInfo",
-    "ModelDataMismatch", "check_model_fits", "dataset_of", "get_dataset",
+    "ModelDataMismatch", "check_model_fits", "dataset_of", "geometry_of", "get_dataset",
     # what readers return
     "BadFrameError", "MissingFrameError", "SequenceData", "SkippableError", "Skipped", "skippable",
     # the modules, one per layout or file format
