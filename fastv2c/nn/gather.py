@@ -339,6 +339,104 @@ def _channels(t: torch.Tensor) -> torch.Tensor:
     return t.view(1, -1, 1, 1, 1)
 
 
+def _check_block_input(x: torch.Tensor, tile: int) -> None:
+    """ValueError unless ``x`` is an ``(N, 1, G, G, G)`` input without grad whose ``G / 2`` ``tile`` divides."""
+    if x.dim() != 5 or x.shape[1] != 1 or not (x.shape[2] == x.shape[3] == x.shape[4]):
+        raise ValueError(f"x must have shape (N, 1, G, G, G), got {tuple(x.shape)}")
+    if x.requires_grad:
+        raise ValueError("gather_first_block computes no gradient with respect to x (it reads only the tiles "
+                         "near occupied voxels); pass an input that does not require grad")
+    g = x.shape[2]
+    if g % 2 or (g // 2) % tile:
+        raise ValueError(f"tile must divide G / 2 = {g // 2}, got {tile}")
+
+
+def _uses_batch_stats(bn: nn.BatchNorm3d) -> bool:
+    """Whether ``bn`` normalises with the batch's statistics (training, or no running ones kept)."""
+    return bn.training or bn.running_mean is None
+
+
+def _stats_empty_zero(core: torch.Tensor, empty: float, count: float):
+    """Batch ``(mean, var)`` per channel of the tiles' values ``core`` (B, C, ...) and ``empty``
+    positions of value 0 (conv1 without its bias), ``count`` positions in all."""
+    mean = _refined_mean(core, core.sum(dim=(0, 2, 3, 4)) / count, empty, None, count)
+    var = (((core - _channels(mean)) ** 2).sum(dim=(0, 2, 3, 4)) + empty * mean * mean) / count
+    return mean, var
+
+
+def _stats_with_background(core: torch.Tensor, bg: torch.Tensor, empty: torch.Tensor, count: float):
+    """Batch ``(mean, var)`` per channel of the tiles' values ``core`` (B, C, ...) and the empty
+    positions, ``bg`` (C, 3, 3, 3) by face class times their ``empty`` counts (3, 3, 3)."""
+    mean = (core.sum(dim=(0, 2, 3, 4)) + (bg * empty).sum(dim=(1, 2, 3))) / count
+    mean = _refined_mean(core, mean, empty, bg, count)
+    dev_bg = bg - mean.view(-1, 1, 1, 1)
+    var = (((core - _channels(mean)) ** 2).sum(dim=(0, 2, 3, 4)) + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
+    return mean, var
+
+
+def _scale_shift(bn: nn.BatchNorm3d, conv: nn.Conv3d, batch_stats, count: float, acc: torch.dtype):
+    """BatchNorm ``bn`` after ``conv`` as per-channel ``(scale, shift)``: from ``batch_stats()``
+    (``(mean, var)`` of the conv without its bias; the running statistics updated) when ``bn`` uses
+    batch statistics, else from its running ones."""
+    batch = _uses_batch_stats(bn)
+    if batch:
+        mean, var = batch_stats()
+        _update_running(bn, mean + conv.bias.to(acc), var, count)
+    else:
+        mean, var = bn.running_mean.to(acc), bn.running_var.to(acc)
+    scale, shift = _affine(bn, mean, var)
+    if batch:
+        shift = shift + 0.0 * conv.bias.to(acc)  # keeps the bias in the graph (DDP wants every gradient)
+    return scale, shift
+
+
+def _first_layer(patches: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, b: int, tile: int, count: float,
+                 acc: torch.dtype):
+    """conv1, BatchNorm 1 and ReLU on the patches (B', 1, (2t+4)^3), the first ``b`` each tile once:
+    ``(a1, empty_a1)``, the activations ``(B', 16, (2t+2)^3)`` in the compute dtype and their value
+    ``(16,)`` at the empty positions."""
+    batch = _uses_batch_stats(bn1)
+    # With batch statistics a conv's bias cancels in its BatchNorm: leave it out (conv1's empty
+    # positions are then exactly 0, no rounding against the tiles) and add it to the running mean only.
+    z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, None if batch else conv1.bias)  # (B', 16, 2t+2, ...)
+    dtype = z1.dtype  # the compute dtype (bf16 under autocast): activations and the output keep it
+    e1 = torch.zeros(16, dtype=acc, device=patches.device) if batch else conv1.bias.to(acc)  # conv1 at empty positions
+    # every position is in one tile's core; the cores of unlisted tiles are all 0
+    empty1 = count - b * (2 * tile) ** 3
+    scale1, shift1 = _scale_shift(bn1, conv1, lambda: _stats_empty_zero(z1[:b, :, 1:-1, 1:-1, 1:-1].to(acc), empty1,
+                                                                        count), count, acc)
+    a1 = torch.relu(torch.addcmul(_channels(shift1).to(dtype), z1, _channels(scale1).to(dtype)))
+    return a1, torch.relu(e1 * scale1 + shift1)
+
+
+def _second_layer(a1: torch.Tensor, e1: torch.Tensor, conv2: nn.Conv3d, bn2: nn.BatchNorm3d, empty: torch.Tensor,
+                  b: int, count: float, acc: torch.dtype):
+    """conv2, BatchNorm 2, ReLU and max-pool on the first layer's activations ``a1`` (their value
+    ``e1`` at the empty positions, whose counts by face class are ``empty``): ``(tiles, background)``,
+    the first ``b`` tiles' pooled outputs (b, 16, t, t, t) and the activations (16, 3, 3, 3) of the
+    empty positions by voxel face class."""
+    batch = _uses_batch_stats(bn2)
+    z2 = F.conv3d(a1.contiguous(memory_format=torch.channels_last_3d), conv2.weight,
+                  None if batch else conv2.bias)[:b]  # (b, 16, 2t, 2t, 2t): the tiles' cores
+    with torch.autocast(a1.device.type, enabled=False):  # the empty positions' values in full precision
+        field = e1.view(1, -1, 1, 1, 1).expand(1, -1, 3, 3, 3)
+        bg2 = F.conv3d(field, conv2.weight.to(acc), None if batch else conv2.bias.to(acc), padding=1)[0]
+    scale2, shift2 = _scale_shift(bn2, conv2, lambda: _stats_with_background(z2.to(acc), bg2, empty, count),
+                                  count, acc)
+    tiles = F.max_pool3d(torch.relu(torch.addcmul(_channels(shift2).to(z2.dtype), z2, _channels(scale2).to(z2.dtype))), 2)
+    return tiles, torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))
+
+
+def _pooled_background(a2_bg: torch.Tensor, h: int) -> torch.Tensor:
+    """``(h, h, h, 16)``: the block's output away from the hand, from the empty positions'
+    activations ``a2_bg`` (16, 3, 3, 3) by voxel face class."""
+    dev = a2_bg.device
+    # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
+    six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)
+    pooled = F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
+    return _by_class(pooled, _classes(h, 1, 3).to(dev)).permute(1, 2, 3, 0)
+
+
 # Not traced by torch.compile (the model around it still is): its tile count is data-dependent and
 # steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
 @torch.compiler.disable
@@ -351,17 +449,9 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     Gradients reach every parameter (the conv biases' are exactly 0 where BatchNorm uses batch
     statistics, which cancel them); gradients with respect to ``x`` are not computed.
     """
-    if x.dim() != 5 or x.shape[1] != 1 or not (x.shape[2] == x.shape[3] == x.shape[4]):
-        raise ValueError(f"x must have shape (N, 1, G, G, G), got {tuple(x.shape)}")
-    if x.requires_grad:
-        raise ValueError("gather_first_block computes no gradient with respect to x (it reads only the tiles "
-                         "near occupied voxels); pass an input that does not require grad")
+    _check_block_input(x, tile)
     n, g = x.shape[0], x.shape[2]
-    h = g // 2
-    if g % 2 or h % tile:
-        raise ValueError(f"tile must divide G / 2 = {h}, got {tile}")
-    dev = x.device
-    xs = x[:, 0]
+    h, xs = g // 2, x[:, 0]
     idx = _tiles_of(_near_occupied(xs), tile, bucket=False)  # each tile once: sums and the scatter
     b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
     # Only tiles at a grid face have conv1 outputs outside the grid to mask; a hand inside its cube
@@ -372,54 +462,13 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     padded = _bucketed(idx)
     patches = _input_patches(xs, padded, tile).unsqueeze(1)  # (B', 1, (2t+4)^3)
     acc = torch.promote_types(conv1.weight.dtype, torch.float32)  # statistics in float32 at least
-    batch1 = bn1.training or bn1.running_mean is None
-    batch2 = bn2.training or bn2.running_mean is None
-    # With batch statistics a conv's bias cancels in its BatchNorm: leave it out (conv1's empty
-    # positions are then exactly 0, no rounding against the tiles) and add it to the running mean only.
-    z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, None if batch1 else conv1.bias)  # (B', 16, 2t+2, ...)
-    dtype = z1.dtype  # the compute dtype (bf16 under autocast): activations and the output keep it
-    e1 = torch.zeros(16, dtype=acc, device=dev) if batch1 else conv1.bias.to(acc)  # conv1 at empty positions
-    if batch1:  # every position is in one tile's core; the cores of unlisted tiles are all 0
-        core = z1[:b, :, 1:-1, 1:-1, 1:-1].to(acc)
-        empty1 = count - b * (2 * tile) ** 3
-        mean1 = _refined_mean(core, core.sum(dim=(0, 2, 3, 4)) / count, empty1, None, count)
-        var1 = (((core - _channels(mean1)) ** 2).sum(dim=(0, 2, 3, 4)) + empty1 * mean1 * mean1) / count
-        _update_running(bn1, mean1 + conv1.bias.to(acc), var1, count)
-    else:
-        mean1, var1 = bn1.running_mean.to(acc), bn1.running_var.to(acc)
-    scale1, shift1 = _affine(bn1, mean1, var1)
-    if batch1:
-        shift1 = shift1 + 0.0 * conv1.bias.to(acc)  # keeps the bias in the graph (DDP wants every gradient)
-    a1 = torch.relu(torch.addcmul(_channels(shift1).to(dtype), z1, _channels(scale1).to(dtype)))
+    a1, e1 = _first_layer(patches, conv1, bn1, b, tile, count, acc)
+    dtype = a1.dtype
     if at_face:
         a1 = a1 * _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
-    c1 = torch.relu(e1 * scale1 + shift1)  # (16,) a1 at empty positions
-    z2 = F.conv3d(a1.contiguous(memory_format=torch.channels_last_3d), conv2.weight,
-                  None if batch2 else conv2.bias)[:b]  # (b, 16, 2t, 2t, 2t): the tiles' cores
-    with torch.autocast(dev.type, enabled=False):  # the empty positions' values and counts in full precision
-        field = c1.view(1, -1, 1, 1, 1).expand(1, -1, 3, 3, 3)
-        bg2 = F.conv3d(field, conv2.weight.to(acc), None if batch2 else conv2.bias.to(acc), padding=1)[0]
-    empty = (_class_counts(g).to(dev) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
-    if batch2:
-        d2 = z2.to(acc)
-        mean2 = (d2.sum(dim=(0, 2, 3, 4)) + (bg2 * empty).sum(dim=(1, 2, 3))) / count
-        mean2 = _refined_mean(d2, mean2, empty, bg2, count)
-        dev_bg = bg2 - mean2.view(-1, 1, 1, 1)
-        var2 = (((d2 - _channels(mean2)) ** 2).sum(dim=(0, 2, 3, 4)) + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
-        _update_running(bn2, mean2 + conv2.bias.to(acc), var2, count)
-    else:
-        mean2, var2 = bn2.running_mean.to(acc), bn2.running_var.to(acc)
-    scale2, shift2 = _affine(bn2, mean2, var2)
-    if batch2:
-        shift2 = shift2 + 0.0 * conv2.bias.to(acc)
-    tiles_out = F.max_pool3d(torch.relu(torch.addcmul(_channels(shift2).to(z2.dtype), z2, _channels(scale2).to(z2.dtype))), 2)
-    a2_bg = torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))  # (16, 3, 3, 3) by voxel class
-    # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
-    six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)
-    pooled = F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
-    kind = _classes(h, 1, 3).to(dev)
-    background = _by_class(pooled, kind).permute(1, 2, 3, 0)  # (h, h, h, 16)
-    out = background.unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
+    empty = (_class_counts(g).to(x.device) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
+    tiles_out, a2_bg = _second_layer(a1, e1, conv2, bn2, empty, b, count, acc)
+    out = _pooled_background(a2_bg, h).unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
     if b:
         _scatter(out, idx, tiles_out, tile)  # in place on the clone: autograd sees through it
     return out.permute(0, 4, 1, 2, 3)
