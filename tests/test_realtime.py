@@ -85,8 +85,9 @@ def test_localizer_refs_match(images, model_cfg):
     general = HandPoseEstimator(model, cfg, device="cpu", localizer=loc)
     rt = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp")
     assert rt.ref_source == "loc-fold0"
-    with pytest.warns(UserWarning, match="localizer"):
+    with pytest.warns(UserWarning, match="localizer") as caught:
         plain = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32)
+    assert caught[0].filename == __file__, "the warning points at the caller's line"
     for img in images:
         want = general.predict(img)[0]
         assert np.abs(rt.predict(img) - want).max() < 1e-3

@@ -48,6 +48,46 @@ STAGES = ("segment", "com", "upload", "localize", "voxelize", "network", "downlo
 _HEADER = 80  # bytes: com f64[3] @0 | boxes i32[2, 4] @32 | offsets i32[3] @64 | pad to 80
 
 
+def _checked_device(device) -> torch.device:
+    """``device`` as a torch device (CUDA with its index); ValueError unless it is the CPU or a visible CUDA device."""
+    dev = torch.device(device)
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("device='cuda' but torch sees no CUDA device; pass device='cpu'")
+        if dev.index is None:
+            dev = torch.device("cuda", torch.cuda.current_device())
+    return dev
+
+
+def _checked_voxelizer(voxelizer: str | None, on_cuda: bool) -> str:
+    """``voxelizer``, or the default (Warp on CUDA or without the C++ core, else C++), checked to run there."""
+    if voxelizer is None:
+        voxelizer = "warp" if (on_cuda or default_backend() != "cpp") else "cpp"
+    if voxelizer not in ("warp", "cpp"):
+        raise ValueError(f"voxelizer must be 'warp' or 'cpp', got {voxelizer!r}")
+    if voxelizer == "cpp" and on_cuda:
+        raise ValueError("voxelizer='cpp' runs on the host; on CUDA the grid is made on the device with 'warp'")
+    return voxelizer
+
+
+def _checked_network(network: str, network_threads, voxelizer: str, on_cuda: bool):
+    """ValueError for a ``network`` engine that cannot run here; the CPU engine's thread count
+    (``network_threads``, default torch's intra-op count), None on CUDA."""
+    if on_cuda:
+        if network not in ("torch", "auto"):
+            raise ValueError(f"network={network!r} is a CPU engine; on CUDA the network runs in torch")
+        return network_threads
+    if network != "torch" and voxelizer != "cpp":
+        raise ValueError(f"network={network!r} takes the C++ voxelizer's host grid; pass voxelizer='cpp'")
+    if network_threads is None:
+        return max(1, torch.get_num_threads())
+    if isinstance(network_threads, bool) or not isinstance(network_threads, int) or network_threads < 1:
+        raise ValueError(f"network_threads must be a positive integer or None, got {network_threads!r}")
+    return network_threads
+
+
 class RealtimeEstimator:
     """Joints of one full depth image at a time, with the fewest copies and synchronisations.
 
@@ -85,16 +125,7 @@ class RealtimeEstimator:
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
                  threads: int = 1, network: str = "torch", gather_stem: bool | None = None,
                  network_threads: int | None = None, calibration_frames: int = 64):
-        from fastv2c.runtime.predictor import FastPredictor
-
-        self.device = torch.device(device)
-        if self.device.type not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
-        if self.device.type == "cuda":
-            if not torch.cuda.is_available():
-                raise ValueError("device='cuda' but torch sees no CUDA device; pass device='cpu'")
-            if self.device.index is None:
-                self.device = torch.device("cuda", torch.cuda.current_device())
+        self.device = _checked_device(device)
         on_cuda = self.device.type == "cuda"
         self.config = dict(config)
         self.grid = grid_from_config(config)
@@ -103,42 +134,13 @@ class RealtimeEstimator:
             from fastv2c.runtime.predictor import cpu_has_bf16
             dtype = torch.bfloat16 if (on_cuda or cpu_has_bf16()) else torch.float32
         self.dtype = dtype
-        if voxelizer is None:
-            voxelizer = "warp" if (on_cuda or default_backend() != "cpp") else "cpp"
-        if voxelizer not in ("warp", "cpp"):
-            raise ValueError(f"voxelizer must be 'warp' or 'cpp', got {voxelizer!r}")
-        if voxelizer == "cpp" and on_cuda:
-            raise ValueError("voxelizer='cpp' runs on the host; on CUDA the grid is made on the device with 'warp'")
-        self.voxelizer = voxelizer
+        self.voxelizer = _checked_voxelizer(voxelizer, on_cuda)
         self.threads = check.check_threads(threads)
-        trained = str(config.get("ref_source", "com"))
-        if trained.startswith("loc-") and localizer is None:
-            warnings.warn(f"the network was trained with reference points {trained!r} (LocalizationNet) but no "
-                          "localizer was given: using the centre of mass, which may cost accuracy", stacklevel=2)
-        self.ref_source = trained if (trained == "com" or localizer is not None) else "com"
-        # A private copy: the CUDA graphs hold its weights' addresses, which must not move.
-        self.localizer = None if localizer is None else copy.deepcopy(localizer).eval().to(self.device, torch.float32)
-        self.crop = 0 if localizer is None else int(localizer.crop)
-        if gather_stem is None:
-            gather_stem = not on_cuda
-        if gather_stem and on_cuda and cuda_graph:
-            raise ValueError("gather_stem=True lists the tiles near the hand with a host synchronisation, which a "
-                             "CUDA graph cannot hold; pass cuda_graph=False")
-        if channels_last is None:
-            channels_last = on_cuda or bool(gather_stem)
-        self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
-                                       fold_bn=True, cudnn_benchmark=on_cuda, gather_stem=bool(gather_stem))
+        self._set_localizer(config, localizer)
+        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last)
         self.joints = int(getattr(model, "joints", 21))
         self.engine = None
-        if not on_cuda:
-            if network != "torch" and voxelizer != "cpp":
-                raise ValueError(f"network={network!r} takes the C++ voxelizer's host grid; pass voxelizer='cpp'")
-            if network_threads is None:
-                network_threads = max(1, torch.get_num_threads())
-            elif isinstance(network_threads, bool) or not isinstance(network_threads, int) or network_threads < 1:
-                raise ValueError(f"network_threads must be a positive integer or None, got {network_threads!r}")
-        elif network not in ("torch", "auto"):
-            raise ValueError(f"network={network!r} is a CPU engine; on CUDA the network runs in torch")
+        network_threads = _checked_network(network, network_threads, self.voxelizer, on_cuda)
         self._allocate()
         if not on_cuda:
             self._make_engine(network, model, network_threads, calibration_frames)
@@ -152,6 +154,32 @@ class RealtimeEstimator:
             self._warm_up()
             if cuda_graph:
                 self._capture()
+
+    def _set_localizer(self, config: dict, localizer) -> None:
+        """The reference source, a private copy of ``localizer`` and its crop; a warning when the network
+        was trained with LocalizationNet refs but none is given."""
+        trained = str(config.get("ref_source", "com"))
+        if trained.startswith("loc-") and localizer is None:
+            warnings.warn(f"the network was trained with reference points {trained!r} (LocalizationNet) but no "
+                          "localizer was given: using the centre of mass, which may cost accuracy", stacklevel=3)
+        self.ref_source = trained if (trained == "com" or localizer is not None) else "com"
+        # A private copy: the CUDA graphs hold its weights' addresses, which must not move.
+        self.localizer = None if localizer is None else copy.deepcopy(localizer).eval().to(self.device, torch.float32)
+        self.crop = 0 if localizer is None else int(localizer.crop)
+
+    def _make_predictor(self, model, on_cuda: bool, cuda_graph: bool, gather_stem, channels_last) -> None:
+        """The torch network (:class:`FastPredictor`, folded BatchNorm) with the constructor's stem and layout."""
+        from fastv2c.runtime.predictor import FastPredictor
+
+        if gather_stem is None:
+            gather_stem = not on_cuda
+        if gather_stem and on_cuda and cuda_graph:
+            raise ValueError("gather_stem=True lists the tiles near the hand with a host synchronisation, which a "
+                             "CUDA graph cannot hold; pass cuda_graph=False")
+        if channels_last is None:
+            channels_last = on_cuda or bool(gather_stem)
+        self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
+                                       fold_bn=True, cudnn_benchmark=on_cuda, gather_stem=bool(gather_stem))
 
     # ------------------------------------------------------------------------------ construction
 
