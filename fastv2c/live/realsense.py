@@ -329,59 +329,20 @@ class RealSenseSource(FrameSource):
         self._unload(context)
 
     def _iter_recording(self) -> Iterator[Frame]:
-        rs = self._rs
         context, playback, sensor, profile = self._load_recording()
-        handover: queue.Queue = queue.Queue(maxsize=4)
-        quit_, ended = threading.Event(), threading.Event()
-        count = [0]
-
-        def on_status(status) -> None:
-            if status == rs.playback_status.stopped:
-                ended.set()
-
-        def on_frame(sdk_frame) -> None:  # the SDK's thread; it waits here while the queue is full
-            try:
-                depth = sdk_frame.as_depth_frame()
-                item = frame_from_realsense(depth, _frame_scale_m(depth, self._depth_scale_m), count[0])
-                count[0] += 1
-            except Exception as exc:  # handed to the consumer, who raises it
-                item = exc
-            while not quit_.is_set():
-                try:
-                    handover.put(item, timeout=0.1)
-                    return
-                except queue.Full:
-                    pass
-
-        playback.set_status_changed_callback(on_status)
+        handover = _Handover(self._rs, self._depth_scale_m)
+        playback.set_status_changed_callback(handover.on_status)
         started = False
         try:
             try:
                 sensor.open(profile)
-                sensor.start(on_frame)
+                sensor.start(handover.on_frame)
                 started = True
             except RuntimeError as exc:
                 raise ValueError(f"{self.bag}: cannot play the depth stream: {exc}") from None
-            quiet_since = time.monotonic()
-            while True:
-                try:
-                    item = handover.get(timeout=0.1)
-                except queue.Empty:
-                    if ended.is_set():  # playback done: take what its last callbacks still hand over
-                        try:
-                            item = handover.get(timeout=0.2)
-                        except queue.Empty:
-                            return
-                    elif time.monotonic() - quiet_since > _PLAYBACK_STALL_S:
-                        raise ValueError(f"{self.bag}: playback stalled after {count[0]} frames") from None
-                    else:
-                        continue
-                quiet_since = time.monotonic()
-                if isinstance(item, Exception):
-                    raise ValueError(f"{self.bag}: frame {count[0]}: {item}") from item
-                yield item
+            yield from handover.frames(self.bag)
         finally:
-            quit_.set()
+            handover.quit.set()
             if started:
                 for step in (sensor.stop, sensor.close):
                     try:
@@ -389,6 +350,57 @@ class RealSenseSource(FrameSource):
                     except RuntimeError:
                         pass
             self._unload(context)
+
+
+class _Handover:
+    """Frames from the SDK's playback thread to the consumer, through a bounded queue: the SDK's
+    callback waits while it is full, so a slow consumer slows the (non-real-time) playback."""
+
+    def __init__(self, rs, depth_scale_m: float):
+        self._rs, self._depth_scale_m = rs, depth_scale_m
+        self.queue: queue.Queue = queue.Queue(maxsize=4)
+        self.quit, self.ended = threading.Event(), threading.Event()
+        self.count = 0
+
+    def on_status(self, status) -> None:
+        if status == self._rs.playback_status.stopped:
+            self.ended.set()
+
+    def on_frame(self, sdk_frame) -> None:  # the SDK's thread; it waits here while the queue is full
+        try:
+            depth = sdk_frame.as_depth_frame()
+            item = frame_from_realsense(depth, _frame_scale_m(depth, self._depth_scale_m), self.count)
+            self.count += 1
+        except Exception as exc:  # handed to the consumer, who raises it
+            item = exc
+        while not self.quit.is_set():
+            try:
+                self.queue.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                pass
+
+    def frames(self, path: Path) -> Iterator[Frame]:
+        """The handed-over frames until playback ends; ValueError naming ``path`` for a frame that
+        could not be read or a playback silent for :data:`_PLAYBACK_STALL_S`."""
+        quiet_since = time.monotonic()
+        while True:
+            try:
+                item = self.queue.get(timeout=0.1)
+            except queue.Empty:
+                if self.ended.is_set():  # playback done: take what its last callbacks still hand over
+                    try:
+                        item = self.queue.get(timeout=0.2)
+                    except queue.Empty:
+                        return
+                elif time.monotonic() - quiet_since > _PLAYBACK_STALL_S:
+                    raise ValueError(f"{path}: playback stalled after {self.count} frames") from None
+                else:
+                    continue
+            quiet_since = time.monotonic()
+            if isinstance(item, Exception):
+                raise ValueError(f"{path}: frame {self.count}: {item}") from item
+            yield item
 
 
 # -- recording -----------------------------------------------------------------------------------
@@ -407,6 +419,38 @@ def recording_suffix() -> str:
             raise
         del recorder, device
     return ".bag"
+
+
+def _software_depth_sensor(rs, c: Intrinsics, fps: int, depth_unit_mm: float):
+    """``(device, sensor, profile)``: a software camera with one z16 depth stream at ``c`` and ``fps``."""
+    device = rs.software_device()
+    device.register_info(rs.camera_info.name, "fastv2c software camera")
+    sensor = device.add_sensor("Stereo Module")
+    intr = rs.intrinsics()
+    intr.width, intr.height = c.width, c.height
+    intr.fx, intr.fy, intr.ppx, intr.ppy = c.fx, c.fy, c.cx, c.cy
+    intr.model = rs.distortion.none
+    intr.coeffs = [0.0] * 5
+    stream = rs.video_stream()
+    stream.type, stream.index, stream.uid = rs.stream.depth, 0, 1
+    stream.width, stream.height, stream.fps = c.width, c.height, fps
+    stream.bpp, stream.fmt, stream.intrinsics = 2, rs.format.z16, intr
+    profile = sensor.add_video_stream(stream, True).as_video_stream_profile()
+    sensor.add_read_only_option(rs.option.depth_units, depth_unit_mm / 1000.0)
+    return device, sensor, profile
+
+
+def _software_frame(rs, f: Frame, profile):
+    """Frame ``f`` as the software sensor's video frame (its depth unit, timestamp and index)."""
+    sw = rs.software_video_frame()
+    sw.pixels = np.ascontiguousarray(f.depth, dtype=np.uint16)  # the SDK copies it
+    sw.stride, sw.bpp = 2 * f.intrinsics.width, 2
+    sw.timestamp = float(f.timestamp_s) * 1000.0
+    sw.domain = rs.timestamp_domain.hardware_clock
+    sw.frame_number = int(f.index)
+    sw.depth_units = float(f.depth_unit_mm) / 1000.0
+    sw.profile = profile
+    return sw
 
 
 def record_bag(path, frames: Iterable[Frame], fps: int = 30) -> int:
@@ -428,21 +472,7 @@ def record_bag(path, frames: Iterable[Frame], fps: int = 30) -> int:
     if first is None:
         raise ValueError(f"{path}: no frames to record")
     c = first.intrinsics
-
-    device = rs.software_device()
-    device.register_info(rs.camera_info.name, "fastv2c software camera")
-    sensor = device.add_sensor("Stereo Module")
-    intr = rs.intrinsics()
-    intr.width, intr.height = c.width, c.height
-    intr.fx, intr.fy, intr.ppx, intr.ppy = c.fx, c.fy, c.cx, c.cy
-    intr.model = rs.distortion.none
-    intr.coeffs = [0.0] * 5
-    stream = rs.video_stream()
-    stream.type, stream.index, stream.uid = rs.stream.depth, 0, 1
-    stream.width, stream.height, stream.fps = c.width, c.height, fps
-    stream.bpp, stream.fmt, stream.intrinsics = 2, rs.format.z16, intr
-    profile = sensor.add_video_stream(stream, True).as_video_stream_profile()
-    sensor.add_read_only_option(rs.option.depth_units, first.depth_unit_mm / 1000.0)
+    device, sensor, profile = _software_depth_sensor(rs, c, fps, first.depth_unit_mm)
     try:
         recorder = rs.recorder(str(path), device)
     except RuntimeError as exc:
@@ -457,21 +487,14 @@ def record_bag(path, frames: Iterable[Frame], fps: int = 30) -> int:
             if f.intrinsics != c:
                 raise ValueError(f"{path}: frame {f.index} has intrinsics {f.intrinsics}, the recording's are "
                                  f"{c}: one recording holds one camera mode")
-            sw = rs.software_video_frame()
-            sw.pixels = np.ascontiguousarray(f.depth, dtype=np.uint16)  # the SDK copies it
-            sw.stride, sw.bpp = 2 * c.width, 2
-            sw.timestamp = float(f.timestamp_s) * 1000.0
-            sw.domain = rs.timestamp_domain.hardware_clock
-            sw.frame_number = int(f.index)
-            sw.depth_units = float(f.depth_unit_mm) / 1000.0
-            sw.profile = profile
-            sensor.on_video_frame(sw)
+            sensor.on_video_frame(_software_frame(rs, f, profile))
             count += 1
     finally:
         sensor.stop()
         sensor.close()
         del recorder  # the recorder finishes the file when it goes
     return count
+
 
 
 __all__ = ["CameraLost", "RealSenseSource", "frame_from_realsense", "record_bag", "recording_suffix",
