@@ -10,12 +10,15 @@ the command's own usage above the line when argparse rejects a flag or a value.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import errno
 import importlib
 import os
 import sys
+import warnings
 
+from fastv2c.cli.flag_hints import in_flags
 from fastv2c.data.workers import WorkerDied
 from fastv2c.files import WRITE_ERRNOS, FolderLocked
 
@@ -91,6 +94,13 @@ def command_parser(command: str) -> argparse.ArgumentParser:
     return _build(command)[1][command]
 
 
+def command_options(command: str) -> set[str] | None:
+    """Every option string of ``command`` (``--overwrite``, ...), or None for a name that is no command."""
+    if command not in COMMANDS:
+        return None
+    return {option for action in command_parser(command)._actions for option in action.option_strings}
+
+
 def check_device(device) -> None:
     """ValueError naming ``--device`` unless it is ``auto``, ``cpu`` or a CUDA device this machine has
     (torch would otherwise stop with an assertion deep inside the job)."""
@@ -114,6 +124,27 @@ def check_device(device) -> None:
                          f"cuda:0..cuda:{torch.cuda.device_count() - 1}")
 
 
+@contextlib.contextmanager
+def warnings_as_lines(command: str):
+    """Show the warnings that fastv2c's own code issues as ``fastv2c COMMAND: warning: ...`` lines on
+    stderr (other packages' warnings as Python shows them); ``warnings`` filters still decide which
+    are shown (by default each once per place)."""
+    package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if os.path.abspath(filename).startswith(package + os.sep):
+            print(f"fastv2c {command}: warning: {message}", file=sys.stderr if file is None else file)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)
@@ -128,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         check_device(getattr(args, "device", None))
-        return int(importlib.import_module(COMMANDS[args.command][0]).run(args) or 0)
+        with warnings_as_lines(args.command):
+            return int(importlib.import_module(COMMANDS[args.command][0]).run(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
@@ -137,7 +169,10 @@ def main(argv: list[str] | None = None) -> int:
         # line naming the problem (and the file); FASTV2C_DEBUG=1 shows the traceback.
         if os.environ.get("FASTV2C_DEBUG"):
             raise
-        message = write_error(exc) if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS else exc
+        if isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS:
+            message = write_error(exc)
+        else:  # the library names arguments; the command line names its flags
+            message = in_flags(exc, args.command, command_options)
         print(f"fastv2c {args.command}: error: {message}", file=sys.stderr)
         return 2
 

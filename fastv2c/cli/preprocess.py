@@ -7,6 +7,8 @@ import json
 import sys
 import time
 from pathlib import Path
+from fastv2c.cli import command_options
+from fastv2c.cli.flag_hints import in_flags
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.datasets import DATASETS
 from fastv2c.data.store import MANIFEST, partial_path
@@ -53,7 +55,7 @@ def run(args) -> int:
                          dataset=args.dataset, icvl_rotated=args.icvl_rotated)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as exc:
         hint = SKIP_BAD_HINT if isinstance(exc, SkippableError) else ""
-        print(f"fastv2c preprocess: error: {exc}{hint}", file=sys.stderr)
+        print(f"fastv2c preprocess: error: {in_flags(exc, 'preprocess', command_options)}{hint}", file=sys.stderr)
         return 2
     if out is None:
         print(f"stopped after --max-sequences {args.max_sequences}; rerun to continue "

@@ -31,7 +31,8 @@ def unverifiable_hint(exc: Exception) -> str:
 def with_unverifiable_hint():
     """Re-raise a :class:`~fastv2c.data.store.StoreUnverifiable` with :func:`unverifiable_hint`'s message."""
     from fastv2c.data.store import StoreUnverifiable
+    from fastv2c.errors import hints_of, with_hints
     try:
         yield
     except StoreUnverifiable as exc:
-        raise StoreUnverifiable(unverifiable_hint(exc)) from None
+        raise with_hints(StoreUnverifiable(unverifiable_hint(exc)), *hints_of(exc)) from None
