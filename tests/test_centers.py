@@ -142,7 +142,7 @@ def test_refuses_to_overwrite(built, tmp_path):
     out = tmp_path / "out"
     write_center_dir(path, "com", out)
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    with pytest.raises(FileExistsError, match=r"already holds center_train_0_refined.txt.* and 15 more; pass --overwrite"):
+    with pytest.raises(FileExistsError, match=r"already holds center_train_0_refined.txt.* and 15 more; pass overwrite=True"):
         write_center_dir(path, "mixed", out)
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     write_center_dir(path, "mixed", out, overwrite=True)
@@ -162,7 +162,7 @@ def test_skipped_frames_refused_or_written_as_invalid(tmp_path):
     (tree / "P2" / "5" / "000000_depth.bin").unlink()
     path = preprocess(tree, tmp_path / "store", skip_bad=True, workers=1, progress=False)
     with pytest.raises(ValueError, match=r"holds 152 frames but the tree it was built from had 153: 1 were left "
-                                         r"out .*--allow-gaps"):
+                                         r"out .*allow_gaps=True"):
         write_center_dir(path, "com", tmp_path / "out")
     assert not (tmp_path / "out").exists()  # nothing made before the refusal
     write_center_dir(path, "com", tmp_path / "out", allow_gaps=True)

@@ -244,7 +244,7 @@ def test_the_pipeline_runs_on_each_layout(store, tmp_path):
 def test_a_wrong_or_damaged_layout_gets_one_clear_error(tree, tmp_path):
     fmt, root = tree
     other = {"nyu": "icvl", "icvl": "hands2017", "hands2017": "nyu"}[fmt]
-    with pytest.raises(FileNotFoundError, match=f"use --dataset {fmt}"):
+    with pytest.raises(FileNotFoundError, match=f"use dataset='{fmt}'"):
         parts(other, root)
     bad = tmp_path / "bad"
     shutil.copytree(root, bad)

@@ -81,7 +81,7 @@ def test_png_folder_source_round_trip(tmp_path):
     (tmp_path / "intrinsics.json").write_text('{"fx": 1}')
     with pytest.raises(ValueError, match="missing fy, cx, cy, width, height"):
         PngFolderSource(tmp_path)
-    with pytest.raises(ValueError, match="unknown --source 'kinect'"):
+    with pytest.raises(ValueError, match="unknown frame source 'kinect'"):
         open_source("kinect")
 
 

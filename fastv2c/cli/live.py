@@ -58,7 +58,11 @@ def run(args) -> int:
     if args.window or args.record:
         from fastv2c.datasets import dataset_of
         from fastv2c.live.view import LiveView
-        view = LiveView(window=args.window, record=args.record, fps=args.fps, edges=dataset_of(pipeline.config).edges)
+        try:
+            view = LiveView(window=args.window, record=args.record, fps=args.fps,
+                            edges=dataset_of(pipeline.config).edges)
+        except ImportError as exc:  # OpenCV missing: say which flags need it and what works without
+            raise ImportError(f"--window and --record: {exc}; --out joints.jsonl works without it") from None
     print(f"fastv2c live: {source.describe()}; model {checkpoint}; hand {args.hand}; device {args.device}",
           file=sys.stderr)
     summary = run_live(source, pipeline, out_jsonl=args.out, view=view, max_frames=args.frames)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fastv2c.errors import Hint, with_hints
 from fastv2c.data.msra_format import read_regular_file
 
 #: Longest line of a center file ("x y z" in mm or "invalid"; V2V-PoseNet's are about 30 bytes).
@@ -201,7 +202,7 @@ def read_center_dir(directory, subject_counts) -> tuple[np.ndarray, dict[int, np
     for k in range(counts.size):
         path = _center_file(directory, "test", k)
         if path is None:
-            raise FileNotFoundError(f"--centers {directory}: missing center_test_{k}_refined.txt "
+            raise FileNotFoundError(f"center folder {directory}: missing center_test_{k}_refined.txt "
                                     f"(expected one per subject 0..{counts.size - 1}, or a single centers.txt)")
         tests[k] = _read_centers(path, int(counts[k]), _explain_test(path.name, counts, k))
     centers = np.concatenate([tests[k] for k in range(counts.size)])
@@ -278,9 +279,11 @@ def _tree_sequence_counts(store) -> np.ndarray:
             raise FileNotFoundError("the manifest names no source tree")
         return np.array([msra.joint_count(s) for s in msra.sequences(source)], np.int64)
     except (FileNotFoundError, ValueError) as exc:
-        raise ValueError(f"store {store.path}: --allow-gaps places the missing frames by each sequence's frame "
-                         f"count, which the store does not record, and its source tree cannot give them ({exc}); "
-                         "pass sequence_counts, or write center files without gaps") from None
+        gaps = Hint(allow_gaps=True)
+        raise with_hints(ValueError(f"store {store.path}: {gaps} places the missing frames by each sequence's "
+                                    "frame count, which the store does not record, and its source tree cannot "
+                                    f"give them ({exc}); pass sequence_counts, or write center files without "
+                                    "gaps"), gaps) from None
 
 
 def _fold_lines(store, refs: np.ndarray, allow_gaps: bool, sequence_counts) -> tuple[np.ndarray, np.ndarray]:
@@ -294,10 +297,12 @@ def _fold_lines(store, refs: np.ndarray, allow_gaps: bool, sequence_counts) -> t
         per_subject = store.manifest.get("frames_per_subject")
         detail = f" (per subject, the store holds {', '.join(f'{int(c):,}' for c in per_subject)})" \
             if per_subject else ""
-        raise ValueError(f"store {store.path} holds {n:,} frames but the tree it was built from had {n + skipped:,}: "
-                         f"{skipped:,} were left out (--skip-bad){detail}. Center files give one line per frame of "
-                         "the tree, by position, so they cannot be written faithfully without those frames; pass "
-                         "--allow-gaps (allow_gaps=True) to write 'invalid' lines in their places")
+        skip, gaps = Hint(job="preprocess", skip_bad=True), Hint(allow_gaps=True)
+        raise with_hints(ValueError(
+            f"store {store.path} holds {n:,} frames but the tree it was built from had {n + skipped:,}: "
+            f"{skipped:,} were left out ({skip}){detail}. Center files give one line per frame of the tree, by "
+            f"position, so they cannot be written faithfully without those frames; pass {gaps} to write "
+            "'invalid' lines in their places"), skip, gaps)
     if sequence_counts is None:
         sequence_counts = _tree_sequence_counts(store)
     rows, total = _msra_positions(store, sequence_counts)
@@ -321,10 +326,12 @@ def _planned_files(store, allow_gaps: bool, sequence_counts) -> dict[str, str]:
     if info.split != "subjects":
         skipped = int(store.manifest.get("skipped", 0) or 0)
         if skipped:
-            raise ValueError(f"store {store.path} ({info.name}) holds {len(store):,} frames but the tree it was built "
-                             f"from had {len(store) + skipped:,}: {skipped:,} were left out (--skip-bad), and center "
-                             "files give one line per frame by position; fastv2c places missing frames only for "
-                             "MSRA stores, so rebuild the store without --skip-bad")
+            skip = Hint(job="preprocess", skip_bad=True)
+            raise with_hints(ValueError(
+                f"store {store.path} ({info.name}) holds {len(store):,} frames but the tree it was built from had "
+                f"{len(store) + skipped:,}: {skipped:,} were left out ({skip}), and center files give one line "
+                "per frame by position; fastv2c places missing frames only for MSRA stores, so rebuild the store "
+                "without skipping frames"), skip)
         lines, subject = np.array(_center_lines(refs, y_down), dtype=object), np.asarray(store.subject)
         return {name: "".join(lines[subject == g]) for g, name in enumerate(FIXED_SPLIT_FILES)}
     full, subject = _fold_lines(store, refs, allow_gaps, sequence_counts)
@@ -347,7 +354,7 @@ def write_center_dir(store, source: str, out_dir, *, overwrite: bool = False, al
     ``center_test_refined.txt`` (group 1). Lines as :func:`format_centers` writes them (NaN rows:
     ``invalid``); :func:`read_center_dir` reads the MSRA files back to the same refs (float32).
 
-    A store built with ``--skip-bad`` lacks frames whose lines the files must still have: ValueError
+    A store built with ``skip_bad`` lacks frames whose lines the files must still have: ValueError
     naming both counts, unless ``allow_gaps`` (MSRA only), which writes ``invalid`` in their places,
     found from each frame's number and each sequence's count: ``sequence_counts`` (9 x 17), or else
     read from the tree the manifest names.
@@ -375,13 +382,16 @@ def write_center_dir(store, source: str, out_dir, *, overwrite: bool = False, al
     out.mkdir(parents=True, exist_ok=True)
     with folder_lock(out, what="export-centers"):
         if os.path.lexists(out / "centers.txt"):
-            raise FileExistsError(f"{out} holds a centers.txt, which read_center_dir (and `fastv2c preprocess "
-                                  "--centers`) would read instead of the per-fold files; remove it or pick another folder")
+            centers = Hint("centers", job="preprocess")
+            raise with_hints(FileExistsError(f"{out} holds a centers.txt, which read_center_dir (and {centers}) "
+                                             "would read instead of the per-fold files; remove it or pick another "
+                                             "folder"), centers)
         existing = [name for name in files if os.path.lexists(out / name)]
         if existing and not overwrite:
             more = f" and {len(existing) - 3} more" if len(existing) > 3 else ""
-            raise FileExistsError(f"{out} already holds {', '.join(existing[:3])}{more}; pass --overwrite "
-                                  "(overwrite=True) to replace them")
+            replace = Hint(overwrite=True)
+            raise with_hints(FileExistsError(f"{out} already holds {', '.join(existing[:3])}{more}; pass "
+                                             f"{replace} to replace them"), replace)
         return [write_text_atomic(out / name, text) for name, text in files.items()]
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.datasets import DatasetInfo, get_dataset
+from fastv2c.errors import Hint, with_hints
 from fastv2c.data import layouts
 from fastv2c.data.depth_png import read_depth_png
 from fastv2c.data.msra import BadFrameError, SequenceData, Skipped, skippable
@@ -70,22 +71,32 @@ def _chunks(dataset: str, group: int, gesture: int, tag: str, root: Path, files:
     return out
 
 
-def _layout_hint(root: Path) -> str:
-    """What ``root`` looks like, for an error that says which layout it is not."""
+def _layout_hint(root: Path) -> tuple[str, Hint] | None:
+    """``(what root looks like, the dataset argument that reads it)``, for an error that says which layout
+    it is not; None when it looks like none of them."""
     if (root / "P0").is_dir():
-        return " (it looks like an MSRA tree: use --dataset msra)"
+        return "an MSRA tree", Hint(dataset="msra")
     if (root / "train").is_dir() and (root / "train" / layouts.NYU_MAT).exists():
-        return " (it looks like an NYU tree: use --dataset nyu)"
+        return "an NYU tree", Hint(dataset="nyu")
     if (root / "Training").is_dir():
-        return " (it looks like an ICVL tree: use --dataset icvl)"
+        return "an ICVL tree", Hint(dataset="icvl")
     if (root / layouts.HANDS2017_LABELS).exists() or (root / "training" / layouts.HANDS2017_LABELS).exists():
-        return " (it looks like a HANDS2017 tree: use --dataset hands2017)"
-    return ""
+        return "a HANDS2017 tree", Hint(dataset="hands2017")
+    return None
+
+
+def _missing(root: Path, what: str) -> FileNotFoundError:
+    """FileNotFoundError: ``root`` lacks ``what``, with the layout ``root`` looks like when it is another."""
+    looks = _layout_hint(root)
+    if looks is None:
+        return FileNotFoundError(f"{root}: missing {what}")
+    tree, hint = looks
+    return with_hints(FileNotFoundError(f"{root}: missing {what} (it looks like {tree}: use {hint})"), hint)
 
 
 def _need_dir(path: Path, root: Path, what: str) -> None:
     if not path.is_dir():
-        raise FileNotFoundError(f"{root}: missing {path} ({what}){_layout_hint(root)}")
+        raise _missing(root, f"{path} ({what})")
 
 
 def _check_image_count(folder: Path, pattern_prefix: str, expected: int, labels: Path, skip_bad: bool) -> None:
@@ -149,7 +160,7 @@ def _hands2017_parts(root: Path, skip_bad: bool) -> tuple[list[Part], list[str]]
     base = hands2017_root(root)
     labels = base / layouts.HANDS2017_LABELS
     if not labels.exists():
-        raise FileNotFoundError(f"{root}: missing {labels} (HANDS2017's training annotation){_layout_hint(root)}")
+        raise _missing(root, f"{labels} (HANDS2017's training annotation)")
     images = base / layouts.HANDS2017_IMAGES
     _need_dir(images, root, "HANDS2017's images folder")
     names, joints = layouts.read_hands2017_labels(labels)

@@ -40,6 +40,7 @@ import numpy as np
 from fastv2c import files
 from fastv2c.files import file_checksum, file_lock, folder_lock, lock_file_for, save_npy_atomic
 from fastv2c.datasets import DatasetInfo, dataset_of
+from fastv2c.errors import Hint, with_hints
 from fastv2c.spec import Intrinsics
 from fastv2c.data.msra_format import GESTURES, SUBJECTS
 
@@ -48,6 +49,8 @@ VERSION = 1
 MANIFEST = "manifest.json"
 ARRAYS = ("depth", "offsets", "boxes", "joints", "subject", "gesture", "frame")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+#: What rebuilds a damaged or unverifiable store, named in those errors.
+REBUILD = Hint(job="preprocess", overwrite=True)
 #: How long ``save_refs`` waits for another ``save_refs`` on the same store (they take milliseconds).
 MANIFEST_LOCK_WAIT_S = 120.0
 
@@ -79,14 +82,14 @@ def read_manifest(path) -> dict:
     path = Path(path)
     manifest_path = path / MANIFEST
     if not manifest_path.is_file():
-        hint = ""
+        hint, rerun = "", Hint(job="preprocess")
         if partial_path(path).exists():
-            hint = f"; {partial_path(path)} is an unfinished run: rerun `fastv2c preprocess` to finish it"
+            hint = f"; {partial_path(path)} is an unfinished run: rerun {rerun} to finish it"
         if files.replaced_path(path).exists():
             hint += f"; {files.replaced_path(path)} holds the store an interrupted rebuild was replacing"
         if path.is_dir():
-            raise FileNotFoundError(f"{path} is not a complete store: no {MANIFEST}{hint}")
-        raise FileNotFoundError(f"store {path} not found{hint}")
+            raise with_hints(FileNotFoundError(f"{path} is not a complete store: no {MANIFEST}{hint}"), rerun)
+        raise with_hints(FileNotFoundError(f"store {path} not found{hint}"), rerun)
     try:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
@@ -95,8 +98,9 @@ def read_manifest(path) -> dict:
         raise ValueError(f"{manifest_path}: not a fastv2c store (format "
                          f"{manifest.get('format') if isinstance(manifest, dict) else None!r})")
     if manifest.get("version") != VERSION:
-        raise ValueError(f"{manifest_path}: store format version {manifest.get('version')!r}, this fastv2c "
-                         f"reads version {VERSION}; rerun `fastv2c preprocess`")
+        rerun = Hint(job="preprocess")
+        raise with_hints(ValueError(f"{manifest_path}: store format version {manifest.get('version')!r}, this "
+                                    f"fastv2c reads version {VERSION}; rerun {rerun}"), rerun)
     return manifest
 
 
@@ -191,8 +195,8 @@ def _load(path: Path, name: str, shape: tuple, dtype) -> np.ndarray:
     except (ValueError, OSError, EOFError) as exc:  # EOFError: a file cut to 0 bytes
         size = file.stat().st_size
         why = "empty (0 bytes)" if size == 0 else f"{size:,} bytes: {exc}"
-        raise ValueError(f"store {path}: {file.name} is unreadable or truncated ({why}); rebuild the store "
-                         "with `fastv2c preprocess --overwrite`") from None
+        raise with_hints(ValueError(f"store {path}: {file.name} is unreadable or truncated ({why}); rebuild the "
+                                    f"store with {REBUILD}"), REBUILD) from None
     if arr.shape != tuple(shape) or arr.dtype != np.dtype(dtype):
         raise ValueError(f"store {path}: {file.name} has shape {arr.shape} dtype {arr.dtype}, "
                          f"the manifest says {tuple(shape)} {np.dtype(dtype)}")
@@ -212,13 +216,15 @@ def check_files(path, manifest: dict, names) -> list[tuple[str, str, str]]:
         if status == MISSING:
             raise FileNotFoundError(f"store {path}: missing {name} (the manifest lists it)")
         if status == MISMATCH:
-            raise StoreDamaged(f"store {path}: {name} differs from its checksum in the manifest ({detail}): "
-                               "the file is damaged; rebuild the store with `fastv2c preprocess --overwrite`")
+            raise with_hints(StoreDamaged(f"store {path}: {name} differs from its checksum in the manifest "
+                                          f"({detail}): the file is damaged; rebuild the store with {REBUILD}"),
+                             REBUILD)
     unrecorded = [name for name, status, _ in results if status == UNRECORDED]
     if unrecorded:
-        raise StoreUnverifiable(f"store {path}: the manifest records no checksum for {', '.join(unrecorded)}, so "
-                                "it cannot be verified (a store written before fastv2c recorded checksums, or "
-                                "its checksums removed); rebuild it with `fastv2c preprocess --overwrite`")
+        raise with_hints(StoreUnverifiable(f"store {path}: the manifest records no checksum for "
+                                           f"{', '.join(unrecorded)}, so it cannot be verified (a store written "
+                                           "before fastv2c recorded checksums, or its checksums removed); rebuild "
+                                           f"it with {REBUILD}"), REBUILD)
     return results
 
 

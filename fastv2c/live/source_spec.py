@@ -20,10 +20,10 @@ def open_source(spec: str, **kwargs) -> FrameSource:
         from fastv2c.live.realsense import RealSenseSource
         if kind == "bag":
             if not arg:
-                raise ValueError("--source bag:FILE needs the .bag file's path")
+                raise ValueError(f"frame source {spec!r}: bag:FILE needs the recording's path")
             return RealSenseSource(bag=arg, **kwargs)
         return RealSenseSource(serial=arg or None, **kwargs)
-    raise ValueError(f"unknown --source {spec!r}: use realsense[:SERIAL], bag:FILE, pngs:DIR or synthetic")
+    raise ValueError(f"unknown frame source {spec!r}: use realsense[:SERIAL], bag:FILE, pngs:DIR or synthetic")
 
 
 __all__ = ["open_source"]

@@ -21,8 +21,8 @@ def _cv2():
     try:
         import cv2
     except ImportError:
-        raise ImportError("the live view (window or --record) needs OpenCV: pip install 'fastv2c[live]' "
-                          "(or opencv-python-headless); --out joints.jsonl works without it") from None
+        raise ImportError("the live view (a window or a video file) needs OpenCV: pip install 'fastv2c[live]' "
+                          "(or opencv-python-headless)") from None
     return cv2
 
 
