@@ -134,7 +134,7 @@ def test_evaluate_on_a_fresh_store_says_what_to_run(tiny_store, tmp_path, capsys
 
 
 def test_the_hint_without_saved_localizer_weights(tiny_store, tmp_path):
-    from fastv2c.eval.evaluate import missing_refs_hint
+    from fastv2c.cli.evaluate import missing_refs_hint
     hint = missing_refs_hint(tiny_store, "loc-fold5", tmp_path / "model.safetensors")
     assert f"fastv2c localize {tiny_store} --test-subject 5`" in hint and "--weights" not in hint
     assert "--refs com (the network trained with 'loc-fold5' refs" in hint

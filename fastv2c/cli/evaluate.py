@@ -67,6 +67,7 @@ def _train_config(args):
 
 def run(args) -> int:
     from fastv2c.datasets import ModelDataMismatch
+    from fastv2c.eval.evaluate import RefSourceMissing
 
     try:
         with with_unverifiable_hint():
@@ -75,6 +76,40 @@ def run(args) -> int:
         k = exc.dataset.default_test_group
         raise ValueError(f"{exc}. Evaluate it on a store of {exc.trained.title}, or train a network for this "
                          f"store with `fastv2c train {args.store} --test-subject {k}`") from None
+    except RefSourceMissing as exc:  # the commands that add the source, or the flag that picks another
+        hint = missing_refs_hint(exc.store_path, exc.source, exc.checkpoint, chosen=exc.chosen)
+        raise ValueError(f"{exc.problem}. {hint}" if hint else str(exc)) from None
+
+
+def missing_refs_hint(store_path: Path, source: str, checkpoint: Path, *, chosen: bool = False) -> str | None:
+    """What to run when ``store_path`` lacks the reference source ``source``; None if it has it.
+
+    LocalizationNet sources (``loc-fold{k}``) are made by ``fastv2c localize``: from saved weights
+    when a ``loc-fold{k}.safetensors`` lies beside the checkpoint or in the store, else by training;
+    the store's own sources are offered through ``--refs`` either way.
+    """
+    from fastv2c.eval.evaluate import N_FOLDS, store_ref_sources
+
+    have = store_ref_sources(store_path)
+    if have is None or source in have:
+        return None
+    from fastv2c.nn.localization import ref_source_name
+    steps = []
+    folds = [k for k in range(N_FOLDS) if ref_source_name(k) == source]
+    if folds:
+        k = folds[0]
+        found = [p for p in (Path(checkpoint).parent / f"{source}.safetensors", Path(store_path) / f"{source}.safetensors")
+                 if p.is_file()]
+        if found:
+            steps.append(f"add them from the saved LocalizationNet with `fastv2c localize {store_path} "
+                         f"--test-subject {k} --weights {found[0]}`")
+        else:
+            steps.append(f"train LocalizationNet for them with `fastv2c localize {store_path} --test-subject {k}`")
+    elif source == "centers" or source.startswith("centers_fold"):
+        steps.append(f"rebuild the store with `fastv2c preprocess DATA {store_path} --centers PATH --overwrite`")
+    trained = "" if chosen else f" (the network trained with {source!r} refs, so expect larger errors)"
+    steps.append(f"evaluate with one the store has: {' or '.join(f'--refs {s}' for s in have)}{trained}")
+    return "To evaluate, " + "; or ".join(steps)
 
 
 def _evaluate(args) -> int:

@@ -30,12 +30,14 @@ missing is first trained (``fastv2c train`` with ``--train-args``), after Locali
 from __future__ import annotations
 
 import json
-import sys
 import time
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from fastv2c.errors import Hint, with_hints
 from fastv2c.eval import metrics
 from fastv2c.eval import plots
 from fastv2c.files import check_writable, save_npy_atomic, write_json_atomic
@@ -63,43 +65,6 @@ def store_ref_sources(store_path: Path) -> list | None:
     except (OSError, ValueError, AttributeError):
         return None
     return sorted(sources) if isinstance(sources, dict) else None
-
-
-def missing_refs_hint(store_path: Path, source: str, checkpoint: Path, *, chosen: bool = False) -> str | None:
-    """What to run when ``store_path`` lacks the reference source ``source``; None if it has it.
-
-    LocalizationNet sources (``loc-fold{k}``) are made by ``fastv2c localize``: from saved weights
-    when a ``loc-fold{k}.safetensors`` lies beside the checkpoint or in the store, else by training;
-    the store's own sources are offered through ``--refs`` either way.
-    """
-    have = store_ref_sources(store_path)
-    if have is None or source in have:
-        return None
-    from fastv2c.nn.localization import ref_source_name
-    steps = []
-    folds = [k for k in range(N_FOLDS) if ref_source_name(k) == source]
-    if folds:
-        k = folds[0]
-        found = [p for p in (Path(checkpoint).parent / f"{source}.safetensors", Path(store_path) / f"{source}.safetensors")
-                 if p.is_file()]
-        if found:
-            steps.append(f"add them from the saved LocalizationNet with `fastv2c localize {store_path} "
-                         f"--test-subject {k} --weights {found[0]}`")
-        else:
-            steps.append(f"train LocalizationNet for them with `fastv2c localize {store_path} --test-subject {k}`")
-    elif source == "centers" or source.startswith("centers_fold"):
-        steps.append(f"rebuild the store with `fastv2c preprocess DATA {store_path} --centers PATH --overwrite`")
-    trained = "" if chosen else f" (the network trained with {source!r} refs, so expect larger errors)"
-    steps.append(f"evaluate with one the store has: {' or '.join(f'--refs {s}' for s in have)}{trained}")
-    return "To evaluate, " + "; or ".join(steps)
-
-
-def results_gt_path(results_out) -> Path:
-    """Where ``--results-out FILE`` puts the matching ground truth: ``results.txt`` -> ``results_gt.txt``."""
-    path = Path(results_out)
-    if not path.name or path.name in (".", ".."):
-        raise ValueError(f"--results-out must name a file, got {str(results_out)!r}")
-    return path.with_name(f"{path.stem}_gt{path.suffix}")
 
 
 def _ranked_frames(max_errors: np.ndarray, n: int) -> list[tuple[int, str]]:
@@ -136,6 +101,206 @@ def plot_fold_skeletons(store, chosen, pred, max_errors, out: Path, k: int, n: i
     return done
 
 
+class RefSourceMissing(ValueError):
+    """The store lacks the reference source an evaluation asked for.
+
+    Attributes: ``store_path``, ``source`` (the source asked for), ``checkpoint``, ``chosen`` (True
+    when the caller chose ``source``, False when it is the one the network trained with) and
+    ``problem`` (the store's own words).
+    """
+
+    def __init__(self, store_path: Path, source: str, checkpoint: Path, chosen: bool, problem: str):
+        self.store_path, self.source, self.checkpoint = Path(store_path), source, Path(checkpoint)
+        self.chosen, self.problem = chosen, problem
+        super().__init__(f"{problem}. {self._remedy()}")
+
+    def _remedy(self) -> str:
+        """What to call, in the library's words (the command line says it in its own)."""
+        from fastv2c.nn.localization import ref_source_name
+        if any(ref_source_name(k) == self.source for k in range(N_FOLDS)):
+            how = "fastv2c.train.localizer.apply_localizer or train_localizer"
+        elif self.source == "centers" or self.source.startswith("centers_fold"):
+            how = "preprocess(..., centers=..., overwrite=True)"
+        else:
+            how = "FrameStore.save_refs"
+        have = store_ref_sources(self.store_path) or []
+        trained = "" if self.chosen else f" (the network trained with {self.source!r} refs, so expect larger errors)"
+        return (f"To evaluate, add {self.source!r} to the store ({how}), or evaluate with a source it has: "
+                f"{' or '.join(f'refs={s!r}' for s in have)}{trained}")
+
+
+def results_gt_path(results_out) -> Path:
+    """Where ``results_out`` (a file) puts the matching ground truth: ``results.txt`` -> ``results_gt.txt``."""
+    path = Path(results_out)
+    if not path.name or path.name in (".", ".."):
+        name = Hint("results_out")
+        raise with_hints(ValueError(f"{name} must name a file, got {str(results_out)!r}"), name)
+    return path.with_name(f"{path.stem}_gt{path.suffix}")
+
+
+def _check_outputs(skeletons, results_out, out_dir) -> Path | None:
+    """ValueError for a bad ``skeletons`` or ``results_out``, and the output folders checked writable
+    (before the inference, which may take long, not after); the ground truth's path of ``results_out``."""
+    if isinstance(skeletons, bool) or not isinstance(skeletons, int) or skeletons < 0:
+        raise ValueError(f"skeletons must be a whole number >= 0 of frames to plot, got {skeletons!r}")
+    results_gt = None
+    if results_out is not None:
+        results_gt = results_gt_path(results_out)
+        if Path(results_out).is_dir():
+            name = Hint("results_out")
+            raise with_hints(ValueError(f"{name} must name a file, but {results_out} is a folder"), name)
+        check_writable(Path(results_out).parent)
+    check_writable(out_dir)
+    return results_gt
+
+
+def _load_for_fold(checkpoint: Path, store_path: Path, test_subject: int, allow_fold_mismatch: bool):
+    """``(model, config)`` of ``checkpoint``, refused when it does not fit the store's data set or
+    (unless ``allow_fold_mismatch``) was trained with another subject held out."""
+    from fastv2c.data.store import read_manifest
+    from fastv2c.datasets import check_model_fits, dataset_of
+    from fastv2c.nn.weights import load_model
+
+    model, config = load_model(checkpoint, device="cpu")
+    # First the data set, joints and cube: any other complaint (fold, refs) would send the user astray.
+    manifest = read_manifest(store_path)
+    check_model_fits(config, dataset_of(manifest), float(manifest["cube_mm"]), model=str(checkpoint),
+                     data=f"store {store_path}")
+    trained_on = config.get("test_subject")
+    if trained_on is not None and int(trained_on) != int(test_subject) and not allow_fold_mismatch:
+        subject, anyway = Hint(test_subject=int(trained_on)), Hint(allow_fold_mismatch=True)
+        raise with_hints(ValueError(
+            f"{checkpoint} was trained with subject {trained_on} held out, so subject {test_subject}'s frames were "
+            f"training data; evaluate it with {subject} (or pass {anyway} to do it anyway)"), subject, anyway)
+    return model, config
+
+
+def _open_with_refs(store_path: Path, source: str, checkpoint: Path, chosen: bool, verify: bool):
+    """The store opened with the reference source ``source``: :class:`RefSourceMissing` when its
+    manifest lists other sources only."""
+    from fastv2c.data.store import FrameStore
+
+    try:
+        return FrameStore.open(store_path, refs=source, verify=verify)
+    except ValueError as exc:
+        have = store_ref_sources(store_path)
+        if have is None or source in have:
+            raise
+        raise RefSourceMissing(store_path, source, checkpoint, chosen, str(exc)) from None
+
+
+@dataclass(frozen=True)
+class _FoldFrames:
+    """The held-out frames of one fold (store indices): all of them, which of them have a reference
+    point, and those evaluated."""
+
+    test_idx: np.ndarray
+    valid: np.ndarray
+    chosen: np.ndarray
+
+    @property
+    def invalid(self) -> int:
+        return int((~self.valid).sum())
+
+    @property
+    def subset(self) -> bool:
+        return bool(self.chosen.size < self.test_idx[self.valid].size)
+
+
+def _fold_frames(store, test_subject: int, source: str, max_frames: int | None) -> _FoldFrames:
+    """Subject ``test_subject``'s frames of ``store``, :func:`_pick` of the valid ones evaluated; a
+    warning counts the frames without a reference point."""
+    _, test_idx = store.split(test_subject)
+    test_idx = np.asarray(test_idx, dtype=np.int64)
+    if test_idx.size == 0:
+        raise ValueError(f"store {store.path} has no frames of subject {test_subject}")
+    valid = store.valid()[test_idx]
+    invalid = int((~valid).sum())
+    if invalid:
+        # A NaN reference point means the source could not place the cube: say so, never drop silently.
+        warnings.warn(f"{invalid} of {test_idx.size} frames of subject {test_subject} have no reference point "
+                      f"in source {source!r} and cannot be evaluated", stacklevel=3)
+    return _FoldFrames(test_idx, valid, _pick(test_idx[valid], max_frames))
+
+
+def _predict_fold(model, config, store, chosen: np.ndarray, dev, *, backend, batch_size: int, progress: bool,
+                  fast: bool) -> tuple[np.ndarray, dict]:
+    """``(pred, timing)``: joints ``(F, J, 3)`` float64 mm of the frames ``chosen``, and the JSON's
+    timing fields (with ``fast``, the fast predictor's first call is ``warmup_s``, outside ``seconds``)."""
+    import torch
+
+    from fastv2c.runtime.estimator import grid_from_config, intrinsics_from_config, predict_crops
+
+    grid, intrinsics = grid_from_config(config), intrinsics_from_config(config)
+    pred = np.empty((chosen.size, store.dataset.joints, 3), dtype=np.float64)
+    predictor, warmup_s = None, 0.0
+    if fast:  # built once; its first call (cuDNN autotuning, compilation) is kept out of the timing
+        from fastv2c.runtime.predictor import FastPredictor
+        t0 = time.perf_counter()
+        predictor = FastPredictor.fastest(model.to(dev), dev)
+        predictor(torch.zeros((max(1, min(batch_size, chosen.size)), 1, grid.grid, grid.grid, grid.grid), device=dev))
+        warmup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    chunk = 1024  # gather in chunks so memory stays flat on the full data set
+    for s in range(0, chosen.size, chunk):
+        b = store.gather(chosen[s:s + chunk])
+        pred[s:s + chunk] = predict_crops(model, b["depth"], b["boxes"], b["offsets"], b["refs"], grid=grid,
+                                          intrinsics=intrinsics, device=dev, backend=backend,
+                                          batch_size=batch_size, progress=progress, predictor=predictor)
+    seconds = time.perf_counter() - t0
+    return pred, {"seconds": seconds, "ms_per_frame": 1000.0 * seconds / max(chosen.size, 1), "device": str(dev),
+                  "fast": bool(fast), "warmup_s": warmup_s}
+
+
+def _fold_result(pred: np.ndarray, gt: np.ndarray, auc_max_mm: float, timing: dict, *, store, config: dict,
+                 checkpoint: Path, k: int, frames: _FoldFrames) -> tuple[dict, np.ndarray]:
+    """``(result, errors)``: the fold's scores and facts (the JSON, before its files) and the
+    per-joint errors ``(F, J)`` mm."""
+    from fastv2c.runtime.estimator import grid_from_config
+
+    result = metrics.summary(pred, gt, names=store.dataset.joint_names, auc_max_mm=auc_max_mm)
+    errors = metrics.joint_errors(pred, gt)
+    grid, trained_on, source = grid_from_config(config), config.get("test_subject"), store.ref_source
+    result.update({
+        "checkpoint": str(checkpoint), "store": str(store.path), "test_subject": k,
+        "trained_test_subject": None if trained_on is None else int(trained_on),
+        "dataset": store.dataset.name, "ref_source": source, "ref_source_note": store.manifest["ref_sources"].get(source, {}).get("note", ""),
+        "grid": grid.grid, "cube_mm": grid.cube_mm, "head": config.get("head"),
+        "frames_in_fold": int(frames.test_idx.size), "frames_invalid_refs": frames.invalid,
+        "frames_evaluated": int(frames.chosen.size), "subset": frames.subset,
+        "max_joint_error_mm_mean": float(errors.max(axis=1).mean()),
+        **timing,
+        "success_at_mm": metrics.success_at(pred, gt, TABLE_THRESHOLDS),
+    })
+    return result, errors
+
+
+def _write_fold(out: Path, result: dict, pred: np.ndarray, gt: np.ndarray, errors: np.ndarray, store,
+                chosen: np.ndarray, *, skeletons: int, auc_max_mm: float, results_out, results_gt) -> None:
+    """The fold's files into ``out`` (their paths into ``result["files"]``), the JSON last."""
+    k, source, grid = result["test_subject"], result["ref_source"], result["grid"]
+    out.mkdir(parents=True, exist_ok=True)
+    label = f"subject {k}, {chosen.size} frames, refs {source}, grid {grid}"
+    plots.plot_per_joint_error(np.array(list(result["per_joint_error_mm"].values())), out / f"fold{k}_per_joint.png",
+                               names=list(result["per_joint_error_mm"]), title=f"Mean error per joint ({label})")
+    plots.plot_success_curve(np.array(result["success_thresholds_mm"]), np.array(result["success_fraction"]),
+                             out / f"fold{k}_success.png", title=f"Success frames ({label})",
+                             label=f"mean {result['mean_error_mm']:.1f} mm, AUC{auc_max_mm:g} {result['auc']:.3f}")
+    save_npy_atomic(out / f"fold{k}_joints.npy", pred.astype(np.float32))
+    result["files"] = {name: str(out / f"fold{k}{suffix}") for name, suffix in
+                       (("per_joint_png", "_per_joint.png"), ("success_png", "_success.png"), ("joints_npy", "_joints.npy"))}
+    result["skeleton_frames"] = plot_fold_skeletons(store, chosen, pred, errors.max(axis=1), out, k, skeletons,
+                                                    note=f"refs {source}, grid {grid}")
+    result["files"].update({f"skeleton{i}_png": f["plot"] for i, f in enumerate(result["skeleton_frames"])})
+    if results_out is not None:
+        from fastv2c.eval.results import write_results
+        write_results(results_gt, gt, store.dataset)
+        write_results(results_out, pred, store.dataset)
+        result["files"].update(results_txt=str(results_out), results_gt_txt=str(results_gt))
+        result["results_camera"] = list(store.dataset.results_camera)
+    write_json_atomic(out / f"fold{k}.json", result)  # last: its presence marks the fold as done
+
+
 def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", refs: str | None = None,
                   device=None, backend: str | None = None, batch_size: int = 32, max_frames: int | None = None,
                   allow_fold_mismatch: bool = False, progress: bool = True, fast: bool = False,
@@ -161,113 +326,29 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
             ``"auc"`` is (:func:`fastv2c.eval.metrics.auc`).
         skeletons: skeleton plots of this many evaluated frames (:func:`plot_fold_skeletons`: the
             best, the median and the worst for 3), prediction over ground truth; 0 for none.
-
-    A network of another data set, joint count or cube than the store's is refused before anything
-    else is checked (:class:`fastv2c.datasets.ModelDataMismatch`, naming both sides).
         verify: first check the arrays read against the store's checksums
             (:meth:`~fastv2c.data.store.FrameStore.open`): a damaged or unverifiable store is refused.
+
+    A network of another data set, joint count or cube than the store's is refused before anything
+    else is checked (:class:`fastv2c.datasets.ModelDataMismatch`, naming both sides); a store that
+    lacks the reference source raises :class:`RefSourceMissing`. Frames whose reference point is
+    NaN cannot be evaluated: a UserWarning counts them (and the JSON's ``frames_invalid_refs``).
     """
     import torch
 
-    from fastv2c.nn.weights import load_model
-    from fastv2c.data.store import FrameStore, read_manifest
-    from fastv2c.datasets import check_model_fits, dataset_of
-    from fastv2c.runtime.estimator import grid_from_config, intrinsics_from_config, predict_crops
-
-    checkpoint = Path(checkpoint)
+    checkpoint, store_path, k = Path(checkpoint), Path(getattr(store, "path", store)), int(test_subject)
     auc_max_mm = metrics.check_max_mm(auc_max_mm)  # bad arguments are named before the network runs
-    if isinstance(skeletons, bool) or not isinstance(skeletons, int) or skeletons < 0:
-        raise ValueError(f"skeletons must be a whole number >= 0 of frames to plot, got {skeletons!r}")
-    if results_out is not None:
-        results_gt = results_gt_path(results_out)
-        if Path(results_out).is_dir():
-            raise ValueError(f"--results-out must name a file, but {results_out} is a folder")
-        check_writable(Path(results_out).parent)
-    check_writable(out_dir)  # before the inference, which may take long, not after
-    model, config = load_model(checkpoint, device="cpu")
-    store_path = Path(getattr(store, "path", store))
-    # First the data set, joints and cube: any other complaint (fold, refs) would send the user astray.
-    manifest = read_manifest(store_path)
-    check_model_fits(config, dataset_of(manifest), float(manifest["cube_mm"]), model=str(checkpoint),
-                     data=f"store {store_path}")
-    trained_on = config.get("test_subject")
-    if trained_on is not None and int(trained_on) != int(test_subject) and not allow_fold_mismatch:
-        raise ValueError(f"{checkpoint} was trained with subject {trained_on} held out, so subject {test_subject}'s "
-                         f"frames were training data; evaluate it with --test-subject {trained_on} "
-                         "(or pass --allow-fold-mismatch to do it anyway)")
+    results_gt = _check_outputs(skeletons, results_out, out_dir)
+    model, config = _load_for_fold(checkpoint, store_path, test_subject, allow_fold_mismatch)
     source = refs or str(config.get("ref_source", "com"))
-    try:
-        store = FrameStore.open(store_path, refs=source, verify=verify)
-    except ValueError as exc:
-        hint = missing_refs_hint(store_path, source, checkpoint, chosen=refs is not None)
-        if hint is None:
-            raise
-        raise ValueError(f"{exc}. {hint}") from None
-    grid, intrinsics = grid_from_config(config), intrinsics_from_config(config)
-    dataset = store.dataset
-    _, test_idx = store.split(test_subject)
-    test_idx = np.asarray(test_idx, dtype=np.int64)
-    if test_idx.size == 0:
-        raise ValueError(f"store {store_path} has no frames of subject {test_subject}")
-    valid = store.valid()[test_idx]
-    invalid = int((~valid).sum())
-    if invalid:
-        # A NaN reference point means the source could not place the cube: say so, never drop silently.
-        print(f"warning: {invalid} of {test_idx.size} frames of subject {test_subject} have no reference point "
-              f"in source {source!r} and cannot be evaluated", file=sys.stderr)
-    chosen = _pick(test_idx[valid], max_frames)
+    store = _open_with_refs(store_path, source, checkpoint, refs is not None, verify)
+    frames = _fold_frames(store, test_subject, source, max_frames)
     dev = torch.device(device if device else ("cuda" if torch.cuda.is_available() else "cpu"))
-    pred = np.empty((chosen.size, dataset.joints, 3), dtype=np.float64)
-    gt = np.asarray(store.joints[chosen], dtype=np.float64)
-    predictor, warmup_s = None, 0.0
-    if fast:  # built once; its first call (cuDNN autotuning, compilation) is kept out of the timing
-        from fastv2c.runtime.predictor import FastPredictor
-        t0 = time.perf_counter()
-        predictor = FastPredictor.fastest(model.to(dev), dev)
-        predictor(torch.zeros((max(1, min(batch_size, chosen.size)), 1, grid.grid, grid.grid, grid.grid), device=dev))
-        warmup_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    chunk = 1024  # gather in chunks so memory stays flat on the full data set
-    for s in range(0, chosen.size, chunk):
-        b = store.gather(chosen[s:s + chunk])
-        pred[s:s + chunk] = predict_crops(model, b["depth"], b["boxes"], b["offsets"], b["refs"], grid=grid,
-                                          intrinsics=intrinsics, device=dev, backend=backend,
-                                          batch_size=batch_size, progress=progress, predictor=predictor)
-    seconds = time.perf_counter() - t0
-    result = metrics.summary(pred, gt, names=dataset.joint_names, auc_max_mm=auc_max_mm)
-    errors = metrics.joint_errors(pred, gt)
-    result.update({
-        "checkpoint": str(checkpoint), "store": str(store_path), "test_subject": int(test_subject),
-        "trained_test_subject": None if trained_on is None else int(trained_on),
-        "dataset": dataset.name, "ref_source": source, "ref_source_note": store.manifest["ref_sources"].get(source, {}).get("note", ""),
-        "grid": grid.grid, "cube_mm": grid.cube_mm, "head": config.get("head"),
-        "frames_in_fold": int(test_idx.size), "frames_invalid_refs": invalid,
-        "frames_evaluated": int(chosen.size), "subset": bool(chosen.size < test_idx[valid].size),
-        "max_joint_error_mm_mean": float(errors.max(axis=1).mean()),
-        "seconds": seconds, "ms_per_frame": 1000.0 * seconds / max(chosen.size, 1), "device": str(dev),
-        "fast": bool(fast), "warmup_s": warmup_s,
-        "success_at_mm": metrics.success_at(pred, gt, TABLE_THRESHOLDS),
-    })
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    k = int(test_subject)
-    label = f"subject {k}, {chosen.size} frames, refs {source}, grid {grid.grid}"
-    plots.plot_per_joint_error(np.array(list(result["per_joint_error_mm"].values())), out / f"fold{k}_per_joint.png",
-                               names=list(result["per_joint_error_mm"]), title=f"Mean error per joint ({label})")
-    plots.plot_success_curve(np.array(result["success_thresholds_mm"]), np.array(result["success_fraction"]),
-                             out / f"fold{k}_success.png", title=f"Success frames ({label})",
-                             label=f"mean {result['mean_error_mm']:.1f} mm, AUC{auc_max_mm:g} {result['auc']:.3f}")
-    save_npy_atomic(out / f"fold{k}_joints.npy", pred.astype(np.float32))
-    result["files"] = {name: str(out / f"fold{k}{suffix}") for name, suffix in
-                       (("per_joint_png", "_per_joint.png"), ("success_png", "_success.png"), ("joints_npy", "_joints.npy"))}
-    result["skeleton_frames"] = plot_fold_skeletons(store, chosen, pred, errors.max(axis=1), out, k, skeletons,
-                                                    note=f"refs {source}, grid {grid.grid}")
-    result["files"].update({f"skeleton{i}_png": f["plot"] for i, f in enumerate(result["skeleton_frames"])})
-    if results_out is not None:
-        from fastv2c.eval.results import write_results
-        write_results(results_gt, gt, dataset)
-        write_results(results_out, pred, dataset)
-        result["files"].update(results_txt=str(results_out), results_gt_txt=str(results_gt))
-        result["results_camera"] = list(dataset.results_camera)
-    write_json_atomic(out / f"fold{k}.json", result)  # last: its presence marks the fold as done
+    pred, timing = _predict_fold(model, config, store, frames.chosen, dev, backend=backend, batch_size=batch_size,
+                                 progress=progress, fast=fast)
+    gt = np.asarray(store.joints[frames.chosen], dtype=np.float64)
+    result, errors = _fold_result(pred, gt, auc_max_mm, timing, store=store, config=config, checkpoint=checkpoint,
+                                  k=k, frames=frames)
+    _write_fold(Path(out_dir), result, pred, gt, errors, store, frames.chosen, skeletons=skeletons,
+                auc_max_mm=auc_max_mm, results_out=results_out, results_gt=results_gt)
     return result
