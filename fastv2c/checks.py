@@ -343,11 +343,18 @@ def check_out(out, n: int, grid: VoxelGrid, dtype=np.uint8) -> np.ndarray:
     return out
 
 
-def check_threads(threads) -> int:
-    """``None`` means all cores; otherwise an int in ``[1, MAX_THREADS]`` (ValueError otherwise)."""
+def core_count() -> int:
+    """The cores this process may run on: its CPU affinity where the OS tells it, else the machine's count."""
     import os
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def check_threads(threads) -> int:
+    """``None`` means all cores (:func:`core_count`); otherwise an int in ``[1, MAX_THREADS]`` (ValueError otherwise)."""
     if threads is None:
-        return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+        return core_count()
     if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or not 1 <= threads <= MAX_THREADS:
         raise ValueError(f"threads must be a positive integer of at most {MAX_THREADS}, or None for all cores; "
                          f"got {threads!r}")
