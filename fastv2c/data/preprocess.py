@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -35,12 +34,14 @@ from fastv2c.spec import Intrinsics
 from fastv2c.data import full_frames, msra
 from fastv2c.data.centers import read_center_dir
 from fastv2c.data.msra_format import GESTURES, SUBJECTS
-from fastv2c.data.store import FORMAT, MANIFEST, VERSION, partial_path, store_files, write_json_atomic
-from fastv2c.files import NpyWriter, check_writable, file_checksum, replace_folder, save_npy, writing
+from fastv2c.data.store import FORMAT, MANIFEST, VERSION, store_files, write_json_atomic
+from fastv2c.files import NpyWriter, file_checksum, save_npy, writing
+from fastv2c.jobs import CHUNKS, JOB_FILE, ArgumentRefused, ResumableJob, chunk_folder, worker_count
 from fastv2c.data.workers import WorkerDied, dies_with_parent
 
-JOB = "job.json"
-CHUNKS = "chunks"
+JOB = JOB_FILE
+#: What ``job.json`` is renamed to in the finished store.
+DONE = "job.done.json"
 _CHUNK_ARRAYS = ("depth", "boxes", "joints", "frame", "refs_com")
 
 
@@ -99,8 +100,21 @@ def process_sequence(seq, chunk_root: str, skip_bad: bool, backend: str,
                      intrinsics: Intrinsics, cube_mm: float, segment: bool = False) -> dict:
     """Phase 1 for one sequence (an MSRA gesture folder or a :class:`~fastv2c.data.full_frames.Part`):
     read, check, reference points, write the chunk. Returns its meta."""
-    from fastv2c.voxel import reference_points
+    data, raw_bytes = _read_sequence(seq, skip_bad, backend, intrinsics, cube_mm, segment)
+    depth, offsets, keep, skipped = _drop_empty_crops(data, seq, skip_bad)
+    boxes, joints, frame = data.boxes[keep], data.joints[keep], data.frame[keep]
+    stored = as_store_depth(depth)
+    refs = _reference_points(stored, boxes, offsets, intrinsics, cube_mm, backend)
+    meta = {"name": _chunk_name(seq), "subject": seq.subject, "gesture": seq.gesture, "frames": int(boxes.shape[0]),
+            "count": data.count, "pixels": int(stored.size), "depth_dtype": stored.dtype.name,
+            "bad": [item.message for item in skipped], "skipped_frames": sum(item.frames for item in skipped),
+            "skipped_files": [path for item in skipped for path in item.files], "raw_bytes": raw_bytes}
+    _write_chunk(Path(chunk_root) / meta["name"], meta, (stored, boxes, joints, frame, refs))
+    return meta
 
+
+def _read_sequence(seq, skip_bad: bool, backend: str, intrinsics: Intrinsics, cube_mm: float, segment: bool):
+    """``(data, raw bytes read)`` of one sequence, its crops segmented when ``segment``."""
     if isinstance(seq, full_frames.Part):
         data = full_frames.read_part(seq, skip_bad, cube_mm, backend)
         raw_bytes = sum(os.stat(f).st_size for f in seq.files if os.path.exists(f))
@@ -110,49 +124,46 @@ def process_sequence(seq, chunk_root: str, skip_bad: bool, backend: str,
     if segment and len(data):
         data.depth, data.boxes, data.offsets = segment_crops(data.depth, data.boxes, data.offsets, intrinsics,
                                                              cube_mm, backend)
-    depth = data.depth
-    skipped = list(data.skipped)
+    return data, raw_bytes
+
+
+def _drop_empty_crops(data, seq, skip_bad: bool):
+    """``(depth, offsets, keep, skipped)``: the crops with a hand pixel; one without is an error, or
+    with ``skip_bad`` left out and listed with the frames the reader skipped."""
+    depth, skipped = data.depth, list(data.skipped)
     keep = np.ones(len(data), dtype=bool)
     if len(data):
         keep = np.logical_or.reduceat(depth > 0, data.offsets[:-1])  # any hand pixel per frame
-        if not keep.all():
-            empty = [str(seq.path / f"{int(data.frame[i]):06d}_depth.bin") for i in np.flatnonzero(~keep)]
-            if not skip_bad:
-                raise msra.BadFrameError(f"{empty[0]}: the crop has no hand pixels (every depth is 0)")
-            skipped += [msra.Skipped((p,), 1, f"{p}: the crop has no hand pixels (every depth is 0)") for p in empty]
-    if not keep.all():
-        sizes = np.diff(data.offsets)[keep]
-        pieces = [depth[data.offsets[i]:data.offsets[i + 1]] for i in np.flatnonzero(keep)]
-        depth = np.concatenate(pieces) if pieces else np.zeros(0, np.float32)
-        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    else:
-        offsets = data.offsets
-    boxes, joints, frame = data.boxes[keep], data.joints[keep], data.frame[keep]
-    stored = as_store_depth(depth)
-    if boxes.shape[0]:
-        # One thread per worker process: the processes already use every core.
-        refs = reference_points(stored, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=backend,
-                                threads=1)
-    else:
-        refs = np.zeros((0, 3), np.float64)
-    meta = {"name": _chunk_name(seq), "subject": seq.subject, "gesture": seq.gesture, "frames": int(boxes.shape[0]),
-            "count": data.count, "pixels": int(stored.size), "depth_dtype": stored.dtype.name,
-            "bad": [item.message for item in skipped], "skipped_frames": sum(item.frames for item in skipped),
-            "skipped_files": [path for item in skipped for path in item.files], "raw_bytes": raw_bytes}
-    final = Path(chunk_root) / meta["name"]
-    tmp = Path(chunk_root) / f"{meta['name']}.tmp{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    for name, arr in zip(_CHUNK_ARRAYS, (stored, boxes, joints, frame, refs)):
-        save_npy(tmp / f"{name}.npy", np.ascontiguousarray(arr))
-    with writing(tmp / "meta.json"):
-        (tmp / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
-    if final.exists():  # a racing duplicate: keep one
-        shutil.rmtree(tmp)
-    else:
-        os.rename(tmp, final)
-    return meta
+    if keep.all():
+        return depth, data.offsets, keep, skipped
+    empty = [str(seq.path / f"{int(data.frame[i]):06d}_depth.bin") for i in np.flatnonzero(~keep)]
+    if not skip_bad:
+        raise msra.BadFrameError(f"{empty[0]}: the crop has no hand pixels (every depth is 0)")
+    skipped += [msra.Skipped((p,), 1, f"{p}: the crop has no hand pixels (every depth is 0)") for p in empty]
+    sizes = np.diff(data.offsets)[keep]
+    pieces = [depth[data.offsets[i]:data.offsets[i + 1]] for i in np.flatnonzero(keep)]
+    depth = np.concatenate(pieces) if pieces else np.zeros(0, np.float32)
+    return depth, np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64), keep, skipped
+
+
+def _reference_points(stored, boxes, offsets, intrinsics: Intrinsics, cube_mm: float, backend: str) -> np.ndarray:
+    """The centre-of-mass reference point of each crop, ``(N, 3)`` float64."""
+    from fastv2c.voxel import reference_points
+
+    if not boxes.shape[0]:
+        return np.zeros((0, 3), np.float64)
+    # One thread per worker process: the processes already use every core.
+    return reference_points(stored, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=backend,
+                            threads=1)
+
+
+def _write_chunk(final: Path, meta: dict, arrays) -> None:
+    """One sequence's chunk folder, whole or not at all (a racing duplicate keeps the first)."""
+    with chunk_folder(final) as tmp:
+        for name, arr in zip(_CHUNK_ARRAYS, arrays):
+            save_npy(tmp / f"{name}.npy", np.ascontiguousarray(arr))
+        with writing(tmp / "meta.json"):
+            (tmp / "meta.json").write_text(json.dumps(meta), encoding="utf-8")
 
 
 def _job_spec(data_dir: Path, centers, skip_bad: bool, backend: str, intrinsics: Intrinsics, cube_mm: float,
@@ -163,33 +174,15 @@ def _job_spec(data_dir: Path, centers, skip_bad: bool, backend: str, intrinsics:
             "ref_backend": backend, "intrinsics": asdict(intrinsics), "cube_mm": float(cube_mm)}
 
 
-def _start_job(partial: Path, spec: dict) -> dict:
-    """Create or resume ``STORE.partial``; a partial store of a different job is an error."""
-    job_path = partial / JOB
-    if job_path.is_file():
-        job = json.loads(job_path.read_text(encoding="utf-8"))
-        if job.get("spec") == spec:
-            return job
-        if job.get("spec") == {**spec, "skip_bad": False} and spec["skip_bad"]:
-            # A run stopped by a bad frame, resumed with skip_bad: the sequences it finished had nothing
-            # to skip, so their chunks are what skip_bad writes too; keep them and record the new setting.
-            job["spec"] = spec
-            write_json_atomic(job_path, job)
-            return job
-        raise ValueError(f"{partial} holds an unfinished run with different settings "
-                         f"({job.get('spec')}); delete it or rerun with the same arguments")
-    partial.mkdir(parents=True, exist_ok=True)
-    job = {"spec": spec, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "fastv2c": __version__}
-    write_json_atomic(job_path, job)
-    return job
+def _new_job_record(spec: dict) -> dict:
+    """What ``STORE.partial/job.json`` holds: the settings, and the first start's time and version."""
+    return {"spec": spec, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "fastv2c": __version__}
 
 
-def _workers(workers) -> int:
-    if workers is None:  # two per core: while one waits on the disk the other computes
-        return 2 * max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    return workers
+def _resumable_with_skip_bad(theirs: dict, ours: dict) -> bool:
+    """A run stopped by a bad frame, resumed with skip_bad: the sequences it finished had nothing to skip,
+    so their chunks are what skip_bad writes too; they are kept and the new setting recorded."""
+    return bool(ours["skip_bad"]) and theirs == {**ours, "skip_bad": False}
 
 
 def _frame_counts(seqs: list, skip_bad: bool, centers) -> np.ndarray:
@@ -209,8 +202,8 @@ def _frame_counts(seqs: list, skip_bad: bool, centers) -> np.ndarray:
             if not skip_bad:
                 raise msra.skippable(exc) from exc
             if centers is not None:
-                raise ValueError(f"{exc}; --centers maps its lines onto frames by every sequence's count, "
-                                 "so this sequence cannot be skipped") from None
+                raise ValueError(f"{exc}; the center files map their lines onto frames by every sequence's "
+                                 "count, so this sequence cannot be skipped") from None
             counts.append(0)
     return np.array(counts, dtype=np.int64)
 
@@ -236,52 +229,15 @@ def _skip_summary(metas: list[dict]) -> dict:
 def _assemble(partial: Path, seqs: list, job: dict, centers, progress: bool, dataset: DatasetInfo,
               sequence_names: list[str]) -> dict:
     """Phase 2: chunks -> store arrays, manifest last."""
-    from tqdm import tqdm
-
-    from fastv2c.progress import bar_options
-
-    chunk_root = partial / CHUNKS
-    metas = [json.loads((chunk_root / _chunk_name(s) / "meta.json").read_text(encoding="utf-8")) for s in seqs]
-    n = sum(m["frames"] for m in metas)
-    p = sum(m["pixels"] for m in metas)
+    metas = [json.loads((partial / CHUNKS / _chunk_name(s) / "meta.json").read_text(encoding="utf-8")) for s in seqs]
+    n, p = sum(m["frames"] for m in metas), sum(m["pixels"] for m in metas)
     dtype = np.uint16 if all(m["depth_dtype"] == "uint16" for m in metas) else np.float32
-    parts = {k: [] for k in ("boxes", "joints", "frame", "refs_com")}
-    sizes = []
-    # Written with write(), in order: through a memory map, a full disk would be a SIGBUS, not an error.
-    with NpyWriter(partial / "depth.npy", dtype, p) as depth:
-        for meta in tqdm(metas, desc="assemble", unit="seq", **bar_options(progress)):
-            folder = chunk_root / meta["name"]
-            depth.append(np.load(folder / "depth.npy", mmap_mode="r"))  # uint16 -> float32 is exact
-            boxes = np.load(folder / "boxes.npy")
-            sizes.append((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))
-            for k in parts:
-                parts[k].append(np.load(folder / f"{k}.npy"))
-            parts["boxes"][-1] = boxes
-    offsets = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.concatenate(sizes) if sizes else np.zeros(0, np.int64), out=offsets[1:])
-    counts = [m["frames"] for m in metas]
-    arrays = {
-        "offsets": offsets,
-        "boxes": np.concatenate(parts["boxes"]).astype(np.int64).reshape(n, 4),
-        "joints": np.concatenate(parts["joints"]).astype(np.float32).reshape(n, dataset.joints, 3),
-        "subject": np.repeat(np.array([m["subject"] for m in metas], np.int16), counts),
-        "gesture": np.repeat(np.array([m["gesture"] for m in metas], np.int16), counts),
-        "frame": np.concatenate(parts["frame"]).astype(np.int32),
-        "refs_com": np.concatenate(parts["refs_com"]).astype(np.float64).reshape(n, 3),
-    }
+    parts = _join_chunks(partial, metas, dtype, p, progress)
+    arrays = _store_arrays(parts, metas, n, dataset)
     sources = {"com": {"file": "refs_com.npy", "invalid": 0,
                        "note": f"centre of mass refined in the cube (docs/design.md §3), backend {job['spec']['ref_backend']}"}}
     if centers is not None:
-        full, folds = centers
-        seq_counts = np.array([m["count"] for m in metas], np.int64)
-        starts = np.concatenate([[0], np.cumsum(seq_counts)[:-1]])
-        rows = np.concatenate([starts[i] + parts["frame"][i].astype(np.int64) for i in range(len(metas))]) \
-            if metas else np.zeros(0, np.int64)
-        for name, arr in [("centers", full)] + [(f"centers_fold{k}", f) for k, f in sorted(folds.items())]:
-            arrays[f"refs_{name}"] = np.ascontiguousarray(arr[rows])
-            sources[name] = {"file": f"refs_{name}.npy", "invalid": int(np.isnan(arr[rows]).any(axis=1).sum()),
-                             "note": f"center files from {job['spec']['centers']}"
-                                     + (f" (fold {name[12:]}: train + test files)" if name != "centers" else "")}
+        _add_center_refs(arrays, sources, centers, metas, parts["frame"], job["spec"]["centers"])
     for name, arr in arrays.items():
         save_npy(partial / f"{name}.npy", arr)
     files = {name: {"shape": list(arr.shape), "dtype": arr.dtype.name} for name, arr in arrays.items()}
@@ -298,6 +254,56 @@ def _assemble(partial: Path, seqs: list, job: dict, centers, progress: bool, dat
         **_skip_summary(metas), "raw_bin_bytes": sum(m["raw_bytes"] for m in metas),
         "files": files,
     }
+
+
+def _join_chunks(partial: Path, metas: list[dict], dtype, pixels: int, progress: bool) -> dict:
+    """Write the chunks' depth into ``depth.npy`` in order; returns their other arrays, listed per chunk,
+    and each crop's pixel count (``"sizes"``)."""
+    from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
+
+    parts = {k: [] for k in ("boxes", "joints", "frame", "refs_com", "sizes")}
+    # Written with write(), in order: through a memory map, a full disk would be a SIGBUS, not an error.
+    with NpyWriter(partial / "depth.npy", dtype, pixels) as depth:
+        for meta in tqdm(metas, desc="assemble", unit="seq", **bar_options(progress)):
+            folder = partial / CHUNKS / meta["name"]
+            depth.append(np.load(folder / "depth.npy", mmap_mode="r"))  # uint16 -> float32 is exact
+            for k in ("boxes", "joints", "frame", "refs_com"):
+                parts[k].append(np.load(folder / f"{k}.npy"))
+            boxes = parts["boxes"][-1]
+            parts["sizes"].append((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))
+    return parts
+
+
+def _store_arrays(parts: dict, metas: list[dict], n: int, dataset: DatasetInfo) -> dict:
+    """The store's per-frame arrays (all but depth) from the chunks' parts, in the chunks' order."""
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.concatenate(parts["sizes"]) if parts["sizes"] else np.zeros(0, np.int64), out=offsets[1:])
+    counts = [m["frames"] for m in metas]
+    return {
+        "offsets": offsets,
+        "boxes": np.concatenate(parts["boxes"]).astype(np.int64).reshape(n, 4),
+        "joints": np.concatenate(parts["joints"]).astype(np.float32).reshape(n, dataset.joints, 3),
+        "subject": np.repeat(np.array([m["subject"] for m in metas], np.int16), counts),
+        "gesture": np.repeat(np.array([m["gesture"] for m in metas], np.int16), counts),
+        "frame": np.concatenate(parts["frame"]).astype(np.int32),
+        "refs_com": np.concatenate(parts["refs_com"]).astype(np.float64).reshape(n, 3),
+    }
+
+
+def _add_center_refs(arrays: dict, sources: dict, centers, metas: list[dict], frames: list, folder) -> None:
+    """The center files' reference points (all, and per fold) as ``refs_centers*`` arrays and sources."""
+    full, folds = centers
+    seq_counts = np.array([m["count"] for m in metas], np.int64)
+    starts = np.concatenate([[0], np.cumsum(seq_counts)[:-1]])
+    rows = np.concatenate([starts[i] + frames[i].astype(np.int64) for i in range(len(metas))]) \
+        if metas else np.zeros(0, np.int64)
+    for name, arr in [("centers", full)] + [(f"centers_fold{k}", f) for k, f in sorted(folds.items())]:
+        arrays[f"refs_{name}"] = np.ascontiguousarray(arr[rows])
+        sources[name] = {"file": f"refs_{name}.npy", "invalid": int(np.isnan(arr[rows]).any(axis=1).sum()),
+                         "note": f"center files from {folder}"
+                                 + (f" (fold {name[12:]}: train + test files)" if name != "centers" else "")}
 
 
 def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers: int | None = None,
@@ -330,93 +336,95 @@ def preprocess(data_dir, store, *, centers=None, skip_bad: bool = False, workers
     info = get_dataset(dataset)
     intrinsics = info.intrinsics if intrinsics is None else intrinsics
     cube_mm = info.cube_mm if cube_mm is None else cube_mm
-    from fastv2c.files import folder_lock
+    job = ResumableJob(store, what="preprocess", noun="store", overwrite=overwrite, marker=MANIFEST, kept_as=DONE,
+                       write_settings=write_json_atomic)
+    with job:
+        return _preprocess_locked(job, data_dir, centers=centers, skip_bad=skip_bad, workers=workers,
+                                  backend=backend, max_sequences=max_sequences, progress=progress,
+                                  intrinsics=intrinsics, cube_mm=cube_mm, segment=segment, dataset=info,
+                                  icvl_rotated=icvl_rotated)
 
-    with folder_lock(store, what="preprocess"):
-        return _preprocess_locked(data_dir, store, centers=centers, skip_bad=skip_bad, workers=workers,
-                                  backend=backend, overwrite=overwrite, max_sequences=max_sequences,
-                                  progress=progress, intrinsics=intrinsics, cube_mm=cube_mm, segment=segment,
-                                  dataset=info, icvl_rotated=icvl_rotated)
 
-
-def _preprocess_locked(data_dir, store, *, centers, skip_bad, workers, backend, overwrite, max_sequences, progress,
+def _preprocess_locked(job: ResumableJob, data_dir, *, centers, skip_bad, workers, backend, max_sequences, progress,
                        intrinsics, cube_mm, segment, dataset: DatasetInfo, icvl_rotated: bool = False):
-    """:func:`preprocess` once the store's lock is held."""
-    from tqdm import tqdm
-
-    from fastv2c.progress import bar_options
-
-    data_dir, store = Path(data_dir), Path(store)
-    if (store / MANIFEST).is_file():
-        if not overwrite:
-            raise FileExistsError(f"store {store} already exists; pass --overwrite to rebuild it")
-        # The old store stays until the new one is complete (replace_folder at the end): a run
-        # refused or killed on the way leaves it as it was.
-    elif store.exists():
-        raise FileExistsError(f"{store} exists and is not a store; remove it or pick another STORE path")
-    check_writable(store.parent)
+    """:func:`preprocess` once the store's lock is held: the job's steps in order."""
+    data_dir = Path(data_dir)
     backend = resolve_backend(backend)
-    n_workers = _workers(workers)
-    if dataset.name == "msra":
-        seqs, sequence_names = msra.sequences(data_dir), list(GESTURES)
-    else:
-        if centers is not None:
-            raise ValueError(f"--centers reads MSRA's per-fold center files; for {dataset.title} store them after "
-                             "preprocessing (FrameStore.save_refs)")
-        if segment:
-            raise ValueError(f"--segment is for MSRA trees of full frames; {dataset.title} frames are always "
-                             f"segmented ({dataset.segmentation!r}, see fastv2c.datasets)")
-        if intrinsics != dataset.intrinsics:
-            raise ValueError(f"{dataset.title} trees are read with the data set's own camera; intrinsics cannot be changed")
-        seqs, sequence_names = full_frames.parts(dataset, data_dir, skip_bad, icvl_rotated)
+    n_workers = worker_count(workers, per_core=2)  # two per core: while one waits on the disk the other computes
+    seqs, sequence_names = _sequences(dataset, data_dir, centers, segment, intrinsics, skip_bad, icvl_rotated)
     counts = _frame_counts(seqs, skip_bad, centers)
     center_data = None
     if centers is not None:
         center_data = read_center_dir(centers, counts.reshape(len(SUBJECTS), len(GESTURES)).sum(axis=1))
-    partial = partial_path(store)
     spec = _job_spec(data_dir, centers, skip_bad, backend, intrinsics, cube_mm, segment, dataset)
     if icvl_rotated:
         spec["icvl_rotated"] = True
-    job = _start_job(partial, spec)
-    if (partial / MANIFEST).is_file():  # killed between the manifest and the rename
-        shutil.rmtree(partial / CHUNKS, ignore_errors=True)
-        return replace_folder(partial, store)
-    chunk_root = partial / CHUNKS
-    chunk_root.mkdir(exist_ok=True)
-    todo = [(s, int(c)) for s, c in zip(seqs, counts) if not (chunk_root / _chunk_name(s)).is_dir()]
+    record = job.start(spec, record=_new_job_record(spec), key="spec", accept=_resumable_with_skip_bad)
+    if job.finished:  # killed between the manifest and the rename
+        return job.finish()
+    args = (str(job.chunks), skip_bad, backend, intrinsics, cube_mm, segment)
+    if not _read_all_sequences(job, seqs, counts, args, n_workers, max_sequences, progress):
+        return None
+    manifest = _assemble(job.folder, seqs, record, center_data, progress, dataset, sequence_names)
+    # Checksums go in with the manifest, before the rename: a finished store always has them.
+    manifest["checksums"] = {name: file_checksum(job.folder / name) for name in store_files(manifest)}
+    write_json_atomic(job.folder / MANIFEST, manifest)
+    return job.finish()  # an old store (overwrite) goes only once the new one is in place
+
+
+def _sequences(dataset: DatasetInfo, data_dir: Path, centers, segment: bool, intrinsics: Intrinsics,
+               skip_bad: bool, icvl_rotated: bool) -> tuple[list, list[str]]:
+    """``(sequences, sequence names)`` of the tree: MSRA gesture folders, or the parts of a full-frame tree."""
+    if dataset.name == "msra":
+        return msra.sequences(data_dir), list(GESTURES)
+    if centers is not None:
+        raise ArgumentRefused("centers", f"reads MSRA's per-fold center files; for {dataset.title} store them "
+                                         "after preprocessing (FrameStore.save_refs)")
+    if segment:
+        raise ArgumentRefused("segment", f"is for MSRA trees of full frames; {dataset.title} frames are always "
+                                         f"segmented ({dataset.segmentation!r}, see fastv2c.datasets)")
+    if intrinsics != dataset.intrinsics:
+        raise ValueError(f"{dataset.title} trees are read with the data set's own camera; intrinsics cannot be changed")
+    return full_frames.parts(dataset, data_dir, skip_bad, icvl_rotated)
+
+
+def _read_all_sequences(job: ResumableJob, seqs: list, counts: np.ndarray, args: tuple, n_workers: int,
+                        max_sequences, progress: bool) -> bool:
+    """Phase 1: a chunk for every sequence not done yet (at most ``max_sequences``); False when stopped early."""
+    from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
+
+    todo = [(s, int(c)) for s, c in zip(seqs, counts) if not job.chunk_done(_chunk_name(s))]
     stop = max_sequences is not None and max_sequences < len(todo)
     if max_sequences is not None:
         todo = todo[:max(0, int(max_sequences))]
     bar = tqdm(total=sum(c for _, c in todo), desc="preprocess", unit="frame", smoothing=0.1,
                **bar_options(progress))
-    args = (str(chunk_root), skip_bad, backend, intrinsics, cube_mm, segment)
     if n_workers == 1 or len(todo) <= 1:
         for seq, c in todo:
             process_sequence(seq, *args)
             bar.update(c)
     else:
-        with ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), **dies_with_parent()) as pool:
-            futures = {pool.submit(process_sequence, seq, *args): c for seq, c in todo}
-            try:
-                for fut in as_completed(futures):
-                    fut.result()
-                    bar.update(futures[fut])
-            except BrokenProcessPool:
-                done = sum(1 for s in seqs if (chunk_root / _chunk_name(s)).is_dir())
-                raise WorkerDied(f"preprocess {store}: a worker process died (killed by a signal, as the "
-                                 f"out-of-memory killer or kill -9 would); {done} of {len(seqs)} sequences are "
-                                 f"done and kept in {partial}: rerun the same preprocess to resume") from None
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
+        _read_in_workers(job, seqs, todo, args, n_workers, bar)
     bar.close()
-    if stop:
-        return None
-    manifest = _assemble(partial, seqs, job, center_data, progress, dataset, sequence_names)
-    # Checksums go in with the manifest, before the rename: a finished store always has them.
-    manifest["checksums"] = {name: file_checksum(partial / name) for name in store_files(manifest)}
-    write_json_atomic(partial / MANIFEST, manifest)
-    shutil.rmtree(chunk_root)
-    os.replace(partial / JOB, partial / "job.done.json")
-    return replace_folder(partial, store)  # an old store (overwrite) goes only once the new one is in place
+    return not stop
+
+
+def _read_in_workers(job: ResumableJob, seqs: list, todo: list, args: tuple, n_workers: int, bar) -> None:
+    """:func:`process_sequence` of each ``(sequence, frames)`` of ``todo`` in a pool of worker processes."""
+    with ProcessPoolExecutor(max_workers=min(n_workers, len(todo)), **dies_with_parent()) as pool:
+        futures = {pool.submit(process_sequence, seq, *args): c for seq, c in todo}
+        try:
+            for fut in as_completed(futures):
+                fut.result()
+                bar.update(futures[fut])
+        except BrokenProcessPool:
+            done = sum(1 for s in seqs if job.chunk_done(_chunk_name(s)))
+            raise WorkerDied(f"preprocess {job.out}: a worker process died (killed by a signal, as the "
+                             f"out-of-memory killer or kill -9 would); {done} of {len(seqs)} sequences are "
+                             f"done and kept in {job.folder}, and the same call resumes them") from None
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
