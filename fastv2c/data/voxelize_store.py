@@ -16,8 +16,6 @@ an uninterrupted run. A run holds an exclusive lock on ``OUT`` throughout, so tw
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -25,8 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.spec import MARGIN, GRID, PAPER_AUGMENTATION, VoxelGrid, augmentation_params
-from fastv2c.files import NpyWriter, check_writable, folder_lock, replace_folder, reserve, save_npy
-from fastv2c.data.store import FrameStore, partial_path, write_json_atomic
+from fastv2c.files import NpyWriter, reserve, save_npy
+from fastv2c.jobs import ArgumentRefused, ResumableJob, chunk_folder
+from fastv2c.data.store import FrameStore, write_json_atomic
 
 FORMAT = "fastv2c-voxels"
 VERSION = 1
@@ -52,60 +51,75 @@ def voxelize_store(store, out, *, fmt: str = "compact", grid: VoxelGrid | None =
     The run holds an exclusive lock on ``out`` (:func:`fastv2c.files.folder_lock`; a second run into
     it raises :class:`fastv2c.files.FolderLocked` naming the holder) and a shared one on the store.
     """
-    with folder_lock(out, what="voxelize"):
-        return _voxelize_locked(store, out, fmt=fmt, grid=grid, augment=augment, seed=seed, epoch=epoch, refs=refs,
-                                chunk=chunk, threads=threads, overwrite=overwrite, max_chunks=max_chunks,
-                                progress=progress)
-
-
-def _voxelize_locked(store, out, *, fmt, grid, augment, seed, epoch, refs, chunk, threads, overwrite, max_chunks,
-                     progress):
-    """:func:`voxelize_store` once ``out``'s lock is held."""
-    from tqdm import tqdm
-
-    from fastv2c.progress import bar_options
-    from fastv2c.voxel import occupied_indices, voxelize_depth
-
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
     if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    job = ResumableJob(out, what="voxelize", noun="voxel output", overwrite=overwrite, is_output=_is_voxel_output,
+                       marker=f"manifest.json of {FORMAT!r}", replaces_empty=True, finished_record="manifest.json",
+                       write_settings=write_json_atomic)
+    with job:
+        return _voxelize_locked(job, store, fmt=fmt, grid=grid, augment=augment, seed=seed, epoch=epoch, refs=refs,
+                                chunk=chunk, threads=threads, max_chunks=max_chunks, progress=progress)
+
+
+def _voxelize_locked(job: ResumableJob, store, *, fmt, grid, augment, seed, epoch, refs, chunk, threads, max_chunks,
+                     progress):
+    """:func:`voxelize_store` once ``out``'s lock is held: the job's steps in order."""
     if not isinstance(store, FrameStore):
         store = FrameStore.open(store, refs=refs)
     grid = grid or VoxelGrid(cube_mm=store.cube_mm, grid=GRID, margin=MARGIN)
-    out = Path(out)
-    _check_out(out, overwrite)  # an old output stays until the new one is complete (replace_folder)
-    check_writable(out.parent)
+    _check_refs(store)
+    spec = job.start(_spec(store, fmt, grid, augment, seed, epoch, chunk))
+    if job.finished:  # killed between the manifest and the rename
+        return job.finish()
     n = len(store)
+    aug = augmentation_params(seed, epoch, np.arange(n), PAPER_AUGMENTATION if augment else None)
+    dense = _open_dense(job.folder, n, grid.grid) if fmt == "dense" else None
+    starts = list(range(0, n, chunk))
+    if not _voxelize_chunks(job, store, starts, chunk, aug, dense, grid, threads, max_chunks, progress, fmt):
+        return None
+    total = 0
+    if dense is None:
+        total = _join_indices(job, n, len(starts))
+    else:
+        del dense
+        (job.folder / "voxels.ready").unlink()
+    save_npy(job.folder / "aug.npy", aug)
+    manifest = dict(spec, created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                    occupied=total if fmt == "compact" else None)
+    write_json_atomic(job.folder / "manifest.json", manifest)
+    return job.finish()
+
+
+def _check_refs(store: FrameStore) -> None:
+    """Every frame needs a reference point of the store's source."""
     valid = store.valid()
     if not valid.all():
-        raise ValueError(f"store {store.path}: {int((~valid).sum())} frame(s) have an invalid (NaN) "
-                         f"{store.ref_source!r} reference point; choose another --refs source")
-    partial = partial_path(out)
-    spec = json.loads(json.dumps(_spec(store, fmt, grid, augment, seed, epoch, chunk)))  # as JSON gives it back
-    job_path = partial / "job.json"
-    if job_path.is_file():
-        if json.loads(job_path.read_text(encoding="utf-8")) != spec:
-            raise ValueError(f"{partial} holds an unfinished run with different settings; delete it or rerun "
-                             "with the same arguments")
-    else:
-        partial.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(job_path, spec)
-    chunks = partial / "chunks"
-    chunks.mkdir(exist_ok=True)
-    aug = augmentation_params(seed, epoch, np.arange(n), PAPER_AUGMENTATION if augment else None)
-    g = grid.grid
-    dense = None
-    if fmt == "dense":
-        ready = partial / "voxels.ready"
-        if not ready.exists():  # creating the file and reserving its space is one step; the marker says it is done
-            np.lib.format.open_memmap(partial / "voxels.npy", mode="w+", dtype=np.uint8, shape=(n, 1, g, g, g)).flush()
-            # Written through a map: space the disk lacks would be a SIGBUS mid-run, so it is taken now.
-            reserve(partial / "voxels.npy", (partial / "voxels.npy").stat().st_size)
-            ready.touch()
-        dense = np.lib.format.open_memmap(partial / "voxels.npy", mode="r+")
-    starts = list(range(0, n, chunk))
-    todo = [k for k, _ in enumerate(starts) if not (chunks / f"{k:06d}").exists()]
+        raise ArgumentRefused("refs", f"{store.ref_source!r} gives {int((~valid).sum())} frame(s) of store "
+                                      f"{store.path} an invalid (NaN) reference point; choose another source")
+
+
+def _open_dense(folder: Path, n: int, g: int) -> np.ndarray:
+    """``voxels.npy`` (N, 1, G, G, G) uint8, created with its disk space reserved, mapped for writing."""
+    path, ready = folder / "voxels.npy", folder / "voxels.ready"
+    if not ready.exists():  # creating the file and reserving its space is one step; the marker says it is done
+        np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=(n, 1, g, g, g)).flush()
+        # Written through a map: space the disk lacks would be a SIGBUS mid-run, so it is taken now.
+        reserve(path, path.stat().st_size)
+        ready.touch()
+    return np.lib.format.open_memmap(path, mode="r+")
+
+
+def _voxelize_chunks(job: ResumableJob, store: FrameStore, starts: list, chunk: int, aug, dense, grid: VoxelGrid,
+                     threads, max_chunks, progress: bool, fmt: str) -> bool:
+    """Each chunk not done yet (at most ``max_chunks``), committed whole; False when stopped early."""
+    from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
+
+    n = len(store)
+    todo = [k for k in range(len(starts)) if not job.chunk_done(f"{k:06d}")]
     stop = max_chunks is not None and max_chunks < len(todo)
     if max_chunks is not None:
         todo = todo[:max(0, int(max_chunks))]
@@ -113,58 +127,47 @@ def _voxelize_locked(store, out, *, fmt, grid, augment, seed, epoch, refs, chunk
                **bar_options(progress))
     for k in todo:
         a, b = starts[k], min(starts[k] + chunk, n)
-        batch = store.gather(np.arange(a, b))
-        args = (batch["depth"], batch["boxes"], batch["offsets"], batch["refs"], aug[a:b])
-        final, tmp = chunks / f"{k:06d}", chunks / f"{k:06d}.tmp"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-        if dense is not None:
-            voxelize_depth(*args, out=dense[a:b], grid=grid, intrinsics=store.intrinsics, backend="cpp", threads=threads)
-            dense.flush()
-        else:
-            idx, offs = occupied_indices(*args, grid=grid, intrinsics=store.intrinsics, backend="cpp", threads=threads)
-            save_npy(tmp / "indices.npy", idx)
-            save_npy(tmp / "counts.npy", np.diff(offs))
-        os.rename(tmp, final)
+        with chunk_folder(job.chunk_path(f"{k:06d}")) as tmp:
+            _voxelize_chunk(store, a, b, aug, dense, tmp, grid, threads)
         bar.update(b - a)
     bar.close()
-    if stop:
-        return None
-    total = 0
-    if dense is None:
-        counts = [np.load(chunks / f"{k:06d}" / "counts.npy") for k in range(len(starts))]
-        offsets = np.zeros(n + 1, dtype=np.int64)
-        np.cumsum(np.concatenate(counts) if counts else np.zeros(0, np.int64), out=offsets[1:])
-        total = int(offsets[-1])
-        with NpyWriter(partial / "indices.npy", np.int32, total) as indices:  # write(), in order: no map
-            for k in range(len(starts)):
-                indices.append(np.load(chunks / f"{k:06d}" / "indices.npy"))
-        save_npy(partial / "offsets.npy", offsets)
-    else:
-        del dense
-        (partial / "voxels.ready").unlink()
-    save_npy(partial / "aug.npy", aug)
-    manifest = dict(spec, created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), occupied=total if fmt == "compact" else None)
-    shutil.rmtree(chunks)
-    write_json_atomic(partial / "manifest.json", manifest)
-    job_path.unlink()
-    return replace_folder(partial, out)
+    return not stop
 
 
-def _check_out(out: Path, overwrite: bool) -> None:
-    """FileExistsError unless ``out`` is free, or ``overwrite`` and it is a voxel output (or an empty folder)."""
-    if not os.path.lexists(out):
+def _voxelize_chunk(store: FrameStore, a: int, b: int, aug, dense, tmp: Path, grid: VoxelGrid, threads) -> None:
+    """Frames ``a:b``: into the dense map (flushed), or their voxel indices and counts into ``tmp``."""
+    from fastv2c.voxel import occupied_indices, voxelize_depth
+
+    batch = store.gather(np.arange(a, b))
+    args = (batch["depth"], batch["boxes"], batch["offsets"], batch["refs"], aug[a:b])
+    if dense is not None:
+        voxelize_depth(*args, out=dense[a:b], grid=grid, intrinsics=store.intrinsics, backend="cpp", threads=threads)
+        dense.flush()
         return
-    if not overwrite:
-        raise FileExistsError(f"{out} already exists; pass --overwrite to replace it")
+    idx, offs = occupied_indices(*args, grid=grid, intrinsics=store.intrinsics, backend="cpp", threads=threads)
+    save_npy(tmp / "indices.npy", idx)
+    save_npy(tmp / "counts.npy", np.diff(offs))
+
+
+def _join_indices(job: ResumableJob, n: int, chunks: int) -> int:
+    """The chunks' indices joined into ``indices.npy`` and ``offsets.npy``; returns the occupied voxels."""
+    counts = [np.load(job.chunk_path(f"{k:06d}") / "counts.npy") for k in range(chunks)]
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.concatenate(counts) if counts else np.zeros(0, np.int64), out=offsets[1:])
+    total = int(offsets[-1])
+    with NpyWriter(job.folder / "indices.npy", np.int32, total) as indices:  # write(), in order: no map
+        for k in range(chunks):
+            indices.append(np.load(job.chunk_path(f"{k:06d}") / "indices.npy"))
+    save_npy(job.folder / "offsets.npy", offsets)
+    return total
+
+
+def _is_voxel_output(path: Path) -> bool:
+    """Whether ``path`` holds a complete voxel output (a ``manifest.json`` of this format)."""
     try:
-        is_output = json.loads((out / "manifest.json").read_text(encoding="utf-8")).get("format") == FORMAT
+        return json.loads((path / "manifest.json").read_text(encoding="utf-8")).get("format") == FORMAT
     except (OSError, ValueError, AttributeError):
-        is_output = False
-    if not (is_output or (out.is_dir() and not any(out.iterdir()))):
-        raise FileExistsError(f"{out} exists and is not a voxel output (no manifest.json of {FORMAT!r}); "
-                              "overwrite replaces only those: remove it or pick another OUT path")
+        return False
 
 
 class VoxelFile:
