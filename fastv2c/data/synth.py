@@ -10,15 +10,13 @@ complete; a rerun skips the completed ones.
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from fastv2c.files import check_writable, folder_lock, write_json_atomic, writing
+from fastv2c.files import write_json_atomic, writing
+from fastv2c.jobs import ResumableJob, chunk_folder, remove_chunk_temps, worker_count
 from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 from fastv2c.data import hand_model as hm
 from fastv2c.data import msra_format as mf
@@ -338,24 +336,14 @@ def write_sequence(root, options: SynthOptions, subject: int, gesture: int, n: i
     if final.is_dir():
         return False
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".{final.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
     joints = np.zeros((n, mf.NUM_JOINTS, 3), dtype=np.float32)
-    with writing(final):  # a full disk names the sequence folder
+    # Another writer finishing it first wrote the same bytes: theirs is kept.
+    with chunk_folder(final) as tmp, writing(final):  # a full disk names the sequence folder
         for i, frame in enumerate(render_sequence(options.seed, subject, gesture, n, options.full_frame,
                                                   options.noise_mm)):
             mf.write_depth_bin(tmp / mf.depth_bin_name(i), frame.crop, frame.box)
             joints[i] = frame.joints
         mf.write_joint_txt(tmp / mf.JOINT_FILE, joints)
-    try:
-        os.rename(tmp, final)
-    except OSError:  # another writer finished it first: same bytes, keep theirs
-        if not final.is_dir():
-            raise
-        shutil.rmtree(tmp, ignore_errors=True)
-        return False
     return True
 
 
@@ -377,30 +365,27 @@ def refuse_store_folder(root: Path) -> None:
                          "of its own (preprocess then builds a store from it elsewhere)")
 
 
-def _check_manifest(root: Path, options: SynthOptions) -> None:
-    """Write ``synth.json`` (atomically) or check that an existing one asks for the same data."""
-    want = {"format": "fastv2c-synthetic-msra", "version": FORMAT_VERSION, **asdict(options)}
-    path = root / MANIFEST
-    if path.exists():
-        try:
-            have = json.loads(path.read_text())
-        except ValueError as exc:
-            raise ValueError(f"{path}: unreadable manifest ({exc}); remove it or use another folder") from None
-        if have != want:
-            diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
-            raise ValueError(f"{root} holds a synthetic set made with other settings {diff} (have, want); "
-                             "use another folder or the same options to resume")
-        return
-    write_json_atomic(path, want, indent=1, sort_keys=False)
+def _manifest(options: SynthOptions) -> dict:
+    """What ``synth.json`` records: the format and every option the frames depend on."""
+    return {"format": "fastv2c-synthetic-msra", "version": FORMAT_VERSION, **asdict(options)}
+
+
+def write_manifest(path: Path, manifest: dict) -> None:
+    """``synth.json`` (or a layout's), atomically, in the key order given."""
+    write_json_atomic(path, manifest, indent=1, sort_keys=False)
+
+
+def synth_job(out_dir) -> ResumableJob:
+    """The resumable job of a synthetic tree: filled in place, its settings in ``synth.json``."""
+    return ResumableJob(out_dir, what="synth", staged=False, settings_file=MANIFEST,
+                        holding="a synthetic set made with other settings", write_settings=write_manifest,
+                        argument="out_dir")
 
 
 def _clean_partials(root: Path) -> None:
     """Remove the temp folders a killed run left (only ours: hidden '.<gesture>.partial-*')."""
     for subject in mf.SUBJECTS:
-        d = root / subject
-        if d.is_dir():
-            for p in d.glob(".*.partial-*"):
-                shutil.rmtree(p, ignore_errors=True)
+        remove_chunk_temps(root / subject)
 
 
 def generate(out_dir, options: SynthOptions = SynthOptions(), workers: int | None = None, progress: bool = True,
@@ -410,30 +395,33 @@ def generate(out_dir, options: SynthOptions = SynthOptions(), workers: int | Non
     ``subjects``/``gestures`` restrict the work to some sequences (names or indices); by
     default all 9 x 17. ``workers`` processes (default: all cores) each write whole sequences.
     The run holds an exclusive lock on ``out_dir`` (:func:`fastv2c.files.folder_lock`): a second
-    run into it raises :class:`fastv2c.files.FolderLocked` naming the holder.
+    run into it raises :class:`fastv2c.files.FolderLocked` naming the holder. A refused run (bad
+    arguments, a folder of other settings) leaves nothing behind.
     """
-    with folder_lock(out_dir, what="synth"):
-        return _generate_locked(out_dir, options, workers, progress, subjects, gestures)
+    with synth_job(out_dir) as job:
+        return _generate_locked(job, options, workers, progress, subjects, gestures)
 
 
-def _generate_locked(out_dir, options: SynthOptions, workers, progress: bool, subjects, gestures) -> dict:
-    """:func:`generate` once ``out_dir``'s lock is held."""
-    from tqdm import tqdm
-
-    from fastv2c.progress import bar_options
-
-    root = Path(out_dir)
-    if root.exists() and not root.is_dir():
-        raise ValueError(f"out_dir {root} exists and is not a folder")
+def _generate_locked(job: ResumableJob, options: SynthOptions, workers, progress: bool, subjects, gestures) -> dict:
+    """:func:`generate` once ``out_dir``'s lock is held: every argument checked, then the work."""
+    root = job.out
     if options.frames_per_sequence is not None and not (1 <= int(options.frames_per_sequence) <= 999_999):
         raise ValueError(f"frames_per_sequence must be in [1, 999999], got {options.frames_per_sequence!r}")
     refuse_store_folder(root)
-    root.mkdir(parents=True, exist_ok=True)
-    check_writable(root)
-    _check_manifest(root, options)
-    _clean_partials(root)
     s_idx = _indices(subjects, mf.SUBJECTS, "subjects")
     g_idx = _indices(gestures, mf.GESTURES, "gestures")
+    todo, done_frames = _sequences_to_write(root, options, s_idx, g_idx)
+    workers = min(worker_count(workers), max(1, len(todo)))
+    job.start(_manifest(options))
+    _clean_partials(root)
+    written = _write_sequences(root, todo, workers, progress)
+    return {"out_dir": str(root), "sequences_written": len(todo), "frames_written": written,
+            "frames_skipped": done_frames, "workers": workers, **asdict(options)}
+
+
+def _sequences_to_write(root: Path, options: SynthOptions, s_idx: list[int], g_idx: list[int]):
+    """``(tasks, frames done)``: a task for each sequence not written yet, longest first (that keeps
+    the workers busy to the end), and the frames of those written already."""
     lengths = options.sequence_lengths()
     todo, done_frames = [], 0
     for s in s_idx:
@@ -442,32 +430,31 @@ def _generate_locked(out_dir, options: SynthOptions, workers, progress: bool, su
                 done_frames += int(lengths[s, g])
             else:
                 todo.append((str(root), options, s, g, int(lengths[s, g])))
-    # Longest first keeps the workers busy to the end.
     todo.sort(key=lambda t: -t[4])
-    total = sum(t[4] for t in todo)
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    workers = min(int(workers), max(1, len(todo)))
+    return todo, done_frames
+
+
+def _write_sequences(root: Path, todo: list, workers: int, progress: bool) -> int:
+    """Write every task's sequence (in ``workers`` processes); returns the frames written."""
+    from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
+
     written = 0
-    bar = tqdm(total=total, unit="frame", desc="synth", **bar_options(progress))
+    bar = tqdm(total=sum(t[4] for t in todo), unit="frame", desc="synth", **bar_options(progress))
     try:
         if workers == 1:
             results = map(_write_task, todo)
-            for _, _, n, _ in results:
-                written += n
-                bar.update(n)
         else:
             from fastv2c.data.workers import results_of_workers
-            for _, _, n, _ in results_of_workers(_write_task, [(t,) for t in todo], workers, f"synth {root}",
-                                                 "the finished sequences are kept: rerun the same synth to finish"):
-                written += n
-                bar.update(n)
+            results = results_of_workers(_write_task, [(t,) for t in todo], workers, f"synth {root}",
+                                         "the finished sequences are kept, and the same call finishes the rest")
+        for _, _, n, _ in results:
+            written += n
+            bar.update(n)
     finally:
         bar.close()
-    return {"out_dir": str(root), "sequences_written": len(todo), "frames_written": written,
-            "frames_skipped": done_frames, "workers": workers, **asdict(options)}
+    return written
 
 
 def _indices(values, names: tuple, what: str) -> list[int]:

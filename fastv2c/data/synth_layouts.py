@@ -17,14 +17,13 @@ resumes where it stopped and a tree with its label files is complete.
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from fastv2c.datasets import NYU, NYU_EVAL_JOINTS, get_dataset
-from fastv2c.files import check_writable, folder_lock, save_npy_atomic, write_json_atomic, write_text_atomic
+from fastv2c.files import save_npy_atomic, write_text_atomic
+from fastv2c.jobs import worker_count
 from fastv2c.data import layouts, synth
 from fastv2c.data import msra_format as mf
 from fastv2c.data.depth_png import write_depth_png
@@ -185,47 +184,44 @@ def generate_layout(out_dir, fmt: str, options: synth.SynthOptions = synth.Synth
     """
     if fmt not in FORMATS or fmt == "msra":
         raise ValueError(f"generate_layout writes nyu, icvl or hands2017, got {fmt!r} (msra: synth.generate)")
-    with folder_lock(out_dir, what="synth"):
-        return _generate_locked(Path(out_dir), fmt, options, workers, progress, subjects, gestures)
+    with synth.synth_job(out_dir) as job:
+        return _generate_locked(job, fmt, options, workers, progress, subjects, gestures)
 
 
-def _generate_locked(root: Path, fmt: str, options, workers, progress, subjects, gestures) -> dict:
-    from tqdm import tqdm
-
-    from fastv2c.progress import bar_options
-
-    if root.exists() and not root.is_dir():
-        raise ValueError(f"out_dir {root} exists and is not a folder")
+def _generate_locked(job, fmt: str, options, workers, progress, subjects, gestures) -> dict:
+    """:func:`generate_layout` once ``out_dir``'s lock is held: every argument checked, then the work."""
+    root = job.out
     synth.refuse_store_folder(root)
     s_idx = synth._indices(subjects, mf.SUBJECTS, "subjects")
     g_idx = synth._indices(gestures, mf.GESTURES, "gestures")
+    _check_layout_needs(fmt, s_idx, g_idx)
+    tasks = plan_layout(fmt, options.sequence_lengths(), s_idx, g_idx)
+    todo = [t for t in tasks if not _record(root, t).exists()]
+    workers = min(worker_count(workers), max(1, len(todo)))
+    job.start({"format": f"fastv2c-synthetic-{fmt}", "version": synth.FORMAT_VERSION, "seed": options.seed,
+               "frames_per_sequence": options.frames_per_sequence, "noise_mm": options.noise_mm,
+               "subjects": s_idx, "gestures": g_idx})
+    _write_tasks(root, fmt, options, todo, workers, progress)
+    _write_labels(root, fmt, tasks)
+    return {"out_dir": str(root), "format": fmt, "sequences_written": len(todo),
+            "frames_written": sum(t["n"] for t in todo), "frames": sum(t["n"] for t in tasks), "workers": workers}
+
+
+def _check_layout_needs(fmt: str, s_idx: list[int], g_idx: list[int]) -> None:
+    """The test splits of NYU and ICVL need two subjects, ICVL's two test sequences two gestures."""
     if fmt in ("nyu", "icvl") and len(s_idx) < 2:
         raise ValueError(f"the {fmt} layout needs at least two subjects: the last one is its test set")
     if fmt == "icvl" and len(g_idx) < 2:  # checked before any frame is rendered
         raise ValueError("the icvl layout needs at least two gestures: the last subject's are split between "
                          "test_seq_1 and test_seq_2")
-    lengths = options.sequence_lengths()
-    want = {"format": f"fastv2c-synthetic-{fmt}", "version": synth.FORMAT_VERSION, "seed": options.seed,
-            "frames_per_sequence": options.frames_per_sequence, "noise_mm": options.noise_mm,
-            "subjects": s_idx, "gestures": g_idx}
-    manifest = root / synth.MANIFEST
-    if manifest.exists():
-        have = json.loads(manifest.read_text(encoding="utf-8"))
-        if have != want:
-            diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
-            raise ValueError(f"{root} holds a synthetic set made with other settings {diff} (have, want); "
-                             "use another folder or the same options to resume")
-    else:
-        root.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(manifest, want, indent=1, sort_keys=False)
-    check_writable(root)
-    tasks = plan_layout(fmt, lengths, s_idx, g_idx)
-    todo = [t for t in tasks if not _record(root, t).exists()]
-    if workers is None:
-        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    workers = min(int(workers), max(1, len(todo)))
+
+
+def _write_tasks(root: Path, fmt: str, options, todo: list[dict], workers: int, progress: bool) -> None:
+    """Render and write every task of ``todo`` (in ``workers`` processes)."""
+    from tqdm import tqdm
+
+    from fastv2c.progress import bar_options
+
     bar = tqdm(total=sum(t["n"] for t in todo), unit="frame", desc=f"synth {fmt}", **bar_options(progress))
     try:
         if workers == 1:
@@ -234,13 +230,11 @@ def _generate_locked(root: Path, fmt: str, options, workers, progress, subjects,
         else:
             from fastv2c.data.workers import results_of_workers
             for n in results_of_workers(write_task, [(str(root), fmt, options, t) for t in todo], workers,
-                                        f"synth {root}", "the finished parts are kept: rerun the same synth to finish"):
+                                        f"synth {root}", "the finished parts are kept, and the same call finishes "
+                                                         "the rest"):
                 bar.update(n)
     finally:
         bar.close()
-    _write_labels(root, fmt, tasks)
-    return {"out_dir": str(root), "format": fmt, "sequences_written": len(todo),
-            "frames_written": sum(t["n"] for t in todo), "frames": sum(t["n"] for t in tasks), "workers": workers}
 
 
 __all__ = ["FORMATS", "generate_layout", "joint_map", "nyu_all_joints", "plan_layout"]
