@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
+import logging
 import warnings
 from pathlib import Path
 
@@ -13,16 +13,29 @@ import numpy as np
 
 from fastv2c.eval import metrics
 from fastv2c.eval.evaluate import TABLE_THRESHOLDS, evaluate_fold
-from fastv2c.files import check_writable, folder_lock, remove_stale_temps, write_json_atomic
+from fastv2c.files import remove_stale_temps, write_json_atomic
+from fastv2c.jobs import ArgumentRefused, ResumableJob
 from fastv2c.nn.localization import ref_source_name
 from fastv2c.train import TrainConfig, train
 
 
 
+#: The settings file of an all-folds run, in its output folder beside the fold results.
+SETTINGS = "all_folds.job.json"
+
+log = logging.getLogger(__name__)
+
+
+class MissingLocalizer(FileNotFoundError):
+    """A fold's LocalizationNet refs are neither in the store nor in a saved localizer, and
+    ``train_missing`` is False."""
+
+
 def fold_checkpoint(pattern: str, k: int) -> Path:
+    """Fold ``k``'s checkpoint: ``pattern`` with ``{k}`` replaced (ArgumentRefused naming ``pattern`` without it)."""
     if "{k}" not in pattern:
-        raise ValueError(f"with --all-folds, CHECKPOINT must be a pattern containing {{k}} "
-                         f"(e.g. runs/fold{{k}}/model.safetensors), got {pattern!r}")
+        raise ArgumentRefused("pattern", f"must contain {{k}} where the fold's number goes "
+                                         f"(e.g. runs/fold{{k}}/model.safetensors), got {pattern!r}")
     return Path(pattern.replace("{k}", str(k)))
 
 
@@ -49,8 +62,8 @@ def localizer_refs(store, k: int, folder: Path, *, device: str = "auto", epochs:
         print(f"fold {k}: training LocalizationNet -> {weights}")
         train_localizer(store, k, epochs=epochs, device=dev, weights_path=weights, verify=verify)
     else:
-        raise FileNotFoundError(f"fold {k}: the store has no {source!r} refs and {weights} does not exist; "
-                                "pass --train to train the fold, or --refs com")
+        raise MissingLocalizer(f"fold {k}: the store has no {source!r} refs and {weights} does not exist "
+                               "(train_missing is False)")
     return source
 
 
@@ -124,22 +137,30 @@ def evaluate_all_folds(pattern: str, store, *, out_dir="runs/eval", folds=None,
     ``fold_kwargs`` go to :func:`fastv2c.eval.evaluate.evaluate_fold`. The run holds an exclusive
     lock on ``out_dir`` (:func:`fastv2c.files.folder_lock`): a second run into it raises
     :class:`fastv2c.files.FolderLocked` naming the holder.
+
+    The run records what decides the folds' numbers in ``out_dir/all_folds.job.json`` (the pattern, the
+    store's manifest, refs, localize, max_frames, fast, allow_fold_mismatch, the AUC range): a later
+    run into the same folder with other settings would mix its folds with these, and is refused with
+    :class:`fastv2c.jobs.SettingsMismatch` naming each setting that differs. A refused run, or one
+    that fails before its first fold is written, leaves nothing behind.
     """
     if folds is None:
         from fastv2c.data.store import read_manifest
         from fastv2c.datasets import dataset_of
         folds = dataset_of(read_manifest(store)).test_groups
-    with folder_lock(out_dir, what="evaluate --all-folds"):
-        return _evaluate_all_folds_locked(pattern, store, Path(out_dir), folds, train_config, localize,
-                                          localize_epochs, fold_kwargs)
+    job = ResumableJob(out_dir, what="evaluate --all-folds", staged=False, settings_file=SETTINGS,
+                       holding="fold results evaluated with other settings", argument="out_dir")
+    with job:
+        return _evaluate_all_folds_locked(job, pattern, store, folds, train_config, localize, localize_epochs,
+                                          fold_kwargs)
 
 
 def _warn_other_auc_range(row: dict, path: Path, max_mm) -> None:
     """Warn when a fold evaluated earlier has no AUC, or one over another range than ``max_mm``."""
     if row.get("auc") is None or row.get("auc_max_mm") != metrics.check_max_mm(max_mm):
         got = "no AUC" if row.get("auc") is None else f"its AUC over 0..{row.get('auc_max_mm'):g} mm"
-        warnings.warn(f"{path} was evaluated earlier with {got}, not over 0..{float(max_mm):g} mm; delete it "
-                      "to evaluate that fold again", stacklevel=3)
+        warnings.warn(f"{path} was evaluated earlier with {got}, not over 0..{float(max_mm):g} mm; the fold is "
+                      "not evaluated again while that file exists, and the table shows no AUC", stacklevel=3)
 
 
 def _overall_auc(rows: list[dict]) -> dict:
@@ -155,38 +176,65 @@ def _overall_auc(rows: list[dict]) -> dict:
             "auc_definition": metrics.auc_definition(shared)}
 
 
-def _evaluate_all_folds_locked(pattern: str, store, out: Path, folds, train_config, localize: bool,
+def _evaluate_all_folds_locked(job: ResumableJob, pattern: str, store, folds, train_config, localize: bool,
                                localize_epochs: int, fold_kwargs: dict) -> dict:
-    """:func:`evaluate_all_folds` once ``out``'s lock is held."""
-    check_writable(out)
+    """:func:`evaluate_all_folds` once ``out``'s lock is held: settings, then each fold, then the summary."""
+    out = job.out
+    fold_checkpoint(pattern, 0)  # a pattern without {k} is refused before anything is written
+    job.start(_run_settings(pattern, store, localize, fold_kwargs))
     stale = remove_stale_temps(out)  # a killed run's half-written files, never taken for results
     if stale:
         print(f"removed {len(stale)} temp file(s) a killed run left in {out}")
     rows, missing = [], []
     for k in folds:
-        done = out / f"fold{k}.json"
-        if done.is_file():
-            print(f"fold {k}: already evaluated ({done}), not run again")
-            rows.append(json.loads(done.read_text(encoding="utf-8")))
-            _warn_other_auc_range(rows[-1], done, fold_kwargs.get("auc_max_mm", metrics.AUC_MAX_MM))
-            continue
-        ckpt = fold_checkpoint(pattern, k)
-        if not ckpt.is_file():
-            if train_config is None:
-                print(f"fold {k}: no checkpoint {ckpt} (pass --train to train it)", file=sys.stderr)
-                missing.append(k)
-                continue
-            print(f"fold {k}: training into {ckpt.parent}")
-            train_fold(dataclasses.replace(train_config, store=str(store)), k, ckpt, localize=localize,
-                       localize_epochs=localize_epochs)
-        elif localize:  # a trained fold on a store that lacks its refs: from its saved localizer
-            localizer_refs(store, k, ckpt.parent, device=fold_kwargs.get("device") or "auto", train_missing=False,
-                           verify=fold_kwargs.get("verify", True))
-        print(f"fold {k}: evaluating {ckpt}")
-        rows.append(evaluate_fold(ckpt, store, k, out_dir=out, **fold_kwargs))
+        row = _fold_result(k, out, pattern, store, train_config, localize, localize_epochs, fold_kwargs)
+        if row is None:
+            missing.append(k)
+        else:
+            rows.append(row)
     summary = {"folds": [r["test_subject"] for r in rows], "missing_folds": missing,
                "mean_error_mm_per_fold": {str(r["test_subject"]): r["mean_error_mm"] for r in rows},
                "mean_error_mm": float(np.mean([r["mean_error_mm"] for r in rows])) if rows else None,
                "table": format_table(rows), **_overall_auc(rows)}
     write_json_atomic(out / "all_folds.json", summary)
     return summary
+
+
+def _run_settings(pattern: str, store, localize: bool, fold_kwargs: dict) -> dict:
+    """What decides a fold's numbers: the checkpoints, the store (by its manifest: a copy is the same
+    store), the reference points, the frames, the inference path and the AUC range."""
+    from fastv2c.data.store import read_manifest
+
+    manifest = read_manifest(Path(getattr(store, "path", store)))
+    return {"checkpoint": str(Path(pattern).absolute()),
+            "store": {"dataset": manifest.get("dataset", "msra"), "created": manifest.get("created"),
+                      "frames": manifest.get("frames")},
+            "refs": fold_kwargs.get("refs"), "localize": bool(localize), "max_frames": fold_kwargs.get("max_frames"),
+            "fast": bool(fold_kwargs.get("fast", False)),
+            "allow_fold_mismatch": bool(fold_kwargs.get("allow_fold_mismatch", False)),
+            "auc_max_mm": metrics.check_max_mm(fold_kwargs.get("auc_max_mm", metrics.AUC_MAX_MM))}
+
+
+def _fold_result(k: int, out: Path, pattern: str, store, train_config, localize: bool, localize_epochs: int,
+                 fold_kwargs: dict) -> dict | None:
+    """Fold ``k``'s results: read back when done, else evaluated (trained first when its checkpoint is
+    missing and ``train_config`` is given); ``None`` for a fold without a checkpoint."""
+    done = out / f"fold{k}.json"
+    if done.is_file():
+        print(f"fold {k}: already evaluated ({done}), not run again")
+        row = json.loads(done.read_text(encoding="utf-8"))
+        _warn_other_auc_range(row, done, fold_kwargs.get("auc_max_mm", metrics.AUC_MAX_MM))
+        return row
+    ckpt = fold_checkpoint(pattern, k)
+    if not ckpt.is_file():
+        if train_config is None:
+            log.warning("fold %s: no checkpoint %s, and no train_config to train it", k, ckpt)
+            return None
+        print(f"fold {k}: training into {ckpt.parent}")
+        train_fold(dataclasses.replace(train_config, store=str(store)), k, ckpt, localize=localize,
+                   localize_epochs=localize_epochs)
+    elif localize:  # a trained fold on a store that lacks its refs: from its saved localizer
+        localizer_refs(store, k, ckpt.parent, device=fold_kwargs.get("device") or "auto", train_missing=False,
+                       verify=fold_kwargs.get("verify", True))
+    print(f"fold {k}: evaluating {ckpt}")
+    return evaluate_fold(ckpt, store, k, out_dir=out, **fold_kwargs)
