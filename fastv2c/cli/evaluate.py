@@ -5,10 +5,16 @@ import sys
 from pathlib import Path
 
 from fastv2c.cli.auc import add_max_mm_flag
+from fastv2c.cli.job_hints import with_job_hints
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, with_unverifiable_hint
 from fastv2c.eval.evaluate import evaluate_fold
-from fastv2c.eval.folds import evaluate_all_folds, format_table
+from fastv2c.eval.folds import MissingLocalizer, evaluate_all_folds, format_table
+
+#: The flag of each setting a resumed --all-folds run compares, and of each argument the library may refuse.
+FLAGS = {"checkpoint": "CHECKPOINT", "pattern": "with --all-folds, CHECKPOINT", "store": "STORE", "refs": "--refs",
+         "localize": "--localize", "max_frames": "--max-frames", "fast": "--fast",
+         "allow_fold_mismatch": "--allow-fold-mismatch", "auc_max_mm": "--max-mm", "out_dir": "--out"}
 
 
 def add_arguments(parser) -> None:
@@ -91,12 +97,13 @@ def _evaluate(args) -> int:
         template = _train_config(args) if args.train else None
         if template is not None and args.no_verify:
             template.verify = False
-        summary = evaluate_all_folds(args.checkpoint, args.store, train_config=template,
-                                     localize=args.localize, localize_epochs=args.localize_epochs, **common)
+        with with_job_hints("evaluate", FLAGS, "--out", restart="evaluate into another --out"):
+            summary = _all_folds(args, template, common)
         print(summary["table"])
         print(f"results: {Path(args.out) / 'all_folds.json'}")
         if summary["missing_folds"]:
-            print(f"missing folds (no checkpoint): {summary['missing_folds']}", file=sys.stderr)
+            print(f"missing folds (no checkpoint): {summary['missing_folds']}; pass --train to train them",
+                  file=sys.stderr)
             return 1
         return 0
     r = evaluate_fold(args.checkpoint, args.store, args.test_subject, results_out=args.results_out, **common)
@@ -109,3 +116,12 @@ def _evaluate(args) -> int:
         print(f"  {name}: {path}")
     print(f"  results: {Path(args.out) / ('fold%d.json' % r['test_subject'])}")
     return 0
+
+
+def _all_folds(args, template, common: dict) -> dict:
+    """``--all-folds``: :func:`~fastv2c.eval.folds.evaluate_all_folds`, its missing localizer worded in flags."""
+    try:
+        return evaluate_all_folds(args.checkpoint, args.store, train_config=template, localize=args.localize,
+                                  localize_epochs=args.localize_epochs, **common)
+    except MissingLocalizer as exc:
+        raise MissingLocalizer(f"{exc}; pass --train to train the fold, or --refs com") from None

@@ -7,6 +7,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from fastv2c.cli.job_hints import with_job_hints
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.datasets import DATASETS
 from fastv2c.data.store import MANIFEST, partial_path
@@ -17,6 +18,11 @@ from fastv2c.data.preprocess import preprocess
 #: Added to the first bad-frame error: the flag that would have left the frame out.
 SKIP_BAD_HINT = ("; rerun with --skip-bad to log and leave out bad frames instead of stopping (the store's "
                  "manifest lists them; the sequences already done are kept)")
+
+#: The flag of each setting a resumed run compares, and of each argument the library may refuse.
+FLAGS = {"source": "DATA_DIR", "dataset": "--dataset", "intrinsics": "--dataset", "cube_mm": "--dataset",
+         "segment": "--segment", "centers": "--centers", "skip_bad": "--skip-bad", "ref_backend": "--backend",
+         "icvl_rotated": "--icvl-rotated"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -47,10 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     start = time.perf_counter()
     try:
-        out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
-                         workers=args.workers, backend=args.backend, overwrite=args.overwrite,
-                         max_sequences=args.max_sequences, progress=not args.no_progress, segment=args.segment,
-                         dataset=args.dataset, icvl_rotated=args.icvl_rotated)
+        with with_job_hints("preprocess", FLAGS, "STORE"):
+            out = preprocess(args.data_dir, args.store, centers=args.centers, skip_bad=args.skip_bad,
+                             workers=args.workers, backend=args.backend, overwrite=args.overwrite,
+                             max_sequences=args.max_sequences, progress=not args.no_progress, segment=args.segment,
+                             dataset=args.dataset, icvl_rotated=args.icvl_rotated)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, ImportError) as exc:
         hint = SKIP_BAD_HINT if isinstance(exc, SkippableError) else ""
         print(f"fastv2c preprocess: error: {exc}{hint}", file=sys.stderr)

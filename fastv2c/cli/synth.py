@@ -6,8 +6,14 @@ import argparse
 import json
 import time
 
+from fastv2c.cli.job_hints import with_job_hints
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.data import synth, synth_layouts
+
+#: The flag of each setting a resumed run compares, and of each argument the library may refuse.
+FLAGS = {"format": "--format", "seed": "--seed", "frames_per_sequence": "--frames (or --full)",
+         "full_frame": "--full-frame", "noise_mm": "--noise-mm", "subjects": "--subjects", "gestures": "--gestures",
+         "out_dir": "OUT_DIR"}
 
 
 def _at_least(minimum: float, cast):
@@ -52,13 +58,14 @@ def run(args: argparse.Namespace) -> int:
     options = synth.SynthOptions(seed=args.seed, frames_per_sequence=None if args.full else args.frames,
                                  full_frame=bool(args.full_frame), noise_mm=float(args.noise_mm))
     start = time.perf_counter()
-    if args.format == "msra":
-        summary = synth.generate(args.out_dir, options, workers=args.workers, progress=not args.no_progress,
-                                 subjects=args.subjects, gestures=args.gestures)
-    else:
-        summary = synth_layouts.generate_layout(args.out_dir, args.format, options, workers=args.workers,
-                                                progress=not args.no_progress, subjects=args.subjects,
-                                                gestures=args.gestures)
+    with with_job_hints("synth", FLAGS, "OUT_DIR", restart="use another OUT_DIR", resume="finish"):
+        if args.format == "msra":
+            summary = synth.generate(args.out_dir, options, workers=args.workers, progress=not args.no_progress,
+                                     subjects=args.subjects, gestures=args.gestures)
+        else:
+            summary = synth_layouts.generate_layout(args.out_dir, args.format, options, workers=args.workers,
+                                                    progress=not args.no_progress, subjects=args.subjects,
+                                                    gestures=args.gestures)
     summary["seconds"] = round(time.perf_counter() - start, 2)
     print(json.dumps(summary))
     return 0

@@ -5,10 +5,17 @@ import argparse
 import sys
 import time
 from fastv2c.spec import MARGIN, GRID, VoxelGrid
+from fastv2c.cli.job_hints import with_job_hints
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.data.store import FrameStore
 
 from fastv2c.data.voxelize_store import FORMATS, voxelize_store
+
+
+#: The flag of each setting a resumed run compares, and of each argument the library may refuse.
+FLAGS = {"kind": "--format", "store": "STORE", "store_created": "STORE", "frames": "STORE", "ref_source": "--refs",
+         "refs": "--refs", "grid.grid": "--grid", "grid.margin": "--margin", "grid": "STORE", "augment": "--augment",
+         "seed": "--seed", "epoch": "--epoch", "chunk": "--chunk"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,9 +42,10 @@ def run(args) -> int:
     try:
         store = FrameStore.open(args.store, refs=args.refs)
         grid = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid, margin=args.margin)
-        out = voxelize_store(store, args.out, fmt=args.format, grid=grid, augment=args.augment, seed=args.seed,
-                             epoch=args.epoch, chunk=args.chunk, threads=args.threads, overwrite=args.overwrite,
-                             max_chunks=args.max_chunks, progress=not args.no_progress)
+        with with_job_hints("voxelize", FLAGS, "OUT"):
+            out = voxelize_store(store, args.out, fmt=args.format, grid=grid, augment=args.augment, seed=args.seed,
+                                 epoch=args.epoch, chunk=args.chunk, threads=args.threads, overwrite=args.overwrite,
+                                 max_chunks=args.max_chunks, progress=not args.no_progress)
     except (FileNotFoundError, FileExistsError, ValueError, TypeError) as exc:
         print(f"fastv2c voxelize: error: {exc}", file=sys.stderr)
         return 2
