@@ -26,9 +26,9 @@ def test_usable_cores_without_affinity_is_the_cpu_count_or_one(monkeypatch):
 
 
 def test_preprocess_default_workers_are_two_per_usable_core(monkeypatch):
-    from fastv2c.store import build
+    from fastv2c import jobs
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
-    assert build._workers(None) == 6
+    assert jobs.worker_count(None, per_core=2) == 6 and jobs.worker_count(None) == 3
 
 
 def test_nothing_else_counts_cores():

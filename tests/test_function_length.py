@@ -11,12 +11,7 @@ MAX_LINES = 60
 
 #: Functions still over the limit on this branch, each in a file another branch is rewriting now; the
 #: lead empties this set once those branches are merged. (file under fastv2c/, qualified function name)
-NOT_YET = {
-    # "jobs" (one resumable job helper for preprocess, voxelize_store, synth, eval/folds)
-    ("store/voxelize.py", "_voxelize_locked"),
-    ("store/build.py", "_preprocess_locked"),
-    ("store/build.py", "_assemble"),
-}
+NOT_YET: set[tuple[str, str]] = set()
 
 
 def function_lengths(root: Path = SOURCE) -> dict[tuple[str, str], int]:

@@ -26,8 +26,6 @@ FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 #: Library files whose messages still speak in flags, each rewritten on another branch now; the lead
 #: empties this set once those branches are merged. (file under fastv2c/)
 NOT_YET = {
-    # "jobs" (one resumable job helper)
-    "store/build.py", "store/voxelize.py", "eval/folds.py",
     # "geometry" (the training run's settings and resume checks)
     "train/config.py", "train/trainer.py",
 }
