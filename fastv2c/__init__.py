@@ -6,6 +6,7 @@ The public API, layer by layer (``import fastv2c`` loads NumPy only; the torch-f
 torch on first use)::
 
     the spec        VoxelGrid, Intrinsics, augmentation_params, affine_maps   (fastv2c.spec)
+    crops           CropBatch: a batch of depth crops, checked once            (fastv2c.crops)
     voxels          voxelize_depth, voxelize_points, reference_points,        (fastv2c.voxel)
                     available_backends
     the network     FastV2CNet, load_model                                     (fastv2c.nn)
@@ -14,13 +15,14 @@ torch on first use)::
 
 from fastv2c.spec import (AUG_FIELDS, DEFAULT_GRID, MSRA_INTRINSICS, PAPER_AUGMENTATION, AugmentRanges, Intrinsics,
                           VoxelGrid, affine_maps, augmentation_params, identity_augmentation)
+from fastv2c.crops import Crop, CropBatch
 from fastv2c.voxel import available_backends, occupied_indices, reference_points, voxelize_depth, voxelize_points
 
 __version__ = "0.3.0"
 
 __all__ = [
     "AUG_FIELDS", "DEFAULT_GRID", "MSRA_INTRINSICS", "PAPER_AUGMENTATION", "AugmentRanges", "Intrinsics",
-    "VoxelGrid", "affine_maps", "augmentation_params", "identity_augmentation",
+    "VoxelGrid", "affine_maps", "augmentation_params", "identity_augmentation", "Crop", "CropBatch",
     "voxelize_depth", "voxelize_points", "reference_points", "occupied_indices", "available_backends",
     "FastV2CNet", "load_model", "HandPoseEstimator", "RealtimeEstimator",
 ]

@@ -1,35 +1,19 @@
 """Input makers shared by the tests and the benchmarks (one definition of a workload).
 
-``msra_like_batch`` makes ragged batches of MSRA-like crops: a hand-sized blob of
+``msra_like_batch`` makes batches (:class:`fastv2c.CropBatch`) of MSRA-like crops: a hand-sized blob of
 6,000-12,000 pixels in a roughly 100 x 100 box, smooth whole-millimetre depths at
 250-450 mm, zeros around it, as the data set stores pre-segmented hands.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from fastv2c.crops import CropBatch
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
 
-
-@dataclass
-class RaggedBatch:
-    """N crops as one flat depth array plus offsets, with boxes and reference points."""
-
-    depth: np.ndarray     # (P,) float32 or uint16, all crops row-major, concatenated
-    boxes: np.ndarray     # (N, 4) int64 (left, top, right, bottom)
-    offsets: np.ndarray   # (N + 1,) int64
-    refs: np.ndarray      # (N, 3) float64, centre of the blob in mm
-
-    @property
-    def n(self) -> int:
-        return self.boxes.shape[0]
-
-    def crop(self, i: int) -> np.ndarray:
-        left, top, right, bottom = self.boxes[i]
-        return self.depth[self.offsets[i]:self.offsets[i + 1]].reshape(bottom - top, right - left)
+#: The old name of :class:`fastv2c.CropBatch` (a batch with its reference points in ``refs``).
+RaggedBatch = CropBatch
 
 
 def msra_like_crop(rng: np.random.Generator, intrinsics: Intrinsics = MSRA_INTRINSICS):
@@ -59,15 +43,16 @@ def msra_like_crop(rng: np.random.Generator, intrinsics: Intrinsics = MSRA_INTRI
     return depth, box, ref
 
 
-def msra_like_batch(n: int, seed: int = 0, dtype=np.float32, intrinsics: Intrinsics = MSRA_INTRINSICS) -> RaggedBatch:
-    """``n`` MSRA-like frames as a :class:`RaggedBatch` (depth dtype float32 or uint16)."""
+def msra_like_batch(n: int, seed: int = 0, dtype=np.float32, intrinsics: Intrinsics = MSRA_INTRINSICS) -> CropBatch:
+    """``n`` MSRA-like frames as a :class:`~fastv2c.CropBatch` of ``intrinsics`` (depth dtype float32 or
+    uint16), the centre of each blob (mm) in its ``refs``."""
     rng = np.random.default_rng(seed)
     crops, boxes, refs = zip(*(msra_like_crop(rng, intrinsics) for _ in range(n))) if n else ((), (), ())
     offsets = np.zeros(n + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([c.size for c in crops])
     depth = np.concatenate([c.reshape(-1) for c in crops]) if n else np.zeros(0, np.float32)
-    return RaggedBatch(depth=depth.astype(dtype), boxes=np.array(boxes, dtype=np.int64).reshape(n, 4),
-                       offsets=offsets, refs=np.array(refs, dtype=np.float64).reshape(n, 3))
+    return CropBatch(depth.astype(dtype), np.array(boxes, dtype=np.int64).reshape(n, 4), offsets, intrinsics,
+                     refs=np.array(refs, dtype=np.float64).reshape(n, 3))
 
 
 def random_folded_net(grid: int, head: str = "dense", seed: int = 0, fold: bool = True):

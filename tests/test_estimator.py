@@ -185,3 +185,97 @@ def test_cuda_matches_cpu(ckpt, frames):
     cpu = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
     # TF32 convolutions and FMA in the Warp kernel: agreement to a fraction of a millimetre.
     np.testing.assert_allclose(gpu.predict(images), cpu.predict(images), atol=0.5)
+
+
+# ---- one batch of crops, checked once ------------------------------------------------------------
+
+class _Counted:
+    """Calls of a function, counted while it runs as before."""
+
+    def __init__(self, fn):
+        self.fn, self.calls = fn, 0
+
+    def __call__(self, *args, **kwargs):
+        self.calls += 1
+        return self.fn(*args, **kwargs)
+
+
+@pytest.fixture
+def counted_checks(monkeypatch):
+    """The structural check of a batch of crops (boxes, then offsets against them) and the estimator's
+    value check of a caller's crops, each counted."""
+    from fastv2c import checks
+    counters = {name: _Counted(getattr(checks, name)) for name in ("check_boxes", "check_offsets")}
+    for name, counter in counters.items():
+        monkeypatch.setattr(checks, name, counter)
+    counters["_check_frame"] = _Counted(HandPoseEstimator._check_frame)
+    monkeypatch.setattr(HandPoseEstimator, "_check_frame", staticmethod(counters["_check_frame"]))
+    return counters
+
+
+def _localized(tmp_path):
+    """An estimator with a LocalizationNet, so localize's layer runs too."""
+    from fastv2c.nn.localization import LocalizationNet, save_localizer
+    path = tmp_path / "model.safetensors"
+    save_safetensors(path, tiny_model().state_dict(), tiny_config(0, ref_source="loc-fold0"))
+    save_localizer(tmp_path / "loc-fold0.safetensors", LocalizationNet(32), {"cube_mm": 200.0})
+    return path
+
+
+@pytest.mark.parametrize("backend", ["numpy", "cpp", "warp"])
+@pytest.mark.parametrize("localizer", [False, True])
+def test_one_predict_checks_the_batch_once(ckpt, frames, counted_checks, tmp_path, backend, localizer):
+    """Through one predict (segmentation, centre of mass, LocalizationNet, voxelization in batches of 2,
+    the network) the crops are checked once, where the batch is made, by any voxelizer; full images are
+    value-checked by the segmentation alone, not a second pass of the estimator's."""
+    from fastv2c.voxel import available_backends
+    if backend not in available_backends():
+        pytest.skip(f"backend {backend!r} is not installed here")
+    b, images = frames
+    est = HandPoseEstimator.from_checkpoint(_localized(tmp_path) if localizer else ckpt, device="cpu",
+                                            backend=backend, batch_size=2)
+    assert (est.localizer is not None) == localizer
+    forms = {"full images": (images,), "crops and boxes": ([b.crop(i) for i in range(3)], b.boxes)}
+    for form, args in forms.items():
+        for counter in counted_checks.values():
+            counter.calls = 0
+        est.predict(*args)
+        assert counted_checks["check_boxes"].calls == 1, form
+        assert counted_checks["check_offsets"].calls <= 1, form
+        assert counted_checks["_check_frame"].calls == (0 if form == "full images" else 3), form
+    crops = est.crop_batch(images)
+    for counter in counted_checks.values():
+        counter.calls = 0
+    est.predict(crops)  # a batch made before the call is not checked again
+    assert counted_checks["check_boxes"].calls == 0 and counted_checks["check_offsets"].calls == 0
+
+
+def test_full_image_values_are_the_segmentations_errors(est, frames):
+    """A NaN in a full image is named by the segmentation (frame, pixel, row and column): the only pass
+    over the image's values."""
+    images = frames[1].copy()
+    images[1, 100, 150] = np.nan
+    with pytest.raises(ValueError, match=r"depth must hold finite, non-negative depths .* nan at frame 1, "
+                                         r"pixel 32150 \(row 100, column 150\)"):
+        est.predict(images)
+    with pytest.raises(ValueError, match=r"image 2 has no valid .*\(depth\[2\]\): every pixel is 0"):
+        est.predict(np.concatenate([frames[1][:2], np.zeros((1, 240, 320), np.float32)]))
+
+
+def test_crop_batch_input(est, frames):
+    """predict takes a CropBatch as it is (bit-equal to the arrays it holds); crop_batch gives one for any
+    input form, and a batch of another camera is refused."""
+    from fastv2c import CropBatch
+    from fastv2c.spec import Intrinsics
+    b, images = frames
+    crops = est.crop_batch(images)
+    assert isinstance(crops, CropBatch) and len(crops) == 3 and crops.intrinsics == est.intrinsics
+    np.testing.assert_array_equal(est.predict(crops), est.predict(images))
+    listed = est.crop_batch([b.crop(i) for i in range(3)], b.boxes)
+    np.testing.assert_array_equal(est.predict(listed), est.predict([b.crop(i) for i in range(3)], b.boxes))
+    np.testing.assert_array_equal(est.reference_points(crops), est.reference_points(*est.to_crops(images)))
+    with pytest.raises(ValueError, match="holds its own boxes"):
+        est.predict(crops, b.boxes)
+    other = CropBatch(crops.depth, crops.boxes, crops.offsets, Intrinsics(fx=300.0, fy=300.0))
+    with pytest.raises(ValueError, match="not the model's"):
+        est.predict(other)

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c import files
+from fastv2c.crops import CropBatch
 from fastv2c.files import file_checksum, file_lock, folder_lock, lock_file_for, save_npy_atomic
 from fastv2c.datasets import DatasetInfo, dataset_of
 from fastv2c.spec import Intrinsics
@@ -377,6 +378,12 @@ class FrameStore:
             depth[offsets[k]:offsets[k + 1]] = self.depth[starts[k]:ends[k]]
         return {"index": idx, "depth": depth, "offsets": offsets, "boxes": np.array(self.boxes[idx]),
                 "refs": np.array(self.refs[idx]), "joints": np.array(self.joints[idx])}
+
+    def crops(self, indices) -> CropBatch:
+        """Frames ``indices`` as one :class:`fastv2c.CropBatch` (copied out of the map, in the given order),
+        of the store's camera, this reference source's points in its ``refs``; checked once, here."""
+        b = self.gather(indices)
+        return CropBatch(b["depth"], b["boxes"], b["offsets"], self.intrinsics, refs=b["refs"])
 
     def split(self, test_subject: int) -> tuple[np.ndarray, np.ndarray]:
         """``(train_indices, test_indices)`` int64, each in store order, holding out group ``test_subject``.

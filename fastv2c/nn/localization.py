@@ -37,8 +37,9 @@ import torch
 from torch import nn
 
 from fastv2c import checks as check
+from fastv2c.crops import bind_crops
 from fastv2c.files import write_bytes_atomic
-from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
+from fastv2c.spec import CUBE_MM, Intrinsics
 
 #: Side (pixels) of the network's input crop by default; must be a multiple of 8.
 CROP_SIZE = 64
@@ -100,17 +101,22 @@ def offsets_to_refs(centres, offsets, cube_mm: float = CUBE_MM) -> np.ndarray:
     return np.asarray(centres, np.float64) + np.asarray(offsets, np.float64) * (cube_mm / 2.0)
 
 
-def localization_crops(depth, boxes, offsets, centres, *, size: int = CROP_SIZE, cube_mm: float = CUBE_MM,
-                       intrinsics: Intrinsics = MSRA_INTRINSICS, chunk: int = 1024) -> np.ndarray:
+def localization_crops(depth, *args, size: int = CROP_SIZE, cube_mm: float = CUBE_MM,
+                       intrinsics: Intrinsics | None = None, chunk: int = 1024, **named) -> np.ndarray:
     """Normalised depth crops around each frame's centre, ``(N, 1, size, size)`` float32 in [-1, 1].
 
+    ``localization_crops(crops, centres)`` of a :class:`fastv2c.CropBatch`, or
+    ``localization_crops(depth, boxes, offsets, centres, intrinsics=...)`` of its arrays.
+
     Args:
-        depth, boxes, offsets: a ragged batch (flat ``(P,)`` float32/uint16 depth in mm, ``(N, 4)``
-            boxes ``(left, top, right, bottom)``, ``(N + 1,)`` offsets), as :mod:`fastv2c.voxel`.
+        crops, or depth, boxes, offsets: a ragged batch (flat ``(P,)`` float32/uint16 depth in mm,
+            ``(N, 4)`` boxes ``(left, top, right, bottom)``, ``(N + 1,)`` offsets), as :mod:`fastv2c.voxel`.
         centres: ``(N, 3)`` mm, the centre of each cube (normally the centre of mass); z > 0.
         size: output side in pixels.
     """
-    depth, boxes, offsets = check.check_crops(depth, boxes, offsets, intrinsics)
+    crops, (centres,) = bind_crops("localization_crops", depth, args, named, ("centres",), intrinsics)
+    crops = crops.numpy()
+    depth, boxes, offsets, intrinsics = crops.depth, crops.boxes, crops.offsets, crops.intrinsics
     n = boxes.shape[0]
     centres = check_centres(centres, n)
     check.check_depth_values("depth", depth, offsets)
@@ -170,20 +176,20 @@ def predict_offsets(model: LocalizationNet, crops: np.ndarray, device=None, batc
     return out
 
 
-def refine_refs(model: LocalizationNet, depth, boxes, offsets, centres, *, cube_mm: float = CUBE_MM,
-                intrinsics: Intrinsics = MSRA_INTRINSICS, device=None, chunk: int = 4096) -> np.ndarray:
-    """Reference points ``(N, 3)`` float64 mm: each centre moved by the network's predicted offset."""
-    boxes = check.check_boxes(boxes, None, intrinsics)
-    offsets = check.as_array("offsets", offsets, dtype=np.int64, ndim=1)
-    centres = check_centres(centres, boxes.shape[0])
-    depth = check.check_depth("depth", depth)
+def refine_refs(model: LocalizationNet, depth, *args, cube_mm: float = CUBE_MM, intrinsics: Intrinsics | None = None,
+                device=None, chunk: int = 4096, **named) -> np.ndarray:
+    """Reference points ``(N, 3)`` float64 mm: each centre moved by the network's predicted offset.
+
+    ``refine_refs(model, crops, centres)`` of a :class:`fastv2c.CropBatch`, or
+    ``refine_refs(model, depth, boxes, offsets, centres, intrinsics=...)`` of its arrays.
+    """
+    crops, (centres,) = bind_crops("refine_refs", depth, args, named, ("centres",), intrinsics)
+    centres = check_centres(centres, len(crops))
     refs = np.empty_like(centres)
-    for s in range(0, boxes.shape[0], chunk):
-        e = min(s + chunk, boxes.shape[0])
-        lo, hi = int(offsets[s]), int(offsets[e])
-        crops = localization_crops(depth[lo:hi], boxes[s:e], offsets[s:e + 1] - lo, centres[s:e],
-                                   size=model.crop, cube_mm=cube_mm, intrinsics=intrinsics)
-        refs[s:e] = offsets_to_refs(centres[s:e], predict_offsets(model, crops, device), cube_mm)
+    for s in range(0, len(crops), chunk):
+        e = min(s + chunk, len(crops))
+        inputs = localization_crops(crops[s:e], centres[s:e], size=model.crop, cube_mm=cube_mm)
+        refs[s:e] = offsets_to_refs(centres[s:e], predict_offsets(model, inputs, device), cube_mm)
     return refs
 
 

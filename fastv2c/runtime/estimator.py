@@ -22,35 +22,35 @@ import numpy as np
 import torch
 
 from fastv2c import checks as check
+from fastv2c.crops import CropBatch, bind_crops
 from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
 from fastv2c.voxel import default_backend
-from fastv2c.spec import Intrinsics, VoxelGrid
+from fastv2c.spec import VoxelGrid
 
 
-def _voxelize(depth, boxes, offsets, refs, grid: VoxelGrid, intrinsics: Intrinsics, device: torch.device,
-              backend: str) -> torch.Tensor:
+def _voxelize(crops: CropBatch, refs, grid: VoxelGrid, device: torch.device, backend: str) -> torch.Tensor:
     """Identity-augmentation occupancy ``(B, 1, G, G, G)`` float32 on ``device``."""
     from fastv2c.voxel import voxelize_depth
 
     if backend == "warp":
-        d = torch.as_tensor(np.asarray(depth, dtype=np.float32), device=device)
-        return voxelize_depth(d, boxes, offsets, refs, None, grid=grid, intrinsics=intrinsics,
-                              dtype=torch.float32, backend="warp")
-    out = voxelize_depth(depth, boxes, offsets, refs, None, grid=grid, intrinsics=intrinsics,
-                         dtype=np.float32, backend=backend)
+        return voxelize_depth(crops.to(device), refs, None, grid=grid, dtype=torch.float32, backend="warp")
+    out = voxelize_depth(crops, refs, None, grid=grid, dtype=np.float32, backend=backend)
     return torch.from_numpy(out).to(device, non_blocking=True)
 
 
 @torch.no_grad()
-def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: VoxelGrid, intrinsics: Intrinsics,
-                  device="cpu", backend: str | None = None, batch_size: int = 32, progress: bool = False,
-                  predictor=None) -> np.ndarray:
-    """Joints ``(N, J, 3)`` float64 mm of a ragged batch of crops, every frame (the last partial batch too).
+def predict_crops(model: torch.nn.Module, depth, *args, grid: VoxelGrid, intrinsics=None, device="cpu",
+                  backend: str | None = None, batch_size: int = 32, progress: bool = False, predictor=None,
+                  **named) -> np.ndarray:
+    """Joints ``(N, J, 3)`` float64 mm of a batch of crops, every frame (the last partial batch too).
+
+    ``predict_crops(model, crops, refs, ...)`` of a :class:`fastv2c.CropBatch`, or
+    ``predict_crops(model, depth, boxes, offsets, refs, intrinsics=..., ...)`` of its arrays.
 
     Args:
         model: FastV2CNet (put in eval mode here).
-        depth, boxes, offsets: the crops, as for :func:`fastv2c.voxel.voxelize_depth`.
+        crops, or depth, boxes, offsets: the crops, as for :func:`fastv2c.voxel.voxelize_depth`.
         refs: ``(N, 3)`` reference points (mm) the network's cube is centred on.
         backend: voxelizer (``"cpp"``, ``"numpy"``, ``"warp"``); default ``"warp"`` on CUDA, else
             :func:`default_backend`.
@@ -67,10 +67,8 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
         backend = default_backend(device)
     if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    depth = check.check_depth("depth", depth)
-    boxes = check.check_boxes(boxes, None, intrinsics)
-    offsets = check.check_offsets(offsets, boxes, depth.size)
-    n = boxes.shape[0]
+    crops, (refs,) = bind_crops("predict_crops", depth, args, named, ("refs",), intrinsics)
+    n = len(crops)
     refs = check.check_refs(refs, n)
     model = model.eval().to(device)
     forward = model if predictor is None else predictor
@@ -78,9 +76,7 @@ def predict_crops(model: torch.nn.Module, depth, boxes, offsets, refs, *, grid: 
     for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", dynamic_ncols=True,
                   **bar_options(progress)):
         e = min(s + batch_size, n)
-        lo, hi = int(offsets[s]), int(offsets[e])
-        x = _voxelize(depth[lo:hi], boxes[s:e], offsets[s:e + 1] - lo, refs[s:e], grid, intrinsics, device, backend)
-        y = forward(x).double().cpu().numpy()
+        y = forward(_voxelize(crops[s:e], refs[s:e], grid, device, backend)).double().cpu().numpy()
         out[s:e] = pipeline.to_millimetres(y, refs[s:e], grid)
     return out
 
@@ -145,19 +141,19 @@ class HandPoseEstimator:
         return cls.from_checkpoint(model, device=device, localizer=localizer, backend=backend,
                                    batch_size=batch_size, fast=fast)
 
-    # ---- input forms -> a ragged batch of crops ----
+    # ---- input forms -> one batch of crops ----
 
-    def _full_images(self, images: np.ndarray):
+    def _full_images(self, images: np.ndarray) -> CropBatch:
+        """Full images -> their hands, segmented; the segmentation checks every pixel's value (once)."""
         h, w = self.intrinsics.height, self.intrinsics.width
         if images.shape[1:] != (h, w):
             raise ValueError(f"depth must be a full {h} x {w} image (or (N, {h}, {w})), or a crop with box=, "
                              f"got shape {images.shape[1:] if images.shape[0] > 1 else images.shape[1:]}")
-        for i in range(images.shape[0]):
-            self._check_frame(f"depth[{i}]" if images.shape[0] > 1 else "depth", images[i])
-        return pipeline.segment(images, self.grid.cube_mm)
+        return pipeline.segment_crops(images, self.intrinsics, self.grid.cube_mm, name="depth")
 
     @staticmethod
     def _check_frame(name: str, frame: np.ndarray) -> None:
+        """A caller's crop holds depths (finite, non-negative) and at least one valid pixel."""
         if frame.size == 0:
             raise ValueError(f"{name} is empty (shape {frame.shape})")
         if frame.dtype == np.float32 and not np.all(np.isfinite(frame)):
@@ -167,31 +163,30 @@ class HandPoseEstimator:
         if not np.any(frame > 0):
             raise ValueError(f"{name} has no valid depth: every pixel is 0")
 
-    def _crops(self, crops, boxes):
+    def _crops(self, crops, boxes) -> CropBatch:
         boxes = check.as_array("box", boxes, dtype=np.int64)
         single = boxes.ndim == 1
         if single:
             if boxes.shape != (4,):
                 raise ValueError(f"box must be (left, top, right, bottom), got shape {boxes.shape}")
             boxes, crops = boxes[None], [crops]
-        boxes = check.check_boxes(boxes, None, self.intrinsics)
-        if len(crops) != boxes.shape[0]:
-            raise ValueError(f"got {len(crops)} crops but {boxes.shape[0]} boxes")
-        flat = []
-        for i, (crop, box) in enumerate(zip(crops, boxes)):
-            name = "depth" if single else f"depth[{i}]"
-            c = check.check_depth(name, crop)
-            want = (int(box[3] - box[1]), int(box[2] - box[0]))
-            if c.shape != want:
-                raise ValueError(f"{name} must have shape {want} for box {tuple(int(x) for x in box)}, got {c.shape}")
-            self._check_frame(name, c)
-            flat.append(c.reshape(-1).astype(np.float32))
-        offsets = np.zeros(len(flat) + 1, np.int64)
-        offsets[1:] = np.cumsum([f.size for f in flat])
-        return np.concatenate(flat), boxes, offsets
+        batch = CropBatch.from_crops(crops, boxes, self.intrinsics, name="depth")
+        for i in range(len(batch)):
+            self._check_frame("depth" if single else f"depth[{i}]", batch.crop(i))
+        return batch
 
-    def to_crops(self, depth, box=None):
-        """Any accepted input form -> ``(depth (P,), boxes (N, 4), offsets (N + 1,))`` segmented crops."""
+    def _own_camera(self, crops: CropBatch) -> CropBatch:
+        if crops.intrinsics != self.intrinsics:
+            raise ValueError(f"the CropBatch's camera {crops.intrinsics!r} is not the model's {self.intrinsics!r}")
+        return crops
+
+    def crop_batch(self, depth, box=None) -> CropBatch:
+        """Any accepted input form of :meth:`predict` -> one :class:`fastv2c.CropBatch` of segmented
+        crops, checked once (a CropBatch itself is taken as it is, if of the model's camera)."""
+        if isinstance(depth, CropBatch):
+            if box is not None:
+                raise ValueError("box= goes with crops given as arrays; a CropBatch holds its own boxes")
+            return self._own_camera(depth)
         if box is not None:
             return self._crops(depth, box)
         if isinstance(depth, (list, tuple)):
@@ -210,35 +205,43 @@ class HandPoseEstimator:
             raise ValueError("depth holds no frames (N = 0)")
         return self._full_images(np.ascontiguousarray(images))
 
-    def reference_points(self, depth, boxes, offsets) -> np.ndarray:
-        """Reference points ``(N, 3)`` mm: centre of mass, refined by LocalizationNet when present."""
-        com = pipeline.centre_of_mass(depth, boxes, offsets, self.intrinsics, self.grid.cube_mm)
-        return pipeline.localize(self.localizer, depth, boxes, offsets, com, self.intrinsics, self.grid.cube_mm,
-                                 self.device)
+    def to_crops(self, depth, box=None):
+        """Any accepted input form -> ``(depth (P,), boxes (N, 4), offsets (N + 1,))`` segmented crops
+        (the arrays of :meth:`crop_batch`)."""
+        crops = self.crop_batch(depth, box)
+        return crops.depth, crops.boxes, crops.offsets
+
+    def reference_points(self, depth, boxes=None, offsets=None) -> np.ndarray:
+        """Reference points ``(N, 3)`` mm of a :class:`fastv2c.CropBatch` (or its three arrays): centre of
+        mass, refined by LocalizationNet when present."""
+        crops = self._own_camera(depth) if isinstance(depth, CropBatch) else \
+            CropBatch(depth, boxes, offsets, self.intrinsics)
+        com = pipeline.centre_of_mass(crops, self.grid.cube_mm)
+        return pipeline.localize(self.localizer, crops, com, self.grid.cube_mm, self.device)
 
     def predict(self, depth, box=None, *, refs=None) -> np.ndarray:
         """Joints ``(N, 21, 3)`` float32 mm.
 
         Args:
             depth: a full ``(H, W)`` image or ``(N, H, W)`` batch (segmented here), or, with ``box``,
-                an MSRA crop ``(bottom - top, right - left)`` / a list of crops. float32 or uint16 mm,
-                0 = no data; NaN, negative and all-zero frames are errors.
+                an MSRA crop ``(bottom - top, right - left)`` / a list of crops, or a
+                :class:`fastv2c.CropBatch` of the model's camera. float32 or uint16 mm, 0 = no data;
+                NaN, negative and all-zero frames are errors.
             box: ``(4,)`` or ``(N, 4)`` ``(left, top, right, bottom)`` of the crop(s), half-open.
             refs: optional ``(N, 3)`` user reference points (mm, e.g. from center files) instead of
                 the centre of mass / LocalizationNet.
         """
-        flat, boxes, offsets = self.to_crops(depth, box)
+        crops = self.crop_batch(depth, box)
         if refs is None:
-            refs = self.reference_points(flat, boxes, offsets)
+            refs = self.reference_points(crops)
         else:
-            refs = check.check_refs(np.asarray(refs, dtype=np.float64).reshape(-1, 3), boxes.shape[0])
+            refs = check.check_refs(np.asarray(refs, dtype=np.float64).reshape(-1, 3), len(crops))
         if self.fast and self._predictor is None:
             from fastv2c.runtime.predictor import FastPredictor
             # no torch.compile: a one-off call on a few frames would wait ~8 s for it
             self._predictor = FastPredictor.fastest(self.model, self.device, compile=False)
-        joints = predict_crops(self.model, flat, boxes, offsets, refs, grid=self.grid, intrinsics=self.intrinsics,
-                               device=self.device, backend=self.backend, batch_size=self.batch_size,
-                               predictor=self._predictor)
+        joints = predict_crops(self.model, crops, refs, grid=self.grid, device=self.device, backend=self.backend,
+                               batch_size=self.batch_size, predictor=self._predictor)
         return joints.astype(np.float32)
 
     def predict_file(self, bin_path) -> np.ndarray:

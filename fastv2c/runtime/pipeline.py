@@ -2,6 +2,9 @@
 
     segment -> centre_of_mass -> localize -> voxelize (fastv2c.voxel) -> network -> to_millimetres
 
+The crops travel between the steps as one :class:`fastv2c.CropBatch`, checked once where it is made
+(:func:`segment_crops`, or the estimator from the caller's crops), never again by a later step.
+
 :class:`fastv2c.runtime.estimator.HandPoseEstimator` (batches) and
 :class:`fastv2c.runtime.realtime.RealtimeEstimator` (one frame, CUDA graphs) both call these, so each
 step has one implementation. :func:`load_trained` reads a network, its config and its
@@ -14,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fastv2c.crops import CropBatch
 from fastv2c.spec import Intrinsics, VoxelGrid
 from fastv2c.voxel import default_backend, reference_points, segment_hands
 from fastv2c.voxel.reference import target_to_joints
@@ -36,21 +40,36 @@ def segment(images: np.ndarray, cube_mm: float, *, threads: int | None = None):
     return segment_hands(images, cube_mm=cube_mm, backend=default_backend(), threads=threads)
 
 
-def centre_of_mass(depth, boxes, offsets, intrinsics: Intrinsics, cube_mm: float, *,
-                   threads: int | None = None) -> np.ndarray:
-    """``(N, 3)`` float64 mm: each crop's centre of mass refined in the cube (docs/design.md §3)."""
-    return reference_points(depth, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=default_backend(),
-                            threads=threads)
+def segment_crops(images: np.ndarray, intrinsics: Intrinsics, cube_mm: float, *, threads: int | None = None,
+                  name: str = "images") -> CropBatch:
+    """Full ``(N, H, W)`` depth images of camera ``intrinsics`` -> the segmented hands as one
+    :class:`~fastv2c.crops.CropBatch` (:func:`segment`, which checks the images' values, then the batch
+    checked once; errors call the images ``name``)."""
+    flat, boxes, offsets = segment_hands(images, cube_mm=cube_mm, backend=default_backend(), threads=threads,
+                                         name=name)
+    return CropBatch(flat, boxes, offsets, intrinsics)
 
 
-def localize(localizer, depth, boxes, offsets, com: np.ndarray, intrinsics: Intrinsics, cube_mm: float,
-             device) -> np.ndarray:
-    """The reference points ``(N, 3)`` float64 mm: ``com`` moved by LocalizationNet, or ``com`` itself
-    when ``localizer`` is ``None``."""
+def centre_of_mass(crops, *args, threads: int | None = None) -> np.ndarray:
+    """``(N, 3)`` float64 mm: each crop's centre of mass refined in the cube (docs/design.md §3).
+
+    ``centre_of_mass(crops, cube_mm)`` of a :class:`~fastv2c.crops.CropBatch`; the array spelling
+    ``centre_of_mass(depth, boxes, offsets, intrinsics, cube_mm)`` makes the arrays into one first.
+    """
+    if not isinstance(crops, CropBatch):
+        boxes, offsets, intrinsics, *args = args
+        crops = CropBatch(crops, boxes, offsets, intrinsics)
+    (cube_mm,) = args
+    return reference_points(crops, cube_mm=cube_mm, backend=default_backend(), threads=threads)
+
+
+def localize(localizer, crops: CropBatch, com: np.ndarray, cube_mm: float, device) -> np.ndarray:
+    """The reference points ``(N, 3)`` float64 mm of ``crops``: ``com`` moved by LocalizationNet, or
+    ``com`` itself when ``localizer`` is ``None``."""
     if localizer is None:
         return com
     from fastv2c.nn.localization import refine_refs
-    return refine_refs(localizer, depth, boxes, offsets, com, cube_mm=cube_mm, intrinsics=intrinsics, device=device)
+    return refine_refs(localizer, crops, com, cube_mm=cube_mm, device=device)
 
 
 def to_millimetres(y: np.ndarray, refs: np.ndarray, grid: VoxelGrid) -> np.ndarray:

@@ -5,6 +5,16 @@ Back ends: ``"numpy"`` (the reference, :mod:`fastv2c.voxel.reference`), ``"cpp"`
 device of the input tensors; the optional extra ``fastv2c[gpu]``). All follow :mod:`fastv2c.spec`.
 :func:`available_backends` says which are installed here, :func:`default_backend` which one a
 device should use.
+
+The functions of a batch of crops (:func:`voxelize_depth`, :func:`reference_points`,
+:func:`occupied_indices`) take a :class:`fastv2c.CropBatch`, checked once when it was built::
+
+    crops = fastv2c.CropBatch(*segment_hands(images), intrinsics=camera)
+    refs = reference_points(crops)
+    grids = voxelize_depth(crops, refs)
+
+or, as they always have, the arrays ``(depth, boxes, offsets, ...)`` with ``intrinsics=``: a thin
+spelling of the same call that makes the arrays into a batch first. Both give the same bits.
 """
 
 from __future__ import annotations
@@ -15,6 +25,7 @@ import importlib.util
 import numpy as np
 
 from fastv2c import checks as check
+from fastv2c.crops import CropBatch, bind_crops
 from fastv2c.spec import DEFAULT_GRID, MSRA_INTRINSICS, Intrinsics, VoxelGrid
 
 BACKENDS = ("numpy", "cpp", "warp")
@@ -50,26 +61,28 @@ def default_backend(device=None) -> str:
 
 
 def segment_hands(images, *, cube_mm: float = DEFAULT_GRID.cube_mm, backend: str | None = None,
-                  threads: int | None = None):
+                  threads: int | None = None, name: str = "images"):
     """Segment the hand in each of N full depth images (docs/design.md §3): ``(N, H, W)`` float32/uint16 mm ->
-    ``(depth (P,), boxes (N, 4) int64, offsets (N + 1,) int64)``, a ragged batch of crops.
+    ``(depth (P,), boxes (N, 4) int64, offsets (N + 1,) int64)``, a ragged batch of crops
+    (``fastv2c.CropBatch(*segment_hands(images), intrinsics)`` makes it one).
 
     0 is no data, and so is a depth beyond :data:`fastv2c.spec.MAX_DEPTH_MM` (far background).
     ``backend``: ``"cpp"`` (native, parallel) or ``"numpy"`` (the reference); default
     :func:`default_backend`. Raises ``ValueError`` naming the image with no valid pixel or a NaN,
-    inf or negative value.
+    inf or negative value; ``name`` is what the errors call ``images`` (a caller that takes them under
+    another name passes its own).
     """
     backend = backend or default_backend()
     if backend not in ("cpp", "numpy"):
         raise ValueError(f"segment_hands runs on backend 'cpp' or 'numpy', got {backend!r}")
     options = _thread_options(backend, threads)
     if backend == "cpp":
-        return backend_module("cpp").segment_hands(images, cube_mm, **options)
+        return backend_module("cpp").segment_hands(images, cube_mm, **options, name=name)
     from fastv2c.voxel.reference import segment_hand
     cube_mm = check.check_cube(cube_mm)
-    images = check.check_depth("images", images)
+    images = check.check_depth(name, images)
     if images.ndim != 3:
-        raise ValueError(f"images must have shape (N, H, W), got {images.shape}")
+        raise ValueError(f"{name} must have shape (N, H, W), got {images.shape}")
     parts = [segment_hand(img, cube_mm) for img in images]
     offsets = np.zeros(len(parts) + 1, np.int64)
     offsets[1:] = np.cumsum([c.size for c, _ in parts])
@@ -98,12 +111,22 @@ def _backend_options(backend: str, threads, check_values: bool, **common) -> dic
     return kwargs
 
 
-def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
-                   intrinsics: Intrinsics = MSRA_INTRINSICS, dtype=np.uint8, backend: str = "cpp",
-                   threads: int | None = None, check_values: bool = True):
+def voxelize_depth(depth, *args, grid: VoxelGrid = DEFAULT_GRID, intrinsics: Intrinsics | None = None,
+                   dtype=np.uint8, backend: str = "cpp", threads: int | None = None, check_values: bool = True,
+                   **named):
     """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)``, augmentation fused in.
 
+    Two spellings of one call::
+
+        voxelize_depth(crops, refs, aug=None, out=None, *, grid, dtype, backend, threads, check_values)
+        voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, intrinsics, ...)
+
+    the first with a :class:`fastv2c.CropBatch` (checked when it was built; its camera is used), the
+    second with the batch's arrays, which it makes into one (``intrinsics`` default MSRA's camera).
+
     Args:
+        crops: a :class:`fastv2c.CropBatch` (for ``"warp"``, :meth:`~fastv2c.CropBatch.to` a device first
+            to run there).
         depth: ``(P,)`` float32 or uint16 depths in mm, the N crops row-major and concatenated;
             0 means no measurement. NaN, inf, negative values and values beyond
             :data:`fastv2c.spec.MAX_DEPTH_MM` are errors naming the frame and pixel.
@@ -115,7 +138,8 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
         out: optional ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` uint8/float32 array (or tensor for
             ``"warp"``), zeroed and filled in place and returned; reuse it across batches.
         grid: cube size, grid side and margin, a :class:`~fastv2c.spec.VoxelGrid` (TypeError otherwise).
-        intrinsics: the camera, an :class:`~fastv2c.spec.Intrinsics` (TypeError otherwise).
+        intrinsics: the camera of the arrays, an :class:`~fastv2c.spec.Intrinsics` (TypeError otherwise);
+            with a CropBatch leave it out (or pass the batch's own).
         dtype: dtype of a newly allocated ``out``.
         backend: ``"numpy"``, ``"cpp"`` or ``"warp"``.
         threads: CPU threads for ``"cpp"`` (default: all cores, at most
@@ -128,8 +152,17 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
         when ``None``: a NumPy array, or for ``"warp"`` with tensor ``depth`` a tensor on its device.
         An empty batch (N = 0) gives ``(0, 1, G, G, G)``.
     """
-    kwargs = _backend_options(backend, threads, check_values, grid=grid, intrinsics=intrinsics, dtype=dtype)
-    return backend_module(backend).voxelize_depth(depth, boxes, offsets, refs, aug, out, **kwargs)
+    kwargs = _backend_options(backend, threads, check_values, grid=grid, dtype=dtype)
+    mod = backend_module(backend)
+    if isinstance(depth, CropBatch):
+        _, (refs, aug, out) = bind_crops("voxelize_depth", depth, args, named, ("refs", "aug", "out"), intrinsics)
+        return mod.voxelize_batch(depth, refs, aug, out, **kwargs)
+    return mod.voxelize_depth(depth, *args, **named, **kwargs, intrinsics=_camera(intrinsics))
+
+
+def _camera(intrinsics):
+    """The camera of the array spelling: MSRA's when not given."""
+    return MSRA_INTRINSICS if intrinsics is None else intrinsics
 
 
 def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
@@ -219,28 +252,39 @@ def voxelize_depth_padded(depth, boxes, refs, aug=None, out=None, **kwargs):
     return voxelize_depth(flat, boxes, offsets, refs, aug, out, **kwargs)
 
 
-def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
-                     cube_mm: float = DEFAULT_GRID.cube_mm, backend: str = "cpp", threads: int | None = None):
+def reference_points(depth, *args, intrinsics: Intrinsics | None = None, cube_mm: float = DEFAULT_GRID.cube_mm,
+                     backend: str = "cpp", threads: int | None = None, **named):
     """Centre-of-mass reference point of every crop (docs/design.md §3), ``(N, 3)`` float64 mm.
 
-    A NumPy array (for ``"warp"`` with tensor ``depth``, a tensor on its device); ``(0, 3)`` for N = 0.
+    ``reference_points(crops)`` with a :class:`fastv2c.CropBatch`, or ``reference_points(depth, boxes,
+    offsets, intrinsics=...)`` with its arrays (as for :func:`voxelize_depth`; the same bits).
+    A NumPy array (for ``"warp"`` with a tensor batch, a tensor on its device); ``(0, 3)`` for N = 0.
     Raises ``ValueError`` naming the frame when a crop has no valid depth pixel, and for ``cube_mm``
     not a positive finite number.
     """
     mod = backend_module(backend)
-    kwargs = dict(intrinsics=intrinsics, cube_mm=cube_mm, **_thread_options(backend, threads))
-    return mod.reference_points(depth, boxes, offsets, **kwargs)
+    kwargs = dict(cube_mm=cube_mm, **_thread_options(backend, threads))
+    if isinstance(depth, CropBatch):
+        bind_crops("reference_points", depth, args, named, (), intrinsics)
+        return mod.reference_points_batch(depth, **kwargs)
+    return mod.reference_points(depth, *args, **named, **kwargs, intrinsics=_camera(intrinsics))
 
 
-def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
-                     intrinsics: Intrinsics = MSRA_INTRINSICS, backend: str = "cpp", threads: int | None = None):
+def occupied_indices(depth, *args, grid: VoxelGrid = DEFAULT_GRID, intrinsics: Intrinsics | None = None,
+                     backend: str = "cpp", threads: int | None = None, **named):
     """Compact grids: per frame the sorted unique int32 linear voxel indices, plus int64 offsets ``(N + 1,)``.
 
+    ``occupied_indices(crops, refs, aug=None)`` with a :class:`fastv2c.CropBatch`, or
+    ``occupied_indices(depth, boxes, offsets, refs, aug=None, intrinsics=...)`` with its arrays (as
+    for :func:`voxelize_depth`; the same bits).
     About 4 bytes per occupied voxel instead of ``G**3`` bytes a frame: the form to ship to a GPU
     (expand there with :func:`fastv2c.voxel.compact.scatter_occupancy`) or to disk. NumPy arrays
-    (for ``"warp"`` with tensor ``depth``, tensors on its device); an empty batch gives no indices
+    (for ``"warp"`` with a tensor batch, tensors on its device); an empty batch gives no indices
     and offsets ``[0]``.
     """
     mod = backend_module(backend)
-    kwargs = dict(grid=grid, intrinsics=intrinsics, **_thread_options(backend, threads))
-    return mod.occupied_indices(depth, boxes, offsets, refs, aug, **kwargs)
+    kwargs = dict(grid=grid, **_thread_options(backend, threads))
+    if isinstance(depth, CropBatch):
+        _, (refs, aug) = bind_crops("occupied_indices", depth, args, named, ("refs", "aug"), intrinsics)
+        return mod.occupied_indices_batch(depth, refs, aug, **kwargs)
+    return mod.occupied_indices(depth, *args, **named, **kwargs, intrinsics=_camera(intrinsics))

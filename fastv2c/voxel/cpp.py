@@ -14,11 +14,13 @@ import numpy as np
 
 from fastv2c.voxel import _core
 from fastv2c import checks as check
+from fastv2c.crops import CropBatch
 from fastv2c.voxel.reference import points_to_pixels  # per-point and tiny: the NumPy version is the one
 from fastv2c.spec import DEFAULT_GRID, MSRA_INTRINSICS, Intrinsics, VoxelGrid, affine_maps, pack_affine
 
-__all__ = ["voxelize_depth", "voxelize_points", "reference_points", "occupied_indices", "depth_to_points", "segment_hand",
-           "segment_hands", "points_to_pixels"]
+__all__ = ["voxelize_depth", "voxelize_batch", "voxelize_points", "reference_points", "reference_points_batch",
+           "occupied_indices", "occupied_indices_batch", "depth_to_points", "segment_hand", "segment_hands",
+           "points_to_pixels"]
 
 
 def _camera(intrinsics: Intrinsics) -> tuple[float, float, float, float]:
@@ -93,14 +95,35 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
 
     Returns:
         ``out`` (a new ``(N, 1, G, G, G)`` array of ``dtype`` when ``None``), each frame zeroed then filled.
+
+    The array spelling of :func:`voxelize_batch`: arrays that are already what the checks would
+    return are checked in the one native call, the others become a :class:`~fastv2c.crops.CropBatch`.
     """
     done = _fast_voxelize(depth, boxes, offsets, refs, aug, out, grid, intrinsics, dtype, threads)
     if done is not None:
         return done
-    depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
-    out = check.check_out(out, boxes.shape[0], grid, dtype)
+    return _voxelize_checked(CropBatch(depth, boxes, offsets, intrinsics), refs, aug, out, grid, dtype, threads)
+
+
+def voxelize_batch(crops: CropBatch, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
+                   threads: int | None = None) -> np.ndarray:
+    """:func:`voxelize_depth` of a checked :class:`~fastv2c.crops.CropBatch` (its camera the batch's)."""
+    crops = crops.numpy()
+    done = _fast_voxelize(crops.depth, crops.boxes, crops.offsets, refs, aug, out, grid, crops.intrinsics, dtype,
+                          threads)
+    if done is not None:
+        return done
+    return _voxelize_checked(crops, refs, aug, out, grid, dtype, threads)
+
+
+def _voxelize_checked(crops: CropBatch, refs, aug, out, grid, dtype, threads) -> np.ndarray:
+    """The slow path: refs, aug, out and threads checked (and converted) in Python, the crops as built."""
+    n = len(crops)
+    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    out = check.check_out(out, n, grid, dtype)
     threads = check.check_threads(threads)
-    bad = _core.voxelize(depth, boxes, offsets, _affine(refs, aug, grid), out, grid.grid, _camera(intrinsics), threads)
+    bad = _core.voxelize(crops.depth, crops.boxes, crops.offsets, _affine(refs, aug, grid), out, grid.grid,
+                         _camera(crops.intrinsics), threads)
     _raise_bad("depth", bad)
     return out
 
@@ -136,21 +159,39 @@ def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid =
         ``indices[index_offsets[i]:index_offsets[i + 1]]``.
     """
     check.check_grid(grid)
-    depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
+    return occupied_indices_batch(CropBatch(depth, boxes, offsets, intrinsics), refs, aug, grid=grid, threads=threads)
+
+
+def occupied_indices_batch(crops: CropBatch, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                           threads: int | None = None):
+    """:func:`occupied_indices` of a checked :class:`~fastv2c.crops.CropBatch`."""
+    check.check_grid(grid)
+    crops = crops.numpy()
+    n = len(crops)
+    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
     threads = check.check_threads(threads)
-    indices, index_offsets, bad = _core.occupied_indices(depth, boxes, offsets, _affine(refs, aug, grid), grid.grid,
-                                                         _camera(intrinsics), threads)
+    indices, index_offsets, bad = _core.occupied_indices(crops.depth, crops.boxes, crops.offsets,
+                                                         _affine(refs, aug, grid), grid.grid,
+                                                         _camera(crops.intrinsics), threads)
     _raise_bad("depth", bad)
     return indices, index_offsets
 
 
 def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
                      cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None) -> np.ndarray:
-    """Centre-of-mass reference point of every crop (docs/design.md §3), ``(N, 3)`` float64 mm."""
-    depth, boxes, offsets = check.check_crops(depth, boxes, offsets, intrinsics)
+    """Centre-of-mass reference point of every crop (docs/design.md §3), ``(N, 3)`` float64 mm (the array
+    spelling of :func:`reference_points_batch`)."""
+    return reference_points_batch(CropBatch(depth, boxes, offsets, intrinsics), cube_mm=cube_mm, threads=threads)
+
+
+def reference_points_batch(crops: CropBatch, *, cube_mm: float = DEFAULT_GRID.cube_mm,
+                           threads: int | None = None) -> np.ndarray:
+    """:func:`reference_points` of a checked :class:`~fastv2c.crops.CropBatch`."""
+    crops = crops.numpy()
     cube_mm = check.check_cube(cube_mm)
     threads = check.check_threads(threads)
-    refs, bad, empty = _core.reference_points(depth, boxes, offsets, _camera(intrinsics), cube_mm, threads)
+    refs, bad, empty = _core.reference_points(crops.depth, crops.boxes, crops.offsets, _camera(crops.intrinsics),
+                                              cube_mm, threads)
     _raise_bad("depth", bad)
     if empty >= 0:
         raise ValueError(f"reference_points: frame {empty} has no valid (non-zero) depth pixels")
@@ -163,13 +204,15 @@ def depth_to_points(crop, box, intrinsics: Intrinsics = MSRA_INTRINSICS) -> np.n
     return ref(crop, box, intrinsics)
 
 
-def segment_hands(images, cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None):
+def segment_hands(images, cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None, *,
+                  name: str = "images"):
     """Segment the hand in each of N full depth images (docs/design.md §3), natively and in parallel.
 
     Args:
         images: ``(N, H, W)`` float32 or uint16 depth in mm (0 = no data; beyond
             :data:`fastv2c.spec.MAX_DEPTH_MM` is far background, also no data).
         cube_mm: depth band kept behind the nearest valid pixel.
+        name: what errors call ``images`` (a caller that takes them under another name passes its own).
 
     Returns:
         ``(depth, boxes, offsets)``: the crops as a ragged batch ready for :func:`voxelize_depth`
@@ -178,20 +221,21 @@ def segment_hands(images, cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | 
     Raises:
         ValueError naming the image and pixel of a NaN, inf or negative depth, or the image with no valid pixel.
     """
-    images = check.check_depth("images", images)
+    images = check.check_depth(name, images)
     if images.ndim != 3:
-        raise ValueError(f"images must have shape (N, H, W), got {images.shape}")
+        raise ValueError(f"{name} must have shape (N, H, W), got {images.shape}")
     if images.shape[1] == 0 or images.shape[2] == 0:
-        raise ValueError(f"images must have a positive height and width, got shape {images.shape}")
+        raise ValueError(f"{name} must have a positive height and width, got shape {images.shape}")
     cube_mm = check.check_cube(cube_mm)
     threads = check.check_threads(threads)
     flat, boxes, offsets, bad, empty = _core.segment_hands(images, cube_mm, threads)
     if bad is not None:
         frame, pixel, value = bad
         where = f"frame {frame}, pixel {pixel} (row {pixel // images.shape[2]}, column {pixel % images.shape[2]})"
-        raise check.depth_error("images", value, where, crop=False)
+        raise check.depth_error(name, value, where, crop=False)
     if empty >= 0:
-        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels: {check.NO_VALID_PIXEL}")
+        raise ValueError(f"segment_hands: image {empty} has no valid (non-zero) depth pixels ({name}[{empty}]): "
+                         f"{check.NO_VALID_PIXEL}")
     return flat, boxes, offsets
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from fastv2c import checks as check
+from fastv2c.crops import CropBatch
 from fastv2c.spec import (DEFAULT_GRID, MAX_DEPTH_MM, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM,
                           Intrinsics, VoxelGrid, affine_maps, linear_index)
 
@@ -24,6 +25,12 @@ def depth_to_points(crop: np.ndarray, box, intrinsics: Intrinsics = MSRA_INTRINS
     if crop.shape != (bottom - top, right - left):
         raise ValueError(f"crop must have shape {(bottom - top, right - left)} for box {box}, got {crop.shape}")
     check.check_depth_values("crop", crop)
+    return _crop_points(crop, (left, top, right, bottom), intrinsics)
+
+
+def _crop_points(crop: np.ndarray, box, intrinsics: Intrinsics) -> np.ndarray:
+    """:func:`depth_to_points` of a crop of a checked batch (its shape, box and values checked already)."""
+    left, top = int(box[0]), int(box[1])
     rows, cols = np.nonzero(crop)
     d = crop[rows, cols].astype(np.float32)
     cx, cy, ifx, ify = intrinsics.pixel_constants()
@@ -93,14 +100,21 @@ def reference_points(depth, boxes, offsets, intrinsics: Intrinsics = MSRA_INTRIN
                      cube_mm: float = DEFAULT_GRID.cube_mm) -> np.ndarray:
     """:func:`reference_point` of every frame of a ragged batch, ``(N, 3)`` float64 (``(0, 3)`` for N = 0).
 
+    The array spelling of :func:`reference_points_batch` (the arrays become one :class:`~fastv2c.crops.CropBatch`).
     Raises ValueError for a bad argument or depth value, and naming the frame that has no valid pixel.
     """
-    depth, boxes, offsets = check.check_crops(depth, boxes, offsets, intrinsics)
+    return reference_points_batch(CropBatch(depth, boxes, offsets, intrinsics), cube_mm=cube_mm)
+
+
+def reference_points_batch(crops: CropBatch, *, cube_mm: float = DEFAULT_GRID.cube_mm) -> np.ndarray:
+    """:func:`reference_point` of every crop of a checked :class:`~fastv2c.crops.CropBatch`, ``(N, 3)`` float64."""
+    crops = crops.numpy()
+    depth, boxes, offsets, intrinsics = crops.depth, crops.boxes, crops.offsets, crops.intrinsics
     cube_mm = check.check_cube(cube_mm)
     check.check_depth_values("depth", depth, offsets)
     out = np.empty((boxes.shape[0], 3), dtype=np.float64)
     for i, crop, box in frames(depth, boxes, offsets):
-        pts = depth_to_points(crop, box, intrinsics)
+        pts = _crop_points(crop, box, intrinsics)
         if pts.shape[0] == 0:
             raise ValueError(f"reference_points: frame {i} has no valid (non-zero) depth pixels")
         out[i] = reference_point(pts, cube_mm)
@@ -195,15 +209,24 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     """Ragged batch of depth crops -> occupancy grids ``(N, 1, G, G, G)`` (the reference back end).
 
     Arguments and errors as :func:`fastv2c.voxel.voxelize_depth`; returns ``out`` (new when ``None``).
+    The array spelling of :func:`voxelize_batch`.
     """
-    depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
-    out = check.check_out(out, boxes.shape[0], grid, dtype)
-    check.check_depth_values("depth", depth, offsets)
+    return voxelize_batch(CropBatch(depth, boxes, offsets, intrinsics), refs, aug, out, grid=grid, dtype=dtype)
+
+
+def voxelize_batch(crops: CropBatch, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                   dtype=np.uint8) -> np.ndarray:
+    """:func:`voxelize_depth` of a checked :class:`~fastv2c.crops.CropBatch` (its camera the batch's)."""
+    crops = crops.numpy()
+    n = len(crops)
+    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    out = check.check_out(out, n, grid, dtype)
+    check.check_depth_values("depth", crops.depth, crops.offsets)
     A, b = affine_maps(refs, aug, grid)
-    flat = out.reshape(boxes.shape[0], grid.voxels)  # not -1: an empty batch has no size to infer
+    flat = out.reshape(n, grid.voxels)  # not -1: an empty batch has no size to infer
     flat[...] = 0
-    for i, crop, box in frames(depth, boxes, offsets):
-        flat[i, occupied_linear(grid_coordinates(crop, box, A[i], b[i], intrinsics), grid.grid)] = 1
+    for i, crop, box in frames(crops.depth, crops.boxes, crops.offsets):
+        flat[i, occupied_linear(map_points(_crop_points(crop, box, crops.intrinsics), A[i], b[i]), grid.grid)] = 1
     return out
 
 
@@ -228,13 +251,23 @@ def voxelize_points(points, offsets, refs, aug=None, out=None, *, grid: VoxelGri
 
 def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
                      intrinsics: Intrinsics = MSRA_INTRINSICS) -> tuple[np.ndarray, np.ndarray]:
-    """Compact grids: per frame the sorted unique int32 linear indices, ragged, with int64 offsets."""
+    """Compact grids: per frame the sorted unique int32 linear indices, ragged, with int64 offsets
+    (the array spelling of :func:`occupied_indices_batch`)."""
     check.check_grid(grid)
-    depth, boxes, offsets, refs, aug = check.check_batch(depth, boxes, offsets, refs, aug, intrinsics)
-    check.check_depth_values("depth", depth, offsets)
+    return occupied_indices_batch(CropBatch(depth, boxes, offsets, intrinsics), refs, aug, grid=grid)
+
+
+def occupied_indices_batch(crops: CropBatch, refs, aug=None, *,
+                           grid: VoxelGrid = DEFAULT_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`occupied_indices` of a checked :class:`~fastv2c.crops.CropBatch`."""
+    check.check_grid(grid)
+    crops = crops.numpy()
+    n = len(crops)
+    refs, aug = check.check_refs(refs, n), check.check_aug(aug, n)
+    check.check_depth_values("depth", crops.depth, crops.offsets)
     A, b = affine_maps(refs, aug, grid)
-    parts = [occupied_linear(grid_coordinates(crop, box, A[i], b[i], intrinsics), grid.grid)
-             for i, crop, box in frames(depth, boxes, offsets)]
+    parts = [occupied_linear(map_points(_crop_points(crop, box, crops.intrinsics), A[i], b[i]), grid.grid)
+             for i, crop, box in frames(crops.depth, crops.boxes, crops.offsets)]
     index_offsets = np.zeros(len(parts) + 1, dtype=np.int64)
     index_offsets[1:] = np.cumsum([p.size for p in parts])
     indices = np.concatenate(parts).astype(np.int32) if parts else np.zeros(0, np.int32)

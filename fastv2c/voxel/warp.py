@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from fastv2c import checks as check
+from fastv2c.crops import CropBatch
 from fastv2c.spec import (DEFAULT_GRID, MSRA_INTRINSICS, REFINE_ITERATIONS, REFINE_TOLERANCE_MM, Intrinsics, VoxelGrid,
                    affine_maps, pack_affine)
 
@@ -212,10 +213,11 @@ def _upload(device, parts: list) -> list:
 
 
 def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, intrinsics: Intrinsics,
-                  grid: VoxelGrid, padded_shape=None):
+                  grid: VoxelGrid, padded_shape=None, checked: bool = False):
     """Per-frame arguments checked and on ``depth``'s device: int32 boxes ``(N, 4)``, int32 offsets
     ``(N + 1,)`` (``None`` without ``offsets``), float32 packed maps ``(N, 12)`` (``None`` without
-    ``refs``), and N.
+    ``refs``), and N. ``checked``: ``boxes`` and ``offsets`` are a :class:`~fastv2c.crops.CropBatch`'s,
+    checked when it was built (host arrays), so only ``refs`` and ``aug`` are checked here.
 
     Host arrays (NumPy, or all on a CPU device) are always checked (it costs no sync), the maps are
     the exact :func:`spec.affine_maps`, and all go up in one copy. When any is a GPU tensor, the
@@ -231,9 +233,10 @@ def _frame_inputs(depth_t, boxes, offsets, refs, aug, *, check_values: bool, int
             raise ValueError(f"{name} is on {value.device} but depth is on {device}; put all inputs on one device")
     on_host = device.type == "cpu" or not any(isinstance(v, torch.Tensor) for v in given.values())
     if on_host or check_values:
-        boxes_h = check.check_boxes(_numpy(boxes), None, intrinsics)
+        boxes_h = boxes if checked else check.check_boxes(_numpy(boxes), None, intrinsics)
         n = boxes_h.shape[0]
-        offsets_h = None if offsets is None else check.check_offsets(_numpy(offsets), boxes_h, depth_t.numel())
+        offsets_h = offsets if checked or offsets is None else \
+            check.check_offsets(_numpy(offsets), boxes_h, depth_t.numel())
         if refs is not None:
             refs_h, aug_h = check.check_refs(_numpy(refs), n), check.check_aug(_numpy(aug), n)
         if padded_shape is not None:
@@ -435,12 +438,42 @@ def voxelize_depth(depth, boxes, offsets, refs, aug=None, out=None, *, grid: Vox
     Returns:
         ``out``; when ``None``, a new torch tensor on ``depth``'s device, or a NumPy array when
         ``depth`` is one (then ``dtype`` bfloat16 is a TypeError).
+
+    The array spelling of :func:`voxelize_batch` (the arrays become a :class:`~fastv2c.crops.CropBatch`),
+    except with ``check_values=False`` and boxes or offsets on a GPU: then only their metadata is checked.
     """
     check.require("refs", refs)
-    depth_t = _depth_tensor(depth, 1)
+    if _unchecked_on_device(depth, boxes, offsets, check_values):
+        depth_t = _depth_tensor(depth, 1)
+        inputs = _frame_inputs(depth_t, boxes, offsets, refs, aug, check_values=False, intrinsics=intrinsics, grid=grid)
+        return _voxelize_ragged(depth, depth_t, inputs, out, grid, intrinsics, dtype, check_values=False)
+    return voxelize_batch(CropBatch(depth, boxes, offsets, intrinsics), refs, aug, out, grid=grid, dtype=dtype,
+                          check_values=check_values)
+
+
+def voxelize_batch(crops: CropBatch, refs, aug=None, out=None, *, grid: VoxelGrid = DEFAULT_GRID, dtype=np.uint8,
+                   check_values: bool = True):
+    """:func:`voxelize_depth` of a checked :class:`~fastv2c.crops.CropBatch` on its depth's device (a NumPy
+    batch runs on Warp's CPU device and gives NumPy arrays)."""
+    check.require("refs", refs)
+    depth_t = _depth_tensor(crops.depth, 1)
+    inputs = _frame_inputs(depth_t, crops.boxes, crops.offsets, refs, aug, check_values=check_values,
+                           intrinsics=crops.intrinsics, grid=grid, checked=True)
+    return _voxelize_ragged(crops.depth, depth_t, inputs, out, grid, crops.intrinsics, dtype, check_values=check_values)
+
+
+def _unchecked_on_device(depth, boxes, offsets, check_values: bool) -> bool:
+    """The graph-capture form: ``check_values=False`` with GPU tensors for the crops, which a
+    :class:`~fastv2c.crops.CropBatch` would copy to the host (a sync) to check."""
+    on_gpu = isinstance(depth, torch.Tensor) and depth.device.type != "cpu"
+    return not check_values and on_gpu and any(isinstance(v, torch.Tensor) for v in (boxes, offsets))
+
+
+def _voxelize_ragged(depth, depth_t, inputs, out, grid: VoxelGrid, intrinsics: Intrinsics, dtype, *,
+                     check_values: bool):
+    """Allocate or check ``out``, launch the ragged kernel, read its flag when ``check_values``."""
+    boxes_t, offsets_t, affine_t, n = inputs
     device = depth_t.device
-    boxes_t, offsets_t, affine_t, n = _frame_inputs(depth_t, boxes, offsets, refs, aug, check_values=check_values,
-                                                    intrinsics=intrinsics, grid=grid)
     out_t, result = _out_tensor(out, n, grid, dtype, device, not isinstance(depth, torch.Tensor))
     flag = _bad_flag(device)
     launch_ragged(depth_t, offsets_t, boxes_t, affine_t, out_t, grid.grid, intrinsics, flag)
@@ -571,6 +604,20 @@ def occupied_indices(depth, boxes, offsets, refs, aug=None, *, grid: VoxelGrid =
     depth_t = _depth_tensor(depth, 1)
     grids = voxelize_depth(depth_t, boxes, offsets, refs, aug, grid=grid, intrinsics=intrinsics,
                            dtype=torch.uint8, check_values=check_values)
+    return _compact(grids, grid, depth)
+
+
+def occupied_indices_batch(crops: CropBatch, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID,
+                           check_values: bool = True):
+    """:func:`occupied_indices` of a checked :class:`~fastv2c.crops.CropBatch`."""
+    check.require("refs", refs)
+    device_batch = crops if isinstance(crops.depth, torch.Tensor) else crops.to("cpu")
+    grids = voxelize_batch(device_batch, refs, aug, grid=grid, dtype=torch.uint8, check_values=check_values)
+    return _compact(grids, grid, crops.depth)
+
+
+def _compact(grids: torch.Tensor, grid: VoxelGrid, depth):
+    """Dense uint8 grids -> ``(indices, index_offsets)`` on their device, in ``depth``'s type."""
     flat = grids.view(grids.shape[0], grid.voxels)  # not -1: an empty batch has no size to infer
     frame, index = torch.nonzero(flat, as_tuple=True)  # row-major: sorted by frame, then index
     counts = torch.bincount(frame, minlength=flat.shape[0])
@@ -590,15 +637,33 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
     order, then one thread per frame sums its chunks in order), so the result is deterministic.
     All 1 + ``REFINE_ITERATIONS`` passes are launched; converged frames skip their work.
     Raises ``ValueError`` naming the frame when a crop has no valid pixel (with
-    ``check_values=False`` that frame's point is NaN instead).
+    ``check_values=False`` that frame's point is NaN instead). The array spelling of
+    :func:`reference_points_batch`, as :func:`voxelize_depth` is of :func:`voxelize_batch`.
     """
+    if _unchecked_on_device(depth, boxes, offsets, check_values):
+        depth_t = _depth_tensor(depth, 1)
+        inputs = _frame_inputs(depth_t, boxes, offsets, None, None, check_values=False, intrinsics=intrinsics,
+                               grid=DEFAULT_GRID)
+        return _refine(depth, depth_t, inputs, intrinsics, check.check_cube(cube_mm), check_values=False)
+    return reference_points_batch(CropBatch(depth, boxes, offsets, intrinsics), cube_mm=cube_mm,
+                                  check_values=check_values)
+
+
+def reference_points_batch(crops: CropBatch, *, cube_mm: float = DEFAULT_GRID.cube_mm, check_values: bool = True):
+    """:func:`reference_points` of a checked :class:`~fastv2c.crops.CropBatch` on its depth's device."""
+    depth_t = _depth_tensor(crops.depth, 1)
+    inputs = _frame_inputs(depth_t, crops.boxes, crops.offsets, None, None, check_values=check_values,
+                           intrinsics=crops.intrinsics, grid=DEFAULT_GRID, checked=True)
+    return _refine(crops.depth, depth_t, inputs, crops.intrinsics, check.check_cube(cube_mm),
+                   check_values=check_values)
+
+
+def _refine(depth, depth_t, inputs, intrinsics: Intrinsics, cube_mm: float, *, check_values: bool):
+    """The reference-point kernels on checked device inputs: ``(N, 3)`` float64 in ``depth``'s type."""
     wp = _warp_lib()
     k = kernels()
-    depth_t = _depth_tensor(depth, 1)
+    boxes_t, offsets_t, _, n = inputs
     device = depth_t.device
-    boxes_t, offsets_t, _, n = _frame_inputs(depth_t, boxes, offsets, None, None, check_values=check_values,
-                                             intrinsics=intrinsics, grid=DEFAULT_GRID)
-    cube_mm = check.check_cube(cube_mm)
     refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
     if n == 0:
         return _for_caller(refs, depth)
