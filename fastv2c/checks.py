@@ -356,20 +356,17 @@ def check_threads(threads) -> int:
 
 def check_crops(depth, boxes, offsets, intrinsics: Intrinsics):
     """The structural checks of a ragged batch of crops: flat ``(P,)`` depth, ``(N, 4)`` boxes inside the
-    image, ``(N + 1,)`` offsets that fit them; returns the normalised ``(depth, boxes, offsets)``."""
+    image, ``(N + 1,)`` offsets that fit them; returns the normalised ``(depth, boxes, offsets)``.
+
+    :class:`fastv2c.CropBatch` makes them when it is built, once; the functions that take a batch
+    do not repeat them (their ``refs`` and ``aug`` are :func:`check_refs` and :func:`check_aug`'s).
+    """
     depth = check_depth("depth", depth)
     if depth.ndim != 1:
         raise ValueError(f"depth must be the flat concatenation of the crops (1-D), got shape {depth.shape}; "
                          "use voxelize_depth_padded for an (N, H, W) batch")
     boxes = check_boxes(boxes, None, intrinsics)
     return depth, boxes, check_offsets(offsets, boxes, depth.size)
-
-
-def check_batch(depth, boxes, offsets, refs, aug, intrinsics: Intrinsics):
-    """All structural checks of a ragged batch; returns the normalised arrays."""
-    depth, boxes, offsets = check_crops(depth, boxes, offsets, intrinsics)
-    n = boxes.shape[0]
-    return depth, boxes, offsets, check_refs(refs, n), check_aug(aug, n)
 
 
 # ---- point clouds ----------------------------------------------------------------------------
