@@ -4,7 +4,8 @@
     (b) the best vectorised NumPy we could write: the whole batch in a handful of array ops
     (c) numba, the same fused loop as ours (@njit, warmed up first)
     (d) our C++ fused path through the public function, 1 thread and all threads
-        (and the bare native call, without the Python argument checks)
+        (and the bare native call, without the Python argument checks); on all threads also
+        ``fastv2c.voxelize_depth`` with the arrays and with the CropBatch (built once, outside the timing)
     (e) the floor: out.fill(0) on the same out buffer, and on all threads (_core.zero_fill: each
         thread memsets an equal slice of out, through the same pool as (d)), the floor of (d)'s all-thread row
 
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+import fastv2c
 from fastv2c.voxel import _core
 from fastv2c.voxel import cpp as _cpp
 from fastv2c.voxel import reference
@@ -175,6 +177,9 @@ def run_case(n, reps, numba_kernel, threads_all, workload="generator"):
         "d_cpp_1t": lambda: _cpp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, out, threads=1),
         "d_cpp_all": lambda: _cpp.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, out,
                                                  threads=threads_all),
+        "d_api_arrays_all": lambda: fastv2c.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug,
+                                                           out, threads=threads_all),
+        "d_api_batch_all": lambda: fastv2c.voxelize_depth(batch, batch.refs, aug, out, threads=threads_all),
         "d_cpp_core_1t": lambda: _core.voxelize(batch.depth, batch.boxes, batch.offsets, packed, out, G, camera, 1),
         "d_cpp_core_all": lambda: _core.voxelize(batch.depth, batch.boxes, batch.offsets, packed, out, G, camera,
                                                  threads_all),

@@ -1,6 +1,6 @@
 """Benchmark workloads: frames from the synthetic generator, or the older MSRA-like blobs.
 
-``generator_batch`` gives a :class:`fastv2c.testing.RaggedBatch` of hand crops rendered by
+``generator_batch`` gives a :class:`fastv2c.CropBatch` of hand crops rendered by
 :mod:`fastv2c.data.synth` (the generator the training data comes from), with the spec's reference
 point of each crop; ``msra_like_batch`` (``fastv2c.testing``) the lumpy ellipses the voxelizer
 benchmarks timed before. ``make_workload`` picks one by name (``--workload generator|blobs``), and
@@ -17,7 +17,8 @@ import functools
 
 import numpy as np
 
-from fastv2c.testing import RaggedBatch, msra_like_batch
+from fastv2c.crops import CropBatch
+from fastv2c.testing import msra_like_batch
 
 #: The workloads a benchmark's ``--workload`` takes; the first is the default.
 WORKLOADS = ("generator", "blobs")
@@ -50,9 +51,9 @@ def _frame(seed: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return crop, box, ref
 
 
-def generator_batch(n: int, seed: int = 0, dtype=np.float32, distinct: int = DISTINCT) -> RaggedBatch:
+def generator_batch(n: int, seed: int = 0, dtype=np.float32, distinct: int = DISTINCT) -> CropBatch:
     """``n`` hand crops from :mod:`fastv2c.data.synth`, spread over subjects and gestures, as a
-    :class:`~fastv2c.testing.RaggedBatch` (depth float32 or uint16 whole mm, 0 = no hand; refs = the
+    :class:`~fastv2c.CropBatch` (depth float32 or uint16 whole mm, 0 = no hand; refs = the
     spec's reference point of each crop, ``reference_point(depth_to_points(crop, box))``).
 
     Deterministic in ``seed``. At most ``distinct`` different frames are rendered (``min(n, distinct)``);
@@ -75,13 +76,13 @@ def generator_batch(n: int, seed: int = 0, dtype=np.float32, distinct: int = DIS
     offsets = np.zeros(n + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([crop.size for crop, _, _ in pick])
     depth = (np.concatenate([crop.reshape(-1) for crop, _, _ in pick]) if n else np.zeros(0, np.float32))
-    return RaggedBatch(depth=depth.astype(dtype),
-                       boxes=np.array([box for _, box, _ in pick], dtype=np.int64).reshape(n, 4),
-                       offsets=offsets, refs=np.array([ref for _, _, ref in pick], dtype=np.float64).reshape(n, 3))
+    return CropBatch(depth=depth.astype(dtype),
+                     boxes=np.array([box for _, box, _ in pick], dtype=np.int64).reshape(n, 4),
+                     offsets=offsets, refs=np.array([ref for _, _, ref in pick], dtype=np.float64).reshape(n, 3))
 
 
 def make_workload(workload: str, n: int, *, blob_seed: int, seed: int = 0, dtype=np.float32,
-                  distinct: int = DISTINCT) -> tuple[RaggedBatch, dict]:
+                  distinct: int = DISTINCT) -> tuple[CropBatch, dict]:
     """``(batch, summary)`` of ``n`` frames of ``workload``: ``"generator"`` (:func:`generator_batch`
     with ``seed`` and ``distinct``) or ``"blobs"`` (``msra_like_batch(n, seed=blob_seed)``, as the
     benchmark used before, so its old numbers stay reproducible)."""
@@ -97,7 +98,7 @@ def make_workload(workload: str, n: int, *, blob_seed: int, seed: int = 0, dtype
     return batch, workload_summary(batch, workload=workload, **info)
 
 
-def workload_summary(batch: RaggedBatch, **info) -> dict:
+def workload_summary(batch: CropBatch, **info) -> dict:
     """What a batch holds, for the JSON: frames, hand (non-zero) pixels per frame (mean, median, min,
     max), box width, height and pixels (mean), mean hand depth; ``info`` (workload, source, ...) first."""
     n = batch.n

@@ -300,11 +300,11 @@ class CropBatch:
         return out, mask
 
     def __repr__(self) -> str:
-        where = "numpy" if self.device is None else str(self.device)
+        where = "NumPy" if self.device is None else f"torch, {self.device}"
         dtype = str(self.dtype).replace("torch.", "")
         cam = f"{self.intrinsics.width} x {self.intrinsics.height}"
-        refs = "" if self.refs is None else ", refs"
-        return f"CropBatch({len(self)} crops, {self.pixels} pixels {dtype} on {where}, camera {cam}{refs})"
+        refs = "" if self.refs is None else ", with refs"
+        return f"CropBatch({len(self)} crops, {self.pixels} pixels {dtype} ({where}), camera {cam}{refs})"
 
 
 def _rebuild(depth, boxes, offsets, intrinsics, refs) -> CropBatch:

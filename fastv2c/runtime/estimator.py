@@ -85,8 +85,10 @@ class HandPoseEstimator:
     """21 hand joints (mm, camera coordinates) from depth images with a trained FastV2CNet.
 
     Build with :meth:`from_checkpoint`. :meth:`predict` accepts one full ``(H, W)`` image, an
-    ``(N, H, W)`` batch of full images, an MSRA crop with its ``box``, or a list of crops with
-    ``(N, 4)`` boxes; it returns ``(N, 21, 3)`` float32 mm (N = 1 for a single frame).
+    ``(N, H, W)`` batch of full images, an MSRA crop with its ``box``, a list of crops with
+    ``(N, 4)`` boxes, or a :class:`fastv2c.CropBatch`; it returns ``(N, 21, 3)`` float32 mm (N = 1 for a
+    single frame). Every form becomes one CropBatch (:meth:`crop_batch`), checked once; the centre of
+    mass, LocalizationNet and the voxelizer take it as it is.
     """
 
     def __init__(self, model: torch.nn.Module, config: dict, *, device=None, localizer=None,
