@@ -75,6 +75,21 @@ def test_bad_crops_and_refs(batch):
         CropBatch(batch.depth, batch.boxes, batch.offsets, (241.42, 241.42, 160, 120))
 
 
+def test_bad_tensor_batches(batch):
+    """A torch depth is checked by its metadata (no copy): dtype, shape, one device for all."""
+    depth = torch.from_numpy(batch.depth.copy())
+    with pytest.raises(TypeError, match="depth must have dtype float32 or uint16, got torch.int32"):
+        CropBatch(depth.to(torch.int32), batch.boxes, batch.offsets)
+    with pytest.raises(ValueError, match="flat concatenation"):
+        CropBatch(depth.view(1, -1), batch.boxes, batch.offsets)
+    with pytest.raises(ValueError, match="boxes is on meta but depth is on cpu"):
+        CropBatch(depth, torch.zeros((5, 4), dtype=torch.int64, device="meta"), batch.offsets)
+    with pytest.raises(ValueError, match=r"offsets\[-1\] must equal depth.size"):
+        CropBatch(depth[:-1], batch.boxes, batch.offsets)
+    ok = CropBatch(depth, torch.from_numpy(batch.boxes.copy()), torch.from_numpy(batch.offsets.copy()))
+    assert isinstance(ok.boxes, np.ndarray) and ok.device == torch.device("cpu")
+
+
 def test_a_batch_does_not_change_once_built(batch):
     boxes = batch.boxes.copy()
     b = CropBatch(batch.depth, boxes, batch.offsets)
