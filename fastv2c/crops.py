@@ -70,13 +70,14 @@ def _check_tensor_crops(depth, boxes, offsets, intrinsics: Intrinsics):
 
 
 def _check_refs(refs, n: int):
-    """Optional ``(N, 3)`` float64 reference points that travel with the crops (NaN rows allowed: a
-    store marks invalid frames so; whoever uses them checks them finite)."""
+    """Optional ``(N, 3)`` float64 reference points that travel with the crops, a copy (NaN rows
+    allowed: a store marks invalid frames so; whoever uses them checks them finite). Not part of the
+    checked structure, so not read-only (torch warns on read-only arrays)."""
     if refs is None:
         return None
     if _is_tensor(refs):
         refs = refs.detach().cpu().numpy()
-    return _frozen(check.as_array("refs", refs, dtype=np.float64, shape=(n, 3)))
+    return np.array(check.as_array("refs", refs, dtype=np.float64, shape=(n, 3)), copy=True)
 
 
 class CropBatch:
@@ -97,7 +98,8 @@ class CropBatch:
         ``offsets`` and the first entry that is wrong.
 
     Attributes ``depth``, ``boxes`` (read-only int64), ``offsets`` (read-only int64), ``intrinsics``
-    and ``refs`` (read-only float64 or ``None``); a batch never changes once built.
+    and ``refs`` (float64 or ``None``); a batch is not rebuilt or re-checked once made, and its boxes
+    and offsets cannot change (copy them for ``torch.from_numpy``, which warns on read-only arrays).
     """
 
     __slots__ = ("depth", "boxes", "offsets", "intrinsics", "refs")
@@ -252,7 +254,7 @@ class CropBatch:
         else:
             depth = np.concatenate(parts) if parts else self.depth[:0].copy()
         offsets.flags.writeable = False
-        refs = None if self.refs is None else _frozen(self.refs[idx])
+        refs = None if self.refs is None else self.refs[idx]
         return self._of_checked(depth, _frozen(self.boxes[idx]), offsets, self.intrinsics, refs)
 
     # ---- where it lives ----------------------------------------------------------------------
@@ -309,7 +311,6 @@ class CropBatch:
 
 def _rebuild(depth, boxes, offsets, intrinsics, refs) -> CropBatch:
     """A pickled batch back (its parts were checked when it was first built)."""
-    refs = None if refs is None else _frozen(refs)
     return CropBatch._of_checked(depth, _frozen(boxes), _frozen(offsets), intrinsics, refs)
 
 

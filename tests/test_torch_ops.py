@@ -36,7 +36,7 @@ def _padded(batch, device):
     for i in range(batch.n):
         crop = torch.from_numpy(batch.crop(i))
         padded[i, :crop.shape[0], :crop.shape[1]] = crop
-    return padded.to(device), torch.from_numpy(batch.boxes).to(device)
+    return padded.to(device), torch.from_numpy(batch.boxes.copy()).to(device)
 
 
 def test_affine_maps_torch_matches_spec(device):
@@ -59,7 +59,7 @@ def test_affine_maps_torch_matches_spec(device):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.uint8])
 def test_custom_op_matches_reference(device, batch, aug, dtype):
     depth, boxes = _padded(batch, device)
-    out = torch_ops.voxelize_padded(depth, boxes, torch.from_numpy(batch.refs).to(device),
+    out = torch_ops.voxelize_padded(depth, boxes, torch.from_numpy(batch.refs.copy()).to(device),
                                     torch.from_numpy(aug).to(device), grid=GRID, dtype=dtype)
     assert out.shape == (batch.n, 1, 32, 32, 32) and out.dtype == dtype
     expected = reference.voxelize_depth(batch.depth, batch.boxes, batch.offsets, batch.refs, aug, grid=GRID)
@@ -97,7 +97,7 @@ class _TinyNet(torch.nn.Module):
 
 def test_torch_compile_traces_the_op(batch, aug):
     depth, boxes = _padded(batch, "cpu")
-    args = (depth, boxes, torch.from_numpy(batch.refs), torch.from_numpy(aug))
+    args = (depth, boxes, torch.from_numpy(batch.refs.copy()), torch.from_numpy(aug))
     net = _TinyNet()
     eager_y, eager_grid = net(*args)
     compiled = torch.compile(net, backend="aot_eager", fullgraph=True)
@@ -111,7 +111,7 @@ def test_joint_transform_torch_matches_reference(device, batch, aug):
     rng = np.random.default_rng(2)
     joints = batch.refs[:, None, :] + rng.normal(0, 40, (batch.n, 21, 3))
     jt = torch.from_numpy(joints).to(device).requires_grad_(True)
-    target = torch_spec.joints_to_target(jt, torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device),
+    target = torch_spec.joints_to_target(jt, torch.from_numpy(batch.refs.copy()).to(device), torch.from_numpy(aug).to(device),
                                         grid=GRID)
     np.testing.assert_allclose(target.detach().cpu().numpy(), reference.joints_to_target(joints, batch.refs, aug, grid=GRID),
                                atol=1e-4, rtol=0)
@@ -127,7 +127,7 @@ def test_joint_transform_torch_matches_reference(device, batch, aug):
 
 def test_bad_arguments(batch, aug):
     depth, boxes = _padded(batch, "cpu")
-    refs = torch.from_numpy(batch.refs)
+    refs = torch.from_numpy(batch.refs.copy())
     with pytest.raises(TypeError, match="depth must have dtype"):
         torch_ops.voxelize_padded(depth.double(), boxes, refs, grid=GRID)
     with pytest.raises(ValueError, match="boxes must have shape"):

@@ -86,8 +86,8 @@ def test_padded_equals_ragged(device, batch, aug):
     for i in range(batch.n):
         crop = batch.crop(i)
         padded[i, :crop.shape[0], :crop.shape[1]] = crop
-    out = _warp.voxelize_depth_padded(torch.from_numpy(padded).to(device), torch.from_numpy(batch.boxes).to(device),
-                                      torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device),
+    out = _warp.voxelize_depth_padded(torch.from_numpy(padded).to(device), torch.from_numpy(batch.boxes.copy()).to(device),
+                                      torch.from_numpy(batch.refs.copy()).to(device), torch.from_numpy(aug).to(device),
                                       grid=G88, dtype=torch.float32)
     ragged = _run(batch, aug, G88, device, torch.float32)
     if device.type == "cpu":
@@ -276,7 +276,7 @@ def test_bad_arguments(batch):
     with pytest.raises(ValueError, match="contiguous"):
         _warp.voxelize_depth(torch.stack([d, d], 1)[:, 0], *args)
     with pytest.raises(ValueError, match="put all inputs on one device"):
-        _warp.voxelize_depth(d, torch.from_numpy(batch.boxes).to("meta"), batch.offsets, batch.refs)
+        _warp.voxelize_depth(d, torch.from_numpy(batch.boxes.copy()).to("meta"), batch.offsets, batch.refs)
     with pytest.raises(ValueError, match="offsets"):
         _warp.voxelize_depth(d, batch.boxes, batch.offsets + 1, batch.refs)
     with pytest.raises(ValueError, match="offsets"):
@@ -335,7 +335,7 @@ def test_every_launch_path_checks_the_cell_limit(monkeypatch, batch):
         _warp.launch_padded(padded, boxes_t, affine_t, out, g, cam, _warp._bad_flag(depth.device))
     assert (out == 7).all()  # refused before anything was zeroed or written
     with pytest.raises(ValueError, match=message):  # the torch custom ops allocate their own out
-        torch_ops.voxelize_padded(padded, torch.from_numpy(batch.boxes), torch.from_numpy(batch.refs), grid=SMALL)
+        torch_ops.voxelize_padded(padded, torch.from_numpy(batch.boxes.copy()), torch.from_numpy(batch.refs.copy()), grid=SMALL)
     with pytest.raises(ValueError, match=message):
         torch.ops.fastv2c.voxelize_ragged(depth, offsets_t, boxes_t, affine_t, g, list(cam), torch.uint8)
     with pytest.raises(ValueError, match=message):
@@ -359,7 +359,7 @@ def test_nan_reference_point_gives_an_empty_frame(batch, aug):
     assert checked[k].sum() > 1000
     refs = torch.from_numpy(batch.refs.copy())
     refs[k] = float("nan")
-    got = torch_ops.voxelize_padded(padded, torch.from_numpy(batch.boxes), refs, torch.from_numpy(aug),
+    got = torch_ops.voxelize_padded(padded, torch.from_numpy(batch.boxes.copy()), refs, torch.from_numpy(aug),
                                     grid=G88, dtype=torch.uint8)
     assert got[k].sum() == 0
     keep = [i for i in range(batch.n) if i != k]
@@ -406,8 +406,8 @@ def test_cuda_side_stream_and_graph_capture(device, batch, aug):
     for i in range(batch.n):
         crop = torch.from_numpy(batch.crop(i))
         padded[i, :crop.shape[0], :crop.shape[1]] = crop
-    boxes = torch.from_numpy(batch.boxes).to(device)
-    refs, augt = torch.from_numpy(batch.refs).to(device), torch.from_numpy(aug).to(device)
+    boxes = torch.from_numpy(batch.boxes.copy()).to(device)
+    refs, augt = torch.from_numpy(batch.refs.copy()).to(device), torch.from_numpy(aug).to(device)
     out = torch.empty((batch.n, 1, 88, 88, 88), device=device)
     side = torch.cuda.Stream()
     side.wait_stream(torch.cuda.current_stream())
@@ -433,11 +433,11 @@ def test_cuda_side_stream_and_graph_capture(device, batch, aug):
 def test_cuda_unchecked_garbage_does_not_crash(device, batch):
     _cuda_only(device)
     depth = torch.from_numpy(batch.depth).to(device)
-    boxes = torch.from_numpy(batch.boxes).to(device)
+    boxes = torch.from_numpy(batch.boxes.copy()).to(device)
     boxes[1] = torch.tensor([300, 200, 5, 7])  # inverted box
-    offsets = torch.from_numpy(batch.offsets).to(device)
+    offsets = torch.from_numpy(batch.offsets.copy()).to(device)
     offsets[2] = 10**9  # far past the end
-    refs = torch.from_numpy(batch.refs).to(device)
+    refs = torch.from_numpy(batch.refs.copy()).to(device)
     _warp.voxelize_depth(depth, boxes, offsets, refs, grid=G88, check_values=False)
     _warp.reference_points(depth, boxes, offsets, check_values=False)
     torch.cuda.synchronize()  # an out-of-bounds access would surface here
@@ -456,7 +456,7 @@ def test_cuda_inputs_on_two_devices_are_refused(device, batch):
     _cuda_only(device)
     depth = torch.from_numpy(batch.depth).to(device)
     with pytest.raises(ValueError, match="put all inputs on one device"):
-        _warp.voxelize_depth(depth, torch.from_numpy(batch.boxes), batch.offsets, batch.refs)
+        _warp.voxelize_depth(depth, torch.from_numpy(batch.boxes.copy()), batch.offsets, batch.refs)
     with pytest.raises(ValueError, match="put all inputs on one device"):
         _warp.voxelize_depth(depth, batch.boxes, batch.offsets, batch.refs,
                              out=torch.zeros((batch.n, 1, 16, 16, 16), dtype=torch.uint8), grid=SMALL)

@@ -181,7 +181,10 @@ def _on_device(value, device, dtype) -> torch.Tensor:
     """Small per-frame array -> contiguous tensor of ``dtype`` on ``device``."""
     if isinstance(value, torch.Tensor):
         return value.to(device=device, dtype=dtype).contiguous()
-    return torch.as_tensor(np.ascontiguousarray(value), dtype=dtype).to(device)
+    arr = np.ascontiguousarray(value)
+    if not arr.flags.writeable:  # a CropBatch's boxes: torch warns on read-only arrays
+        arr = arr.copy()
+    return torch.as_tensor(arr, dtype=dtype).to(device)
 
 
 def _metadata(name: str, value, device, shape) -> None:
