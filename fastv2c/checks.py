@@ -374,6 +374,14 @@ def check_crops(depth, boxes, offsets, intrinsics: Intrinsics):
     return depth, boxes, check_offsets(offsets, boxes, depth.size)
 
 
+def check_batch(depth, boxes, offsets, refs, aug, intrinsics: Intrinsics):
+    """:func:`check_crops` plus ``refs`` and ``aug``, on loose arrays (the 0.3 spelling, kept for
+    callers of it; :class:`fastv2c.CropBatch` checks its crops once when built)."""
+    depth, boxes, offsets = check_crops(depth, boxes, offsets, intrinsics)
+    n = boxes.shape[0]
+    return depth, boxes, offsets, check_refs(refs, n), check_aug(aug, n)
+
+
 # ---- point clouds ----------------------------------------------------------------------------
 
 POINT_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))

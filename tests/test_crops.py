@@ -281,3 +281,16 @@ def test_store_slice(tiny_store):
                                    intrinsics=store.intrinsics))
         with pytest.raises(IndexError, match="indices must lie in"):
             store.crops([len(store)])
+
+
+def test_the_0_3_check_batch_still_checks_loose_arrays():
+    """fastv2c.checks.check_batch (0.3's array check) is kept: it normalises good arrays and names a bad box."""
+    from fastv2c.checks import check_batch
+    from fastv2c.spec import MSRA_INTRINSICS
+    aug = np.array([[1.0, 0, 0, 0, 0]])
+    depth, boxes, offsets, refs, aug_out = check_batch(np.ones(4, np.float32), np.array([[0, 0, 2, 2]]), np.array([0, 4]),
+                                                       np.zeros((1, 3)), aug, MSRA_INTRINSICS)
+    assert depth.shape == (4,) and boxes.shape == (1, 4) and offsets.tolist() == [0, 4] and refs.shape == (1, 3)
+    with pytest.raises(ValueError, match=r"boxes\[0\]"):
+        check_batch(np.ones(4, np.float32), np.array([[0, 2, 0, 2]]), np.array([0, 4]), np.zeros((1, 3)), aug,
+                    MSRA_INTRINSICS)
