@@ -23,12 +23,9 @@ SOURCE = Path(__file__).resolve().parents[1] / "fastv2c"
 #: A command-line flag: two dashes, then a lower-case word (not "---", not inside a word).
 FLAG = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
 
-#: Library files whose messages still speak in flags, each rewritten on another branch now; the lead
-#: empties this set once those branches are merged. (file under fastv2c/)
-NOT_YET = {
-    # "geometry" (the training run's settings and resume checks)
-    "train/config.py", "train/trainer.py",
-}
+#: Library files whose messages still speak in flags (file under fastv2c/): none now; the set stays so
+#: that a file excused again must be named here, and the check below keeps it from outliving its flags.
+NOT_YET: set = set()
 
 
 def _library_files():
@@ -212,3 +209,40 @@ def test_evaluate_warns_once_about_frames_without_a_reference_point(tiny_store, 
     assert lines == [f"fastv2c evaluate: warning: 1 of {r['frames_in_fold']} frames of subject 2 have no reference "
                      "point in source 'holes' and cannot be evaluated"], err
     assert "UserWarning" not in err
+
+
+def test_a_refused_resume(tiny_store, tmp_path, capsys, quiet_debug, monkeypatch):
+    """Before: the library's ResumeMismatch said "--resume: ... Pass --batch-size 4 ... or --allow-change
+    batch_size"; now it names the arguments and `fastv2c train` spells the same refusal in its flags."""
+    import fastv2c.train.config as train_config
+    from fastv2c.train.config import ResumeMismatch, TrainConfig
+    from fastv2c.train.trainer import train
+    common = [str(tiny_store), "--test-subject", "2", "--out", str(tmp_path), "--grid", "16", "--epochs", "1",
+              "--batch-size", "4", "--checkpoint-every", "2", "--eval-frames", "0", "--threads", "2", "--no-progress"]
+    monkeypatch.setattr(train_config, "_AMP_NOTED", set())  # the amp note is once a process
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert cli.main(["train", *common, "--max-steps", "2", "--amp", "fp16"]) == 0
+    err = capsys.readouterr().err
+    assert "fastv2c train: warning: amp='fp16' on cpu: float32 instead (fp16 autocast is for CUDA)\n" in err, err
+    settings = dict(store=str(tiny_store), test_subject=2, out=str(tmp_path), grid=16, epochs=1, checkpoint_every=2,
+                    eval_frames=0, threads=2, progress=False, amp="fp16", resume=True, max_steps=4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ResumeMismatch) as exc:
+            train(TrainConfig(**settings, batch_size=8))
+    text = str(exc.value).replace(str(tmp_path), "OUT")
+    assert text == ("resume: checkpoint OUT/checkpoint.pt was trained with batch_size=4; this run asks for "
+                    "batch_size=8. Pass the checkpoint's values to continue it exactly, or allow_change='batch_size' "
+                    "to accept the change (recorded in the checkpoint's config and metrics.jsonl)."), text
+    assert not FLAG.findall(text)
+    assert cli.main(["train", *common, "--max-steps", "4", "--amp", "fp16", "--resume", "--batch-size", "8"]) == 2
+    err = capsys.readouterr().err.replace(str(tmp_path), "OUT")
+    assert err.startswith("fastv2c train: error: --resume: checkpoint OUT/checkpoint.pt was trained with batch_size=4;")
+    assert "Pass --batch-size 4 to continue it exactly, or --allow-change batch_size to accept the change" in err, err
+    with pytest.raises(ResumeMismatch, match="or train a new run in another out folder") as exc:
+        train(TrainConfig(**settings, batch_size=4, seed=1))
+    assert not FLAG.findall(str(exc.value).replace(str(tmp_path), ""))
+    assert cli.main(["train", *common, "--max-steps", "4", "--amp", "fp16", "--resume", "--seed", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "seed make the run what it is: pass --seed 0 to continue it, or train a new run in another --out." in err

@@ -2,6 +2,7 @@
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -114,16 +115,21 @@ def test_resume_of_a_0_1_0_checkpoint_continues_exactly(tmp_path, hands):
 
 @pytest.mark.parametrize("native", [True, False])
 def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, monkeypatch, capsys):
-    """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said on
-    stderr); either way the run trains and resumes exactly."""
+    """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said by a
+    warning); either way the run trains and resumes exactly."""
     import fastv2c.runtime.predictor as inference
     import fastv2c.train.config as train_module
+    from fastv2c.cli.train import error_text
     from fastv2c.train.config import amp_dtype
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: native)
     monkeypatch.setattr(train_module, "_AMP_NOTED", set())  # the note is once a process
     cpu = torch.device("cpu")
-    assert amp_dtype("bf16", cpu) == (torch.bfloat16 if native else None) and amp_dtype("none", cpu) is None
-    assert amp_dtype("fp16", cpu) is None and "float32 instead" in capsys.readouterr().err
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # bf16 on a CPU without bf16 instructions warns too
+        assert amp_dtype("bf16", cpu) == (torch.bfloat16 if native else None) and amp_dtype("none", cpu) is None
+    with pytest.warns(UserWarning, match=r"amp='fp16' on cpu: float32 instead \(fp16 autocast is for CUDA\)"):
+        assert amp_dtype("fp16", cpu) is None
+    assert capsys.readouterr().err == ""  # through warnings, not printed
     kw = dict(train=range(12), epochs=2, checkpoint_every=3, max_steps=6, lr=1e-3, amp="bf16", eval_frames=0)
     straight = make_trainer(tmp_path / "a", hands, **kw)
     assert straight.amp_dtype == (torch.bfloat16 if native else None)
@@ -137,18 +143,22 @@ def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, mo
         assert torch.allclose(a[name].float(), b[name].float(), rtol=1e-6, atol=1e-7), name
     # The same --amp on a CPU of the other kind would change the precision mid-run: refused, with the fix.
     monkeypatch.setattr(inference, "cpu_has_bf16", lambda: not native)
-    with pytest.raises(ValueError, match="--amp none" if not native else "--amp bf16"):
+    with pytest.raises(ValueError, match="amp='none'" if not native else "amp='bf16'") as exc:
         make_trainer(tmp_path / "b", hands, **dict(kw, max_steps=7, resume=True)).run()
+    assert ("--amp none" if not native else "--amp bf16") in error_text(exc.value)
+    assert "or --allow-change amp to accept the change" in error_text(exc.value)
 
 
 def test_resume_refuses_a_different_run(tmp_path, hands):
+    from fastv2c.cli.train import error_text
     make_trainer(tmp_path, hands, train=range(8), epochs=1, max_steps=2, checkpoint_every=1).run()
     with pytest.raises(ValueError, match="grid"):
         make_trainer(tmp_path, hands, grid=24, train=range(8), epochs=1, resume=True).run()
     with pytest.raises(ValueError, match="dropout"):  # the run's first steps used another dropout
         make_trainer(tmp_path, hands, dropout=0.0, train=range(8), epochs=1, resume=True).run()
-    with pytest.raises(ValueError, match="--no-gather-block"):  # --fast on a GPU now gathers by default
+    with pytest.raises(ValueError, match="gather_block=False") as exc:  # --fast on a GPU now gathers by default
         make_trainer(tmp_path, hands, gather_block=True, train=range(8), epochs=1, resume=True).run()
+    assert "--no-gather-block" in error_text(exc.value)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         make_trainer(tmp_path / "empty", hands, train=range(8), epochs=1, resume=True).run()
 
@@ -183,23 +193,28 @@ def _records(folder):
 ])
 def test_resume_refuses_a_changed_setting_naming_the_flag(stopped_run, hands, change, flag):
     """Before: a changed --lr or --batch-size resumed without a word. Now every setting that alters the run is
-    refused, naming the flag that continues it exactly and the --allow-change that accepts it."""
+    refused, naming the flag that continues it exactly and the --allow-change that accepts it (the library
+    names the arguments; `fastv2c train` the flags)."""
+    from fastv2c.cli.train import error_text
     from fastv2c.train.config import ResumeMismatch
     folder, base = stopped_run
-    with pytest.raises(ResumeMismatch, match="--resume") as exc:
+    with pytest.raises(ResumeMismatch, match="^resume: ") as exc:
         make_trainer(folder, hands, **dict(base, resume=True, **change)).run()
-    message = str(exc.value)
-    name = next(iter(change))
-    assert flag in message and f"--allow-change {name}" in message, message
+    message, name = str(exc.value), next(iter(change))
+    assert f"or allow_change={name!r} to accept" in message and "--" not in message.replace(str(folder), ""), message
+    flags = error_text(exc.value)
+    assert flags.startswith("--resume: ") and f"{flag} to continue" in flags and f"--allow-change {name}" in flags, flags
     assert [c.field for c in exc.value.changes] == [name]
 
 
 def test_resume_never_changes_what_makes_the_run(stopped_run, hands):
     """Grid, seed and test subject are the run itself: refused even when named in allow_change."""
+    from fastv2c.cli.train import error_text
     from fastv2c.train.config import RESUME_FIXED, ResumeMismatch
     folder, base = stopped_run
-    with pytest.raises(ResumeMismatch, match="--seed 0 to continue it, or train a new run"):
+    with pytest.raises(ResumeMismatch, match="the checkpoint's values to continue it, or train a new run") as exc:
         make_trainer(folder, hands, **dict(base, resume=True, seed=1, lr=1e-3, allow_change=("lr",))).run()
+    assert "--seed 0 to continue it, or train a new run in another --out." in error_text(exc.value)
     for name in ("seed", "grid", "test_subject"):
         assert name in RESUME_FIXED
         with pytest.raises(ValueError, match=f"{name} cannot change on resume"):
@@ -251,7 +266,7 @@ def test_an_accepted_batch_size_change_keeps_the_position_in_frames(tmp_path, ha
     """Step 2 of batch 4 is 8 frames into the epoch: with batch 8 the run goes on at batch 1 (frame 8)."""
     base = dict(train=range(16), epochs=2, checkpoint_every=2, eval_frames=0)
     make_trainer(tmp_path, hands, **dict(base, max_steps=2)).run()
-    with pytest.raises(ValueError, match="--batch-size 4"):
+    with pytest.raises(ValueError, match="trained with batch_size=4; this run asks for batch_size=8"):
         make_trainer(tmp_path, hands, **dict(base, batch_size=8, resume=True)).run()
     resumed = make_trainer(tmp_path, hands, **dict(base, batch_size=8, resume=True, allow_change=("batch_size",),
                                                    max_steps=3))
@@ -285,8 +300,10 @@ def test_more_epochs_extend_a_constant_schedule_run_exactly(tmp_path, hands):
     assert [r["changes"] for r in _records(tmp_path / "b") if r.get("event") == "config_change"] == \
         [[{"step": 3, "field": "epochs", "was": 1, "now": 2}]]
     make_trainer(tmp_path / "c", hands, **dict(base, epochs=1, schedule="cosine")).run()
-    with pytest.raises(ValueError, match="--epochs 1 to continue it exactly, or --allow-change epochs"):
+    with pytest.raises(ValueError, match="trained with epochs=1; .* or allow_change='epochs' to accept") as exc:
         make_trainer(tmp_path / "c", hands, **dict(base, epochs=2, schedule="cosine", resume=True)).run()
+    from fastv2c.cli.train import error_text
+    assert "--epochs 1 to continue it exactly, or --allow-change epochs" in error_text(exc.value)
     cosine = make_trainer(tmp_path / "c", hands, **dict(base, epochs=2, schedule="cosine", resume=True,
                                                         allow_change=("epochs",)))
     assert cosine.run().steps == 6

@@ -7,10 +7,12 @@ import sys
 from fastv2c.nn.model import HEADS
 from fastv2c.spec import GRID, PAPER_AUGMENTATION, AugmentRanges
 
+from fastv2c.cli.flag_hints import in_flags
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
 from fastv2c.store import StoreUnverifiable
-from fastv2c.train.config import AMP_MODES, RESUME_FIXED, RESUME_FREE, VOXELIZE_MODES, TrainConfig, fast_profile
+from fastv2c.train.config import (AMP_MODES, NEW_RUN, RESUME_FIXED, RESUME_FREE, SAME_VALUES, VOXELIZE_MODES,
+                                  ResumeMismatch, TrainConfig, fast_profile)
 from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 
 
@@ -132,6 +134,40 @@ def config_from_args(args) -> TrainConfig:
                        threads=args.threads, verify=not args.no_verify, progress=not args.no_progress, **settings)
 
 
+#: Flags whose name is not the field's (``--batch-size`` is ``batch_size``).
+_FLAGS = {"ref_source": "--refs", "num_workers": "--workers"}
+#: The flags of the augmentation's ranges, by :class:`~fastv2c.spec.AugmentRanges` field.
+_AUGMENT_FLAGS = (("scale", "--scale-range"), ("rotation_deg", "--rotation-deg"), ("translation_vox", "--translation-vox"))
+
+
+def flag_for(name: str, value) -> str:
+    """The flag that asks for ``value`` of :class:`TrainConfig` field ``name`` (``--batch-size 4``, ``--no-compile``)."""
+    if name == "augment":
+        if value is None:
+            return "--no-augment"
+        return " ".join(f"{flag} {value[key][0]!r} {value[key][1]!r}" for key, flag in _AUGMENT_FLAGS)
+    if name in ("margin", "cube_mm", "intrinsics"):
+        return f"{name}={value!r} (set by the store or the library, not a flag)"
+    flag = _FLAGS.get(name, "--" + name.replace("_", "-"))
+    if isinstance(value, bool):
+        return flag if value else "--no-" + flag[2:]
+    return f"{flag} {value!r}" if isinstance(value, float) else f"{flag} {value}"
+
+
+def error_text(exc: BaseException) -> str:
+    """A library error of training in ``fastv2c train``'s flags: the hints it records, the flags that
+    continue a refused resume (``--batch-size 4``), ``--resume``, ``--fast`` and ``--out``."""
+    from fastv2c.cli import command_options
+
+    text = in_flags(exc, "train", command_options)
+    if isinstance(exc, ResumeMismatch):
+        text = text.replace(SAME_VALUES, " ".join(flag_for(c.field, c.was) for c in exc.changes))
+        text = text.replace("profile='fast'", "--fast")
+    if text.startswith("resume: "):
+        text = "--resume: " + text[len("resume: "):]
+    return text.replace(NEW_RUN, NEW_RUN.replace("another out folder", "another --out"))
+
+
 def summary_line(result, cfg: TrainConfig) -> str:
     """What the run did, in one line: the steps trained now and the last loss, or that it had finished."""
     if result.finished:
@@ -159,7 +195,7 @@ def run(args) -> int:
         print(f"checkpoint: {exc.checkpoint}\nweights:    {exc.weights}")
         return 130
     except (FileNotFoundError, ValueError, TypeError) as exc:
-        print(f"fastv2c train: error: {unverifiable_hint(exc) if isinstance(exc, StoreUnverifiable) else exc}",
+        print(f"fastv2c train: error: {unverifiable_hint(exc) if isinstance(exc, StoreUnverifiable) else error_text(exc)}",
               file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:

@@ -11,13 +11,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
+import warnings
 from dataclasses import dataclass
 
 import torch
 
 from fastv2c.checks import check_threads
 from fastv2c.datasets import MSRA, DatasetInfo
+from fastv2c.errors import Hint, with_hints
 from fastv2c.nn.model import HEADS, LAYOUT
 from fastv2c.spec import GRID, MARGIN, PAPER_AUGMENTATION, AugmentRanges, Geometry
 
@@ -117,7 +118,7 @@ def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype of ``amp`` on ``device`` (``None``: float32).
 
     CUDA: bf16 or fp16. CPU: bf16 where the CPU has bf16 instructions (AVX512-BF16/AMX; measured
-    speed-ups in docs/benchmarks.md); elsewhere, and fp16 on a CPU, float32, said once a process on stderr.
+    speed-ups in docs/benchmarks.md); elsewhere, and fp16 on a CPU, float32, with a warning once a process.
     """
     if amp == "none":
         return None
@@ -130,7 +131,7 @@ def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
         if amp == "bf16" else f"{amp} autocast is for CUDA"
     if (amp, device.type) not in _AMP_NOTED:
         _AMP_NOTED.add((amp, device.type))
-        print(f"fastv2c train: amp={amp!r} on {device}: float32 instead ({why})", file=sys.stderr)
+        warnings.warn(f"amp={amp!r} on {device}: float32 instead ({why})", stacklevel=2)
     return None
 
 
@@ -156,12 +157,12 @@ def model_config(cfg: TrainConfig, geometry: Geometry, dataset: DatasetInfo = MS
 
 
 
-# ---- what --resume may change ------------------------------------------------------------------
+# ---- what a resume may change -------------------------------------------------------------------
 
-#: Fields that change only speed, logging, bookkeeping or the machine a run is on: ``--resume`` takes a
+#: Fields that change only speed, logging, bookkeeping or the machine a run is on: a resume takes a
 #: new value without a word. (``device``: a run moved to another machine is the same run, rounded by
 #: that machine; its autocast dtype is still checked. ``threads`` is not free: torch's CPU reductions
-#: round by the thread count, so ``--threads 1`` and ``--threads 2`` give other weights (64 of 99
+#: round by the thread count, so ``threads=1`` and ``threads=2`` give other weights (64 of 99
 #: tensors differed after 4 steps, by up to 1.4e-7); a change must be accepted by name. ``max_steps``
 #: only says where to stop; ``eval_frames`` only what is reported; ``verify`` only whether the store
 #: is checked first; ``store`` is a path, and a moved store is the same store: its identity (the
@@ -173,12 +174,14 @@ RESUME_FREE = frozenset({"num_workers", "pin_memory", "progress", "log_every", "
 RESUME_FIXED = frozenset({"grid", "head", "margin", "test_subject", "seed", "cube_mm", "intrinsics"})
 #: Config keys compared on resume that live at the config's top level, not in its ``train`` dict.
 _TOP_LEVEL = ("augment", "cube_mm", "intrinsics")
-#: Command-line flags whose name is not the field's (``--batch-size`` is ``batch_size``).
-_FLAGS = {"ref_source": "--refs", "num_workers": "--workers"}
-#: ``--allow-change`` spellings that name a field by its flag.
+#: ``allow_change`` names that spell a field as the command line does (``refs`` is ``ref_source``).
 _ALIASES = {"refs": "ref_source", "workers": "num_workers", "scale_range": "augment", "rotation_deg": "augment",
             "translation_vox": "augment", "no_augment": "augment"}
-_AUGMENT_FLAGS = (("scale", "--scale-range"), ("rotation_deg", "--rotation-deg"), ("translation_vox", "--translation-vox"))
+#: The words of a resume refusal that stand for the checkpoint's values of the refused fields (the
+#: command line puts the flags that ask for them in their place).
+SAME_VALUES = "the checkpoint's values"
+#: How a refusal says to start over rather than resume (the command line names its flag).
+NEW_RUN = "train a new run in another out folder"
 
 
 @dataclass(frozen=True)
@@ -200,11 +203,13 @@ class ConfigChange:
 
 
 class ResumeMismatch(ValueError):
-    """``--resume`` asked for a run other than the checkpoint's; ``changes`` lists what differs."""
+    """A resumed run asked for a run other than the checkpoint's: ``checkpoint`` is its path,
+    ``changes`` the refused :class:`ConfigChange` list, ``profile_was`` the checkpoint's profile."""
 
     def __init__(self, checkpoint, changes: list, profile_was: str | None = None):
-        self.changes = list(changes)
+        self.checkpoint, self.changes, self.profile_was = checkpoint, list(changes), profile_was
         super().__init__(_mismatch_message(checkpoint, self.changes, profile_was))
+        with_hints(self, *_mismatch_hints(self.changes, profile_was))
 
 
 def check_allow_change(names) -> tuple:
@@ -218,7 +223,7 @@ def check_allow_change(names) -> tuple:
         name = _ALIASES.get(name, name)
         if name in RESUME_FIXED:
             raise ValueError(f"allow_change: {name} cannot change on resume (it makes the run what it is); "
-                             "train a new run in another --out instead")
+                             f"{NEW_RUN} instead")
         if name not in known:
             raise ValueError(f"allow_change: unknown field {raw!r}; choose from "
                              f"{sorted(known - RESUME_FREE - RESUME_FIXED)}")
@@ -251,34 +256,24 @@ def resume_changes(saved: dict, now: dict) -> list:
     return changes
 
 
-def flag_for(name: str, value) -> str:
-    """The command-line flag that asks for ``value`` of field ``name`` (``--batch-size 4``, ``--no-compile``)."""
-    if name == "augment":
-        if value is None:
-            return "--no-augment"
-        return " ".join(f"{flag} {value[key][0]!r} {value[key][1]!r}" for key, flag in _AUGMENT_FLAGS)
-    if name in ("margin", "cube_mm", "intrinsics"):
-        return f"{name}={value!r} (set by the store or the library, not a flag)"
-    flag = _FLAGS.get(name, "--" + name.replace("_", "-"))
-    if isinstance(value, bool):
-        return flag if value else "--no-" + flag[2:]
-    return f"{flag} {value!r}" if isinstance(value, float) else f"{flag} {value}"
+def _mismatch_hints(changes: list, profile_was: str | None) -> list:
+    """The arguments a resume refusal names: the ``allow_change`` that accepts the changes, the profile."""
+    hints = [] if any(c.kind == "fixed" for c in changes) else [Hint(allow_change=",".join(c.field for c in changes))]
+    return hints + ([Hint(profile=profile_was)] if profile_was == "fast" else [])
 
 
 def _mismatch_message(checkpoint, changes: list, profile_was: str | None) -> str:
-    """One paragraph: what differs, the flags that continue the run exactly, and how to accept the change."""
+    """One paragraph: what differs, that the checkpoint's values continue the run, how to accept the change."""
     was = ", ".join(f"{c.field}={c.was!r}" for c in changes)
     now = ", ".join(f"{c.field}={c.now!r}" for c in changes)
-    back = " ".join(flag_for(c.field, c.was) for c in changes)
-    text = f"--resume: checkpoint {checkpoint} was trained with {was}; this run asks for {now}. "
+    text = f"resume: checkpoint {checkpoint} was trained with {was}; this run asks for {now}. "
     fixed = [c.field for c in changes if c.kind == "fixed"]
+    hints = _mismatch_hints(changes, profile_was)
     if fixed:
-        text += (f"{', '.join(fixed)} make the run what it is: pass {back} to continue it, or train a new run "
-                 "in another --out")
+        text += f"{', '.join(fixed)} make the run what it is: pass {SAME_VALUES} to continue it, or {NEW_RUN}"
     else:
-        names = ",".join(c.field for c in changes)
-        text += (f"Pass {back} to continue it exactly, or --allow-change {names} to accept the change "
+        text += (f"Pass {SAME_VALUES} to continue it exactly, or {hints[0]} to accept the change "
                  "(recorded in the checkpoint's config and metrics.jsonl)")
     if profile_was == "fast":
-        text += "; the checkpoint's run used --fast"
+        text += f"; the checkpoint's run used {hints[-1]}"
     return text + "."

@@ -42,7 +42,8 @@ from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.model import FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
-from fastv2c.train.config import ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
+from fastv2c.errors import Hint, with_hints
+from fastv2c.train.config import NEW_RUN, ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
 from fastv2c.datasets import MSRA, DatasetInfo
 from fastv2c.spec import Geometry, Intrinsics, VoxelGrid
 
@@ -348,33 +349,34 @@ class Trainer:
         if was is None or was == now:
             return
         now_text = now or "none: the store records no checksums"
-        raise ValueError(f"--resume: checkpoint {self.ckpt_path} was trained on store {saved.get('store')!r} "
+        raise ValueError(f"resume: checkpoint {self.ckpt_path} was trained on store {saved.get('store')!r} "
                          f"(identity {was}), but store {self.cfg.store!r} has identity {now_text}: other frames or "
-                         "labels, even at the same size. Resume with the store it was trained on, or train a new "
-                         "run in another --out")
+                         f"labels, even at the same size. Resume with the store it was trained on, or {NEW_RUN}")
 
     def _check_autocast(self, state: dict, accepted: list) -> None:
-        """The same --amp can mean bf16 on one CPU and float32 on another: refuse a silent precision change."""
+        """The same ``amp`` can mean bf16 on one CPU and float32 on another: refuse a silent precision change."""
         if "amp" in {c.field for c in accepted}:
             return
         now_autocast = self.autocast
         # Checkpoints from before the key never autocast on a CPU (amp was CUDA-only then).
         was_autocast = state.get("autocast", now_autocast if self.device.type == "cuda" else "float32")
         if was_autocast != now_autocast:
-            hint = "--amp none" if was_autocast == "float32" else f"--amp {'bf16' if was_autocast == 'bfloat16' else 'fp16'}"
-            raise ValueError(f"--resume: checkpoint {self.ckpt_path} trained with {was_autocast} autocast, this run "
-                             f"would use {now_autocast} (amp={self.cfg.amp!r} on {self.device}); pass {hint} to "
-                             "continue it exactly, or --allow-change amp to accept the change")
+            same = Hint(amp={"float32": "none", "bfloat16": "bf16"}.get(was_autocast, "fp16"))
+            accept = Hint(allow_change="amp")
+            raise with_hints(ValueError(
+                f"resume: checkpoint {self.ckpt_path} trained with {was_autocast} autocast, this run would use "
+                f"{now_autocast} (the amp setting {self.cfg.amp!r} on {self.device}); pass {same} to continue it "
+                f"exactly, or {accept} to accept the change"), same, accept)
 
     def _check_position(self, pos: dict, accepted: list, saved: dict) -> None:
         """The data position must mean the same frames: same process count and the same epoch length."""
         if pos.get("world_size", 1) != self.info.world_size:
-            raise ValueError(f"--resume: checkpoint {self.ckpt_path} was written by {pos.get('world_size')} processes, "
+            raise ValueError(f"resume: checkpoint {self.ckpt_path} was written by {pos.get('world_size')} processes, "
                              f"this run has {self.info.world_size}; the data position would not match")
         was = pos.get("steps_per_epoch")  # absent in checkpoints written before it was saved
         if was is None or "batch_size" in {c.field for c in accepted} or int(was) == self.steps_per_epoch:
             return
-        raise ValueError(f"--resume: checkpoint {self.ckpt_path} had {was} batches an epoch, this run's data has "
+        raise ValueError(f"resume: checkpoint {self.ckpt_path} had {was} batches an epoch, this run's data has "
                          f"{self.steps_per_epoch}: the store {saved.get('store')!r} -> {self.cfg.store!r} or its "
                          "training split changed, so the data position would not mean the same frames")
 
@@ -491,7 +493,7 @@ class Trainer:
         dd.barrier()
         if cfg.resume:
             if not self.ckpt_path.is_file():
-                raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
+                raise FileNotFoundError(f"resume: no checkpoint at {self.ckpt_path}")
             self.restore()
         elif self.info.is_main and self.log_path.exists():
             self.log_path.unlink()  # a fresh run starts a fresh log
