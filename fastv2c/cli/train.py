@@ -137,11 +137,13 @@ def config_from_args(args) -> TrainConfig:
 #: Flags whose name is not the field's (``--batch-size`` is ``batch_size``).
 _FLAGS = {"ref_source": "--refs", "num_workers": "--workers"}
 #: The flags of the augmentation's ranges, by :class:`~fastv2c.spec.AugmentRanges` field.
-_AUGMENT_FLAGS = (("scale", "--scale-range"), ("rotation_deg", "--rotation-deg"), ("translation_vox", "--translation-vox"))
+_AUGMENT_FLAGS = (("scale", "--scale-range"), ("rotation_deg", "--rotation-deg"),
+                  ("translation_vox", "--translation-vox"))
 
 
 def flag_for(name: str, value) -> str:
-    """The flag that asks for ``value`` of :class:`TrainConfig` field ``name`` (``--batch-size 4``, ``--no-compile``)."""
+    """The flag that asks for ``value`` of :class:`TrainConfig` field ``name`` (``--batch-size 4``,
+    ``--no-compile``)."""
     if name == "augment":
         if value is None:
             return "--no-augment"
@@ -195,8 +197,8 @@ def run(args) -> int:
         print(f"checkpoint: {exc.checkpoint}\nweights:    {exc.weights}")
         return 130
     except (FileNotFoundError, ValueError, TypeError) as exc:
-        print(f"fastv2c train: error: {unverifiable_hint(exc) if isinstance(exc, StoreUnverifiable) else error_text(exc)}",
-              file=sys.stderr)
+        message = unverifiable_hint(exc) if isinstance(exc, StoreUnverifiable) else error_text(exc)
+        print(f"fastv2c train: error: {message}", file=sys.stderr)
         return 2
     if int(os.environ.get("RANK", "0")) == 0:
         print(summary_line(result, cfg), file=sys.stderr)
