@@ -263,7 +263,7 @@ def _train(tiny_store, out):
 
 
 @pytest.mark.parametrize("job, what", [(_voxelize, "voxelize"), (_synth, "synth"),
-                                       (_evaluate_all_folds, "evaluate --all-folds"), (_train, "train")])
+                                       (_evaluate_all_folds, "evaluate_all_folds"), (_train, "train")])
 def test_writing_jobs_refuse_a_folder_another_process_holds(job, what, tiny_store, tmp_path):
     """Without the lock each of these ran and wrote into the folder the other process holds."""
     out = tmp_path / "out"
