@@ -36,7 +36,7 @@ from fastv2c.files import open_regular_file, read_up_to
 from fastv2c.datasets.msra_format import (DEPTH_DTYPE, GESTURES, HEADER_BYTES, JOINT_FILE, MAX_DEPTH_BIN_BYTES,
                                           NUM_JOINTS, SUBJECTS, depth_bin_name, parse_count_line, parse_joint_txt,
                                           read_depth_bin, read_joint_count, read_joint_text)
-from fastv2c.datasets.types import (BadFrameError, MissingFrameError, SequenceData, SkippableError, Skipped,
+from fastv2c.datasets.types import (BadFrameError, FramesRead, MissingFrameError, SequenceData, SkippableError, Skipped,
                                     skippable)
 
 log = logging.getLogger(__name__)
@@ -354,7 +354,7 @@ def _read_bins_checked(seq, count, joints_ok, skip_bad, intrinsics, skipped):
 
 
 @dataclass
-class MSRAData:
+class MSRAData(FramesRead):
     """A whole tree read into memory, in the data set's frame order (see module docstring).
 
     ``subject``/``gesture`` (N,) int16, ``frame`` (N,) int32; the rest as in :class:`SequenceData`.
@@ -371,14 +371,6 @@ class MSRAData:
     frame: np.ndarray
     counts: np.ndarray
     skipped: list[Skipped] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.boxes.shape[0])
-
-    @property
-    def bad(self) -> list[str]:
-        """One message per thing skipped (a frame, a line, or a whole sequence)."""
-        return [s.message for s in self.skipped]
 
     @property
     def skipped_frames(self) -> int:

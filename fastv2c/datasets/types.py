@@ -48,8 +48,21 @@ class Skipped:
     message: str
 
 
+class FramesRead:
+    """What every reader's result shares: one box per frame read (``boxes``) and what was left out
+    (``skipped``); its length is the frames read, :attr:`bad` the messages of what was skipped."""
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+    @property
+    def bad(self) -> list[str]:
+        """One message per thing skipped (a frame, a line, or a whole sequence)."""
+        return [s.message for s in self.skipped]
+
+
 @dataclass
-class SequenceData:
+class SequenceData(FramesRead):
     """The frames of one sequence that were read, as a ragged batch.
 
     ``depth`` (P,) float32 mm, every crop row-major and concatenated; ``offsets`` (n+1,) int64;
@@ -67,14 +80,5 @@ class SequenceData:
     frame: np.ndarray
     count: int
     skipped: list[Skipped] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return int(self.boxes.shape[0])
-
-    @property
-    def bad(self) -> list[str]:
-        """One message per thing skipped (a frame, a line, or the whole sequence)."""
-        return [s.message for s in self.skipped]
-
 
 __all__ = ["BadFrameError", "MissingFrameError", "SequenceData", "SkippableError", "Skipped", "skippable"]
