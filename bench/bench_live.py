@@ -185,8 +185,8 @@ def main(argv=None) -> int:
               "accuracy": accuracy,
               "note": "synthetic streams recorded as PNG folders and played back through run_live, every frame "
                       "processed, engines in turn within each round; per-stage ms from RealtimeEstimator timings "
-                      "plus the tracker and filter (network_stem/network_tail: a -sparse engine's torch first "
-                      "block and engine tail); accuracy against the renderer, per engine"}
+                      "plus the tracker and filter (network_front/network_tail: a -sparse engine's sparse first blocks "
+                      "and engine tail); accuracy against the renderer, per engine"}
     if args.device == "cuda":
         result["gpu"] = torch.cuda.get_device_name(0)
     if args.out:

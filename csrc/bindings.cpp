@@ -13,6 +13,7 @@
 
 #include "reference_point.hpp"
 #include "segment.hpp"
+#include "sparse_conv.hpp"
 #include "threads.hpp"
 #include "voxelize.hpp"
 
@@ -365,9 +366,147 @@ void zero_fill(py::array out, int threads) {
 
 }  // namespace
 
+
+// fastv2c.voxel.sparse_conv.sparse_conv: every index is checked here, so no call reads out of bounds.
+void sparse_conv(const py::array& in, const py::array& rows, const py::array& taps, const py::array& weight,
+                 const py::object& bias, py::array out, const py::object& out_rows, bool accumulate, bool relu,
+                 int threads) {
+  const unsigned t = thread_count(threads);
+  if (!py::isinstance<py::array_t<float>>(in))
+    throw py::type_error("in must have dtype float32, got " + std::string(py::str(in.dtype())));
+  if (!(in.flags() & py::array::c_style)) throw std::invalid_argument("in must be C-contiguous");
+  if (in.ndim() < 1) throw std::invalid_argument("in must have a channel axis");
+  const py::ssize_t cin = in.shape(in.ndim() - 1);
+  const auto* r = input<std::int64_t>(rows, "rows", {-1});
+  const auto* tp = input<std::int64_t>(taps, "taps", {-1});
+  const py::ssize_t m = rows.shape(0), k = taps.shape(0);
+  const auto* w = input<float>(weight, "weight", {k, cin, -1});
+  const py::ssize_t cout = weight.shape(2);
+  const float* b = nullptr;
+  if (!bias.is_none()) b = input<float>(py::reinterpret_borrow<py::array>(bias), "bias", {cout});
+  check_out_flags(out);
+  if (!py::isinstance<py::array_t<float>>(out)) throw py::type_error("out must be float32");
+  const std::int64_t* orows = nullptr;
+  if (!out_rows.is_none()) orows = input<std::int64_t>(py::reinterpret_borrow<py::array>(out_rows), "out_rows", {m});
+  if (out.ndim() < 1 || out.shape(out.ndim() - 1) != cout || (!orows && (out.ndim() != 2 || out.shape(0) != m)))
+    throw std::invalid_argument("out has the wrong shape " + shape_str(out) + " for " + std::to_string(m) + " rows of " +
+                                std::to_string(cout) + " channels");
+  if (orows && m > 0) {
+    const auto [lo, hi] = std::minmax_element(orows, orows + m);
+    if (*lo < 0 || *hi >= out.size() / cout)
+      throw std::invalid_argument("out_rows reach row " + std::to_string(*lo < 0 ? *lo : *hi) + ", outside out's " +
+                                  std::to_string(out.size() / cout) + " rows");
+  }
+  if (cin < 1 || cout < 1 || k < 1) throw std::invalid_argument("in, taps and weight must not be empty");
+  const std::int64_t in_rows = in.size() / cin;
+  if (m > 0) {
+    const auto [rlo, rhi] = std::minmax_element(r, r + m);
+    const auto [tlo, thi] = std::minmax_element(tp, tp + k);
+    if (*rlo + *tlo < 0 || *rhi + *thi >= in_rows)
+      throw std::invalid_argument("rows + taps reach row " + std::to_string(*rlo + *tlo < 0 ? *rlo + *tlo : *rhi + *thi) +
+                                  ", outside in's " + std::to_string(in_rows) + " rows");
+  }
+  fastv2c::SparseConv c;
+  c.in = static_cast<const float*>(in.data());
+  c.in_rows = in_rows;
+  c.cin = static_cast<int>(cin);
+  c.rows = r;
+  c.m = m;
+  c.taps = tp;
+  c.k = static_cast<int>(k);
+  c.weight = w;
+  c.bias = b;
+  c.cout = static_cast<int>(cout);
+  c.accumulate = accumulate;
+  c.relu = relu;
+  c.out = static_cast<float*>(out.mutable_data());
+  c.out_rows = orows;
+  py::gil_scoped_release release;
+  fastv2c::sparse_conv(c, t);
+}
+
+
+// Every listed row of a (R, C) float32 array lies in [0, R): checked before native code reads it.
+std::int64_t checked_rows(const py::array& a, const char* name, const std::int64_t* rows, std::int64_t n, py::ssize_t c) {
+  const std::int64_t count = a.size() / c;
+  if (n > 0) {
+    const auto [lo, hi] = std::minmax_element(rows, rows + n);
+    if (*lo < 0 || *hi >= count)
+      throw std::invalid_argument(std::string("rows reach row ") + std::to_string(*lo < 0 ? *lo : *hi) + ", outside " +
+                                  name + "'s " + std::to_string(count) + " rows");
+  }
+  return count;
+}
+
+py::ssize_t channels_of(const py::array& a, const char* name, bool writeable) {
+  if (!py::isinstance<py::array_t<float>>(a))
+    throw py::type_error(std::string(name) + " must have dtype float32, got " + std::string(py::str(a.dtype())));
+  if (!(a.flags() & py::array::c_style)) throw std::invalid_argument(std::string(name) + " must be C-contiguous");
+  if (writeable && !a.writeable()) throw std::invalid_argument(std::string(name) + " must be writeable");
+  if (a.ndim() < 1 || a.shape(a.ndim() - 1) < 1) throw std::invalid_argument(std::string(name) + " must have a channel axis");
+  return a.shape(a.ndim() - 1);
+}
+
+void max_rows(const py::array& src, const py::array& rows, int group, py::array dst, const py::array& dst_rows) {
+  const py::ssize_t c = channels_of(src, "src", false);
+  if (channels_of(dst, "dst", true) != c) throw std::invalid_argument("src and dst must have the same channels");
+  if (group < 1) throw std::invalid_argument("group must be a positive integer");
+  const auto* r = input<std::int64_t>(rows, "rows", {-1});
+  const auto* d = input<std::int64_t>(dst_rows, "dst_rows", {-1});
+  const std::int64_t n = dst_rows.shape(0);
+  if (rows.shape(0) != n * group)
+    throw std::invalid_argument("rows must hold group * len(dst_rows) = " + std::to_string(n * group) + " rows");
+  checked_rows(src, "src", r, n * group, c);
+  checked_rows(dst, "dst", d, n, c);
+  if (src.data() == dst.data()) throw std::invalid_argument("src and dst must be different arrays");
+  const float* s = static_cast<const float*>(src.data());
+  float* o = static_cast<float*>(dst.mutable_data());
+  py::gil_scoped_release release;
+  fastv2c::max_rows(s, r, n, group, static_cast<int>(c), o, d);
+}
+
+void copy_rows(const py::array& src, py::array dst, const py::array& rows) {
+  const py::ssize_t c = channels_of(src, "src", false);
+  if (channels_of(dst, "dst", true) != c || src.size() != dst.size())
+    throw std::invalid_argument("src and dst must have the same shape");
+  const auto* r = input<std::int64_t>(rows, "rows", {-1});
+  checked_rows(src, "src", r, rows.shape(0), c);
+  const float* s = static_cast<const float*>(src.data());
+  float* o = static_cast<float*>(dst.mutable_data());
+  py::gil_scoped_release release;
+  fastv2c::copy_rows(s, o, r, rows.shape(0), static_cast<int>(c));
+}
+
+template <class T>
+py::array_t<std::int64_t> nonzero_typed(const py::array& x) {
+  std::vector<std::int64_t> idx;
+  {
+    py::gil_scoped_release release;
+    idx = fastv2c::nonzero_indices(static_cast<const T*>(x.data()), x.size());
+  }
+  py::array_t<std::int64_t> out(static_cast<py::ssize_t>(idx.size()));
+  std::copy(idx.begin(), idx.end(), out.mutable_data());
+  return out;
+}
+
+py::array_t<std::int64_t> flat_nonzero(const py::array& x) {
+  if (!(x.flags() & py::array::c_style)) throw std::invalid_argument("x must be C-contiguous");
+  if (py::isinstance<py::array_t<float>>(x)) return nonzero_typed<float>(x);
+  if (py::isinstance<py::array_t<std::uint8_t>>(x)) return nonzero_typed<std::uint8_t>(x);
+  throw py::type_error("x must be float32 or uint8, got " + std::string(py::str(x.dtype())));
+}
+
 PYBIND11_MODULE(_core, m) {
   m.doc() = "fastv2c C++ core (call it through fastv2c._cpp, which validates the arguments)";
   m.attr("max_depth_mm") = static_cast<double>(fastv2c::kMaxDepthMm);  // = fastv2c.spec.MAX_DEPTH_MM
+  m.def("sparse_conv", &sparse_conv, py::arg("in"), py::arg("rows"), py::arg("taps"), py::arg("weight"),
+        py::arg("bias"), py::arg("out"), py::arg("out_rows"), py::arg("accumulate"), py::arg("relu"), py::arg("threads"),
+        "A convolution at listed output rows of a channels-last volume (fastv2c.voxel.sparse_conv)");
+  m.def("max_rows", &max_rows, py::arg("src"), py::arg("rows"), py::arg("group"), py::arg("dst"), py::arg("dst_rows"),
+        "dst[dst_rows[i]] = max of src[rows[group i + j]] (fastv2c.voxel.sparse_conv)");
+  m.def("copy_rows", &copy_rows, py::arg("src"), py::arg("dst"), py::arg("rows"), "dst[rows] = src[rows]");
+  m.def("flat_nonzero", &flat_nonzero, py::arg("x"), "Flat indices of x's nonzero values (float32 or uint8)");
+  m.def("sparse_conv_vectorized", &fastv2c::sparse_conv_vectorized, "Whether sparse_conv uses AVX2+FMA here");
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");
   m.def("pool_workers", &fastv2c::detail::pool_workers,
         "Worker threads the persistent pool of this process holds (0 until a multi-threaded call)");

@@ -85,16 +85,20 @@ def _fit_error(joints: np.ndarray, depth_mm: np.ndarray, intr: Intrinsics) -> fl
     return float(np.median(gaps))
 
 
-def _set_network_threads(threads: int | None) -> int:
-    """Torch's intra-op threads set once for the loop (``None``: every core this process may use)."""
+def _set_network_threads(threads: int | None, engine: str) -> int:
+    """The network's threads (``None``: every core this process may use), and torch's intra-op threads
+    set once for the loop: the same for the torch engine; 1 for another engine, where torch runs only
+    the small LocalizationNet and its idle pool threads, spinning between frames, would take the cores
+    the engine's threads need."""
     import torch
 
     from fastv2c.checks import check_threads
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ValueError(f"network_threads must be a positive integer or None, got {threads!r}")
     threads = check_threads(threads)
-    if torch.get_num_threads() != threads:
-        torch.set_num_threads(threads)
+    torch_threads = threads if engine == "torch" else 1
+    if torch.get_num_threads() != torch_threads:
+        torch.set_num_threads(torch_threads)
     return threads
 
 
@@ -114,9 +118,9 @@ class LivePipeline:
         network: the CPU's network engine (``"auto"``: the fastest installed float32 engine, in the
             order of :data:`fastv2c.runtime.cpu_engines.AUTO_ORDER`; an int8 engine only by name);
             ignored on CUDA.
-        network_threads: on the CPU, the threads of the network, set once here for torch (its intra-op
-            pool, process-wide) and given to the engine of every camera's estimator; ``None``: every
-            core this process may use.
+        network_threads: on the CPU, the threads of the network, given to the engine of every camera's
+            estimator and set once here for torch (its intra-op pool, process-wide; 1 under another
+            engine than torch); ``None``: every core this process may use.
         estimator_options: other keyword arguments of :class:`~fastv2c.runtime.realtime.RealtimeEstimator`.
 
     ``geometry`` (:class:`~fastv2c.spec.Geometry`) is the checkpoint config's (what an old config lacks,
@@ -133,8 +137,10 @@ class LivePipeline:
         self.device, self.hand = device, hand
         self.estimator_options = dict(estimator_options)
         if str(torch_device_type(device)) == "cpu":
-            self.estimator_options.setdefault("network", network)
-            self.estimator_options.setdefault("network_threads", _set_network_threads(network_threads))
+            from fastv2c.runtime.cpu_engines import resolve
+            engine = resolve(self.estimator_options.setdefault("network", network))
+            self.estimator_options["network"] = engine
+            self.estimator_options.setdefault("network_threads", _set_network_threads(network_threads, engine))
         # One geometry for the tracker and every camera's estimator (an old config's gaps: its data set's).
         self.geometry = geometry_of(self.config)
         self.cube_mm = self.geometry.cube_mm

@@ -7,12 +7,12 @@ Runtime or OpenVINO (figures: docs/benchmarks.md). Each engine is a callable
 FastV2CNet; the engines are optional (``fastv2c[export]`` has ONNX Runtime, ``fastv2c[openvino]``
 OpenVINO) and imported only when asked for.
 
-The ``-sparse`` engines skip the dense first block: its two G^3 convolutions (almost half the
-network's FLOPs, on a grid the hand fills a small part of) run over the tiles near the hand only
-(:class:`fastv2c.runtime.tile_stem.TileStem`, folded BatchNorm, float32: NumPy gathers the tiles,
-the engine convolves them), and the graph after the first block (the tail, input
-``(1, G/2, G/2, G/2, 16)`` channels last) is exported to the engine. The joints are the dense
-network's up to float32 rounding.
+The ``-sparse`` engines skip most of the dense work of the first two blocks: the first block's two
+G^3 convolutions and the first residual block (together about three quarters of the network's
+FLOPs, on a grid the hand fills a small part of) run only where the hand changes their outputs
+(:class:`fastv2c.runtime.sparse_front.SparseFront`, folded BatchNorm, float32, C++), and the graph
+after them (the tail, input ``(1, G/4, G/4, G/4, 32)`` channels last) is exported to the engine. The
+joints are the dense network's up to float32 rounding.
 """
 
 from __future__ import annotations
@@ -79,8 +79,9 @@ def onnx_bytes(model: torch.nn.Module, grid: int, example: torch.Tensor | None =
 
 
 class _TailChannelsLast(torch.nn.Module):
-    """FastV2CNet after its first block, fed the gather stem's channels-last ``(N, h, h, h, 16)`` output
-    (the permute is in the graph: the engine reorders the input into its own layout anyway)."""
+    """FastV2CNet after its first residual block's pool, fed :class:`~fastv2c.runtime.sparse_front.SparseFront`'s
+    channels-last ``(N, s, s, s, 32)`` output (the permute is in the graph: the engine reorders the input
+    into its own layout anyway)."""
 
     def __init__(self, trunk: torch.nn.Module, head: torch.nn.Module):
         super().__init__()
@@ -90,18 +91,21 @@ class _TailChannelsLast(torch.nn.Module):
         return self.head(self.trunk(y.permute(0, 4, 1, 2, 3)))
 
 
-def split_first_block(model: torch.nn.Module, grid: int, tile: int = 2):
-    """``(stem, tail)`` of a FastV2CNet with BatchNorm folded: the first block over the tiles near the
-    hand (:class:`~fastv2c.nn.gather.GatherStem`, float32, CPU) and the rest, which takes the stem's
-    channels-last ``(N, G/2, G/2, G/2, 16)`` output (:meth:`GatherStem.forward_with_near`)."""
+def split_front(model: torch.nn.Module, grid: int, threads: int = 1):
+    """``(front, tail)`` of a FastV2CNet with BatchNorm folded: its first block, first residual block and
+    pool where the hand changes them (:class:`~fastv2c.runtime.sparse_front.SparseFront`, float32, CPU)
+    and the rest, which takes the front's channels-last ``(N, G/4, G/4, G/4, 32)`` output."""
     from fastv2c.nn.folding import fold_batchnorm
-    from fastv2c.nn.gather import GatherStem
+    from fastv2c.nn.model import Residual3d
+    from fastv2c.runtime.sparse_front import SparseFront
 
     net = fold_batchnorm(model).cpu().float()
-    if not all(hasattr(net, a) for a in ("stem", "trunk", "head")):
-        raise ValueError("a -sparse engine needs a FastV2CNet (stem, trunk, head)")
-    stem = GatherStem.from_block(net.stem, grid, tile=tile).eval()
-    return stem, _TailChannelsLast(net.trunk, net.head).eval()
+    trunk = getattr(net, "trunk", None)
+    if not (all(hasattr(net, a) for a in ("stem", "head")) and isinstance(trunk, torch.nn.Sequential)
+            and len(trunk) > 2 and isinstance(trunk[0], Residual3d) and isinstance(trunk[1], torch.nn.MaxPool3d)):
+        raise ValueError("a -sparse engine needs a FastV2CNet (stem, trunk starting with a residual block "
+                         "and a pool, head)")
+    return SparseFront(net.stem, trunk[0], grid, threads=threads), _TailChannelsLast(trunk[2:], net.head).eval()
 
 
 def _ort_session(graph: bytes, threads: int):
@@ -154,27 +158,10 @@ class OpenVinoEngine:
         return self._request.infer({0: np.ascontiguousarray(x, np.float32)})[self._output].copy()
 
 
-def _patch_onnx(block: torch.nn.Module, patch: int) -> bytes:
-    """:class:`~fastv2c.runtime.tile_stem.PatchBlock` as ONNX with a dynamic batch (the tile count
-    changes from frame to frame)."""
-    from fastv2c.runtime.export import MIN_OPSET
-
-    buf = io.BytesIO()
-    example = (torch.zeros(4, 1, patch, patch, patch), torch.ones(4, 1, patch - 2, patch - 2, patch - 2))
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(block.eval(), example, buf, dynamo=False, opset_version=MIN_OPSET,
-                          input_names=["patches", "mask"], output_names=["tiles"],
-                          dynamic_axes={"patches": {0: "tiles"}, "mask": {0: "tiles"}, "tiles": {0: "tiles"}})
-    return buf.getvalue()
-
-
-#: Tail layers an int8 engine keeps in float32 (ONNX node-name patterns): the first residual block's
-#: two convolutions that read the first block's output (quantizing that input moved the shipped
-#: model's joints by 3 mm) and everything after the two residual blocks (the small layers near the
-#: heat maps and the soft-argmax). The int8 layers left hold about 8.2 of the tail's 12.6 GFLOP.
-INT8_FLOAT_LAYERS = (r"/trunk/trunk\.0/body/body\.0/.*", r"/trunk/trunk\.0/skip/.*",
-                     r"/trunk/trunk\.(?:[4-9]|1\d)/.*", r"/head/.*")
+#: Tail layers an int8 engine keeps in float32 (ONNX node-name patterns): everything after the second
+#: residual block (the small layers near the heat maps and the soft-argmax). The int8 layers left,
+#: the second residual block, hold about 3.6 of the tail's 5.4 GFLOP.
+INT8_FLOAT_LAYERS = (r"/trunk/trunk\.(?:[4-9]|1\d)/.*", r"/head/.*")
 
 
 def quantized_tail(graph: bytes, inputs: list, keep_float=INT8_FLOAT_LAYERS):
@@ -219,61 +206,59 @@ _QUANTIZED: dict = {}  # sha256 of (graph, scope, calibration) -> quantized open
 
 
 class SparseEngine:
-    """The first block over the tiles near the hand, the tail under ONNX Runtime or OpenVINO.
+    """The first blocks where the hand changes them, the tail under ONNX Runtime or OpenVINO.
 
-    :class:`~fastv2c.runtime.tile_stem.TileStem` lists the tiles, gathers their input patches and
-    writes the results over the empty-grid background; the engine runs the tiles' two convolutions
-    (a dynamic-batch graph) and the dense tail. ``package``: ``"onnxruntime"`` or ``"openvino"``;
-    ``threads``: the engine's threads. :attr:`last_ms` holds the ``stem`` and ``tail`` milliseconds
-    of the last call.
+    :class:`~fastv2c.runtime.sparse_front.SparseFront` computes the first block and the first residual
+    block at the positions the hand changes (C++, ``threads`` threads); the engine runs the dense tail.
+    ``package``: ``"onnxruntime"`` or ``"openvino"``; ``threads``: the engine's threads too.
+    ``calibration``: occupancy grids to quantize the tail to int8 with (OpenVINO only).
+    :attr:`last_ms` holds the ``front`` and ``tail`` milliseconds of the last call.
     """
 
     def __init__(self, model: torch.nn.Module, grid: int, threads: int = 1, package: str = "openvino",
                  calibration=None):
-        from fastv2c.runtime.tile_stem import PatchBlock, TileStem
-
         if package not in ("onnxruntime", "openvino"):
             raise ValueError(f"package must be 'onnxruntime' or 'openvino', got {package!r}")
         if calibration is not None and package != "openvino":
             raise ValueError("an int8 tail (calibration=...) is quantized by NNCF for OpenVINO; "
                              "pass package='openvino'")
         self.name = f"{package}-sparse" + ("-int8" if calibration is not None else "")
-        self.precision = "float32" if calibration is None else "int8 tail (first block float32)"
-        stem, tail = split_first_block(model, grid)
-        blocks = _patch_onnx(PatchBlock(stem.conv1, stem.conv2), 2 * stem.tile + 4)
-        self.stem = TileStem(stem, self._runner(package, blocks, threads, inputs=("patches", "mask")))
-        h = grid // 2
-        graph = onnx_bytes(tail, grid, example=torch.zeros(1, h, h, h, 16))
+        self.precision = "float32" if calibration is None else "int8 tail (first blocks float32)"
+        self.front, tail = split_front(model, grid, threads=threads)
+        s = grid // 4
+        graph = onnx_bytes(tail, grid, example=torch.zeros(1, s, s, s, tail.trunk[0].body[0].in_channels))
         if calibration is not None:
-            graph = quantized_tail(graph, [self.first_block(x).copy() for x in calibration])
+            graph = quantized_tail(graph, [self.first_blocks(x).copy() for x in calibration])
         self._tail = self._runner(package, graph, threads)
         self.last_ms = {}
 
     @staticmethod
-    def _runner(package: str, graph: bytes, threads: int, inputs=None):
-        """A callable running ``graph`` on NumPy inputs under ``package``, returning its first output."""
+    def _runner(package: str, graph: bytes, threads: int):
+        """A callable running ``graph`` on a NumPy input under ``package``, returning its first output."""
         if package == "openvino":
             compiled = _openvino_compiled(graph, threads)
             request, output = compiled.create_infer_request(), compiled.output(0)
-            return lambda *xs: request.infer(list(xs))[output].copy()
+            return lambda x: request.infer([x])[output].copy()
         from fastv2c.runtime.export import INPUT_NAME
         session = _ort_session(graph, threads)
-        names = inputs or (INPUT_NAME,)
-        return lambda *xs: session.run(None, dict(zip(names, xs)))[0]
+        return lambda x: session.run(None, {INPUT_NAME: x})[0]
 
-    def first_block(self, x: np.ndarray) -> np.ndarray:
-        """The first block's ``(1, G/2, G/2, G/2, 16)`` float32 output (channels last) for occupancy ``x``
+    def first_blocks(self, x: np.ndarray) -> np.ndarray:
+        """The front's ``(1, G/4, G/4, G/4, 32)`` float32 output (channels last) for occupancy ``x``
         ``(1, 1, G, G, G)`` (reused by the next call)."""
-        return self.stem(np.asarray(x, np.float32))
+        return self.front(x)[None]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         import time
 
+        g = self.front.grid
+        if np.shape(x) != (1, 1, g, g, g):
+            raise ValueError(f"a -sparse engine takes one grid of shape (1, 1, {g}, {g}, {g}), got {np.shape(x)}")
         t0 = time.perf_counter()
-        y = self.first_block(x)
+        y = self.first_blocks(x)
         t1 = time.perf_counter()
         out = self._tail(y)
-        self.last_ms = {"stem": (t1 - t0) * 1e3, "tail": (time.perf_counter() - t1) * 1e3}
+        self.last_ms = {"front": (t1 - t0) * 1e3, "tail": (time.perf_counter() - t1) * 1e3}
         return out
 
 
@@ -294,4 +279,4 @@ def make_engine(engine: str, model: torch.nn.Module, grid: int, threads: int = 1
 
 
 __all__ = ["ENGINES", "AUTO_ORDER", "installed", "package_of", "needs_calibration", "quantized_tail", "resolve",
-           "make_engine", "onnx_bytes", "split_first_block", "OnnxRuntimeEngine", "OpenVinoEngine", "SparseEngine"]
+           "make_engine", "onnx_bytes", "split_front", "OnnxRuntimeEngine", "OpenVinoEngine", "SparseEngine"]
