@@ -762,28 +762,53 @@ def fold_summary(folds: dict) -> tuple[float, float | None]:
     return statistics.mean(means), statistics.stdev(means) if len(means) > 1 else None
 
 
+def localize_seconds(fold_json: Path) -> float | None:
+    """The ``localize_s N`` line of a fold's ``foldK_localize.log`` (``bench/gpu_train.sh`` writes it), if any."""
+    log = fold_json.with_name(f"{fold_json.stem}_localize.log")
+    m = re.search(r"^localize_s (\d+(?:\.\d+)?)$", log.read_text(), re.M) if log.is_file() else None
+    return float(m.group(1)) if m else None
+
+
+def protocol_time(folds: dict) -> str:
+    """The folds' localize + train + evaluation seconds, summed where every part was recorded."""
+    parts = []
+    for _, (s, d) in folds.items():
+        run, loc = training_run_of(s.path), localize_seconds(s.path)
+        if run is not None and loc is not None:
+            parts.append(loc + run.span_s + d["seconds"])
+    if not parts:
+        return ""
+    return (f" Localize + train + evaluate: {statistics.mean(parts):.0f} s a fold on average over the {len(parts)} "
+            f"fold{'s' if len(parts) > 1 else ''} with all three recorded, {statistics.mean(parts) * 9 / 60:.1f} "
+            "minutes for nine such folds.")
+
+
 def render_folds(srcs: list[Source]) -> str:
     folds = fold_table(srcs)
     if not folds:
         return f"(no `docs/results/<machine>/{FOLDS_DIR}/foldK.json` yet)"
     rows = []
     for k, (s, d) in folds.items():
-        run = training_run_of(s.path)
+        run, loc = training_run_of(s.path), localize_seconds(s.path)
         rows.append((k, f"{d['frames_evaluated']:,} / {d['frames_in_fold']:,}", f"{d['mean_error_mm']:.2f}",
                      f"{d['median_error_mm']:.2f}", f"{100 * d['success_at_mm']['20']:.1f}%",
-                     f"{run.span_s:.0f}" if run else "-", s.card or s.machine, s.date, f"`{s.command}`", f"`{s.rel}`"))
+                     f"{loc:.0f}" if loc is not None else "-", f"{run.span_s:.0f}" if run else "-",
+                     f"{d['seconds']:.0f}", s.card or s.machine, s.date, f"`{s.command}`", f"`{s.rel}`"))
     mean, sd = fold_summary(folds)
     missing = [k for k in PROTOCOL_FOLDS if k not in folds]
     head = next(iter(folds.values()))[1]["head"]
     summary = (f"{len(folds)} of {len(PROTOCOL_FOLDS)} folds, {head} head: mean of the fold means **{mean:.2f} mm**"
                + (f", standard deviation {sd:.2f} mm (sample, n - 1)" if sd is not None else "") + "."
-               + (f" Not run yet: fold{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))}." if missing else ""))
+               + (f" Not run yet: fold{'s' if len(missing) > 1 else ''} {', '.join(map(str, missing))}." if missing else "")
+               + protocol_time(folds))
     return ("Fold K holds subject K out: a LocalizationNet trained for the fold gives the reference points, "
             "`fastv2c train --fast` trains 3 epochs on the other eight subjects, and `fastv2c evaluate` scores "
-            "every held-out frame. One row per `docs/results/<machine>/" + FOLDS_DIR + "/foldK.json`; train s is "
-            "the training log's start-to-final span.\n\n"
-            + table(["fold", "frames", "mean mm", "median mm", "within 20 mm", "train s", "card", "date", "command",
-                     "file"], rows) + "\n\n" + summary)
+            "every held-out frame. One row per `docs/results/<machine>/" + FOLDS_DIR + "/foldK.json`; localize s "
+            "is `fastv2c localize`'s wall time (its log's `localize_s`; `-` where the fold applied shipped "
+            "weights), train s the training log's start-to-final span, evaluate s the evaluation's own "
+            "`seconds`.\n\n"
+            + table(["fold", "frames", "mean mm", "median mm", "within 20 mm", "localize s", "train s", "evaluate s",
+                     "card", "date", "command", "file"], rows) + "\n\n" + summary)
 
 
 # --- the headline table ------------------------------------------------------------------------------

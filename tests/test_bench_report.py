@@ -146,16 +146,24 @@ def test_adding_a_fold_file_adds_its_row_to_the_table_the_mean_and_the_headline(
     rows = table_rows(block(text, "folds"))
     assert [r[0] for r in rows] == [str(k) for k in sorted(before + [new])]
     row = next(r for r in rows if r[0] == str(new))
-    assert row[2] == "6.00" and row[6] == "H100"
+    assert row[2] == "6.00" and row[8] == "H100"
+    # No localize log beside it: its localize seconds are unknown; the evaluation's are its own.
+    d = json.loads((docs / f"results/h100/folds-v2/fold{new}.json").read_text())
+    assert row[5] == "-" and row[7] == f"{d['seconds']:.0f}"
     means = [json.loads(f.read_text())["mean_error_mm"] for f in (docs / "results").glob("*/folds-v2/fold*.json")]
     assert len(means) == len(before) + 1
     n = len(means)
     assert f"{n} of 9 folds, integral head: mean of the fold means **{statistics.mean(means):.2f} mm**" in text
     missing = sorted(set(range(9)) - set(folds()))
-    assert f"Not run yet: folds {', '.join(map(str, missing[:-1]))}, {missing[-1]}." in text
+    if len(missing) > 1:
+        assert f"Not run yet: folds {', '.join(map(str, missing))}." in text
+    elif missing:
+        assert f"Not run yet: fold {missing[0]}." in text
+    else:
+        assert "Not run yet" not in block(text, "folds")
     assert f"{n} of 9 folds: mean {statistics.mean(means):.2f} mm" in block(text, "headline")
     # Its command is the folder's, with its fold number; its date the file's own (it has no training log).
-    assert f"`FASTV2C_VOXELIZE=loader bash bench/gpu_train.sh OUT {new} integral integral`" in row[8]
+    assert f"`FASTV2C_VOXELIZE=loader bash bench/gpu_train.sh OUT {new} integral integral`" in row[10]
 
 
 def test_a_fold_file_that_holds_another_subject_out_is_refused_by_name(docs, capsys):
