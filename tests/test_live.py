@@ -279,7 +279,7 @@ print(next(iter(b._estimators.values())).network, diff)
 """
 
 
-@pytest.mark.parametrize("engine", ["onnxruntime", "openvino", "onnxruntime-sparse", "openvino-sparse"])
+@pytest.mark.parametrize("engine", ["torch-sparse", "onnxruntime", "openvino", "onnxruntime-sparse", "openvino-sparse"])
 def test_cpu_engines_give_torchs_joints(engine):
     package = engine.removesuffix("-sparse")
     pytest.importorskip(package, reason=f"{package} is not installed (the test extra has it)")

@@ -87,7 +87,7 @@ def _fit_error(joints: np.ndarray, depth_mm: np.ndarray, intr: Intrinsics) -> fl
 
 def _set_network_threads(threads: int | None, engine: str) -> int:
     """The network's threads (``None``: every core this process may use), and torch's intra-op threads
-    set once for the loop: the same for the torch engine; 1 for another engine, where torch runs only
+    set once for the loop: the same for a torch engine; 1 for another engine, where torch runs only
     the small LocalizationNet and its idle pool threads, spinning between frames, would take the cores
     the engine's threads need."""
     import torch
@@ -96,7 +96,8 @@ def _set_network_threads(threads: int | None, engine: str) -> int:
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ValueError(f"network_threads must be a positive integer or None, got {threads!r}")
     threads = check_threads(threads)
-    torch_threads = threads if engine == "torch" else 1
+    from fastv2c.runtime.cpu_engines import package_of
+    torch_threads = threads if package_of(engine) == "torch" else 1
     if torch.get_num_threads() != torch_threads:
         torch.set_num_threads(torch_threads)
     return threads

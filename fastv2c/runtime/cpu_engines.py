@@ -24,10 +24,11 @@ import warnings
 import numpy as np
 import torch
 
-ENGINES = ("torch", "onnxruntime", "openvino", "onnxruntime-sparse", "openvino-sparse", "openvino-sparse-int8")
+ENGINES = ("torch", "torch-sparse", "onnxruntime", "openvino", "onnxruntime-sparse", "openvino-sparse",
+           "openvino-sparse-int8")
 #: ``"auto"`` takes the first of these that is installed: the order measured fastest on the CPU
-#: (docs/results/cpu-2core/bench_live_cpu_sparse.json). Float32 only: an int8 engine is asked for by name.
-AUTO_ORDER = ("openvino-sparse", "openvino", "onnxruntime-sparse", "onnxruntime", "torch")
+#: (docs/results/cpu-2core/bench_live_cpu_engines.json). Float32 only: an int8 engine is asked for by name.
+AUTO_ORDER = ("openvino-sparse", "onnxruntime-sparse", "openvino", "onnxruntime", "torch-sparse", "torch")
 
 
 def package_of(engine: str) -> str:
@@ -114,6 +115,8 @@ def _ort_session(graph: bytes, threads: int):
     options = ort.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = int(threads), 1
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Idle intra-op threads would spin between calls on the cores the rest of the frame needs.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
 
 
@@ -158,10 +161,10 @@ class OpenVinoEngine:
         return self._request.infer({0: np.ascontiguousarray(x, np.float32)})[self._output].copy()
 
 
-#: Tail layers an int8 engine keeps in float32 (ONNX node-name patterns): everything after the second
-#: residual block (the small layers near the heat maps and the soft-argmax). The int8 layers left,
-#: the second residual block, hold about 3.6 of the tail's 5.4 GFLOP.
-INT8_FLOAT_LAYERS = (r"/trunk/trunk\.(?:[4-9]|1\d)/.*", r"/head/.*")
+#: Tail layers an int8 engine keeps in float32 (ONNX node-name patterns): the 1x1 convolution to the
+#: joints' maps and the head (the soft-argmax over them); every other tail convolution is int8. The
+#: first blocks, which read the raw occupancy, are float32 in SparseFront.
+INT8_FLOAT_LAYERS = (r"/trunk/trunk\.19/.*", r"/head/.*")
 
 
 def quantized_tail(graph: bytes, inputs: list, keep_float=INT8_FLOAT_LAYERS):
@@ -205,26 +208,41 @@ def quantized_tail(graph: bytes, inputs: list, keep_float=INT8_FLOAT_LAYERS):
 _QUANTIZED: dict = {}  # sha256 of (graph, scope, calibration) -> quantized openvino.Model
 
 
+def _torch_runner(tail: torch.nn.Module):
+    """The tail eager on torch's CPU threads: channels-last NumPy input -> NumPy output."""
+    tail = tail.to(memory_format=torch.channels_last_3d)
+
+    @torch.no_grad()
+    def run(x: np.ndarray) -> np.ndarray:
+        return tail(torch.from_numpy(x)).numpy()
+    return run
+
+
 class SparseEngine:
     """The first blocks where the hand changes them, the tail under ONNX Runtime or OpenVINO.
 
     :class:`~fastv2c.runtime.sparse_front.SparseFront` computes the first block and the first residual
     block at the positions the hand changes (C++, ``threads`` threads); the engine runs the dense tail.
-    ``package``: ``"onnxruntime"`` or ``"openvino"``; ``threads``: the engine's threads too.
+    ``package``: ``"onnxruntime"``, ``"openvino"`` or ``"torch"`` (the tail eager in float32, channels
+    last, on torch's intra-op threads); ``threads``: the engine's threads too.
     ``calibration``: occupancy grids to quantize the tail to int8 with (OpenVINO only).
     :attr:`last_ms` holds the ``front`` and ``tail`` milliseconds of the last call.
     """
 
     def __init__(self, model: torch.nn.Module, grid: int, threads: int = 1, package: str = "openvino",
                  calibration=None):
-        if package not in ("onnxruntime", "openvino"):
-            raise ValueError(f"package must be 'onnxruntime' or 'openvino', got {package!r}")
+        if package not in ("onnxruntime", "openvino", "torch"):
+            raise ValueError(f"package must be 'onnxruntime', 'openvino' or 'torch', got {package!r}")
         if calibration is not None and package != "openvino":
             raise ValueError("an int8 tail (calibration=...) is quantized by NNCF for OpenVINO; "
                              "pass package='openvino'")
         self.name = f"{package}-sparse" + ("-int8" if calibration is not None else "")
         self.precision = "float32" if calibration is None else "int8 tail (first blocks float32)"
         self.front, tail = split_front(model, grid, threads=threads)
+        if package == "torch":
+            self._tail = _torch_runner(tail)
+            self.last_ms = {}
+            return
         s = grid // 4
         graph = onnx_bytes(tail, grid, example=torch.zeros(1, s, s, s, tail.trunk[0].body[0].in_channels))
         if calibration is not None:
