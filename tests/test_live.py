@@ -410,3 +410,19 @@ def test_the_loops_torch_engine_is_the_fast_path_with_eager_float32_joints(pipel
             y = model.eval().float()(est._vox.clone()).numpy()
         want = rp.to_millimetres(y, est._refs.numpy(), est.grid)[0]
         assert np.abs(got - want).max() < 1e-3, np.abs(got - want).max()
+
+
+@pytest.mark.parametrize("engine,torch_threads", [("torch", 2), ("torch-sparse", 2), ("onnxruntime-sparse", 1)])
+def test_torch_keeps_one_thread_under_another_engine(pipeline_parts, engine, torch_threads):
+    """Under an engine other than torch, torch runs only the LocalizationNet: one thread, so that its
+    idle pool does not spin on the engine's cores; the engine still gets the threads asked for."""
+    import torch
+    if engine == "onnxruntime-sparse":
+        pytest.importorskip("onnxruntime", reason="onnxruntime is not installed (the test extra has it)")
+    before = torch.get_num_threads()
+    try:
+        pipe = new_pipeline(pipeline_parts, network=engine, network_threads=2)
+        assert torch.get_num_threads() == torch_threads
+        assert pipe.estimator_options["network_threads"] == 2 and pipe.estimator_options["network"] == engine
+    finally:
+        torch.set_num_threads(before)
