@@ -367,16 +367,34 @@ void zero_fill(py::array out, int threads) {
 }  // namespace
 
 
+// Every listed row (`what`) of a (R, c) float32 array `name` lies in [0, R): checked before native
+// code reads or writes it.
+void checked_rows(const py::array& a, const char* name, const char* what, const std::int64_t* rows, std::int64_t n,
+                  py::ssize_t c) {
+  const std::int64_t count = a.size() / c;
+  if (n > 0) {
+    const auto [lo, hi] = std::minmax_element(rows, rows + n);
+    if (*lo < 0 || *hi >= count)
+      throw std::invalid_argument(std::string(what) + " reach row " + std::to_string(*lo < 0 ? *lo : *hi) +
+                                  ", outside " + name + "'s " + std::to_string(count) + " rows");
+  }
+}
+
+py::ssize_t channels_of(const py::array& a, const char* name, bool writeable) {
+  if (!py::isinstance<py::array_t<float>>(a))
+    throw py::type_error(std::string(name) + " must have dtype float32, got " + std::string(py::str(a.dtype())));
+  if (!(a.flags() & py::array::c_style)) throw std::invalid_argument(std::string(name) + " must be C-contiguous");
+  if (writeable && !a.writeable()) throw std::invalid_argument(std::string(name) + " must be writeable");
+  if (a.ndim() < 1 || a.shape(a.ndim() - 1) < 1) throw std::invalid_argument(std::string(name) + " must have a channel axis");
+  return a.shape(a.ndim() - 1);
+}
+
 // fastv2c.voxel.sparse_conv.sparse_conv: every index is checked here, so no call reads out of bounds.
 void sparse_conv(const py::array& in, const py::array& rows, const py::array& taps, const py::array& weight,
                  const py::object& bias, py::array out, const py::object& out_rows, bool accumulate, bool relu,
                  int threads) {
   const unsigned t = thread_count(threads);
-  if (!py::isinstance<py::array_t<float>>(in))
-    throw py::type_error("in must have dtype float32, got " + std::string(py::str(in.dtype())));
-  if (!(in.flags() & py::array::c_style)) throw std::invalid_argument("in must be C-contiguous");
-  if (in.ndim() < 1) throw std::invalid_argument("in must have a channel axis");
-  const py::ssize_t cin = in.shape(in.ndim() - 1);
+  const py::ssize_t cin = channels_of(in, "in", false);
   const auto* r = input<std::int64_t>(rows, "rows", {-1});
   const auto* tp = input<std::int64_t>(taps, "taps", {-1});
   const py::ssize_t m = rows.shape(0), k = taps.shape(0);
@@ -391,13 +409,8 @@ void sparse_conv(const py::array& in, const py::array& rows, const py::array& ta
   if (out.ndim() < 1 || out.shape(out.ndim() - 1) != cout || (!orows && (out.ndim() != 2 || out.shape(0) != m)))
     throw std::invalid_argument("out has the wrong shape " + shape_str(out) + " for " + std::to_string(m) + " rows of " +
                                 std::to_string(cout) + " channels");
-  if (orows && m > 0) {
-    const auto [lo, hi] = std::minmax_element(orows, orows + m);
-    if (*lo < 0 || *hi >= out.size() / cout)
-      throw std::invalid_argument("out_rows reach row " + std::to_string(*lo < 0 ? *lo : *hi) + ", outside out's " +
-                                  std::to_string(out.size() / cout) + " rows");
-  }
-  if (cin < 1 || cout < 1 || k < 1) throw std::invalid_argument("in, taps and weight must not be empty");
+  if (cout < 1 || k < 1) throw std::invalid_argument("in, taps and weight must not be empty");
+  if (orows) checked_rows(out, "out", "out_rows", orows, m, cout);
   const std::int64_t in_rows = in.size() / cin;
   if (m > 0) {
     const auto [rlo, rhi] = std::minmax_element(r, r + m);
@@ -426,27 +439,6 @@ void sparse_conv(const py::array& in, const py::array& rows, const py::array& ta
 }
 
 
-// Every listed row of a (R, C) float32 array lies in [0, R): checked before native code reads it.
-std::int64_t checked_rows(const py::array& a, const char* name, const std::int64_t* rows, std::int64_t n, py::ssize_t c) {
-  const std::int64_t count = a.size() / c;
-  if (n > 0) {
-    const auto [lo, hi] = std::minmax_element(rows, rows + n);
-    if (*lo < 0 || *hi >= count)
-      throw std::invalid_argument(std::string("rows reach row ") + std::to_string(*lo < 0 ? *lo : *hi) + ", outside " +
-                                  name + "'s " + std::to_string(count) + " rows");
-  }
-  return count;
-}
-
-py::ssize_t channels_of(const py::array& a, const char* name, bool writeable) {
-  if (!py::isinstance<py::array_t<float>>(a))
-    throw py::type_error(std::string(name) + " must have dtype float32, got " + std::string(py::str(a.dtype())));
-  if (!(a.flags() & py::array::c_style)) throw std::invalid_argument(std::string(name) + " must be C-contiguous");
-  if (writeable && !a.writeable()) throw std::invalid_argument(std::string(name) + " must be writeable");
-  if (a.ndim() < 1 || a.shape(a.ndim() - 1) < 1) throw std::invalid_argument(std::string(name) + " must have a channel axis");
-  return a.shape(a.ndim() - 1);
-}
-
 void max_rows(const py::array& src, const py::array& rows, int group, py::array dst, const py::array& dst_rows) {
   const py::ssize_t c = channels_of(src, "src", false);
   if (channels_of(dst, "dst", true) != c) throw std::invalid_argument("src and dst must have the same channels");
@@ -456,8 +448,8 @@ void max_rows(const py::array& src, const py::array& rows, int group, py::array 
   const std::int64_t n = dst_rows.shape(0);
   if (rows.shape(0) != n * group)
     throw std::invalid_argument("rows must hold group * len(dst_rows) = " + std::to_string(n * group) + " rows");
-  checked_rows(src, "src", r, n * group, c);
-  checked_rows(dst, "dst", d, n, c);
+  checked_rows(src, "src", "rows", r, n * group, c);
+  checked_rows(dst, "dst", "dst_rows", d, n, c);
   if (src.data() == dst.data()) throw std::invalid_argument("src and dst must be different arrays");
   const float* s = static_cast<const float*>(src.data());
   float* o = static_cast<float*>(dst.mutable_data());
@@ -470,7 +462,7 @@ void copy_rows(const py::array& src, py::array dst, const py::array& rows) {
   if (channels_of(dst, "dst", true) != c || src.size() != dst.size())
     throw std::invalid_argument("src and dst must have the same shape");
   const auto* r = input<std::int64_t>(rows, "rows", {-1});
-  checked_rows(src, "src", r, rows.shape(0), c);
+  checked_rows(src, "src", "rows", r, rows.shape(0), c);
   const float* s = static_cast<const float*>(src.data());
   float* o = static_cast<float*>(dst.mutable_data());
   py::gil_scoped_release release;

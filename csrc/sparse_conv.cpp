@@ -47,33 +47,21 @@ __attribute__((target("avx2,fma"))) void block_6x16(const SparseConv& c, std::in
   a01 = a11 = a21 = a31 = a41 = a51 = c.bias ? _mm256_loadu_ps(c.bias + col + 8) : _mm256_setzero_ps();
   for (int t = 0; t < c.k; ++t) {
     const std::int64_t tap = c.taps[t];
-    const float* s0 = c.in + (r0 + tap) * c.cin;
-    const float* s1 = c.in + (r1 + tap) * c.cin;
-    const float* s2 = c.in + (r2 + tap) * c.cin;
-    const float* s3 = c.in + (r3 + tap) * c.cin;
-    const float* s4 = c.in + (r4 + tap) * c.cin;
-    const float* s5 = c.in + (r5 + tap) * c.cin;
+    // One macro per row keeps the six rows' code identical and the accumulators named.
+#define FASTV2C_SOURCE(p) const float* s##p = c.in + (r##p + tap) * c.cin;
+    FASTV2C_SOURCE(0) FASTV2C_SOURCE(1) FASTV2C_SOURCE(2) FASTV2C_SOURCE(3) FASTV2C_SOURCE(4) FASTV2C_SOURCE(5)
+#undef FASTV2C_SOURCE
     const float* w = c.weight + static_cast<std::int64_t>(t) * c.cin * c.cout + col;
     for (int ci = 0; ci < c.cin; ++ci, w += c.cout) {
       const __m256 w0 = _mm256_loadu_ps(w), w1 = _mm256_loadu_ps(w + 8);
-      __m256 b = _mm256_broadcast_ss(s0 + ci);
-      a00 = _mm256_fmadd_ps(b, w0, a00);
-      a01 = _mm256_fmadd_ps(b, w1, a01);
-      b = _mm256_broadcast_ss(s1 + ci);
-      a10 = _mm256_fmadd_ps(b, w0, a10);
-      a11 = _mm256_fmadd_ps(b, w1, a11);
-      b = _mm256_broadcast_ss(s2 + ci);
-      a20 = _mm256_fmadd_ps(b, w0, a20);
-      a21 = _mm256_fmadd_ps(b, w1, a21);
-      b = _mm256_broadcast_ss(s3 + ci);
-      a30 = _mm256_fmadd_ps(b, w0, a30);
-      a31 = _mm256_fmadd_ps(b, w1, a31);
-      b = _mm256_broadcast_ss(s4 + ci);
-      a40 = _mm256_fmadd_ps(b, w0, a40);
-      a41 = _mm256_fmadd_ps(b, w1, a41);
-      b = _mm256_broadcast_ss(s5 + ci);
-      a50 = _mm256_fmadd_ps(b, w0, a50);
-      a51 = _mm256_fmadd_ps(b, w1, a51);
+#define FASTV2C_ROW(p)                              \
+  {                                                 \
+    const __m256 b = _mm256_broadcast_ss(s##p + ci); \
+    a##p##0 = _mm256_fmadd_ps(b, w0, a##p##0);       \
+    a##p##1 = _mm256_fmadd_ps(b, w1, a##p##1);       \
+  }
+      FASTV2C_ROW(0) FASTV2C_ROW(1) FASTV2C_ROW(2) FASTV2C_ROW(3) FASTV2C_ROW(4) FASTV2C_ROW(5)
+#undef FASTV2C_ROW
     }
   }
   const __m256 acc[6][2] = {{a00, a01}, {a10, a11}, {a20, a21}, {a30, a31}, {a40, a41}, {a50, a51}};

@@ -239,16 +239,16 @@ class SparseEngine:
         self.name = f"{package}-sparse" + ("-int8" if calibration is not None else "")
         self.precision = "float32" if calibration is None else "int8 tail (first blocks float32)"
         self.front, tail = split_front(model, grid, threads=threads)
-        if package == "torch":
-            self._tail = _torch_runner(tail)
-            self.last_ms = {}
-            return
-        s = grid // 4
-        graph = onnx_bytes(tail, grid, example=torch.zeros(1, s, s, s, tail.trunk[0].body[0].in_channels))
+        self._tail = _torch_runner(tail) if package == "torch" else self._exported(tail, package, threads, calibration)
+        self.last_ms = {}
+
+    def _exported(self, tail: torch.nn.Module, package: str, threads: int, calibration):
+        """``tail`` exported to ``package`` (quantized to int8 on the front's outputs of ``calibration``)."""
+        s = self.front.grid // 4
+        graph = onnx_bytes(tail, self.front.grid, example=torch.zeros(1, s, s, s, tail.trunk[0].body[0].in_channels))
         if calibration is not None:
             graph = quantized_tail(graph, [self.first_blocks(x).copy() for x in calibration])
-        self._tail = self._runner(package, graph, threads)
-        self.last_ms = {}
+        return self._runner(package, graph, threads)
 
     @staticmethod
     def _runner(package: str, graph: bytes, threads: int):
