@@ -111,8 +111,11 @@ def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
     return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss)}
 
 
-def time_premade_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
-    """The same step with the voxel grid and targets already on the device (several sets, rotated)."""
+def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path | None = None) -> dict:
+    """The same step with the voxel grid and targets already on the device (several sets, rotated).
+
+    With ``profile`` (a file name), a few more steps run under ``torch.profiler`` after the timed ones and
+    the kernel table (by self device time) and the step's named ranges are written there."""
     device = trainer.device
     batches = trainer.train_batches
     batches.set_epoch(0)
@@ -130,10 +133,32 @@ def time_premade_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
         float(loss)
         sync(device)
         dt = time.perf_counter() - t0
+        if profile is not None:
+            profile_steps(trainer, sets, profile)
     finally:
         trainer.voxelizer = voxelizer
     frames = steps * int(sets[0]["target"].shape[0])
     return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss)}
+
+
+def profile_steps(trainer: Trainer, sets: list, path: Path, steps: int = 6) -> None:
+    """``steps`` training steps under torch.profiler: the table of kernels and ranges, per step."""
+    from torch.profiler import ProfilerActivity, profile
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if trainer.device.type == "cuda" else [])
+    sync(trainer.device)
+    with profile(activities=activities) as prof:
+        for k in range(steps):
+            loss, _ = trainer.train_step(sets[k % len(sets)])
+        float(loss)
+        sync(trainer.device)
+    key = "self_cuda_time_total" if trainer.device.type == "cuda" else "self_cpu_time_total"
+    table = prof.key_averages().table(sort_by=key, row_limit=45, max_name_column_width=90)
+    ranges = [e for e in prof.key_averages() if e.key.startswith("fastv2c.")]
+    lines = [f"{steps} steps; per step: " + ", ".join(
+        f"{e.key} cpu {e.cpu_time_total / steps / 1e3:.2f} ms device {getattr(e, 'device_time_total', 0) / steps / 1e3:.2f} ms"
+        for e in ranges)]
+    path.write_text("\n".join(lines) + "\n\n" + table + "\n")
+    print(lines[0], flush=True)
 
 
 @torch.no_grad()
@@ -176,6 +201,8 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=None, help="loader worker processes")
     p.add_argument("--no-inference", action="store_true")
     p.add_argument("--compiled", action="store_true", help="also time the step with --compile (torch.compile)")
+    p.add_argument("--profile", action="store_true",
+                   help="after each pre-made row, profile a few steps into DIR/profile_<row>.txt")
     p.add_argument("--rows", default=None,
                    help="comma-separated pre-made row names to run (e.g. premade_compiled_gather_block); the "
                         "compiled rows time their real-data-path twin too; default: all")
@@ -250,7 +277,8 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         try:
             trainer = trainer_for(args, store, Path(runs) / folder, "step", amp_mode, channels_last, **options)
-            rows[name] = time_premade_steps(trainer, warmup, args.steps)
+            rows[name] = time_premade_steps(trainer, warmup, args.steps,
+                                            out / f"profile_{name}.txt" if args.profile else None)
             rows[name].update(amp=amp_mode, channels_last=channels_last)  # rows may differ from the header's
             if options.get("compile"):
                 rows[name]["wall_s_incl_compile"] = time.perf_counter() - t0

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from fastv2c.files import check_writable, remove_stale_temps, replaced_path, write_text_atomic, writing
 from fastv2c.train import checkpoint as ckpt
@@ -461,15 +462,18 @@ class Trainer:
         x = self.inputs(batch)
         target = batch["target"].to(self.device, non_blocking=True).float()
         self.net.train()
+        # The named ranges cost nothing without a profiler; under one they split the step's time.
         with self.step_rng, torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
-                                           enabled=self.amp_dtype is not None):
+                                           enabled=self.amp_dtype is not None), record_function("fastv2c.forward"):
             pred = self.net(x)
             loss = torch.nn.functional.mse_loss(pred.float(), target)
         self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(loss).backward()
-        self.scaler.step(self.optimizer)
-        self.scaler.update()
-        self.scheduler.step()
+        with record_function("fastv2c.backward"):
+            self.scaler.scale(loss).backward()
+        with record_function("fastv2c.optimizer"):
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.scheduler.step()
         return loss.detach(), pred.detach()
 
     @torch.no_grad()
