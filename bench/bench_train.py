@@ -201,6 +201,9 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=None, help="loader worker processes")
     p.add_argument("--no-inference", action="store_true")
     p.add_argument("--compiled", action="store_true", help="also time the step with --compile (torch.compile)")
+    p.add_argument("--voxelize", choices=("step", "loader"), default="step",
+                   help="the pre-made rows' data path: voxels in the step (Warp on CUDA) or C++ voxels in the "
+                        "loader workers (what `fastv2c train --voxelize loader` runs)")
     p.add_argument("--profile", action="store_true",
                    help="after each pre-made row, profile a few steps into DIR/profile_<row>.txt")
     p.add_argument("--rows", default=None,
@@ -276,7 +279,7 @@ def main(argv=None) -> int:
         twin = "pipeline" + name[len("premade"):]  # the same step fed by the real data path
         t0 = time.perf_counter()
         try:
-            trainer = trainer_for(args, store, Path(runs) / folder, "step", amp_mode, channels_last, **options)
+            trainer = trainer_for(args, store, Path(runs) / folder, args.voxelize, amp_mode, channels_last, **options)
             rows[name] = time_premade_steps(trainer, warmup, args.steps,
                                             out / f"profile_{name}.txt" if args.profile else None)
             rows[name].update(amp=amp_mode, channels_last=channels_last)  # rows may differ from the header's
