@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from fastv2c.nn import localization as L
 from fastv2c.train import localizer as TL
@@ -83,6 +85,33 @@ def test_crop_input_errors():
         L.localization_crops(bad, b.boxes, b.offsets, b.refs)
     with pytest.raises(ValueError, match="centres must be finite"):
         L.localization_crops(b.depth, b.boxes, b.offsets, b.refs * np.nan)
+
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 9), size=st.sampled_from([8, 16, 64, 97]),
+       jitter=st.floats(0.0, 120.0), uint16=st.booleans(), chunk=st.integers(1, 5))
+def test_tensor_crops_equal_the_numpy_crops(seed, n, size, jitter, uint16, chunk):
+    """The crops of a tensor batch (the localizer's device path) equal the NumPy ones bit for bit, for centres
+    far enough off that the cube leaves the crop, uint16 and float32 depth, any chunking."""
+    b = msra_like_batch(n, seed=seed, dtype=np.uint16 if uint16 else np.float32)
+    centres = b.refs + np.random.default_rng(seed).uniform(-jitter, jitter, size=b.refs.shape)
+    centres[:, 2] = np.maximum(centres[:, 2], 50.0)
+    want = L.localization_crops(b, centres, size=size)
+    for device in DEVICES:
+        got = L.localization_crops(b.to(device), centres, size=size, chunk=chunk)
+        assert isinstance(got, torch.Tensor) and got.device.type == device and got.dtype == torch.float32
+        np.testing.assert_array_equal(got.cpu().numpy(), want)
+
+
+def test_tensor_crops_name_a_bad_depth():
+    b = msra_like_batch(2, seed=0)
+    bad = b.depth.copy()
+    bad[int(np.flatnonzero(bad)[-1])] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        L.localization_crops(type(b)(bad, b.boxes, b.offsets, b.intrinsics).to("cpu"), b.refs)
 
 
 def test_joint_box_centre_target():

@@ -39,7 +39,7 @@ from torch import nn
 from fastv2c import checks as check
 from fastv2c.crops import bind_crops
 from fastv2c.files import write_bytes_atomic
-from fastv2c.spec import CUBE_MM, Intrinsics
+from fastv2c.spec import CUBE_MM, MAX_DEPTH_MM, Intrinsics
 
 #: Side (pixels) of the network's input crop by default; must be a multiple of 8.
 CROP_SIZE = 64
@@ -102,11 +102,13 @@ def offsets_to_refs(centres, offsets, cube_mm: float = CUBE_MM) -> np.ndarray:
 
 
 def localization_crops(depth, *args, size: int = CROP_SIZE, cube_mm: float = CUBE_MM,
-                       intrinsics: Intrinsics | None = None, chunk: int = 1024, **named) -> np.ndarray:
+                       intrinsics: Intrinsics | None = None, chunk: int = 1024, **named):
     """Normalised depth crops around each frame's centre, ``(N, 1, size, size)`` float32 in [-1, 1].
 
     ``localization_crops(crops, centres)`` of a :class:`fastv2c.CropBatch`, or
-    ``localization_crops(depth, boxes, offsets, centres, intrinsics=...)`` of its arrays.
+    ``localization_crops(depth, boxes, offsets, centres, intrinsics=...)`` of its arrays. A batch
+    whose depth is a torch tensor (``crops.to("cuda")``) gives a tensor on its device, computed there
+    by the same float64 operations (so the same values); otherwise a NumPy array.
 
     Args:
         crops, or depth, boxes, offsets: a ragged batch (flat ``(P,)`` float32/uint16 depth in mm,
@@ -115,37 +117,67 @@ def localization_crops(depth, *args, size: int = CROP_SIZE, cube_mm: float = CUB
         size: output side in pixels.
     """
     crops, (centres,) = bind_crops("localization_crops", depth, args, named, ("centres",), intrinsics)
-    crops = crops.numpy()
-    depth, boxes, offsets, intrinsics = crops.depth, crops.boxes, crops.offsets, crops.intrinsics
-    n = boxes.shape[0]
+    n = len(crops)
     centres = check_centres(centres, n)
-    check.check_depth_values("depth", depth, offsets)
     if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
         raise ValueError(f"size must be a positive integer, got {size!r}")
-    half = cube_mm / 2.0
-    out = np.empty((n, 1, size, size), dtype=np.float32)
-    step = (np.arange(size, dtype=np.float64) + 0.5) / size  # output pixel centres in [0, 1]
+    if isinstance(crops.depth, np.ndarray):
+        check.check_depth_values("depth", crops.depth, crops.offsets)
+        return _crops_in(crops.depth, np, crops, centres, size, cube_mm / 2.0, chunk)
+    depth = _checked_tensor_depth(crops)
+    return _crops_in(depth, torch, crops, torch.from_numpy(centres).to(depth.device), size, cube_mm / 2.0, chunk)
+
+
+def _checked_tensor_depth(crops) -> torch.Tensor:
+    """A tensor batch's depth, its float values checked (one sync; uint16 needs none)."""
+    depth = crops.depth
+    if depth.is_floating_point():
+        bad = ~((depth >= 0) & (depth <= MAX_DEPTH_MM))
+        if bool(bad.any()):
+            check.check_depth_values("depth", depth.cpu().numpy(), crops.offsets)
+    return depth
+
+
+def _crops_in(depth, xp, crops, centres, size: int, half: float, chunk: int):
+    """The crops of every frame, ``chunk`` frames at a time, with ``xp`` NumPy or torch (arrays of its kind)."""
+    n, intrinsics = len(crops), crops.intrinsics
+    if xp is np:
+        boxes, offsets = crops.boxes, crops.offsets
+        out = np.empty((n, 1, size, size), dtype=np.float32)
+        step = (np.arange(size, dtype=np.float64) + 0.5) / size  # output pixel centres in [0, 1]
+    else:
+        boxes, offsets = (torch.tensor(a, device=depth.device) for a in (crops.boxes, crops.offsets))
+        out = torch.empty((n, 1, size, size), dtype=torch.float32, device=depth.device)
+        step = (torch.arange(size, dtype=torch.float64, device=depth.device) + 0.5) / size
     for s in range(0, n, chunk):
         e = min(s + chunk, n)
-        c, bx, off = centres[s:e], boxes[s:e], offsets[s:e]
-        # The cube's x-y square at the centre's depth, projected to the image (v grows downwards).
-        u_lo = (c[:, 0] - half) * intrinsics.fx / c[:, 2] + intrinsics.cx
-        u_hi = (c[:, 0] + half) * intrinsics.fx / c[:, 2] + intrinsics.cx
-        v_lo = intrinsics.cy - (c[:, 1] + half) * intrinsics.fy / c[:, 2]
-        v_hi = intrinsics.cy - (c[:, 1] - half) * intrinsics.fy / c[:, 2]
-        u = np.floor(u_lo[:, None] + step[None, :] * (u_hi - u_lo)[:, None] + 0.5).astype(np.int64)  # nearest pixel
-        v = np.floor(v_lo[:, None] + step[None, :] * (v_hi - v_lo)[:, None] + 0.5).astype(np.int64)
-        col = u - bx[:, 0:1]
-        row = v - bx[:, 1:2]
-        width = (bx[:, 2] - bx[:, 0])[:, None]
-        height = (bx[:, 3] - bx[:, 1])[:, None]
-        inside = ((row >= 0) & (row < height))[:, :, None] & ((col >= 0) & (col < width))[:, None, :]
-        flat = off[:, None, None] + np.clip(row, 0, height - 1)[:, :, None] * width[:, :, None] \
-            + np.clip(col, 0, width - 1)[:, None, :]
-        d = depth[flat].astype(np.float64)
-        z = np.clip((d - c[:, 2, None, None]) / half, -1.0, 1.0)
-        out[s:e, 0] = np.where(inside & (d > 0), z, 1.0)
+        out[s:e, 0] = _crop_chunk(depth, xp, centres[s:e], boxes[s:e], offsets[s:e], step, half, intrinsics)
     return out
+
+
+def _crop_chunk(depth, xp, c, bx, off, step, half: float, intrinsics: Intrinsics):
+    """``(n, size, size)`` float32 crops of one chunk: the same float64 operations in NumPy or torch."""
+    as_int = (lambda a: a.astype(np.int64)) if xp is np else (lambda a: a.to(torch.int64))
+    as_f64 = (lambda a: a.astype(np.float64)) if xp is np else (lambda a: a.to(torch.float64))
+    # The cube's x-y square at the centre's depth, projected to the image (v grows downwards).
+    u_lo = (c[:, 0] - half) * intrinsics.fx / c[:, 2] + intrinsics.cx
+    u_hi = (c[:, 0] + half) * intrinsics.fx / c[:, 2] + intrinsics.cx
+    v_lo = intrinsics.cy - (c[:, 1] + half) * intrinsics.fy / c[:, 2]
+    v_hi = intrinsics.cy - (c[:, 1] - half) * intrinsics.fy / c[:, 2]
+    u = as_int(xp.floor(u_lo[:, None] + step[None, :] * (u_hi - u_lo)[:, None] + 0.5))  # nearest pixel
+    v = as_int(xp.floor(v_lo[:, None] + step[None, :] * (v_hi - v_lo)[:, None] + 0.5))
+    col = u - bx[:, 0:1]
+    row = v - bx[:, 1:2]
+    width = (bx[:, 2] - bx[:, 0])[:, None]
+    height = (bx[:, 3] - bx[:, 1])[:, None]
+    inside = ((row >= 0) & (row < height))[:, :, None] & ((col >= 0) & (col < width))[:, None, :]
+    row = xp.minimum(xp.maximum(row, 0 * row), height - 1)  # (0 * row: torch's maximum takes no scalar)
+    col = xp.minimum(xp.maximum(col, 0 * col), width - 1)
+    flat = off[:, None, None] + row[:, :, None] * width[:, :, None] + col[:, None, :]
+    d = as_f64(depth[flat])
+    z = xp.clip((d - c[:, 2, None, None]) / half, -1.0, 1.0)
+    ones = xp.ones_like(z)
+    return xp.where(inside & (d > 0), z, ones)
 
 
 def check_centres(centres, n: int) -> np.ndarray:
@@ -163,16 +195,16 @@ def default_device(device) -> torch.device:
 
 
 @torch.no_grad()
-def predict_offsets(model: LocalizationNet, crops: np.ndarray, device=None, batch_size: int = 256) -> np.ndarray:
-    """Normalised offsets ``(N, 3)`` float64 for ``(N, 1, S, S)`` crops (eval mode, every frame, last batch too)."""
+def predict_offsets(model: LocalizationNet, crops, device=None, batch_size: int = 256) -> np.ndarray:
+    """Normalised offsets ``(N, 3)`` float64 for ``(N, 1, S, S)`` crops, a NumPy array or a tensor
+    (eval mode, every frame, last batch too)."""
     dev = default_device(device)
     was_training = model.training
     model.eval().to(dev)
-    out = np.empty((crops.shape[0], 3), dtype=np.float64)
-    for s in range(0, crops.shape[0], batch_size):
-        x = torch.from_numpy(np.ascontiguousarray(crops[s:s + batch_size])).to(dev)
-        out[s:s + batch_size] = model(x).double().cpu().numpy()
+    crops = torch.as_tensor(crops)
+    outs = [model(crops[s:s + batch_size].to(dev)).double() for s in range(0, crops.shape[0], batch_size)]
     model.train(was_training)
+    out = torch.cat(outs).cpu().numpy() if outs else np.empty((0, 3), dtype=np.float64)
     return out
 
 
@@ -181,15 +213,18 @@ def refine_refs(model: LocalizationNet, depth, *args, cube_mm: float = CUBE_MM, 
     """Reference points ``(N, 3)`` float64 mm: each centre moved by the network's predicted offset.
 
     ``refine_refs(model, crops, centres)`` of a :class:`fastv2c.CropBatch`, or
-    ``refine_refs(model, depth, boxes, offsets, centres, intrinsics=...)`` of its arrays.
+    ``refine_refs(model, depth, boxes, offsets, centres, intrinsics=...)`` of its arrays. On a GPU the
+    crops are made there, ``chunk`` frames at a time.
     """
     crops, (centres,) = bind_crops("refine_refs", depth, args, named, ("centres",), intrinsics)
     centres = check_centres(centres, len(crops))
+    dev = default_device(device)
     refs = np.empty_like(centres)
     for s in range(0, len(crops), chunk):
         e = min(s + chunk, len(crops))
-        inputs = localization_crops(crops[s:e], centres[s:e], size=model.crop, cube_mm=cube_mm)
-        refs[s:e] = offsets_to_refs(centres[s:e], predict_offsets(model, inputs, device), cube_mm)
+        part = crops[s:e] if dev.type == "cpu" else crops[s:e].to(dev)
+        inputs = localization_crops(part, centres[s:e], size=model.crop, cube_mm=cube_mm)
+        refs[s:e] = offsets_to_refs(centres[s:e], predict_offsets(model, inputs, dev), cube_mm)
     return refs
 
 

@@ -13,8 +13,9 @@ import torch
 from torch import nn
 
 from fastv2c import checks as check
-from fastv2c.nn.localization import (CROP_SIZE, LocalizationNet, check_centres, default_device, joint_box_centres,
-                                     load_localizer, localization_crops, ref_source_name,
+from fastv2c.crops import CropBatch
+from fastv2c.nn.localization import (CROP_SIZE, LocalizationNet, check_centres, default_device,
+                                     joint_box_centres, load_localizer, localization_crops, ref_source_name,
                                      refine_refs, save_localizer)
 from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 
@@ -64,34 +65,45 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = LocalizationNet(crop).to(dev)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    # One fused kernel for the update on CUDA (the per-parameter loop is launch-bound at this size).
+    opt = torch.optim.Adam(model.parameters(), lr=lr, **({"fused": True} if dev.type == "cuda" else {}))
+    frames = CropBatch(depth, boxes, offsets, intrinsics)
+    if dev.type != "cpu":  # the pixels travel once; each epoch's crops are made on the device
+        frames = frames.to(dev)
     half = cube_mm / 2.0
     losses = []
     bar = tqdm(total=epochs * ((n + batch_size - 1) // batch_size), desc="localizer", unit="batch",
                dynamic_ncols=True, **bar_options(progress))
     for _ in range(epochs):
         jittered = centres + rng.uniform(-jitter_mm, jitter_mm, size=centres.shape)
-        crops = localization_crops(depth, boxes, offsets, jittered, size=crop, cube_mm=cube_mm, intrinsics=intrinsics)
-        targets = ((target_centres - jittered) / half).astype(np.float32)
-        order = rng.permutation(n)
-        model.train()
-        total, t0 = 0.0, time.perf_counter()
-        for s in range(0, n, batch_size):  # the last partial batch trains too
-            idx = order[s:s + batch_size]
-            x = torch.from_numpy(crops[idx]).to(dev)
-            y = torch.from_numpy(targets[idx]).to(dev)
-            loss = nn.functional.mse_loss(model(x), y)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            value = loss.item()
-            total += value * idx.size
-            bar.update(1)
-            bar.set_postfix(loss=f"{value:.4g}", fps=f"{(s + idx.size) / max(time.perf_counter() - t0, 1e-9):.0f}")
-        losses.append(total / n)
+        inputs = torch.as_tensor(localization_crops(frames, jittered, size=crop, cube_mm=cube_mm, chunk=4096))
+        targets = torch.from_numpy(((target_centres - jittered) / half).astype(np.float32)).to(dev)
+        order = torch.from_numpy(rng.permutation(n)).to(dev)
+        losses.append(_train_epoch(model, opt, inputs, targets, order, batch_size, bar))
     bar.close()
     model.eval()
     return model, losses
+
+
+def _train_epoch(model, opt, inputs, targets, order, batch_size: int, bar, show_every: int = 50) -> float:
+    """One pass over ``order`` (the last partial batch trains too); the epoch's mean loss. The losses
+    add up on the device: the host waits for it only when the bar shows a value."""
+    model.train()
+    n = int(order.numel())
+    total = torch.zeros((), dtype=torch.float64, device=inputs.device)
+    t0 = time.perf_counter()
+    for k, s in enumerate(range(0, n, batch_size)):
+        idx = order[s:s + batch_size]
+        loss = nn.functional.mse_loss(model(inputs.index_select(0, idx)), targets.index_select(0, idx))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        total += loss.detach().double() * idx.numel()
+        bar.update(1)
+        if k % show_every == 0:
+            done = s + idx.numel()
+            bar.set_postfix(loss=f"{float(loss.detach()):.4g}", fps=f"{done / max(time.perf_counter() - t0, 1e-9):.0f}")
+    return float(total) / n
 
 
 def _open_com_store(store, verify: bool = True):
