@@ -15,7 +15,7 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
 * ``premade_gather_block``: the first block on the tiles near the hand (``FastV2CNet(gather_block=True)``);
   with ``--compiled`` the ``premade_compiled*`` rows, and ``pipeline_compiled`` /
   ``pipeline_compiled_gather_block``, the real data path into the compiled step (the last is what
-  ``fastv2c train --fast`` runs on a GPU).
+  ``fastv2c train --fast`` runs on a GPU); ``*_autotune``: the same with ``cudnn.benchmark``.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
 inference per frame at batch 1, 4, 64, 256 with the input on the device.
@@ -45,7 +45,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fastv2c.checks import usable_cores  # noqa: E402
 from fastv2c.store import FrameStore, StoreBatches, make_loader  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
-from fastv2c.runtime.predictor import cpu_has_bf16  # noqa: E402
+from fastv2c.runtime.predictor import cpu_has_bf16, cudnn_autotune  # noqa: E402
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
 from fastv2c.train.config import TrainConfig, fast_profile  # noqa: E402
 from fastv2c.train.trainer import Trainer  # noqa: E402
@@ -236,6 +236,7 @@ def main(argv=None) -> int:
     runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
     only = set(args.rows.split(",")) if args.rows else None
     known = {"premade_fp32", "premade_gather_block", "premade_compiled", "premade_compiled_gather_block",
+             "premade_compiled_gather_block_autotune",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -272,10 +273,16 @@ def main(argv=None) -> int:
         tmp.write_text(json.dumps(result, indent=2))
         os.replace(tmp, path)
 
-    def premade_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int, **options) -> None:
-        """One pre-made-input row; a failing variant is recorded, not fatal (the others' rows stay)."""
+    def premade_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int,
+                    autotune: bool = False, **options) -> None:
+        """One pre-made-input row; a failing variant is recorded, not fatal (the others' rows stay).
+        ``autotune``: the row runs with ``cudnn.benchmark`` (cuDNN times its algorithms per shape)."""
         if only and name not in only:
             return
+        with cudnn_autotune(autotune):
+            timed_row(name, folder, amp_mode, channels_last, warmup, **options)
+
+    def timed_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int, **options) -> None:
         twin = "pipeline" + name[len("premade"):]  # the same step fed by the real data path
         t0 = time.perf_counter()
         try:
@@ -307,6 +314,8 @@ def main(argv=None) -> int:
         premade_row("premade_compiled", "compiled", amp, on_cuda, warm, compile=True)
         premade_row("premade_compiled_gather_block", "compiled_gather", amp, on_cuda, warm, compile=True,
                     gather_block=True)
+        premade_row("premade_compiled_gather_block_autotune", "compiled_gather_autotune", amp, on_cuda, warm,
+                    autotune=True, compile=True, gather_block=True)
 
     def fps(name: str):
         return rows.get(name, {}).get("frames_per_s")
@@ -315,7 +324,8 @@ def main(argv=None) -> int:
     for num, den in (("pipeline", "premade"), ("cpu_voxels", "premade"), ("premade", "premade_fp32"),
                      ("premade_gather_block", "premade"), ("premade_compiled", "premade"),
                      ("pipeline_compiled", "premade_compiled"), ("premade_compiled_gather_block", "premade"),
-                     ("pipeline_compiled_gather_block", "premade_compiled_gather_block")):
+                     ("pipeline_compiled_gather_block", "premade_compiled_gather_block"),
+                     ("premade_compiled_gather_block_autotune", "premade_compiled_gather_block")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator
