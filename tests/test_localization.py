@@ -104,6 +104,13 @@ def test_tensor_crops_equal_the_numpy_crops(seed, n, size, jitter, uint16, chunk
         got = L.localization_crops(b.to(device), centres, size=size, chunk=chunk)
         assert isinstance(got, torch.Tensor) and got.device.type == device and got.dtype == torch.float32
         np.testing.assert_array_equal(got.cpu().numpy(), want)
+        # The unchecked twin (the real-time estimator's, in NumPy on the CPU, in torch on CUDA).
+        t = b.to(device)
+        args = [torch.tensor(a, device=device) for a in (b.boxes, b.offsets[:-1], centres)]
+        raw = L.localization_crops_unchecked(t.depth, *args, size=size)
+        np.testing.assert_array_equal(raw.float().cpu().numpy(), want[:, 0])
+    raw = L.localization_crops_unchecked(b.depth, b.boxes, b.offsets[:-1], centres, size=size)
+    np.testing.assert_array_equal(raw.astype(np.float32), want[:, 0])
 
 
 def test_tensor_crops_name_a_bad_depth():

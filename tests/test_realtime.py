@@ -104,10 +104,11 @@ def test_localization_crop_is_the_library_one(images, model_cfg):
             com = rt._centre(flat, box)
             np.testing.assert_allclose(com, R.reference_points(flat, box[None], np.array([0, flat.size]))[0],
                                        rtol=0, atol=1e-9)
-            com = com + np.array([7.3, -11.1, 4.0])  # off-centre, so the window leaves the box
-            rt._loc_crop(flat, box, com)
-            want = localization_crops(flat, box[None], np.array([0, flat.size]), com[None], size=48)[0, 0]
-            np.testing.assert_array_equal(rt._h_loc, want)
+            rt._stage_host(flat, box)
+            rt._h_com[:] = com + np.array([7.3, -11.1, 4.0])  # off-centre, so the window leaves the box
+            rt._localize()  # the crop is made in the device stage, from the staged depth
+            want = localization_crops(flat, box[None], np.array([0, flat.size]), rt._h_com[None], size=48)[0, 0]
+            np.testing.assert_array_equal(rt._loc_in[0, 0].numpy(), want)
 
 
 def test_timings_and_checkpoint(images, model_cfg, tmp_path):

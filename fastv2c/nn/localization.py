@@ -128,6 +128,19 @@ def localization_crops(depth, *args, size: int = CROP_SIZE, cube_mm: float = CUB
     return _crops_in(depth, torch, crops, torch.from_numpy(centres).to(depth.device), size, cube_mm / 2.0, chunk)
 
 
+def localization_crops_unchecked(depth, boxes, starts, centres, size: int, cube_mm: float = CUBE_MM,
+                                 intrinsics: Intrinsics | None = None):
+    """:func:`localization_crops` without its checks, ``(N, size, size)`` float64: NumPy arrays, or
+    tensors on one device (no host synchronisation, so a CUDA graph can hold it), for callers whose
+    inputs are checked already (:class:`fastv2c.runtime.realtime.RealtimeEstimator`). ``depth`` flat
+    mm, ``boxes`` ``(N, 4)`` and ``starts`` ``(N,)`` (each crop's first pixel) int64, ``centres``
+    ``(N, 3)`` float64."""
+    from fastv2c.spec import MSRA_INTRINSICS
+    xp = np if isinstance(depth, np.ndarray) else torch
+    step = (xp.arange(size, dtype=xp.float64, **({} if xp is np else {"device": depth.device})) + 0.5) / size
+    return _crop_chunk(depth, xp, centres, boxes, starts, step, cube_mm / 2.0, intrinsics or MSRA_INTRINSICS)
+
+
 def _checked_tensor_depth(crops) -> torch.Tensor:
     """A tensor batch's depth, its float values checked (one sync; uint16 needs none)."""
     depth = crops.depth

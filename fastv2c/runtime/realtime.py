@@ -4,10 +4,11 @@ The same pipeline as :meth:`fastv2c.runtime.estimator.HandPoseEstimator.predict`
 mass, optional LocalizationNet, identity-augmentation voxelization, FastV2CNet, exact inverse
 transform), laid out for one frame at a time with everything preallocated::
 
-    host   segment (C++ core, full image) -> centre of mass (C++) -> [LocalizationNet input crop]
-           -> one staging buffer (pinned on CUDA): com | boxes | offsets | loc crop | depth crop
+    host   segment (C++ core, full image) -> centre of mass (C++)
+           -> one staging buffer (pinned on CUDA): com | boxes | offsets | depth crop
     upload one asynchronous copy of the used bytes of the staging buffer
-    device [LocalizationNet -> refs]  -> Warp voxelization into the (1, 1, G, G, G) input tensor
+    device [LocalizationNet's input crop from the uploaded depth -> LocalizationNet -> refs]
+           -> Warp voxelization into the (1, 1, G, G, G) input tensor
            -> FastV2CNet (folded BN, bf16, channels_last_3d) -> (21, 3) output + refs, float64
     host   one copy back, one sync -> exact inverse transform to mm (float64, the reference formula)
 
@@ -34,7 +35,7 @@ import numpy as np
 import torch
 
 from fastv2c import checks as check
-from fastv2c.nn.localization import localization_crops
+from fastv2c.nn.localization import localization_crops_unchecked
 from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
 from fastv2c.runtime.predictor import cudnn_autotune
@@ -201,7 +202,7 @@ class RealtimeEstimator:
 
     def _allocate(self) -> None:
         h, w, s, g = self.intrinsics.height, self.intrinsics.width, self.crop, self.grid.grid
-        self._depth_at = _HEADER + 4 * s * s
+        self._depth_at = _HEADER
         nbytes = self._depth_at + 4 * h * w
         pin = self.device.type == "cuda"
         self._stage = torch.zeros(nbytes, dtype=torch.uint8, pin_memory=pin)
@@ -210,7 +211,6 @@ class RealtimeEstimator:
         self._h_com = host[0:24].view(np.float64)
         self._h_boxes = host[32:64].view(np.int32).reshape(2, 4)
         self._h_offsets = host[64:76].view(np.int32)
-        self._h_loc = host[_HEADER:self._depth_at].view(np.float32).reshape(s, s)
         self._h_depth = host[self._depth_at:].view(np.float32)
         # Frame 1 is empty (zero width) and owns the depth area after the crop, so the kernel can
         # always run over the whole area: no shape depends on the frame.
@@ -220,7 +220,7 @@ class RealtimeEstimator:
         self._com = d[0:24].view(torch.float64).view(1, 3)
         self._boxes = d[32:64].view(torch.int32).view(2, 4)
         self._offsets = d[64:76].view(torch.int32)
-        self._loc_in = d[_HEADER:self._depth_at].view(torch.float32).view(1, 1, s, s)
+        self._loc_in = torch.zeros((1, 1, s, s), dtype=torch.float32, device=self.device)
         self._depth = d[self._depth_at:].view(torch.float32)
         fmt = self.predictor.memory_format
         if self.voxelizer == "cpp":  # the C++ core writes uint8/float32 NumPy arrays
@@ -272,6 +272,16 @@ class RealtimeEstimator:
         if self.localizer is None:
             self._refs.copy_(self._com)
             return
+        # The crop as localization_crops makes it: on CUDA from the uploaded depth (so a graph holds it),
+        # on the CPU from the staging arrays in NumPy (torch's per-op cost is larger there, at this size).
+        if self.device.type == "cuda":
+            crop = localization_crops_unchecked(self._depth, self._boxes[:1].long(), self._offsets[:1].long(),
+                                                self._com, self.crop, self.grid.cube_mm, self.intrinsics)
+        else:
+            crop = torch.from_numpy(localization_crops_unchecked(
+                self._h_depth, self._h_boxes[:1].astype(np.int64), self._h_offsets[:1].astype(np.int64),
+                self._h_com[None], self.crop, self.grid.cube_mm, self.intrinsics))
+        self._loc_in[:, 0] = crop
         offset = self.localizer(self._loc_in)  # float32 (1, 3), as refine_refs computes it
         half = self.grid.cube_mm / 2.0
         self._refs.copy_(self._com + offset.double() * half)  # offsets_to_refs, in float64
@@ -367,15 +377,7 @@ class RealtimeEstimator:
         self._h_boxes[0] = box
         self._h_offsets[1] = n
         self._h_depth[:n] = flat  # uint16 widens exactly to float32
-        if self.localizer is not None:
-            self._loc_crop(flat, box, com)
         return t
-
-    def _loc_crop(self, flat: np.ndarray, box: np.ndarray, c: np.ndarray) -> None:
-        """LocalizationNet's input crop of the frame, written into the staging buffer."""
-        offsets = np.array([0, flat.size], np.int64)
-        self._h_loc[...] = localization_crops(flat, box[None], offsets, c[None], size=self.crop,
-                                              cube_mm=self.grid.cube_mm, intrinsics=self.intrinsics)[0, 0]
 
     # ----------------------------------------------------------------------------------- predict
 
