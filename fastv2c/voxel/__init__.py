@@ -42,22 +42,28 @@ def backend_module(backend: str):
 def available_backends() -> tuple[str, ...]:
     """The back ends that import here: ``"numpy"`` always, ``"cpp"`` when the C++ core is built,
     ``"warp"`` when warp-lang is installed (its kernels compile on first use)."""
-    found = ["numpy"]
-    try:
-        importlib.import_module("fastv2c.voxel._core")
-        found.append("cpp")
-    except ImportError:
-        pass
+    found = ["numpy"] + (["cpp"] if _has_cpp() else [])
     if importlib.util.find_spec("warp") is not None:
         found.append("warp")
     return tuple(found)
+
+
+def _has_cpp() -> bool:
+    """Whether the C++ core imports (a dictionary lookup once it has: the per-frame paths ask)."""
+    try:
+        importlib.import_module("fastv2c.voxel._core")
+        return True
+    except ImportError:
+        return False
 
 
 def default_backend(device=None) -> str:
     """``"warp"`` for a CUDA device; otherwise ``"cpp"`` when the C++ core is built, else ``"numpy"``."""
     if device is not None and str(getattr(device, "type", device)).startswith("cuda"):
         return "warp"
-    return "cpp" if "cpp" in available_backends() else "numpy"
+    # Not available_backends(): its search for warp-lang walks sys.path, which a per-frame caller
+    # (segmentation, centre of mass) would pay every frame.
+    return "cpp" if _has_cpp() else "numpy"
 
 
 def segment_hands(images, *, cube_mm: float = DEFAULT_GRID.cube_mm, backend: str | None = None,
