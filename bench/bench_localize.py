@@ -101,7 +101,7 @@ def main(argv=None) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         result = {"bench": "localize", "card": card, "torch": torch.__version__, "store": args.store,
-                  "fold": args.fold, "baseline": args.baseline, "runs": runs, "time": time.time()}
+                  "fold": args.fold, "baseline": Path(args.baseline).name if args.baseline else None, "runs": runs, "time": time.time()}
         (out / "bench_localize.json").write_text(json.dumps(result, indent=2))
     return 0
 
