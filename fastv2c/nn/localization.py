@@ -39,7 +39,7 @@ from torch import nn
 from fastv2c import checks as check
 from fastv2c.crops import bind_crops
 from fastv2c.files import write_bytes_atomic
-from fastv2c.spec import CUBE_MM, MAX_DEPTH_MM, Intrinsics
+from fastv2c.spec import CUBE_MM, MAX_DEPTH_MM, MSRA_INTRINSICS, Intrinsics
 
 #: Side (pixels) of the network's input crop by default; must be a multiple of 8.
 CROP_SIZE = 64
@@ -135,10 +135,16 @@ def localization_crops_unchecked(depth, boxes, starts, centres, size: int, cube_
     inputs are checked already (:class:`fastv2c.runtime.realtime.RealtimeEstimator`). ``depth`` flat
     mm, ``boxes`` ``(N, 4)`` and ``starts`` ``(N,)`` (each crop's first pixel) int64, ``centres``
     ``(N, 3)`` float64."""
-    from fastv2c.spec import MSRA_INTRINSICS
     xp = np if isinstance(depth, np.ndarray) else torch
-    step = (xp.arange(size, dtype=xp.float64, **({} if xp is np else {"device": depth.device})) + 0.5) / size
-    return _crop_chunk(depth, xp, centres, boxes, starts, step, cube_mm / 2.0, intrinsics or MSRA_INTRINSICS)
+    return _crop_chunk(depth, xp, centres, boxes, starts, _pixel_centres(size, depth), cube_mm / 2.0,
+                       intrinsics or MSRA_INTRINSICS)
+
+
+def _pixel_centres(size: int, like) -> np.ndarray | torch.Tensor:
+    """The output pixels' centres in [0, 1], float64, an array or a tensor on the device of ``like``."""
+    if isinstance(like, np.ndarray):
+        return (np.arange(size, dtype=np.float64) + 0.5) / size
+    return (torch.arange(size, dtype=torch.float64, device=like.device) + 0.5) / size
 
 
 def _checked_tensor_depth(crops) -> torch.Tensor:
@@ -157,11 +163,10 @@ def _crops_in(depth, xp, crops, centres, size: int, half: float, chunk: int):
     if xp is np:
         boxes, offsets = crops.boxes, crops.offsets
         out = np.empty((n, 1, size, size), dtype=np.float32)
-        step = (np.arange(size, dtype=np.float64) + 0.5) / size  # output pixel centres in [0, 1]
     else:
         boxes, offsets = (torch.tensor(a, device=depth.device) for a in (crops.boxes, crops.offsets))
         out = torch.empty((n, 1, size, size), dtype=torch.float32, device=depth.device)
-        step = (torch.arange(size, dtype=torch.float64, device=depth.device) + 0.5) / size
+    step = _pixel_centres(size, depth)
     for s in range(0, n, chunk):
         e = min(s + chunk, n)
         out[s:e, 0] = _crop_chunk(depth, xp, centres[s:e], boxes[s:e], offsets[s:e], step, half, intrinsics)
@@ -169,7 +174,7 @@ def _crops_in(depth, xp, crops, centres, size: int, half: float, chunk: int):
 
 
 def _crop_chunk(depth, xp, c, bx, off, step, half: float, intrinsics: Intrinsics):
-    """``(n, size, size)`` float32 crops of one chunk: the same float64 operations in NumPy or torch."""
+    """``(n, size, size)`` float64 crops of one chunk: the same float64 operations in NumPy or torch."""
     as_int = (lambda a: a.astype(np.int64)) if xp is np else (lambda a: a.to(torch.int64))
     as_f64 = (lambda a: a.astype(np.float64)) if xp is np else (lambda a: a.to(torch.float64))
     # The cube's x-y square at the centre's depth, projected to the image (v grows downwards).

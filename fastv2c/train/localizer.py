@@ -76,7 +76,8 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
                dynamic_ncols=True, **bar_options(progress))
     for _ in range(epochs):
         jittered = centres + rng.uniform(-jitter_mm, jitter_mm, size=centres.shape)
-        inputs = torch.as_tensor(localization_crops(frames, jittered, size=crop, cube_mm=cube_mm, chunk=4096))
+        inputs = torch.as_tensor(localization_crops(frames, jittered, size=crop, cube_mm=cube_mm,
+                                                    chunk=1024 if dev.type == "cpu" else 8192))
         targets = torch.from_numpy(((target_centres - jittered) / half).astype(np.float32)).to(dev)
         order = torch.from_numpy(rng.permutation(n)).to(dev)
         losses.append(_train_epoch(model, opt, inputs, targets, order, batch_size, bar))
