@@ -8,6 +8,7 @@
 #   bash bench/gpu_suite.sh train-dense     # the dense head (dropout 0), Warp in the step if the tests passed
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
+#   bash bench/gpu_suite.sh profile-train   # (no Warp) localizer phases, the --fast step's kernel tables
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -22,7 +23,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|train-integral|realism-integral) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
+case "$phase" in torch|train-integral|realism-integral|profile-train) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -81,6 +82,17 @@ case "$phase" in
     step profile_forward 100 python3 bench/profile_forward.py --out "$res"
     step bench_inference 200 python3 bench/bench_inference.py --out "$res" --no-compile --repeats 20
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
+    ;;
+  profile-train)
+    # No Warp: the device crops of the localizer checked on CUDA, its phases timed, then the --fast
+    # training step (C++ voxels in the loader workers, as the folds run) profiled eager and compiled,
+    # and compiled with cudnn.benchmark, each row's kernel table in profile_<row>.txt.
+    step prepare 250 bash bench/gpu_prepare.sh
+    step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
+    step bench_localize 150 python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 --out "$res"
+    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store \
+      --no-inference --steps 20 --workers 12 --voxelize loader --profile \
+      --rows premade_gather_block,premade_compiled_gather_block,premade_compiled_gather_block_autotune
     ;;
   train-integral)
     # C++ voxelization in the loader (the Warp kernels are tested on CUDA in the bench phase).
