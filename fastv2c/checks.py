@@ -159,15 +159,20 @@ def bad_joint_row(joints) -> tuple[int, str] | None:
                  f"axis ({where} mm: wrong units, or a damaged label)")
 
 
-def check_depth_values(name: str, depth: np.ndarray, offsets: np.ndarray | None = None) -> None:
+def check_depth_values(name: str, depth, offsets: np.ndarray | None = None) -> None:
     """Hand-crop depths: NaN, inf, negative and beyond ``MAX_DEPTH_MM`` are errors (0 means 'no measurement').
 
+    ``depth`` a NumPy array, or a float32/uint16 torch tensor (tested on its device: one synchronisation).
     Raises the :func:`depth_error` of the first bad pixel, located by ``offsets`` when given.
     """
-    if depth.size == 0 or (depth.dtype == np.uint16 and _UINT16_ALWAYS_VALID):
+    tensor = not isinstance(depth, np.ndarray)
+    uint16 = (not depth.is_floating_point()) if tensor else depth.dtype == np.uint16  # tensors: float32 or uint16
+    if (depth.numel() if tensor else depth.size) == 0 or (uint16 and _UINT16_ALWAYS_VALID):
         return
     bad = ~((depth >= 0) & (depth <= MAX_DEPTH_MM))  # NaN fails both comparisons, inf the second
-    if np.any(bad):
+    if bool(bad.any()):
+        if tensor:
+            depth, bad = depth.cpu().numpy(), bad.cpu().numpy()
         flat = int(np.flatnonzero(bad.reshape(-1))[0])
         raise depth_error(name, depth.reshape(-1)[flat], pixel_location(flat, offsets))
 

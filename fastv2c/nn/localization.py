@@ -39,7 +39,7 @@ from torch import nn
 from fastv2c import checks as check
 from fastv2c.crops import bind_crops
 from fastv2c.files import write_bytes_atomic
-from fastv2c.spec import CUBE_MM, MAX_DEPTH_MM, MSRA_INTRINSICS, Intrinsics
+from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
 
 #: Side (pixels) of the network's input crop by default; must be a multiple of 8.
 CROP_SIZE = 64
@@ -121,10 +121,10 @@ def localization_crops(depth, *args, size: int = CROP_SIZE, cube_mm: float = CUB
     centres = check_centres(centres, n)
     if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
         raise ValueError(f"size must be a positive integer, got {size!r}")
-    if isinstance(crops.depth, np.ndarray):
-        check.check_depth_values("depth", crops.depth, crops.offsets)
-        return _crops_in(crops.depth, np, crops, centres, size, cube_mm / 2.0, chunk)
-    depth = _checked_tensor_depth(crops)
+    depth = crops.depth
+    check.check_depth_values("depth", depth, crops.offsets)
+    if isinstance(depth, np.ndarray):
+        return _crops_in(depth, np, crops, centres, size, cube_mm / 2.0, chunk)
     return _crops_in(depth, torch, crops, torch.from_numpy(centres).to(depth.device), size, cube_mm / 2.0, chunk)
 
 
@@ -145,16 +145,6 @@ def _pixel_centres(size: int, like) -> np.ndarray | torch.Tensor:
     if isinstance(like, np.ndarray):
         return (np.arange(size, dtype=np.float64) + 0.5) / size
     return (torch.arange(size, dtype=torch.float64, device=like.device) + 0.5) / size
-
-
-def _checked_tensor_depth(crops) -> torch.Tensor:
-    """A tensor batch's depth, its float values checked (one sync; uint16 needs none)."""
-    depth = crops.depth
-    if depth.is_floating_point():
-        bad = ~((depth >= 0) & (depth <= MAX_DEPTH_MM))
-        if bool(bad.any()):
-            check.check_depth_values("depth", depth.cpu().numpy(), crops.offsets)
-    return depth
 
 
 def _crops_in(depth, xp, crops, centres, size: int, half: float, chunk: int):
@@ -222,8 +212,7 @@ def predict_offsets(model: LocalizationNet, crops, device=None, batch_size: int 
     crops = torch.as_tensor(crops)
     outs = [model(crops[s:s + batch_size].to(dev)).double() for s in range(0, crops.shape[0], batch_size)]
     model.train(was_training)
-    out = torch.cat(outs).cpu().numpy() if outs else np.empty((0, 3), dtype=np.float64)
-    return out
+    return torch.cat(outs).cpu().numpy() if outs else np.empty((0, 3), dtype=np.float64)
 
 
 def refine_refs(model: LocalizationNet, depth, *args, cube_mm: float = CUBE_MM, intrinsics: Intrinsics | None = None,

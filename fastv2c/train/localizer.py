@@ -12,7 +12,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from fastv2c import checks as check
 from fastv2c.crops import CropBatch
 from fastv2c.nn.localization import (CROP_SIZE, LocalizationNet, check_centres, default_device,
                                      joint_box_centres, load_localizer, localization_crops, ref_source_name,
@@ -48,8 +47,8 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
 
     from fastv2c.progress import bar_options
 
-    boxes = check.check_boxes(boxes, None, intrinsics)
-    n = boxes.shape[0]
+    frames = CropBatch(depth, boxes, offsets, intrinsics)  # checked once, here
+    n = len(frames)
     if n == 0:
         raise ValueError("fit_localizer needs at least one training frame, got 0")
     centres = check_centres(centres, n)
@@ -67,7 +66,6 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
     model = LocalizationNet(crop).to(dev)
     # One fused kernel for the update on CUDA (the per-parameter loop is launch-bound at this size).
     opt = torch.optim.Adam(model.parameters(), lr=lr, **({"fused": True} if dev.type == "cuda" else {}))
-    frames = CropBatch(depth, boxes, offsets, intrinsics)
     if dev.type != "cpu":  # the pixels travel once; each epoch's crops are made on the device
         frames = frames.to(dev)
     half = cube_mm / 2.0
