@@ -277,6 +277,18 @@ def identity_offset(ref: np.ndarray, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarr
     return (grid.grid / 2.0 - k * np.asarray(ref, dtype=np.float64)).astype(np.float32)
 
 
+def identity_inverse(target: np.ndarray, refs: np.ndarray, grid: VoxelGrid = DEFAULT_GRID) -> np.ndarray:
+    """World mm ``(N, J, 3)`` float64 of normalised targets ``(N, J, 3)`` under the identity augmentation:
+    ``fastv2c.voxel.reference.target_to_joints(target, refs, None)`` to the bit, without the matrix
+    inverse (a per-frame host hot path). ``A = a I`` with ``a`` the float32-rounded ``G / C``; its inverse
+    is ``(1 / a) I``, and the inverse's off-diagonal zeros add nothing."""
+    a = float(np.float32(1.0 * (grid.grid / grid.cube_mm)))
+    half = grid.grid / 2.0
+    b = identity_offset(refs, grid).astype(np.float64)
+    w = np.asarray(target, dtype=np.float64) * half + half - b[..., None, :]
+    return w * (1.0 / a)
+
+
 def pack_affine(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``(N, 12)`` float32 rows ``A00 A01 A02 b0 A10 A11 A12 b1 A20 A21 A22 b2`` for native kernels."""
     A = np.asarray(A, dtype=np.float32).reshape(-1, 3, 3)

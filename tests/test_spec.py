@@ -104,3 +104,21 @@ def test_identity_offset_is_affine_maps_b_to_the_bit(ref, g, cube):
     _, b = spec.affine_maps(ref[None], spec.identity_augmentation(1), grid)
     got = spec.identity_offset(ref, grid)
     assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), b[0].view(np.uint32))
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), n=st.integers(1, 4), g=st.sampled_from([16, 24, 88]),
+       cube=st.sampled_from([150.0, 200.0, 250.0]))
+def test_identity_inverse_is_target_to_joints_to_the_bit(data, n, g, cube):
+    from fastv2c.voxel.reference import target_to_joints
+
+    grid = spec.VoxelGrid(grid=g, cube_mm=cube)
+    coords = st.floats(-2000, 2000, allow_nan=False, width=64)
+    refs = np.array(data.draw(st.lists(st.tuples(coords, coords, coords), min_size=n, max_size=n)), np.float64)
+    outputs = st.floats(-1.5, 1.5, allow_nan=False, width=32)
+    target = np.array(data.draw(st.lists(outputs, min_size=n * 21 * 3, max_size=n * 21 * 3)),
+                      np.float32).reshape(n, 21, 3)
+    want = target_to_joints(target, refs, None, grid=grid)
+    got = spec.identity_inverse(target, refs, grid)
+    assert got.dtype == np.float64 and got.shape == want.shape
+    assert np.array_equal(got, want)

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fastv2c.checks import check_finite
 from fastv2c.crops import CropBatch
 from fastv2c.datasets import geometry_of
-from fastv2c.spec import Geometry, Intrinsics, VoxelGrid
+from fastv2c.spec import Geometry, Intrinsics, VoxelGrid, identity_inverse
 from fastv2c.voxel import default_backend, reference_points, segment_hands
-from fastv2c.voxel.reference import target_to_joints
 
 
 def geometry_from_config(config: dict) -> Geometry:
@@ -80,8 +80,14 @@ def localize(localizer, crops: CropBatch, com: np.ndarray, cube_mm: float, devic
 
 
 def to_millimetres(y: np.ndarray, refs: np.ndarray, grid: VoxelGrid) -> np.ndarray:
-    """The network's normalised ``(N, J, 3)`` output -> joints in mm, float64 (the exact inverse map)."""
-    return target_to_joints(y, refs, None, grid=grid)
+    """The network's normalised ``(N, J, 3)`` output -> joints in mm, float64 (the exact inverse map,
+    :func:`fastv2c.voxel.reference.target_to_joints` with no augmentation, to the bit)."""
+    y = np.asarray(y)
+    refs = np.asarray(refs, dtype=np.float64)
+    if y.ndim != 3 or y.shape[2] != 3 or refs.shape != (y.shape[0], 3):
+        raise ValueError(f"y must be (N, J, 3) with refs (N, 3); got y {y.shape}, refs {refs.shape}")
+    check_finite("network output", y)
+    return identity_inverse(y, refs, grid)
 
 
 def find_localizer(checkpoint, config: dict) -> Path | None:
