@@ -163,6 +163,14 @@ def _crops_in(depth, xp, crops, centres, size: int, half: float, chunk: int):
     return out
 
 
+def _pixels(depth, index):
+    """``depth[index]``; a uint16 tensor is read through its int16 view (CUDA indexes no uint16) and
+    widened back to the unsigned values."""
+    if isinstance(depth, torch.Tensor) and depth.dtype == torch.uint16:
+        return depth.view(torch.int16)[index].to(torch.int32).bitwise_and_(0xFFFF)
+    return depth[index]
+
+
 def _crop_chunk(depth, xp, c, bx, off, step, half: float, intrinsics: Intrinsics):
     """``(n, size, size)`` float64 crops of one chunk: the same float64 operations in NumPy or torch."""
     as_int = (lambda a: a.astype(np.int64)) if xp is np else (lambda a: a.to(torch.int64))
@@ -182,7 +190,7 @@ def _crop_chunk(depth, xp, c, bx, off, step, half: float, intrinsics: Intrinsics
     row = xp.minimum(xp.maximum(row, 0 * row), height - 1)  # (0 * row: torch's maximum takes no scalar)
     col = xp.minimum(xp.maximum(col, 0 * col), width - 1)
     flat = off[:, None, None] + row[:, :, None] * width[:, :, None] + col[:, None, :]
-    d = as_f64(depth[flat])
+    d = as_f64(_pixels(depth, flat))
     z = xp.clip((d - c[:, 2, None, None]) / half, -1.0, 1.0)
     ones = xp.ones_like(z)
     return xp.where(inside & (d > 0), z, ones)
