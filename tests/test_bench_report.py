@@ -138,6 +138,9 @@ def _add_fold(docs: Path, k: int, subject: int, mean: float, machine: str = "h10
 
 def test_adding_a_fold_file_adds_its_row_to_the_table_the_mean_and_the_headline(docs):
     folds = lambda: sorted(int(f.stem[4:]) for f in (docs / "results").glob("*/folds-v2/fold?.json"))
+    if len(folds()) == 9:  # all nine run: take one H100 fold's files away, to add it back as a new file
+        for f in (docs / "results/h100/folds-v2").glob("fold6*"):
+            f.unlink()
     before = folds()
     new = min(set(range(9)) - set(before))
     _add_fold(docs, new, new, 6.0)
