@@ -125,7 +125,7 @@ def localization_crops(depth, *args, size: int = CROP_SIZE, cube_mm: float = CUB
     check.check_depth_values("depth", depth, crops.offsets)
     if isinstance(depth, np.ndarray):
         return _crops_in(depth, np, crops, centres, size, cube_mm / 2.0, chunk)
-    return _crops_in(depth, torch, crops, torch.from_numpy(centres).to(depth.device), size, cube_mm / 2.0, chunk)
+    return _crops_in(depth, torch, crops, torch.tensor(centres, device=depth.device), size, cube_mm / 2.0, chunk)
 
 
 def localization_crops_unchecked(depth, boxes, starts, centres, size: int, cube_mm: float = CUBE_MM,
