@@ -562,6 +562,8 @@ def renderer_for(name: str):
         return render_datasets
     if name.startswith("bench_live"):
         return render_live
+    if name.startswith("bench_e2e"):  # bench_e2e.json and a baseline's run beside it (bench_e2e_before.json)
+        return render_e2e
     return RENDERERS.get(name, render_generic)
 
 
