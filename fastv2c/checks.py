@@ -213,6 +213,12 @@ def _boxes_inside(boxes: np.ndarray, width: int, height: int) -> bool:
     return bool(terms.min() >= 0)
 
 
+def boxes_inside(boxes: np.ndarray, intrinsics: Intrinsics) -> bool:
+    """Whether every one of the ``(N, 4)`` int64 boxes lies inside ``intrinsics``' image, as
+    :func:`check_boxes` requires (a fast path's test; the check itself names the first that does not)."""
+    return _boxes_inside(boxes, _extent(intrinsics.width), _extent(intrinsics.height))
+
+
 def check_boxes(boxes, n: int | None, intrinsics: Intrinsics) -> np.ndarray:
     """``(N, 4)`` int64 boxes ``(left, top, right, bottom)``, half-open, inside the image.
 

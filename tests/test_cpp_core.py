@@ -454,3 +454,39 @@ def test_large_batch_streamed_path(n, dtype):
     depth[b.offsets[n - 2] + 9] = np.nan
     with pytest.raises(ValueError, match=f"frame {n - 2}, pixel 9"):
         _cpp.voxelize_depth(depth, b.boxes, b.offsets, b.refs, aug, out, threads=2)
+
+
+# ---- the array spelling's native fast path ------------------------------------------------------
+
+@FAST
+@given(batch=ragged_batches(), threads=st.sampled_from([1, 2]), u16=st.booleans())
+def test_reference_points_fast_path_equals_the_checked_path(batch, threads, u16):
+    from fastv2c.crops import CropBatch
+
+    depth, boxes, offsets = batch[:3]
+    depth = np.round(depth).astype(np.uint16) if u16 else depth
+    if any(not np.any(depth[offsets[i]:offsets[i + 1]] > 0) for i in range(boxes.shape[0])):
+        return  # an empty frame takes the checked path (its error is tested above)
+    fast = _cpp._fast_reference_points(depth, boxes, offsets, MSRA_INTRINSICS, 200.0, threads)
+    assert fast is not None
+    want = _cpp.reference_points_batch(CropBatch(depth, boxes, offsets, MSRA_INTRINSICS), cube_mm=200.0,
+                                       threads=threads)
+    assert np.array_equal(fast, want)
+
+
+def test_reference_points_fast_path_leaves_bad_arrays_to_the_checks(small_batch):
+    """Arrays the checks would refuse get the checks' own errors, not a native one (or none)."""
+    from fastv2c.crops import CropBatch
+
+    b = small_batch
+    wide = b.boxes.copy()
+    wide[2] += (400, 0, 400, 0)  # the same size, outside the 320-pixel-wide image
+    short = b.offsets.copy()
+    short[3] -= 1  # frame 2's offsets no longer match its box
+    for boxes, offsets in ((wide, b.offsets), (b.boxes, short)):
+        assert _cpp._fast_reference_points(b.depth, boxes, offsets, MSRA_INTRINSICS, 200.0, 1) is None
+        with pytest.raises(ValueError) as want:
+            CropBatch(b.depth, boxes, offsets, MSRA_INTRINSICS)
+        with pytest.raises(ValueError) as got:
+            _cpp.reference_points(b.depth, boxes, offsets, threads=1)
+        assert str(got.value) == str(want.value)

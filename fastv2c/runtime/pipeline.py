@@ -63,11 +63,12 @@ def centre_of_mass(crops, *args, threads: int | None = None) -> np.ndarray:
     ``centre_of_mass(crops, cube_mm)`` of a :class:`~fastv2c.crops.CropBatch`; the array spelling
     ``centre_of_mass(depth, boxes, offsets, intrinsics, cube_mm)`` makes the arrays into one first.
     """
-    if not isinstance(crops, CropBatch):
-        boxes, offsets, intrinsics, *args = args
-        crops = CropBatch(crops, boxes, offsets, intrinsics)
-    (cube_mm,) = args
-    return reference_points(crops, cube_mm=cube_mm, backend=default_backend(), threads=threads)
+    if isinstance(crops, CropBatch):
+        (cube_mm,) = args
+        return reference_points(crops, cube_mm=cube_mm, backend=default_backend(), threads=threads)
+    boxes, offsets, intrinsics, cube_mm = args  # the back end checks the arrays (natively, when it can)
+    return reference_points(crops, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=default_backend(),
+                            threads=threads)
 
 
 def localize(localizer, crops: CropBatch, com: np.ndarray, cube_mm: float, device) -> np.ndarray:

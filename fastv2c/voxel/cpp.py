@@ -180,8 +180,35 @@ def occupied_indices_batch(crops: CropBatch, refs, aug=None, *, grid: VoxelGrid 
 def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INTRINSICS,
                      cube_mm: float = DEFAULT_GRID.cube_mm, threads: int | None = None) -> np.ndarray:
     """Centre-of-mass reference point of every crop (docs/design.md §3), ``(N, 3)`` float64 mm (the array
-    spelling of :func:`reference_points_batch`)."""
+    spelling of :func:`reference_points_batch`): arrays that are already what the checks would return
+    are checked in the native call, the others become a :class:`~fastv2c.crops.CropBatch`."""
+    done = _fast_reference_points(depth, boxes, offsets, intrinsics, cube_mm, threads)
+    if done is not None:
+        return done
     return reference_points_batch(CropBatch(depth, boxes, offsets, intrinsics), cube_mm=cube_mm, threads=threads)
+
+
+def _fast_reference_points(depth, boxes, offsets, intrinsics, cube_mm, threads):
+    """The common call (a segmentation's arrays: the one-frame path's, every frame) without the Python
+    checks: the native call checks the offsets against the boxes and every depth value; the boxes'
+    image bounds are checked here. ``None`` when anything is off, so that the checked path raises its
+    one wording of the error."""
+    if not (type(depth) is np.ndarray and depth.ndim == 1 and depth.dtype in (np.float32, np.uint16)
+            and depth.flags.c_contiguous and type(boxes) is np.ndarray and boxes.dtype == np.int64
+            and boxes.ndim == 2 and boxes.shape[1] == 4 and boxes.shape[0] > 0 and boxes.flags.c_contiguous
+            and type(offsets) is np.ndarray and offsets.dtype == np.int64 and offsets.shape == (boxes.shape[0] + 1,)
+            and offsets.flags.c_contiguous and type(intrinsics) is Intrinsics and type(cube_mm) is float
+            and 0.0 < cube_mm < np.inf and type(threads) is int and 1 <= threads <= check.MAX_THREADS):
+        return None
+    if not check.boxes_inside(boxes, intrinsics):
+        return None
+    try:
+        refs, bad, empty = _core.reference_points(depth, boxes, offsets, _camera(intrinsics), cube_mm, threads)
+    except ValueError:
+        return None
+    if bad is not None or empty >= 0:
+        return None
+    return refs
 
 
 def reference_points_batch(crops: CropBatch, *, cube_mm: float = DEFAULT_GRID.cube_mm,
