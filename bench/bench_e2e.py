@@ -121,6 +121,8 @@ def main() -> int:
     ap.add_argument("--no-localizer", action="store_true", help="centre of mass only (no LocalizationNet)")
     ap.add_argument("--checkpoint", default=None, help="a trained model (.pt/.safetensors) instead of random weights")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (CPU runs)")
+    ap.add_argument("--gather-stem", action="store_true",
+                    help="the network's first block on the tiles near the hand (with CUDA graphs: a fixed tile count)")
     args = ap.parse_args()
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     args.grid = args.grid or (16 if args.quick else 88)
@@ -140,7 +142,8 @@ def main() -> int:
     frames = render_frames(n)
     model, config, loc = build(args)
     t0 = time.perf_counter()
-    rt = RealtimeEstimator(model, config, localizer=loc, device=device, dtype=dtype, cuda_graph=not args.no_graph)
+    rt = RealtimeEstimator(model, config, localizer=loc, device=device, dtype=dtype, cuda_graph=not args.no_graph,
+                           gather_stem=True if args.gather_stem else None)
     setup_s = time.perf_counter() - t0
     print(f"RealtimeEstimator: grid {rt.grid.grid}, {rt.dtype}, voxelizer {rt.voxelizer}, CUDA graphs {rt.graphs}, "
           f"ref source {rt.ref_source}, set up in {setup_s:.2f} s")
@@ -155,6 +158,8 @@ def main() -> int:
 
     result = dict(bench="e2e", device=str(device), **info, grid=rt.grid.grid, dtype=str(rt.dtype).replace("torch.", ""),
                   cuda_graphs=rt.graphs, localizer=loc is not None, voxelizer=rt.voxelizer, frames=n,
+                  gather_stem=rt.predictor.gather_stem,
+                  tile_capacity=getattr(rt.predictor.net.stem, "capacity", None),
                   checkpoint=args.checkpoint, setup_s=setup_s, quick=args.quick,
                   realtime=stats(total), stages={k: stats(v) for k, v in per_stage.items()},
                   general=dict(stats(gen_total), backend=general.backend),

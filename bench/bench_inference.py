@@ -42,6 +42,9 @@ PEAK_TFLOPS = {"H100": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0},
                "H200": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0}}
 
 
+#: A step's tile capacity: a fifth of each frame's tiles (set per batch size).
+FIFTH_OF_THE_TILES = "a fifth of the tiles"
+
 def card_name(device: torch.device) -> str:
     if device.type != "cuda":
         return platform.processor() or "cpu"
@@ -135,6 +138,9 @@ def main() -> int:
         steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
         # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.nn.gather.GatherStem).
         steps.append(("+ gather stem (torch)", dict(fast, gather_stem=True)))
+        # The same with a fixed tile count (a fifth of each frame's tiles), so a CUDA graph holds it.
+        steps.append(("+ gather stem, fixed tiles + CUDA graph", dict(fast, gather_stem=True, cuda_graph=True,
+                                                                      tile_capacity=FIFTH_OF_THE_TILES)))
     else:  # what FastPredictor.fastest picks on the CPU: the gather stem, channels_last, bf16 where native
         dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
         steps.append((f"+ gather stem (FastPredictor.fastest, {'bf16' if dtype == torch.bfloat16 else 'fp32'})",
@@ -170,6 +176,8 @@ def main() -> int:
                                  dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
                                       gather_stem=True, first=first, compile_mode="max-autotune")))
         for name, opts in variants:
+            if opts.get("tile_capacity") == FIFTH_OF_THE_TILES:
+                opts = dict(opts, tile_capacity=batch * -(-(args.grid // 4) ** 3 // 5))
             try:
                 pred = FastPredictor(model, device=device, **opts)
                 t0 = time.perf_counter()

@@ -82,6 +82,43 @@ def test_hypothesis_random_grids(seed, density, tile, value):
     torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
 
 
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), density=st.sampled_from([0.0, 0.002, 0.02, 0.2]),
+       tile=st.sampled_from([1, 2, 4]), first=st.sampled_from(GatherStem.FIRST), spare=st.integers(0, 40))
+def test_a_fixed_capacity_gives_the_dense_block_when_the_tiles_fit(seed, density, tile, first, spare):
+    """The graph-friendly path (no host synchronisation): as many rows as ``capacity``, the unused
+    ones on a scratch frame; the same output as the dense block, and no overflow."""
+    folded = _net(16, seed=seed % 7).double()
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy((rng.random((3, 1, 16, 16, 16)) < density) * 1.0)
+    x[1, 0, 0, 0, 0] = 1.0  # a tile at a grid face
+    listed = int(GatherStem(c1, c2, 16, tile=tile).listed_tiles(x).unique(dim=0).shape[0])
+    stem = GatherStem(c1, c2, 16, tile=tile, first=first, capacity=listed + spare).double()
+    with torch.no_grad():
+        got, want = stem(x), _dense_block(folded)(x)
+    assert got.shape == want.shape and got.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert int(stem.overflow) == 0
+
+
+def test_a_fixed_capacity_reports_the_tiles_it_left_out():
+    folded = _net(16).double()
+    c1, c2 = folded.stem.conv1, folded.stem.conv2
+    x = _grids(2, 16, seed=3, density=0.05)
+    listed = int(GatherStem(c1, c2, 16, tile=2).listed_tiles(x).unique(dim=0).shape[0])
+    stem = GatherStem(c1, c2, 16, tile=2, capacity=listed - 5).double()
+    with torch.no_grad():
+        stem(x)
+    assert int(stem.overflow) == 5
+    stem.capacity = None  # the caller's way out: list them all
+    with torch.no_grad():
+        torch.testing.assert_close(stem(x), _dense_block(folded)(x), rtol=1e-12, atol=1e-12)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="capacity"):
+            GatherStem(c1, c2, 16, tile=1, capacity=bad)
+
+
 def test_only_tiles_near_the_hand_are_listed():
     folded = _net(16)
     c1, c2 = folded.stem.conv1, folded.stem.conv2

@@ -156,6 +156,24 @@ def test_bad_input(images, model_cfg):
                                atol=1e-3)
 
 
+def test_a_fixed_tile_capacity_gives_the_listed_stems_joints(images, model_cfg):
+    """The gather stem with a fixed number of tiles (the form a CUDA graph holds): the listed stem's
+    joints when the tiles fit, and again when they do not (the network stage runs once more with all
+    of them)."""
+    model, cfg = model_cfg
+    listed = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True)
+    roomy = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, tile_capacity=216)
+    tight = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, tile_capacity=3)
+    for img in images:
+        want = listed.predict(img)
+        np.testing.assert_allclose(roomy.predict(img), want, atol=1e-4)
+        assert int(roomy.predictor.net.stem.overflow) == 0
+        np.testing.assert_allclose(tight.predict(img), want, atol=1e-4)
+        assert int(tight.predictor.net.stem.overflow) > 0 and tight.predictor.net.stem.capacity == 3
+    with pytest.raises(ValueError, match="tile_capacity is the gather stem's"):
+        RealtimeEstimator(model, cfg, device="cpu", gather_stem=False, tile_capacity=8)
+
+
 @pytest.mark.cuda
 def test_cuda_graph_path_matches(images):
     model = trained_like()
@@ -177,6 +195,14 @@ def test_cuda_graph_path_matches(images):
     fp32 = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.float32, cuda_graph=True)
     for img in images:  # cuDNN may use TF32 for float32 convolutions: a looser bound than on the CPU
         assert np.abs(fp32.predict(img) - general.predict(img)[0]).max() < 0.5
+    # The gather stem in the graph (a fixed tile count), and with too few tiles (run again eagerly).
+    for capacity in (None, 3):
+        gather = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True,
+                                   gather_stem=True, tile_capacity=capacity)
+        assert gather.graphs, "the gather stem with a fixed tile count must be captured"
+        errs = np.concatenate([np.linalg.norm(gather.predict(img) - general.predict(img)[0], axis=-1)
+                               for img in images + images])
+        assert errs.max() < 2.0 and errs.mean() < 0.5, (capacity, errs.max(), errs.mean())
 
 
 

@@ -111,12 +111,15 @@ def _face_rows(idx: torch.Tensor, tiles: int) -> torch.Tensor:
     return ((idx[:, 1:] == 0) | (idx[:, 1:] == tiles - 1)).any(dim=1).nonzero()[:, 0]
 
 
-def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor, tile: int, tiles: int,
+def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor | None, tile: int, tiles: int,
                    channel_dim: int) -> torch.Tensor:
     """``y`` (B, ... first conv outputs of the patches ...) with the outputs outside the grid set to 0,
     in place (see :func:`_edge_mask`), on the tiles ``rows`` (:func:`_face_rows`): only tiles at a
     grid face have such outputs, and an MSRA hand sits inside its cube, so most batches list none
-    and skip a read-modify-write of the largest intermediate."""
+    and skip a read-modify-write of the largest intermediate. ``rows=None``: every tile (no shape
+    depends on the data)."""
+    if rows is None:
+        return y.mul_(_edge_mask(idx, tile, tiles, y.dtype).unsqueeze(channel_dim))
     if rows.numel():
         mask = _edge_mask(idx[rows], tile, tiles, y.dtype).unsqueeze(channel_dim)
         y[rows] = y[rows] * mask
@@ -148,6 +151,12 @@ class GatherStem(nn.Module):
             larger patches (less overlap between patches, more empty voxels computed).
         first: how conv1 (one input channel) runs on the patches: ``"conv"`` (``F.conv3d``) or
             ``"matmul"`` (an ``addmm`` over the unfolded 3x3x3 neighbourhoods).
+        capacity: ``None`` (the tiles near the hand are listed with a host synchronisation, as many as
+            there are), or a fixed number of tiles per call (over all its frames): no shape then depends on the data, so a
+            CUDA graph can hold the stem. A call with more tiles near the hand than ``capacity``
+            computes only the first ``capacity`` (a wrong output): :attr:`overflow` (a device tensor)
+            then holds how many were left out, 0 otherwise, for the caller to check and run again
+            with ``capacity=None``.
 
     The output is in the convs' dtype, ``channels_last_3d`` memory order.
     """
@@ -157,7 +166,8 @@ class GatherStem(nn.Module):
     reads_occupancy = True
 
     @classmethod
-    def from_block(cls, block: nn.Module, grid: int, tile: int = 2, first: str = "conv") -> "GatherStem":
+    def from_block(cls, block: nn.Module, grid: int, tile: int = 2, first: str = "conv",
+                   capacity: int | None = None) -> "GatherStem":
         """The stem of a folded first block (``conv1``, ``conv2`` children; see
         :func:`fastv2c.nn.folding.fold_batchnorm`), checked to be FastV2CNet's."""
         c1, c2 = getattr(block, "conv1", None), getattr(block, "conv2", None)
@@ -168,9 +178,10 @@ class GatherStem(nn.Module):
         if (c1.in_channels, c1.out_channels, c2.in_channels, c2.out_channels) != (1, 16, 16, 16) or \
                 any(c.kernel_size != (3, 3, 3) or c.padding != (1, 1, 1) or c.bias is None for c in (c1, c2)):
             raise ValueError("GatherStem supports FastV2CNet's 1 -> 16 -> 16 block of 3x3x3 convs with padding 1 and bias")
-        return cls(c1, c2, grid, tile=tile, first=first)
+        return cls(c1, c2, grid, tile=tile, first=first, capacity=capacity)
 
-    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, tile: int = 2, first: str = "conv"):
+    def __init__(self, conv1: nn.Conv3d, conv2: nn.Conv3d, grid: int, tile: int = 2, first: str = "conv",
+                 capacity: int | None = None):
         super().__init__()
         grid, tile = int(grid), int(tile)
         if first not in self.FIRST:
@@ -185,6 +196,20 @@ class GatherStem(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
         self.register_buffer("background", self._background(), persistent=False)
+        self.capacity = capacity  # checked by its setter
+        self.register_buffer("overflow", torch.zeros(1, dtype=torch.int64), persistent=False)
+
+    @property
+    def capacity(self) -> int | None:
+        """Tiles computed per call (``None``: all those near the hand); see the class docstring."""
+        return self._capacity
+
+    @capacity.setter
+    def capacity(self, value) -> None:
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"capacity must be None or a positive number of tiles (a call's, over its frames), "
+                             f"got {value!r}")
+        self._capacity = value
 
     @torch.no_grad()
     def _background(self) -> torch.Tensor:
@@ -219,8 +244,29 @@ class GatherStem(nn.Module):
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out, _ = self.forward_with_near(x)
+        out = self._forward_fixed(x) if self.capacity is not None else self.forward_with_near(x)[0]
         return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
+
+    def _forward_fixed(self, x: torch.Tensor) -> torch.Tensor:
+        """The output ``(N, h, h, h, 16)`` from :attr:`capacity` tiles, with no host synchronisation.
+
+        The unused rows of the tile list point at tile 0 of a scratch frame (an empty one appended to
+        the input, its output cut off), and every tile is masked at the grid faces, so nothing the
+        rows compute depends on how many there are.
+        """
+        x = self._frames(x)
+        h, n, t, cap = self.grid // 2, x.shape[0], self.tile, self.capacity
+        listed = F.max_pool3d(self.near(x), t, t)[:, 0] if t > 1 else self.near(x)[:, 0]  # (N, T, T, T)
+        self.overflow.copy_(torch.clamp((listed != 0).sum() - cap, min=0))
+        idx = torch.nonzero_static(listed, size=cap, fill_value=-1)
+        unused = idx[:, 0] < 0
+        idx = idx.clamp(min=0)  # device arithmetic only: a tensor made from Python values would copy
+        idx[:, 0] += unused.to(idx.dtype) * n
+        x = F.pad(x, (0, 0, 0, 0, 0, 0, 0, 1))  # the scratch frame
+        out = torch.empty((n + 1, h, h, h, 16), dtype=self.conv1.weight.dtype, device=x.device)
+        out.copy_(self.background.expand(n + 1, h, h, h, 16))
+        _scatter(out, idx, self._tiles(x, idx, None), t)
+        return out[:n]
 
     @torch.compiler.disable  # a data-dependent tile count: tracing it would recompile for every count
     def forward_with_near(self, x: torch.Tensor, halo: int = 0):

@@ -61,9 +61,13 @@ class FastPredictor:
             the gather stem, the layers after it are compiled: the stem is not traced).
         cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
         gather_stem: run the first block (the G^3 layers) only on the tiles near the hand
-            (:class:`fastv2c.nn.gather.GatherStem`); needs ``fold_bn``; not with ``cuda_graph`` (it
-            lists the tiles with a host synchronisation).
+            (:class:`fastv2c.nn.gather.GatherStem`); needs ``fold_bn``; with ``cuda_graph`` only with
+            a ``tile_capacity`` (otherwise it lists the tiles with a host synchronisation).
         tile, first: the gather stem's tile side and conv1 form (``"conv"`` or ``"matmul"``).
+        tile_capacity: the gather stem's fixed number of tiles per call (see
+            :class:`~fastv2c.nn.gather.GatherStem`), so that a CUDA graph can hold it; a call with more
+            tiles near the hand than that is run again without the graph (a host synchronisation
+            per call checks).
         cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
             (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed,
             and the gather stem rounds its conv batch sizes to a few buckets).
@@ -74,15 +78,18 @@ class FastPredictor:
 
     def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
                  fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
-                 cudnn_benchmark: bool = False, gather_stem: bool = False, tile: int = 2, first: str = "conv"):
+                 cudnn_benchmark: bool = False, gather_stem: bool = False, tile: int = 2, first: str = "conv",
+                 tile_capacity: int | None = None):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self.device = torch.device(device)
         if cuda_graph and self.device.type != "cuda":
             raise ValueError("cuda_graph=True needs a CUDA device")
-        if gather_stem and cuda_graph:
-            raise ValueError("gather_stem=True cannot be captured in a CUDA graph (it lists the tiles near "
-                             "the hand with a host synchronisation)")
+        if gather_stem and cuda_graph and tile_capacity is None:
+            raise ValueError("gather_stem=True cannot be captured in a CUDA graph without a tile_capacity (it "
+                             "lists the tiles near the hand with a host synchronisation)")
+        if tile_capacity is not None and not gather_stem:
+            raise ValueError("tile_capacity is the gather stem's: pass gather_stem=True with it")
         if gather_stem and not fold_bn:
             raise ValueError("gather_stem=True needs fold_bn=True (the stem takes folded convolutions)")
         net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
@@ -90,7 +97,7 @@ class FastPredictor:
         self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
         self.gather_stem = bool(gather_stem)
         if self.gather_stem:
-            net.stem = GatherStem.from_block(net.stem, net.grid, tile=tile, first=first)
+            net.stem = GatherStem.from_block(net.stem, net.grid, tile=tile, first=first, capacity=tile_capacity)
         self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
         self.dtype = dtype
         # The gather stem is not traced (torch.compiler.disable): compiling the net compiles what follows it.
@@ -143,7 +150,30 @@ class FastPredictor:
         graph, static_in, static_out = self._graphs[key]
         static_in.copy_(self._prepare(x))
         graph.replay()
+        if self.tiles_left_out():  # more tiles near the hands than the fixed capacity: all of them, eagerly
+            with self.all_tiles():
+                return self.forward(static_in).float()
         return static_out.float().clone()
+
+    def tiles_left_out(self) -> int:
+        """How many tiles near the hands the last call's fixed-capacity gather stem left out (0 without
+        one; a host synchronisation)."""
+        stem = self.net.stem
+        return int(stem.overflow) if isinstance(stem, GatherStem) and stem.capacity is not None else 0
+
+    @contextlib.contextmanager
+    def all_tiles(self):
+        """Within the block the gather stem lists every tile near the hands (no fixed capacity)."""
+        stem = self.net.stem
+        capacity = stem.capacity if isinstance(stem, GatherStem) else None
+        if capacity is None:
+            yield
+            return
+        stem.capacity = None
+        try:
+            yield
+        finally:
+            stem.capacity = capacity
 
     def _capture(self, x: torch.Tensor):
         static_in = self._prepare(x).clone()

@@ -106,7 +106,10 @@ class RealtimeEstimator:
         channels_last: ``channels_last_3d`` activations; ``None``: on CUDA and with the gather stem.
         gather_stem: the torch network's first block only on the tiles near the hand
             (:class:`fastv2c.nn.gather.GatherStem`; the same joints up to float rounding); ``None``: on
-            the CPU (CUDA graphs cannot hold it).
+            the CPU. With CUDA graphs the stem computes a fixed number of tiles (``tile_capacity``); a
+            frame with more tiles near the hand runs its network stage again without the graph.
+        tile_capacity: that number, for ``gather_stem`` with CUDA graphs; ``None``: a fifth of the
+            grid's tiles (on generator frames at 88^3 a hand has 9-12% of them near it).
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
         network_threads: threads of a CPU ``network`` engine; ``None``: torch's intra-op thread count.
         calibration_frames: generator frames (rendered at this camera, through this estimator's own
@@ -125,7 +128,7 @@ class RealtimeEstimator:
     def __init__(self, model: torch.nn.Module, config: dict, localizer=None, device="cuda", dtype=None,
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
                  threads: int = 1, network: str = "torch", gather_stem: bool | None = None,
-                 network_threads: int | None = None, calibration_frames: int = 64):
+                 network_threads: int | None = None, calibration_frames: int = 64, tile_capacity: int | None = None):
         self.device = _checked_device(device)
         on_cuda = self.device.type == "cuda"
         self.config = dict(config)
@@ -138,7 +141,7 @@ class RealtimeEstimator:
         self.voxelizer = _checked_voxelizer(voxelizer, on_cuda)
         self.threads = check.check_threads(threads)
         self._set_localizer(config, localizer)
-        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last)
+        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity)
         self.joints = int(getattr(model, "joints", 21))
         self.engine = None
         network_threads = _checked_network(network, network_threads, self.voxelizer, on_cuda)
@@ -168,19 +171,23 @@ class RealtimeEstimator:
         self.localizer = None if localizer is None else copy.deepcopy(localizer).eval().to(self.device, torch.float32)
         self.crop = 0 if localizer is None else int(localizer.crop)
 
-    def _make_predictor(self, model, on_cuda: bool, cuda_graph: bool, gather_stem, channels_last) -> None:
+    def _make_predictor(self, model, on_cuda: bool, cuda_graph: bool, gather_stem, channels_last,
+                        tile_capacity) -> None:
         """The torch network (:class:`FastPredictor`, folded BatchNorm) with the constructor's stem and layout."""
         from fastv2c.runtime.predictor import FastPredictor
 
         if gather_stem is None:
             gather_stem = not on_cuda
-        if gather_stem and on_cuda and cuda_graph:
-            raise ValueError("gather_stem=True lists the tiles near the hand with a host synchronisation, which a "
-                             "CUDA graph cannot hold; pass cuda_graph=False")
+        if tile_capacity is not None and not gather_stem:
+            raise ValueError("tile_capacity is the gather stem's: pass gather_stem=True with it")
+        if gather_stem and on_cuda and cuda_graph and tile_capacity is None:
+            tiles = (self.grid.grid // 4) ** 3  # the stem's tiles of 2 pooled voxels a side
+            tile_capacity = -(-tiles // 5)
         if channels_last is None:
             channels_last = on_cuda or bool(gather_stem)
         self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
-                                       fold_bn=True, cudnn_benchmark=on_cuda, gather_stem=bool(gather_stem))
+                                       fold_bn=True, cudnn_benchmark=on_cuda, gather_stem=bool(gather_stem),
+                                       tile_capacity=tile_capacity)
 
     # ------------------------------------------------------------------------------ construction
 
@@ -230,7 +237,11 @@ class RealtimeEstimator:
             self._vox = torch.zeros((1, 1, g, g, g), dtype=self.dtype, device=self.device).to(memory_format=fmt)
         self._refs = torch.zeros((1, 3), dtype=torch.float64, device=self.device)
         self._flag = torch.zeros(1, dtype=torch.int32, device=self.device)
-        self._result = torch.zeros(self.joints * 3 + 3, dtype=torch.float64, device=self.device)
+        # joints, refs, and the tiles near the hand a fixed-capacity gather stem left out
+        self._result = torch.zeros(self.joints * 3 + 4, dtype=torch.float64, device=self.device)
+        j = self.joints * 3
+        self._res_joints, self._res_refs, self._res_left_out = self._result[:j], self._result[j:j + 3], \
+            self._result[j + 3:]
         self._h_result = (torch.zeros(self._result.numel(), dtype=torch.float64, pin_memory=True)
                           if pin else self._result)
 
@@ -301,8 +312,8 @@ class RealtimeEstimator:
 
     def _network(self) -> None:
         if self.engine is not None:
-            self._result[:-3].copy_(torch.from_numpy(self.engine(self._vox_np)).reshape(-1))
-            self._result[-3:].copy_(self._refs.reshape(-1))
+            self._res_joints.copy_(torch.from_numpy(self.engine(self._vox_np)).reshape(-1))
+            self._res_refs.copy_(self._refs.reshape(-1))
             return
         if self.predictor.gather_stem:  # the stem reads the float32/uint8 occupancy as it is
             x = self.predictor._prepare(self._vox)
@@ -310,8 +321,11 @@ class RealtimeEstimator:
             x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
         with cudnn_autotune(self.predictor.cudnn_benchmark):
             y = self.predictor.forward(x)
-        self._result[:-3].copy_(y.reshape(-1))
-        self._result[-3:].copy_(self._refs.reshape(-1))
+        self._res_joints.copy_(y.reshape(-1))
+        self._res_refs.copy_(self._refs.reshape(-1))
+        stem = self.predictor.net.stem
+        if getattr(stem, "capacity", None) is not None:
+            self._res_left_out.copy_(stem.overflow)
 
     def _device_stages(self):
         return [self._localize, self._voxelize, self._network]
@@ -432,8 +446,10 @@ class RealtimeEstimator:
             for stage in self._device_stages():
                 stage()
                 marks.append(time.perf_counter())
-            res = self._result.numpy()
-            y, ref = res[:-3].reshape(-1, 3), res[-3:]
+            if self._res_left_out.item() > 0:  # a fixed-capacity gather stem (asked for on the CPU too)
+                with self.predictor.all_tiles():
+                    self._network()
+            y, ref = self._res_joints.numpy().reshape(-1, 3), self._res_refs.numpy()
         t4 = time.perf_counter()
         joints = pipeline.to_millimetres(y[None], ref[None], self.grid)[0].astype(np.float32)
         t5 = time.perf_counter()
@@ -478,4 +494,10 @@ class RealtimeEstimator:
             ev[5].record(stream)
         stream.synchronize()
         res = self._h_result.numpy()
-        return res[:-3].reshape(-1, 3), res[-3:].copy(), ev
+        j = self.joints * 3
+        if res[j + 3] > 0:  # more tiles near the hand than the graph's gather stem holds: all of them, eagerly
+            with self.predictor.all_tiles():
+                self._network()
+            self._h_result.copy_(self._result)
+            res = self._h_result.numpy()
+        return res[:j].reshape(-1, 3), res[j:j + 3].copy(), ev
