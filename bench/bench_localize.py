@@ -48,7 +48,7 @@ def load_baseline(folder: str):
     return modules["baseline_localizer"]
 
 
-def time_phases(module, store_path: str, fold: int, epochs: int, device: str) -> dict:
+def time_phases(module, store_path: str, fold: int, epochs: int, device: str, **fit_options) -> dict:
     """The phases of ``module.train_localizer`` (without saving), each timed on its own."""
     times = {}
     t = time.perf_counter()
@@ -61,7 +61,7 @@ def time_phases(module, store_path: str, fold: int, epochs: int, device: str) ->
     t = time.perf_counter()
     model, losses = module.fit_localizer(batch["depth"], batch["boxes"], batch["offsets"], batch["refs"],
                                          batch["joints"], epochs=epochs, cube_mm=float(store.cube_mm),
-                                         intrinsics=store.intrinsics, device=device, progress=False)
+                                         intrinsics=store.intrinsics, device=device, progress=False, **fit_options)
     sync()
     times["fit_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -83,20 +83,26 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", default=None,
                     help="a folder holding an older commit's fastv2c/train/localizer.py and fastv2c/nn/localization.py, "
                          "timed first")
+    ap.add_argument("--cuda-graph", action="store_true",
+                    help="also time the current code with its training step replayed from a CUDA graph")
     ap.add_argument("--out", default=None, help="folder for bench_localize.json")
     args = ap.parse_args(argv)
     card = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     runs = {}
-    variants = ([("baseline", load_baseline(args.baseline))] if args.baseline else []) + [("current", current)]
-    for name, module in variants:
-        runs[name] = time_phases(module, args.store, args.fold, args.epochs, args.device)
+    variants = ([("baseline", load_baseline(args.baseline), {})] if args.baseline else []) + [("current", current, {})]
+    if args.cuda_graph:
+        variants.append(("current_cuda_graph", current, {"cuda_graph": True}))
+    for name, module, options in variants:
+        runs[name] = time_phases(module, args.store, args.fold, args.epochs, args.device, **options)
         r = runs[name]
-        print(f"{name:9s} " + "  ".join(f"{k} {r[k]:.1f}" for k in
+        print(f"{name:18s} " + "  ".join(f"{k} {r[k]:.1f}" for k in
                                          ("open_verify_s", "gather_s", "fit_s", "refine_s", "total_s"))
               + f"  test {r['loc_error_mm']['test']:.2f} mm, train {r['loc_error_mm']['train']:.2f} mm", flush=True)
     if "baseline" in runs:
         print(f"fit speed-up {runs['baseline']['fit_s'] / runs['current']['fit_s']:.2f}x, "
               f"total {runs['baseline']['total_s'] / runs['current']['total_s']:.2f}x")
+    if "current_cuda_graph" in runs:
+        print(f"fit with the CUDA graph: {runs['current']['fit_s'] / runs['current_cuda_graph']['fit_s']:.2f}x")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

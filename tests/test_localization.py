@@ -239,3 +239,37 @@ def test_localize_cli_applies_existing_weights(tiny_store, tmp_path, capsys):
     assert main(["localize", str(applied), "--test-subject", "5", "--weights", str(result.weights_path)]) == 2
     assert "fold 2" in capsys.readouterr().err
     assert "loc-fold5" not in FrameStore.open(applied).manifest["ref_sources"]
+
+
+@pytest.mark.cuda
+def test_a_graphed_training_step_is_the_eager_step():
+    """Without dropout the graph's steps are the eager ones: the same weights after a run of steps
+    (the first ones eager, then a capture and replays, then a batch of another size eagerly)."""
+    from fastv2c.train.graphed_step import WARMUP_STEPS, GraphedStep, train_step
+
+    torch.manual_seed(0)
+    nets = [L.LocalizationNet(16, dropout=0.0).cuda() for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    opts = [torch.optim.Adam(m.parameters(), lr=1e-3, fused=True, capturable=True) for m in nets]
+    graphed = GraphedStep(nets[1], opts[1])
+    g = torch.Generator(device="cuda").manual_seed(1)
+    for k in range(WARMUP_STEPS + 6):
+        b = 8 if k < WARMUP_STEPS + 5 else 5
+        x = torch.rand((b, 1, 16, 16), device="cuda", generator=g)
+        y = torch.rand((b, 3), device="cuda", generator=g)
+        want = train_step(nets[0], opts[0], x, y)
+        got = graphed(x, y)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    assert graphed.graph is not None and not graphed.failed
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_the_cuda_graph_option_is_ignored_on_the_cpu():
+    """``cuda_graph`` changes nothing on the CPU (the step is eager there): the same weights."""
+    b = msra_like_batch(6, seed=2)
+    joints = np.repeat(b.refs[:, None, :], 21, axis=1) + np.linspace(-30, 30, 21)[None, :, None]
+    runs = [TL.fit_localizer(b.depth, b.boxes, b.offsets, b.refs, joints, crop=16, epochs=2, batch_size=4,
+                          device="cpu", progress=False, cuda_graph=flag)[0] for flag in (False, True)]
+    for p, q in zip(runs[0].parameters(), runs[1].parameters()):
+        assert torch.equal(p, q)

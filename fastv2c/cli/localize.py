@@ -21,6 +21,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--jitter-mm", type=float, default=10.0, help="training jitter of the centre per axis (mm)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initialisation, frame order and jitter")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
+    parser.add_argument("--cuda-graph", action="store_true",
+                        help="on CUDA, replay each training step from a CUDA graph (the same math, fewer launches)")
     add_no_verify_flag(parser)
     add_progress_flag(parser)
 
@@ -34,7 +36,7 @@ def run(args) -> int:
             result = train_localizer(args.store, args.test_subject, crop=args.crop, epochs=args.epochs,
                                      batch_size=args.batch_size, lr=args.lr, jitter_mm=args.jitter_mm,
                                      seed=args.seed, device=args.device, progress=not args.no_progress,
-                                     verify=not args.no_verify)
+                                     verify=not args.no_verify, cuda_graph=args.cuda_graph)
     print(f"reference source {result.source!r} written to {args.store} (all {len(result.refs)} frames)")
     for split in ("train", "test"):
         print(f"  {split}: mean |ref - joint-box centre| centre of mass {result.com_error_mm[split]:.2f} mm -> "

@@ -3,6 +3,7 @@ refined reference points of every frame back into the store as ``loc-fold{k}``."
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from dataclasses import dataclass, field
@@ -10,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from fastv2c.crops import CropBatch
 from fastv2c.nn.localization import (CROP_SIZE, LocalizationNet, check_centres, default_device,
                                      joint_box_centres, load_localizer, localization_crops, ref_source_name,
                                      refine_refs, save_localizer)
 from fastv2c.spec import CUBE_MM, MSRA_INTRINSICS, Intrinsics
+from fastv2c.train.graphed_step import GraphedStep, train_step
 
 
 @dataclass
@@ -36,12 +37,14 @@ class LocalizerResult:
 def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SIZE, epochs: int = 10,
                   batch_size: int = 64, lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0,
                   cube_mm: float = CUBE_MM, intrinsics: Intrinsics = MSRA_INTRINSICS, device=None,
-                  progress: bool = True) -> tuple[LocalizationNet, list]:
+                  progress: bool = True, cuda_graph: bool = False) -> tuple[LocalizationNet, list]:
     """Train a LocalizationNet on one ragged batch of training frames; returns ``(model, losses per epoch)``.
 
     ``centres`` are the centres of mass ``(N, 3)`` mm, ``joints`` the ground truth ``(N, J, 3)`` mm.
     Each epoch re-jitters every centre by ``U[-jitter_mm, jitter_mm]`` per axis (deterministic
     in ``seed``) and re-crops; the loss is the MSE of the normalised offset. Adam, ``lr``.
+    ``cuda_graph``: on CUDA, replay each full batch's step from a CUDA graph
+    (:class:`fastv2c.train.graphed_step.GraphedStep`; ignored on the CPU).
     """
     from tqdm.auto import tqdm
 
@@ -65,7 +68,10 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
     rng = np.random.default_rng(seed)
     model = LocalizationNet(crop).to(dev)
     # One fused kernel for the update on CUDA (the per-parameter loop is launch-bound at this size).
-    opt = torch.optim.Adam(model.parameters(), lr=lr, **({"fused": True} if dev.type == "cuda" else {}))
+    graphed = bool(cuda_graph) and dev.type == "cuda"
+    opt = torch.optim.Adam(model.parameters(), lr=lr,
+                           **({"fused": True, "capturable": graphed} if dev.type == "cuda" else {}))
+    step = GraphedStep(model, opt) if graphed else functools.partial(train_step, model, opt)
     if dev.type != "cpu":  # the pixels travel once; each epoch's crops are made on the device
         frames = frames.to(dev)
     half = cube_mm / 2.0
@@ -78,26 +84,24 @@ def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SI
                                                     chunk=1024 if dev.type == "cpu" else 8192))
         targets = torch.from_numpy(((target_centres - jittered) / half).astype(np.float32)).to(dev)
         order = torch.from_numpy(rng.permutation(n)).to(dev)
-        losses.append(_train_epoch(model, opt, inputs, targets, order, batch_size, bar))
+        losses.append(_train_epoch(model, step, inputs, targets, order, batch_size, bar))
     bar.close()
     model.eval()
     return model, losses
 
 
-def _train_epoch(model, opt, inputs, targets, order, batch_size: int, bar, show_every: int = 50) -> float:
-    """One pass over ``order`` (the last partial batch trains too); the epoch's mean loss. The losses
-    add up on the device: the host waits for it only when the bar shows a value."""
+def _train_epoch(model, step, inputs, targets, order, batch_size: int, bar, show_every: int = 50) -> float:
+    """One pass over ``order`` (the last partial batch trains too) with ``step(x, y) -> loss``; the
+    epoch's mean loss. The losses add up on the device: the host waits for it only when the bar shows
+    a value."""
     model.train()
     n = int(order.numel())
     total = torch.zeros((), dtype=torch.float64, device=inputs.device)
     t0 = time.perf_counter()
     for k, s in enumerate(range(0, n, batch_size)):
         idx = order[s:s + batch_size]
-        loss = nn.functional.mse_loss(model(inputs.index_select(0, idx)), targets.index_select(0, idx))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        total += loss.detach().double() * idx.numel()
+        loss = step(inputs.index_select(0, idx), targets.index_select(0, idx))
+        total += loss.double() * idx.numel()
         bar.update(1)
         if k % show_every == 0:
             done = s + idx.numel()
@@ -153,7 +157,8 @@ def _check_outputs_writable(store, weights_path) -> None:
 
 def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,
                     lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0, device=None, save: bool = True,
-                    weights_path=None, progress: bool = True, verify: bool = True) -> LocalizerResult:
+                    weights_path=None, progress: bool = True, verify: bool = True,
+                    cuda_graph: bool = False) -> LocalizerResult:
     """Train LocalizationNet on fold ``test_subject``'s training subjects; refine and store every frame's ref.
 
     Args:
@@ -162,6 +167,7 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
         test_subject: the held-out subject (0..8); its frames are never trained on.
         save: write the refs with ``store.save_refs("loc-fold{k}", refs, note)`` and the weights to
             ``weights_path`` (default ``<store>/loc-fold{k}.safetensors`` when the store has a ``path``).
+        cuda_graph: see :func:`fit_localizer`.
 
     Returns:
         :class:`LocalizerResult` with refs ``(len(store), 3)`` float64 mm and the mean distance from
@@ -178,7 +184,8 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
     batch = store.gather(np.asarray(train_idx))
     model, losses = fit_localizer(batch["depth"], batch["boxes"], batch["offsets"], batch["refs"], batch["joints"],
                                   crop=crop, epochs=epochs, batch_size=batch_size, lr=lr, jitter_mm=jitter_mm,
-                                  seed=seed, cube_mm=cube_mm, intrinsics=intrinsics, device=device, progress=progress)
+                                  seed=seed, cube_mm=cube_mm, intrinsics=intrinsics, device=device, progress=progress,
+                                  cuda_graph=cuda_graph)
     result = _refine_store(model, store, test_subject, device=device, losses=losses)
     source, refs = result.source, result.refs
     if save:
