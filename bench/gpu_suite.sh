@@ -9,6 +9,8 @@
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
 #   bash bench/gpu_suite.sh profile-train   # (no Warp) localizer phases, the --fast step's kernel tables
+#   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's CUDA tests, its step eager and graphed
+#   bash bench/gpu_suite.sh e2e-gather      # the one-frame path, dense and with the fixed-tile gather stem
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -23,7 +25,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|train-integral|realism-integral|profile-train) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
+case "$phase" in torch|train-integral|realism-integral|profile-train|localize-graph) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -93,6 +95,28 @@ case "$phase" in
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store \
       --no-inference --steps 20 --workers 12 --voxelize loader --profile \
       --rows premade_gather_block,premade_compiled_gather_block,premade_compiled_gather_block_autotune
+    ;;
+  localize-graph)
+    # No Warp: the localizer's CUDA tests (the device crops, the graphed step against the eager one),
+    # then fold 8's LocalizationNet (10 epochs) with the eager step and with the step in a CUDA graph.
+    step prepare 250 bash bench/gpu_prepare.sh
+    step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
+    step bench_localize "$(left 5)" python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
+      --cuda-graph --out "$res"
+    ;;
+  e2e-gather)
+    # The one-frame path with the network's first block dense, then on a fixed number of tiles near the
+    # hand (the gather stem in the CUDA graph), twice each, alternating; the batch-1 inference rows.
+    step tests_cuda 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_gather_stem.py \
+      tests/test_inference.py -k "cuda or gpu"
+    for r in 1 2; do
+      step "bench_e2e_dense$r" 90 python3 bench/bench_e2e.py --frames 500 --checkpoint fastv2c/weights/model.safetensors \
+        --out "$res/dense$r"
+      step "bench_e2e_gather$r" 90 python3 bench/bench_e2e.py --frames 500 --gather-stem \
+        --checkpoint fastv2c/weights/model.safetensors --out "$res/gather$r"
+    done
+    step bench_inference "$(left 5)" python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
+      --repeats 20 --workload generator
     ;;
   train-integral)
     # C++ voxelization in the loader (the Warp kernels are tested on CUDA in the bench phase).
