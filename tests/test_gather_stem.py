@@ -233,3 +233,22 @@ def test_compiled_tail_after_the_gather_stem():
     compiled = FastPredictor(folded, gather_stem=True, compile_mode="default")
     assert compiled.forward is not compiled.net and hasattr(compiled.forward, "_orig_mod")
     torch.testing.assert_close(compiled(x), eager(x), rtol=1e-4, atol=1e-5)
+
+
+def test_the_predictor_runs_a_call_again_when_its_tiles_overflow():
+    """FastPredictor with a fixed tile count: a call with more tiles than that gives the listed stem's
+    output all the same (it is run again with every tile)."""
+    from test_inference import trained_like
+
+    model = trained_like()
+    x = _grids(3, model.grid, seed=5, density=0.02).float()
+    listed = FastPredictor(model, gather_stem=True)
+    want = listed(x)
+    tiles = int(listed.net.stem.listed_tiles(x).unique(dim=0).shape[0])
+    for capacity in (3, tiles + 7):
+        pred = FastPredictor(model, gather_stem=True, tile_capacity=capacity)
+        got = pred(x)
+        assert (pred.tiles_left_out() > 0) == (capacity == 3)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="tile_capacity is the gather stem's"):
+        FastPredictor(model, tile_capacity=8)

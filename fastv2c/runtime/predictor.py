@@ -143,7 +143,12 @@ class FastPredictor:
     @torch.inference_mode()
     def _call(self, x: torch.Tensor) -> torch.Tensor:
         if not self.cuda_graph:
-            return self.forward(self._prepare(x)).float()
+            x = self._prepare(x)
+            y = self.forward(x)
+            if self.tiles_left_out():  # more tiles near the hands than the fixed capacity: all of them
+                with self.all_tiles():
+                    y = self.forward(x)
+            return y.float()
         key = tuple(x.shape)
         if key not in self._graphs:
             self._graphs[key] = self._capture(x)
