@@ -122,3 +122,20 @@ def test_identity_inverse_is_target_to_joints_to_the_bit(data, n, g, cube):
     got = spec.identity_inverse(target, refs, grid)
     assert got.dtype == np.float64 and got.shape == want.shape
     assert np.array_equal(got, want)
+
+
+def test_the_pipelines_inverse_and_centre_of_mass_refuse_what_their_checked_forms_refuse():
+    from fastv2c.runtime import pipeline
+    from fastv2c.testing import msra_like_batch
+
+    y = np.zeros((1, 21, 3), np.float32)
+    for refs in (np.array([[0.0, np.nan, 400.0]]), np.array([[0.0, np.inf, 400.0]])):
+        with pytest.raises(ValueError, match="refs must be finite"):
+            pipeline.to_millimetres(y, refs, spec.DEFAULT_GRID)
+    with pytest.raises(TypeError):
+        pipeline.to_millimetres(y.astype(np.complex64), np.zeros((1, 3)), spec.DEFAULT_GRID)
+    with pytest.raises(ValueError, match="network output must be finite"):
+        pipeline.to_millimetres(np.full((1, 21, 3), np.nan), np.zeros((1, 3)), spec.DEFAULT_GRID)
+    b = msra_like_batch(2)
+    with pytest.raises(TypeError):
+        pipeline.centre_of_mass(b.depth, b.boxes, b.offsets, None, 200.0)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.checks import check_finite
+from fastv2c import checks as check
 from fastv2c.crops import CropBatch
 from fastv2c.datasets import geometry_of
 from fastv2c.spec import Geometry, Intrinsics, VoxelGrid, identity_inverse
@@ -67,6 +67,7 @@ def centre_of_mass(crops, *args, threads: int | None = None) -> np.ndarray:
         (cube_mm,) = args
         return reference_points(crops, cube_mm=cube_mm, backend=default_backend(), threads=threads)
     boxes, offsets, intrinsics, cube_mm = args  # the back end checks the arrays (natively, when it can)
+    check.check_intrinsics(intrinsics)  # the back end would take None for MSRA's camera
     return reference_points(crops, boxes, offsets, intrinsics=intrinsics, cube_mm=cube_mm, backend=default_backend(),
                             threads=threads)
 
@@ -83,12 +84,11 @@ def localize(localizer, crops: CropBatch, com: np.ndarray, cube_mm: float, devic
 def to_millimetres(y: np.ndarray, refs: np.ndarray, grid: VoxelGrid) -> np.ndarray:
     """The network's normalised ``(N, J, 3)`` output -> joints in mm, float64 (the exact inverse map,
     :func:`fastv2c.voxel.reference.target_to_joints` with no augmentation, to the bit)."""
-    y = np.asarray(y)
-    refs = np.asarray(refs, dtype=np.float64)
-    if y.ndim != 3 or y.shape[2] != 3 or refs.shape != (y.shape[0], 3):
-        raise ValueError(f"y must be (N, J, 3) with refs (N, 3); got y {y.shape}, refs {refs.shape}")
-    check_finite("network output", y)
-    return identity_inverse(y, refs, grid)
+    y = check.as_array("network output", y, dtype=np.float64)
+    if y.ndim != 3 or y.shape[2] != 3:
+        raise ValueError(f"network output must have shape (N, J, 3), got {y.shape}")
+    check.check_finite("network output", y)
+    return identity_inverse(y, check.check_refs(refs, y.shape[0]), check.check_grid(grid))
 
 
 def find_localizer(checkpoint, config: dict) -> Path | None:

@@ -100,7 +100,8 @@ class FastPredictor:
             net.stem = GatherStem.from_block(net.stem, net.grid, tile=tile, first=first, capacity=tile_capacity)
         self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
         self.dtype = dtype
-        # The gather stem is not traced (torch.compiler.disable): compiling the net compiles what follows it.
+        # The listing gather stem is not traced (torch.compiler.disable): compiling the net compiles what
+        # follows it. With a tile_capacity the stem has no data-dependent shape and is traced with the rest.
         self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
         self.cuda_graph = cuda_graph
         self.cudnn_benchmark = bool(cudnn_benchmark)

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from fastv2c import checks as check
+from fastv2c.nn.gather import GatherStem
 from fastv2c.nn.localization import localization_crops_unchecked
 from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
@@ -107,7 +108,8 @@ class RealtimeEstimator:
         gather_stem: the torch network's first block only on the tiles near the hand
             (:class:`fastv2c.nn.gather.GatherStem`; the same joints up to float rounding); ``None``: on
             the CPU. With CUDA graphs the stem computes a fixed number of tiles (``tile_capacity``); a
-            frame with more tiles near the hand runs its network stage again without the graph.
+            frame with more tiles near the hand runs its network stage again without the graph (its
+            time within the ``"network"`` timing). One estimator serves one thread at a time.
         tile_capacity: that number, for ``gather_stem`` with CUDA graphs; ``None``: a fifth of the
             grid's tiles (on generator frames at 88^3 a hand has 9-12% of them near it).
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
@@ -153,6 +155,7 @@ class RealtimeEstimator:
         self.precision = str(self.dtype).removeprefix("torch.") if self.engine is None else self.engine.precision
         self.graphs = False
         self._events = None
+        self._rerun_ms = 0.0
         if on_cuda:
             self._events = [torch.cuda.Event(enable_timing=True) for _ in range(6)]
             self._warm_up()
@@ -324,8 +327,10 @@ class RealtimeEstimator:
         self._res_joints.copy_(y.reshape(-1))
         self._res_refs.copy_(self._refs.reshape(-1))
         stem = self.predictor.net.stem
-        if getattr(stem, "capacity", None) is not None:
+        if isinstance(stem, GatherStem) and stem.capacity is not None:
             self._res_left_out.copy_(stem.overflow)
+        elif isinstance(stem, GatherStem):  # listing every tile (a re-run): none left out
+            self._res_left_out.zero_()
 
     def _device_stages(self):
         return [self._localize, self._voxelize, self._network]
@@ -445,10 +450,9 @@ class RealtimeEstimator:
             marks = []
             for stage in self._device_stages():
                 stage()
+                if stage == self._network:  # a fixed-capacity gather stem (asked for on the CPU too)
+                    self._all_tiles_if_left_out(self._res_left_out.item())
                 marks.append(time.perf_counter())
-            if self._res_left_out.item() > 0:  # a fixed-capacity gather stem (asked for on the CPU too)
-                with self.predictor.all_tiles():
-                    self._network()
             y, ref = self._res_joints.numpy().reshape(-1, 3), self._res_refs.numpy()
         t4 = time.perf_counter()
         joints = pipeline.to_millimetres(y[None], ref[None], self.grid)[0].astype(np.float32)
@@ -462,6 +466,7 @@ class RealtimeEstimator:
                 timings["upload"] = (t3 - t2) * ms + ev[0].elapsed_time(ev[1])
                 for name, a in zip(("localize", "voxelize", "network", "download"), range(1, 5)):
                     timings[name] = ev[a].elapsed_time(ev[a + 1])
+                timings["network"] += self._rerun_ms  # a network stage run again with every tile (host-timed)
             else:
                 timings.update(upload=(t3 - t2) * ms, localize=(marks[0] - t3) * ms,
                                voxelize=(marks[1] - marks[0]) * ms, network=(marks[2] - marks[1]) * ms,
@@ -495,9 +500,21 @@ class RealtimeEstimator:
         stream.synchronize()
         res = self._h_result.numpy()
         j = self.joints * 3
-        if res[j + 3] > 0:  # more tiles near the hand than the graph's gather stem holds: all of them, eagerly
-            with self.predictor.all_tiles():
-                self._network()
+        if self._all_tiles_if_left_out(res[j + 3]):
             self._h_result.copy_(self._result)
             res = self._h_result.numpy()
         return res[:j].reshape(-1, 3), res[j:j + 3].copy(), ev
+
+    def _all_tiles_if_left_out(self, left_out) -> bool:
+        """Run the network stage again, eagerly with every tile, when the fixed-capacity gather stem left
+        ``left_out`` tiles near the hand out (its output is then wrong); its milliseconds in ``_rerun_ms``."""
+        self._rerun_ms = 0.0
+        if not left_out > 0:
+            return False
+        t = time.perf_counter()
+        with self.predictor.all_tiles():
+            self._network()
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self._rerun_ms = (time.perf_counter() - t) * 1e3
+        return True

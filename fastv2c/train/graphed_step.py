@@ -32,6 +32,11 @@ class GraphedStep:
     step and every later call copies its batch into the graph's inputs and replays it. A batch of
     another shape (an epoch's last, partial one) trains eagerly. If the capture fails, a warning
     says so and every step stays eager. ``opt`` must be built with ``capturable=True``.
+
+    The graph holds what the step was at its capture: the learning rate (a scheduler that changes
+    it later has no effect on replays) and the gradients' buffers (after the capture ``p.grad`` is
+    not where the replayed gradients go: read the weights, not the gradients). The returned loss of
+    a replay is the graph's own tensor, overwritten by the next step.
     """
 
     def __init__(self, model: nn.Module, opt: torch.optim.Optimizer):
