@@ -111,7 +111,7 @@ class RealtimeEstimator:
             frame with more tiles near the hand runs its network stage again without the graph (its
             time within the ``"network"`` timing). One estimator serves one thread at a time.
         tile_capacity: that number, for ``gather_stem`` with CUDA graphs; ``None``: a fifth of the
-            grid's tiles (on generator frames at 88^3 a hand has 9-12% of them near it).
+            grid's tiles (a hand inside its cube is near far fewer).
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
         network_threads: threads of a CPU ``network`` engine; ``None``: torch's intra-op thread count.
         calibration_frames: generator frames (rendered at this camera, through this estimator's own
