@@ -6,6 +6,7 @@
 # The shipped fold-3 LocalizationNet (fastv2c/weights/loc-fold3.safetensors, trained on this same
 # deterministic synthetic set) is applied instead of retrained when it exists: saves ~100 s.
 # FASTV2C_VOXELIZE=loader: C++ voxelization in loader workers instead of Warp in the step.
+# LOCALIZE_ARGS: more `fastv2c localize` options (e.g. "--cuda-graph").
 set -euo pipefail
 out=$1; k=${2:-3}; head=${3:-dense}; tag=${4:-$head}; shift 4 || true
 root=/tmp/fastv2c-data
@@ -14,7 +15,7 @@ mkdir -p "$out"
 if ! python3 -c "from fastv2c.store.frame_store import FrameStore; FrameStore.open('$root/store', refs='loc-fold$k')" 2>/dev/null; then
   t=$SECONDS
   shipped=fastv2c/weights/loc-fold$k.safetensors; wts=""; [ -f "$shipped" ] && wts="--weights $shipped"
-  python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts 2>&1 | tail -4 | tee "$out/localize.log"
+  python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts ${LOCALIZE_ARGS:-} 2>&1 | tail -4 | tee "$out/localize.log"
   echo "localize_s $((SECONDS - t))" | tee -a "$out/localize.log"
 fi
 run=$root/runs/fold$k-$tag
