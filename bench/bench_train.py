@@ -15,7 +15,8 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
 * ``premade_gather_block``: the first block on the tiles near the hand (``FastV2CNet(gather_block=True)``);
   with ``--compiled`` the ``premade_compiled*`` rows, and ``pipeline_compiled`` /
   ``pipeline_compiled_gather_block``, the real data path into the compiled step (the last is what
-  ``fastv2c train --fast`` runs on a GPU); ``*_autotune``: the same with ``cudnn.benchmark``.
+  ``fastv2c train --fast`` runs on a GPU); ``*_autotune``: the same with ``cudnn.benchmark``;
+  ``*_matmul``: the gather block's conv1 as a matmul (``GatherFirstBlock(first="matmul")``).
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
 inference per frame at batch 1, 4, 64, 256 with the input on the device.
@@ -70,7 +71,7 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
-                compile: bool = False, gather_block: bool = False) -> Trainer:
+                compile: bool = False, gather_block: bool = False, first: str = "conv") -> Trainer:
     device = torch.device(args.device)
     settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
@@ -81,7 +82,10 @@ def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, cha
     train_idx, _ = store.split(0)
     batches = StoreBatches(store, train_idx, args.batch, seed=0, augment=PAPER_AUGMENTATION, grid=g,
                            voxelize="none" if voxelize == "step" else "cpu", shuffle=True, drop_last=True)
-    return Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
+    trainer = Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
+    if gather_block:
+        trainer.model.stem.first = first  # conv1 on the tiles as F.conv3d or as a matmul
+    return trainer
 
 
 def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
@@ -236,7 +240,7 @@ def main(argv=None) -> int:
     runs = tempfile.mkdtemp(prefix="bench_train_", dir=work)
     only = set(args.rows.split(",")) if args.rows else None
     known = {"premade_fp32", "premade_gather_block", "premade_compiled", "premade_compiled_gather_block",
-             "premade_compiled_gather_block_autotune",
+             "premade_compiled_gather_block_autotune", "premade_compiled_gather_block_matmul",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -316,6 +320,8 @@ def main(argv=None) -> int:
                     gather_block=True)
         premade_row("premade_compiled_gather_block_autotune", "compiled_gather_autotune", amp, on_cuda, warm,
                     autotune=True, compile=True, gather_block=True)
+        premade_row("premade_compiled_gather_block_matmul", "compiled_gather_matmul", amp, on_cuda, warm,
+                    compile=True, gather_block=True, first="matmul")
 
     def fps(name: str):
         return rows.get(name, {}).get("frames_per_s")
@@ -325,7 +331,8 @@ def main(argv=None) -> int:
                      ("premade_gather_block", "premade"), ("premade_compiled", "premade"),
                      ("pipeline_compiled", "premade_compiled"), ("premade_compiled_gather_block", "premade"),
                      ("pipeline_compiled_gather_block", "premade_compiled_gather_block"),
-                     ("premade_compiled_gather_block_autotune", "premade_compiled_gather_block")):
+                     ("premade_compiled_gather_block_autotune", "premade_compiled_gather_block"),
+                     ("premade_compiled_gather_block_matmul", "premade_compiled_gather_block")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

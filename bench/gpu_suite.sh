@@ -9,7 +9,7 @@
 #   bash bench/gpu_suite.sh train-e2e       # `fastv2c train --fast` timed and evaluated, then e2e latency (needs Warp)
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
 #   bash bench/gpu_suite.sh profile-train   # (no Warp) localizer phases, the --fast step's kernel tables
-#   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's CUDA tests, its step eager and graphed
+#   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's step eager and graphed; conv1 as a matmul
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path, dense and with the fixed-tile gather stem
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
@@ -101,8 +101,13 @@ case "$phase" in
     # then fold 8's LocalizationNet (10 epochs) with the eager step and with the step in a CUDA graph.
     step prepare 250 bash bench/gpu_prepare.sh
     step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
-    step bench_localize "$(left 5)" python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
+    step bench_localize 150 python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
       --cuda-graph --out "$res"
+    # The gather block's conv1 as F.conv3d and as a matmul, in the compiled --fast step.
+    step tests_gather_block 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py -k cuda
+    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store \
+      --no-inference --steps 30 --workers 12 --voxelize loader \
+      --rows premade_compiled_gather_block,premade_compiled_gather_block_matmul
     ;;
   e2e-gather)
     # The one-frame path with the network's first block dense, then on a fixed number of tiles near the

@@ -32,10 +32,10 @@ def _grids(n, grid, seed=0, density=0.03):
     return x
 
 
-def _compare(dense_net, gather_net, x, tile, stat_rtol=1e-10):
+def _compare(dense_net, gather_net, x, tile, stat_rtol=1e-10, first="conv"):
     f, f2 = dense_net.stem, gather_net.stem
     want = f(x)
-    got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, tile)
+    got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, tile, first)
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
     for a, b in ((f.bn1, f2.bn1), (f.bn2, f2.bn2)):
         torch.testing.assert_close(b.running_mean, a.running_mean, rtol=stat_rtol, atol=1e-12)
@@ -45,11 +45,12 @@ def _compare(dense_net, gather_net, x, tile, stat_rtol=1e-10):
 
 
 @pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (8, 4), (16, 2), (24, 3), (24, 4)])
-def test_training_mode_output_statistics_and_gradients(grid, tile):
+@pytest.mark.parametrize("first", ["conv", "matmul"])
+def test_training_mode_output_statistics_and_gradients(grid, tile, first):
     dense = _net(grid).train()
     gather = copy.deepcopy(dense)
     x = _grids(3, grid, seed=grid * 10 + tile)
-    got, want = _compare(dense, gather, x, tile)
+    got, want = _compare(dense, gather, x, tile, first=first)
     weights = torch.randn_like(want)
     (want * weights).sum().backward()
     (got * weights).sum().backward()
@@ -134,12 +135,15 @@ def test_bad_arguments_are_named():
     f = net.stem
     with pytest.raises(ValueError, match="shape"):
         gather_first_block(torch.zeros(1, 2, 8, 8, 8, dtype=torch.float64), f.conv1, f.bn1, f.conv2, f.bn2)
+    with pytest.raises(ValueError, match="first must be one of"):
+        GatherFirstBlock(net.stem, first="fft")
 
 
-def test_cpu_bfloat16_autocast_stays_close():
+@pytest.mark.parametrize("first", ["conv", "matmul"])
+def test_cpu_bfloat16_autocast_stays_close(first):
     dense = FastV2CNet(grid=16, dropout=0.0).train()
     gather = copy.deepcopy(dense)
-    gather.stem = GatherFirstBlock(gather.stem)
+    gather.stem = GatherFirstBlock(gather.stem, first=first)
     x = _grids(2, 16, seed=4).float()
     with torch.autocast("cpu", dtype=torch.bfloat16):
         want, got = dense(x), gather(x)
@@ -189,14 +193,15 @@ def test_conv_bias_gradients_are_exactly_zero_and_input_gradients_refused():
 
 
 @pytest.mark.cuda
-def test_cuda_training_step_matches_the_dense_block():
+@pytest.mark.parametrize("first", ["conv", "matmul"])
+def test_cuda_training_step_matches_the_dense_block(first):
     dense = _net(24).float().cuda().train()
     gather = copy.deepcopy(dense)
     x = _grids(4, 24, seed=11).float().cuda()
     f, f2 = dense.stem, gather.stem
     with torch.autocast("cuda", dtype=torch.bfloat16):
         want = f(x)
-        got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, 2)
+        got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, 2, first)
     assert got.dtype == want.dtype and got.is_cuda
     assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-2
     (got.float().sum() + want.float().sum()).backward()

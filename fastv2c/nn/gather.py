@@ -141,6 +141,17 @@ def _by_class(values: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
     return values[:, kind][:, :, kind][:, :, :, kind]
 
 
+def _first_conv_matmul(patches: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """conv1 (one input channel, 3x3x3, no padding) of ``patches`` (B, s, s, s) as one matmul over
+    their unfolded neighbourhoods: ``(B, s-2, s-2, s-2, C)``, channels last (the layout conv2 wants).
+    One input channel is a poor shape for conv kernels."""
+    side, c = patches.shape[1] - 2, weight.shape[0]
+    cols = patches.unfold(1, 3, 1).unfold(2, 3, 1).unfold(3, 3, 1).reshape(-1, 27)
+    w = weight.reshape(c, 27).t()
+    y = torch.mm(cols, w) if bias is None else torch.addmm(bias, cols, w)
+    return y.view(-1, side, side, side, c)
+
+
 class GatherStem(nn.Module):
     """The first block on gathered tiles: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
 
@@ -295,10 +306,7 @@ class GatherStem(nn.Module):
         c1, c2 = self.conv1, self.conv2
         p1 = 2 * t + 2
         if self.first == "matmul":
-            # One input channel is a poor shape for conv kernels; as a matmul over the patches' 3x3x3
-            # neighbourhoods conv1 writes its output channels-last, the layout conv2 wants.
-            cols = patches.to(c1.weight.dtype).unfold(1, 3, 1).unfold(2, 3, 1).unfold(3, 3, 1)  # (B, p1^3, 3, 3, 3)
-            y1 = torch.addmm(c1.bias, cols.reshape(-1, 27), c1.weight.reshape(16, 27).t()).view(-1, p1, p1, p1, 16)
+            y1 = _first_conv_matmul(patches.to(c1.weight.dtype), c1.weight, c1.bias)
         else:
             y1 = F.conv3d(patches.unsqueeze(1).to(c1.weight.dtype), c1.weight, c1.bias).permute(0, 2, 3, 4, 1)
         y1 = _zero_outside_(y1.relu_(), idx, rows, t, self.grid // (2 * t), -1)  # (B, p1, p1, p1, 16); fresh, so in place
@@ -437,14 +445,21 @@ def _scale_shift(bn: nn.BatchNorm3d, conv: nn.Conv3d, batch_stats, count: float,
 
 
 def _first_layer(patches: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, b: int, tile: int, count: float,
-                 acc: torch.dtype):
-    """conv1, BatchNorm 1 and ReLU on the patches (B', 1, (2t+4)^3), the first ``b`` each tile once:
-    ``(a1, empty_a1)``, the activations ``(B', 16, (2t+2)^3)`` in the compute dtype and their value
-    ``(16,)`` at the empty positions."""
+                 acc: torch.dtype, first: str = "conv"):
+    """conv1 (``first``: ``F.conv3d`` or ``"matmul"``), BatchNorm 1 and ReLU on the patches
+    (B', 1, (2t+4)^3), the first ``b`` each tile once: ``(a1, empty_a1)``, the activations
+    ``(B', 16, (2t+2)^3)`` in the compute dtype and their value ``(16,)`` at the empty positions."""
     batch = _uses_batch_stats(bn1)
     # With batch statistics a conv's bias cancels in its BatchNorm: leave it out (conv1's empty
     # positions are then exactly 0, no rounding against the tiles) and add it to the running mean only.
-    z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, None if batch else conv1.bias)  # (B', 16, 2t+2, ...)
+    bias = None if batch else conv1.bias
+    if first == "matmul":
+        dev = patches.device.type
+        dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else conv1.weight.dtype
+        z1 = _first_conv_matmul(patches[:, 0].to(dtype), conv1.weight.to(dtype),
+                                None if bias is None else bias.to(dtype)).permute(0, 4, 1, 2, 3)
+    else:
+        z1 = F.conv3d(patches.to(conv1.weight.dtype), conv1.weight, bias)  # (B', 16, 2t+2, ...)
     dtype = z1.dtype  # the compute dtype (bf16 under autocast): activations and the output keep it
     e1 = torch.zeros(16, dtype=acc, device=patches.device) if batch else conv1.bias.to(acc)  # conv1 at empty positions
     # every position is in one tile's core; the cores of unlisted tiles are all 0
@@ -487,13 +502,14 @@ def _pooled_background(a2_bg: torch.Tensor, h: int) -> torch.Tensor:
 # steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
 @torch.compiler.disable
 def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
-                       bn2: nn.BatchNorm3d, tile: int = 2) -> torch.Tensor:
+                       bn2: nn.BatchNorm3d, tile: int = 2, first: str = "conv") -> torch.Tensor:
     """``conv1-BN-ReLU-conv2-BN-ReLU-maxpool 2`` of FastV2CNet on ``x`` ``(N, 1, G, G, G)``, computed
     on the tiles near occupied voxels; BatchNorm as its ``training`` flag says. Returns
     ``(N, 16, G/2, G/2, G/2)`` in the convs' compute dtype (channels_last_3d strides).
 
     Gradients reach every parameter (the conv biases' are exactly 0 where BatchNorm uses batch
-    statistics, which cancel them); gradients with respect to ``x`` are not computed.
+    statistics, which cancel them); gradients with respect to ``x`` are not computed. ``first``:
+    conv1 as ``F.conv3d`` (``"conv"``) or as a matmul (``"matmul"``; see :class:`GatherFirstBlock`).
     """
     _check_block_input(x, tile)
     n, g = x.shape[0], x.shape[2]
@@ -508,7 +524,7 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     padded = _bucketed(idx)
     patches = _input_patches(xs, padded, tile).unsqueeze(1)  # (B', 1, (2t+4)^3)
     acc = torch.promote_types(conv1.weight.dtype, torch.float32)  # statistics in float32 at least
-    a1, e1 = _first_layer(patches, conv1, bn1, b, tile, count, acc)
+    a1, e1 = _first_layer(patches, conv1, bn1, b, tile, count, acc, first)
     dtype = a1.dtype
     if at_face:
         a1 = a1 * _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
@@ -529,13 +545,18 @@ class GatherFirstBlock(nn.Sequential):
         block: the dense first block (an ``nn.Sequential`` with those named children); its modules
             are shared, not copied.
         tile: pooled voxels per tile side; must divide G/2.
+        first: how conv1 (one input channel) runs on the patches: ``"conv"`` (``F.conv3d``) or
+            ``"matmul"`` (a matmul over the unfolded 3x3x3 neighbourhoods, as :class:`GatherStem`'s);
+            the attribute of that name may change between steps.
     """
 
-    def __init__(self, block: nn.Sequential, tile: int = 2):
+    def __init__(self, block: nn.Sequential, tile: int = 2, first: str = "conv"):
         super().__init__(OrderedDict(block._modules))
         if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
             raise ValueError(f"tile must be a positive integer, got {tile!r}")
-        self.tile = tile
+        if first not in GatherStem.FIRST:
+            raise ValueError(f"first must be one of {GatherStem.FIRST}, got {first!r}")
+        self.tile, self.first = tile, first
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return gather_first_block(x, self.conv1, self.bn1, self.conv2, self.bn2, self.tile)
+        return gather_first_block(x, self.conv1, self.bn1, self.conv2, self.bn2, self.tile, self.first)
