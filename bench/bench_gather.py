@@ -7,7 +7,8 @@ FastV2CNet, timed as the median of warm calls:
 
 1. inference (BatchNorm folded): the dense ``stem`` against ``GatherStem`` (tile 2);
 2. training (BatchNorm with batch statistics): forward + backward of the dense ``stem`` against
-   ``gather_first_block`` (tile 2; what ``FastV2CNet(gather_block=True)`` runs).
+   ``gather_first_block`` (tile 2; what ``FastV2CNet(gather_block=True)`` runs), its conv1 as
+   ``F.conv3d`` and as a matmul (``first="matmul"``).
 
 Both are checked for equal outputs before they are timed. Runs on the CPU (this machine) or a GPU.
 
@@ -88,9 +89,14 @@ def main() -> int:
     per_frame["training_dense"] = median_s(lambda: step(lambda: block(x)), dev, args.repeats) / args.frames
     per_frame["training_gather_block"] = median_s(
         lambda: step(lambda: gather_first_block(x, f.conv1, f.bn1, f.conv2, f.bn2, 2)), dev, args.repeats) / args.frames
+    per_frame["training_gather_block_matmul"] = median_s(
+        lambda: step(lambda: gather_first_block(x, f.conv1, f.bn1, f.conv2, f.bn2, 2, "matmul")), dev,
+        args.repeats) / args.frames
 
     ratios = {"inference_dense_over_gather_stem": per_frame["inference_dense"] / per_frame["inference_gather_stem"],
-              "training_dense_over_gather_block": per_frame["training_dense"] / per_frame["training_gather_block"]}
+              "training_dense_over_gather_block": per_frame["training_dense"] / per_frame["training_gather_block"],
+              "training_gather_block_over_matmul": per_frame["training_gather_block"]
+              / per_frame["training_gather_block_matmul"]}
     card = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
     print(f"{card}, torch {torch.__version__}, {torch.get_num_threads()} threads, {args.frames} frames at "
           f"{args.grid}^3, {100 * float((x != 0).float().mean()):.2f}% occupied; ms per frame, median of {args.repeats}")
@@ -101,6 +107,8 @@ def main() -> int:
     print(f"  training   dense {1e3 * per_frame['training_dense']:8.2f}   gather block "
           f"{1e3 * per_frame['training_gather_block']:8.2f}   x{ratios['training_dense_over_gather_block']:.2f}"
           f"   (max |diff| {train_err:.1e}; forward + backward)")
+    print(f"  training   gather block, conv1 as a matmul {1e3 * per_frame['training_gather_block_matmul']:8.2f}"
+          f"   x{ratios['training_gather_block_over_matmul']:.2f} the F.conv3d form")
     if args.out:
         os.makedirs(args.out, exist_ok=True)
         with open(os.path.join(args.out, "bench_gather.json"), "w") as fh:

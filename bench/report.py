@@ -466,6 +466,9 @@ def render_gather(d: dict) -> str:
             ("training (forward + backward): dense first block", ms["training_dense"], None, None),
             ("training: gather block", ms["training_gather_block"], ratio["training_dense_over_gather_block"],
              diff["training"])]
+    if "training_gather_block_matmul" in ms:  # later runs: conv1 on the tiles as a matmul too
+        rows.append(("training: gather block, conv1 as a matmul", ms["training_gather_block_matmul"],
+                     ms["training_dense"] / ms["training_gather_block_matmul"], None))
     return (f"The first block (conv-BN-ReLU x2, max-pool) on {d['frames']} frames at {d['grid']}^3, float32, "
             f"{d.get('threads')} threads, torch {d['torch']}; median of {d['repeats']} warm calls.\n\n"
             + table(["what", "ms/frame", "dense / gather", "max abs difference"], rows))
