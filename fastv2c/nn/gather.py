@@ -325,7 +325,8 @@ class GatherStem(nn.Module):
 # 1. gathers the input patches of the tiles near the hand and runs conv1 on them without padding;
 # 2. takes BatchNorm 1's mean and variance from the tiles' own positions plus the empty positions'
 #    known value, counted (the conv biases, which cancel in a batch-statistics BatchNorm, are left
-#    out, so that value is 0; the variance is summed around the mean, a second pass);
+#    out, so that value is 0): the tiles' mean and squared deviations in one pass (``var_mean``),
+#    combined with the empty positions' exactly (the parallel-variance formula);
 # 3. runs conv2 on the normalised patches (zero outside the grid, where the dense conv pads), and
 #    the empty positions' conv2 output for each of the 27 face classes from a 3^3 grid;
 # 4. takes BatchNorm 2's statistics the same way (tile positions plus class values times the
@@ -376,18 +377,6 @@ def _update_running(bn: nn.BatchNorm3d, mean: torch.Tensor, var: torch.Tensor, c
         bn.running_var.mul_(1 - momentum).add_(momentum * unbiased.to(bn.running_var.dtype))
 
 
-def _refined_mean(core: torch.Tensor, mean: torch.Tensor, empty, bg, count: float) -> torch.Tensor:
-    """A second pass on a batch mean: ``mean + sum(value - mean) / count`` over the tiles' values
-    and the empty positions (value 0 with ``bg`` None, else ``bg`` (C, 3, 3, 3) times the ``empty``
-    counts), so its error is set by the spread of the values, not by their size."""
-    resid = (core - _channels(mean)).sum(dim=(0, 2, 3, 4))
-    if bg is None:
-        resid = resid - empty * mean
-    else:
-        resid = resid + ((bg - mean.view(-1, 1, 1, 1)) * empty).sum(dim=(1, 2, 3))
-    return mean + resid / count
-
-
 def _channels(t: torch.Tensor) -> torch.Tensor:
     """Per-channel view for broadcasting over ``(B, C, D, H, W)``."""
     return t.view(1, -1, 1, 1, 1)
@@ -410,21 +399,33 @@ def _uses_batch_stats(bn: nn.BatchNorm3d) -> bool:
     return bn.training or bn.running_mean is None
 
 
+def _core_moments(core: torch.Tensor):
+    """Per channel ``(positions, mean, sum of squared deviations from that mean)`` of the tiles'
+    values ``core`` (B, C, ...), in one pass (``torch.var_mean``)."""
+    per_channel = core.numel() // max(core.shape[1], 1)
+    if per_channel == 0:  # no tile listed (an empty batch): no values, no deviations
+        zero = core.new_zeros(core.shape[1])
+        return 0.0, zero, zero
+    var, mean = torch.var_mean(core, dim=(0, 2, 3, 4), correction=0)
+    return float(per_channel), mean, var * per_channel
+
+
 def _stats_empty_zero(core: torch.Tensor, empty: float, count: float):
     """Batch ``(mean, var)`` per channel of the tiles' values ``core`` (B, C, ...) and ``empty``
     positions of value 0 (conv1 without its bias), ``count`` positions in all."""
-    mean = _refined_mean(core, core.sum(dim=(0, 2, 3, 4)) / count, empty, None, count)
-    var = (((core - _channels(mean)) ** 2).sum(dim=(0, 2, 3, 4)) + empty * mean * mean) / count
+    n, mean_c, ss_c = _core_moments(core)
+    mean = mean_c * (n / count)
+    var = (ss_c + n * (mean_c - mean) ** 2 + empty * mean * mean) / count
     return mean, var
 
 
 def _stats_with_background(core: torch.Tensor, bg: torch.Tensor, empty: torch.Tensor, count: float):
     """Batch ``(mean, var)`` per channel of the tiles' values ``core`` (B, C, ...) and the empty
     positions, ``bg`` (C, 3, 3, 3) by face class times their ``empty`` counts (3, 3, 3)."""
-    mean = (core.sum(dim=(0, 2, 3, 4)) + (bg * empty).sum(dim=(1, 2, 3))) / count
-    mean = _refined_mean(core, mean, empty, bg, count)
+    n, mean_c, ss_c = _core_moments(core)
+    mean = (n * mean_c + (bg * empty).sum(dim=(1, 2, 3))) / count
     dev_bg = bg - mean.view(-1, 1, 1, 1)
-    var = (((core - _channels(mean)) ** 2).sum(dim=(0, 2, 3, 4)) + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
+    var = (ss_c + n * (mean_c - mean) ** 2 + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
     return mean, var
 
 
