@@ -175,6 +175,12 @@ def main() -> int:
                 variants.append((f"{what} + torch.compile max-autotune tail",
                                  dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
                                       gather_stem=True, first=first, compile_mode="max-autotune")))
+            # With a fixed tile count the stem has no host synchronisation: the whole network compiled
+            # (the stem traced too) and replayed from a CUDA graph.
+            variants.append(("gather stem (matmul), fixed tiles + torch.compile max-autotune + CUDA graph",
+                             dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                                  gather_stem=True, first="matmul", compile_mode="max-autotune", cuda_graph=True,
+                                  tile_capacity=FIFTH_OF_THE_TILES)))
         for name, opts in variants:
             if opts.get("tile_capacity") == FIFTH_OF_THE_TILES:
                 opts = dict(opts, tile_capacity=batch * -(-(args.grid // 4) ** 3 // 5))

@@ -120,7 +120,10 @@ case "$phase" in
       step "bench_e2e_gather$r" 90 python3 bench/bench_e2e.py --frames 500 --gather-stem \
         --checkpoint fastv2c/weights/model.safetensors --out "$res/gather$r"
     done
-    step bench_inference "$(left 5)" python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
+    step bench_inference 150 python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
+      --repeats 20 --workload generator
+    # Batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole in a graph.
+    step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
     ;;
   train-integral)
