@@ -89,9 +89,12 @@ def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, cha
 
 
 def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
-    """Frames/s of ``steps`` training steps fed by the trainer's own loader, after ``warmup`` steps."""
+    """Frames/s of ``steps`` training steps fed by the trainer's own loader, after ``warmup`` steps
+    (at least two per loader worker: until every worker has started and delivered, the step waits on
+    the loader's start-up, not on its steady rate)."""
     device = trainer.device
     batches = trainer.train_batches
+    warmup = max(warmup, 2 * trainer.cfg.num_workers)
     need = warmup + steps
     if len(batches) < need:
         raise SystemExit(f"the store gives {len(batches)} batches of {trainer.cfg.batch_size}, need {need}; "
