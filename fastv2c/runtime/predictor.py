@@ -145,21 +145,22 @@ class FastPredictor:
     def _call(self, x: torch.Tensor) -> torch.Tensor:
         if not self.cuda_graph:
             x = self._prepare(x)
-            y = self.forward(x)
-            if self.tiles_left_out():  # more tiles near the hands than the fixed capacity: all of them
-                with self.all_tiles():
-                    y = self.forward(x)
-            return y.float()
+            return self._all_tiles_if_left_out(x, self.forward(x)).float()
         key = tuple(x.shape)
         if key not in self._graphs:
             self._graphs[key] = self._capture(x)
         graph, static_in, static_out = self._graphs[key]
         static_in.copy_(self._prepare(x))
         graph.replay()
-        if self.tiles_left_out():  # more tiles near the hands than the fixed capacity: all of them, eagerly
-            with self.all_tiles():
-                return self.forward(static_in).float()
-        return static_out.float().clone()
+        return self._all_tiles_if_left_out(static_in, static_out).float().clone()
+
+    def _all_tiles_if_left_out(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``y``, or when the fixed-capacity gather stem left tiles out of it, ``x`` run again eagerly
+        with every tile."""
+        if not self.tiles_left_out():
+            return y
+        with self.all_tiles():
+            return self.forward(x)
 
     def tiles_left_out(self) -> int:
         """How many tiles near the hands the last call's fixed-capacity gather stem left out (0 without

@@ -47,12 +47,9 @@ class GraphedStep:
         self._x = self._y = self._loss = None
         self._stream = None
 
-    def _eager(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        return train_step(self.model, self.opt, x, y)
-
     def __call__(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         if self.failed or (self._x is not None and (x.shape != self._x.shape or y.shape != self._y.shape)):
-            return self._eager(x, y)
+            return train_step(self.model, self.opt, x, y)
         if self._x is None:
             self._x, self._y = x.clone(), y.clone()
             self._stream = torch.cuda.Stream(x.device)
@@ -67,7 +64,7 @@ class GraphedStep:
         current = torch.cuda.current_stream(x.device)
         self._stream.wait_stream(current)
         with torch.cuda.stream(self._stream):
-            loss = self._eager(self._x, self._y)
+            loss = train_step(self.model, self.opt, self._x, self._y)
         current.wait_stream(self._stream)
         return loss
 
