@@ -16,7 +16,9 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
   with ``--compiled`` the ``premade_compiled*`` rows, and ``pipeline_compiled`` /
   ``pipeline_compiled_gather_block``, the real data path into the compiled step (the last is what
   ``fastv2c train --fast`` runs on a GPU); ``*_autotune``: the same with ``cudnn.benchmark``;
-  ``*_matmul``: the gather block's conv1 as a matmul (``GatherFirstBlock(first="matmul")``).
+  ``*_matmul``: the gather block's conv1 as a matmul (``GatherFirstBlock(first="matmul")``);
+  ``*_gather_fixed*``: the block on a fixed tile capacity, traced with the network
+  (``--gather-tiles fixed``), and ``pipeline_compiled_gather_fixed`` its real data path.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
 inference per frame at batch 1, 4, 64, 256 with the input on the device.
@@ -71,11 +73,13 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
-                compile: bool = False, gather_block: bool = False, first: str = "conv") -> Trainer:
+                compile: bool = False, gather_block: bool = False, first: str = "conv",
+                gather_tiles: str = "listed") -> Trainer:
     device = torch.device(args.device)
     settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
-                    pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block)
+                    pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block,
+                    gather_tiles=gather_tiles)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, **settings)
     g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
@@ -244,6 +248,7 @@ def main(argv=None) -> int:
     only = set(args.rows.split(",")) if args.rows else None
     known = {"premade_fp32", "premade_gather_block", "premade_compiled", "premade_compiled_gather_block",
              "premade_compiled_gather_block_autotune", "premade_compiled_gather_block_matmul",
+             "premade_compiled_gather_fixed", "premade_compiled_gather_fixed_matmul",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -325,6 +330,11 @@ def main(argv=None) -> int:
                     autotune=True, compile=True, gather_block=True)
         premade_row("premade_compiled_gather_block_matmul", "compiled_gather_matmul", amp, on_cuda, warm,
                     compile=True, gather_block=True, first="matmul")
+        # The block on a fixed tile capacity, compiled with the network (one small host sync a step).
+        premade_row("premade_compiled_gather_fixed", "compiled_gather_fixed", amp, on_cuda, warm,
+                    compile=True, gather_block=True, gather_tiles="fixed")
+        premade_row("premade_compiled_gather_fixed_matmul", "compiled_gather_fixed_matmul", amp, on_cuda, warm,
+                    compile=True, gather_block=True, gather_tiles="fixed", first="matmul")
 
     def fps(name: str):
         return rows.get(name, {}).get("frames_per_s")
@@ -335,7 +345,10 @@ def main(argv=None) -> int:
                      ("pipeline_compiled", "premade_compiled"), ("premade_compiled_gather_block", "premade"),
                      ("pipeline_compiled_gather_block", "premade_compiled_gather_block"),
                      ("premade_compiled_gather_block_autotune", "premade_compiled_gather_block"),
-                     ("premade_compiled_gather_block_matmul", "premade_compiled_gather_block")):
+                     ("premade_compiled_gather_block_matmul", "premade_compiled_gather_block"),
+                     ("premade_compiled_gather_fixed", "premade_compiled_gather_block"),
+                     ("pipeline_compiled_gather_fixed", "premade_compiled_gather_fixed"),
+                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_block")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

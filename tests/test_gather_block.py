@@ -6,7 +6,7 @@ import copy
 import pytest
 import torch
 
-from fastv2c.nn.gather import GatherFirstBlock, gather_first_block
+from fastv2c.nn.gather import GatherFirstBlock, gather_first_block, tiles_needed
 from fastv2c.nn.model import FastV2CNet
 
 
@@ -192,16 +192,98 @@ def test_conv_bias_gradients_are_exactly_zero_and_input_gradients_refused():
         gather_first_block(_grids(1, 8).requires_grad_(), f.conv1, f.bn1, f.conv2, f.bn2, 2)
 
 
+@pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (16, 2), (24, 3), (24, 4)])
+@pytest.mark.parametrize("first", ["conv", "matmul"])
+@pytest.mark.parametrize("spare", [0, 5])
+def test_fixed_capacity_equals_the_dense_block(grid, tile, first, spare):
+    """A fixed tile capacity (no host sync; unused rows on a scratch frame): output, running
+    statistics and gradients are still the dense layers' (the spare rows count for nothing)."""
+    dense = _net(grid).train()
+    gather = copy.deepcopy(dense)
+    x = _grids(3, grid, seed=grid * 10 + tile)
+    capacity = int(tiles_needed(x, tile)) + spare
+    f, f2 = dense.stem, gather.stem
+    overflow = torch.full((1,), 7, dtype=torch.int64)
+    want = f(x)
+    got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, tile, first, capacity=capacity,
+                             overflow=overflow)
+    assert int(overflow) == 0
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    for a, b in ((f.bn1, f2.bn1), (f.bn2, f2.bn2)):
+        torch.testing.assert_close(b.running_mean, a.running_mean, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(b.running_var, a.running_var, rtol=1e-10, atol=1e-12)
+    weights = torch.randn_like(want)
+    (want * weights).sum().backward()
+    (got * weights).sum().backward()
+    for (name, p), q in zip(dense.named_parameters(), gather.parameters()):
+        if p.grad is not None:
+            atol = 1e-9 * max(1.0, float(p.grad.abs().max()))
+            torch.testing.assert_close(q.grad, p.grad, rtol=1e-8, atol=atol, msg=name)
+
+
+def test_fixed_capacity_counts_the_tiles_it_leaves_out():
+    net = _net(16).train()
+    f = net.stem
+    x = _grids(3, 16, seed=4)
+    needed = int(tiles_needed(x, 2))
+    overflow = torch.zeros(1, dtype=torch.int64)
+    gather_first_block(x, f.conv1, f.bn1, f.conv2, f.bn2, 2, capacity=needed - 3, overflow=overflow)
+    assert int(overflow) == 3
+    with pytest.raises(ValueError, match="capacity"):
+        gather_first_block(x, f.conv1, f.bn1, f.conv2, f.bn2, 2, capacity=0)
+
+
+def test_fit_capacity_grows_with_headroom_and_never_shrinks():
+    block = FastV2CNet(grid=16, gather_block=True).stem
+    sparse, dense = _grids(4, 16, seed=1, density=0.01), _grids(4, 16, seed=2, density=0.2)
+    assert block.capacity is None
+    needed = block.fit_capacity(sparse)
+    assert needed == int(tiles_needed(sparse)) and block.capacity >= needed
+    first = block.capacity
+    block.fit_capacity(sparse)
+    assert block.capacity == first  # the same batch: no new shape
+    more = block.fit_capacity(dense)
+    assert block.capacity >= more * (1 + block.HEADROOM) and block.capacity % block.CAPACITY_STEP == 0
+    grown = block.capacity
+    block.fit_capacity(sparse)
+    assert block.capacity == grown
+    with pytest.raises(ValueError, match="capacity"):
+        block.capacity = -1
+
+
+def test_compiled_model_traces_the_fixed_block_in_one_graph():
+    """With a fixed capacity the block is traced with the network: one graph, no break, the eager
+    model's values and gradients."""
+    import torch._dynamo as dynamo
+    torch.manual_seed(0)
+    eager = FastV2CNet(grid=16, dropout=0.0, gather_block=True).train()
+    net = copy.deepcopy(eager)
+    x = _grids(4, 16, seed=3).float()
+    net.stem.fit_capacity(x)
+    explained = dynamo.explain(net)(x)
+    assert explained.graph_count == 1 and explained.graph_break_count == 0, explained.break_reasons
+    dynamo.reset()
+    got = torch.compile(net)(x)
+    want = eager(x)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    got.sum().backward()
+    want.sum().backward()
+    for (name, p), q in zip(eager.named_parameters(), net.parameters()):
+        torch.testing.assert_close(q.grad, p.grad, rtol=1e-3, atol=1e-5, msg=name)
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("first", ["conv", "matmul"])
-def test_cuda_training_step_matches_the_dense_block(first):
+@pytest.mark.parametrize("fixed", [False, True])
+def test_cuda_training_step_matches_the_dense_block(first, fixed):
     dense = _net(24).float().cuda().train()
     gather = copy.deepcopy(dense)
     x = _grids(4, 24, seed=11).float().cuda()
     f, f2 = dense.stem, gather.stem
+    capacity = int(tiles_needed(x)) + 3 if fixed else None
     with torch.autocast("cuda", dtype=torch.bfloat16):
         want = f(x)
-        got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, 2, first)
+        got = gather_first_block(x, f2.conv1, f2.bn1, f2.conv2, f2.bn2, 2, first, capacity=capacity)
     assert got.dtype == want.dtype and got.is_cuda
     assert (got.float() - want.float()).abs().max() <= 0.05 * want.float().abs().max() + 1e-2
     (got.float().sum() + want.float().sum()).backward()
@@ -222,3 +304,23 @@ def test_compiled_model_runs_the_block_eagerly_without_recompiling():
         torch.testing.assert_close(compiled(x), eager(x), rtol=1e-4, atol=1e-5)
     # Traced, the block gave 5 graphs over these batches (recompiles for new tile counts).
     assert counters["stats"]["unique_graphs"] <= 2, dict(counters["stats"])
+
+
+@pytest.mark.cuda
+def test_cuda_compiled_fixed_block_matches_eager_float32():
+    """The --fast step's forward and backward with the fixed block compiled in (bf16 autocast,
+    channels_last_3d) against the eager float32 model: close, with the same gradients' direction."""
+    torch.manual_seed(0)
+    eager = FastV2CNet(grid=24, dropout=0.0, gather_block=True).cuda().train()
+    net = copy.deepcopy(eager).to(memory_format=torch.channels_last_3d)
+    x = _grids(8, 24, seed=12).float().cuda()
+    net.stem.fit_capacity(x)
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        got = torch.compile(net)(x.contiguous(memory_format=torch.channels_last_3d)).float()
+    want = eager(x)
+    assert int(net.stem.overflow) == 0
+    assert (got - want).abs().max() <= 0.05 * want.abs().max() + 1e-2
+    got.square().sum().backward()
+    want.square().sum().backward()
+    a, b = net.stem.conv2.weight.grad.flatten(), eager.stem.conv2.weight.grad.flatten()
+    assert torch.nn.functional.cosine_similarity(a, b, dim=0) > 0.98

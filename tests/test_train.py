@@ -608,6 +608,13 @@ def test_gather_block_training_matches_the_dense_run(tmp_path, hands):
     a = load_checkpoint(tmp_path / "dense" / "checkpoint.pt")["model"]
     b = load_checkpoint(tmp_path / "gather" / "checkpoint.pt")["model"]
     assert a.keys() == b.keys()
+    # A fixed tile capacity, fitted to each batch before its forward: the same losses again.
+    fixed_trainer = make_trainer(tmp_path / "fixed", hands, gather_block=True, gather_tiles="fixed", **kw)
+    fixed = fixed_trainer.run()
+    assert fixed_trainer.model.stem.capacity is not None and int(fixed_trainer.model.stem.overflow) == 0
+    np.testing.assert_allclose([l for _, l in fixed.losses], [l for _, l in dense.losses], rtol=1e-3)
+    with pytest.raises(ValueError, match="gather_tiles"):
+        make_trainer(tmp_path / "bad", hands, gather_block=True, gather_tiles="some", **kw)
 
 
 def test_gather_block_cli_flag():
@@ -624,3 +631,6 @@ def test_gather_block_cli_flag():
     assert not fast("--device", "cuda", "--no-gather-block") and not fast("--device", "cpu", "--grid", "24")
     assert fast("--device", "cpu", "--grid", "24", "--gather-block")
     assert not fast("--grid", "24") and fast("--grid", "24", "--gather-block") and fast("--grid", "128")
+    tiles = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block", "--gather-tiles", "fixed"]))
+    assert tiles.gather_tiles == "fixed"
+    assert config_from_args(parser.parse_args(["s", "--test-subject", "0"])).gather_tiles == "listed"

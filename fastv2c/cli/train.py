@@ -11,8 +11,8 @@ from fastv2c.cli.flag_hints import in_flags
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
 from fastv2c.store import StoreUnverifiable
-from fastv2c.train.config import (AMP_MODES, NEW_RUN, RESUME_FIXED, RESUME_FREE, SAME_VALUES, VOXELIZE_MODES,
-                                  ResumeMismatch, TrainConfig, fast_profile)
+from fastv2c.train.config import (AMP_MODES, GATHER_TILES, NEW_RUN, RESUME_FIXED, RESUME_FREE, SAME_VALUES,
+                                  VOXELIZE_MODES, ResumeMismatch, TrainConfig, fast_profile)
 from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 
 
@@ -64,6 +64,10 @@ def _add_speed(parser) -> None:
     parser.add_argument("--gather-block", action=argparse.BooleanOptionalAction, default=None,
                         help="compute the first block (convs, BatchNorms, pool) only on the tiles near the hand "
                              f"(same function and weights) (default: off; on with --fast at grids of {GRID} and above)")
+    parser.add_argument("--gather-tiles", choices=GATHER_TILES, default=None,
+                        help="the gather block's tiles: listed (each batch's own count; the block runs outside "
+                             "torch.compile) or fixed (a capacity sized from the batches, compiled with the "
+                             "network) (default: listed)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
@@ -120,7 +124,7 @@ def config_from_args(args) -> TrainConfig:
     chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
               "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile,
-              "gather_block": args.gather_block}
+              "gather_block": args.gather_block, "gather_tiles": args.gather_tiles}
     settings = fast_profile(world, args.batch_size, device=args.device, grid=args.grid) if args.fast else {}
     settings.update({k: v for k, v in chosen.items() if v is not None})
     augment = None if args.no_augment else AugmentRanges(scale=tuple(args.scale_range),

@@ -64,6 +64,34 @@ def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tenso
     return _bucketed(idx) if bucket else idx
 
 
+def _fixed_tiles(near: torch.Tensor, tile: int, capacity: int, overflow: torch.Tensor | None = None):
+    """``(idx, valid)``: ``capacity`` rows ``(n, tz, ty, tx)`` of the ``tile``-sided tiles of ``near``
+    (N, 1, S, S, S) holding a 1, with no host synchronisation, and ``valid`` (capacity,) bool.
+
+    Rows past the listed tiles point at tile 0 of frame N (a scratch frame the caller appends and cuts
+    off again). Tiles past ``capacity`` are left out: their count goes into ``overflow`` (a device
+    tensor, when given), for the caller to check.
+    """
+    n = near.shape[0]
+    listed = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0]  # (N, T, T, T)
+    if overflow is not None:
+        overflow.copy_(torch.clamp((listed != 0).sum() - capacity, min=0))
+    idx = torch.nonzero_static(listed, size=capacity, fill_value=-1)
+    valid = idx[:, 0] >= 0
+    idx = idx.clamp(min=0)  # device arithmetic only: a tensor made from Python values would copy
+    idx[:, 0] += (~valid).to(idx.dtype) * n
+    return idx, valid
+
+
+def tiles_needed(x: torch.Tensor, tile: int = 2) -> torch.Tensor:
+    """The number (a 0-d int64 tensor on ``x``'s device) of ``tile``-sided tiles of the first block
+    near occupied voxels of ``x`` (N, 1, G, G, G): the ``capacity`` that computes all of them."""
+    if x.dim() != 5 or x.shape[1] != 1:
+        raise ValueError(f"x must have shape (N, 1, G, G, G), got {tuple(x.shape)}")
+    near = _near_occupied(x[:, 0])
+    return ((F.max_pool3d(near, tile, tile) if tile > 1 else near) != 0).sum()
+
+
 def _bucketed(idx: torch.Tensor) -> torch.Tensor:
     """``idx`` with its first row repeated at the end up to a bucket size (see :func:`_tiles_of`)."""
     b = idx.shape[0]
@@ -266,13 +294,8 @@ class GatherStem(nn.Module):
         rows compute depends on how many there are.
         """
         x = self._frames(x)
-        h, n, t, cap = self.grid // 2, x.shape[0], self.tile, self.capacity
-        listed = F.max_pool3d(self.near(x), t, t)[:, 0] if t > 1 else self.near(x)[:, 0]  # (N, T, T, T)
-        self.overflow.copy_(torch.clamp((listed != 0).sum() - cap, min=0))
-        idx = torch.nonzero_static(listed, size=cap, fill_value=-1)
-        unused = idx[:, 0] < 0
-        idx = idx.clamp(min=0)  # device arithmetic only: a tensor made from Python values would copy
-        idx[:, 0] += unused.to(idx.dtype) * n
+        h, n, t = self.grid // 2, x.shape[0], self.tile
+        idx, _ = _fixed_tiles(self.near(x), t, self.capacity, self.overflow)
         x = F.pad(x, (0, 0, 0, 0, 0, 0, 0, 1))  # the scratch frame
         out = torch.empty((n + 1, h, h, h, 16), dtype=self.conv1.weight.dtype, device=x.device)
         out.copy_(self.background.expand(n + 1, h, h, h, 16))
@@ -339,15 +362,17 @@ class GatherStem(nn.Module):
 # output, the running statistics and every gradient in float64).
 
 
-def _face_counts(idx: torch.Tensor, tile: int, tiles: int) -> torch.Tensor:
+def _face_counts(idx: torch.Tensor, tile: int, tiles: int, valid: torch.Tensor | None = None) -> torch.Tensor:
     """``(3, 3, 3)`` float: how many core positions of the tiles ``idx`` fall in each face class
-    (per axis: the low face, inside, the high face)."""
+    (per axis: the low face, inside, the high face); only the rows ``valid`` (bool, when given)."""
     per_axis = []
     for a in (1, 2, 3):
         low = (idx[:, a] == 0).double()
         high = (idx[:, a] == tiles - 1).double()
         per_axis.append(torch.stack([low, 2 * tile - low - high, high], dim=1))  # (B, 3)
     cz, cy, cx = per_axis
+    if valid is not None:
+        cz = cz * valid.to(cz.dtype)[:, None]
     return (cz[:, :, None, None] * cy[:, None, :, None] * cx[:, None, None, :]).sum(0)
 
 
@@ -419,10 +444,22 @@ def _stats_empty_zero(core: torch.Tensor, empty: float, count: float):
     return mean, var
 
 
-def _stats_with_background(core: torch.Tensor, bg: torch.Tensor, empty: torch.Tensor, count: float):
-    """Batch ``(mean, var)`` per channel of the tiles' values ``core`` (B, C, ...) and the empty
-    positions, ``bg`` (C, 3, 3, 3) by face class times their ``empty`` counts (3, 3, 3)."""
-    n, mean_c, ss_c = _core_moments(core)
+def _valid_moments(core: torch.Tensor, valid: torch.Tensor):
+    """:func:`_core_moments` of the rows ``valid`` (bool, (B,)) of ``core`` only; the count is a
+    device tensor (no host synchronisation)."""
+    w = valid.to(core.dtype).view(-1, 1, 1, 1, 1)
+    n = valid.sum().to(core.dtype) * (core[:1, :1].numel())
+    mean_c = (core * w).sum(dim=(0, 2, 3, 4)) / n.clamp(min=1.0)
+    dev = core - _channels(mean_c)
+    return n, mean_c, (dev * dev * w).sum(dim=(0, 2, 3, 4))
+
+
+def _stats_with_background(core: torch.Tensor, bg: torch.Tensor, empty: torch.Tensor, count: float,
+                           valid: torch.Tensor | None = None):
+    """Batch ``(mean, var)`` per channel of the tiles' values ``core`` (B, C, ...) (the rows
+    ``valid`` only, when given) and the empty positions, ``bg`` (C, 3, 3, 3) by face class times
+    their ``empty`` counts (3, 3, 3)."""
+    n, mean_c, ss_c = _core_moments(core) if valid is None else _valid_moments(core, valid)
     mean = (n * mean_c + (bg * empty).sum(dim=(1, 2, 3))) / count
     dev_bg = bg - mean.view(-1, 1, 1, 1)
     var = (ss_c + n * (mean_c - mean) ** 2 + (dev_bg * dev_bg * empty).sum(dim=(1, 2, 3))) / count
@@ -472,18 +509,19 @@ def _first_layer(patches: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, b
 
 
 def _second_layer(a1: torch.Tensor, e1: torch.Tensor, conv2: nn.Conv3d, bn2: nn.BatchNorm3d, empty: torch.Tensor,
-                  b: int, count: float, acc: torch.dtype):
+                  b: int, count: float, acc: torch.dtype, valid: torch.Tensor | None = None):
     """conv2, BatchNorm 2, ReLU and max-pool on the first layer's activations ``a1`` (their value
     ``e1`` at the empty positions, whose counts by face class are ``empty``): ``(tiles, background)``,
     the first ``b`` tiles' pooled outputs (b, 16, t, t, t) and the activations (16, 3, 3, 3) of the
-    empty positions by voxel face class."""
+    empty positions by voxel face class. ``valid`` (bool, (b,)): only those rows are tiles of the
+    batch (the statistics leave the others out)."""
     batch = _uses_batch_stats(bn2)
     z2 = F.conv3d(a1.contiguous(memory_format=torch.channels_last_3d), conv2.weight,
                   None if batch else conv2.bias)[:b]  # (b, 16, 2t, 2t, 2t): the tiles' cores
     with torch.autocast(a1.device.type, enabled=False):  # the empty positions' values in full precision
         field = e1.view(1, -1, 1, 1, 1).expand(1, -1, 3, 3, 3)
         bg2 = F.conv3d(field, conv2.weight.to(acc), None if batch else conv2.bias.to(acc), padding=1)[0]
-    scale2, shift2 = _scale_shift(bn2, conv2, lambda: _stats_with_background(z2.to(acc), bg2, empty, count),
+    scale2, shift2 = _scale_shift(bn2, conv2, lambda: _stats_with_background(z2.to(acc), bg2, empty, count, valid),
                                   count, acc)
     tiles = F.max_pool3d(torch.relu(torch.addcmul(_channels(shift2).to(z2.dtype), z2, _channels(scale2).to(z2.dtype))), 2)
     return tiles, torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))
@@ -499,11 +537,9 @@ def _pooled_background(a2_bg: torch.Tensor, h: int) -> torch.Tensor:
     return _by_class(pooled, _classes(h, 1, 3).to(dev)).permute(1, 2, 3, 0)
 
 
-# Not traced by torch.compile (the model around it still is): its tile count is data-dependent and
-# steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
-@torch.compiler.disable
 def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
-                       bn2: nn.BatchNorm3d, tile: int = 2, first: str = "conv") -> torch.Tensor:
+                       bn2: nn.BatchNorm3d, tile: int = 2, first: str = "conv", capacity: int | None = None,
+                       overflow: torch.Tensor | None = None) -> torch.Tensor:
     """``conv1-BN-ReLU-conv2-BN-ReLU-maxpool 2`` of FastV2CNet on ``x`` ``(N, 1, G, G, G)``, computed
     on the tiles near occupied voxels; BatchNorm as its ``training`` flag says. Returns
     ``(N, 16, G/2, G/2, G/2)`` in the convs' compute dtype (channels_last_3d strides).
@@ -511,8 +547,25 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     Gradients reach every parameter (the conv biases' are exactly 0 where BatchNorm uses batch
     statistics, which cancel them); gradients with respect to ``x`` are not computed. ``first``:
     conv1 as ``F.conv3d`` (``"conv"``) or as a matmul (``"matmul"``; see :class:`GatherFirstBlock`).
+
+    ``capacity``: ``None`` lists the tiles near the hand with a host synchronisation (as many as
+    there are; not traced by ``torch.compile``). A number computes that many tiles with no
+    synchronisation and no shape that depends on the data, so ``torch.compile`` traces the block
+    with the model; tiles past it are left out (a wrong output), their count written to
+    ``overflow`` (a device tensor): size it with :func:`tiles_needed` first.
     """
     _check_block_input(x, tile)
+    if capacity is None:
+        return _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first)
+    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+        raise ValueError(f"capacity must be None or a positive number of tiles, got {capacity!r}")
+    return _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflow)
+
+
+# Not traced by torch.compile (the model around it still is): its tile count is data-dependent and
+# steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
+@torch.compiler.disable
+def _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first):
     n, g = x.shape[0], x.shape[2]
     h, xs = g // 2, x[:, 0]
     idx = _tiles_of(_near_occupied(xs), tile, bucket=False)  # each tile once: sums and the scatter
@@ -537,6 +590,27 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     return out.permute(0, 4, 1, 2, 3)
 
 
+def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflow):
+    """The block on ``capacity`` tiles (see :func:`gather_first_block`). The rows past the listed
+    tiles are frame N's (all zero, appended here, cut off at the end): conv1 without its bias gives
+    exactly 0 there, so BatchNorm 1 counts them as empty positions; BatchNorm 2 leaves them out."""
+    n, g = x.shape[0], x.shape[2]
+    h, xs = g // 2, x[:, 0]
+    nt, count = h // tile, float(n) * g ** 3
+    cap = min(capacity, n * nt ** 3)
+    idx, valid = _fixed_tiles(_near_occupied(xs), tile, cap, overflow)
+    padded = F.pad(xs, (2, 2, 2, 2, 2, 2, 0, 1))  # the conv's reach around the grid, and the scratch frame
+    patches = _gather(padded, idx, 2 * tile + 4, 2 * tile).unsqueeze(1)  # (cap, 1, (2t+4)^3)
+    acc = torch.promote_types(conv1.weight.dtype, torch.float32)
+    a1, e1 = _first_layer(patches, conv1, bn1, cap, tile, count, acc, first)
+    a1 = a1 * _edge_mask(idx, tile, nt, a1.dtype).unsqueeze(1)
+    empty = (_class_counts(g).to(x.device) * n - _face_counts(idx, tile, nt, valid)).to(acc)
+    tiles_out, a2_bg = _second_layer(a1, e1, conv2, bn2, empty, cap, count, acc, valid)
+    out = _pooled_background(a2_bg, h).unsqueeze(0).expand(n + 1, h, h, h, 16).to(a1.dtype).clone()
+    _scatter(out, idx, tiles_out, tile)
+    return out[:n].permute(0, 4, 1, 2, 3)
+
+
 class GatherFirstBlock(nn.Sequential):
     """FastV2CNet's first block (``conv1 bn1 relu1 conv2 bn2 relu2 pool``, the same children and
     state-dict keys as the dense one) whose forward is :func:`gather_first_block`: the same function,
@@ -549,15 +623,50 @@ class GatherFirstBlock(nn.Sequential):
         first: how conv1 (one input channel) runs on the patches: ``"conv"`` (``F.conv3d``) or
             ``"matmul"`` (a matmul over the unfolded 3x3x3 neighbourhoods, as :class:`GatherStem`'s);
             the attribute of that name may change between steps.
+        capacity: ``None`` (the tiles near the hand listed with a host synchronisation; the block
+            is not traced by ``torch.compile``) or a fixed number of tiles a call, traced with the
+            model (see :func:`gather_first_block`); :meth:`fit_capacity` sizes it for a batch.
     """
 
-    def __init__(self, block: nn.Sequential, tile: int = 2, first: str = "conv"):
+    #: Spare room :meth:`fit_capacity` leaves above a batch's tile count, so later batches seldom
+    #: need more (each new capacity is a new shape: a recompile under ``torch.compile``).
+    HEADROOM = 0.25
+    #: Capacities are multiples of this many tiles.
+    CAPACITY_STEP = 1024
+
+    def __init__(self, block: nn.Sequential, tile: int = 2, first: str = "conv", capacity: int | None = None):
         super().__init__(OrderedDict(block._modules))
         if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
             raise ValueError(f"tile must be a positive integer, got {tile!r}")
         if first not in GatherStem.FIRST:
             raise ValueError(f"first must be one of {GatherStem.FIRST}, got {first!r}")
         self.tile, self.first = tile, first
+        self.capacity = capacity
+        # tiles left out by the last call with a capacity (a device counter: reading it syncs)
+        self.register_buffer("overflow", torch.zeros(1, dtype=torch.int64), persistent=False)
+
+    @property
+    def capacity(self) -> int | None:
+        """Tiles computed a call (``None``: all those near the hand, listed with a host sync)."""
+        return self._capacity
+
+    @capacity.setter
+    def capacity(self, value) -> None:
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"capacity must be None or a positive number of tiles, got {value!r}")
+        self._capacity = value
+
+    def fit_capacity(self, x: torch.Tensor) -> int:
+        """Make :attr:`capacity` hold every tile of the batch ``x`` (N, 1, G, G, G), growing it to
+        the batch's count plus :attr:`HEADROOM` when it is ``None`` or too small; returns the count.
+        One host synchronisation (it waits for the work queued before it)."""
+        _check_block_input(x, self.tile)
+        needed = int(tiles_needed(x, self.tile))
+        if self.capacity is None or needed > self.capacity:
+            step = self.CAPACITY_STEP
+            self.capacity = max(step, -(-int(needed * (1 + self.HEADROOM)) // step) * step)
+        return needed
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return gather_first_block(x, self.conv1, self.bn1, self.conv2, self.bn2, self.tile, self.first)
+        return gather_first_block(x, self.conv1, self.bn1, self.conv2, self.bn2, self.tile, self.first,
+                                  self.capacity, self.overflow)

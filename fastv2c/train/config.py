@@ -26,6 +26,7 @@ PAPER_LR = 3e-4
 PAPER_BATCH = 4
 AMP_MODES = ("none", "bf16", "fp16")
 VOXELIZE_MODES = ("loader", "step")
+GATHER_TILES = ("listed", "fixed")
 
 
 @dataclass
@@ -58,6 +59,8 @@ class TrainConfig:
     channels_last: bool = False
     compile: bool = False               # torch.compile the model (fuses BatchNorm/ReLU passes; first steps compile)
     gather_block: bool = False          # first block on the tiles near the hand only (gather_first_block; same function)
+    gather_tiles: str = "listed"        # "listed" (each batch's own count, a host sync, not compiled) or "fixed" (a
+                                        # capacity sized from the batches: one small sync a step, compiled with the model)
     voxelize: str = "loader"
     num_workers: int = 0
     pin_memory: bool = False
@@ -79,6 +82,8 @@ class TrainConfig:
             raise ValueError(f"amp must be one of {AMP_MODES}, got {self.amp!r}")
         if self.voxelize not in VOXELIZE_MODES:
             raise ValueError(f"voxelize must be one of {VOXELIZE_MODES}, got {self.voxelize!r}")
+        if self.gather_tiles not in GATHER_TILES:
+            raise ValueError(f"gather_tiles must be one of {GATHER_TILES}, got {self.gather_tiles!r}")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         for name in ("epochs", "batch_size", "checkpoint_every", "log_every"):

@@ -238,6 +238,8 @@ class Trainer:
                            gather_block=cfg.gather_block).to(self.device)
         if cfg.channels_last:
             model = model.to(memory_format=torch.channels_last_3d)
+        # "fixed": the block's tile capacity is fitted to each batch before its forward (one host sync).
+        self._fit_tiles = model.stem.fit_capacity if cfg.gather_block and cfg.gather_tiles == "fixed" else None
         self.model = model
         self.net = model
         if self.info.distributed:
@@ -460,6 +462,8 @@ class Trainer:
 
     def train_step(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.inputs(batch)
+        if self._fit_tiles is not None:
+            self._fit_tiles(x)
         target = batch["target"].to(self.device, non_blocking=True).float()
         self.net.train()
         # The named ranges cost nothing without a profiler; under one they split the step's time.
@@ -484,8 +488,11 @@ class Trainer:
         self.model.eval()
         errors = []
         for batch in self.make_loader(self.eval_batches, 0, False):
+            x = self.inputs(batch)
+            if self._fit_tiles is not None:
+                self._fit_tiles(x)
             with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
-                pred = self.model(self.inputs(batch))
+                pred = self.model(x)
             errors.append(joint_error_mm(pred, batch, self.grid))
         return float(np.concatenate(errors).mean()) if errors else None
 
