@@ -103,11 +103,12 @@ case "$phase" in
     step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
     step bench_localize 150 python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
       --cuda-graph --out "$res"
-    # The gather block's conv1 as F.conv3d and as a matmul, in the compiled --fast step.
+    # The compiled --fast step with the gather block listed (outside the graph) and on a fixed tile
+    # capacity (traced with the network), its conv1 as F.conv3d and as a matmul.
     step tests_gather_block 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py -k cuda
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store \
-      --no-inference --steps 30 --workers 12 --voxelize loader \
-      --rows premade_compiled_gather_block,premade_compiled_gather_block_matmul,premade_compiled_gather_fixed,premade_compiled_gather_fixed_matmul
+      --no-inference --steps 30 --workers 12 --voxelize loader --profile \
+      --rows premade_compiled_gather_block,premade_compiled_gather_fixed,premade_compiled_gather_fixed_matmul
     ;;
   e2e-gather)
     # The one-frame path with the network's first block dense, then on a fixed number of tiles near the
