@@ -54,6 +54,16 @@ from fastv2c.train.config import TrainConfig, fast_profile  # noqa: E402
 from fastv2c.train.trainer import Trainer  # noqa: E402
 
 
+def peak_memory_mb(device: torch.device, reset: bool = False) -> float | None:
+    """The device's peak allocated memory (MiB) since the last reset (``None`` off CUDA)."""
+    if device.type != "cuda":
+        return None
+    peak = torch.cuda.max_memory_allocated(device) / 2 ** 20
+    if reset:
+        torch.cuda.reset_peak_memory_stats(device)
+    return peak
+
+
 def sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -110,6 +120,7 @@ def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
     for k in range(need):
         if k == warmup:
             sync(device)
+            peak_memory_mb(device, reset=True)
             t0 = time.perf_counter()
         batch = next(it)
         loss, _ = trainer.train_step(batch)
@@ -119,7 +130,8 @@ def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
     sync(device)
     dt = time.perf_counter() - t0
     del it, loader
-    return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss)}
+    return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss),
+            "peak_memory_mb": peak_memory_mb(device)}
 
 
 def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path | None = None) -> dict:
@@ -139,17 +151,20 @@ def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path 
         for k in range(warmup + steps):
             if k == warmup:
                 sync(device)
+                peak_memory_mb(device, reset=True)
                 t0 = time.perf_counter()
             loss, _ = trainer.train_step(sets[k % len(sets)])
         float(loss)
         sync(device)
         dt = time.perf_counter() - t0
+        peak = peak_memory_mb(device)
         if profile is not None:
             profile_steps(trainer, sets, profile)
     finally:
         trainer.voxelizer = voxelizer
     frames = steps * int(sets[0]["target"].shape[0])
-    return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss)}
+    return {"frames_per_s": frames / dt, "ms_per_step": 1e3 * dt / steps, "steps": steps, "loss": float(loss),
+            "peak_memory_mb": peak}
 
 
 def profile_steps(trainer: Trainer, sets: list, path: Path, steps: int = 6) -> None:

@@ -446,8 +446,12 @@ def render_train(d: dict) -> str:
         return f"{r['amp']}{', channels_last' if r.get('channels_last') else ''}"
     rows = [(k, r.get("frames_per_s"), r.get("ms_per_step"), precision(r), r.get("voxelizer"),
              r.get("loss", r.get("error"))) for k, r in d["rows"].items()]
+    columns = ["variant", "frames/s", "ms/step", "amp (row)", "voxelizer", "loss"]
+    if any(r.get("peak_memory_mb") is not None for r in d["rows"].values()):  # later runs record it
+        rows = [row + (r.get("peak_memory_mb"),) for row, r in zip(rows, d["rows"].values())]
+        columns.append("peak MiB")
     ratios = ", ".join(f"{k.replace('_over_', ' / ')} {v:.3f}" for k, v in d["ratios"].items())
-    out = head + "\n\n" + table(["variant", "frames/s", "ms/step", "amp (row)", "voxelizer", "loss"], rows)
+    out = head + "\n\n" + table(columns, rows)
     out += f"\n\nRatios: {ratios}." if ratios else ""
     inf = d.get("inference_fp32_eager") or []
     if inf:
@@ -596,6 +600,7 @@ def training_run(records: list) -> TrainingRun | None:
     steady = [r["frames_per_s"] for r in steps if r.get("epoch", 0) >= 1]
     opts = [f"dropout {train.get('dropout', 0):g}", f"amp {train.get('amp')}"]
     opts += [name.replace("_", " ") for name in ("compile", "gather_block") if train.get(name)]
+    opts += ["fixed tile capacity"] if train.get("gather_block") and train.get("gather_tiles") == "fixed" else []
     opts.append(f"voxels: {'C++ in the loader workers' if train.get('voxelize') == 'loader' else 'Warp in the step'}")
     batch = train.get("batch_size") or 64
     return TrainingRun(fold=train.get("test_subject"), head=train.get("head", "?"), options=", ".join(opts),
