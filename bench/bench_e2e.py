@@ -123,6 +123,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (CPU runs)")
     ap.add_argument("--gather-stem", action="store_true",
                     help="the network's first block on the tiles near the hand (with CUDA graphs: a fixed tile count)")
+    ap.add_argument("--compile-mode", default=None,
+                    help="torch.compile the network in this mode (e.g. max-autotune; compiled in the set-up)")
     args = ap.parse_args()
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     args.grid = args.grid or (16 if args.quick else 88)
@@ -143,7 +145,7 @@ def main() -> int:
     model, config, loc = build(args)
     t0 = time.perf_counter()
     rt = RealtimeEstimator(model, config, localizer=loc, device=device, dtype=dtype, cuda_graph=not args.no_graph,
-                           gather_stem=True if args.gather_stem else None)
+                           gather_stem=True if args.gather_stem else None, compile_mode=args.compile_mode)
     setup_s = time.perf_counter() - t0
     print(f"RealtimeEstimator: grid {rt.grid.grid}, {rt.dtype}, voxelizer {rt.voxelizer}, CUDA graphs {rt.graphs}, "
           f"ref source {rt.ref_source}, set up in {setup_s:.2f} s")
@@ -158,7 +160,7 @@ def main() -> int:
 
     result = dict(bench="e2e", device=str(device), **info, grid=rt.grid.grid, dtype=str(rt.dtype).replace("torch.", ""),
                   cuda_graphs=rt.graphs, localizer=loc is not None, voxelizer=rt.voxelizer, frames=n,
-                  gather_stem=rt.predictor.gather_stem,
+                  gather_stem=rt.predictor.gather_stem, compile_mode=args.compile_mode,
                   tile_capacity=getattr(rt.predictor.net.stem, "capacity", None),
                   checkpoint=args.checkpoint, setup_s=setup_s, quick=args.quick,
                   realtime=stats(total), stages={k: stats(v) for k, v in per_stage.items()},

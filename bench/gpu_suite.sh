@@ -121,6 +121,9 @@ case "$phase" in
       step "bench_e2e_gather$r" 90 python3 bench/bench_e2e.py --frames 500 --gather-stem \
         --checkpoint fastv2c/weights/model.safetensors --out "$res/gather$r"
     done
+    # The same with the network (fixed-tile stem included) compiled into the stages' graphs.
+    step bench_e2e_gather_compiled 200 python3 bench/bench_e2e.py --frames 500 --gather-stem \
+      --compile-mode max-autotune --checkpoint fastv2c/weights/model.safetensors --out "$res/gather_compiled"
     step bench_inference 150 python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
       --repeats 20 --workload generator
     # Batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole in a graph.

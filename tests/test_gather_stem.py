@@ -225,6 +225,24 @@ def test_cuda_gather_stem_bf16_matches_eager():
     assert (got - want).abs().max() <= 2 * (dense - want).abs().max() + 0.02
 
 
+@pytest.mark.cuda
+def test_cuda_compiled_fixed_stem_in_the_predictors_graph_matches_eager():
+    """compile_mode="max-autotune" with the predictor's own CUDA graph: inductor makes no graphs of
+    its own inside it, and the fixed-tile stem traced with the net gives the eager values."""
+    folded = _net(24)
+    x = _grids(4, 24, seed=9).float()
+    with torch.no_grad():
+        want = folded(x)
+    capacity = 4 * (24 // 4) ** 3
+    pred = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True, gather_stem=True,
+                         tile_capacity=capacity, compile_mode="max-autotune", cuda_graph=True)
+    got = pred(x.cuda().to(torch.uint8)).cpu()
+    got_again = pred(x.cuda().to(torch.uint8)).cpu()  # replayed from the graph
+    dense = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True)(x.cuda()).cpu()
+    assert torch.equal(got, got_again)
+    assert (got - want).abs().max() <= 2 * (dense - want).abs().max() + 0.02
+
+
 def test_compiled_tail_after_the_gather_stem():
     """compile_mode with the gather stem compiles the net around it (the stem is not traced); same values."""
     folded = _net(8)

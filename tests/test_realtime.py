@@ -174,6 +174,19 @@ def test_a_fixed_tile_capacity_gives_the_listed_stems_joints(images, model_cfg):
         RealtimeEstimator(model, cfg, device="cpu", gather_stem=False, tile_capacity=8)
 
 
+def test_a_compiled_network_stage_gives_the_eager_joints_and_reruns_eagerly(images, model_cfg):
+    """compile_mode: the network stage compiled gives the eager joints; a frame whose tiles overflow
+    the fixed capacity runs the stage again with the eager network (no recompile for the listing stem)."""
+    model, cfg = model_cfg
+    eager = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True)
+    tight = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, tile_capacity=3,
+                              compile_mode="default")
+    assert tight.predictor.forward is not tight.predictor.net
+    for img in images[:2]:
+        np.testing.assert_allclose(tight.predict(img), eager.predict(img), atol=1e-4)
+        assert int(tight.predictor.net.stem.overflow) > 0
+
+
 @pytest.mark.cuda
 def test_cuda_graph_path_matches(images):
     model = trained_like()
@@ -203,6 +216,12 @@ def test_cuda_graph_path_matches(images):
         errs = np.concatenate([np.linalg.norm(gather.predict(img) - general.predict(img)[0], axis=-1)
                                for img in images + images])
         assert errs.max() < 2.0 and errs.mean() < 0.5, (capacity, errs.max(), errs.mean())
+    # The network compiled into the stages' graphs (inductor makes none of its own there).
+    compiled = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, gather_stem=True,
+                                 compile_mode="max-autotune")
+    assert compiled.graphs, "the compiled network with the fixed-tile stem must be captured"
+    for img in images:
+        np.testing.assert_allclose(compiled.predict(img), gather.predict(img), atol=0.05)
 
 
 

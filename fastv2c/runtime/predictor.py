@@ -48,6 +48,16 @@ def cpu_has_bf16() -> bool:
         return False
 
 
+#: The torch.compile modes that make CUDA graphs of their own, and the same without.
+_WITHOUT_INDUCTOR_GRAPHS = {"max-autotune": "max-autotune-no-cudagraphs", "reduce-overhead": "default"}
+
+
+def graph_safe_compile_mode(mode: str | None) -> str | None:
+    """``mode`` for code that a CUDA graph of the caller's will hold: the same without inductor's own
+    CUDA graphs (they would be captured inside the caller's)."""
+    return _WITHOUT_INDUCTOR_GRAPHS.get(mode, mode) if mode else mode
+
+
 class FastPredictor:
     """Wraps a trained FastV2CNet for fast batched inference.
 
@@ -58,7 +68,10 @@ class FastPredictor:
         channels_last: use ``torch.channels_last_3d`` memory format.
         fold_bn: fold BatchNorm into the convolutions.
         compile_mode: ``None`` (eager) or a ``torch.compile`` mode such as ``"max-autotune"`` (with
-            the gather stem, the layers after it are compiled: the stem is not traced).
+            the listing gather stem, the layers after it are compiled: the stem is not traced). With
+            ``cuda_graph`` the predictor's own graph holds the compiled code, so inductor makes none of
+            its own (``"max-autotune"`` runs as ``"max-autotune-no-cudagraphs"``, ``"reduce-overhead"``
+            as ``"default"``).
         cuda_graph: capture the forward in a CUDA graph per batch size (CUDA only).
         gather_stem: run the first block (the G^3 layers) only on the tiles near the hand
             (:class:`fastv2c.nn.gather.GatherStem`); needs ``fold_bn``; with ``cuda_graph`` only with
@@ -102,6 +115,8 @@ class FastPredictor:
         self.dtype = dtype
         # The listing gather stem is not traced (torch.compiler.disable): compiling the net compiles what
         # follows it. With a tile_capacity the stem has no data-dependent shape and is traced with the rest.
+        if cuda_graph:
+            compile_mode = graph_safe_compile_mode(compile_mode)
         self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
         self.cuda_graph = cuda_graph
         self.cudnn_benchmark = bool(cudnn_benchmark)

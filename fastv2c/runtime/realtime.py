@@ -112,6 +112,9 @@ class RealtimeEstimator:
             time within the ``"network"`` timing). One estimator serves one thread at a time.
         tile_capacity: that number, for ``gather_stem`` with CUDA graphs; ``None``: a fifth of the
             grid's tiles (a hand inside its cube is near far fewer).
+        compile_mode: ``None`` (the torch network eager) or a ``torch.compile`` mode for it (compiled
+            during the warm-up; inductor makes no CUDA graphs of its own inside the stages' graphs). A
+            frame whose tiles overflow runs its network stage again eagerly.
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
         network_threads: threads of a CPU ``network`` engine; ``None``: torch's intra-op thread count.
         calibration_frames: generator frames (rendered at this camera, through this estimator's own
@@ -130,7 +133,8 @@ class RealtimeEstimator:
     def __init__(self, model: torch.nn.Module, config: dict, localizer=None, device="cuda", dtype=None,
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
                  threads: int = 1, network: str = "torch", gather_stem: bool | None = None,
-                 network_threads: int | None = None, calibration_frames: int = 64, tile_capacity: int | None = None):
+                 network_threads: int | None = None, calibration_frames: int = 64, tile_capacity: int | None = None,
+                 compile_mode: str | None = None):
         self.device = _checked_device(device)
         on_cuda = self.device.type == "cuda"
         self.config = dict(config)
@@ -143,7 +147,7 @@ class RealtimeEstimator:
         self.voxelizer = _checked_voxelizer(voxelizer, on_cuda)
         self.threads = check.check_threads(threads)
         self._set_localizer(config, localizer)
-        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity)
+        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity, compile_mode)
         self.joints = int(getattr(model, "joints", 21))
         self.engine = None
         network_threads = _checked_network(network, network_threads, self.voxelizer, on_cuda)
@@ -175,9 +179,9 @@ class RealtimeEstimator:
         self.crop = 0 if localizer is None else int(localizer.crop)
 
     def _make_predictor(self, model, on_cuda: bool, cuda_graph: bool, gather_stem, channels_last,
-                        tile_capacity) -> None:
+                        tile_capacity, compile_mode) -> None:
         """The torch network (:class:`FastPredictor`, folded BatchNorm) with the constructor's stem and layout."""
-        from fastv2c.runtime.predictor import FastPredictor
+        from fastv2c.runtime.predictor import FastPredictor, graph_safe_compile_mode
 
         if gather_stem is None:
             gather_stem = not on_cuda
@@ -188,9 +192,11 @@ class RealtimeEstimator:
             tile_capacity = -(-tiles // 5)
         if channels_last is None:
             channels_last = on_cuda or bool(gather_stem)
+        if on_cuda and cuda_graph:
+            compile_mode = graph_safe_compile_mode(compile_mode)
         self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
                                        fold_bn=True, cudnn_benchmark=on_cuda, gather_stem=bool(gather_stem),
-                                       tile_capacity=tile_capacity)
+                                       tile_capacity=tile_capacity, compile_mode=compile_mode)
 
     # ------------------------------------------------------------------------------ construction
 
@@ -313,7 +319,7 @@ class RealtimeEstimator:
         launch_ragged(self._depth, self._offsets, self._boxes, affine, self._vox, self.grid.grid, self.intrinsics,
                       self._flag)
 
-    def _network(self) -> None:
+    def _network(self, eager: bool = False) -> None:
         if self.engine is not None:
             self._res_joints.copy_(torch.from_numpy(self.engine(self._vox_np)).reshape(-1))
             self._res_refs.copy_(self._refs.reshape(-1))
@@ -323,7 +329,7 @@ class RealtimeEstimator:
         else:
             x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
         with cudnn_autotune(self.predictor.cudnn_benchmark):
-            y = self.predictor.forward(x)
+            y = (self.predictor.net if eager else self.predictor.forward)(x)
         self._res_joints.copy_(y.reshape(-1))
         self._res_refs.copy_(self._refs.reshape(-1))
         stem = self.predictor.net.stem
@@ -513,7 +519,7 @@ class RealtimeEstimator:
             return False
         t = time.perf_counter()
         with self.predictor.all_tiles():
-            self._network()
+            self._network(eager=True)  # compiled code would recompile for the listing stem
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         self._rerun_ms = (time.perf_counter() - t) * 1e3
