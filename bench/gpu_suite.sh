@@ -97,18 +97,18 @@ case "$phase" in
       --rows premade_gather_block,premade_compiled_gather_block,premade_compiled_gather_block_autotune
     ;;
   localize-graph)
-    # No Warp: the localizer's CUDA tests (the device crops, the graphed step against the eager one),
-    # then fold 8's LocalizationNet (10 epochs) with the eager step and with the step in a CUDA graph.
+    # No Warp. First the gather block's CUDA tests (the default --fast path's block, listed and on a
+    # fixed capacity), then the compiled --fast step with the block listed (outside the graph) and
+    # on a fixed tile capacity (traced with the network), kernel tables; then the localizer's CUDA
+    # tests and fold 8's LocalizationNet (10 epochs) with the eager step and the step in a CUDA graph.
+    step tests_gather_block 120 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py -k cuda
     step prepare 250 bash bench/gpu_prepare.sh
-    step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
-    step bench_localize 150 python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
-      --cuda-graph --out "$res"
-    # The compiled --fast step with the gather block listed (outside the graph) and on a fixed tile
-    # capacity (traced with the network), its conv1 as F.conv3d and as a matmul.
-    step tests_gather_block 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py -k cuda
-    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store \
+    step bench_train 280 python3 bench/bench_train.py --out "$res" --store /tmp/fastv2c-data/store \
       --no-inference --steps 30 --workers 12 --voxelize loader --profile \
-      --rows premade_compiled_gather_block,premade_compiled_gather_fixed,premade_compiled_gather_fixed_matmul
+      --rows premade_compiled_gather_block,premade_compiled_gather_fixed
+    step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
+    step bench_localize "$(left 5)" python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
+      --cuda-graph --out "$res"
     ;;
   e2e-gather)
     # The one-frame path with the network's first block dense, then on a fixed number of tiles near the
