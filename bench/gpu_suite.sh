@@ -10,6 +10,7 @@
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
 #   bash bench/gpu_suite.sh profile-train   # (no Warp) localizer phases, the --fast step's kernel tables
 #   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's step eager and graphed; conv1 as a matmul
+#   bash bench/gpu_suite.sh train-fixed     # (no Warp, no data set) the training gather block listed and fixed
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path, dense and with the fixed-tile gather stem
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
@@ -25,7 +26,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|train-integral|realism-integral|profile-train|localize-graph) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
+case "$phase" in torch|train-integral|realism-integral|profile-train|localize-graph|train-fixed) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -109,6 +110,15 @@ case "$phase" in
     step tests_localization 90 python3 -m pytest -q -rs -p no:cacheprovider tests/test_localization.py
     step bench_localize "$(left 5)" python3 bench/bench_localize.py --store /tmp/fastv2c-data/store --fold 8 \
       --cuda-graph --out "$res"
+    ;;
+  train-fixed)
+    # No Warp, no data set: the gather block's CUDA training-step tests, then the compiled --fast step
+    # with the block listed and on a fixed tile capacity, on a small synthetic store of its own.
+    step tests_gather_block 60 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py \
+      -k cuda_training_step
+    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
+      --no-inference --steps 20 --workers 12 --voxelize loader \
+      --rows premade_compiled_gather_block,premade_compiled_gather_fixed
     ;;
   e2e-gather)
     # The one-frame path with the network's first block dense, then on a fixed number of tiles near the
