@@ -175,16 +175,29 @@ def test_a_fixed_tile_capacity_gives_the_listed_stems_joints(images, model_cfg):
 
 
 def test_a_compiled_network_stage_gives_the_eager_joints_and_reruns_eagerly(images, model_cfg):
-    """compile_mode: the network stage compiled gives the eager joints; a frame whose tiles overflow
-    the fixed capacity runs the stage again with the eager network (no recompile for the listing stem)."""
+    """compile_mode: the network stage compiled gives the eager joints (tiles that fit); a frame whose
+    tiles overflow the fixed capacity runs the stage again with the eager network, compiling nothing
+    more (the listing stem is not traced)."""
+    from torch._dynamo.utils import counters
     model, cfg = model_cfg
     eager = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True)
+    roomy = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, tile_capacity=216,
+                              compile_mode="default")
     tight = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, tile_capacity=3,
                               compile_mode="default")
-    assert tight.predictor.forward is not tight.predictor.net
+    assert roomy.predictor.forward is not roomy.predictor.net
     for img in images[:2]:
-        np.testing.assert_allclose(tight.predict(img), eager.predict(img), atol=1e-4)
+        want = eager.predict(img)
+        np.testing.assert_allclose(roomy.predict(img), want, atol=1e-4)
+        assert int(roomy.predictor.net.stem.overflow) == 0
+        tight.predict(img)  # compiled on the first frame
+        graphs = counters["stats"]["unique_graphs"]
+        np.testing.assert_allclose(tight.predict(img), want, atol=1e-4)
         assert int(tight.predictor.net.stem.overflow) > 0
+        assert counters["stats"]["unique_graphs"] == graphs
+    with pytest.raises(ValueError, match="compile_mode is the torch network's"):
+        RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, network="openvino-sparse",
+                          compile_mode="default")
 
 
 @pytest.mark.cuda

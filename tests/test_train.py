@@ -615,6 +615,22 @@ def test_gather_block_training_matches_the_dense_run(tmp_path, hands):
     np.testing.assert_allclose([l for _, l in fixed.losses], [l for _, l in dense.losses], rtol=1e-3)
     with pytest.raises(ValueError, match="gather_tiles"):
         make_trainer(tmp_path / "bad", hands, gather_block=True, gather_tiles="some", **kw)
+    with pytest.raises(ValueError, match="gather_block=True"):
+        make_trainer(tmp_path / "bad", hands, gather_tiles="fixed", **kw)
+
+
+def test_evaluation_leaves_the_fixed_tile_capacity_as_training_fitted_it(tmp_path, hands):
+    """The held-out batches (another size, no augmentation) are evaluated with every tile listed: the
+    capacity training fitted is not grown for them (a new capacity is a recompile and more work)."""
+    trainer = make_trainer(tmp_path, hands, grid=16, train=range(8), epochs=1, max_steps=2, lr=1e-3,
+                           gather_block=True, gather_tiles="fixed")
+    trainer.run()
+    stem = trainer.model.stem
+    fitted = stem.capacity
+    stem.capacity = 1  # far too small for any batch: a fitted evaluation would grow it
+    assert trainer.evaluate() is not None
+    assert stem.capacity == 1
+    stem.capacity = fitted
 
 
 def test_gather_block_cli_flag():

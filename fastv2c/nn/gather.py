@@ -24,6 +24,7 @@ gives the dense block's gradients; see the section comment before :func:`gather_
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from collections import OrderedDict
 
@@ -60,7 +61,7 @@ def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tenso
     instead of made for every frame. A repeated tile is computed and written twice, identically
     (``bucket=False``: each tile once, for sums and gradients that must count it once).
     """
-    idx = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0].nonzero()
+    idx = _near_tiles(near, tile)[:, 0].nonzero()
     return _bucketed(idx) if bucket else idx
 
 
@@ -73,7 +74,7 @@ def _fixed_tiles(near: torch.Tensor, tile: int, capacity: int, overflow: torch.T
     tensor, when given), for the caller to check.
     """
     n = near.shape[0]
-    listed = (F.max_pool3d(near, tile, tile) if tile > 1 else near)[:, 0]  # (N, T, T, T)
+    listed = _near_tiles(near, tile)[:, 0]  # (N, T, T, T)
     if overflow is not None:
         overflow.copy_(torch.clamp((listed != 0).sum() - capacity, min=0))
     idx = torch.nonzero_static(listed, size=capacity, fill_value=-1)
@@ -83,13 +84,36 @@ def _fixed_tiles(near: torch.Tensor, tile: int, capacity: int, overflow: torch.T
     return idx, valid
 
 
+def _near_tiles(near: torch.Tensor, tile: int) -> torch.Tensor:
+    """``near`` (N, 1, S, S, S) pooled to its ``tile``-sided tiles: nonzero where a tile holds a 1."""
+    return F.max_pool3d(near, tile, tile) if tile > 1 else near
+
+
 def tiles_needed(x: torch.Tensor, tile: int = 2) -> torch.Tensor:
     """The number (a 0-d int64 tensor on ``x``'s device) of ``tile``-sided tiles of the first block
     near occupied voxels of ``x`` (N, 1, G, G, G): the ``capacity`` that computes all of them."""
-    if x.dim() != 5 or x.shape[1] != 1:
-        raise ValueError(f"x must have shape (N, 1, G, G, G), got {tuple(x.shape)}")
-    near = _near_occupied(x[:, 0])
-    return ((F.max_pool3d(near, tile, tile) if tile > 1 else near) != 0).sum()
+    _check_block_input(x, tile)
+    return (_near_tiles(_near_occupied(x[:, 0]), tile) != 0).sum()
+
+
+def check_capacity(value) -> int | None:
+    """``value`` as a fixed tile capacity: ``None`` or a positive int (ValueError otherwise)."""
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"capacity must be None or a positive number of tiles (a call's, over its frames), "
+                         f"got {value!r}")
+    return value
+
+
+@contextlib.contextmanager
+def listing_every_tile(module: nn.Module):
+    """Within the block, ``module`` (a :class:`GatherStem` or :class:`GatherFirstBlock`) lists every
+    tile near the hand (its capacity ``None``), as many as there are."""
+    capacity = module.capacity
+    module.capacity = None
+    try:
+        yield module
+    finally:
+        module.capacity = capacity
 
 
 def _bucketed(idx: torch.Tensor) -> torch.Tensor:
@@ -245,10 +269,7 @@ class GatherStem(nn.Module):
 
     @capacity.setter
     def capacity(self, value) -> None:
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-            raise ValueError(f"capacity must be None or a positive number of tiles (a call's, over its frames), "
-                             f"got {value!r}")
-        self._capacity = value
+        self._capacity = check_capacity(value)
 
     @torch.no_grad()
     def _background(self) -> torch.Tensor:
@@ -555,10 +576,8 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     ``overflow`` (a device tensor): size it with :func:`tiles_needed` first.
     """
     _check_block_input(x, tile)
-    if capacity is None:
+    if check_capacity(capacity) is None:
         return _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first)
-    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-        raise ValueError(f"capacity must be None or a positive number of tiles, got {capacity!r}")
     return _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflow)
 
 
@@ -566,6 +585,7 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
 # steers Python arithmetic (buckets, counts), so tracing would recompile for every new count.
 @torch.compiler.disable
 def _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first):
+    """The block on the tiles listed with a host synchronisation (see :func:`gather_first_block`)."""
     n, g = x.shape[0], x.shape[2]
     h, xs = g // 2, x[:, 0]
     idx = _tiles_of(_near_occupied(xs), tile, bucket=False)  # each tile once: sums and the scatter
@@ -652,9 +672,7 @@ class GatherFirstBlock(nn.Sequential):
 
     @capacity.setter
     def capacity(self, value) -> None:
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-            raise ValueError(f"capacity must be None or a positive number of tiles, got {value!r}")
-        self._capacity = value
+        self._capacity = check_capacity(value)
 
     def fit_capacity(self, x: torch.Tensor) -> int:
         """Make :attr:`capacity` hold every tile of the batch ``x`` (N, 1, G, G, G), growing it to

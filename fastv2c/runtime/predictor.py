@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from fastv2c.nn.folding import fold_batchnorm
-from fastv2c.nn.gather import GatherStem
+from fastv2c.nn.gather import GatherStem, listing_every_tile
 
 
 @contextlib.contextmanager
@@ -175,7 +175,7 @@ class FastPredictor:
         if not self.tiles_left_out():
             return y
         with self.all_tiles():
-            return self.forward(x)
+            return self.net(x)  # eager: compiled code would recompile for the listing stem
 
     def tiles_left_out(self) -> int:
         """How many tiles near the hands the last call's fixed-capacity gather stem left out (0 without
@@ -183,19 +183,10 @@ class FastPredictor:
         stem = self.net.stem
         return int(stem.overflow) if isinstance(stem, GatherStem) and stem.capacity is not None else 0
 
-    @contextlib.contextmanager
     def all_tiles(self):
-        """Within the block the gather stem lists every tile near the hands (no fixed capacity)."""
+        """A context: within it the gather stem lists every tile near the hands (no fixed capacity)."""
         stem = self.net.stem
-        capacity = stem.capacity if isinstance(stem, GatherStem) else None
-        if capacity is None:
-            yield
-            return
-        stem.capacity = None
-        try:
-            yield
-        finally:
-            stem.capacity = capacity
+        return listing_every_tile(stem) if isinstance(stem, GatherStem) else contextlib.nullcontext()
 
     def _capture(self, x: torch.Tensor):
         static_in = self._prepare(x).clone()

@@ -147,6 +147,8 @@ class RealtimeEstimator:
         self.voxelizer = _checked_voxelizer(voxelizer, on_cuda)
         self.threads = check.check_threads(threads)
         self._set_localizer(config, localizer)
+        if compile_mode and network != "torch" and not on_cuda:
+            raise ValueError(f"compile_mode is the torch network's: pass network='torch' with it, not {network!r}")
         self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity, compile_mode)
         self.joints = int(getattr(model, "joints", 21))
         self.engine = None

@@ -23,6 +23,7 @@ reading its own shard of every epoch's batches.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -41,6 +42,7 @@ from torch.profiler import record_function
 from fastv2c.files import check_writable, remove_stale_temps, replaced_path, write_text_atomic, writing
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
+from fastv2c.nn.gather import listing_every_tile
 from fastv2c.nn.model import FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
 from fastv2c.errors import Hint, with_hints
@@ -487,13 +489,14 @@ class Trainer:
             return None
         self.model.eval()
         errors = []
-        for batch in self.make_loader(self.eval_batches, 0, False):
-            x = self.inputs(batch)
-            if self._fit_tiles is not None:
-                self._fit_tiles(x)
-            with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None):
-                pred = self.model(x)
-            errors.append(joint_error_mm(pred, batch, self.grid))
+        # The eager model lists its tiles: a capacity fitted to the held-out batches would stay for training.
+        listing = listing_every_tile(self.model.stem) if self._fit_tiles is not None else contextlib.nullcontext()
+        with listing:
+            for batch in self.make_loader(self.eval_batches, 0, False):
+                with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
+                                    enabled=self.amp_dtype is not None):
+                    pred = self.model(self.inputs(batch))
+                errors.append(joint_error_mm(pred, batch, self.grid))
         return float(np.concatenate(errors).mean()) if errors else None
 
     # ---- the loop ----------------------------------------------------------------------------
