@@ -99,7 +99,11 @@ def test_eval_mode_uses_the_running_statistics():
 def test_all_empty_batch_and_several_steps():
     dense = _net(8).train()
     gather = copy.deepcopy(dense)
-    _compare(dense, gather, torch.zeros(2, 1, 8, 8, 8, dtype=torch.float64), 2)
+    got, _ = _compare(dense, gather, torch.zeros(2, 1, 8, 8, 8, dtype=torch.float64), 2)
+    got.sum().backward()  # every parameter gets a gradient (DDP wants them all), zero for the convs' weights
+    assert all(p.grad is not None for p in gather.stem.parameters())
+    assert torch.count_nonzero(gather.stem.conv1.weight.grad) == 0
+    gather.zero_grad(set_to_none=True)
     for seed in range(3):  # running statistics stay in step over several updates
         _compare(dense, gather, _grids(2, 8, seed=seed), 2)
 

@@ -607,6 +607,8 @@ def _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first):
     out = _pooled_background(a2_bg, h).unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
     if b:
         _scatter(out, idx, tiles_out, tile)  # in place on the clone: autograd sees through it
+    else:  # no tile: conv1's weight still gets its (zero) gradient, as DDP wants every one
+        out = out + 0.0 * a1.sum()
     return out.permute(0, 4, 1, 2, 3)
 
 
