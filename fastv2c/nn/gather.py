@@ -47,10 +47,11 @@ def _near_occupied(x: torch.Tensor) -> torch.Tensor:
     return _near_mask(occupied, 1)  # a pooled output sees input voxels up to two away: pooled distance 1
 
 
-def _input_patches(x: torch.Tensor, idx: torch.Tensor, tile: int) -> torch.Tensor:
+def _input_patches(x: torch.Tensor, idx: torch.Tensor, tile: int, scratch: bool = False) -> torch.Tensor:
     """``(B, 2t+4, 2t+4, 2t+4)``: the input voxels of ``x`` (N, G, G, G) that the first block's
-    ``tile``-sided tiles ``idx`` need (the tile's 2t plus two either side; zero beyond the grid)."""
-    return _gather(F.pad(x, (2, 2, 2, 2, 2, 2)), idx, 2 * tile + 4, 2 * tile)
+    ``tile``-sided tiles ``idx`` need (the tile's 2t plus two either side; zero beyond the grid).
+    ``scratch``: ``idx`` may also name frame N, an all-zero one (see :func:`_fixed_tiles`)."""
+    return _gather(F.pad(x, (2, 2, 2, 2, 2, 2, 0, int(scratch))), idx, 2 * tile + 4, 2 * tile)
 
 
 def _tiles_of(near: torch.Tensor, tile: int, bucket: bool = True) -> torch.Tensor:
@@ -204,7 +205,26 @@ def _first_conv_matmul(patches: torch.Tensor, weight: torch.Tensor, bias: torch.
     return y.view(-1, side, side, side, c)
 
 
-class GatherStem(nn.Module):
+class _TileCapacity:
+    """The ``capacity`` (checked on every assignment) and ``overflow`` counter of the gather modules."""
+
+    def _init_capacity(self, capacity: int | None) -> None:
+        self.capacity = capacity
+        # tiles left out by the last call with a capacity (a device counter: reading it syncs)
+        self.register_buffer("overflow", torch.zeros(1, dtype=torch.int64), persistent=False)
+
+    @property
+    def capacity(self) -> int | None:
+        """Tiles computed a call, over its frames (``None``: all those near the hand, listed with a
+        host synchronisation); see the class docstring."""
+        return self._capacity
+
+    @capacity.setter
+    def capacity(self, value) -> None:
+        self._capacity = check_capacity(value)
+
+
+class GatherStem(_TileCapacity, nn.Module):
     """The first block on gathered tiles: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
 
     Args:
@@ -259,17 +279,7 @@ class GatherStem(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
         self.register_buffer("background", self._background(), persistent=False)
-        self.capacity = capacity  # checked by its setter
-        self.register_buffer("overflow", torch.zeros(1, dtype=torch.int64), persistent=False)
-
-    @property
-    def capacity(self) -> int | None:
-        """Tiles computed per call (``None``: all those near the hand); see the class docstring."""
-        return self._capacity
-
-    @capacity.setter
-    def capacity(self, value) -> None:
-        self._capacity = check_capacity(value)
+        self._init_capacity(capacity)
 
     @torch.no_grad()
     def _background(self) -> torch.Tensor:
@@ -317,10 +327,9 @@ class GatherStem(nn.Module):
         x = self._frames(x)
         h, n, t = self.grid // 2, x.shape[0], self.tile
         idx, _ = _fixed_tiles(self.near(x), t, self.capacity, self.overflow)
-        x = F.pad(x, (0, 0, 0, 0, 0, 0, 0, 1))  # the scratch frame
         out = torch.empty((n + 1, h, h, h, 16), dtype=self.conv1.weight.dtype, device=x.device)
         out.copy_(self.background.expand(n + 1, h, h, h, 16))
-        _scatter(out, idx, self._tiles(x, idx, None), t)
+        _scatter(out, idx, self._tiles(x, idx, None, scratch=True), t)
         return out[:n]
 
     @torch.compiler.disable  # a data-dependent tile count: tracing it would recompile for every count
@@ -344,9 +353,9 @@ class GatherStem(nn.Module):
             _scatter(out, idx, self._tiles(x, idx, rows), self.tile, offset=halo)
         return out, near
 
-    def _tiles(self, x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    def _tiles(self, x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor, scratch: bool = False) -> torch.Tensor:
         t = self.tile
-        patches = _input_patches(x, idx, t)  # (B, 2t+4, 2t+4, 2t+4)
+        patches = _input_patches(x, idx, t, scratch)  # (B, 2t+4, 2t+4, 2t+4)
         c1, c2 = self.conv1, self.conv2
         p1 = 2 * t + 2
         if self.first == "matmul":
@@ -621,8 +630,7 @@ def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflo
     nt, count = h // tile, float(n) * g ** 3
     cap = min(capacity, n * nt ** 3)
     idx, valid = _fixed_tiles(_near_occupied(xs), tile, cap, overflow)
-    padded = F.pad(xs, (2, 2, 2, 2, 2, 2, 0, 1))  # the conv's reach around the grid, and the scratch frame
-    patches = _gather(padded, idx, 2 * tile + 4, 2 * tile).unsqueeze(1)  # (cap, 1, (2t+4)^3)
+    patches = _input_patches(xs, idx, tile, scratch=True).unsqueeze(1)  # (cap, 1, (2t+4)^3)
     acc = torch.promote_types(conv1.weight.dtype, torch.float32)
     a1, e1 = _first_layer(patches, conv1, bn1, cap, tile, count, acc, first)
     a1 = a1 * _edge_mask(idx, tile, nt, a1.dtype).unsqueeze(1)
@@ -633,7 +641,7 @@ def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflo
     return out[:n].permute(0, 4, 1, 2, 3)
 
 
-class GatherFirstBlock(nn.Sequential):
+class GatherFirstBlock(_TileCapacity, nn.Sequential):
     """FastV2CNet's first block (``conv1 bn1 relu1 conv2 bn2 relu2 pool``, the same children and
     state-dict keys as the dense one) whose forward is :func:`gather_first_block`: the same function,
     computed on the tiles near occupied voxels, in training (batch statistics) and eval mode alike.
@@ -663,25 +671,13 @@ class GatherFirstBlock(nn.Sequential):
         if first not in GatherStem.FIRST:
             raise ValueError(f"first must be one of {GatherStem.FIRST}, got {first!r}")
         self.tile, self.first = tile, first
-        self.capacity = capacity
-        # tiles left out by the last call with a capacity (a device counter: reading it syncs)
-        self.register_buffer("overflow", torch.zeros(1, dtype=torch.int64), persistent=False)
-
-    @property
-    def capacity(self) -> int | None:
-        """Tiles computed a call (``None``: all those near the hand, listed with a host sync)."""
-        return self._capacity
-
-    @capacity.setter
-    def capacity(self, value) -> None:
-        self._capacity = check_capacity(value)
+        self._init_capacity(capacity)
 
     def fit_capacity(self, x: torch.Tensor) -> int:
         """Make :attr:`capacity` hold every tile of the batch ``x`` (N, 1, G, G, G), growing it to
         the batch's count plus :attr:`HEADROOM` when it is ``None`` or too small; returns the count.
         One host synchronisation (it waits for the work queued before it)."""
-        _check_block_input(x, self.tile)
-        needed = int(tiles_needed(x, self.tile))
+        needed = int(tiles_needed(x, self.tile))  # checks x
         if self.capacity is None or needed > self.capacity:
             step = self.CAPACITY_STEP
             self.capacity = max(step, -(-int(needed * (1 + self.HEADROOM)) // step) * step)
