@@ -220,6 +220,41 @@ def test_reference_points_empty_frame_raises(device):
     assert torch.isnan(unchecked[1]).all() and torch.isfinite(unchecked[0]).all()
 
 
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(ragged_batches())
+def test_hypothesis_reference_points_cpu_equal_the_cpp_core(case):
+    """On Warp's CPU device a block is one lane, so its sums run in raster order as the C++ core's do:
+    the same bits (frames with no valid pixel skipped: both refuse them)."""
+    pytest.importorskip("fastv2c.voxel._core", reason="the C++ core is not built")
+    from fastv2c.voxel import cpp
+    depth, boxes, offsets, _, _, grid = case
+    keep = [i for i in range(boxes.shape[0]) if np.any(depth[offsets[i]:offsets[i + 1]] > 0)]
+    if not keep:
+        return
+    depth = np.concatenate([depth[offsets[i]:offsets[i + 1]] for i in keep])
+    boxes = boxes[keep]
+    offsets = np.concatenate([[0], np.cumsum((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))])
+    got = _warp.reference_points(depth, boxes, offsets, cube_mm=grid.cube_mm)
+    want = cpp.reference_points(depth, boxes, offsets, cube_mm=grid.cube_mm, threads=1)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_launch_refine_leaves_unused_outputs_and_stays_inside(device, batch):
+    """The graph form: no checks, offsets past the depth clamp to it, an empty frame is NaN and flagged."""
+    depth = torch.from_numpy(batch.depth).to(device)
+    boxes = torch.from_numpy(batch.boxes[:2].astype(np.int32)).to(device)
+    offsets = torch.tensor([0, int(batch.offsets[1]), int(batch.offsets[1])], dtype=torch.int32, device=device)
+    refs = torch.zeros((2, 3), dtype=torch.float64, device=device)
+    empty = torch.full((1,), 2**31 - 1, dtype=torch.int32, device=device)
+    _warp.launch_refine(depth, offsets, boxes, reference.MSRA_INTRINSICS, 200.0, refs, empty)
+    want = reference.reference_points(batch.depth[:batch.offsets[1]], batch.boxes[:1], batch.offsets[:2])
+    np.testing.assert_allclose(refs[0].cpu().numpy(), want[0], rtol=0, atol=1e-9)
+    assert torch.isnan(refs[1]).all() and int(empty.item()) == 1
+    past = torch.tensor([0, depth.numel() + 500], dtype=torch.int32, device=device)
+    _warp.launch_refine(depth, past, boxes[:1], reference.MSRA_INTRINSICS, 200.0, refs[:1], empty)
+    assert torch.isfinite(refs[0]).all()
+
+
 # ------------------------------------------------------------------------------ joint transform
 
 # ------------------------------------------------------------------------------------ bad input

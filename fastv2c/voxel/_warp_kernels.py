@@ -158,69 +158,62 @@ def scan_depth(depth: wp.array(dtype=float), bad: wp.array(dtype=wp.int32)):
         wp.atomic_min(bad, 0, i)
 
 
-@wp.kernel
-def refine_partial(depth: wp.array(dtype=float), offsets: wp.array(dtype=wp.int32),
-                   boxes: wp.array2d(dtype=wp.int32), chunk_offsets: wp.array(dtype=wp.int32),
-                   cam: wp.vec4, frames: int, chunk: int, half: wp.float64, first: int,
-                   refs: wp.array(dtype=wp.vec3d), done: wp.array(dtype=wp.int32),
-                   part_sum: wp.array(dtype=wp.vec3d), part_count: wp.array(dtype=wp.int32)):
-    """Sum of one chunk of one frame's points (all of them on the ``first`` pass, else those in the cube).
-
-    A thread owns ``chunk`` consecutive pixels of one frame and sums them in order, in float64:
-    with :func:`refine_finish` summing the chunks in order, the reduction is fixed, so deterministic.
-    """
-    t = wp.tid()
-    if t >= chunk_offsets[frames]:
-        return
-    n = find_segment(chunk_offsets, frames, t)
-    if done[n] != 0:
-        return
-    start = offsets[n] + (t - chunk_offsets[n]) * chunk
-    stop = wp.min(start + chunk, offsets[n + 1])
-    start = wp.max(start, 0)
-    stop = wp.min(stop, depth.shape[0])
-    left = boxes[n, 0]
-    width = wp.max(boxes[n, 2] - left, 1)
-    r = refs[n]
+@wp.func
+def frame_sums(depth: wp.array(dtype=float), start: int, stop: int, left: int, top: int, width: int,
+               cam: wp.vec4, r: wp.vec3d, half: wp.float64, everything: bool, lane: int):
+    """One lane's float64 sum and count of a frame's points (pixels ``start + lane``, then every
+    ``block_dim`` on): all of them when ``everything``, else those within ``half`` of ``r`` per axis."""
     s = wp.vec3d(0.0, 0.0, 0.0)
     c = int(0)
-    for i in range(start, stop):
+    i = start + lane
+    while i < stop:
         d = depth[i]
         if d > 0.0 and not wp.isinf(d):
-            local = i - offsets[n]
+            local = i - start
             row = local // width
-            p32 = pixel_point(local - row * width, row, left, boxes[n, 1], d, cam)
+            p32 = pixel_point(local - row * width, row, left, top, d, cam)
             p = wp.vec3d(wp.float64(p32[0]), wp.float64(p32[1]), wp.float64(p32[2]))
             q = p - r
-            if first != 0 or wp.max(wp.max(wp.abs(q[0]), wp.abs(q[1])), wp.abs(q[2])) <= half:
+            if everything or wp.max(wp.max(wp.abs(q[0]), wp.abs(q[1])), wp.abs(q[2])) <= half:
                 s = s + p
                 c = c + 1
-    part_sum[t] = s
-    part_count[t] = c
+        i = i + wp.block_dim()
+    return s, c
 
 
 @wp.kernel
-def refine_finish(chunk_offsets: wp.array(dtype=wp.int32), part_sum: wp.array(dtype=wp.vec3d),
-                  part_count: wp.array(dtype=wp.int32), first: int, tolerance: wp.float64,
-                  refs: wp.array(dtype=wp.vec3d), done: wp.array(dtype=wp.int32),
-                  empty: wp.array(dtype=wp.int32)):
-    """One thread per frame: the new mean of the in-cube points, and whether the frame has converged."""
-    n = wp.tid()
-    if done[n] != 0:
-        return
-    s = wp.vec3d(0.0, 0.0, 0.0)
-    c = int(0)
-    # Clamped: unchecked GPU offsets may point past the partial sums (never read outside them).
-    for k in range(wp.max(chunk_offsets[n], 0), wp.min(chunk_offsets[n + 1], part_sum.shape[0])):
-        s = s + part_sum[k]
-        c = c + part_count[k]
-    if c == 0:
-        done[n] = 1
-        if first != 0:  # no valid pixel at all: flag it, and leave NaN rather than a plausible point
-            wp.atomic_min(empty, 0, n)
-            refs[n] = wp.vec3d(wp.float64(wp.nan), wp.float64(wp.nan), wp.float64(wp.nan))
-        return
-    new = s / wp.float64(c)
-    if first == 0 and wp.length(new - refs[n]) < tolerance:
-        done[n] = 1
-    refs[n] = new
+def refine_frames(depth: wp.array(dtype=float), offsets: wp.array(dtype=wp.int32),
+                  boxes: wp.array2d(dtype=wp.int32), cam: wp.vec4, half: wp.float64, tolerance: wp.float64,
+                  iterations: int, refs: wp.array(dtype=wp.vec3d), empty: wp.array(dtype=wp.int32)):
+    """One block per frame (``launch_tiled``): the centre of mass refined in the cube, in one launch.
+
+    Each lane sums its strided pixels in order and the block adds the lanes with ``tile_sum``, so the
+    reduction is fixed (deterministic; on the CPU, one lane: raster order, as the C++ core sums).
+    Every lane computes the same mean from the block's sums, so all take the same branches.
+    """
+    n, lane = wp.tid()
+    start = wp.max(offsets[n], 0)
+    stop = wp.min(offsets[n + 1], depth.shape[0])  # unchecked offsets never read outside depth
+    left = boxes[n, 0]
+    width = wp.max(boxes[n, 2] - left, 1)
+    r = wp.vec3d(0.0, 0.0, 0.0)
+    for step in range(iterations + 1):
+        s, c = frame_sums(depth, start, stop, left, boxes[n, 1], width, cam, r, half, step == 0, lane)
+        sx = wp.tile_sum(wp.tile(s[0]))
+        sy = wp.tile_sum(wp.tile(s[1]))
+        sz = wp.tile_sum(wp.tile(s[2]))
+        count = wp.tile_sum(wp.tile(c))[0]
+        if count == 0:
+            if step == 0:  # no valid pixel at all: flag it, and leave NaN rather than a plausible point
+                nan = wp.float64(wp.nan)
+                r = wp.vec3d(nan, nan, nan)
+                if lane == 0:
+                    wp.atomic_min(empty, 0, n)
+            break
+        new = wp.vec3d(sx[0], sy[0], sz[0]) / wp.float64(count)
+        moved = wp.length(new - r)
+        r = new
+        if step > 0 and moved < tolerance:
+            break
+    if lane == 0:
+        refs[n] = r

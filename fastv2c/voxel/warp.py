@@ -42,8 +42,9 @@ OUT_DTYPES = (torch.uint8, torch.float32, torch.bfloat16)
 DEPTH_DTYPES = (torch.float32, torch.uint16)
 _INT32_MAX = 2**31 - 1
 _MAX_CELLS = _INT32_MAX  # kernels index the flat N * G**3 output grid with int32
-#: Pixels per thread of the reference-point reduction (fixed, so the summation order is too).
-REFINE_CHUNK = 256
+#: Threads of a CUDA block of the reference-point kernel, one block a frame (fixed, so the summation
+#: order is too). Warp's CPU device runs one lane a block.
+REFINE_BLOCK = 256
 
 _lock = threading.Lock()
 _kernels = None
@@ -636,11 +637,10 @@ def reference_points(depth, boxes, offsets, *, intrinsics: Intrinsics = MSRA_INT
     """Centre-of-mass reference point of every crop (docs/design.md §3), ``(N, 3)`` float64 mm: a tensor on
     ``depth``'s device, or a NumPy array when ``depth`` is one.
 
-    Float64 and a fixed reduction (each thread sums ``REFINE_CHUNK`` pixels of one frame in
-    order, then one thread per frame sums its chunks in order), so the result is deterministic.
-    All 1 + ``REFINE_ITERATIONS`` passes are launched; converged frames skip their work.
-    Raises ``ValueError`` naming the frame when a crop has no valid pixel (with
-    ``check_values=False`` that frame's point is NaN instead). The array spelling of
+    Float64 and a fixed reduction (one block a frame: each lane sums every ``REFINE_BLOCK``-th
+    pixel in order, then the block adds the lanes in a fixed tree), so the result is deterministic;
+    the whole refinement is one launch. Raises ``ValueError`` naming the frame when a crop has no
+    valid pixel (with ``check_values=False`` that frame's point is NaN instead). The array spelling of
     :func:`reference_points_batch`, as :func:`voxelize_depth` is of :func:`voxelize_batch`.
     """
     if _unchecked_on_device(depth, boxes, offsets, check_values):
@@ -662,40 +662,40 @@ def reference_points_batch(crops: CropBatch, *, cube_mm: float = DEFAULT_GRID.cu
 
 
 def _refine(depth, depth_t, inputs, intrinsics: Intrinsics, cube_mm: float, *, check_values: bool):
-    """The reference-point kernels on checked device inputs: ``(N, 3)`` float64 in ``depth``'s type."""
-    wp = _warp_lib()
-    k = kernels()
+    """The reference-point kernel on checked device inputs: ``(N, 3)`` float64 in ``depth``'s type."""
     boxes_t, offsets_t, _, n = inputs
     device = depth_t.device
     refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
     if n == 0:
         return _for_caller(refs, depth)
-    wdev, stream = _wp_device_and_stream(device)
     flag = _bad_flag(device)
     if check_values:
-        wp.launch(k.scan_depth, dim=depth_t.numel(), device=wdev, stream=stream, inputs=[_wp(depth_t), _wp(flag)])
-    sizes = (offsets_t[1:] - offsets_t[:-1]).clamp_min(0)
-    chunk_offsets = torch.zeros(n + 1, dtype=torch.int32, device=device)
-    chunk_offsets[1:] = torch.cumsum((sizes + REFINE_CHUNK - 1) // REFINE_CHUNK, 0)
-    slots = depth_t.numel() // REFINE_CHUNK + n + 1  # an upper bound on the chunks, known without a sync
-    part_sum = torch.empty((slots, 3), dtype=torch.float64, device=device)
-    part_count = torch.empty(slots, dtype=torch.int32, device=device)
-    done = torch.zeros(n, dtype=torch.int32, device=device)
+        wp = _warp_lib()
+        wdev, stream = _wp_device_and_stream(device)
+        wp.launch(kernels().scan_depth, dim=depth_t.numel(), device=wdev, stream=stream,
+                  inputs=[_wp(depth_t), _wp(flag)])
     empty = _bad_flag(device)
-    refs_w, done_w = _wp(refs, dtype=wp.vec3d), _wp(done)
-    sums_w, counts_w, chunks_w = _wp(part_sum, dtype=wp.vec3d), _wp(part_count), _wp(chunk_offsets)
-    common = [_wp(depth_t), _wp(offsets_t), _wp(boxes_t), chunks_w, _cam(intrinsics), n, REFINE_CHUNK,
-              wp.float64(cube_mm / 2.0)]
-    for step in range(REFINE_ITERATIONS + 1):
-        first = int(step == 0)
-        wp.launch(k.refine_partial, dim=slots, device=wdev, stream=stream,
-                  inputs=common + [first, refs_w, done_w, sums_w, counts_w])
-        wp.launch(k.refine_finish, dim=n, device=wdev, stream=stream,
-                  inputs=[chunks_w, sums_w, counts_w, first, wp.float64(REFINE_TOLERANCE_MM), refs_w, done_w,
-                          _wp(empty)])
+    launch_refine(depth_t, offsets_t, boxes_t, intrinsics, cube_mm, refs, empty)
     if check_values:
         _raise_bad_depth(flag, depth_t, offsets_t)
         frame = int(empty.item())
         if frame != _INT32_MAX:
             raise ValueError(f"reference_points: frame {frame} has no valid (non-zero) depth pixels")
     return _for_caller(refs, depth)
+
+
+def launch_refine(depth_t, offsets_t, boxes_t, cam, cube_mm: float, refs, empty) -> None:
+    """Launch the reference-point kernel on device tensors (no sync; graph-capturable): ``refs``
+    float64 ``(N, 3)`` filled, ``empty`` int32 ``(1,)`` preset to ``2**31 - 1`` lowered to the first
+    frame with no valid pixel (its row NaN). ``depth_t`` float32 ``(P,)``, ``offsets_t`` int32
+    ``(N + 1,)``, ``boxes_t`` int32 ``(N, 4)``, ``cam`` as :func:`launch_ragged`'s; values unchecked
+    (the kernel skips zero and inf depths and never reads outside ``depth_t``)."""
+    wp = _warp_lib()
+    n = boxes_t.shape[0]
+    if n == 0:
+        return
+    wdev, stream = _wp_device_and_stream(depth_t.device)
+    wp.launch_tiled(kernels().refine_frames, dim=[n], block_dim=REFINE_BLOCK, device=wdev, stream=stream,
+                    inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _cam(cam), wp.float64(cube_mm / 2.0),
+                            wp.float64(REFINE_TOLERANCE_MM), REFINE_ITERATIONS, _wp(refs, dtype=wp.vec3d),
+                            _wp(empty)])
