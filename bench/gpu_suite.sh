@@ -11,7 +11,8 @@
 #   bash bench/gpu_suite.sh profile-train   # (no Warp) localizer phases, the --fast step's kernel tables
 #   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's step eager and graphed; conv1 as a matmul
 #   bash bench/gpu_suite.sh train-fixed     # (no Warp, no data set) the training gather block listed and fixed
-#   bash bench/gpu_suite.sh e2e-gather      # the one-frame path, dense and with the fixed-tile gather stem
+#   bash bench/gpu_suite.sh e2e-gather      # the one-frame path: defaults, device centre of mass, gather stem
+#   bash bench/gpu_suite.sh e2e-compiled    # the one-frame path with the network compiled; batch 64 compiled
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -121,22 +122,21 @@ case "$phase" in
       --rows premade_compiled_gather_block,premade_compiled_gather_fixed
     ;;
   e2e-gather)
-    # The one-frame path with the network's first block dense, then on a fixed number of tiles near the
-    # hand (the gather stem in the CUDA graph), twice each, alternating; the batch-1 inference rows.
+    # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the
+    # defaults, the centre of mass on the device, the fixed-tile gather stem in the graph, both; the
+    # batch-1 and batch-64 inference rows. Then e2e-compiled (a warm machine: no Warp parts needed).
     step tests_cuda 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_gather_stem.py \
-      tests/test_inference.py -k "cuda or gpu"
-    for r in 1 2; do
-      step "bench_e2e_dense$r" 90 python3 bench/bench_e2e.py --frames 500 --checkpoint fastv2c/weights/model.safetensors \
-        --out "$res/dense$r"
-      step "bench_e2e_gather$r" 90 python3 bench/bench_e2e.py --frames 500 --gather-stem \
-        --checkpoint fastv2c/weights/model.safetensors --out "$res/gather$r"
-    done
-    # The same with the network (fixed-tile stem included) compiled into the stages' graphs.
-    step bench_e2e_gather_compiled 200 python3 bench/bench_e2e.py --frames 500 --gather-stem \
-      --compile-mode max-autotune --checkpoint fastv2c/weights/model.safetensors --out "$res/gather_compiled"
-    step bench_inference 150 python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
+      tests/test_inference.py tests/test_warp.py -k "cuda or gpu"
+    step bench_e2e_variants 200 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
+      --variants host,device-centre,gather,gather-device-centre --out "$res"
+    step bench_inference "$(left 5)" python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
       --repeats 20 --workload generator
-    # Batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole in a graph.
+    ;;
+  e2e-compiled)
+    # The network (fixed-tile stem included) compiled into the stages' graphs, beside the defaults; then
+    # batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole.
+    step bench_e2e_compiled 260 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
+      --variants host,gather-compiled-device-centre --out "$res"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
     ;;

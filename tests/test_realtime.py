@@ -200,6 +200,27 @@ def test_a_compiled_network_stage_gives_the_eager_joints_and_reruns_eagerly(imag
                           compile_mode="default")
 
 
+def test_the_centre_on_the_device_gives_the_hosts_bits(images, model_cfg):
+    """centre="device" on Warp's CPU device: the C++ core's centre of mass to the bit, so the same joints;
+    largest frame first (the kernel must not read the staging area's stale tail); the same timings."""
+    model, cfg = model_cfg
+    loc = LocalizationNet(48)
+    host = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp")
+    dev = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp",
+                            centre="device")
+    sizes = [host._segment(img)[0].size for img in images]
+    for i in np.argsort(sizes)[::-1]:
+        t = {}
+        got = dev.predict(images[i], timings=t)
+        np.testing.assert_array_equal(got, host.predict(images[i]))
+        np.testing.assert_array_equal(dev._h_com, host._h_com)
+        assert set(t) == set(STAGES) | {"total"} and all(v >= 0 for v in t.values())
+    with pytest.raises(ValueError, match="voxelizer='warp'"):
+        RealtimeEstimator(model, cfg, device="cpu", voxelizer="cpp", centre="device")
+    with pytest.raises(ValueError, match="centre must be"):
+        RealtimeEstimator(model, cfg, device="cpu", centre="gpu")
+
+
 @pytest.mark.cuda
 def test_cuda_graph_path_matches(images):
     model = trained_like()
@@ -235,6 +256,15 @@ def test_cuda_graph_path_matches(images):
     assert compiled.graphs, "the compiled network with the fixed-tile stem must be captured"
     for img in images:
         np.testing.assert_allclose(compiled.predict(img), gather.predict(img), atol=0.05)
+    # The centre of mass in the graphs (its float64 sums in another order: the same point to 1e-9 mm).
+    centred = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, centre="device")
+    assert centred.graphs, "the device centre of mass must be captured"
+    for img in images + images:
+        t = {}
+        got = centred.predict(img, timings=t)
+        assert set(t) == set(STAGES) | {"total"}
+        np.testing.assert_allclose(got, fast.predict(img), atol=0.05)
+        np.testing.assert_allclose(centred._h_result[-4:-1].numpy(), fast._h_result[-4:-1].numpy(), rtol=0, atol=1e-9)
 
 
 

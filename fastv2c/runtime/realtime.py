@@ -4,10 +4,11 @@ The same pipeline as :meth:`fastv2c.runtime.estimator.HandPoseEstimator.predict`
 mass, optional LocalizationNet, identity-augmentation voxelization, FastV2CNet, exact inverse
 transform), laid out for one frame at a time with everything preallocated::
 
-    host   segment (C++ core, full image) -> centre of mass (C++)
+    host   segment (C++ core, full image) -> centre of mass (C++; or on the device, ``centre="device"``)
            -> one staging buffer (pinned on CUDA): com | boxes | offsets | depth crop
     upload one asynchronous copy of the used bytes of the staging buffer
-    device [LocalizationNet's input crop from the uploaded depth -> LocalizationNet -> refs]
+    device [centre of mass (one Warp launch)]
+           [LocalizationNet's input crop from the uploaded depth -> LocalizationNet -> refs]
            -> Warp voxelization into the (1, 1, G, G, G) input tensor
            -> FastV2CNet (folded BN, bf16, channels_last_3d) -> (21, 3) output + refs, float64
     host   one copy back, one sync -> exact inverse transform to mm (float64, the reference formula)
@@ -74,6 +75,16 @@ def _checked_voxelizer(voxelizer: str | None, on_cuda: bool) -> str:
     return voxelizer
 
 
+def _checked_centre(centre: str | None, voxelizer: str) -> str:
+    """``centre`` (default ``"host"``), checked: ``"device"`` needs the Warp voxelizer's device stages."""
+    centre = "host" if centre is None else centre
+    if centre not in ("host", "device"):
+        raise ValueError(f"centre must be 'host' or 'device', got {centre!r}")
+    if centre == "device" and voxelizer != "warp":
+        raise ValueError("centre='device' computes the centre of mass in the Warp stages; pass voxelizer='warp'")
+    return centre
+
+
 def _checked_network(network: str, network_threads, voxelizer: str, on_cuda: bool):
     """ValueError for a ``network`` engine that cannot run here; the CPU engine's thread count
     (``network_threads``, default torch's intra-op count), None on CUDA."""
@@ -115,6 +126,10 @@ class RealtimeEstimator:
         compile_mode: ``None`` (the torch network eager) or a ``torch.compile`` mode for it (compiled
             during the warm-up; inductor makes no CUDA graphs of its own inside the stages' graphs). A
             frame whose tiles overflow runs its network stage again eagerly.
+        centre: where the centre of mass is computed: ``"host"`` (default; the C++ core) or ``"device"``
+            (one Warp launch in the device stages, inside their CUDA graphs, from the uploaded crop; needs
+            ``voxelizer="warp"``; on Warp's CPU device the C++ core's bits, on CUDA the same point up to
+            the float64 summation order).
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
         network_threads: threads of a CPU ``network`` engine; ``None``: torch's intra-op thread count.
         calibration_frames: generator frames (rendered at this camera, through this estimator's own
@@ -134,7 +149,7 @@ class RealtimeEstimator:
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
                  threads: int = 1, network: str = "torch", gather_stem: bool | None = None,
                  network_threads: int | None = None, calibration_frames: int = 64, tile_capacity: int | None = None,
-                 compile_mode: str | None = None):
+                 compile_mode: str | None = None, centre: str | None = None):
         self.device = _checked_device(device)
         on_cuda = self.device.type == "cuda"
         self.config = dict(config)
@@ -145,6 +160,7 @@ class RealtimeEstimator:
             dtype = torch.bfloat16 if (on_cuda or cpu_has_bf16()) else torch.float32
         self.dtype = dtype
         self.voxelizer = _checked_voxelizer(voxelizer, on_cuda)
+        self.centre = _checked_centre(centre, self.voxelizer)
         self.threads = check.check_threads(threads)
         self._set_localizer(config, localizer)
         if compile_mode and network != "torch" and not on_cuda:
@@ -163,7 +179,7 @@ class RealtimeEstimator:
         self._events = None
         self._rerun_ms = 0.0
         if on_cuda:
-            self._events = [torch.cuda.Event(enable_timing=True) for _ in range(6)]
+            self._events = [torch.cuda.Event(enable_timing=True) for _ in range(len(self._device_stages()) + 3)]
             self._warm_up()
             if cuda_graph:
                 self._capture()
@@ -248,6 +264,7 @@ class RealtimeEstimator:
             self._vox = torch.zeros((1, 1, g, g, g), dtype=self.dtype, device=self.device).to(memory_format=fmt)
         self._refs = torch.zeros((1, 3), dtype=torch.float64, device=self.device)
         self._flag = torch.zeros(1, dtype=torch.int32, device=self.device)
+        self._empty = torch.zeros(1, dtype=torch.int32, device=self.device)  # never read: the crop has a pixel
         # joints, refs, and the tiles near the hand a fixed-capacity gather stem left out
         self._result = torch.zeros(self.joints * 3 + 4, dtype=torch.float64, device=self.device)
         j = self.joints * 3
@@ -283,12 +300,17 @@ class RealtimeEstimator:
             image = synth.render_frame(plan, seed, subject, gesture, (7 * k) % 30, full_frame=True,
                                        intrinsics=self.intrinsics).crop
             self._stage_host(*self._segment(self._check_image(np.asarray(image, np.float32))))
-            self._localize()
-            self._voxelize()
+            for stage in self._device_stages()[:-1]:  # up to the grid
+                stage()
             grids.append(self._vox_np.copy())
         return grids
 
     # ----------------------------------------------------------------------------- device stages
+
+    def _centre_on_device(self) -> None:
+        from fastv2c.voxel.warp import launch_refine
+        launch_refine(self._depth, self._offsets[:2], self._boxes[:1], self.intrinsics, self.grid.cube_mm, self._com,
+                      self._empty)
 
     def _localize(self) -> None:
         if self.localizer is None:
@@ -340,15 +362,21 @@ class RealtimeEstimator:
         elif isinstance(stem, GatherStem):  # listing every tile (a re-run): none left out
             self._res_left_out.zero_()
 
-    def _device_stages(self):
-        return [self._localize, self._voxelize, self._network]
+    def _device_stages(self) -> list:
+        """The stages after the upload, in order; their names are :meth:`_device_stage_names`."""
+        first = [self._centre_on_device] if self.centre == "device" else []
+        return first + [self._localize, self._voxelize, self._network]
+
+    def _device_stage_names(self) -> tuple:
+        return ("com",) * (self.centre == "device") + ("localize", "voxelize", "network")
 
     def _warm_up(self) -> None:
         """Run the device stages on a side stream (Warp loads its module, cuDNN picks algorithms)."""
-        self._h_com[:] = (0.0, 0.0, 400.0)  # a valid empty frame: nothing to voxelize
+        # One valid pixel (a device centre of mass needs one), far outside the cube around the staged com.
+        self._h_com[:] = (0.0, 0.0, 400.0)
         self._h_boxes[0] = (0, 0, 1, 1)
         self._h_offsets[:2] = (0, 1)
-        self._h_depth[0] = 0.0
+        self._h_depth[0] = 400.0
         self._dev.copy_(self._stage)
         self._side = torch.cuda.Stream(self.device)
         self._side.wait_stream(torch.cuda.current_stream(self.device))
@@ -395,12 +423,12 @@ class RealtimeEstimator:
         return pipeline.centre_of_mass(flat, box[None], offsets, self.intrinsics, self.grid.cube_mm, threads=1)[0]
 
     def _stage_host(self, flat: np.ndarray, box: np.ndarray) -> float:
-        """Centre of mass and the staging buffer (com, box, depth crop, localizer crop) of one segmented
-        hand; returns the ``perf_counter`` time after the centre of mass."""
-        com = self._centre(flat, box)
+        """Centre of mass (unless the device computes it) and the staging buffer (com, box, depth crop)
+        of one segmented hand; returns the ``perf_counter`` time after the centre of mass."""
+        if self.centre == "host":
+            self._h_com[:] = self._centre(flat, box)
         t = time.perf_counter()
         n = flat.size
-        self._h_com[:] = com
         self._h_boxes[0] = box
         self._h_offsets[1] = n
         self._h_depth[:n] = flat  # uint16 widens exactly to float32
@@ -466,22 +494,30 @@ class RealtimeEstimator:
         joints = pipeline.to_millimetres(y[None], ref[None], self.grid)[0].astype(np.float32)
         t5 = time.perf_counter()
         if timings is not None:
-            ms = 1e3
-            timings.update(segment=(t1 - t0) * ms, com=(t2 - t1) * ms, inverse=(t5 - t4) * ms, total=(t5 - t0) * ms)
-            if self.device.type == "cuda":
-                ev = self._events
-                # Host staging counts as upload; device stages from the events between them.
-                timings["upload"] = (t3 - t2) * ms + ev[0].elapsed_time(ev[1])
-                for name, a in zip(("localize", "voxelize", "network", "download"), range(1, 5)):
-                    timings[name] = ev[a].elapsed_time(ev[a + 1])
-                timings["network"] += self._rerun_ms  # a network stage run again with every tile (host-timed)
-            else:
-                timings.update(upload=(t3 - t2) * ms, localize=(marks[0] - t3) * ms,
-                               voxelize=(marks[1] - marks[0]) * ms, network=(marks[2] - marks[1]) * ms,
-                               download=(t4 - marks[2]) * ms)
-                # A split engine's parts (the torch first block, the engine's tail), within "network".
-                timings.update({f"network_{k}": v for k, v in getattr(self.engine, "last_ms", {}).items()})
+            self._fill_timings(timings, (t0, t1, t2, t3, t4, t5), marks)
         return joints
+
+    def _fill_timings(self, timings: dict, t: tuple, marks) -> None:
+        """:meth:`predict`'s ``timings`` (ms) from its host times ``t`` and the device stages' ``marks``
+        (CUDA events around the upload, each stage and the download; on the CPU, host times after each stage)."""
+        t0, t1, t2, t3, t4, t5 = t
+        ms = 1e3
+        # Host staging counts as upload; a device centre of mass is timed as a device stage.
+        timings.update(segment=(t1 - t0) * ms, com=(t2 - t1) * ms, inverse=(t5 - t4) * ms, total=(t5 - t0) * ms)
+        names = self._device_stage_names()
+        if self.device.type == "cuda":
+            timings["upload"] = (t3 - t2) * ms + marks[0].elapsed_time(marks[1])
+            for name, a in zip(names + ("download",), range(1, len(names) + 2)):
+                timings[name] = marks[a].elapsed_time(marks[a + 1]) + (timings["com"] if name == "com" else 0.0)
+            timings["network"] += self._rerun_ms  # a network stage run again with every tile (host-timed)
+            return
+        times = (t3,) + tuple(marks)
+        timings["upload"] = (t3 - t2) * ms
+        for name, a, b in zip(names, times, times[1:]):
+            timings[name] = (b - a) * ms + (timings["com"] if name == "com" else 0.0)
+        timings["download"] = (t4 - marks[-1]) * ms
+        # A split engine's parts (the torch first block, the engine's tail), within "network".
+        timings.update({f"network_{k}": v for k, v in getattr(self.engine, "last_ms", {}).items()})
 
     def _run_cuda(self, n: int, timed: bool):
         stream = torch.cuda.current_stream(self.device)
@@ -504,7 +540,7 @@ class RealtimeEstimator:
                     ev[2 + i].record(stream)
         self._h_result.copy_(self._result, non_blocking=True)
         if ev:
-            ev[5].record(stream)
+            ev[-1].record(stream)
         stream.synchronize()
         res = self._h_result.numpy()
         j = self.joints * 3
