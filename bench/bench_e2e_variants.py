@@ -6,11 +6,12 @@ alike. Per variant: median and p99 of the total, the per-stage medians of a sepa
 the largest joint difference from the first variant (mm) and each median's ratio to the first's.
 
     python bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors --out DIR \\
-        --variants host,device-centre,gather-device-centre
-    python bench/bench_e2e_variants.py --quick --device cpu --variants host,device-centre   # smoke run
+        --variants host-centre,device-centre,gather-device-centre
+    python bench/bench_e2e_variants.py --quick --device cpu --variants host-centre,device-centre   # smoke run
 
-Variants (:data:`VARIANTS`): ``host`` (the defaults), ``device-centre`` (the centre of mass in the
-device stages), ``gather`` (the fixed-tile gather stem in the graph), ``gather-device-centre``,
+Variants (:data:`VARIANTS`): ``defaults``, ``host-centre`` (the C++ centre of mass on the host),
+``device-centre`` (the centre of mass in the device stages), ``gather-host-centre`` and
+``gather-device-centre`` (the fixed-tile gather stem in the graph),
 ``gather-compiled-device-centre`` (the network under ``torch.compile`` max-autotune too).
 """
 
@@ -33,9 +34,10 @@ from fastv2c.runtime.realtime import STAGES, RealtimeEstimator  # noqa: E402
 
 #: Constructor arguments of each variant (on the CPU, the Warp voxelizer for a device centre).
 VARIANTS = {
-    "host": {},
+    "defaults": {},
+    "host-centre": {"centre": "host"},
     "device-centre": {"centre": "device"},
-    "gather": {"gather_stem": True},
+    "gather-host-centre": {"gather_stem": True, "centre": "host"},
     "gather-device-centre": {"gather_stem": True, "centre": "device"},
     "gather-compiled-device-centre": {"gather_stem": True, "centre": "device", "compile_mode": "max-autotune"},
 }
@@ -64,7 +66,7 @@ def interleaved_totals(estimators: dict, frames: list, block: int, rounds: int) 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--variants", default="host,device-centre", help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument("--variants", default="host-centre,device-centre", help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--out", default=None, help="folder for bench_e2e_variants.json")
     ap.add_argument("--quick", action="store_true", help="small grid and few frames (a CPU smoke run)")
     ap.add_argument("--device", default=None, help="cuda (default when present) or cpu")

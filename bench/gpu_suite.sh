@@ -123,12 +123,12 @@ case "$phase" in
     ;;
   e2e-gather)
     # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the
-    # defaults, the centre of mass on the device, the fixed-tile gather stem in the graph, both; the
+    # centre of mass on the host and on the device, each with the fixed-tile gather stem in the graph; the
     # batch-1 and batch-64 inference rows. Then e2e-compiled (a warm machine: no Warp parts needed).
     step tests_cuda 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_gather_stem.py \
       tests/test_inference.py tests/test_warp.py -k "cuda or gpu"
     step bench_e2e_variants 200 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
-      --variants host,device-centre,gather,gather-device-centre --out "$res"
+      --variants host-centre,device-centre,gather-host-centre,gather-device-centre --out "$res"
     step bench_inference "$(left 5)" python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
       --repeats 20 --workload generator
     ;;
@@ -136,7 +136,7 @@ case "$phase" in
     # The network (fixed-tile stem included) compiled into the stages' graphs, beside the defaults; then
     # batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole.
     step bench_e2e_compiled 260 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
-      --variants host,gather-compiled-device-centre --out "$res"
+      --variants defaults,gather-compiled-device-centre --out "$res"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
     ;;

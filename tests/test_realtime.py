@@ -206,6 +206,7 @@ def test_the_centre_on_the_device_gives_the_hosts_bits(images, model_cfg):
     model, cfg = model_cfg
     loc = LocalizationNet(48)
     host = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp")
+    assert host.centre == "host", "the CPU's default"
     dev = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp",
                             centre="device")
     sizes = [host._segment(img)[0].size for img in images]
@@ -257,14 +258,13 @@ def test_cuda_graph_path_matches(images):
     for img in images:
         np.testing.assert_allclose(compiled.predict(img), gather.predict(img), atol=0.05)
     # The centre of mass in the graphs (its float64 sums in another order: the same point to 1e-9 mm).
-    centred = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, centre="device")
-    assert centred.graphs, "the device centre of mass must be captured"
+    # (CUDA's default; the host's C++ centre asked for by name.)
+    hosted = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, centre="host")
+    assert fast.centre == "device" and hosted.centre == "host" and hosted.graphs
     for img in images + images:
-        t = {}
-        got = centred.predict(img, timings=t)
-        assert set(t) == set(STAGES) | {"total"}
+        got = hosted.predict(img)
         np.testing.assert_allclose(got, fast.predict(img), atol=0.05)
-        np.testing.assert_allclose(centred._h_result[-4:-1].numpy(), fast._h_result[-4:-1].numpy(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(hosted._h_result[-4:-1].numpy(), fast._h_result[-4:-1].numpy(), rtol=0, atol=1e-9)
 
 
 

@@ -462,6 +462,14 @@ def test_fast_profile_and_cli_config():
     on_gpu = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda"]))
     on_cpu = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cpu"]))
     assert on_gpu.compile is True and on_cpu.compile is False
+    # The gather block on a fixed tile capacity on a GPU (compiled with the network), listed on the CPU;
+    # without the block there are no tiles to fix.
+    assert (on_gpu.gather_block, on_gpu.gather_tiles, on_cpu.gather_tiles) == (True, "fixed", "listed")
+    dense = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda",
+                                                "--no-gather-block"]))
+    assert (dense.gather_block, dense.gather_tiles) == (False, "listed")
+    small = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda", "--grid", "32"]))
+    assert (small.gather_block, small.gather_tiles) == (False, "listed")
     chosen = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--dropout", "0.5", "--no-compile",
                                                  "--device", "cuda"]))
     assert (chosen.dropout, chosen.compile) == (0.5, False)

@@ -67,7 +67,7 @@ def _add_speed(parser) -> None:
     parser.add_argument("--gather-tiles", choices=GATHER_TILES, default=None,
                         help="the gather block's tiles: listed (each batch's own count; the block runs outside "
                              "torch.compile) or fixed (a capacity sized from the batches, compiled with the "
-                             "network) (default: listed)")
+                             "network) (default: listed; fixed with --fast on a GPU)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
@@ -127,6 +127,8 @@ def config_from_args(args) -> TrainConfig:
               "gather_block": args.gather_block, "gather_tiles": args.gather_tiles}
     settings = fast_profile(world, args.batch_size, device=args.device, grid=args.grid) if args.fast else {}
     settings.update({k: v for k, v in chosen.items() if v is not None})
+    if not settings.get("gather_block") and args.gather_tiles is None:
+        settings.pop("gather_tiles", None)  # the profile's tile choice goes with its gather block
     augment = None if args.no_augment else AugmentRanges(scale=tuple(args.scale_range),
                                                           rotation_deg=tuple(args.rotation_deg),
                                                           translation_vox=tuple(args.translation_vox))

@@ -4,10 +4,10 @@ The same pipeline as :meth:`fastv2c.runtime.estimator.HandPoseEstimator.predict`
 mass, optional LocalizationNet, identity-augmentation voxelization, FastV2CNet, exact inverse
 transform), laid out for one frame at a time with everything preallocated::
 
-    host   segment (C++ core, full image) -> centre of mass (C++; or on the device, ``centre="device"``)
+    host   segment (C++ core, full image) [-> centre of mass (C++), ``centre="host"``, the CPU's default]
            -> one staging buffer (pinned on CUDA): com | boxes | offsets | depth crop
     upload one asynchronous copy of the used bytes of the staging buffer
-    device [centre of mass (one Warp launch)]
+    device [centre of mass (one Warp launch), ``centre="device"``, CUDA's default]
            [LocalizationNet's input crop from the uploaded depth -> LocalizationNet -> refs]
            -> Warp voxelization into the (1, 1, G, G, G) input tensor
            -> FastV2CNet (folded BN, bf16, channels_last_3d) -> (21, 3) output + refs, float64
@@ -75,9 +75,11 @@ def _checked_voxelizer(voxelizer: str | None, on_cuda: bool) -> str:
     return voxelizer
 
 
-def _checked_centre(centre: str | None, voxelizer: str) -> str:
-    """``centre`` (default ``"host"``), checked: ``"device"`` needs the Warp voxelizer's device stages."""
-    centre = "host" if centre is None else centre
+def _checked_centre(centre: str | None, voxelizer: str, on_cuda: bool) -> str:
+    """``centre`` (default: ``"device"`` on CUDA, else ``"host"``), checked: ``"device"`` needs the Warp
+    voxelizer's device stages."""
+    if centre is None:
+        centre = "device" if on_cuda else "host"
     if centre not in ("host", "device"):
         raise ValueError(f"centre must be 'host' or 'device', got {centre!r}")
     if centre == "device" and voxelizer != "warp":
@@ -126,10 +128,10 @@ class RealtimeEstimator:
         compile_mode: ``None`` (the torch network eager) or a ``torch.compile`` mode for it (compiled
             during the warm-up; inductor makes no CUDA graphs of its own inside the stages' graphs). A
             frame whose tiles overflow runs its network stage again eagerly.
-        centre: where the centre of mass is computed: ``"host"`` (default; the C++ core) or ``"device"``
-            (one Warp launch in the device stages, inside their CUDA graphs, from the uploaded crop; needs
-            ``voxelizer="warp"``; on Warp's CPU device the C++ core's bits, on CUDA the same point up to
-            the float64 summation order).
+        centre: where the centre of mass is computed: ``"host"`` (the C++ core; the CPU's default) or
+            ``"device"`` (CUDA's default: one Warp launch in the device stages, inside their CUDA graphs,
+            from the uploaded crop; needs ``voxelizer="warp"``; on Warp's CPU device the C++ core's bits,
+            on CUDA the same point up to the float64 summation order).
         threads: threads of the native segmentation and centre of mass (1 is fastest for one image).
         network_threads: threads of a CPU ``network`` engine; ``None``: torch's intra-op thread count.
         calibration_frames: generator frames (rendered at this camera, through this estimator's own
@@ -160,7 +162,7 @@ class RealtimeEstimator:
             dtype = torch.bfloat16 if (on_cuda or cpu_has_bf16()) else torch.float32
         self.dtype = dtype
         self.voxelizer = _checked_voxelizer(voxelizer, on_cuda)
-        self.centre = _checked_centre(centre, self.voxelizer)
+        self.centre = _checked_centre(centre, self.voxelizer, on_cuda)
         self.threads = check.check_threads(threads)
         self._set_localizer(config, localizer)
         if compile_mode and network != "torch" and not on_cuda:

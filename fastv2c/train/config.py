@@ -112,13 +112,15 @@ def fast_profile(world_size: int = 1, batch_size: int | None = None, *, device: 
     recipe, warm-up + cosine decay, bf16 autocast, channels_last_3d, voxelization in the step, dense
     dropout 0, ``torch.compile`` on a GPU only (on the CPU it mostly costs start-up) and the gather
     block at the paper's grid side (:data:`fastv2c.spec.GRID`) and above (on small grids the hand fills too much of the grid for gathering
-    to pay). The measured reasons for each choice are in docs/benchmarks.md.
+    to pay), on a GPU on a fixed tile capacity (compiled with the network). The measured reasons for
+    each choice are in docs/benchmarks.md.
     """
     batch = 64 if batch_size is None else int(batch_size)
     on_cuda = str(device).startswith("cuda") or (device == "auto" and torch.cuda.is_available())
     return dict(batch_size=batch, lr=PAPER_LR * math.sqrt(batch * world_size / PAPER_BATCH), schedule="cosine",
                 warmup_steps=200, amp="bf16", channels_last=True, voxelize="step", num_workers=4, pin_memory=True,
-                dropout=0.0, compile=on_cuda, gather_block=grid >= GRID, profile="fast")
+                dropout=0.0, compile=on_cuda, gather_block=grid >= GRID,
+                gather_tiles="fixed" if on_cuda and grid >= GRID else "listed", profile="fast")
 
 
 def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
