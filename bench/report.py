@@ -433,6 +433,26 @@ def render_e2e(d: dict) -> str:
     return head + "\n\n" + table(["method / stage", "median ms", "p99 ms"], rows) + "\n\n" + " ".join(notes)
 
 
+def render_e2e_variants(d: dict) -> str:
+    """``bench_e2e_variants.py``: set-ups of the one-frame path side by side, taking turns in one process."""
+    head = (f"One frame host to host, set-ups side by side in one process (turns of {d['block']} frames, "
+            f"{d['rounds']} turns each; {d['frames']:,} distinct frames) on {d['card']} (torch {d['torch']}, CUDA "
+            f"{d.get('cuda')}, warp {d.get('warp')}); grid {d['grid']}, "
+            f"{'LocalizationNet' if d['localizer'] else 'centre of mass only'}, weights "
+            f"{'from ' + Path(d['checkpoint']).name if d.get('checkpoint') else 'random'}.")
+    names = list(d["variants"])
+    stages = list(next(iter(d["variants"].values()))["stage_median_ms"])
+    rows = [[name, ", ".join(f"{k}={v}" for k, v in v["kwargs"].items()) or "(defaults)", v["realtime"]["median_ms"],
+             v["realtime"]["p99_ms"], v["median_ratio_to_first"], v["max_abs_diff_mm_vs_first"],
+             *(v["stage_median_ms"][k] for k in stages)] for name, v in d["variants"].items()]
+    note = (f"Ratio: median over the first row's ({names[0]}); |diff|: the largest joint difference from it (mm). "
+            "Stage medians from a separate timed pass (CUDA events between the device stages).")
+    if d.get("quick"):
+        note += " **quick smoke run** (not a measurement)."
+    return head + "\n\n" + table(["variant", "arguments", "median ms", "p99 ms", "ratio", "|diff| mm",
+                                   *(f"{k} ms" for k in stages)], rows) + "\n\n" + note
+
+
 def render_train(d: dict) -> str:
     """``bench_train.py``: training-step throughput with the real data path against pre-made inputs."""
     head = (f"Training step (`--fast`: Adam, MSE, amp {d['amp']}, channels_last {d['channels_last']} unless a row says otherwise) on {d['card']}, "
@@ -569,6 +589,8 @@ def renderer_for(name: str):
         return render_datasets
     if name.startswith("bench_live"):
         return render_live
+    if name.startswith("bench_e2e_variants"):
+        return render_e2e_variants
     if name.startswith("bench_e2e"):  # bench_e2e.json and a baseline's run beside it (bench_e2e_before.json)
         return render_e2e
     return RENDERERS.get(name, render_generic)
@@ -852,11 +874,29 @@ def _fastest_gpu(d: dict) -> str:
             f"float32's {eager['ms_per_frame']:.3f}; the paper's figure on a P100: 0.185 ms)")
 
 
-def _compiled_gpu(d: dict) -> str:
-    comp, eager = _row(d, 64, "torch.compile"), _row(d, 64, "eager fp32")
-    return (f"`FastPredictor.fastest` not measured on this card; the whole network under `torch.compile` "
-            f"max-autotune {comp['ms_per_frame']:.3f} ms a frame ({eager['ms_per_frame'] / comp['ms_per_frame']:.2f}x "
-            f"eager float32's {eager['ms_per_frame']:.3f})")
+def _fastest_and_fixed_gpu(d: dict) -> str:
+    fixed = _row(d, 64, "gather stem (matmul), fixed tiles")
+    return (_fastest_gpu(d).replace("a frame (", "a frame, `FastPredictor.fastest` (", 1)
+            + f"; the same with the tiles fixed, the whole network compiled and replayed from a CUDA graph "
+              f"{fixed['ms_per_frame']:.3f} ms")
+
+
+def _e2e_variants(plain: dict, compiled: dict) -> str:
+    v, c = plain["variants"], compiled["variants"]
+    host, dev, fast = v["host"]["realtime"], v["device-centre"]["realtime"], c["gather-compiled-device-centre"]
+    base = c["host"]["realtime"]
+    return (f"median {dev['median_ms']:.2f} ms, p99 {dev['p99_ms']:.2f} (the centre of mass on the device, CUDA's "
+            f"default) against {host['median_ms']:.2f} / {host['p99_ms']:.2f} with it on the host, side by side; "
+            f"with the fixed-tile gather stem compiled into the graphs (`compile_mode=\"max-autotune\"`, 70 s of "
+            f"set-up) {fast['realtime']['median_ms']:.2f} / {fast['realtime']['p99_ms']:.2f} against "
+            f"{base['median_ms']:.2f} / {base['p99_ms']:.2f} (500 frames each, in turns)")
+
+
+def _training_pair(fixed: list, listed: list) -> str:
+    a, b = training_run(fixed), training_run(listed)
+    return (f"{a.span_s:.0f} s, {a.head} head, the gather block on a fixed tile capacity (today's `--fast` on a "
+            f"GPU) against {b.span_s:.0f} s with its tiles listed, one after the other on one machine ({b.options}; "
+            f"{a.steps * a.batch:,} frames)")
 
 
 def _e2e(d: dict) -> str:
@@ -922,15 +962,16 @@ HEADLINES = (
     Headline("C++ voxelizer against the memory floor", ("cpu-2core/bench_voxelize_cpu.json",), _cpp_voxelizer),
     Headline("FastV2CNet forward, batch 64, `FastPredictor.fastest` (gather stem + compiled tail, bf16)",
              ("h100/2026-12-17/inference_compile.json",), _fastest_gpu),
-    Headline("FastV2CNet forward, batch 64", ("h200/inference_compile.json",), _compiled_gpu),
+    Headline("FastV2CNet forward, batch 64", ("h200/inference_compile_generator.json",), _fastest_and_fixed_gpu),
     Headline("One frame, depth image on the host -> 21 joints in mm on the host (`bench_e2e`)",
              ("h100/bench_e2e.json",), _e2e),
-    Headline("One frame, depth image on the host -> 21 joints in mm on the host (`bench_e2e`)",
-             ("h200/bench_e2e.json",), _e2e),
+    Headline("One frame, depth image on the host -> 21 joints in mm on the host (`bench_e2e_variants`)",
+             ("h200/bench_e2e_variants.json", "h200/bench_e2e_variants_compiled.json"), _e2e_variants),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
              tuple(f"h100/folds-v2/fold{k}_train_metrics.jsonl" for k in (0, 1, 2, 4)), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
-             ("h200/folds-v2/fold3_train_metrics.jsonl",), _training),
+             ("h200/train_fold3_fast_fixed_metrics.jsonl", "h200/train_fold3_fast_listed_metrics.jsonl"),
+             _training_pair),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
              ("h100/train_fold3_fast_gather_block_metrics.jsonl",), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
