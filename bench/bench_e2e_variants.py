@@ -12,7 +12,8 @@ the largest joint difference from the first variant (mm) and each median's ratio
 Variants (:data:`VARIANTS`): ``defaults``, ``host-centre`` (the C++ centre of mass on the host),
 ``device-centre`` (the centre of mass in the device stages), ``gather-host-centre`` and
 ``gather-device-centre`` (the fixed-tile gather stem in the graph),
-``gather-compiled-device-centre`` (the network under ``torch.compile`` max-autotune too).
+``compiled-device-centre`` and ``gather-compiled-device-centre`` (the network under ``torch.compile``
+max-autotune too, dense or with the gather stem).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ VARIANTS = {
     "device-centre": {"centre": "device"},
     "gather-host-centre": {"gather_stem": True, "centre": "host"},
     "gather-device-centre": {"gather_stem": True, "centre": "device"},
+    "compiled-device-centre": {"centre": "device", "compile_mode": "max-autotune"},
     "gather-compiled-device-centre": {"gather_stem": True, "centre": "device", "compile_mode": "max-autotune"},
 }
 

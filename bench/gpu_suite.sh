@@ -129,14 +129,16 @@ case "$phase" in
       tests/test_inference.py tests/test_warp.py -k "cuda or gpu"
     step bench_e2e_variants 200 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
       --variants host-centre,device-centre,gather-host-centre,gather-device-centre --out "$res"
+    # The centre-of-mass kernel per block size (batch 1 in a CUDA graph, batch 64), against the C++ core.
+    step bench_refine 90 python3 bench/bench_refine.py --out "$res"
     step bench_inference "$(left 5)" python3 bench/bench_inference.py --out "$res" --no-compile --batches 1,64 \
       --repeats 20 --workload generator
     ;;
   e2e-compiled)
     # The network (fixed-tile stem included) compiled into the stages' graphs, beside the defaults; then
     # batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole.
-    step bench_e2e_compiled 260 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
-      --variants defaults,gather-compiled-device-centre --out "$res"
+    step bench_e2e_compiled 330 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
+      --variants defaults,compiled-device-centre,gather-compiled-device-centre --out "$res"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
     ;;

@@ -684,18 +684,19 @@ def _refine(depth, depth_t, inputs, intrinsics: Intrinsics, cube_mm: float, *, c
     return _for_caller(refs, depth)
 
 
-def launch_refine(depth_t, offsets_t, boxes_t, cam, cube_mm: float, refs, empty) -> None:
+def launch_refine(depth_t, offsets_t, boxes_t, cam, cube_mm: float, refs, empty, *, block: int = REFINE_BLOCK) -> None:
     """Launch the reference-point kernel on device tensors (no sync; graph-capturable): ``refs``
     float64 ``(N, 3)`` filled, ``empty`` int32 ``(1,)`` preset to ``2**31 - 1`` lowered to the first
     frame with no valid pixel (its row NaN). ``depth_t`` float32 ``(P,)``, ``offsets_t`` int32
     ``(N + 1,)``, ``boxes_t`` int32 ``(N, 4)``, ``cam`` as :func:`launch_ragged`'s; values unchecked
-    (the kernel skips zero and inf depths and never reads outside ``depth_t``)."""
+    (the kernel skips zero and inf depths and never reads outside ``depth_t``). ``block``: CUDA
+    threads a frame (the summation order depends on it; ``bench/bench_refine.py`` times the choices)."""
     wp = _warp_lib()
     n = boxes_t.shape[0]
     if n == 0:
         return
     wdev, stream = _wp_device_and_stream(depth_t.device)
-    wp.launch_tiled(kernels().refine_frames, dim=[n], block_dim=REFINE_BLOCK, device=wdev, stream=stream,
+    wp.launch_tiled(kernels().refine_frames, dim=[n], block_dim=block, device=wdev, stream=stream,
                     inputs=[_wp(depth_t), _wp(offsets_t), _wp(boxes_t), _cam(cam), wp.float64(cube_mm / 2.0),
                             wp.float64(REFINE_TOLERANCE_MM), REFINE_ITERATIONS, _wp(refs, dtype=wp.vec3d),
                             _wp(empty)])
