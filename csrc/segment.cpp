@@ -51,7 +51,8 @@ inline std::int32_t depth_key(std::uint16_t v) { return v; }
 // depth is unreadable (NaN, inf, negative).
 // Invalid floats show in the min and max of their bits as signed integers: NaN and inf at or above
 // +inf's bits, negative values below 0 (except -0.0, INT32_MIN, a valid 0).
-inline bool scan_depths(const float* image, std::int64_t size, std::int32_t far, std::int32_t& key) {
+[[gnu::always_inline]] inline bool scan_depths(const float* image, std::int64_t size, std::int32_t far,
+                                               std::int32_t& key) {
   std::int32_t k = kNoDepth, hi = 0, lo = 0;
   for (std::int64_t i = 0; i < size; ++i) {
     std::int32_t s;
@@ -65,7 +66,8 @@ inline bool scan_depths(const float* image, std::int64_t size, std::int32_t far,
   key = k;
   return hi >= kNoDepth || lo < 0;
 }
-inline bool scan_depths(const std::uint16_t* image, std::int64_t size, std::int32_t far, std::int32_t& key) {
+[[gnu::always_inline]] inline bool scan_depths(const std::uint16_t* image, std::int64_t size, std::int32_t far,
+                                               std::int32_t& key) {
   std::int32_t k = kNoDepth;
   for (std::int64_t i = 0; i < size; ++i) {
     const std::int32_t cand = image[i] && image[i] <= far ? std::int32_t(image[i]) : kNoDepth;
@@ -73,6 +75,38 @@ inline bool scan_depths(const std::uint16_t* image, std::int64_t size, std::int3
   }
   key = k;
   return false;
+}
+
+// mask[i] = 1 for a depth in (0, limit] (as keys), else 0.
+template <class D>
+[[gnu::always_inline]] inline void band_mask(const D* image, std::int64_t size, std::int32_t limit,
+                                             std::uint8_t* mask) {
+  for (std::int64_t i = 0; i < size; ++i) {
+    const std::int32_t k = depth_key(image[i]);
+    mask[i] = (k > 0) & (k <= limit);
+  }
+}
+
+// The two full-image passes compiled for AVX2 (chosen at run time when the CPU has it: SSE2 has no
+// 32-bit integer min or max, which the scan is made of) and for the baseline ISA. Integer work
+// only, so both give the same result.
+template <class D>
+__attribute__((target("avx2"))) bool scan_depths_avx2(const D* image, std::int64_t size, std::int32_t far,
+                                                      std::int32_t& key) {
+  return scan_depths(image, size, far, key);
+}
+template <class D>
+bool scan_depths_base(const D* image, std::int64_t size, std::int32_t far, std::int32_t& key) {
+  return scan_depths(image, size, far, key);
+}
+template <class D>
+__attribute__((target("avx2"))) void band_mask_avx2(const D* image, std::int64_t size, std::int32_t limit,
+                                                    std::uint8_t* mask) {
+  band_mask(image, size, limit, mask);
+}
+template <class D>
+void band_mask_base(const D* image, std::int64_t size, std::int32_t limit, std::uint8_t* mask) {
+  band_mask(image, size, limit, mask);
 }
 
 // A horizontal run [c0, c1) of masked pixels in one row, and its union-find parent (a run index).
@@ -108,7 +142,7 @@ Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width,
   // is looked for only when there is one.
   std::int32_t key = kNoDepth;
   const std::int32_t far = key_limit(kMaxDepthMm, D{});  // a full frame's far background is no data
-  const bool bad = scan_depths(image, size, far, key);
+  const bool bad = cpu_has_avx2() ? scan_depths_avx2(image, size, far, key) : scan_depths_base(image, size, far, key);
   if (bad) {
     for (std::int64_t i = 0; i < size; ++i)
       if (unreadable_depth(image[i])) {
@@ -125,10 +159,8 @@ Segment<D> segment_hand(const D* image, std::int64_t height, std::int64_t width,
   // d0 is the least valid depth, so every valid depth is >= d0: the mask is 0 < d <= min(d0 + C, far).
   const std::int32_t limit = key_limit(std::min(static_cast<double>(d0) + cube_mm, double(kMaxDepthMm)), D{});
   std::vector<std::uint8_t> mask(static_cast<std::size_t>(size));
-  for (std::int64_t i = 0; i < size; ++i) {
-    const std::int32_t k = depth_key(image[i]);
-    mask[i] = (k > 0) & (k <= limit);
-  }
+  if (cpu_has_avx2()) band_mask_avx2(image, size, limit, mask.data());
+  else band_mask_base(image, size, limit, mask.data());
 
   // 8-connected components over runs of masked pixels (runs are few: tens a row at most).
   // Runs are made in raster order and a union keeps the smaller index as the root, so each root

@@ -7,6 +7,11 @@ namespace fastv2c {
 
 constexpr std::int64_t kMaxExtent = std::int64_t(1) << 24;
 
+bool cpu_has_avx2() {
+  static const bool has = __builtin_cpu_supports("avx2");
+  return has;
+}
+
 void check_ragged(std::int64_t size, const std::int64_t* boxes, const std::int64_t* offsets, std::int64_t n) {
   if (n < 0) throw std::invalid_argument("batch size must be non-negative");
   if (offsets[0] != 0) throw std::invalid_argument("offsets[0] must be 0");

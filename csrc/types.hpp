@@ -52,6 +52,9 @@ struct PointBatch {
 // Throws std::invalid_argument unless offsets run from 0 to `size` without falling (empty clouds are fine).
 void check_point_offsets(std::int64_t size, const std::int64_t* offsets, std::int64_t n);
 
+// Whether this CPU runs AVX2 (loops compiled twice pick their AVX2 form at run time by it).
+bool cpu_has_avx2();
+
 // Farthest depth (mm) a crop may hold; beyond it a full frame's pixel is no data. Equals
 // fastv2c.spec.MAX_DEPTH_MM (exported as _core.max_depth_mm; a test compares the two).
 constexpr float kMaxDepthMm = 65535.0f;

@@ -122,7 +122,7 @@ bool point_indices_base(const float* p, std::int64_t count, const FrameMap& map,
   return point_indices<Planar>(p, count, map, idx);
 }
 
-const bool kHasAvx2 = __builtin_cpu_supports("avx2");
+const bool kHasAvx2 = cpu_has_avx2();
 
 template <class D>
 RowFn pick_row_fn(bool planar) {
