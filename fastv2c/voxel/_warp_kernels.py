@@ -159,25 +159,43 @@ def scan_depth(depth: wp.array(dtype=float), bad: wp.array(dtype=wp.int32)):
 
 
 @wp.func
+def add_pixel(s: wp.vec3d, c: int, d: float, local: int, width: int, left: int, top: int, cam: wp.vec4,
+              r: wp.vec3d, half: wp.float64, everything: bool):
+    """``(s, c)`` with the pixel ``local`` of depth ``d`` added when it is a point (in the cube, unless
+    ``everything``)."""
+    if d > 0.0 and not wp.isinf(d):
+        row = local // width
+        p32 = pixel_point(local - row * width, row, left, top, d, cam)
+        p = wp.vec3d(wp.float64(p32[0]), wp.float64(p32[1]), wp.float64(p32[2]))
+        q = p - r
+        if everything or wp.max(wp.max(wp.abs(q[0]), wp.abs(q[1])), wp.abs(q[2])) <= half:
+            return s + p, c + 1
+    return s, c
+
+
+@wp.func
 def frame_sums(depth: wp.array(dtype=float), start: int, stop: int, left: int, top: int, width: int,
                cam: wp.vec4, r: wp.vec3d, half: wp.float64, everything: bool, lane: int):
     """One lane's float64 sum and count of a frame's points (pixels ``start + lane``, then every
-    ``block_dim`` on): all of them when ``everything``, else those within ``half`` of ``r`` per axis."""
+    ``block_dim`` on, added in that order): all of them when ``everything``, else those within
+    ``half`` of ``r`` per axis. Four pixels are loaded before any is added, so their loads overlap."""
     s = wp.vec3d(0.0, 0.0, 0.0)
     c = int(0)
+    step = wp.block_dim()
     i = start + lane
+    while i + 3 * step < stop:
+        d0 = depth[i]
+        d1 = depth[i + step]
+        d2 = depth[i + 2 * step]
+        d3 = depth[i + 3 * step]
+        s, c = add_pixel(s, c, d0, i - start, width, left, top, cam, r, half, everything)
+        s, c = add_pixel(s, c, d1, i + step - start, width, left, top, cam, r, half, everything)
+        s, c = add_pixel(s, c, d2, i + 2 * step - start, width, left, top, cam, r, half, everything)
+        s, c = add_pixel(s, c, d3, i + 3 * step - start, width, left, top, cam, r, half, everything)
+        i = i + 4 * step
     while i < stop:
-        d = depth[i]
-        if d > 0.0 and not wp.isinf(d):
-            local = i - start
-            row = local // width
-            p32 = pixel_point(local - row * width, row, left, top, d, cam)
-            p = wp.vec3d(wp.float64(p32[0]), wp.float64(p32[1]), wp.float64(p32[2]))
-            q = p - r
-            if everything or wp.max(wp.max(wp.abs(q[0]), wp.abs(q[1])), wp.abs(q[2])) <= half:
-                s = s + p
-                c = c + 1
-        i = i + wp.block_dim()
+        s, c = add_pixel(s, c, depth[i], i - start, width, left, top, cam, r, half, everything)
+        i = i + step
     return s, c
 
 
