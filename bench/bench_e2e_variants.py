@@ -111,7 +111,9 @@ def main() -> int:
     for name, rt in estimators.items():
         per_stage = stage_times(rt, frames)
         diff = max(float(np.abs(rt.predict(frames[i]) - j).max()) for i, j in base.items())
-        rows[name] = dict(kwargs=VARIANTS[name], setup_s=setup[name], cuda_graphs=rt.graphs, realtime=stats(totals[name]),
+        rows[name] = dict(kwargs=VARIANTS[name], centre=rt.centre, gather_stem=rt.predictor.gather_stem,
+                          compile_mode=VARIANTS[name].get("compile_mode"), setup_s=setup[name], cuda_graphs=rt.graphs,
+                          realtime=stats(totals[name]),
                           stage_median_ms={k: float(np.median(v)) for k, v in per_stage.items()},
                           max_abs_diff_mm_vs_first=diff)
     for name, row in rows.items():

@@ -138,7 +138,7 @@ case "$phase" in
     # The network (fixed-tile stem included) compiled into the stages' graphs, beside the defaults; then
     # batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole.
     step bench_e2e_compiled 330 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
-      --variants defaults,compiled-device-centre,gather-compiled-device-centre --out "$res"
+      --variants host-centre,compiled-device-centre,gather-compiled-device-centre --out "$res"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
     ;;

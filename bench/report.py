@@ -881,15 +881,32 @@ def _fastest_and_fixed_gpu(d: dict) -> str:
               f"{fixed['ms_per_frame']:.3f} ms")
 
 
+#: What a bench_e2e_variants row computed, for files that predate the recorded settings (their
+#: rows' names then: ``host`` and ``gather`` had the centre of mass on the host, the default then).
+_OLD_VARIANTS = {"host": ("host", False, None), "device-centre": ("device", False, None),
+                 "gather": ("host", True, None), "gather-device-centre": ("device", True, None),
+                 "gather-compiled-device-centre": ("device", True, "max-autotune")}
+
+
+def _variant(d: dict, centre: str, gather: bool, compiled: str | None) -> dict:
+    """The row of ``d`` that computed the centre of mass on ``centre``, with or without the gather stem
+    and ``torch.compile`` mode (KeyError if none did)."""
+    for name, row in d["variants"].items():
+        settings = (row["centre"], row["gather_stem"], row["compile_mode"]) if "centre" in row else _OLD_VARIANTS.get(name)
+        if settings == (centre, gather, compiled):
+            return row
+    raise KeyError(f"no variant with centre={centre!r}, gather_stem={gather}, compile_mode={compiled!r}")
+
+
 def _e2e_variants(plain: dict, compiled: dict) -> str:
-    v, c = plain["variants"], compiled["variants"]
-    host, dev, fast = v["host"]["realtime"], v["device-centre"]["realtime"], c["gather-compiled-device-centre"]
-    base = c["host"]["realtime"]
+    host, dev = _variant(plain, "host", False, None)["realtime"], _variant(plain, "device", False, None)["realtime"]
+    fast = _variant(compiled, "device", True, "max-autotune")
+    base = _variant(compiled, "host", False, None)["realtime"]
     return (f"median {dev['median_ms']:.2f} ms, p99 {dev['p99_ms']:.2f} (the centre of mass on the device, CUDA's "
             f"default) against {host['median_ms']:.2f} / {host['p99_ms']:.2f} with it on the host, side by side; "
-            f"with the fixed-tile gather stem compiled into the graphs (`compile_mode=\"max-autotune\"`, 70 s of "
-            f"set-up) {fast['realtime']['median_ms']:.2f} / {fast['realtime']['p99_ms']:.2f} against "
-            f"{base['median_ms']:.2f} / {base['p99_ms']:.2f} (500 frames each, in turns)")
+            f"with the fixed-tile gather stem compiled into the graphs (`compile_mode=\"max-autotune\"`, "
+            f"{fast['setup_s']:.0f} s of set-up) {fast['realtime']['median_ms']:.2f} / {fast['realtime']['p99_ms']:.2f} "
+            f"against {base['median_ms']:.2f} / {base['p99_ms']:.2f} (500 frames each, in turns)")
 
 
 def _training_pair(fixed: list, listed: list) -> str:

@@ -8,7 +8,10 @@ namespace fastv2c {
 constexpr std::int64_t kMaxExtent = std::int64_t(1) << 24;
 
 bool cpu_has_avx2() {
-  static const bool has = __builtin_cpu_supports("avx2");
+  static const bool has = [] {
+    __builtin_cpu_init();  // callers may run from static initialisers, before libgcc's own
+    return __builtin_cpu_supports("avx2") != 0;
+  }();
   return has;
 }
 

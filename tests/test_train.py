@@ -553,7 +553,7 @@ def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
     vox = StepVoxelizer(g, store.intrinsics, torch.device("cuda"), torch.bfloat16)(batch)
     assert vox.is_cuda and torch.equal(vox.float().cpu(), batch["voxels"])
     kw = dict(store=str(tiny_store), test_subject=0, out=str(tmp_path), grid=32, epochs=1, progress=False,
-              eval_frames=16, checkpoint_every=2, **fast_profile(1, 8))
+              eval_frames=16, checkpoint_every=2, **fast_profile(1, 8, device="cuda"))  # grid 88's: gather, fixed tiles
     first = train(TrainConfig(**dict(kw, max_steps=2)))
     assert first.steps == 2 and all(math.isfinite(l) for _, l in first.losses)
     second = train(TrainConfig(**dict(kw, max_steps=4, resume=True)))

@@ -250,9 +250,44 @@ def test_launch_refine_leaves_unused_outputs_and_stays_inside(device, batch):
     want = reference.reference_points(batch.depth[:batch.offsets[1]], batch.boxes[:1], batch.offsets[:2])
     np.testing.assert_allclose(refs[0].cpu().numpy(), want[0], rtol=0, atol=1e-9)
     assert torch.isnan(refs[1]).all() and int(empty.item()) == 1
+    # An end offset past the depth reads up to its end only: the same as the frame that ends there.
+    whole = torch.tensor([0, depth.numel()], dtype=torch.int32, device=device)
     past = torch.tensor([0, depth.numel() + 500], dtype=torch.int32, device=device)
-    _warp.launch_refine(depth, past, boxes[:1], reference.MSRA_INTRINSICS, 200.0, refs[:1], empty)
-    assert torch.isfinite(refs[0]).all()
+    _warp.launch_refine(depth, whole, boxes[:1], reference.MSRA_INTRINSICS, 200.0, refs[:1], empty)
+    _warp.launch_refine(depth, past, boxes[:1], reference.MSRA_INTRINSICS, 200.0, refs[1:], empty)
+    assert torch.isfinite(refs).all() and torch.equal(refs[0], refs[1])
+
+
+def _refine_passes(points: np.ndarray, cube_mm: float) -> int:
+    """How many in-cube passes :func:`reference.reference_point` makes on ``points`` (at most 10)."""
+    r, half = points.mean(axis=0), cube_mm / 2.0
+    for k in range(1, reference.REFINE_ITERATIONS + 1):
+        inside = np.max(np.abs(points - r), axis=1) <= half
+        if not inside.any():
+            return k
+        new = points[inside].mean(axis=0)
+        moved, r = float(np.linalg.norm(new - r)), new
+        if moved < reference.REFINE_TOLERANCE_MM:
+            return k
+    return reference.REFINE_ITERATIONS
+
+
+def test_reference_points_cpu_equal_the_cpp_core_on_full_frames():
+    """Segmented generator frames, some of which take every one of the 10 passes (the last pass must
+    count): Warp's CPU device gives the C++ core's bits."""
+    pytest.importorskip("fastv2c.voxel._core", reason="the C++ core is not built")
+    from fastv2c import synth
+    from fastv2c.voxel import cpp
+    images = []
+    for k in range(12):
+        plan = synth.plan_sequence(2, k % 9, k % 17, 10)
+        images.append(synth.render_frame(plan, 2, k % 9, k % 17, k % 10, full_frame=True).crop)
+    depth, boxes, offsets = cpp.segment_hands(np.stack(images))
+    passes = [_refine_passes(reference.depth_to_points(depth[offsets[i]:offsets[i + 1]].reshape(
+        b[3] - b[1], b[2] - b[0]), b).astype(np.float64), 200.0) for i, b in enumerate(boxes)]
+    assert max(passes) == reference.REFINE_ITERATIONS and min(passes) < reference.REFINE_ITERATIONS, passes
+    got = _warp.reference_points(depth, boxes, offsets, cube_mm=200.0)
+    np.testing.assert_array_equal(got, cpp.reference_points(depth, boxes, offsets, cube_mm=200.0, threads=1))
 
 
 # ------------------------------------------------------------------------------ joint transform

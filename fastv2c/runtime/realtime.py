@@ -374,7 +374,8 @@ class RealtimeEstimator:
 
     def _warm_up(self) -> None:
         """Run the device stages on a side stream (Warp loads its module, cuDNN picks algorithms)."""
-        # One valid pixel (a device centre of mass needs one), far outside the cube around the staged com.
+        # One valid pixel (a device centre of mass needs one; it then becomes the com, one voxel set; the
+        # staged host com puts it far outside the cube).
         self._h_com[:] = (0.0, 0.0, 400.0)
         self._h_boxes[0] = (0, 0, 1, 1)
         self._h_offsets[:2] = (0, 1)

@@ -85,7 +85,8 @@ class TrainConfig:
         if self.gather_tiles not in GATHER_TILES:
             raise ValueError(f"gather_tiles must be one of {GATHER_TILES}, got {self.gather_tiles!r}")
         if self.gather_tiles == "fixed" and not self.gather_block:
-            raise ValueError("gather_tiles='fixed' is the gather block's: train with gather_block=True too")
+            raise ValueError("gather_tiles='fixed' is the gather block's: train with gather_block=True too, or "
+                             "pass gather_tiles='listed' (fast_profile() on a GPU sets 'fixed' with its gather block)")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         for name in ("epochs", "batch_size", "checkpoint_every", "log_every"):
