@@ -229,13 +229,15 @@ def test_cuda_graph_path_matches(images):
     general = HandPoseEstimator(model, cfg, device="cpu")
     fast = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True)
     eager = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=False)
-    assert fast.graphs, "the device stages must be captured in CUDA graphs"
+    assert fast.graphs and fast._whole is not None, "the device stages must be captured in CUDA graphs"
     errs = []
     for img in images + images:  # twice: graph replays reuse the buffers
         want = general.predict(img)[0]
         t = {}
         got = fast.predict(img, timings=t)
         assert set(t) == set(STAGES) | {"total"}
+        # Untimed frames replay one graph of every stage; timed ones the stages' graphs: the same work.
+        np.testing.assert_array_equal(fast.predict(img), got)
         np.testing.assert_allclose(got, eager.predict(img), atol=0.05)
         errs.append(np.linalg.norm(got - want, axis=-1))
     errs = np.concatenate(errs)

@@ -391,6 +391,8 @@ class RealtimeEstimator:
         torch.cuda.synchronize(self.device)
 
     def _capture(self) -> None:
+        """One CUDA graph per device stage (a timed frame records events between them), and one of all
+        of them with the copy back (an untimed frame: one launch)."""
         graphs = []
         try:
             with torch.no_grad():
@@ -404,8 +406,24 @@ class RealtimeEstimator:
                           "eagerly", stacklevel=3)
             torch.cuda.synchronize(self.device)
             return
-        self._graph_list = graphs
+        self._graph_list, self._whole = graphs, self._capture_whole()
         self.graphs = True
+
+    def _capture_whole(self):
+        """The graph of every device stage and the copy back, or ``None`` (with a warning) if it cannot be
+        captured (the per-stage graphs then serve untimed frames too)."""
+        whole = torch.cuda.CUDAGraph()
+        try:
+            with torch.no_grad(), torch.cuda.graph(whole, stream=self._side):
+                for stage in self._device_stages():
+                    stage()
+                self._h_result.copy_(self._result, non_blocking=True)
+        except Exception as exc:
+            warnings.warn(f"CUDA graph capture of the whole frame failed ({type(exc).__name__}: {exc}); replaying "
+                          "the stages' graphs one by one", stacklevel=4)
+            torch.cuda.synchronize(self.device)
+            return None
+        return whole
 
     # ------------------------------------------------------------------------------- host stages
 
@@ -531,17 +549,14 @@ class RealtimeEstimator:
         self._dev[:used].copy_(self._stage[:used], non_blocking=True)
         if ev:
             ev[1].record(stream)
-        if self.graphs:
-            for i, g in enumerate(self._graph_list):
-                g.replay()
-                if ev:
-                    ev[2 + i].record(stream)
+        if self.graphs and not ev and self._whole is not None:
+            self._whole.replay()  # the stages and the copy back
         else:
-            for i, stage in enumerate(self._device_stages()):
-                stage()
+            for i, stage in enumerate(self._graph_list if self.graphs else self._device_stages()):
+                stage.replay() if self.graphs else stage()
                 if ev:
                     ev[2 + i].record(stream)
-        self._h_result.copy_(self._result, non_blocking=True)
+            self._h_result.copy_(self._result, non_blocking=True)
         if ev:
             ev[-1].record(stream)
         stream.synchronize()
