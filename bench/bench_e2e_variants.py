@@ -2,7 +2,7 @@
 
 Each variant is built once; then the frames are timed in blocks, the variants taking turns
 (``--rounds`` rounds of ``--block`` frames each), so a machine's slow minute falls on all of them
-alike. Per variant: median and p99 of the total, the per-stage medians of a separate timed pass,
+alike. Per variant: median and p99 of the total, the per-stage medians of a second pass in turns too,
 the largest joint difference from the first variant (mm) and each median's ratio to the first's.
 
     python bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors --out DIR \\
@@ -30,7 +30,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
-from bench_e2e import build, render_frames, stage_times, stats, versions  # noqa: E402
+from bench_e2e import build, render_frames, stats, versions  # noqa: E402
 from fastv2c.runtime.realtime import STAGES, RealtimeEstimator  # noqa: E402
 
 #: Constructor arguments of each variant (on the CPU, the Warp voxelizer for a device centre).
@@ -53,17 +53,26 @@ def parse_variants(text: str) -> list[str]:
     return names
 
 
-def interleaved_totals(estimators: dict, frames: list, block: int, rounds: int) -> dict:
-    """Milliseconds per frame of each estimator, timed in turns of ``block`` frames."""
+def interleaved(estimators: dict, frames: list, block: int, rounds: int) -> tuple[dict, dict]:
+    """Per estimator, in turns of ``block`` frames: the milliseconds of each untimed frame, then (a
+    second pass, also in turns: the stage timings add events and syncs) each stage's milliseconds."""
     totals = {name: [] for name in estimators}
-    for r in range(rounds):
-        for name, rt in estimators.items():
-            for k in range(block):
-                img = frames[(r * block + k) % len(frames)]
-                t0 = time.perf_counter()
-                rt.predict(img)
-                totals[name].append((time.perf_counter() - t0) * 1e3)
-    return totals
+    stages = {name: {s: [] for s in STAGES + ("total",)} for name in estimators}
+    for timed in (False, True):
+        for r in range(rounds):
+            for name, rt in estimators.items():
+                for k in range(block):
+                    img = frames[(r * block + k) % len(frames)]
+                    if timed:
+                        t = {}
+                        rt.predict(img, timings=t)
+                        for stage, ms in t.items():
+                            stages[name].setdefault(stage, []).append(ms)
+                        continue
+                    t0 = time.perf_counter()
+                    rt.predict(img)
+                    totals[name].append((time.perf_counter() - t0) * 1e3)
+    return totals, stages
 
 
 def main() -> int:
@@ -104,12 +113,12 @@ def main() -> int:
             rt.predict(frames[i % n])
         estimators[name] = rt
         print(f"{name}: {kwargs}, CUDA graphs {rt.graphs}, set up in {setup[name]:.1f} s")
-    totals = interleaved_totals(estimators, frames, block, rounds)
+    totals, stages = interleaved(estimators, frames, block, rounds)
     first = names[0]
     base = {i: estimators[first].predict(frames[i]) for i in range(min(n, 50))}
     rows = {}
     for name, rt in estimators.items():
-        per_stage = stage_times(rt, frames)
+        per_stage = stages[name]
         diff = max(float(np.abs(rt.predict(frames[i]) - j).max()) for i, j in base.items())
         rows[name] = dict(kwargs=VARIANTS[name], centre=rt.centre, gather_stem=rt.predictor.gather_stem,
                           compile_mode=VARIANTS[name].get("compile_mode"), setup_s=setup[name], cuda_graphs=rt.graphs,
