@@ -34,6 +34,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c import spec  # noqa: E402
 from fastv2c.runtime.predictor import FastPredictor, cpu_has_bf16, flops_per_frame  # noqa: E402
+from fastv2c.nn.gather import default_capacity  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from frames import add_workload_argument, make_workload, summary_line  # noqa: E402  (bench/frames.py)
 
@@ -183,7 +184,7 @@ def main() -> int:
                                   tile_capacity=FIFTH_OF_THE_TILES)))
         for name, opts in variants:
             if opts.get("tile_capacity") == FIFTH_OF_THE_TILES:
-                opts = dict(opts, tile_capacity=batch * -(-(args.grid // 4) ** 3 // 5))
+                opts = dict(opts, tile_capacity=default_capacity(args.grid, batch))
             try:
                 pred = FastPredictor(model, device=device, **opts)
                 t0 = time.perf_counter()

@@ -139,3 +139,23 @@ def test_cuda_fastest_matches_eager(voxels_and_refs):
     assert hasattr(pred.forward, "_orig_mod") == has_triton()  # compiled where inductor can
     err = np.linalg.norm(to_mm(pred(x.cuda()).cpu(), refs) - expected, axis=-1)
     assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+    # A known batch size: fixed tiles, the whole network compiled, a CUDA graph per input shape; a
+    # batch near more tiles than that (one frame's capacity for all of them) is run again eagerly.
+    sized = FastPredictor.fastest(model, "cuda", batch_size=x.shape[0])
+    assert sized.cuda_graph == has_triton()
+    for batch in (x, x[:1]):
+        err = np.linalg.norm(to_mm(sized(batch.cuda()).cpu(), refs[:batch.shape[0]]) - expected[:batch.shape[0]],
+                             axis=-1)
+        assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+    small = FastPredictor.fastest(model, "cuda", batch_size=1)
+    err = np.linalg.norm(to_mm(small(x.cuda()).cpu(), refs) - expected, axis=-1)
+    assert err.max() < 2.0 and err.mean() < 0.5, (err.max(), err.mean())
+
+
+def test_fastest_batch_size_is_checked_and_the_cpu_ignores_it(voxels_and_refs):
+    model = trained_like()
+    for bad in (0, -3, 2.0, True, "64"):
+        with pytest.raises(ValueError, match="batch_size must be a positive integer"):
+            FastPredictor.fastest(model, "cpu", batch_size=bad)
+    pred = FastPredictor.fastest(model, "cpu", batch_size=8)
+    assert pred.gather_stem and not pred.cuda_graph and pred.net.stem.capacity is None

@@ -97,6 +97,13 @@ def tiles_needed(x: torch.Tensor, tile: int = 2) -> torch.Tensor:
     return (_near_tiles(_near_occupied(x[:, 0]), tile) != 0).sum()
 
 
+def default_capacity(grid: int, frames: int = 1, tile: int = 2) -> int:
+    """A fixed tile capacity for calls of ``frames`` frames at grid side ``grid``: a fifth of each
+    frame's ``tile``-sided tiles (a hand inside its cube is near far fewer; more are run again)."""
+    per_side = grid // (2 * tile)
+    return frames * -(-per_side ** 3 // 5)
+
+
 def check_capacity(value) -> int | None:
     """``value`` as a fixed tile capacity: ``None`` or a positive int (ValueError otherwise)."""
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from fastv2c.nn.folding import fold_batchnorm
-from fastv2c.nn.gather import GatherStem, listing_every_tile
+from fastv2c.nn.gather import GatherStem, default_capacity, listing_every_tile
 
 
 @contextlib.contextmanager
@@ -123,7 +123,8 @@ class FastPredictor:
         self._graphs: dict[tuple, tuple] = {}
 
     @classmethod
-    def fastest(cls, model: nn.Module, device="cuda", compile: bool = True) -> "FastPredictor":
+    def fastest(cls, model: nn.Module, device="cuda", compile: bool = True,
+                batch_size: int | None = None) -> "FastPredictor":
         """The fastest batch configuration measured for ``device``'s kind (figures: docs/benchmarks.md).
 
         CUDA: folded BN, bf16, channels_last_3d, cuDNN autotuning, the gather stem with its first conv
@@ -133,16 +134,27 @@ class FastPredictor:
         :class:`fastv2c.runtime.realtime.RealtimeEstimator` instead (the gather stem synchronises
         with the host).
 
+        ``batch_size`` (CUDA, compiling): the calls' batch size, known in advance. The stem then
+        computes a fixed number of tiles (:func:`fastv2c.nn.gather.default_capacity` for that many
+        frames), the whole network is compiled and each input shape replays a CUDA graph; a call whose
+        frames are near more tiles runs again eagerly, and a larger batch than ``batch_size`` may
+        often do so. Ignored on the CPU and without compiling.
+
         CPU: channels_last_3d and the gather stem, eager (``compile`` is ignored); bf16 where the CPU
         has bf16 instructions (AVX512-BF16 or AMX), else float32.
 
         Results differ from eager float32 by bf16 rounding (a fraction of a mm; ``tests/test_inference.py``).
         """
+        if batch_size is not None and (isinstance(batch_size, bool) or not isinstance(batch_size, int)
+                                       or batch_size < 1):
+            raise ValueError(f"batch_size must be a positive integer or None, got {batch_size!r}")
         device = torch.device(device)
         if device.type == "cuda":
+            compiling = compile and has_triton()
+            fixed = dict(cuda_graph=True, tile_capacity=default_capacity(model.grid, batch_size)) \
+                if compiling and batch_size is not None else {}
             return cls(model, device=device, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
-                       gather_stem=True, first="matmul",
-                       compile_mode="max-autotune" if compile and has_triton() else None)
+                       gather_stem=True, first="matmul", compile_mode="max-autotune" if compiling else None, **fixed)
         dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
         return cls(model, device=device, dtype=dtype, channels_last=True, gather_stem=True)
 

@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from fastv2c import checks as check
-from fastv2c.nn.gather import GatherStem
+from fastv2c.nn.gather import GatherStem, default_capacity
 from fastv2c.nn.localization import localization_crops_unchecked
 from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
@@ -208,8 +208,7 @@ class RealtimeEstimator:
         if tile_capacity is not None and not gather_stem:
             raise ValueError("tile_capacity is the gather stem's: pass gather_stem=True with it")
         if gather_stem and on_cuda and cuda_graph and tile_capacity is None:
-            tiles = (self.grid.grid // 4) ** 3  # the stem's tiles of 2 pooled voxels a side
-            tile_capacity = -(-tiles // 5)
+            tile_capacity = default_capacity(self.grid.grid)
         if channels_last is None:
             channels_last = on_cuda or bool(gather_stem)
         if on_cuda and cuda_graph:
