@@ -10,7 +10,7 @@
 #   bash bench/gpu_suite.sh more            # training step under torch.compile, inference max-autotune (incl. gather stem)
 #   bash bench/gpu_suite.sh profile-train   # (no Warp) localizer phases, the --fast step's kernel tables
 #   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's step eager and graphed; conv1 as a matmul
-#   bash bench/gpu_suite.sh train-fixed     # (no Warp, no data set) the training gather block listed and fixed
+#   bash bench/gpu_suite.sh train-fixed     # (no Warp, no data set) the --fast step profiled, conv1 as conv and matmul
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path: defaults, device centre of mass, gather stem
 #   bash bench/gpu_suite.sh e2e-compiled    # the one-frame path with the network compiled; batch 64 compiled
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
@@ -114,12 +114,13 @@ case "$phase" in
     ;;
   train-fixed)
     # No Warp, no data set: the gather block's CUDA training-step tests, then the compiled --fast step
-    # with the block listed and on a fixed tile capacity, on a small synthetic store of its own.
+    # (the block on a fixed tile capacity) with conv1 as a conv and as a matmul, each row's kernel table
+    # in profile_<row>.txt, on a small synthetic store of its own.
     step tests_gather_block 60 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py \
       -k cuda_training_step
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
-      --no-inference --steps 20 --workers 12 --voxelize loader \
-      --rows premade_compiled_gather_block,premade_compiled_gather_fixed
+      --no-inference --steps 20 --workers 12 --voxelize loader --profile \
+      --rows premade_compiled_gather_fixed,premade_compiled_gather_fixed_matmul
     ;;
   e2e-gather)
     # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the
