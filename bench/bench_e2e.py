@@ -18,7 +18,6 @@ the weights); with ``--no-localizer`` the centre of mass alone gives the referen
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -29,6 +28,7 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from fastv2c.files import write_json_atomic  # noqa: E402
 from fastv2c.runtime.estimator import HandPoseEstimator  # noqa: E402
 from fastv2c.runtime.realtime import STAGES, RealtimeEstimator  # noqa: E402
 
@@ -179,12 +179,7 @@ def main() -> int:
         s = result["stages"][k]
         print(f"    {k:<26s}{s['median_ms']:10.4f} {s['p99_ms']:9.4f}")
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        path = os.path.join(args.out, "bench_e2e.json")
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(tmp, path)
+        path = write_json_atomic(os.path.join(args.out, "bench_e2e.json"), result, indent=1, sort_keys=False)
         print(f"wrote {path}")
     return 0
 

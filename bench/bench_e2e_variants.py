@@ -19,7 +19,6 @@ max-autotune too, dense or with the gather stem).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -31,6 +30,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
 from bench_e2e import build, render_frames, stats, versions  # noqa: E402
+from fastv2c.files import write_json_atomic  # noqa: E402
 from fastv2c.runtime.realtime import STAGES, RealtimeEstimator  # noqa: E402
 
 #: Constructor arguments of each variant (on the CPU, the Warp voxelizer for a device centre).
@@ -138,11 +138,8 @@ def main() -> int:
               f"{row['max_abs_diff_mm_vs_first']:10.4f}  "
               + " ".join(f"{row['stage_median_ms'][s]:8.3f}" for s in STAGES))
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        path = os.path.join(args.out, "bench_e2e_variants.json")
-        with open(f"{path}.tmp", "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(f"{path}.tmp", path)
+        # The file keeps the variants' order: the first row is the others' baseline.
+        path = write_json_atomic(os.path.join(args.out, "bench_e2e_variants.json"), result, indent=1, sort_keys=False)
         print(f"wrote {path}")
     return 0
 

@@ -12,7 +12,6 @@ the C++ core's (float64, another summation order: within 1e-9 mm).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -23,6 +22,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
 from bench_e2e import render_frames, versions  # noqa: E402
+from fastv2c.files import write_json_atomic  # noqa: E402
 from fastv2c.runtime import pipeline  # noqa: E402
 from fastv2c.spec import DEFAULT_GRID, MSRA_INTRINSICS  # noqa: E402
 from fastv2c.voxel import warp as W  # noqa: E402
@@ -98,11 +98,7 @@ def main() -> int:
     result = dict(bench="refine", **info, frames=len(images), repeats=args.repeats, default_block=W.REFINE_BLOCK,
                   blocks=rows)
     if args.out:
-        os.makedirs(args.out, exist_ok=True)
-        path = os.path.join(args.out, "bench_refine.json")
-        with open(f"{path}.tmp", "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(f"{path}.tmp", path)
+        path = write_json_atomic(os.path.join(args.out, "bench_refine.json"), result, indent=1, sort_keys=False)
         print(f"wrote {path}")
     return 0
 
