@@ -301,7 +301,7 @@ class RealtimeEstimator:
             image = synth.render_frame(plan, seed, subject, gesture, (7 * k) % 30, full_frame=True,
                                        intrinsics=self.intrinsics).crop
             self._stage_host(*self._segment(self._check_image(np.asarray(image, np.float32))))
-            for stage in self._device_stages()[:-1]:  # up to the grid
+            for stage in list(self._device_stages().values())[:-1]:  # up to the grid
                 stage()
             grids.append(self._vox_np.copy())
         return grids
@@ -363,13 +363,10 @@ class RealtimeEstimator:
         elif isinstance(stem, GatherStem):  # listing every tile (a re-run): none left out
             self._res_left_out.zero_()
 
-    def _device_stages(self) -> list:
-        """The stages after the upload, in order; their names are :meth:`_device_stage_names`."""
-        first = [self._centre_on_device] if self.centre == "device" else []
-        return first + [self._localize, self._voxelize, self._network]
-
-    def _device_stage_names(self) -> tuple:
-        return ("com",) * (self.centre == "device") + ("localize", "voxelize", "network")
+    def _device_stages(self) -> dict:
+        """The stages after the upload, in order, by their names in :data:`STAGES`."""
+        first = {"com": self._centre_on_device} if self.centre == "device" else {}
+        return {**first, "localize": self._localize, "voxelize": self._voxelize, "network": self._network}
 
     def _warm_up(self) -> None:
         """Run the device stages on a side stream (Warp loads its module, cuDNN picks algorithms)."""
@@ -384,7 +381,7 @@ class RealtimeEstimator:
         self._side.wait_stream(torch.cuda.current_stream(self.device))
         with torch.no_grad(), torch.cuda.stream(self._side):
             for _ in range(3):
-                for stage in self._device_stages():
+                for stage in self._device_stages().values():
                     stage()
         torch.cuda.current_stream(self.device).wait_stream(self._side)
         torch.cuda.synchronize(self.device)
@@ -395,7 +392,7 @@ class RealtimeEstimator:
         graphs = []
         try:
             with torch.no_grad():
-                for stage in self._device_stages():
+                for stage in self._device_stages().values():
                     g = torch.cuda.CUDAGraph()
                     with torch.cuda.graph(g, stream=self._side):
                         stage()
@@ -414,7 +411,7 @@ class RealtimeEstimator:
         whole = torch.cuda.CUDAGraph()
         try:
             with torch.no_grad(), torch.cuda.graph(whole, stream=self._side):
-                for stage in self._device_stages():
+                for stage in self._device_stages().values():
                     stage()
                 self._h_result.copy_(self._result, non_blocking=True)
         except Exception as exc:
@@ -504,7 +501,7 @@ class RealtimeEstimator:
             y, ref, marks = self._run_cuda(n, timings is not None)
         else:
             marks = []
-            for stage in self._device_stages():
+            for stage in self._device_stages().values():
                 stage()
                 if stage == self._network:  # a fixed-capacity gather stem (asked for on the CPU too)
                     self._all_tiles_if_left_out(self._res_left_out.item())
@@ -522,20 +519,18 @@ class RealtimeEstimator:
         (CUDA events around the upload, each stage and the download; on the CPU, host times after each stage)."""
         t0, t1, t2, t3, t4, t5 = t
         ms = 1e3
-        # Host staging counts as upload; a device centre of mass is timed as a device stage.
-        timings.update(segment=(t1 - t0) * ms, com=(t2 - t1) * ms, inverse=(t5 - t4) * ms, total=(t5 - t0) * ms)
-        names = self._device_stage_names()
-        if self.device.type == "cuda":
-            timings["upload"] = (t3 - t2) * ms + marks[0].elapsed_time(marks[1])
-            for name, a in zip(names + ("download",), range(1, len(names) + 2)):
-                timings[name] = marks[a].elapsed_time(marks[a + 1]) + (timings["com"] if name == "com" else 0.0)
-            timings["network"] += self._rerun_ms  # a network stage run again with every tile (host-timed)
-            return
-        times = (t3,) + tuple(marks)
-        timings["upload"] = (t3 - t2) * ms
-        for name, a, b in zip(names, times, times[1:]):
-            timings[name] = (b - a) * ms + (timings["com"] if name == "com" else 0.0)
-        timings["download"] = (t4 - marks[-1]) * ms
+        names = tuple(self._device_stages()) + ("download",)
+        if self.device.type == "cuda":  # host staging counts as upload
+            upload = (t3 - t2) * ms + marks[0].elapsed_time(marks[1])
+            device = {name: marks[a].elapsed_time(marks[a + 1]) for a, name in enumerate(names, 1)}
+            device["network"] += self._rerun_ms  # a network stage run again with every tile (host-timed)
+        else:
+            upload = (t3 - t2) * ms
+            times = (t3,) + tuple(marks) + (t4,)  # (a re-run of the network stage falls inside its marks)
+            device = {name: (b - a) * ms for name, a, b in zip(names, times, times[1:])}
+        # A device centre of mass adds its stage to the host's part of "com".
+        timings.update(device, segment=(t1 - t0) * ms, com=(t2 - t1) * ms + device.get("com", 0.0), upload=upload,
+                       inverse=(t5 - t4) * ms, total=(t5 - t0) * ms)
         # A split engine's parts (the torch first block, the engine's tail), within "network".
         timings.update({f"network_{k}": v for k, v in getattr(self.engine, "last_ms", {}).items()})
 
@@ -551,8 +546,9 @@ class RealtimeEstimator:
         if self.graphs and not ev and self._whole is not None:
             self._whole.replay()  # the stages and the copy back
         else:
-            for i, stage in enumerate(self._graph_list if self.graphs else self._device_stages()):
-                stage.replay() if self.graphs else stage()
+            runs = [g.replay for g in self._graph_list] if self.graphs else self._device_stages().values()
+            for i, run in enumerate(runs):
+                run()
                 if ev:
                     ev[2 + i].record(stream)
             self._h_result.copy_(self._result, non_blocking=True)
