@@ -668,8 +668,8 @@ def _refine(depth, depth_t, inputs, intrinsics: Intrinsics, cube_mm: float, *, c
     refs = torch.zeros((n, 3), dtype=torch.float64, device=device)
     if n == 0:
         return _for_caller(refs, depth)
-    flag = _bad_flag(device)
     if check_values:
+        flag = _bad_flag(device)
         wp = _warp_lib()
         wdev, stream = _wp_device_and_stream(device)
         wp.launch(kernels().scan_depth, dim=depth_t.numel(), device=wdev, stream=stream,
