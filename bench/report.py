@@ -911,7 +911,7 @@ def _e2e_variants(plain: dict, compiled: dict) -> str:
 
 def _training_pair(fixed: list, listed: list) -> str:
     a, b = training_run(fixed), training_run(listed)
-    return (f"{a.span_s:.0f} s, {a.head} head, the gather block on a fixed tile capacity (today's `--fast` on a "
+    return (f"{a.span_s:.0f} s, {a.head} head, the gather block on a fixed tile capacity (`--fast`'s choice on a "
             f"GPU) against {b.span_s:.0f} s with its tiles listed, one after the other on one machine ({b.options}; "
             f"{a.steps * a.batch:,} frames)")
 
