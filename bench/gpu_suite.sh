@@ -126,7 +126,8 @@ case "$phase" in
     # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the
     # centre of mass on the host and on the device, each with the fixed-tile gather stem in the graph; the
     # batch-1 and batch-64 inference rows. Then e2e-compiled (a warm machine: no Warp parts needed).
-    # The one-frame path's CUDA tests (the inference paths' are the torch phase's: 150 s did not cover both; these alone took over 150 s on an H200).
+    # The one-frame path's CUDA tests (the inference paths' are the torch phase's: 150 s did not cover
+    # both, and these alone took over 150 s on an H200).
     step tests_cuda 240 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_warp.py \
       -k "cuda or gpu"
     step bench_e2e_variants 200 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \

@@ -44,7 +44,7 @@ _INT32_MAX = 2**31 - 1
 _MAX_CELLS = _INT32_MAX  # kernels index the flat N * G**3 output grid with int32
 #: Threads of a CUDA block of the reference-point kernel, one block a frame (fixed, so the summation
 #: order is too). Warp's CPU device runs one lane a block.
-REFINE_BLOCK = 256
+REFINE_BLOCK = 512
 
 _lock = threading.Lock()
 _kernels = None
