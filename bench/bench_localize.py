@@ -84,12 +84,15 @@ def main(argv=None) -> int:
                     help="a folder holding an older commit's fastv2c/train/localizer.py and fastv2c/nn/localization.py, "
                          "timed first")
     ap.add_argument("--cuda-graph", action="store_true",
-                    help="also time the current code with its training step replayed from a CUDA graph")
+                    help="also time the current code with its training step replayed from a CUDA graph (the "
+                         "default of fastv2c localize); without it only the eager step is timed")
     ap.add_argument("--out", default=None, help="folder for bench_localize.json")
     args = ap.parse_args(argv)
     card = torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu"
     runs = {}
-    variants = ([("baseline", load_baseline(args.baseline), {})] if args.baseline else []) + [("current", current, {})]
+    # "current" is the eager step (the library's default replays it from a CUDA graph).
+    eager = {"cuda_graph": False}
+    variants = ([("baseline", load_baseline(args.baseline), {})] if args.baseline else []) + [("current", current, eager)]
     if args.cuda_graph:
         variants.append(("current_cuda_graph", current, {"cuda_graph": True}))
     for name, module, options in variants:

@@ -6,7 +6,7 @@
 # The shipped fold-3 LocalizationNet (fastv2c/weights/loc-fold3.safetensors, trained on this same
 # deterministic synthetic set) is applied instead of retrained when it exists: saves ~100 s.
 # FASTV2C_VOXELIZE=loader: C++ voxelization in loader workers instead of Warp in the step.
-# LOCALIZE_ARGS: more `fastv2c localize` options (e.g. "--cuda-graph").
+# LOCALIZE_ARGS: more `fastv2c localize` options (e.g. "--no-cuda-graph").
 set -euo pipefail
 out=$1; k=${2:-3}; head=${3:-dense}; tag=${4:-$head}; shift 4 || true
 root=/tmp/fastv2c-data

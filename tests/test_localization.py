@@ -273,3 +273,19 @@ def test_the_cuda_graph_option_is_ignored_on_the_cpu():
                           device="cpu", progress=False, cuda_graph=flag)[0] for flag in (False, True)]
     for p, q in zip(runs[0].parameters(), runs[1].parameters()):
         assert torch.equal(p, q)
+
+
+def test_localize_replays_the_step_from_a_cuda_graph_unless_told_not_to():
+    """``fastv2c localize`` graphs the step by default (the fit's measured win on CUDA); ``--no-cuda-graph``
+    turns it off, and the library's default is the CLI's."""
+    import inspect
+
+    from fastv2c import cli
+
+    def parsed(*flags):
+        return cli.build_parser("localize").parse_args(["localize", "STORE", "--test-subject", "0", *flags])
+
+    assert parsed().cuda_graph is True and parsed("--cuda-graph").cuda_graph is True
+    assert parsed("--no-cuda-graph").cuda_graph is False
+    for fn in (TL.fit_localizer, TL.train_localizer):
+        assert inspect.signature(fn).parameters["cuda_graph"].default is True

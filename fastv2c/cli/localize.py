@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, with_unverifiable_hint
 from fastv2c.nn.localization import CROP_SIZE
@@ -21,8 +23,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--jitter-mm", type=float, default=10.0, help="training jitter of the centre per axis (mm)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initialisation, frame order and jitter")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if present, else cpu)")
-    parser.add_argument("--cuda-graph", action="store_true",
-                        help="on CUDA, replay each training step from a CUDA graph (the same math, fewer launches)")
+    parser.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
+                        help="on CUDA, replay each training step from a CUDA graph (the same math, fewer launches; "
+                             "default on; --no-cuda-graph runs every step eagerly)")
     add_no_verify_flag(parser)
     add_progress_flag(parser)
 

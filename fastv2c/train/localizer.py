@@ -37,14 +37,15 @@ class LocalizerResult:
 def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SIZE, epochs: int = 10,
                   batch_size: int = 64, lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0,
                   cube_mm: float = CUBE_MM, intrinsics: Intrinsics = MSRA_INTRINSICS, device=None,
-                  progress: bool = True, cuda_graph: bool = False) -> tuple[LocalizationNet, list]:
+                  progress: bool = True, cuda_graph: bool = True) -> tuple[LocalizationNet, list]:
     """Train a LocalizationNet on one ragged batch of training frames; returns ``(model, losses per epoch)``.
 
     ``centres`` are the centres of mass ``(N, 3)`` mm, ``joints`` the ground truth ``(N, J, 3)`` mm.
     Each epoch re-jitters every centre by ``U[-jitter_mm, jitter_mm]`` per axis (deterministic
     in ``seed``) and re-crops; the loss is the MSE of the normalised offset. Adam, ``lr``.
     ``cuda_graph``: on CUDA, replay each full batch's step from a CUDA graph
-    (:class:`fastv2c.train.graphed_step.GraphedStep`; ignored on the CPU).
+    (:class:`fastv2c.train.graphed_step.GraphedStep`; ignored on the CPU); False runs every step
+    eagerly (the same math; a small network's step is mostly kernel launches, so eager is slower).
     """
     from tqdm.auto import tqdm
 
@@ -158,7 +159,7 @@ def _check_outputs_writable(store, weights_path) -> None:
 def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,
                     lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0, device=None, save: bool = True,
                     weights_path=None, progress: bool = True, verify: bool = True,
-                    cuda_graph: bool = False) -> LocalizerResult:
+                    cuda_graph: bool = True) -> LocalizerResult:
     """Train LocalizationNet on fold ``test_subject``'s training subjects; refine and store every frame's ref.
 
     Args:
