@@ -14,11 +14,11 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
   autocast + channels_last, without and with the gather block (what ``--fast`` runs on such a CPU).
 * ``premade_gather_block``: the first block on the tiles near the hand (``FastV2CNet(gather_block=True)``);
   with ``--compiled`` the ``premade_compiled*`` rows, and ``pipeline_compiled`` /
-  ``pipeline_compiled_gather_block``, the real data path into the compiled step (the last is what
-  ``fastv2c train --fast`` runs on a GPU); ``*_autotune``: the same with ``cudnn.benchmark``;
-  ``*_matmul``: the gather block's conv1 as a matmul (``GatherFirstBlock(first="matmul")``);
-  ``*_gather_fixed*``: the block on a fixed tile capacity, traced with the network
-  (``--gather-tiles fixed``), and ``pipeline_compiled_gather_fixed`` its real data path.
+  ``pipeline_compiled_gather_block``, the real data path into the compiled step;
+  ``*_autotune``: the same with ``cudnn.benchmark``; ``*_matmul``: the gather block's conv1 as a
+  matmul (``TrainConfig(gather_first="matmul")``); ``*_gather_fixed*``: the block on a fixed tile
+  capacity, traced with the network (``--gather-tiles fixed``). ``fastv2c train --fast`` on a GPU runs
+  ``pipeline_compiled_gather_fixed_matmul``.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
 inference per frame at batch 1, 4, 64, 256 with the input on the device.
@@ -89,17 +89,14 @@ def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, cha
     settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
                     pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block,
-                    gather_tiles=gather_tiles)
+                    gather_tiles=gather_tiles, gather_first=first)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, **settings)
     g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
     train_idx, _ = store.split(0)
     batches = StoreBatches(store, train_idx, args.batch, seed=0, augment=PAPER_AUGMENTATION, grid=g,
                            voxelize="none" if voxelize == "step" else "cpu", shuffle=True, drop_last=True)
-    trainer = Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
-    if gather_block:
-        trainer.model.stem.first = first  # conv1 on the tiles as F.conv3d or as a matmul
-    return trainer
+    return Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
 
 
 def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
@@ -363,7 +360,9 @@ def main(argv=None) -> int:
                      ("premade_compiled_gather_block_matmul", "premade_compiled_gather_block"),
                      ("premade_compiled_gather_fixed", "premade_compiled_gather_block"),
                      ("pipeline_compiled_gather_fixed", "premade_compiled_gather_fixed"),
-                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_block")):
+                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_block"),
+                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed"),
+                     ("pipeline_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

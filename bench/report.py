@@ -623,6 +623,7 @@ def training_run(records: list) -> TrainingRun | None:
     opts = [f"dropout {train.get('dropout', 0):g}", f"amp {train.get('amp')}"]
     opts += [name.replace("_", " ") for name in ("compile", "gather_block") if train.get(name)]
     opts += ["fixed tile capacity"] if train.get("gather_block") and train.get("gather_tiles") == "fixed" else []
+    opts += ["conv1 as a matmul"] if train.get("gather_block") and train.get("gather_first") == "matmul" else []
     opts.append(f"voxels: {'C++ in the loader workers' if train.get('voxelize') == 'loader' else 'Warp in the step'}")
     batch = train.get("batch_size") or 64
     return TrainingRun(fold=train.get("test_subject"), head=train.get("head", "?"), options=", ".join(opts),

@@ -465,11 +465,13 @@ def test_fast_profile_and_cli_config():
     # The gather block on a fixed tile capacity on a GPU (compiled with the network), listed on the CPU;
     # without the block there are no tiles to fix.
     assert (on_gpu.gather_block, on_gpu.gather_tiles, on_cpu.gather_tiles) == (True, "fixed", "listed")
+    # Its first convolution as a matmul on a GPU (measured faster there), F.conv3d on the CPU.
+    assert (on_gpu.gather_first, on_cpu.gather_first) == ("matmul", "conv")
     dense = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda",
                                                 "--no-gather-block"]))
-    assert (dense.gather_block, dense.gather_tiles) == (False, "listed")
+    assert (dense.gather_block, dense.gather_tiles, dense.gather_first) == (False, "listed", "conv")
     small = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda", "--grid", "32"]))
-    assert (small.gather_block, small.gather_tiles) == (False, "listed")
+    assert (small.gather_block, small.gather_tiles, small.gather_first) == (False, "listed", "conv")
     chosen = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--dropout", "0.5", "--no-compile",
                                                  "--device", "cuda"]))
     assert (chosen.dropout, chosen.compile) == (0.5, False)
@@ -621,8 +623,17 @@ def test_gather_block_training_matches_the_dense_run(tmp_path, hands):
     fixed = fixed_trainer.run()
     assert fixed_trainer.model.stem.capacity is not None and int(fixed_trainer.model.stem.overflow) == 0
     np.testing.assert_allclose([l for _, l in fixed.losses], [l for _, l in dense.losses], rtol=1e-3)
+    # conv1 on the tiles as a matmul: the same losses again, and the trainer's block runs it so.
+    matmul_trainer = make_trainer(tmp_path / "matmul", hands, gather_block=True, gather_first="matmul", **kw)
+    assert matmul_trainer.model.stem.first == "matmul"
+    matmul = matmul_trainer.run()
+    np.testing.assert_allclose([l for _, l in matmul.losses], [l for _, l in dense.losses], rtol=1e-3)
     with pytest.raises(ValueError, match="gather_tiles"):
         make_trainer(tmp_path / "bad", hands, gather_block=True, gather_tiles="some", **kw)
+    with pytest.raises(ValueError, match="gather_first"):
+        make_trainer(tmp_path / "bad", hands, gather_block=True, gather_first="fft", **kw)
+    with pytest.raises(ValueError, match="gather_first='matmul' is the gather block's"):
+        make_trainer(tmp_path / "bad", hands, gather_first="matmul", **kw)
     with pytest.raises(ValueError, match="gather_block=True"):
         make_trainer(tmp_path / "bad", hands, gather_tiles="fixed", **kw)
 
@@ -658,3 +669,9 @@ def test_gather_block_cli_flag():
     tiles = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block", "--gather-tiles", "fixed"]))
     assert tiles.gather_tiles == "fixed"
     assert config_from_args(parser.parse_args(["s", "--test-subject", "0"])).gather_tiles == "listed"
+    first = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--gather-block", "--gather-first", "matmul"]))
+    assert first.gather_first == "matmul"
+    assert config_from_args(parser.parse_args(["s", "--test-subject", "0"])).gather_first == "conv"
+    conv = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda",
+                                               "--gather-first", "conv"]))
+    assert (conv.gather_block, conv.gather_first) == (True, "conv")

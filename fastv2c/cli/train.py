@@ -11,7 +11,7 @@ from fastv2c.cli.flag_hints import in_flags
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
 from fastv2c.store import StoreUnverifiable
-from fastv2c.train.config import (AMP_MODES, GATHER_TILES, NEW_RUN, RESUME_FIXED, RESUME_FREE, SAME_VALUES,
+from fastv2c.train.config import (AMP_MODES, GATHER_FIRST, GATHER_TILES, NEW_RUN, RESUME_FIXED, RESUME_FREE, SAME_VALUES,
                                   VOXELIZE_MODES, ResumeMismatch, TrainConfig, fast_profile)
 from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 
@@ -68,6 +68,10 @@ def _add_speed(parser) -> None:
                         help="the gather block's tiles: listed (each batch's own count; the block runs outside "
                              "torch.compile) or fixed (a capacity sized from the batches, compiled with the "
                              "network) (default: listed; fixed with --fast on a GPU)")
+    parser.add_argument("--gather-first", choices=GATHER_FIRST, default=None,
+                        help="the gather block's first convolution on the tiles: conv (F.conv3d) or matmul (the "
+                             "voxels' 27-tap patches times one matrix; the same function) (default: conv; matmul "
+                             "with --fast on a GPU)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
@@ -124,11 +128,12 @@ def config_from_args(args) -> TrainConfig:
     chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
               "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile,
-              "gather_block": args.gather_block, "gather_tiles": args.gather_tiles}
+              "gather_block": args.gather_block, "gather_tiles": args.gather_tiles, "gather_first": args.gather_first}
     settings = fast_profile(world, args.batch_size, device=args.device, grid=args.grid) if args.fast else {}
     settings.update({k: v for k, v in chosen.items() if v is not None})
-    if not settings.get("gather_block") and args.gather_tiles is None:
-        settings.pop("gather_tiles", None)  # the profile's tile choice goes with its gather block
+    for name in ("gather_tiles", "gather_first"):  # the profile's block choices go with its gather block
+        if not settings.get("gather_block") and getattr(args, name) is None:
+            settings.pop(name, None)
     augment = None if args.no_augment else AugmentRanges(scale=tuple(args.scale_range),
                                                           rotation_deg=tuple(args.rotation_deg),
                                                           translation_vox=tuple(args.translation_vox))

@@ -19,6 +19,7 @@ import torch
 from fastv2c.checks import check_threads
 from fastv2c.datasets import MSRA, DatasetInfo
 from fastv2c.errors import Hint, with_hints
+from fastv2c.nn.gather import GatherStem
 from fastv2c.nn.model import HEADS, LAYOUT
 from fastv2c.spec import GRID, MARGIN, PAPER_AUGMENTATION, AugmentRanges, Geometry
 
@@ -27,6 +28,9 @@ PAPER_BATCH = 4
 AMP_MODES = ("none", "bf16", "fp16")
 VOXELIZE_MODES = ("loader", "step")
 GATHER_TILES = ("listed", "fixed")
+#: How the gather block computes its first convolution on the tiles: ``F.conv3d``, or one matmul of the
+#: 27-voxel patches by a 27 x 16 matrix (the same function).
+GATHER_FIRST = GatherStem.FIRST
 
 
 @dataclass
@@ -61,6 +65,7 @@ class TrainConfig:
     gather_block: bool = False          # first block on the tiles near the hand only (gather_first_block; same function)
     gather_tiles: str = "listed"        # "listed" (each batch's own count, a host sync, not compiled) or "fixed" (a
                                         # capacity sized from the batches: one small sync a step, compiled with the model)
+    gather_first: str = "conv"          # the gather block's first conv: "conv" (F.conv3d) or "matmul" (same function)
     voxelize: str = "loader"
     num_workers: int = 0
     pin_memory: bool = False
@@ -84,6 +89,11 @@ class TrainConfig:
             raise ValueError(f"voxelize must be one of {VOXELIZE_MODES}, got {self.voxelize!r}")
         if self.gather_tiles not in GATHER_TILES:
             raise ValueError(f"gather_tiles must be one of {GATHER_TILES}, got {self.gather_tiles!r}")
+        if self.gather_first not in GATHER_FIRST:
+            raise ValueError(f"gather_first must be one of {GATHER_FIRST}, got {self.gather_first!r}")
+        if self.gather_first == "matmul" and not self.gather_block:
+            raise ValueError("gather_first='matmul' is the gather block's: train with gather_block=True too, or "
+                             "pass gather_first='conv' (fast_profile() on a GPU sets 'matmul' with its gather block)")
         if self.gather_tiles == "fixed" and not self.gather_block:
             raise ValueError("gather_tiles='fixed' is the gather block's: train with gather_block=True too, or "
                              "pass gather_tiles='listed' (fast_profile() on a GPU sets 'fixed' with its gather block)")
@@ -113,15 +123,16 @@ def fast_profile(world_size: int = 1, batch_size: int | None = None, *, device: 
     recipe, warm-up + cosine decay, bf16 autocast, channels_last_3d, voxelization in the step, dense
     dropout 0, ``torch.compile`` on a GPU only (on the CPU it mostly costs start-up) and the gather
     block at the paper's grid side (:data:`fastv2c.spec.GRID`) and above (on small grids the hand fills too much of the grid for gathering
-    to pay), on a GPU on a fixed tile capacity (compiled with the network). The measured reasons for
-    each choice are in docs/benchmarks.md.
+    to pay), on a GPU on a fixed tile capacity (compiled with the network) with its first convolution
+    as a matmul. The measured reasons for each choice are in docs/benchmarks.md.
     """
     batch = 64 if batch_size is None else int(batch_size)
     on_cuda = str(device).startswith("cuda") or (device == "auto" and torch.cuda.is_available())
     return dict(batch_size=batch, lr=PAPER_LR * math.sqrt(batch * world_size / PAPER_BATCH), schedule="cosine",
                 warmup_steps=200, amp="bf16", channels_last=True, voxelize="step", num_workers=4, pin_memory=True,
                 dropout=0.0, compile=on_cuda, gather_block=grid >= GRID,
-                gather_tiles="fixed" if on_cuda and grid >= GRID else "listed", profile="fast")
+                gather_tiles="fixed" if on_cuda and grid >= GRID else "listed",
+                gather_first="matmul" if on_cuda and grid >= GRID else "conv", profile="fast")
 
 
 def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:

@@ -238,6 +238,8 @@ class Trainer:
         torch.manual_seed(cfg.seed)  # identical init on every rank
         model = FastV2CNet(grid=cfg.grid, joints=dataset.joints, head=cfg.head, dropout=cfg.dropout,
                            gather_block=cfg.gather_block).to(self.device)
+        if cfg.gather_block:
+            model.stem.first = cfg.gather_first
         if cfg.channels_last:
             model = model.to(memory_format=torch.channels_last_3d)
         # "fixed": the block's tile capacity is fitted to each batch before its forward (one host sync).
