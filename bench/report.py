@@ -901,13 +901,36 @@ def _variant(d: dict, centre: str, gather: bool, compiled: str | None) -> dict:
 
 def _e2e_variants(plain: dict, compiled: dict) -> str:
     host, dev = _variant(plain, "host", False, None)["realtime"], _variant(plain, "device", False, None)["realtime"]
-    fast = _variant(compiled, "device", True, "max-autotune")
+    fast = min((r for r in compiled["variants"].values() if r.get("compile_mode")),
+               key=lambda r: r["realtime"]["median_ms"])
     base = _variant(compiled, "host", False, None)["realtime"]
+    what = ("the fixed-tile gather stem and the rest of the network" if fast["gather_stem"] else "the network")
     return (f"median {dev['median_ms']:.2f} ms, p99 {dev['p99_ms']:.2f} (the centre of mass on the device, CUDA's "
             f"default) against {host['median_ms']:.2f} / {host['p99_ms']:.2f} with it on the host, side by side; "
-            f"with the fixed-tile gather stem compiled into the graphs (`compile_mode=\"max-autotune\"`, "
+            f"with {what} compiled into the graphs (`compile_mode=\"{fast['compile_mode']}\"`, "
             f"{fast['setup_s']:.0f} s of set-up) {fast['realtime']['median_ms']:.2f} / {fast['realtime']['p99_ms']:.2f} "
-            f"against {base['median_ms']:.2f} / {base['p99_ms']:.2f} (500 frames each, in turns)")
+            f"against {base['median_ms']:.2f} / {base['p99_ms']:.2f} ({plain['frames']} frames each, in turns)")
+
+
+def _whole_fold(src: Source) -> str:
+    """One fold's three commands' own times (its ``_localize.log``'s ``localize_s``, the training span,
+    the evaluation's seconds), their sum, nine times it, and the held-out error."""
+    evaluation, run, loc = load(src), training_run_of(src.path), localize_seconds(src.path)
+    if loc is None or run is None:
+        raise KeyError(f"{src.path.stem}_localize.log's localize_s or the training span")
+    ev = float(evaluation["seconds"])
+    total = loc + run.span_s + ev
+    return (f"fold {evaluation['test_subject']}: {total:.0f} s (`fastv2c localize` {loc:.0f} s, 3 epochs of "
+            f"`fastv2c train --fast` {run.span_s:.0f} s, `fastv2c evaluate` {ev:.0f} s); nine such folds "
+            f"{9 * total / 60:.1f} minutes; held-out mean {evaluation['mean_error_mm']:.2f} mm ({run.head} head)")
+
+
+def _localize_graph(d: dict) -> str:
+    eager, graphed = d["runs"]["current"], d["runs"]["current_cuda_graph"]
+    return (f"{graphed['fit_s']:.1f} s with the step replayed from a CUDA graph (`fastv2c localize`'s default) "
+            f"against {eager['fit_s']:.1f} s eager, side by side ({eager['epochs']} epochs of "
+            f"{eager['train_frames']:,} frames, fold {d['fold']}); held-out reference error "
+            f"{graphed['loc_error_mm']['test']:.2f} against {eager['loc_error_mm']['test']:.2f} mm")
 
 
 def _training_pair(fixed: list, listed: list) -> str:
@@ -973,6 +996,7 @@ class Headline:
     what: str
     rels: tuple[str, ...]
     figure: Callable[..., str] | None = None
+    sources: bool = False  # the figure is made from the first file's Source (its path finds its logs)
 
 
 HEADLINES = (
@@ -984,12 +1008,17 @@ HEADLINES = (
     Headline("One frame, depth image on the host -> 21 joints in mm on the host (`bench_e2e`)",
              ("h100/bench_e2e.json",), _e2e),
     Headline("One frame, depth image on the host -> 21 joints in mm on the host (`bench_e2e_variants`)",
-             ("h200/bench_e2e_variants.json", "h200/bench_e2e_variants_compiled.json"), _e2e_variants),
+             ("h200/bench_e2e_variants_one_graph.json", "h200/bench_e2e_variants_one_graph_compiled.json"),
+             _e2e_variants),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
              tuple(f"h100/folds-v2/fold{k}_train_metrics.jsonl" for k in (0, 1, 2, 4)), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
              ("h200/train_fold3_fast_fixed_metrics.jsonl", "h200/train_fold3_fast_listed_metrics.jsonl"),
              _training_pair),
+    Headline("LocalizationNet training for a fold (`fastv2c localize`'s fit)", ("h200/bench_localize_graph.json",),
+             _localize_graph),
+    Headline("One fold of the protocol, every part timed (localize, train, evaluate)",
+             ("h200/eval_fold0_fast.json", "h200/train_fold0_fast_metrics.jsonl"), _whole_fold, sources=True),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
              ("h100/train_fold3_fast_gather_block_metrics.jsonl",), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
@@ -1020,7 +1049,10 @@ def headline_row(h: Headline, by_rel: dict[str, Source], srcs: list[Source]) -> 
         return None
     used = [by_rel[r] for r in h.rels]
     try:
-        figure = h.figure(*(load(s) for s in used)) if h.figure else used[0].entry["figure"]
+        if h.figure is None:
+            figure = used[0].entry["figure"]
+        else:
+            figure = h.figure(used[0]) if h.sources else h.figure(*(load(s) for s in used))
     except (KeyError, IndexError, TypeError) as e:  # a file written by another version of its script
         log.warning("headline %r left out: %s lack %s", h.what, ", ".join(s.rel for s in used), e)
         return None
