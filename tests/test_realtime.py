@@ -73,15 +73,21 @@ def test_bf16_within_stated_tolerance(images, voxelizer, channels_last):
     assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())
 
 
-def test_localizer_refs_match(images, model_cfg):
-    model, _ = model_cfg
-    cfg = tiny_config(0, ref_source="loc-fold0")
-    loc = LocalizationNet(32)
-    with torch.no_grad():  # non-trivial weights and a known bias: the offset depends on the crop
+def _responsive_localizer(crop: int) -> LocalizationNet:
+    """A LocalizationNet whose offset depends on its crop (non-trivial weights) and has a known bias."""
+    loc = LocalizationNet(crop)
+    with torch.no_grad():
         for m in loc.modules():
             if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
                 m.weight.normal_(0.0, 0.5 / np.sqrt(m.weight[0].numel()))
         loc.head[-1].bias.copy_(torch.tensor([0.1, -0.05, 0.2]))
+    return loc
+
+
+def test_localizer_refs_match(images, model_cfg):
+    model, _ = model_cfg
+    cfg = tiny_config(0, ref_source="loc-fold0")
+    loc = _responsive_localizer(32)
     general = HandPoseEstimator(model, cfg, device="cpu", localizer=loc)
     rt = RealtimeEstimator(model, cfg, localizer=loc, device="cpu", dtype=torch.float32, voxelizer="warp")
     assert rt.ref_source == "loc-fold0"
@@ -96,7 +102,7 @@ def test_localizer_refs_match(images, model_cfg):
 
 def test_localization_crop_is_the_library_one(images, model_cfg):
     model, cfg = model_cfg
-    loc = LocalizationNet(48)
+    loc = _responsive_localizer(48)
     rt = RealtimeEstimator(model, cfg, localizer=loc, device="cpu")
     for img in images:
         for dtype in (np.float32, np.uint16):
@@ -106,9 +112,13 @@ def test_localization_crop_is_the_library_one(images, model_cfg):
                                        rtol=0, atol=1e-9)
             rt._stage_host(flat, box)
             rt._h_com[:] = com + np.array([7.3, -11.1, 4.0])  # off-centre, so the window leaves the box
-            rt._localize()  # the crop is made in the device stage, from the staged depth
+            with torch.no_grad():  # as predict runs it
+                rt._localize()  # the crop is made in the device stage, from the staged depth
+                # The torch form (CUDA's, from the staged tensors) gives the NumPy form's point to the bit.
+                torch_refs = rt._localizer_refs(rt._depth, rt._boxes[:1], rt._offsets[:1], rt._com)
             want = localization_crops(flat, box[None], np.array([0, flat.size]), rt._h_com[None], size=48)[0, 0]
             np.testing.assert_array_equal(rt._loc_in[0, 0].numpy(), want)
+            np.testing.assert_array_equal(torch_refs.numpy(), rt._refs.numpy())
 
 
 def test_timings_and_checkpoint(images, model_cfg, tmp_path):
@@ -259,6 +269,16 @@ def test_cuda_graph_path_matches(images):
     assert compiled.graphs, "the compiled network with the fixed-tile stem must be captured"
     for img in images:
         np.testing.assert_allclose(compiled.predict(img), gather.predict(img), atol=0.05)
+    # With a LocalizationNet: compile_mode compiles its stage too (the same point up to rounding).
+    loc_cfg, loc = dict(cfg, ref_source="loc-fold0"), _responsive_localizer(32)
+    plain_loc = RealtimeEstimator(model, loc_cfg, localizer=loc, device="cuda", dtype=torch.bfloat16)
+    compiled_loc = RealtimeEstimator(model, loc_cfg, localizer=loc, device="cuda", dtype=torch.bfloat16,
+                                     compile_mode="max-autotune")
+    assert compiled_loc.graphs and compiled_loc._localize_refs is not compiled_loc._localizer_refs
+    for img in images:
+        np.testing.assert_allclose(compiled_loc.predict(img), plain_loc.predict(img), atol=0.05)
+        np.testing.assert_allclose(compiled_loc._h_result[-4:-1].numpy(), plain_loc._h_result[-4:-1].numpy(),
+                                   rtol=0, atol=1e-3)
     # The centre of mass in the graphs (its float64 sums in another order: the same point to 1e-9 mm).
     # (CUDA's default; the host's C++ centre asked for by name.)
     hosted = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, centre="host")

@@ -118,6 +118,7 @@ class FastPredictor:
         if cuda_graph:
             compile_mode = graph_safe_compile_mode(compile_mode)
         self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
+        self.compile_mode = compile_mode  # the mode the forward was compiled with (None: eager)
         self.cuda_graph = cuda_graph
         self.cudnn_benchmark = bool(cudnn_benchmark)
         self._graphs: dict[tuple, tuple] = {}

@@ -126,8 +126,9 @@ class RealtimeEstimator:
         tile_capacity: that number, for ``gather_stem`` with CUDA graphs; ``None``: a fifth of the
             grid's tiles (a hand inside its cube is near far fewer).
         compile_mode: ``None`` (the torch network eager) or a ``torch.compile`` mode for it (compiled
-            during the warm-up; inductor makes no CUDA graphs of its own inside the stages' graphs). A
-            frame whose tiles overflow runs its network stage again eagerly.
+            during the warm-up; inductor makes no CUDA graphs of its own inside the stages' graphs); on
+            CUDA LocalizationNet's stage (crop and network) is compiled too, its point then equal to the
+            eager one up to float rounding. A frame whose tiles overflow runs its network stage again eagerly.
         centre: where the centre of mass is computed: ``"host"`` (the C++ core; the CPU's default) or
             ``"device"`` (CUDA's default: one Warp launch in the device stages, inside their CUDA graphs,
             from the uploaded crop; needs ``voxelizer="warp"``; on Warp's CPU device the C++ core's bits,
@@ -168,6 +169,11 @@ class RealtimeEstimator:
         if compile_mode and network != "torch" and not on_cuda:
             raise ValueError(f"compile_mode is the torch network's: pass network='torch' with it, not {network!r}")
         self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity, compile_mode)
+        # With compile_mode, LocalizationNet's stage is compiled on CUDA too (its crop and small network
+        # are dozens of short kernels at one frame).
+        self._localize_refs = self._localizer_refs
+        if compile_mode and on_cuda and self.localizer is not None:
+            self._localize_refs = torch.compile(self._localizer_refs, mode=self.predictor.compile_mode)
         self.joints = int(getattr(model, "joints", 21))
         self.engine = None
         network_threads = _checked_network(network, network_threads, self.voxelizer, on_cuda)
@@ -320,16 +326,24 @@ class RealtimeEstimator:
         # The crop as localization_crops makes it: on CUDA from the uploaded depth (so a graph holds it),
         # on the CPU from the staging arrays in NumPy (torch's per-op cost is larger there, at this size).
         if self.device.type == "cuda":
-            crop = localization_crops_unchecked(self._depth, self._boxes[:1].long(), self._offsets[:1].long(),
-                                                self._com, self.crop, self.grid.cube_mm, self.intrinsics)
-        else:
-            crop = torch.from_numpy(localization_crops_unchecked(
-                self._h_depth, self._h_boxes[:1].astype(np.int64), self._h_offsets[:1].astype(np.int64),
-                self._h_com[None], self.crop, self.grid.cube_mm, self.intrinsics))
-        self._loc_in[:, 0] = crop
-        offset = self.localizer(self._loc_in)  # float32 (1, 3), as refine_refs computes it
-        half = self.grid.cube_mm / 2.0
-        self._refs.copy_(self._com + offset.double() * half)  # offsets_to_refs, in float64
+            self._refs.copy_(self._localize_refs(self._depth, self._boxes[:1], self._offsets[:1], self._com))
+            return
+        self._loc_in[:, 0] = torch.from_numpy(localization_crops_unchecked(
+            self._h_depth, self._h_boxes[:1].astype(np.int64), self._h_offsets[:1].astype(np.int64),
+            self._h_com[None], self.crop, self.grid.cube_mm, self.intrinsics))
+        self._refs.copy_(self._refs_from(self._loc_in, self._com))
+
+    def _localizer_refs(self, depth, boxes, offsets, com):
+        """LocalizationNet's reference point ``(1, 3)`` float64 of the frame staged in the tensors
+        ``depth``, ``boxes`` and ``offsets`` (int32) around the centre ``com``: the crop of
+        localization_crops, in torch (the form ``compile_mode`` compiles on CUDA)."""
+        crop = localization_crops_unchecked(depth, boxes.long(), offsets.long(), com, self.crop, self.grid.cube_mm,
+                                            self.intrinsics)
+        return self._refs_from(crop.to(torch.float32).reshape(1, 1, self.crop, self.crop), com)
+
+    def _refs_from(self, crop, com):
+        offset = self.localizer(crop)  # float32 (1, 3), as refine_refs computes it
+        return com + offset.double() * (self.grid.cube_mm / 2.0)  # offsets_to_refs, in float64
 
     def _voxelize(self) -> None:
         if self.voxelizer == "cpp":
