@@ -207,6 +207,23 @@ def test_resume_refuses_a_changed_setting_naming_the_flag(stopped_run, hands, ch
     assert [c.field for c in exc.value.changes] == [name]
 
 
+def test_resume_refuses_another_first_convolution_for_the_gather_block(tmp_path, hands):
+    """A gather-block run that began with conv1 as F.conv3d (as every run before gather_first did) is
+    not resumed with the matmul form (``--fast``'s choice on a GPU) unless told: the flag that continues it named."""
+    from fastv2c.cli.train import error_text
+    from fastv2c.train.config import ResumeMismatch
+    base = _half_run(tmp_path, hands, gather_block=True)
+    with pytest.raises(ResumeMismatch) as exc:
+        make_trainer(tmp_path, hands, **dict(base, resume=True, gather_first="matmul")).run()
+    assert [c.field for c in exc.value.changes] == ["gather_first"]
+    flags = error_text(exc.value)
+    assert "--gather-first conv to continue" in flags and "--allow-change gather_first" in flags, flags
+    resumed = make_trainer(tmp_path, hands, **dict(base, resume=True, gather_first="matmul",
+                                                   allow_change=("gather_first",)))
+    assert resumed.model.stem.first == "matmul"
+    resumed.run()
+
+
 def test_resume_never_changes_what_makes_the_run(stopped_run, hands):
     """Grid, seed and test subject are the run itself: refused even when named in allow_change."""
     from fastv2c.cli.train import error_text
