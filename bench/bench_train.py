@@ -40,18 +40,17 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from fastv2c.checks import usable_cores  # noqa: E402
-from fastv2c.store import FrameStore, StoreBatches, make_loader  # noqa: E402
+from fastv2c.store import FrameStore, make_loader  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from fastv2c.runtime.predictor import cpu_has_bf16, cudnn_autotune  # noqa: E402
-from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid  # noqa: E402
 from fastv2c.train.config import TrainConfig, fast_profile  # noqa: E402
-from fastv2c.train.trainer import Trainer  # noqa: E402
+from fastv2c.train.distributed import DistInfo  # noqa: E402
+from fastv2c.train.trainer import Trainer, open_data  # noqa: E402
 
 
 def peak_memory_mb(device: torch.device, reset: bool = False) -> float | None:
@@ -91,11 +90,9 @@ def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, cha
                     pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block,
                     gather_tiles=gather_tiles, gather_first=first)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
-                      progress=False, eval_frames=0, **settings)
-    g = VoxelGrid(cube_mm=store.cube_mm, grid=args.grid)
-    train_idx, _ = store.split(0)
-    batches = StoreBatches(store, train_idx, args.batch, seed=0, augment=PAPER_AUGMENTATION, grid=g,
-                           voxelize="none" if voxelize == "step" else "cpu", shuffle=True, drop_last=True)
+                      progress=False, eval_frames=0, verify=False, **settings)
+    # The batches `fastv2c train` makes (loader grids as uint8: float32 ones cost the loader twins half their rate).
+    _, batches, _, _ = open_data(cfg, DistInfo(rank=0, world_size=1, local_rank=0, device=device))
     return Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
 
 
