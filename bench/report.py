@@ -802,13 +802,19 @@ def localize_seconds(fold_json: Path) -> float | None:
     return float(m.group(1)) if m else None
 
 
+def fold_seconds(fold_json: Path, evaluation: dict) -> tuple[float, float, float] | None:
+    """``(localize, train, evaluate)`` seconds of one fold's evaluation JSON (its ``_localize.log``'s
+    ``localize_s``, its training log's start-to-final span, the evaluation's own ``seconds``); ``None``
+    when the localize time or the training log is not recorded."""
+    run, loc = training_run_of(fold_json), localize_seconds(fold_json)
+    if run is None or loc is None:
+        return None
+    return loc, run.span_s, float(evaluation["seconds"])
+
+
 def protocol_time(folds: dict) -> str:
     """The folds' localize + train + evaluation seconds, summed where every part was recorded."""
-    parts = []
-    for _, (s, d) in folds.items():
-        run, loc = training_run_of(s.path), localize_seconds(s.path)
-        if run is not None and loc is not None:
-            parts.append(loc + run.span_s + d["seconds"])
+    parts = [sum(t) for t in (fold_seconds(s.path, d) for s, d in folds.values()) if t is not None]
     if not parts:
         return ""
     return (f" Localize + train + evaluate: {statistics.mean(parts):.0f} s a fold on average over the {len(parts)} "
@@ -915,14 +921,16 @@ def _e2e_variants(plain: dict, compiled: dict) -> str:
 def _whole_fold(src: Source) -> str:
     """One fold's three commands' own times (its ``_localize.log``'s ``localize_s``, the training span,
     the evaluation's seconds), their sum, nine times it, and the held-out error."""
-    evaluation, run, loc = load(src), training_run_of(src.path), localize_seconds(src.path)
-    if loc is None or run is None:
+    evaluation = load(src)
+    times = fold_seconds(src.path, evaluation)
+    if times is None:
         raise KeyError(f"{src.path.stem}_localize.log's localize_s or the training span")
-    ev = float(evaluation["seconds"])
-    total = loc + run.span_s + ev
+    loc, train, ev = times
+    total = sum(times)
     return (f"fold {evaluation['test_subject']}: {total:.0f} s (`fastv2c localize` {loc:.0f} s, 3 epochs of "
-            f"`fastv2c train --fast` {run.span_s:.0f} s, `fastv2c evaluate` {ev:.0f} s); nine such folds "
-            f"{9 * total / 60:.1f} minutes; held-out mean {evaluation['mean_error_mm']:.2f} mm ({run.head} head)")
+            f"`fastv2c train --fast` {train:.0f} s, `fastv2c evaluate` {ev:.0f} s); nine such folds "
+            f"{9 * total / 60:.1f} minutes; held-out mean {evaluation['mean_error_mm']:.2f} mm "
+            f"({evaluation['head']} head)")
 
 
 def _localize_graph(d: dict) -> str:
