@@ -261,7 +261,8 @@ class RealtimeEstimator:
         self._com = d[0:24].view(torch.float64).view(1, 3)
         self._boxes = d[32:64].view(torch.int32).view(2, 4)
         self._offsets = d[64:76].view(torch.int32)
-        self._loc_in = torch.zeros((1, 1, s, s), dtype=torch.float32, device=self.device)
+        # LocalizationNet's input on the CPU (CUDA's stage makes its crop inside _localizer_refs).
+        self._loc_in = None if pin else torch.zeros((1, 1, s, s), dtype=torch.float32)
         self._depth = d[self._depth_at:].view(torch.float32)
         fmt = self.predictor.memory_format
         if self.voxelizer == "cpp":  # the C++ core writes uint8/float32 NumPy arrays
