@@ -17,7 +17,8 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
   ``pipeline_compiled_gather_block``, the real data path into the compiled step;
   ``*_autotune``: the same with ``cudnn.benchmark``; ``*_matmul``: the gather block's conv1 as a
   matmul (``TrainConfig(gather_first="matmul")``); ``*_gather_fixed*``: the block on a fixed tile
-  capacity, traced with the network (``--gather-tiles fixed``). ``fastv2c train --fast`` on a GPU runs
+  capacity, traced with the network (``--gather-tiles fixed``), sized from the loader's tile counts
+  (``*_sync``: counted on the device, one host sync a step). ``fastv2c train --fast`` on a GPU runs
   ``pipeline_compiled_gather_fixed_matmul``.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
@@ -128,8 +129,11 @@ def time_loader_steps(trainer: Trainer, warmup: int, steps: int) -> dict:
             "peak_memory_mb": peak_memory_mb(device)}
 
 
-def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path | None = None) -> dict:
-    """The same step with the voxel grid and targets already on the device (several sets, rotated).
+def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path | None = None,
+                       count_on_device: bool = False) -> dict:
+    """The same step with the voxel grid and targets already on the device (several sets, rotated),
+    and the loader's tile counts when its batches carry them (``count_on_device``: left out, so a
+    fixed-capacity block counts its tiles on the device, one host sync a step).
 
     With ``profile`` (a file name), a few more steps run under ``torch.profiler`` after the timed ones and
     the kernel table (by self device time) and the step's named ranges are written there."""
@@ -139,7 +143,8 @@ def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path 
     sets = []
     for k, batch in zip(range(4), batches):
         x = trainer.inputs(batch).detach().clone()
-        sets.append({"voxels": x, "target": batch["target"].to(device)})
+        counts = {} if count_on_device or "near_tiles" not in batch else {"near_tiles": batch["near_tiles"]}
+        sets.append({"voxels": x, "target": batch["target"].to(device), **counts})
     voxelizer, trainer.voxelizer = trainer.voxelizer, None
     try:
         for k in range(warmup + steps):
@@ -258,6 +263,7 @@ def main(argv=None) -> int:
     known = {"premade_fp32", "premade_gather_block", "premade_compiled", "premade_compiled_gather_block",
              "premade_compiled_gather_block_autotune", "premade_compiled_gather_block_matmul",
              "premade_compiled_gather_fixed", "premade_compiled_gather_fixed_matmul",
+             "premade_compiled_gather_fixed_matmul_sync",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -303,16 +309,18 @@ def main(argv=None) -> int:
         with cudnn_autotune(autotune):
             timed_row(name, folder, amp_mode, channels_last, warmup, **options)
 
-    def timed_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int, **options) -> None:
+    def timed_row(name: str, folder: str, amp_mode: str, channels_last: bool, warmup: int,
+                  count_on_device: bool = False, **options) -> None:
         twin = "pipeline" + name[len("premade"):]  # the same step fed by the real data path
         t0 = time.perf_counter()
         try:
             trainer = trainer_for(args, store, Path(runs) / folder, args.voxelize, amp_mode, channels_last, **options)
             rows[name] = time_premade_steps(trainer, warmup, args.steps,
-                                            out / f"profile_{name}.txt" if args.profile else None)
+                                            out / f"profile_{name}.txt" if args.profile else None, count_on_device)
             rows[name].update(amp=amp_mode, channels_last=channels_last)  # rows may differ from the header's
             if options.get("compile"):
                 rows[name]["wall_s_incl_compile"] = time.perf_counter() - t0
+            if options.get("compile") and not count_on_device:  # (the loader would bring its counts)
                 # The real data path into the compiled step (what `fastv2c train --fast` runs on a GPU,
                 # with or without --gather-block).
                 rows[twin] = time_loader_steps(trainer, args.warmup, args.steps)
@@ -344,6 +352,9 @@ def main(argv=None) -> int:
                     compile=True, gather_block=True, gather_tiles="fixed")
         premade_row("premade_compiled_gather_fixed_matmul", "compiled_gather_fixed_matmul", amp, on_cuda, warm,
                     compile=True, gather_block=True, gather_tiles="fixed", first="matmul")
+        # The same, its tiles counted on the device each step (a host sync) instead of by the loader.
+        premade_row("premade_compiled_gather_fixed_matmul_sync", "compiled_gather_fixed_matmul_sync", amp, on_cuda,
+                    warm, count_on_device=True, compile=True, gather_block=True, gather_tiles="fixed", first="matmul")
 
     def fps(name: str):
         return rows.get(name, {}).get("frames_per_s")
@@ -359,7 +370,8 @@ def main(argv=None) -> int:
                      ("pipeline_compiled_gather_fixed", "premade_compiled_gather_fixed"),
                      ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_block"),
                      ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed"),
-                     ("pipeline_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul")):
+                     ("pipeline_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul"),
+                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul_sync")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

@@ -114,13 +114,14 @@ case "$phase" in
     ;;
   train-fixed)
     # No Warp, no data set: the gather block's CUDA training-step tests, then the compiled --fast step
-    # (the block on a fixed tile capacity) with conv1 as a conv and as a matmul, each row's kernel table
-    # in profile_<row>.txt, on a small synthetic store of its own.
+    # (the block on a fixed tile capacity, conv1 as a matmul) sized from the loader's tile counts and
+    # from a count on the device (a host sync a step), each row's kernel table in profile_<row>.txt, on
+    # a small synthetic store of its own.
     step tests_gather_block 60 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_block.py \
       -k cuda_training_step
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
       --no-inference --steps 20 --workers 12 --voxelize loader --profile \
-      --rows premade_compiled_gather_fixed,premade_compiled_gather_fixed_matmul
+      --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_sync
     ;;
   e2e-gather)
     # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the

@@ -11,6 +11,7 @@
 #include <string>
 #include <vector>
 
+#include "near_tiles.hpp"
 #include "reference_point.hpp"
 #include "segment.hpp"
 #include "sparse_conv.hpp"
@@ -488,6 +489,37 @@ py::array_t<std::int64_t> flat_nonzero(const py::array& x) {
   throw py::type_error("x must be float32 or uint8, got " + std::string(py::str(x.dtype())));
 }
 
+template <class T>
+py::array_t<std::int64_t> near_tiles_typed(const py::array& grids, std::int64_t n, int grid, int tile, unsigned t) {
+  py::array_t<std::int64_t> counts(static_cast<py::ssize_t>(n));
+  auto* c = counts.mutable_data();
+  const T* g = static_cast<const T*>(grids.data());
+  {
+    py::gil_scoped_release release;
+    fastv2c::near_tile_counts<T>(g, n, grid, tile, c, t);
+  }
+  return counts;
+}
+
+// grids (N, 1, G, G, G) or (N, G, G, G), uint8 or float32, C-contiguous; G even, tile dividing G / 2.
+py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int threads) {
+  const unsigned t = thread_count(threads);
+  if (!(grids.flags() & py::array::c_style)) throw std::invalid_argument("grids must be C-contiguous");
+  const py::ssize_t d = grids.ndim();
+  if ((d != 4 && d != 5) || (d == 5 && grids.shape(1) != 1))
+    throw std::invalid_argument("grids must have shape (N, 1, G, G, G) or (N, G, G, G), got " + shape_str(grids));
+  const py::ssize_t g = grids.shape(d - 1);
+  if (grids.shape(d - 2) != g || grids.shape(d - 3) != g || g < 2 || g % 2)
+    throw std::invalid_argument("grids must be cubes of an even side, got " + shape_str(grids));
+  if (tile < 1 || (g / 2) % tile)
+    throw std::invalid_argument("tile must be a positive divisor of G / 2 = " + std::to_string(g / 2) + ", got " +
+                                std::to_string(tile));
+  const std::int64_t n = grids.shape(0);
+  if (py::isinstance<py::array_t<float>>(grids)) return near_tiles_typed<float>(grids, n, int(g), tile, t);
+  if (py::isinstance<py::array_t<std::uint8_t>>(grids)) return near_tiles_typed<std::uint8_t>(grids, n, int(g), tile, t);
+  throw py::type_error("grids must be float32 or uint8, got " + std::string(py::str(grids.dtype())));
+}
+
 PYBIND11_MODULE(_core, m) {
   m.doc() = "fastv2c C++ core (call it through fastv2c._cpp, which validates the arguments)";
   m.attr("max_depth_mm") = static_cast<double>(fastv2c::kMaxDepthMm);  // = fastv2c.spec.MAX_DEPTH_MM
@@ -497,6 +529,8 @@ PYBIND11_MODULE(_core, m) {
   m.def("max_rows", &max_rows, py::arg("src"), py::arg("rows"), py::arg("group"), py::arg("dst"), py::arg("dst_rows"),
         "dst[dst_rows[i]] = max of src[rows[group i + j]] (fastv2c.voxel.sparse_conv)");
   m.def("copy_rows", &copy_rows, py::arg("src"), py::arg("dst"), py::arg("rows"), "dst[rows] = src[rows]");
+  m.def("near_tile_counts", &near_tile_counts, py::arg("grids"), py::arg("tile"), py::arg("threads"),
+        "Per grid, the first block's tiles near occupied voxels (fastv2c.nn.gather.tiles_needed of each frame)");
   m.def("flat_nonzero", &flat_nonzero, py::arg("x"), "Flat indices of x's nonzero values (float32 or uint8)");
   m.def("sparse_conv_vectorized", &fastv2c::sparse_conv_vectorized, "Whether sparse_conv uses AVX2+FMA here");
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");

@@ -3,8 +3,11 @@ equals the dense layers: output, running statistics and every gradient (float64 
 
 import copy
 
+import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fastv2c.nn.gather import GatherFirstBlock, gather_first_block, tiles_needed
 from fastv2c.nn.model import FastV2CNet
@@ -253,6 +256,64 @@ def test_fit_capacity_grows_with_headroom_and_never_shrinks():
     assert block.capacity == grown
     with pytest.raises(ValueError, match="capacity"):
         block.capacity = -1
+
+
+def test_fit_capacity_takes_a_count_made_elsewhere_without_counting():
+    block = FastV2CNet(grid=16, gather_block=True).stem
+    x = _grids(2, 16, seed=3)
+    assert block.fit_capacity(x, needed=5000) == 5000 and block.capacity >= 5000 * (1 + block.HEADROOM)
+    for bad in (-1, 2.0, True, "3"):
+        with pytest.raises(ValueError, match="needed"):
+            block.fit_capacity(x, needed=bad)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), half=st.sampled_from([2, 4, 6, 8, 12]), n=st.integers(1, 3),
+       density=st.sampled_from([0.0, 0.002, 0.03, 0.3]), dtype=st.sampled_from([np.uint8, np.float32]),
+       channel=st.booleans(), data=st.data())
+def test_host_tile_counts_equal_the_devices(seed, half, n, density, dtype, channel, data):
+    """fastv2c.voxel.near_tile_counts (C++ and NumPy), per frame, is tiles_needed of that frame."""
+    from fastv2c.voxel import near_tile_counts
+    grid = 2 * half
+    tile = data.draw(st.sampled_from([t for t in range(1, half + 1) if half % t == 0]))
+    rng = np.random.default_rng(seed)
+    g = (rng.random((n, 1, grid, grid, grid)) < density).astype(dtype)
+    if n > 1:
+        g[1, 0, 0, 0, 0] = g[1, 0, -1, -1, -1] = 1  # the grid's corners: clipped neighbourhoods
+    g = g if channel else g[:, 0]
+    want = [int(tiles_needed(torch.from_numpy(g[i:i + 1].reshape(1, 1, grid, grid, grid)).float(), tile))
+            for i in range(n)]
+    for backend in ("cpp", "numpy"):
+        got = near_tile_counts(g, tile, backend=backend)
+        assert got.dtype == np.int64 and got.tolist() == want, backend
+
+
+def test_host_tile_counts_refuse_what_they_cannot_count():
+    from fastv2c.voxel import near_tile_counts
+    from fastv2c.voxel._core import near_tile_counts as native
+    g = np.zeros((2, 1, 8, 8, 8), np.uint8)
+    for bad, err, match in ((g.astype(np.int16), TypeError, "uint8 or float32"),
+                            (np.zeros((2, 2, 8, 8, 8), np.uint8), ValueError, "shape"),
+                            (np.zeros((2, 8, 8, 6), np.uint8), ValueError, "shape"),
+                            (np.zeros((2, 7, 7, 7), np.uint8), ValueError, "G even"),
+                            (np.zeros((8, 8, 8), np.uint8), ValueError, "shape")):
+        with pytest.raises(err, match=match):
+            near_tile_counts(bad)
+    for tile in (0, 3, 2.0, True):
+        with pytest.raises(ValueError, match="tile"):
+            near_tile_counts(g, tile)
+    with pytest.raises(ValueError, match="backend"):
+        near_tile_counts(g, backend="warp")
+    assert near_tile_counts(np.zeros((0, 8, 8, 8), np.float32)).tolist() == []
+    # The native function guards itself too (a direct caller gets an exception, not a crash).
+    for bad, match in ((np.zeros((2, 7, 7, 7), np.uint8), "even"), (g[:, :, ::2], "C-contiguous"),
+                       (np.zeros((2, 3), np.uint8), "shape")):
+        with pytest.raises(ValueError, match=match):
+            native(bad, 2, 1)
+    with pytest.raises(ValueError, match="tile"):
+        native(g, 3, 1)
+    with pytest.raises(TypeError, match="uint8"):
+        native(g.astype(np.float64), 2, 1)
 
 
 def test_compiled_model_traces_the_fixed_block_in_one_graph():

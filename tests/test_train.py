@@ -546,6 +546,38 @@ def test_data_path_target_agrees_with_its_voxels(tiny_store):
     assert len(near) > 100 and np.mean(near) > 0.9
 
 
+def test_loader_counts_the_fixed_blocks_tiles_so_the_step_asks_the_device_nothing(tmp_path, tiny_store, monkeypatch):
+    """StoreBatches(near_tiles=...) counts each grid's gather tiles in the worker (tiles_needed's
+    numbers), and a fixed-capacity run from open_data sizes its block from them, never on the device."""
+    from fastv2c.nn import gather
+    from fastv2c.store.frame_store import FrameStore
+    from fastv2c.store.torch_dataset import StoreBatches, make_loader
+    from fastv2c.train.distributed import DistInfo
+    from fastv2c.train.trainer import open_data
+    store = FrameStore.open(tiny_store)
+    g = VoxelGrid(grid=32)
+    batch = next(iter(StoreBatches(store, np.arange(8), 8, seed=4, grid=g, voxelize="cpu", near_tiles=2)))
+    assert batch["near_tiles"].tolist() == [int(gather.tiles_needed(batch["voxels"][i:i + 1].float(), 2))
+                                            for i in range(8)]
+    assert "near_tiles" not in next(iter(StoreBatches(store, np.arange(8), 8, grid=g, voxelize="cpu")))
+    with pytest.raises(ValueError, match="divisor of G / 2 = 16"):
+        StoreBatches(store, np.arange(8), 8, grid=g, near_tiles=3)
+    with pytest.raises(ValueError, match="voxelize='cpu'"):
+        StoreBatches(store, np.arange(8), 8, grid=g, voxelize="none", near_tiles=2)
+    cfg = TrainConfig(store=str(tiny_store), test_subject=0, out=str(tmp_path / "run"), grid=32, batch_size=4,
+                      epochs=1, max_steps=3, gather_block=True, gather_tiles="fixed", eval_frames=0, progress=False)
+    _, batches, _, _ = open_data(cfg, DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")))
+
+    def counted_on_the_device(*args, **kwargs):
+        raise AssertionError("the step counted the tiles on the device")
+    monkeypatch.setattr(gather, "tiles_needed", counted_on_the_device)
+    trainer = Trainer(cfg, batches, None, intrinsics=store.intrinsics, cube_mm=store.cube_mm, make_loader=make_loader)
+    assert batches.near_tiles == trainer.model.stem.tile
+    result = trainer.run()
+    assert result.steps == 3 and all(math.isfinite(l) for _, l in result.losses)
+    assert trainer.model.stem.capacity is not None and int(trainer.model.stem.overflow) == 0
+
+
 def test_cli_errors_are_named(tmp_path, tiny_store, capsys):
     from fastv2c.cli import main
     assert main(["train", str(tmp_path / "nope"), "--test-subject", "0", "--out", str(tmp_path / "o")]) == 2

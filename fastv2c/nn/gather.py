@@ -680,11 +680,16 @@ class GatherFirstBlock(_TileCapacity, nn.Sequential):
         self.tile, self.first = tile, first
         self._init_capacity(capacity)
 
-    def fit_capacity(self, x: torch.Tensor) -> int:
+    def fit_capacity(self, x: torch.Tensor, needed: int | None = None) -> int:
         """Make :attr:`capacity` hold every tile of the batch ``x`` (N, 1, G, G, G), growing it to
         the batch's count plus :attr:`HEADROOM` when it is ``None`` or too small; returns the count.
-        One host synchronisation (it waits for the work queued before it)."""
-        needed = int(tiles_needed(x, self.tile))  # checks x
+        ``needed``: the batch's count made elsewhere (the loader's
+        :func:`fastv2c.voxel.near_tile_counts`, summed); ``None`` counts on ``x``'s device, one host
+        synchronisation (it waits for the work queued before it)."""
+        if needed is None:
+            needed = int(tiles_needed(x, self.tile))  # checks x
+        elif isinstance(needed, bool) or not isinstance(needed, int) or needed < 0:
+            raise ValueError(f"needed must be None or a tile count (an int >= 0), got {needed!r}")
         if self.capacity is None or needed > self.capacity:
             step = self.CAPACITY_STEP
             self.capacity = max(step, -(-int(needed * (1 + self.HEADROOM)) // step) * step)

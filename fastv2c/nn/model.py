@@ -26,6 +26,8 @@ from fastv2c.spec import GRID
 HEADS = ("dense", "integral")
 JOINTS = 21
 INIT_STD = 0.005
+#: The gather block's tile side (pooled voxels) unless one is given.
+GATHER_TILE = 2
 
 
 def _conv_bn_relu(cin: int, cout: int) -> list[nn.Module]:
@@ -97,7 +99,7 @@ class FastV2CNet(nn.Module):
     """
 
     def __init__(self, grid: int = GRID, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
-                 gather_block: bool = False, gather_tile: int = 2):
+                 gather_block: bool = False, gather_tile: int = GATHER_TILE):
         super().__init__()
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 8 or grid % 8:
             raise ValueError(f"grid must be a positive multiple of 8 (three 2x max-pools), got {grid!r}")

@@ -68,6 +68,9 @@ class StoreBatches(IterableDataset):
         voxelize: ``"cpu"`` adds ``"voxels"`` (B, 1, G, G, G) made in the worker by the C++ core;
             ``"none"`` leaves voxelization to the training step (e.g. Warp on the GPU).
         dtype: torch dtype of ``"voxels"`` (float32, float16, bfloat16 or uint8).
+        near_tiles: a tile side: with ``voxelize="cpu"`` each batch also holds ``"near_tiles"`` (B,)
+            int64, the tiles of that side that FastV2CNet's gather block computes for each grid
+            (:func:`fastv2c.voxel.near_tile_counts`), counted in the worker; ``None``: not counted.
         shuffle, drop_last: as for a DataLoader; DDP needs ``drop_last=True`` or the wrap padding.
         rank, world_size: this process's shard.
         threads: C++ threads per batch (default: 1 inside a loader worker, all cores otherwise).
@@ -75,13 +78,13 @@ class StoreBatches(IterableDataset):
     A batch is a dict of tensors: ``index`` (B,) int64, ``depth`` (P,) int32 when the store holds
     uint16 mm, else float32, ``offsets`` (B+1,) int64, ``boxes`` (B, 4) int64, ``refs`` (B, 3)
     float64, ``aug`` (B, 5) float64, ``joints`` (B, 21, 3) float32 mm, ``target`` (B, 21, 3)
-    float32, and ``voxels`` when ``voxelize="cpu"``.
+    float32, and ``voxels`` (with ``near_tiles`` when asked for) when ``voxelize="cpu"``.
     """
 
     def __init__(self, store, indices, batch_size: int, *, seed: int = 0,
                  augment: AugmentRanges | None = PAPER_AUGMENTATION, grid: VoxelGrid = DEFAULT_GRID,
                  voxelize: str = "cpu", dtype=torch.float32, shuffle: bool = True, drop_last: bool = True,
-                 rank: int = 0, world_size: int = 1, threads: int | None = None):
+                 rank: int = 0, world_size: int = 1, threads: int | None = None, near_tiles: int | None = None):
         super().__init__()
         if not isinstance(store, FrameStore):
             store = FrameStore.open(store)
@@ -107,6 +110,14 @@ class StoreBatches(IterableDataset):
         self.batch_size, self.rank, self.world_size = int(batch_size), int(rank), int(world_size)
         self.seed, self.augment, self.grid, self.voxelize = int(seed), augment, grid, voxelize
         self.dtype = _torch_dtype(dtype)
+        if near_tiles is not None:
+            side = grid.grid // 2
+            if isinstance(near_tiles, bool) or not isinstance(near_tiles, (int, np.integer)) or near_tiles < 1 \
+                    or side % near_tiles:
+                raise ValueError(f"near_tiles must be None or a positive divisor of G / 2 = {side}, got {near_tiles!r}")
+            if voxelize != "cpu":
+                raise ValueError("near_tiles counts the worker's grids: it needs voxelize='cpu'")
+        self.near_tiles = near_tiles
         self.shuffle, self.drop_last, self.threads = bool(shuffle), bool(drop_last), threads
         self.epoch, self.start_batch = 0, 0
 
@@ -150,11 +161,12 @@ class StoreBatches(IterableDataset):
                "refs": torch.from_numpy(b["refs"]), "aug": torch.from_numpy(aug),
                "joints": torch.from_numpy(b["joints"]), "target": torch.from_numpy(target)}
         if self.voxelize == "cpu":
-            out["voxels"] = self._voxels(b, aug)
+            out.update(self._voxels(b, aug))
         return out
 
-    def _voxels(self, b: dict, aug: np.ndarray) -> torch.Tensor:
-        from fastv2c.voxel import voxelize_depth
+    def _voxels(self, b: dict, aug: np.ndarray) -> dict:
+        """``{"voxels": ...}``, and ``"near_tiles"`` when asked for."""
+        from fastv2c.voxel import near_tile_counts, voxelize_depth
         threads = self.threads
         if threads is None and get_worker_info() is not None:
             threads = 1  # the loader's worker processes already share the cores
@@ -162,7 +174,10 @@ class StoreBatches(IterableDataset):
         grids = voxelize_depth(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, grid=self.grid,
                                intrinsics=self.store.intrinsics, dtype=np.uint8, backend="cpp", threads=threads)
         t = torch.from_numpy(grids)
-        return t if t.dtype == self.dtype else t.to(self.dtype)
+        out = {"voxels": t if t.dtype == self.dtype else t.to(self.dtype)}
+        if self.near_tiles is not None:
+            out["near_tiles"] = torch.from_numpy(near_tile_counts(grids, self.near_tiles, backend="cpp", threads=threads))
+        return out
 
     def __iter__(self):
         info = get_worker_info()

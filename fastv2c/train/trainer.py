@@ -43,7 +43,7 @@ from fastv2c.files import check_writable, remove_stale_temps, replaced_path, wri
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.gather import listing_every_tile
-from fastv2c.nn.model import FastV2CNet, parameter_count, upgrade_state_dict
+from fastv2c.nn.model import GATHER_TILE, FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
 from fastv2c.errors import Hint, with_hints
 from fastv2c.train.config import NEW_RUN, ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
@@ -242,8 +242,7 @@ class Trainer:
             model.stem.first = cfg.gather_first
         if cfg.channels_last:
             model = model.to(memory_format=torch.channels_last_3d)
-        # "fixed": the block's tile capacity is fitted to each batch before its forward (one host sync).
-        self._fit_tiles = model.stem.fit_capacity if cfg.gather_block and cfg.gather_tiles == "fixed" else None
+        self._fit_tiles = self._tile_fitter(model, train_batches)
         self.model = model
         self.net = model
         if self.info.distributed:
@@ -451,6 +450,16 @@ class Trainer:
         self._tb = SummaryWriter(str(self.out / "tb"))
 
     # ---- the step ----------------------------------------------------------------------------
+    def _tile_fitter(self, model: FastV2CNet, train_batches):
+        """``gather_tiles="fixed"``: the block's ``fit_capacity``, called before each forward (with the
+        loader's count when the batches carry one, else it counts on the device: one host sync)."""
+        if not (self.cfg.gather_block and self.cfg.gather_tiles == "fixed"):
+            return None
+        counted = getattr(train_batches, "near_tiles", None)
+        if counted is not None and counted != model.stem.tile:
+            raise ValueError(f"the batches count tiles of side {counted}, the model's gather block has {model.stem.tile}")
+        return model.stem.fit_capacity
+
     def inputs(self, batch: dict) -> torch.Tensor:
         if self.voxelizer is not None:
             x = self.voxelizer(batch)
@@ -466,8 +475,9 @@ class Trainer:
 
     def train_step(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.inputs(batch)
-        if self._fit_tiles is not None:
-            self._fit_tiles(x)
+        if self._fit_tiles is not None:  # the loader's count when it made one: no host sync
+            counted = batch.get("near_tiles")
+            self._fit_tiles(x, None if counted is None else int(counted.sum()))
         target = batch["target"].to(self.device, non_blocking=True).float()
         self.net.train()
         # The named ranges cost nothing without a profiler; under one they split the step's time.
@@ -674,9 +684,11 @@ def open_data(cfg: TrainConfig, info: dd.DistInfo):
     grid = store.geometry.with_grid(cfg.grid, cfg.margin).grid
     mode = "none" if cfg.voxelize == "step" else "cpu"
     # Loader grids travel as uint8 (a quarter of float32 through worker IPC and PCIe); inputs() casts on the device.
+    # A fixed-capacity gather block is sized from the workers' tile counts (no host sync a step).
+    counted = GATHER_TILE if mode == "cpu" and cfg.gather_block and cfg.gather_tiles == "fixed" else None
     train_batches = StoreBatches(store, train_idx, cfg.batch_size, seed=cfg.seed, augment=cfg.augment, grid=grid,
                                  voxelize=mode, dtype=np.uint8, shuffle=True, drop_last=True, rank=info.rank,
-                                 world_size=info.world_size)
+                                 world_size=info.world_size, near_tiles=counted)
     eval_batches = None
     if cfg.eval_frames and len(test_idx):
         # An evenly spaced subset, so a short evaluation still covers every gesture.

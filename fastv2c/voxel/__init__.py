@@ -294,3 +294,28 @@ def occupied_indices(depth, *args, grid: VoxelGrid = DEFAULT_GRID, intrinsics: I
         _, (refs, aug) = bind_crops("occupied_indices", depth, args, named, ("refs", "aug"), intrinsics)
         return mod.occupied_indices_batch(depth, refs, aug, **kwargs)
     return mod.occupied_indices(depth, *args, **named, **kwargs, intrinsics=_camera(intrinsics))
+
+
+def near_tile_counts(grids, tile: int = 2, *, backend: str | None = None, threads: int | None = None) -> np.ndarray:
+    """``(N,)`` int64: per occupancy grid of ``grids`` ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` (uint8 or
+    float32, nonzero = occupied), the ``tile``-sided tiles near the hand that FastV2CNet's gather block
+    computes (:func:`fastv2c.nn.gather.tiles_needed` of each frame, counted on the host).
+
+    A loader worker counts its batch so the training step can size the block's fixed tile capacity
+    without asking the device. ``backend``: ``"cpp"`` or ``"numpy"`` (the reference); default
+    :func:`default_backend`. ``G`` must be even and ``tile`` a positive divisor of ``G / 2``.
+    """
+    backend = backend or default_backend()
+    if backend not in ("cpp", "numpy"):
+        raise ValueError(f"near_tile_counts runs on backend 'cpp' or 'numpy', got {backend!r}")
+    grids = check.as_array("grids", grids)
+    if grids.dtype not in (np.uint8, np.float32):
+        raise TypeError(f"grids must be uint8 or float32, got {grids.dtype}")
+    if grids.ndim not in (4, 5) or (grids.ndim == 5 and grids.shape[1] != 1) \
+            or len(set(grids.shape[-3:])) != 1 or grids.shape[-1] < 2 or grids.shape[-1] % 2:
+        raise ValueError(f"grids must have shape (N, 1, G, G, G) or (N, G, G, G) with G even, got {grids.shape}")
+    half = grids.shape[-1] // 2
+    if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1 or half % tile:
+        raise ValueError(f"tile must be a positive divisor of G / 2 = {half}, got {tile!r}")
+    options = _thread_options(backend, threads)
+    return backend_module(backend).near_tile_counts(grids, int(tile), **options)

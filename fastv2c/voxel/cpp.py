@@ -280,3 +280,8 @@ def segment_hand(image, cube_mm: float = DEFAULT_GRID.cube_mm):
         raise ValueError(f"segment_hand: the image has no valid (non-zero) depth pixels: {check.NO_VALID_PIXEL}")
     left, top, right, bottom = (int(x) for x in boxes[0])
     return flat.reshape(bottom - top, right - left), boxes[0].copy()
+
+
+def near_tile_counts(grids, tile: int = 2, threads: int | None = None) -> np.ndarray:
+    """:func:`fastv2c.voxel.reference.near_tile_counts` natively (``grids`` uint8 or float32)."""
+    return _core.near_tile_counts(np.ascontiguousarray(grids), int(tile), check.check_threads(threads))

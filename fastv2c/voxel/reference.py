@@ -296,3 +296,24 @@ def target_to_joints(target, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) 
     half = grid.grid / 2.0
     w = y * half + half - b.astype(np.float64)[:, None, :]
     return np.einsum("nij,nkj->nki", np.linalg.inv(A.astype(np.float64)), w)
+
+
+def near_tile_counts(grids, tile: int = 2) -> np.ndarray:
+    """``(N,)`` int64: per grid of ``(N, 1, G, G, G)`` (or ``(N, G, G, G)``), the ``tile``-sided tiles of
+    the first block's pooled outputs (``G/2`` a side) that hold an output with an occupied voxel in its
+    3^3 pooled neighbourhood (clipped to the grid): the definition, written plainly."""
+    g = np.asarray(grids)
+    g = g.reshape(g.shape[0], *g.shape[-3:]) != 0
+    n, s = g.shape[0], g.shape[-1] // 2
+    occupied = g.reshape(n, s, 2, s, 2, s, 2).any(axis=(2, 4, 6))
+    near = occupied.copy()
+    for axis in (1, 2, 3):  # Chebyshev distance 1 = a 3-wide max along each axis in turn
+        grown = near.copy()
+        ahead = [slice(None)] * 4
+        behind = [slice(None)] * 4
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        grown[tuple(behind)] |= near[tuple(ahead)]
+        grown[tuple(ahead)] |= near[tuple(behind)]
+        near = grown
+    t = s // tile
+    return near.reshape(n, t, tile, t, tile, t, tile).any(axis=(2, 4, 6)).reshape(n, -1).sum(axis=1).astype(np.int64)

@@ -1,0 +1,15 @@
+#pragma once
+// The first block's tiles near the hand, counted on the host (fastv2c.nn.gather.tiles_needed per
+// frame): a pooled output (2^3 voxels) is near when an occupied voxel lies in its 3^3 pooled
+// neighbourhood (clipped to the grid), and a tile (tile^3 pooled outputs) is listed when it holds a
+// near output. A loader worker counts its batch's tiles so the training step need not ask the GPU.
+#include <cstdint>
+
+namespace fastv2c {
+
+// counts[i]: the listed tiles of grid i of n (grid^3 values each, nonzero = occupied; grid even,
+// tile dividing grid / 2), on `threads` threads.
+template <class D>
+void near_tile_counts(const D* grids, std::int64_t n, int grid, int tile, std::int64_t* counts, unsigned threads);
+
+}  // namespace fastv2c
