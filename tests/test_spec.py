@@ -122,6 +122,13 @@ def test_identity_inverse_is_target_to_joints_to_the_bit(data, n, g, cube):
     got = spec.identity_inverse(target, refs, grid)
     assert got.dtype == np.float64 and got.shape == want.shape
     assert np.array_equal(got, want)
+    # The torch twin (the one-frame CUDA graph's inverse), on every device here
+    import torch
+
+    from fastv2c.voxel.torch_spec import identity_inverse_torch
+    for device in ["cpu"] + (["cuda"] if torch.cuda.is_available() else []):
+        twin = identity_inverse_torch(torch.from_numpy(target).to(device), torch.from_numpy(refs).to(device), grid)
+        assert twin.dtype == torch.float64 and np.array_equal(twin.cpu().numpy(), want), device
 
 
 def test_the_pipelines_inverse_and_centre_of_mass_refuse_what_their_checked_forms_refuse():

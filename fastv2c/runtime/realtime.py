@@ -10,8 +10,9 @@ transform), laid out for one frame at a time with everything preallocated::
     device [centre of mass (one Warp launch), ``centre="device"``, CUDA's default]
            [LocalizationNet's input crop from the uploaded depth -> LocalizationNet -> refs]
            -> Warp voxelization into the (1, 1, G, G, G) input tensor
-           -> FastV2CNet (folded BN, bf16, channels_last_3d) -> (21, 3) output + refs, float64
-    host   one copy back, one sync -> exact inverse transform to mm (float64, the reference formula)
+           -> FastV2CNet (folded BN, bf16, channels_last_3d) -> (21, 3) output
+           -> exact inverse transform to mm (float64, the reference formula to the bit, unfused)
+    host   one copy back, one sync -> the joints as float32 (on the CPU the inverse runs here)
 
 On CUDA each device stage is captured once in a CUDA graph (shapes never change: the Warp kernel
 runs over the whole staging depth area, a dummy empty second frame owns the unused tail), so a
@@ -42,6 +43,7 @@ from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
 from fastv2c.runtime.predictor import cudnn_autotune
 from fastv2c.voxel import default_backend
+from fastv2c.voxel.torch_spec import identity_inverse_torch
 
 __all__ = ["RealtimeEstimator", "STAGES"]
 
@@ -273,7 +275,8 @@ class RealtimeEstimator:
         self._refs = torch.zeros((1, 3), dtype=torch.float64, device=self.device)
         self._flag = torch.zeros(1, dtype=torch.int32, device=self.device)
         self._empty = torch.zeros(1, dtype=torch.int32, device=self.device)  # never read: the crop has a pixel
-        # joints, refs, and the tiles near the hand a fixed-capacity gather stem left out
+        # joints (mm on CUDA, normalised on the CPU), refs, and the tiles near the hand a fixed-capacity
+        # gather stem left out
         self._result = torch.zeros(self.joints * 3 + 4, dtype=torch.float64, device=self.device)
         j = self.joints * 3
         self._res_joints, self._res_refs, self._res_left_out = self._result[:j], self._result[j:j + 3], \
@@ -370,6 +373,8 @@ class RealtimeEstimator:
             x = self._vox.to(self.dtype).contiguous(memory_format=self.predictor.memory_format)
         with cudnn_autotune(self.predictor.cudnn_benchmark):
             y = (self.predictor.net if eager else self.predictor.forward)(x)
+        if self.device.type == "cuda":  # the exact inverse in the graph: the host only reads mm back
+            y = identity_inverse_torch(y.reshape(1, -1, 3), self._refs, self.grid)
         self._res_joints.copy_(y.reshape(-1))
         self._res_refs.copy_(self._refs.reshape(-1))
         stem = self.predictor.net.stem
@@ -513,7 +518,10 @@ class RealtimeEstimator:
         n = flat.size
         t3 = time.perf_counter()
         if self.device.type == "cuda":
-            y, ref, marks = self._run_cuda(n, timings is not None)
+            mm, marks = self._run_cuda(n, timings is not None)
+            t4 = time.perf_counter()
+            check.check_finite("network output", mm)  # (mm is finite exactly where the output is)
+            joints = mm.astype(np.float32)
         else:
             marks = []
             for stage in self._device_stages().values():
@@ -522,8 +530,8 @@ class RealtimeEstimator:
                     self._all_tiles_if_left_out(self._res_left_out.item())
                 marks.append(time.perf_counter())
             y, ref = self._res_joints.numpy().reshape(-1, 3), self._res_refs.numpy()
-        t4 = time.perf_counter()
-        joints = pipeline.to_millimetres(y[None], ref[None], self.grid)[0].astype(np.float32)
+            t4 = time.perf_counter()
+            joints = pipeline.to_millimetres(y[None], ref[None], self.grid)[0].astype(np.float32)
         t5 = time.perf_counter()
         if timings is not None:
             self._fill_timings(timings, (t0, t1, t2, t3, t4, t5), marks)
@@ -575,7 +583,7 @@ class RealtimeEstimator:
         if self._all_tiles_if_left_out(res[j + 3]):
             self._h_result.copy_(self._result)
             res = self._h_result.numpy()
-        return res[:j].reshape(-1, 3), res[j:j + 3].copy(), ev
+        return res[:j].reshape(-1, 3), ev
 
     def _all_tiles_if_left_out(self, left_out) -> bool:
         """Run the network stage again, eagerly with every tile, when the fixed-capacity gather stem left

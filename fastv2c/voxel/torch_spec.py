@@ -7,6 +7,7 @@ rounds, so the Warp back end and the training step build the same float32 maps a
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from fastv2c.spec import DEFAULT_GRID, VoxelGrid
@@ -75,6 +76,21 @@ def joints_to_target(joints: torch.Tensor, refs, aug=None, *, grid: VoxelGrid = 
     w = torch.einsum("nij,nkj->nki", A.double(), joints.double()) + b.double()[:, None, :]
     half = grid.grid / 2.0
     return ((w - half) / half).to(joints.dtype)
+
+
+def identity_inverse_torch(target: torch.Tensor, refs: torch.Tensor, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:
+    """World mm ``(N, J, 3)`` float64 of normalised targets ``(N, J, 3)`` under the identity augmentation,
+    on their device: :func:`fastv2c.spec.identity_inverse` to the bit, unchecked (a per-frame hot path).
+
+    The same operations in the same order, each its own kernel, so nothing is fused into a
+    multiply-add; keep it out of ``torch.compile``, which may fuse them.
+    """
+    k = 1.0 * (grid.grid / grid.cube_mm)
+    a = float(np.float32(k))  # G / C rounded to float32, as the float32 maps hold it
+    half = grid.grid / 2.0
+    b = (half - k * refs.to(torch.float64)).to(torch.float32).to(torch.float64)
+    w = target.to(torch.float64) * half + half - b[..., None, :]
+    return w * (1.0 / a)
 
 
 def target_to_joints(target: torch.Tensor, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:
