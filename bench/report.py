@@ -918,19 +918,23 @@ def _e2e_variants(plain: dict, compiled: dict) -> str:
             f"against {base['median_ms']:.2f} / {base['p99_ms']:.2f} ({plain['frames']} frames each, in turns)")
 
 
-def _whole_fold(src: Source) -> str:
-    """One fold's three commands' own times (its ``_localize.log``'s ``localize_s``, the training span,
-    the evaluation's seconds), their sum, nine times it, and the held-out error."""
-    evaluation = load(src)
-    times = fold_seconds(src.path, evaluation)
-    if times is None:
-        raise KeyError(f"{src.path.stem}_localize.log's localize_s or the training span")
-    loc, train, ev = times
-    total = sum(times)
-    return (f"fold {evaluation['test_subject']}: {total:.0f} s (`fastv2c localize` {loc:.0f} s, 3 epochs of "
-            f"`fastv2c train --fast` {train:.0f} s, `fastv2c evaluate` {ev:.0f} s); nine such folds "
-            f"{9 * total / 60:.1f} minutes; held-out mean {evaluation['mean_error_mm']:.2f} mm "
-            f"({evaluation['head']} head)")
+def _whole_folds(*srcs: Source) -> str:
+    """Each fold's three commands' own times (its ``_localize.log``'s ``localize_s``, the training span,
+    the evaluation's seconds) and their sum, nine times the mean sum, and the held-out errors, from the
+    folds' evaluation JSONs among ``srcs`` (their training logs are the other files)."""
+    parts, totals = [], []
+    for src in (s for s in srcs if s.path.suffix == ".json"):
+        evaluation = load(src)
+        times = fold_seconds(src.path, evaluation)
+        if times is None:
+            raise KeyError(f"{src.path.stem}_localize.log's localize_s or the training span")
+        loc, train, ev = times
+        totals.append(sum(times))
+        parts.append(f"fold {evaluation['test_subject']}: {sum(times):.0f} s (`fastv2c localize` {loc:.0f} s, 3 "
+                     f"epochs of `fastv2c train --fast` {train:.0f} s, `fastv2c evaluate` {ev:.0f} s), held-out mean "
+                     f"{evaluation['mean_error_mm']:.2f} mm ({evaluation['head']} head)")
+    such = "nine such folds" if len(totals) == 1 else "nine folds at their mean"
+    return "; ".join(parts) + f"; {such} {9 * statistics.mean(totals) / 60:.1f} minutes"
 
 
 def _localize_graph(d: dict) -> str:
@@ -1004,7 +1008,7 @@ class Headline:
     what: str
     rels: tuple[str, ...]
     figure: Callable[..., str] | None = None
-    sources: bool = False  # the figure is made from the first file's Source (its path finds its logs)
+    sources: bool = False  # the figure is made from the files' Sources (their paths find their logs)
 
 
 HEADLINES = (
@@ -1026,7 +1030,10 @@ HEADLINES = (
     Headline("LocalizationNet training for a fold (`fastv2c localize`'s fit)", ("h200/bench_localize_graph.json",),
              _localize_graph),
     Headline("One fold of the protocol, every part timed (localize, train, evaluate)",
-             ("h200/eval_fold0_fast.json", "h200/train_fold0_fast_metrics.jsonl"), _whole_fold, sources=True),
+             ("h200/eval_fold0_fast.json", "h200/train_fold0_fast_metrics.jsonl"), _whole_folds, sources=True),
+    Headline("Two folds of the protocol in a row on one machine, every part timed",
+             ("h200/eval_fold0_counted.json", "h200/train_fold0_counted_metrics.jsonl", "h200/eval_fold1_counted.json",
+              "h200/train_fold1_counted_metrics.jsonl"), _whole_folds, sources=True),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
              ("h100/train_fold3_fast_gather_block_metrics.jsonl",), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
@@ -1060,7 +1067,7 @@ def headline_row(h: Headline, by_rel: dict[str, Source], srcs: list[Source]) -> 
         if h.figure is None:
             figure = used[0].entry["figure"]
         else:
-            figure = h.figure(used[0]) if h.sources else h.figure(*(load(s) for s in used))
+            figure = h.figure(*used) if h.sources else h.figure(*(load(s) for s in used))
     except (KeyError, IndexError, TypeError) as e:  # a file written by another version of its script
         log.warning("headline %r left out: %s lack %s", h.what, ", ".join(s.rel for s in used), e)
         return None
