@@ -130,7 +130,8 @@ case "$phase" in
     # The one-frame path's CUDA tests (the inference paths' are the torch phase's: 150 s did not cover
     # both, and these alone took over 150 s on an H200).
     step tests_cuda 240 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_warp.py \
-      -k "cuda or gpu"
+      tests/test_spec.py -k "cuda or gpu or identity_inverse"
+    step host_stages 60 python3 bench/bench_host_stages.py
     step bench_e2e_variants 200 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
       --variants host-centre,device-centre,gather-host-centre,gather-device-centre --out "$res"
     # The centre-of-mass kernel per block size (batch 1 in a CUDA graph, batch 64), against the C++ core.
@@ -141,6 +142,8 @@ case "$phase" in
   e2e-compiled)
     # The network (fixed-tile stem included) compiled into the stages' graphs, beside the defaults; then
     # batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole.
+    # First the host stages alone (hosts differ: the host's share of a frame is measured with it).
+    step host_stages 60 python3 bench/bench_host_stages.py
     step bench_e2e_compiled 330 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
       --variants host-centre,compiled-device-centre,gather-compiled-device-centre --out "$res"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
