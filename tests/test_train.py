@@ -576,6 +576,8 @@ def test_loader_counts_the_fixed_blocks_tiles_so_the_step_asks_the_device_nothin
     result = trainer.run()
     assert result.steps == 3 and all(math.isfinite(l) for _, l in result.losses)
     assert trainer.model.stem.capacity is not None and int(trainer.model.stem.overflow) == 0
+    logged = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["tile_capacity"] for r in logged if "loss" in r][-1] == trainer.model.stem.capacity
 
 
 def test_cli_errors_are_named(tmp_path, tiny_store, capsys):

@@ -592,6 +592,8 @@ class Trainer:
                     rec = {"step": self.step, "epoch": self.epoch, "batch": self.batch, "loss": mean_loss,
                            "train_mm": float(joint_error_mm(pred, batch, self.grid).mean()),
                            "lr": self.scheduler.get_last_lr()[0], "frames_per_s": frames / dt if dt > 0 else None}
+                    if self._fit_tiles is not None:  # a new capacity is a new shape: when it grew shows here
+                        rec["tile_capacity"] = self.model.stem.capacity
                     self.log(rec)
                     if bar is not None:
                         # drawn with the next update, so a log gets no line per record
