@@ -22,10 +22,21 @@ run=$root/runs/fold$k-$tag
 vox=""; evb=""
 if [ "${FASTV2C_VOXELIZE:-step}" = loader ]; then vox="--voxelize loader --workers 12"; evb="--backend cpp"; fi
 t=$SECONDS
+# The card's clocks, power and temperature each second while it trains (a step rate that falls after a
+# while may be the card throttling, not the code).
+smi=""
+if command -v nvidia-smi >/dev/null; then
+  nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.mem,power.draw,temperature.gpu,utilization.gpu \
+    --format=csv -l 1 > "$out/gpu-$tag.csv" 2>/dev/null & smi=$!
+  # (a field name that this driver lacks empties only this second file)
+  nvidia-smi --query-gpu=timestamp,clocks_throttle_reasons.active --format=csv -l 1 > "$out/gpu-$tag-reasons.csv" \
+    2>/dev/null & smi="$smi $!"
+fi
 resume=""; [ -f "$run/checkpoint.pt" ] && resume="--resume"
 python3 -m fastv2c train "$root/store" --test-subject "$k" --fast --head "$head" --refs "loc-fold$k" --out "$run" \
   --checkpoint-every 500 --no-progress $resume $vox "$@" 2>&1 | tail -15 | tee "$out/train-$tag.log"
 echo "train_s $((SECONDS - t))" | tee -a "$out/train-$tag.log"
+[ -n "$smi" ] && kill $smi 2>/dev/null
 t=$SECONDS
 python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$tag" --no-progress $evb \
   2>&1 | tail -8 | tee "$out/eval-$tag.log"
