@@ -36,7 +36,7 @@ resume=""; [ -f "$run/checkpoint.pt" ] && resume="--resume"
 python3 -m fastv2c train "$root/store" --test-subject "$k" --fast --head "$head" --refs "loc-fold$k" --out "$run" \
   --checkpoint-every 500 --no-progress $resume $vox "$@" 2>&1 | tail -15 | tee "$out/train-$tag.log"
 echo "train_s $((SECONDS - t))" | tee -a "$out/train-$tag.log"
-[ -n "$smi" ] && kill $smi 2>/dev/null
+if [ -n "$smi" ]; then kill $smi 2>/dev/null || true; fi
 t=$SECONDS
 python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$tag" --no-progress $evb \
   2>&1 | tail -8 | tee "$out/eval-$tag.log"
