@@ -226,9 +226,10 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=None, help="loader worker processes")
     p.add_argument("--no-inference", action="store_true")
     p.add_argument("--compiled", action="store_true", help="also time the step with --compile (torch.compile)")
-    p.add_argument("--voxelize", choices=("step", "loader"), default="step",
-                   help="the pre-made rows' data path: voxels in the step (Warp on CUDA) or C++ voxels in the "
-                        "loader workers (what `fastv2c train --voxelize loader` runs)")
+    p.add_argument("--voxelize", choices=("step", "loader", "compact"), default="step",
+                   help="the pre-made rows' data path: voxels in the step (Warp on CUDA), C++ voxels in the "
+                        "loader workers (what `fastv2c train --voxelize loader` runs) or their occupied voxels "
+                        "listed there and set in a grid on the device (`--voxelize compact`)")
     p.add_argument("--profile", action="store_true",
                    help="after each pre-made row, profile a few steps into DIR/profile_<row>.txt")
     p.add_argument("--rows", default=None,

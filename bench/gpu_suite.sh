@@ -27,7 +27,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|train-integral|realism-integral|profile-train|localize-graph|train-fixed) needs_warp=0 ;; train-dense) [ "${FASTV2C_VOXELIZE:-}" = loader ] && needs_warp=0 ;; esac
+case "$phase" in torch|train-integral|realism-integral|profile-train|localize-graph|train-fixed) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -122,6 +122,9 @@ case "$phase" in
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
       --no-inference --steps 20 --workers 12 --voxelize loader --profile \
       --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_sync
+    # The same step fed the occupied voxels' indices instead of dense grids (`--voxelize compact`).
+    step bench_train_compact "$(left 5)" python3 bench/bench_train.py --out "$res/compact" --frames-per-sequence 30 \
+      --no-inference --steps 20 --workers 12 --voxelize compact --rows premade_compiled_gather_fixed_matmul
     ;;
   e2e-gather)
     # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the

@@ -5,7 +5,8 @@
 #   e.g. bash bench/gpu_train.sh /tmp/res 3 dense d0 --dropout 0
 # The shipped fold-3 LocalizationNet (fastv2c/weights/loc-fold3.safetensors, trained on this same
 # deterministic synthetic set) is applied instead of retrained when it exists: saves ~100 s.
-# FASTV2C_VOXELIZE=loader: C++ voxelization in loader workers instead of Warp in the step.
+# FASTV2C_VOXELIZE=loader: C++ voxelization in loader workers instead of Warp in the step; =compact: the
+# workers list the occupied voxels and the step sets them in a grid.
 # LOCALIZE_ARGS: more `fastv2c localize` options (e.g. "--no-cuda-graph").
 set -euo pipefail
 out=$1; k=${2:-3}; head=${3:-dense}; tag=${4:-$head}; shift 4 || true
@@ -20,7 +21,9 @@ if ! python3 -c "from fastv2c.store.frame_store import FrameStore; FrameStore.op
 fi
 run=$root/runs/fold$k-$tag
 vox=""; evb=""
-if [ "${FASTV2C_VOXELIZE:-step}" = loader ]; then vox="--voxelize loader --workers 12"; evb="--backend cpp"; fi
+case "${FASTV2C_VOXELIZE:-step}" in
+  loader|compact) vox="--voxelize $FASTV2C_VOXELIZE --workers 12"; evb="--backend cpp" ;;
+esac
 t=$SECONDS
 # The card's clocks, power and temperature each second while it trains (a step rate that falls after a
 # while may be the card throttling, not the code).

@@ -520,6 +520,35 @@ py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int
   throw py::type_error("grids must be float32 or uint8, got " + std::string(py::str(grids.dtype())));
 }
 
+// indices (K,) int32 and offsets (N + 1,) int64 (0 = offsets[0] <= ... <= offsets[N] = K) of compact grids of side
+// `grid` (even; tile dividing grid / 2).
+py::array_t<std::int64_t> near_tile_counts_compact(const py::array& indices, const py::array& offsets, int grid,
+                                                   int tile, int threads) {
+  const unsigned t = thread_count(threads);
+  const auto* idx = input<std::int32_t>(indices, "indices", {-1});
+  const auto* off = input<std::int64_t>(offsets, "index_offsets", {-1});
+  if (offsets.size() < 1) throw std::invalid_argument("index_offsets must hold N + 1 >= 1 values");
+  const std::int64_t n = offsets.size() - 1;
+  if (off[0] != 0 || off[n] != indices.size())
+    throw std::invalid_argument("index_offsets must start at 0 and end at the number of indices");
+  for (std::int64_t i = 0; i < n; ++i)
+    if (off[i + 1] < off[i]) throw std::invalid_argument("index_offsets must not decrease");
+  if (grid < 2 || grid % 2) throw std::invalid_argument("grid must be even, got " + std::to_string(grid));
+  if (tile < 1 || (grid / 2) % tile)
+    throw std::invalid_argument("tile must be a positive divisor of G / 2 = " + std::to_string(grid / 2) + ", got " +
+                                std::to_string(tile));
+  py::array_t<std::int64_t> counts(static_cast<py::ssize_t>(n));
+  std::int64_t bad;
+  {
+    py::gil_scoped_release release;
+    bad = fastv2c::near_tile_counts_compact(idx, off, n, grid, tile, counts.mutable_data(), t);
+  }
+  if (bad >= 0)
+    throw std::invalid_argument("indices[" + std::to_string(bad) + "] = " + std::to_string(idx[bad]) +
+                                " lies outside the grid [0, " + std::to_string(std::int64_t(grid) * grid * grid) + ")");
+  return counts;
+}
+
 PYBIND11_MODULE(_core, m) {
   m.doc() = "fastv2c C++ core (call it through fastv2c._cpp, which validates the arguments)";
   m.attr("max_depth_mm") = static_cast<double>(fastv2c::kMaxDepthMm);  // = fastv2c.spec.MAX_DEPTH_MM
@@ -531,6 +560,8 @@ PYBIND11_MODULE(_core, m) {
   m.def("copy_rows", &copy_rows, py::arg("src"), py::arg("dst"), py::arg("rows"), "dst[rows] = src[rows]");
   m.def("near_tile_counts", &near_tile_counts, py::arg("grids"), py::arg("tile"), py::arg("threads"),
         "Per grid, the first block's tiles near occupied voxels (fastv2c.nn.gather.tiles_needed of each frame)");
+  m.def("near_tile_counts_compact", &near_tile_counts_compact, py::arg("indices"), py::arg("index_offsets"),
+        py::arg("grid"), py::arg("tile"), py::arg("threads"), "near_tile_counts of compact grids");
   m.def("flat_nonzero", &flat_nonzero, py::arg("x"), "Flat indices of x's nonzero values (float32 or uint8)");
   m.def("sparse_conv_vectorized", &fastv2c::sparse_conv_vectorized, "Whether sparse_conv uses AVX2+FMA here");
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");

@@ -12,4 +12,10 @@ namespace fastv2c {
 template <class D>
 void near_tile_counts(const D* grids, std::int64_t n, int grid, int tile, std::int64_t* counts, unsigned threads);
 
+// The same from compact grids: frame i's occupied voxels are the linear indices (iz * grid + iy) * grid
+// + ix in indices[offsets[i]:offsets[i + 1]]. Returns -1, or the position in indices of the first index
+// outside [0, grid^3) (counts are then not all written).
+std::int64_t near_tile_counts_compact(const std::int32_t* indices, const std::int64_t* offsets, std::int64_t n,
+                                      int grid, int tile, std::int64_t* counts, unsigned threads);
+
 }  // namespace fastv2c

@@ -283,9 +283,15 @@ def test_host_tile_counts_equal_the_devices(seed, half, n, density, dtype, chann
     g = g if channel else g[:, 0]
     want = [int(tiles_needed(torch.from_numpy(g[i:i + 1].reshape(1, 1, grid, grid, grid)).float(), tile))
             for i in range(n)]
+    from fastv2c.voxel import near_tile_counts_compact
+    flat = g.reshape(n, -1)
+    indices = np.concatenate([np.flatnonzero(f) for f in flat]).astype(np.int32)
+    offsets = np.concatenate([[0], np.cumsum([np.count_nonzero(f) for f in flat])]).astype(np.int64)
     for backend in ("cpp", "numpy"):
         got = near_tile_counts(g, tile, backend=backend)
         assert got.dtype == np.int64 and got.tolist() == want, backend
+        got = near_tile_counts_compact(indices, offsets, grid, tile, backend=backend)
+        assert got.dtype == np.int64 and got.tolist() == want, ("compact", backend)
 
 
 def test_host_tile_counts_refuse_what_they_cannot_count():
@@ -314,6 +320,30 @@ def test_host_tile_counts_refuse_what_they_cannot_count():
         native(g, 3, 1)
     with pytest.raises(TypeError, match="uint8"):
         native(g.astype(np.float64), 2, 1)
+    # The compact form: indices in the grid, offsets from 0 to len(indices), never decreasing.
+    from fastv2c.voxel import near_tile_counts_compact
+    from fastv2c.voxel._core import near_tile_counts_compact as native_compact
+    idx, off = np.array([0, 511, 3], np.int32), np.array([0, 2, 3], np.int64)
+    # frame 0: the two far corners, a tile each; frame 1: voxel x = 3, whose pooled output (1, 0, 0) reaches both x tiles
+    assert near_tile_counts_compact(idx, off, 8).tolist() == [2, 2]
+    assert near_tile_counts_compact(idx, off, 8, backend="numpy").tolist() == [2, 2]
+    for bad_idx, bad_off, match in ((np.array([512], np.int32), np.array([0, 1]), "indices must lie in"),
+                                    (idx, np.array([0, 3, 1, 3]), "non-decreasing"),
+                                    (idx, np.array([1, 3]), r"index_offsets\[0\]"),
+                                    (idx, np.array([0, 2]), "len\\(indices\\)")):
+        with pytest.raises(ValueError, match=match):
+            near_tile_counts_compact(bad_idx, bad_off, 8)
+    for grid, tile in ((7, 2), (8, 3)):
+        with pytest.raises(ValueError, match="grid|tile"):
+            near_tile_counts_compact(idx, off, grid, tile)
+    for bad_idx, bad_off, match in ((np.array([512], np.int32), np.array([0, 1], np.int64), "outside the grid"),
+                                    (idx, np.array([0, 3, 1, 3], np.int64), "decrease"),
+                                    (idx, np.array([0, 2], np.int64), "end at"),
+                                    (idx, np.zeros(0, np.int64), "N \\+ 1")):
+        with pytest.raises(ValueError, match=match):
+            native_compact(bad_idx, bad_off, 8, 2, 1)
+    with pytest.raises(TypeError, match="int32"):
+        native_compact(idx.astype(np.int64), off, 8, 2, 1)
 
 
 def test_compiled_model_traces_the_fixed_block_in_one_graph():

@@ -580,6 +580,38 @@ def test_loader_counts_the_fixed_blocks_tiles_so_the_step_asks_the_device_nothin
     assert [r["tile_capacity"] for r in logged if "loss" in r][-1] == trainer.model.stem.capacity
 
 
+def test_compact_loader_gives_the_dense_loaders_grids_counts_and_losses(tmp_path, tiny_store):
+    """voxelize='compact': the workers list the occupied voxels, the step sets them in a zeroed grid; the
+    grids, the tile counts and a run's losses are the dense loader's."""
+    from fastv2c.store.frame_store import FrameStore
+    from fastv2c.store.torch_dataset import StoreBatches, make_loader
+    from fastv2c.train.distributed import DistInfo
+    from fastv2c.train.trainer import open_data
+    store = FrameStore.open(tiny_store)
+    g = VoxelGrid(grid=32)
+    dense = StoreBatches(store, np.arange(24), 8, seed=2, grid=g, voxelize="cpu", dtype=np.uint8, near_tiles=2)
+    compact = StoreBatches(store, np.arange(24), 8, seed=2, grid=g, voxelize="compact", near_tiles=2)
+    for a, b in zip(dense, compact):
+        assert "voxels" not in b and b["occupied"].dtype == torch.int32
+        grids = torch.zeros_like(a["voxels"])
+        grids.view(-1)[b["occupied"].long()] = 1
+        assert torch.equal(grids, a["voxels"]) and torch.equal(a["near_tiles"], b["near_tiles"])
+    with pytest.raises(ValueError, match="int32"):
+        StoreBatches(store, np.arange(24), 4000, grid=VoxelGrid(grid=88), voxelize="compact")
+    losses = {}
+    for mode in ("loader", "compact"):
+        cfg = TrainConfig(store=str(tiny_store), test_subject=0, out=str(tmp_path / mode), grid=32, batch_size=4,
+                          epochs=1, max_steps=3, gather_block=True, gather_tiles="fixed", voxelize=mode, eval_frames=8,
+                          progress=False, log_every=1)
+        _, batches, evals, _ = open_data(cfg, DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")))
+        assert batches.voxelize == {"loader": "cpu", "compact": "compact"}[mode] and batches.near_tiles == 2
+        trainer = Trainer(cfg, batches, evals, intrinsics=store.intrinsics, cube_mm=store.cube_mm,
+                          make_loader=make_loader)
+        result = trainer.run()
+        losses[mode] = ([l for _, l in result.losses], [m for _, m in result.eval_mm])
+    assert losses["compact"] == losses["loader"]
+
+
 def test_cli_errors_are_named(tmp_path, tiny_store, capsys):
     from fastv2c.cli import main
     assert main(["train", str(tmp_path / "nope"), "--test-subject", "0", "--out", str(tmp_path / "o")]) == 2

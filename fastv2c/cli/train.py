@@ -76,7 +76,8 @@ def _add_speed(parser) -> None:
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
-                        help="loader: dense grids built on the CPU; step: compact crops voxelized on the device "
+                        help="loader: dense grids built on the CPU; compact: their occupied voxels listed on the "
+                             "CPU, set in a grid on the device; step: compact crops voxelized on the device "
                              "(default: loader; step with --fast)")
     parser.add_argument("--workers", type=int, default=None,
                         help="data loader worker processes (default: 0, loading in the training process; 4 with --fast)")

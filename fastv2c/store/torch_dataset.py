@@ -66,9 +66,12 @@ class StoreBatches(IterableDataset):
         augment: :class:`~fastv2c.spec.AugmentRanges`, or ``None`` for identity.
         grid: voxel grid (cube, side, margin) of the targets and voxels.
         voxelize: ``"cpu"`` adds ``"voxels"`` (B, 1, G, G, G) made in the worker by the C++ core;
+            ``"compact"`` adds ``"occupied"`` (K,) int32 instead, the batch's occupied voxels as flat
+            indices into ``(B, 1, G, G, G)`` (a few thousand a frame where a grid is ``G**3`` bytes: what
+            travels through the workers' IPC and PCIe; the step sets them in a zeroed grid);
             ``"none"`` leaves voxelization to the training step (e.g. Warp on the GPU).
         dtype: torch dtype of ``"voxels"`` (float32, float16, bfloat16 or uint8).
-        near_tiles: a tile side: with ``voxelize="cpu"`` each batch also holds ``"near_tiles"`` (B,)
+        near_tiles: a tile side: with ``voxelize="cpu"`` or ``"compact"`` each batch also holds ``"near_tiles"`` (B,)
             int64, the tiles of that side that FastV2CNet's gather block computes for each grid
             (:func:`fastv2c.voxel.near_tile_counts`), counted in the worker; ``None``: not counted.
         shuffle, drop_last: as for a DataLoader; DDP needs ``drop_last=True`` or the wrap padding.
@@ -78,7 +81,8 @@ class StoreBatches(IterableDataset):
     A batch is a dict of tensors: ``index`` (B,) int64, ``depth`` (P,) int32 when the store holds
     uint16 mm, else float32, ``offsets`` (B+1,) int64, ``boxes`` (B, 4) int64, ``refs`` (B, 3)
     float64, ``aug`` (B, 5) float64, ``joints`` (B, 21, 3) float32 mm, ``target`` (B, 21, 3)
-    float32, and ``voxels`` (with ``near_tiles`` when asked for) when ``voxelize="cpu"``.
+    float32, and ``voxels`` (``occupied`` for ``"compact"``; with ``near_tiles`` when asked for) when
+    the worker voxelizes.
     """
 
     def __init__(self, store, indices, batch_size: int, *, seed: int = 0,
@@ -101,8 +105,11 @@ class StoreBatches(IterableDataset):
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
         if rank >= world_size:
             raise ValueError(f"rank must be in [0, world_size={world_size}), got {rank}")
-        if voxelize not in ("cpu", "none"):
-            raise ValueError(f"voxelize must be 'cpu' or 'none', got {voxelize!r}")
+        if voxelize not in ("cpu", "compact", "none"):
+            raise ValueError(f"voxelize must be 'cpu', 'compact' or 'none', got {voxelize!r}")
+        if voxelize == "compact" and batch_size * grid.voxels > np.iinfo(np.int32).max:
+            raise ValueError(f"voxelize='compact' indexes a batch's grids with int32: batch_size * G^3 = "
+                             f"{batch_size * grid.voxels:,} is too many voxels; use voxelize='cpu' or a smaller batch")
         if augment is not None and not isinstance(augment, AugmentRanges):
             raise TypeError(f"augment must be an AugmentRanges or None, got {type(augment).__name__}")
         if not isinstance(grid, VoxelGrid):
@@ -115,8 +122,8 @@ class StoreBatches(IterableDataset):
             if isinstance(near_tiles, bool) or not isinstance(near_tiles, (int, np.integer)) or near_tiles < 1 \
                     or side % near_tiles:
                 raise ValueError(f"near_tiles must be None or a positive divisor of G / 2 = {side}, got {near_tiles!r}")
-            if voxelize != "cpu":
-                raise ValueError("near_tiles counts the worker's grids: it needs voxelize='cpu'")
+            if voxelize == "none":
+                raise ValueError("near_tiles counts the worker's grids: it needs voxelize='cpu' or 'compact'")
         self.near_tiles = near_tiles
         self.shuffle, self.drop_last, self.threads = bool(shuffle), bool(drop_last), threads
         self.epoch, self.start_batch = 0, 0
@@ -162,14 +169,32 @@ class StoreBatches(IterableDataset):
                "joints": torch.from_numpy(b["joints"]), "target": torch.from_numpy(target)}
         if self.voxelize == "cpu":
             out.update(self._voxels(b, aug))
+        elif self.voxelize == "compact":
+            out.update(self._occupied(b, aug))
+        return out
+
+    def _worker_threads(self):
+        if self.threads is None and get_worker_info() is not None:
+            return 1  # the loader's worker processes already share the cores
+        return self.threads
+
+    def _occupied(self, b: dict, aug: np.ndarray) -> dict:
+        """``{"occupied": ...}`` (flat int32 indices into the batch's grids), and ``"near_tiles"`` when asked for."""
+        from fastv2c.voxel import near_tile_counts_compact, occupied_indices
+        threads = self._worker_threads()
+        indices, offsets = occupied_indices(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, grid=self.grid,
+                                            intrinsics=self.store.intrinsics, backend="cpp", threads=threads)
+        frame = np.repeat(np.arange(offsets.size - 1, dtype=np.int64), np.diff(offsets))
+        out = {"occupied": torch.from_numpy((frame * self.grid.voxels + indices).astype(np.int32))}
+        if self.near_tiles is not None:
+            out["near_tiles"] = torch.from_numpy(near_tile_counts_compact(
+                indices, offsets, self.grid.grid, self.near_tiles, backend="cpp", threads=threads))
         return out
 
     def _voxels(self, b: dict, aug: np.ndarray) -> dict:
         """``{"voxels": ...}``, and ``"near_tiles"`` when asked for."""
         from fastv2c.voxel import near_tile_counts, voxelize_depth
-        threads = self.threads
-        if threads is None and get_worker_info() is not None:
-            threads = 1  # the loader's worker processes already share the cores
+        threads = self._worker_threads()
         # uint8 then one cast: 3-4x faster here than filling float32 grids natively, same 0/1 values.
         grids = voxelize_depth(b["depth"], b["boxes"], b["offsets"], b["refs"], aug, grid=self.grid,
                                intrinsics=self.store.intrinsics, dtype=np.uint8, backend="cpp", threads=threads)

@@ -26,7 +26,7 @@ from fastv2c.spec import GRID, MARGIN, PAPER_AUGMENTATION, AugmentRanges, Geomet
 PAPER_LR = 3e-4
 PAPER_BATCH = 4
 AMP_MODES = ("none", "bf16", "fp16")
-VOXELIZE_MODES = ("loader", "step")
+VOXELIZE_MODES = ("loader", "compact", "step")
 GATHER_TILES = ("listed", "fixed")
 #: How the gather block computes its first convolution on the tiles: ``F.conv3d``, or one matmul of the
 #: 27-voxel patches by a 27 x 16 matrix (the same function).
@@ -38,6 +38,8 @@ class TrainConfig:
     """Everything one training run depends on (saved in the checkpoint).
 
     ``voxelize``: ``"loader"`` builds dense grids in the data loader on the CPU (the C++ back end);
+    ``"compact"`` has the loader list each grid's occupied voxels (the C++ back end) and the step set
+    them in a zeroed grid on the device (the same grids, a few MB less a batch to carry);
     ``"step"`` ships compact depth crops and voxelizes on the training device inside the step
     (Warp on CUDA, the C++ or NumPy back end on the CPU). ``max_steps`` stops the run after that
     many optimizer steps in total (the schedule still spans the full epochs).

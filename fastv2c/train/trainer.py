@@ -465,8 +465,13 @@ class Trainer:
             x = self.voxelizer(batch)
         elif "voxels" in batch:
             x = batch["voxels"].to(self.device, non_blocking=True)
+        elif "occupied" in batch:  # the loader's flat indices of the occupied voxels
+            g = self.grid.grid
+            x = torch.zeros((batch["target"].shape[0], 1, g, g, g), dtype=torch.uint8, device=self.device)
+            x.view(-1)[batch["occupied"].to(self.device, non_blocking=True).long()] = 1
         else:
-            raise ValueError("batch has no 'voxels'; build the batches with voxelize='cpu' or train with voxelize='step'")
+            raise ValueError("batch has no 'voxels'; build the batches with voxelize='cpu' or 'compact', or train "
+                             "with voxelize='step'")
         if not (x.dtype == torch.bfloat16 and self.amp_dtype is torch.bfloat16):
             x = x.float()
         if self.cfg.channels_last:
@@ -684,10 +689,10 @@ def open_data(cfg: TrainConfig, info: dd.DistInfo):
     if len(train_idx) == 0:
         raise ValueError(f"store {path}: no training frames when subject {cfg.test_subject} is held out")
     grid = store.geometry.with_grid(cfg.grid, cfg.margin).grid
-    mode = "none" if cfg.voxelize == "step" else "cpu"
+    mode = {"step": "none", "loader": "cpu", "compact": "compact"}[cfg.voxelize]
     # Loader grids travel as uint8 (a quarter of float32 through worker IPC and PCIe); inputs() casts on the device.
     # A fixed-capacity gather block is sized from the workers' tile counts (no host sync a step).
-    counted = GATHER_TILE if mode == "cpu" and cfg.gather_block and cfg.gather_tiles == "fixed" else None
+    counted = GATHER_TILE if mode != "none" and cfg.gather_block and cfg.gather_tiles == "fixed" else None
     train_batches = StoreBatches(store, train_idx, cfg.batch_size, seed=cfg.seed, augment=cfg.augment, grid=grid,
                                  voxelize=mode, dtype=np.uint8, shuffle=True, drop_last=True, rank=info.rank,
                                  world_size=info.world_size, near_tiles=counted)

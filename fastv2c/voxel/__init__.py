@@ -319,3 +319,24 @@ def near_tile_counts(grids, tile: int = 2, *, backend: str | None = None, thread
         raise ValueError(f"tile must be a positive divisor of G / 2 = {half}, got {tile!r}")
     options = _thread_options(backend, threads)
     return backend_module(backend).near_tile_counts(grids, int(tile), **options)
+
+
+def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, *, backend: str | None = None,
+                             threads: int | None = None) -> np.ndarray:
+    """:func:`near_tile_counts` of compact grids of side ``grid``: frame i's occupied voxels are the
+    linear indices ``(iz*G + iy)*G + ix`` in ``indices[index_offsets[i]:index_offsets[i + 1]]`` (the
+    form :func:`occupied_indices` gives). ``backend="numpy"`` expands them and counts the dense grids."""
+    backend = backend or default_backend()
+    if backend not in ("cpp", "numpy"):
+        raise ValueError(f"near_tile_counts_compact runs on backend 'cpp' or 'numpy', got {backend!r}")
+    if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2 or grid % 2:
+        raise ValueError(f"grid must be an even side of at least 2, got {grid!r}")
+    if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1 or (grid // 2) % tile:
+        raise ValueError(f"tile must be a positive divisor of G / 2 = {grid // 2}, got {tile!r}")
+    options = _thread_options(backend, threads)
+    if backend == "numpy":
+        from fastv2c.voxel.compact import expand_indices
+        return near_tile_counts(expand_indices(indices, index_offsets, int(grid)), tile, backend="numpy")
+    from fastv2c.voxel.compact import checked_compact
+    idx, off = checked_compact(indices, index_offsets, int(grid))
+    return backend_module("cpp").near_tile_counts_compact(idx, off, int(grid), int(tile), **options)

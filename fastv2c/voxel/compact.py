@@ -41,6 +41,14 @@ def _indices_1d(name: str, value) -> np.ndarray:
     return arr.astype(np.int64, copy=False)
 
 
+def checked_compact(indices, index_offsets, grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices int32, index_offsets int64)`` of compact grids of side ``grid``, checked (see
+    :func:`_check_compact`): what native code may read without checking again."""
+    idx, off = _indices_1d("indices", indices), _indices_1d("index_offsets", index_offsets)
+    _check_compact(idx, off, None, int(grid) ** 3)
+    return np.ascontiguousarray(idx, dtype=np.int32), np.ascontiguousarray(off, dtype=np.int64)
+
+
 def compact_nbytes(indices, index_offsets) -> float:
     """Mean bytes per frame of the compact form (int32 indices plus one int64 offset a frame)."""
     indices, index_offsets = _indices_1d("indices", indices), _indices_1d("index_offsets", index_offsets)
