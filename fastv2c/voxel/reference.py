@@ -305,15 +305,22 @@ def near_tile_counts(grids, tile: int = 2) -> np.ndarray:
     g = np.asarray(grids)
     g = g.reshape(g.shape[0], *g.shape[-3:]) != 0
     n, s = g.shape[0], g.shape[-1] // 2
-    occupied = g.reshape(n, s, 2, s, 2, s, 2).any(axis=(2, 4, 6))
-    near = occupied.copy()
-    for axis in (1, 2, 3):  # Chebyshev distance 1 = a 3-wide max along each axis in turn
-        grown = near.copy()
-        ahead = [slice(None)] * 4
-        behind = [slice(None)] * 4
-        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
-        grown[tuple(behind)] |= near[tuple(ahead)]
-        grown[tuple(ahead)] |= near[tuple(behind)]
-        near = grown
+    near = dilate(g.reshape(n, s, 2, s, 2, s, 2).any(axis=(2, 4, 6)))  # Chebyshev distance 1
     t = s // tile
     return near.reshape(n, t, tile, t, tile, t, tile).any(axis=(2, 4, 6)).reshape(n, -1).sum(axis=1).astype(np.int64)
+
+
+def dilate(mask: np.ndarray, steps: int = 1) -> np.ndarray:
+    """``mask`` (bool ``(..., D, H, W)``) grown by ``steps`` voxels in every direction of its last three
+    axes (a 3x3x3 cube each step)."""
+    out = mask.copy()
+    for _ in range(steps):
+        for axis in (-3, -2, -1):
+            grown = out.copy()
+            lo = [slice(None)] * out.ndim
+            hi = [slice(None)] * out.ndim
+            lo[axis], hi[axis] = slice(1, None), slice(None, -1)
+            grown[tuple(lo)] |= out[tuple(hi)]
+            grown[tuple(hi)] |= out[tuple(lo)]
+            out = grown
+    return out

@@ -7,6 +7,7 @@ import numpy as np
 from torch import nn
 
 from fastv2c.voxel import _core
+from fastv2c.voxel.reference import dilate
 
 
 def vectorized() -> bool:
@@ -66,21 +67,6 @@ def conv_weight(conv: nn.Conv3d) -> tuple[np.ndarray, np.ndarray | None]:
     weight = np.ascontiguousarray(w.permute(2, 3, 4, 1, 0).reshape(-1, w.shape[1], w.shape[0]).numpy())
     bias = None if conv.bias is None else np.ascontiguousarray(conv.bias.detach().float().cpu().numpy())
     return weight, bias
-
-
-def dilate(mask: np.ndarray, steps: int = 1) -> np.ndarray:
-    """``mask`` (bool ``(D, H, W)``) grown by ``steps`` voxels in every direction (a 3x3x3 cube each step)."""
-    out = mask.copy()
-    for _ in range(steps):
-        for axis in range(3):
-            grown = out.copy()
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[axis], hi[axis] = slice(1, None), slice(None, -1)
-            grown[tuple(lo)] |= out[tuple(hi)]
-            grown[tuple(hi)] |= out[tuple(lo)]
-            out = grown
-    return out
 
 
 __all__ = ["copy_rows", "flat_nonzero", "max_rows", "conv_taps", "conv_weight", "dilate", "sparse_conv", "vectorized"]
