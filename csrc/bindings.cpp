@@ -501,6 +501,14 @@ py::array_t<std::int64_t> near_tiles_typed(const py::array& grids, std::int64_t 
   return counts;
 }
 
+// The gather block's tiles of a grid of side `grid`: grid even, tile a positive divisor of grid / 2.
+void check_tile(std::int64_t grid, int tile) {
+  if (grid < 2 || grid % 2) throw std::invalid_argument("grids must be cubes of an even side, got " + std::to_string(grid));
+  if (tile < 1 || (grid / 2) % tile)
+    throw std::invalid_argument("tile must be a positive divisor of G / 2 = " + std::to_string(grid / 2) + ", got " +
+                                std::to_string(tile));
+}
+
 // grids (N, 1, G, G, G) or (N, G, G, G), uint8 or float32, C-contiguous; G even, tile dividing G / 2.
 py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int threads) {
   const unsigned t = thread_count(threads);
@@ -509,11 +517,9 @@ py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int
   if ((d != 4 && d != 5) || (d == 5 && grids.shape(1) != 1))
     throw std::invalid_argument("grids must have shape (N, 1, G, G, G) or (N, G, G, G), got " + shape_str(grids));
   const py::ssize_t g = grids.shape(d - 1);
-  if (grids.shape(d - 2) != g || grids.shape(d - 3) != g || g < 2 || g % 2)
+  if (grids.shape(d - 2) != g || grids.shape(d - 3) != g)
     throw std::invalid_argument("grids must be cubes of an even side, got " + shape_str(grids));
-  if (tile < 1 || (g / 2) % tile)
-    throw std::invalid_argument("tile must be a positive divisor of G / 2 = " + std::to_string(g / 2) + ", got " +
-                                std::to_string(tile));
+  check_tile(g, tile);
   const std::int64_t n = grids.shape(0);
   if (py::isinstance<py::array_t<float>>(grids)) return near_tiles_typed<float>(grids, n, int(g), tile, t);
   if (py::isinstance<py::array_t<std::uint8_t>>(grids)) return near_tiles_typed<std::uint8_t>(grids, n, int(g), tile, t);
@@ -527,16 +533,10 @@ py::array_t<std::int64_t> near_tile_counts_compact(const py::array& indices, con
   const unsigned t = thread_count(threads);
   const auto* idx = input<std::int32_t>(indices, "indices", {-1});
   const auto* off = input<std::int64_t>(offsets, "index_offsets", {-1});
-  if (offsets.size() < 1) throw std::invalid_argument("index_offsets must hold N + 1 >= 1 values");
-  const std::int64_t n = offsets.size() - 1;
-  if (off[0] != 0 || off[n] != indices.size())
-    throw std::invalid_argument("index_offsets must start at 0 and end at the number of indices");
-  for (std::int64_t i = 0; i < n; ++i)
-    if (off[i + 1] < off[i]) throw std::invalid_argument("index_offsets must not decrease");
-  if (grid < 2 || grid % 2) throw std::invalid_argument("grid must be even, got " + std::to_string(grid));
-  if (tile < 1 || (grid / 2) % tile)
-    throw std::invalid_argument("tile must be a positive divisor of G / 2 = " + std::to_string(grid / 2) + ", got " +
-                                std::to_string(tile));
+  if (offsets.shape(0) < 1) throw std::invalid_argument("index_offsets must have shape (N + 1,), got (0,)");
+  const std::int64_t n = offsets.shape(0) - 1;
+  fastv2c::check_point_offsets(indices.shape(0), off, n);
+  check_tile(grid, tile);
   py::array_t<std::int64_t> counts(static_cast<py::ssize_t>(n));
   std::int64_t bad;
   {

@@ -337,8 +337,8 @@ def test_host_tile_counts_refuse_what_they_cannot_count():
         with pytest.raises(ValueError, match="grid|tile"):
             near_tile_counts_compact(idx, off, grid, tile)
     for bad_idx, bad_off, match in ((np.array([512], np.int32), np.array([0, 1], np.int64), "outside the grid"),
-                                    (idx, np.array([0, 3, 1, 3], np.int64), "decrease"),
-                                    (idx, np.array([0, 2], np.int64), "end at"),
+                                    (idx, np.array([0, 3, 1, 3], np.int64), "non-decreasing"),
+                                    (idx, np.array([0, 2], np.int64), "offsets\\[-1\\] must equal"),
                                     (idx, np.zeros(0, np.int64), "N \\+ 1")):
         with pytest.raises(ValueError, match=match):
             native_compact(bad_idx, bad_off, 8, 2, 1)
