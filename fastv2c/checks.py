@@ -360,6 +360,15 @@ def usable_cores() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
+def check_tile(tile, grid: int, name: str = "tile") -> int:
+    """``tile`` as the side (pooled voxels) of the gather block's tiles on a grid of side ``grid``: a
+    positive divisor of ``grid / 2`` (ValueError otherwise, naming the argument ``name``)."""
+    half = int(grid) // 2
+    if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1 or half % tile:
+        raise ValueError(f"{name} must be a positive divisor of G / 2 = {half}, got {tile!r}")
+    return int(tile)
+
+
 def check_threads(threads) -> int:
     """``None`` means all cores (:func:`usable_cores`); otherwise an int in ``[1, MAX_THREADS]`` (ValueError otherwise)."""
     if threads is None:

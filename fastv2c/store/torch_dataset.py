@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from fastv2c import checks as check
 from fastv2c.voxel.reference import joints_to_target
 from fastv2c.spec import DEFAULT_GRID, PAPER_AUGMENTATION, AugmentRanges, VoxelGrid, augmentation_params
 from fastv2c.store.frame_store import FrameStore
@@ -118,10 +119,7 @@ class StoreBatches(IterableDataset):
         self.seed, self.augment, self.grid, self.voxelize = int(seed), augment, grid, voxelize
         self.dtype = _torch_dtype(dtype)
         if near_tiles is not None:
-            side = grid.grid // 2
-            if isinstance(near_tiles, bool) or not isinstance(near_tiles, (int, np.integer)) or near_tiles < 1 \
-                    or side % near_tiles:
-                raise ValueError(f"near_tiles must be None or a positive divisor of G / 2 = {side}, got {near_tiles!r}")
+            near_tiles = check.check_tile(near_tiles, grid.grid, "near_tiles")
             if voxelize == "none":
                 raise ValueError("near_tiles counts the worker's grids: it needs voxelize='cpu' or 'compact'")
         self.near_tiles = near_tiles

@@ -314,11 +314,9 @@ def near_tile_counts(grids, tile: int = 2, *, backend: str | None = None, thread
     if grids.ndim not in (4, 5) or (grids.ndim == 5 and grids.shape[1] != 1) \
             or len(set(grids.shape[-3:])) != 1 or grids.shape[-1] < 2 or grids.shape[-1] % 2:
         raise ValueError(f"grids must have shape (N, 1, G, G, G) or (N, G, G, G) with G even, got {grids.shape}")
-    half = grids.shape[-1] // 2
-    if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1 or half % tile:
-        raise ValueError(f"tile must be a positive divisor of G / 2 = {half}, got {tile!r}")
+    tile = check.check_tile(tile, grids.shape[-1])
     options = _thread_options(backend, threads)
-    return backend_module(backend).near_tile_counts(grids, int(tile), **options)
+    return backend_module(backend).near_tile_counts(grids, tile, **options)
 
 
 def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, *, backend: str | None = None,
@@ -331,12 +329,11 @@ def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, *
         raise ValueError(f"near_tile_counts_compact runs on backend 'cpp' or 'numpy', got {backend!r}")
     if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2 or grid % 2:
         raise ValueError(f"grid must be an even side of at least 2, got {grid!r}")
-    if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 1 or (grid // 2) % tile:
-        raise ValueError(f"tile must be a positive divisor of G / 2 = {grid // 2}, got {tile!r}")
+    tile = check.check_tile(tile, grid)
     options = _thread_options(backend, threads)
     if backend == "numpy":
         from fastv2c.voxel.compact import expand_indices
         return near_tile_counts(expand_indices(indices, index_offsets, int(grid)), tile, backend="numpy")
     from fastv2c.voxel.compact import checked_compact
     idx, off = checked_compact(indices, index_offsets, int(grid))
-    return backend_module("cpp").near_tile_counts_compact(idx, off, int(grid), int(tile), **options)
+    return backend_module("cpp").near_tile_counts_compact(idx, off, int(grid), tile, **options)
