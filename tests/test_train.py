@@ -51,6 +51,9 @@ def test_loss_falls_and_mm_error_drops(tmp_path, hands):
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     steps = [r for r in records if "loss" in r]
     assert steps and all(r["frames_per_s"] > 0 and math.isfinite(r["loss"]) for r in steps)
+    # The first step's wait for data and its own time (compiling, on a GPU) are in the first record, once.
+    timed = [r for r in steps if "first_step_s" in r]
+    assert [r["step"] for r in timed] == [6] and timed[0]["first_batch_s"] >= 0 and timed[0]["first_step_s"] > 0
     assert [r["eval_mm"] for r in records if r.get("event") == "epoch_end"] == pytest.approx(mm)
     assert records[-1]["event"] == "final" and records[-1]["ranks_agree"]
     pos = load_checkpoint(tmp_path / "checkpoint.pt")["position"]  # written at the last epoch end
@@ -116,7 +119,7 @@ def test_resume_of_a_0_1_0_checkpoint_continues_exactly(tmp_path, hands):
 @pytest.mark.parametrize("native", [True, False])
 def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, monkeypatch, capsys):
     """amp='bf16' on a CPU: bf16 autocast where the CPU has bf16 instructions, else float32 (said by a
-    warning); either way the run trains and resumes exactly."""
+    warning); either way the run trains and resumes exactly. Grids below 24 train in float32 (said too)."""
     import fastv2c.runtime.predictor as inference
     import fastv2c.train.config as train_module
     from fastv2c.cli.train import error_text
@@ -129,8 +132,13 @@ def test_bf16_autocast_on_the_cpu_where_it_is_native(tmp_path, hands, native, mo
         assert amp_dtype("bf16", cpu) == (torch.bfloat16 if native else None) and amp_dtype("none", cpu) is None
     with pytest.warns(UserWarning, match=r"amp='fp16' on cpu: float32 instead \(fp16 autocast is for CUDA\)"):
         assert amp_dtype("fp16", cpu) is None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert amp_dtype("bf16", cpu, 16) is None and amp_dtype("bf16", cpu, 24) == amp_dtype("bf16", cpu)
+    assert any("grid 16 < 24" in str(w.message) for w in caught) == native
     assert capsys.readouterr().err == ""  # through warnings, not printed
-    kw = dict(train=range(12), epochs=2, checkpoint_every=3, max_steps=6, lr=1e-3, amp="bf16", eval_frames=0)
+    kw = dict(train=range(12), epochs=2, checkpoint_every=3, max_steps=6, lr=1e-3, amp="bf16", eval_frames=0,
+              grid=24)
     straight = make_trainer(tmp_path / "a", hands, **kw)
     assert straight.amp_dtype == (torch.bfloat16 if native else None)
     straight.run()

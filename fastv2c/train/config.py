@@ -137,28 +137,42 @@ def fast_profile(world_size: int = 1, batch_size: int | None = None, *, device: 
                 gather_first="matmul" if on_cuda and grid >= GRID else "conv", profile="fast")
 
 
-def amp_dtype(amp: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype of ``amp`` on ``device`` (``None``: float32).
+def amp_dtype(amp: str, device: torch.device, grid: int | None = None) -> torch.dtype | None:
+    """The autocast dtype of ``amp`` on ``device`` for FastV2CNet at ``grid`` (``None``: float32).
 
     CUDA: bf16 or fp16. CPU: bf16 where the CPU has bf16 instructions (AVX512-BF16/AMX; measured
-    speed-ups in docs/benchmarks.md); elsewhere, and fp16 on a CPU, float32, with a warning once a process.
+    speed-ups in docs/benchmarks.md) and the grid is at least :data:`MIN_CPU_BF16_GRID`; elsewhere, and
+    fp16 on a CPU, float32, with a warning once a process.
     """
     if amp == "none":
         return None
     if device.type == "cuda":
         return {"bf16": torch.bfloat16, "fp16": torch.float16}[amp]
     from fastv2c.runtime.predictor import cpu_has_bf16
-    if amp == "bf16" and device.type == "cpu" and cpu_has_bf16():
+    small = grid is not None and grid < MIN_CPU_BF16_GRID
+    if amp == "bf16" and device.type == "cpu" and cpu_has_bf16() and not small:
         return torch.bfloat16
-    why = ("this CPU has no bf16 instructions" if device.type == "cpu" else f"no autocast on {device.type}") \
-        if amp == "bf16" else f"{amp} autocast is for CUDA"
-    if (amp, device.type) not in _AMP_NOTED:
-        _AMP_NOTED.add((amp, device.type))
+    if amp != "bf16":
+        why = f"{amp} autocast is for CUDA"
+    elif device.type != "cpu":
+        why = f"no autocast on {device.type}"
+    elif small and cpu_has_bf16():
+        why = (f"grid {grid} < {MIN_CPU_BF16_GRID}: torch's CPU bf16 convolution gives NaN weight gradients on "
+               "the 2 x 2 x 2 maps of such grids")
+    else:
+        why = "this CPU has no bf16 instructions"
+    if (amp, device.type, why) not in _AMP_NOTED:
+        _AMP_NOTED.add((amp, device.type, why))
         warnings.warn(f"amp={amp!r} on {device}: float32 instead ({why})", stacklevel=2)
     return None
 
 
-_AMP_NOTED: set = set()  # (amp, device type) pairs already reported by amp_dtype
+#: The smallest grid trained in bf16 on a CPU: at grids 8 and 16 the trunk's 3 x 3 x 3 convolutions run on
+#: 2 x 2 x 2 maps, where torch's CPU bf16 weight gradient (oneDNN) can read memory it never wrote and
+#: give NaN (tests/test_train.py shows it on a CPU with bf16 instructions).
+MIN_CPU_BF16_GRID = 24
+
+_AMP_NOTED: set = set()  # (amp, device type, reason) already reported by amp_dtype
 
 
 def model_config(cfg: TrainConfig, geometry: Geometry, dataset: DatasetInfo = MSRA) -> dict:

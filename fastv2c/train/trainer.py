@@ -257,7 +257,7 @@ class Trainer:
                              f"({cfg.batch_size} per rank x {self.info.world_size} ranks)")
         self.total_steps = cfg.epochs * self.steps_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(cfg, self.total_steps))
-        self.amp_dtype = amp_dtype(cfg.amp, self.device)
+        self.amp_dtype = amp_dtype(cfg.amp, self.device, cfg.grid)
         # its name in checkpoints: the same --amp can mean bf16 on one CPU and float32 on another
         self.autocast = str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "float32"
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
@@ -273,6 +273,8 @@ class Trainer:
         self.result = TrainResult(out=self.out, checkpoint=self.ckpt_path, weights=self.weights_path, steps=0, epoch=0,
                                   parameters=parameter_count(model))
         self._tb = None
+        # The first step's wait for its batch and its own seconds (compile included), for its log record.
+        self._startup = None
 
     # ---- state -------------------------------------------------------------------------------
     def _rng_state(self) -> dict:
@@ -576,7 +578,7 @@ class Trainer:
             self.train_batches.set_epoch(self.epoch)
             self.train_batches.set_start_batch(self.batch)
             pin = cfg.pin_memory and self.device.type == "cuda"
-            for batch in self.make_loader(self.train_batches, cfg.num_workers, pin):
+            for batch in self._first_step_timed(self.make_loader(self.train_batches, cfg.num_workers, pin)):
                 loss, pred = self.train_step(batch)
                 self.step += 1
                 self.batch += 1
@@ -599,6 +601,9 @@ class Trainer:
                            "lr": self.scheduler.get_last_lr()[0], "frames_per_s": frames / dt if dt > 0 else None}
                     if self._fit_tiles is not None:  # a new capacity is a new shape: when it grew shows here
                         rec["tile_capacity"] = self.model.stem.capacity
+                    if self._startup:
+                        rec.update(self._startup)
+                        self._startup = {}
                     self.log(rec)
                     if bar is not None:
                         # drawn with the next update, so a log gets no line per record
@@ -621,6 +626,24 @@ class Trainer:
                 if not stop:
                     raise RuntimeError(f"the training batches of epoch {self.epoch} ended after batch {self.batch}, "
                                        f"but len() promised {self.steps_per_epoch}")
+
+    def _first_step_timed(self, batches):
+        """``batches`` as they come; the first of this process's run also sets ``_startup``: the seconds until
+        it came (loader workers starting) and those of its step (compiling, on a GPU synchronised)."""
+        if self._startup is not None:
+            yield from batches
+            return
+        t0 = time.perf_counter()
+        batches = iter(batches)
+        first = next(batches, None)
+        if first is None:
+            return
+        t1 = time.perf_counter()
+        yield first
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self._startup = {"first_batch_s": t1 - t0, "first_step_s": time.perf_counter() - t1}
+        yield from batches
 
     def _check_finite(self, window: list) -> None:
         """Stop (on every rank alike) when a loss of the steps not yet logged is not finite."""
