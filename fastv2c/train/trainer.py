@@ -273,8 +273,7 @@ class Trainer:
         self.result = TrainResult(out=self.out, checkpoint=self.ckpt_path, weights=self.weights_path, steps=0, epoch=0,
                                   parameters=parameter_count(model))
         self._tb = None
-        # The first step's wait for its batch and its own seconds (compile included), for its log record.
-        self._startup = None
+        self._startup = None  # the first step's wait for its batch and its own seconds, for its log record
 
     # ---- state -------------------------------------------------------------------------------
     def _rng_state(self) -> dict:
