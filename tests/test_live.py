@@ -265,15 +265,16 @@ def test_fastv2c_live_summary_names_the_engine_and_frames_per_s():
 
 
 _ENGINE_CHECK = """
-import sys, numpy as np
+import sys, numpy as np, torch
 from fastv2c.live.loop import LivePipeline
 from fastv2c.live.sources import SyntheticSource
 from fastv2c.spec import Intrinsics
 engine, weights = sys.argv[1], sys.argv[2]
 frames = list(SyntheticSource(Intrinsics(fx=475.0, fy=475.0, cx=320.0, cy=240.0, width=640, height=480),
                               gestures=[5], frames_per_gesture=2))
-a = LivePipeline.from_checkpoint(weights, device="cpu", smooth=False, network="torch")
-b = LivePipeline.from_checkpoint(weights, device="cpu", smooth=False, network=engine)
+# float32 on both sides (a CPU with bf16 instructions would run the torch network in bf16 by default)
+a = LivePipeline.from_checkpoint(weights, device="cpu", smooth=False, network="torch", dtype=torch.float32)
+b = LivePipeline.from_checkpoint(weights, device="cpu", smooth=False, network=engine, dtype=torch.float32)
 diff = max(float(np.abs(a.process(f).joints - b.process(f).joints).max()) for f in frames)
 print(next(iter(b._estimators.values())).network, diff)
 """
