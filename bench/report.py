@@ -918,6 +918,21 @@ def _e2e_variants(plain: dict, compiled: dict) -> str:
             f"against {base['median_ms']:.2f} / {base['p99_ms']:.2f} ({plain['frames']} frames each, in turns)")
 
 
+def _e2e_compiled(d: dict) -> str:
+    """The fastest compiled variant of one ``bench_e2e_variants`` run against its uncompiled host-centre
+    row, with the stages that moved (LocalizationNet's, the network's, the inverse's)."""
+    fast = min((r for r in d["variants"].values() if r.get("compile_mode")), key=lambda r: r["realtime"]["median_ms"])
+    base = _variant(d, "host", False, None)["realtime"]
+    what = "the fixed-tile gather stem, the rest of the network" if fast["gather_stem"] else "the network"
+    st = fast["stage_median_ms"]
+    return (f"median {fast['realtime']['median_ms']:.2f} ms, p99 {fast['realtime']['p99_ms']:.2f} ({what} and "
+            f"LocalizationNet compiled into the device graphs, `compile_mode=\"{fast['compile_mode']}\"`, "
+            f"{fast['setup_s']:.0f} s of set-up; the inverse to mm in the graph) against {base['median_ms']:.2f} / "
+            f"{base['p99_ms']:.2f} with the centre on the host, nothing compiled, side by side; its stages: segment "
+            f"{st['segment']:.2f} (host), localize {st['localize']:.2f}, network {st['network']:.2f}, inverse "
+            f"{st['inverse']:.2f} ms ({d['frames']} frames each, in turns)")
+
+
 def _whole_folds(*srcs: Source) -> str:
     """Each fold's three commands' own times (its ``_localize.log``'s ``localize_s``, the training span,
     the evaluation's seconds) and their sum, nine times the mean sum, and the held-out errors, from the
@@ -1022,6 +1037,8 @@ HEADLINES = (
     Headline("One frame, depth image on the host -> 21 joints in mm on the host (`bench_e2e_variants`)",
              ("h200/bench_e2e_variants_one_graph.json", "h200/bench_e2e_variants_one_graph_compiled.json"),
              _e2e_variants),
+    Headline("One frame, depth image on the host -> 21 joints in mm on the host, compiled (`bench_e2e_variants`)",
+             ("h200/bench_e2e_variants_inverse_compiled.json",), _e2e_compiled),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
              tuple(f"h100/folds-v2/fold{k}_train_metrics.jsonl" for k in (0, 1, 2, 4)), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
