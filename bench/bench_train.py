@@ -18,7 +18,8 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
   ``*_autotune``: the same with ``cudnn.benchmark``; ``*_matmul``: the gather block's conv1 as a
   matmul (``TrainConfig(gather_first="matmul")``); ``*_gather_fixed*``: the block on a fixed tile
   capacity, traced with the network (``--gather-tiles fixed``), sized from the loader's tile counts
-  (``*_sync``: counted on the device, one host sync a step). ``fastv2c train --fast`` on a GPU runs
+  (``*_sync``: counted on the device, one host sync a step; ``*_graphs``: the forward and backward
+  replayed from CUDA graphs, ``--compile-mode reduce-overhead``). ``fastv2c train --fast`` on a GPU runs
   ``pipeline_compiled_gather_fixed_matmul``.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
@@ -84,12 +85,12 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
                 compile: bool = False, gather_block: bool = False, first: str = "conv",
-                gather_tiles: str = "listed") -> Trainer:
+                gather_tiles: str = "listed", compile_mode: str = "default") -> Trainer:
     device = torch.device(args.device)
     settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
                     pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block,
-                    gather_tiles=gather_tiles, gather_first=first)
+                    gather_tiles=gather_tiles, gather_first=first, compile_mode=compile_mode)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, verify=False, **settings)
     # The batches `fastv2c train` makes (loader grids as uint8: float32 ones cost the loader twins half their rate).
@@ -264,7 +265,7 @@ def main(argv=None) -> int:
     known = {"premade_fp32", "premade_gather_block", "premade_compiled", "premade_compiled_gather_block",
              "premade_compiled_gather_block_autotune", "premade_compiled_gather_block_matmul",
              "premade_compiled_gather_fixed", "premade_compiled_gather_fixed_matmul",
-             "premade_compiled_gather_fixed_matmul_sync",
+             "premade_compiled_gather_fixed_matmul_sync", "premade_compiled_gather_fixed_matmul_graphs",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -356,6 +357,10 @@ def main(argv=None) -> int:
         # The same, its tiles counted on the device each step (a host sync) instead of by the loader.
         premade_row("premade_compiled_gather_fixed_matmul_sync", "compiled_gather_fixed_matmul_sync", amp, on_cuda,
                     warm, count_on_device=True, compile=True, gather_block=True, gather_tiles="fixed", first="matmul")
+        # The same step with its forward and backward replayed from CUDA graphs (`--compile-mode reduce-overhead`).
+        premade_row("premade_compiled_gather_fixed_matmul_graphs", "compiled_gather_fixed_matmul_graphs", amp, on_cuda,
+                    warm, compile=True, compile_mode="reduce-overhead", gather_block=True, gather_tiles="fixed",
+                    first="matmul")
 
     def fps(name: str):
         return rows.get(name, {}).get("frames_per_s")
@@ -372,7 +377,10 @@ def main(argv=None) -> int:
                      ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_block"),
                      ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed"),
                      ("pipeline_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul"),
-                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul_sync")):
+                     ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul_sync"),
+                     ("premade_compiled_gather_fixed_matmul_graphs", "premade_compiled_gather_fixed_matmul"),
+                     ("pipeline_compiled_gather_fixed_matmul_graphs", "pipeline_compiled_gather_fixed_matmul"),
+                     ("pipeline_compiled_gather_fixed_matmul_graphs", "premade_compiled_gather_fixed_matmul")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

@@ -501,7 +501,14 @@ def test_fast_profile_and_cli_config():
                                                  "--device", "cuda"]))
     assert (chosen.dropout, chosen.compile) == (0.5, False)
     forced = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--compile", "--device", "cpu"]))
-    assert forced.compile is True
+    assert forced.compile is True and forced.compile_mode == "default"
+    graphed = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda",
+                                                  "--compile-mode", "reduce-overhead"]))
+    assert graphed.compile and graphed.compile_mode == "reduce-overhead"
+    with pytest.raises(ValueError, match="compile_mode='reduce-overhead' is torch.compile's"):
+        TrainConfig(store="s", test_subject=0, compile_mode="reduce-overhead")
+    with pytest.raises(ValueError, match="compile_mode must be one of"):
+        TrainConfig(store="s", test_subject=0, compile=True, compile_mode="max-autotune")
     mixed = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--batch-size", "16",
                                                 "--no-channels-last", "--no-augment"]))
     assert mixed.batch_size == 16 and mixed.lr == pytest.approx(6e-4) and not mixed.channels_last and mixed.augment is None
@@ -653,6 +660,27 @@ def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
     assert second.steps == 4
     model, config = load_model(tmp_path / "model.safetensors", device="cuda")
     assert next(model.parameters()).is_cuda and config["train"]["amp"] == "bf16"
+
+
+@pytest.mark.gpu
+@cuda
+def test_cuda_graphed_compile_gives_the_compiled_steps_losses(tmp_path, tiny_store):
+    """compile_mode="reduce-overhead" (the forward and backward replayed from CUDA graphs): --fast's step
+    with the fixed-capacity gather block gives the default mode's losses and weights, and inductor
+    skipped no graph (a skip would leave the host launching every kernel, which is what the mode removes)."""
+    from torch._dynamo.utils import counters
+    from fastv2c.train.trainer import train
+    kw = dict(store=str(tiny_store), test_subject=0, grid=32, epochs=1, progress=False, eval_frames=0,
+              max_steps=6, num_workers=0, **dict(fast_profile(1, 8, device="cuda"), voxelize="loader"))
+    plain = train(TrainConfig(out=str(tmp_path / "plain"), **kw))
+    skips = counters["inductor"]["cudagraph_skips"]
+    graphed = train(TrainConfig(out=str(tmp_path / "graphed"), compile_mode="reduce-overhead", **kw))
+    assert counters["inductor"]["cudagraph_skips"] == skips
+    np.testing.assert_allclose([l for _, l in graphed.losses], [l for _, l in plain.losses], rtol=1e-4)
+    a, _ = load_model(tmp_path / "plain" / "model.safetensors")
+    b, _ = load_model(tmp_path / "graphed" / "model.safetensors")
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        torch.testing.assert_close(x.float(), y.float(), rtol=1e-3, atol=1e-5, msg=name)
 
 
 def test_sigkilled_cli_run_resumes_exactly(tmp_path, tiny_store):

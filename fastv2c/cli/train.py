@@ -11,8 +11,8 @@ from fastv2c.cli.flag_hints import in_flags
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
 from fastv2c.store import StoreUnverifiable
-from fastv2c.train.config import (AMP_MODES, GATHER_FIRST, GATHER_TILES, NEW_RUN, RESUME_FIXED, RESUME_FREE, SAME_VALUES,
-                                  VOXELIZE_MODES, ResumeMismatch, TrainConfig, fast_profile)
+from fastv2c.train.config import (AMP_MODES, COMPILE_MODES, GATHER_FIRST, GATHER_TILES, NEW_RUN, RESUME_FIXED,
+                                  RESUME_FREE, SAME_VALUES, VOXELIZE_MODES, ResumeMismatch, TrainConfig, fast_profile)
 from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 
 
@@ -75,6 +75,10 @@ def _add_speed(parser) -> None:
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
+    parser.add_argument("--compile-mode", choices=COMPILE_MODES, default=None,
+                        help="torch.compile's mode: default, or reduce-overhead (the same kernels, the forward "
+                             "and backward replayed from CUDA graphs; for a host slower than its GPU) "
+                             "(default: default)")
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
                         help="loader: dense grids built on the CPU; compact: their occupied voxels listed on the "
                              "CPU, set in a grid on the device; step: compact crops voxelized on the device "
@@ -129,6 +133,7 @@ def config_from_args(args) -> TrainConfig:
     chosen = {"batch_size": args.batch_size, "lr": args.lr, "schedule": args.schedule, "warmup_steps": args.warmup_steps,
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
               "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile,
+              "compile_mode": args.compile_mode,
               "gather_block": args.gather_block, "gather_tiles": args.gather_tiles, "gather_first": args.gather_first}
     settings = fast_profile(world, args.batch_size, device=args.device, grid=args.grid) if args.fast else {}
     settings.update({k: v for k, v in chosen.items() if v is not None})

@@ -31,6 +31,10 @@ GATHER_TILES = ("listed", "fixed")
 #: How the gather block computes its first convolution on the tiles: ``F.conv3d``, or one matmul of the
 #: 27-voxel patches by a 27 x 16 matrix (the same function).
 GATHER_FIRST = GatherStem.FIRST
+#: ``torch.compile`` modes a run may ask for: inductor's own (``"default"``), or the same kernels with the
+#: forward and backward replayed from CUDA graphs (``"reduce-overhead"``: the host launches one graph
+#: a pass instead of each kernel; on a CPU it is the default mode).
+COMPILE_MODES = ("default", "reduce-overhead")
 
 
 @dataclass
@@ -64,6 +68,7 @@ class TrainConfig:
     amp: str = "none"
     channels_last: bool = False
     compile: bool = False               # torch.compile the model (fuses BatchNorm/ReLU passes; first steps compile)
+    compile_mode: str = "default"       # its mode, one of COMPILE_MODES
     gather_block: bool = False          # first block on the tiles near the hand only (gather_first_block; same function)
     gather_tiles: str = "listed"        # "listed" (each batch's own count, a host sync, not compiled) or "fixed" (a
                                         # capacity sized from the batches: one small sync a step, compiled with the model)
@@ -91,6 +96,10 @@ class TrainConfig:
             raise ValueError(f"voxelize must be one of {VOXELIZE_MODES}, got {self.voxelize!r}")
         if self.gather_tiles not in GATHER_TILES:
             raise ValueError(f"gather_tiles must be one of {GATHER_TILES}, got {self.gather_tiles!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
+        if self.compile_mode != "default" and not self.compile:
+            raise ValueError(f"compile_mode={self.compile_mode!r} is torch.compile's: train with compile=True too")
         if self.gather_first not in GATHER_FIRST:
             raise ValueError(f"gather_first must be one of {GATHER_FIRST}, got {self.gather_first!r}")
         if self.gather_first == "matmul" and not self.gather_block:
@@ -203,9 +212,10 @@ def model_config(cfg: TrainConfig, geometry: Geometry, dataset: DatasetInfo = MS
 #: tensors differed after 4 steps, by up to 1.4e-7); a change must be accepted by name. ``max_steps``
 #: only says where to stop; ``eval_frames`` only what is reported; ``verify`` only whether the store
 #: is checked first; ``store`` is a path, and a moved store is the same store: its identity (the
-#: checksums of the arrays read) is recorded in the checkpoint and compared on resume.)
+#: checksums of the arrays read) is recorded in the checkpoint and compared on resume; ``compile_mode``
+#: replays the same kernels from CUDA graphs.)
 RESUME_FREE = frozenset({"num_workers", "pin_memory", "progress", "log_every", "checkpoint_every", "device",
-                         "eval_frames", "max_steps", "resume", "allow_change", "profile", "store", "out", "verify"})
+                         "compile_mode", "eval_frames", "max_steps", "resume", "allow_change", "profile", "store", "out", "verify"})
 #: Fields that make a run the run it is (network shape, held-out fold, initialisation, the store's
 #: geometry): never changed on resume, ``allow_change`` or not. A different value is a new run.
 RESUME_FIXED = frozenset({"grid", "head", "margin", "test_subject", "seed", "cube_mm", "intrinsics"})

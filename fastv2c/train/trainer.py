@@ -249,7 +249,7 @@ class Trainer:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
         if cfg.compile:  # the wrapper only: state_dict, checkpoints and weights stay those of `model`
-            self.net = torch.compile(self.net)
+            self.net = torch.compile(self.net, mode=cfg.compile_mode)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.steps_per_epoch = len(train_batches)
         if self.steps_per_epoch < 1:
