@@ -215,7 +215,8 @@ def model_config(cfg: TrainConfig, geometry: Geometry, dataset: DatasetInfo = MS
 #: checksums of the arrays read) is recorded in the checkpoint and compared on resume; ``compile_mode``
 #: replays the same kernels from CUDA graphs.)
 RESUME_FREE = frozenset({"num_workers", "pin_memory", "progress", "log_every", "checkpoint_every", "device",
-                         "compile_mode", "eval_frames", "max_steps", "resume", "allow_change", "profile", "store", "out", "verify"})
+                         "compile_mode", "eval_frames", "max_steps", "resume", "allow_change", "profile", "store",
+                         "out", "verify"})
 #: Fields that make a run the run it is (network shape, held-out fold, initialisation, the store's
 #: geometry): never changed on resume, ``allow_change`` or not. A different value is a new run.
 RESUME_FIXED = frozenset({"grid", "head", "margin", "test_subject", "seed", "cube_mm", "intrinsics"})
