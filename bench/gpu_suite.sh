@@ -2,6 +2,7 @@
 # The GPU machine's runs, one phase per device call (each well under the 10-minute limit).
 # Run from the repo root on a GPU box (Warp and Eigen installed; on a machine reached through a tool that packs
 # them into .device/, after `bash .device/install.sh stash`):
+#   FOLD=K bash bench/gpu_suite.sh fold     # (no Warp) one fold of the protocol, every part timed (FOLD_ARGS, FOLD_TAG)
 #   bash bench/gpu_suite.sh train-integral  # (with the stash call) full synthetic set, fold-3 refs, integral head, eval
 #   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
 #   bash bench/gpu_suite.sh torch           # gather-stem tests, layer profile, inference incl. compile (no Warp, no C++)
@@ -28,7 +29,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
+case "$phase" in torch|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -165,6 +166,17 @@ case "$phase" in
       --variants host-centre,compiled-device-centre,gather-compiled-device-centre --out "$res"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
+    ;;
+  fold)
+    # One fold of the protocol (FOLD=K, default 0): LocalizationNet, 3 epochs of `fastv2c train --fast`
+    # (integral head), every held-out frame evaluated, each part timed; C++ voxels in the loader workers
+    # unless FASTV2C_VOXELIZE says compact; FOLD_ARGS: more `fastv2c train` flags (e.g. "--compile-mode
+    # reduce-overhead"), FOLD_TAG: the run's name. A warm machine's next call keeps the data set.
+    export FASTV2C_VOXELIZE=${FASTV2C_VOXELIZE:-loader}
+    step prepare 250 bash bench/gpu_prepare.sh
+    cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
+    # shellcheck disable=SC2086  # FOLD_ARGS is a list of flags
+    step "fold${FOLD:-0}" "$(left 5)" bash bench/gpu_train.sh "$res" "${FOLD:-0}" integral "${FOLD_TAG:-fast}" ${FOLD_ARGS:-}
     ;;
   train-integral)
     # C++ voxelization in the loader (the Warp kernels are tested on CUDA in the bench phase).
