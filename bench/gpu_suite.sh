@@ -156,14 +156,15 @@ case "$phase" in
   e2e-compiled)
     # The network (fixed-tile stem included) compiled into the stages' graphs, beside the defaults; then
     # batch 64 compiled: the listing stem with the tail compiled, and the fixed-tile stem compiled whole.
-    # First the one-frame path's CUDA test (graphs, compiled stages, the inverse to mm in the graph) and
-    # the inverse's bits on CUDA, then the host stages alone (hosts differ: the host's share of a frame
-    # is measured with it).
-    step tests_cuda 180 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_spec.py \
-      -k "cuda_graph_path or identity_inverse"
+    # First the host stages alone (hosts differ: the host's share of a frame is measured with it). After
+    # the timing, the one-frame path's CUDA test (graphs, compiled stages, the inverse to mm in the graph)
+    # and the inverse's bits on CUDA: on a fresh machine its compiles took over 180 s, with the
+    # inductor cache the timing leaves about 70.
     step host_stages 60 python3 bench/bench_host_stages.py
-    step bench_e2e_compiled "$(left 5)" python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
+    step bench_e2e_compiled 330 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
       --variants host-centre,compiled-device-centre,gather-compiled-device-centre --out "$res"
+    step tests_cuda "$(left 5)" python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_spec.py \
+      -k "cuda_graph_path or identity_inverse"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
     ;;
