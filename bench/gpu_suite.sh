@@ -163,7 +163,7 @@ case "$phase" in
     step host_stages 60 python3 bench/bench_host_stages.py
     step bench_e2e_compiled 330 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
       --variants host-centre,compiled-device-centre,gather-compiled-device-centre --out "$res"
-    step tests_cuda "$(left 5)" python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_spec.py \
+    step tests_cuda 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py tests/test_spec.py \
       -k "cuda_graph_path or identity_inverse"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
@@ -173,6 +173,8 @@ case "$phase" in
     # (integral head), every held-out frame evaluated, each part timed; C++ voxels in the loader workers
     # unless FASTV2C_VOXELIZE says compact; FOLD_ARGS: more `fastv2c train` flags (e.g. "--compile-mode
     # reduce-overhead"), FOLD_TAG: the run's name. A warm machine's next call keeps the data set.
+    # Other flags need their own run folder: gpu_train.sh resumes a run folder that holds a checkpoint.
+    [ -n "${FOLD_ARGS:-}" ] && [ -z "${FOLD_TAG:-}" ] && { echo "FOLD_ARGS needs a FOLD_TAG of its own" >&2; exit 2; }
     export FASTV2C_VOXELIZE=${FASTV2C_VOXELIZE:-loader}
     step prepare 250 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null

@@ -271,7 +271,8 @@ def test_cuda_graph_path_matches(images):
         np.testing.assert_allclose(compiled.predict(img), gather.predict(img), atol=0.05)
     # With a LocalizationNet: compile_mode compiles its stage too (the same point up to rounding). A point
     # moved by 1e-6 mm can move a voxel of the grid, so the bf16 joints are held to the float32 path's
-    # bound (on an H200 both bf16 paths were 0.5-0.8 mm from the float32 one), not to each other's.
+    # bound (on an H200 both bf16 paths' largest coordinate difference from the float32 one was 0.5-0.8 mm),
+    # not to each other's.
     loc_cfg, loc = dict(cfg, ref_source="loc-fold0"), _responsive_localizer(32)
     plain_loc = RealtimeEstimator(model, loc_cfg, localizer=loc, device="cuda", dtype=torch.bfloat16)
     compiled_loc = RealtimeEstimator(model, loc_cfg, localizer=loc, device="cuda", dtype=torch.bfloat16,
@@ -279,9 +280,10 @@ def test_cuda_graph_path_matches(images):
     fp32_loc = RealtimeEstimator(model, loc_cfg, localizer=loc, device="cuda", dtype=torch.float32, cuda_graph=False)
     assert compiled_loc.graphs and compiled_loc._localize_refs is not compiled_loc._localizer_refs
     for img in images:
-        errs = np.linalg.norm(compiled_loc.predict(img) - fp32_loc.predict(img), axis=-1)
-        assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())
-        plain_loc.predict(img)
+        want = fp32_loc.predict(img)
+        for est in (compiled_loc, plain_loc):
+            errs = np.linalg.norm(est.predict(img) - want, axis=-1)
+            assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())
         np.testing.assert_allclose(compiled_loc._h_result[-4:-1].numpy(), plain_loc._h_result[-4:-1].numpy(),
                                    rtol=0, atol=1e-3)
     # The centre of mass in the graphs (its float64 sums in another order: the same point to 1e-9 mm).

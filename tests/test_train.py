@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from fastv2c.nn.model import FastV2CNet
 from fastv2c.nn.weights import CONFIG_KEYS, load_checkpoint, load_model
 from fastv2c.voxel import reference as ref
 from fastv2c.spec import PAPER_AUGMENTATION, VoxelGrid, augmentation_params
@@ -666,21 +667,31 @@ def test_fast_profile_trains_on_cuda(tmp_path, tiny_store):
 @cuda
 def test_cuda_graphed_compile_gives_the_compiled_steps_losses(tmp_path, tiny_store):
     """compile_mode="reduce-overhead" (the forward and backward replayed from CUDA graphs): --fast's step
-    with the fixed-capacity gather block gives the default mode's losses and weights, and inductor
-    skipped no graph (a skip would leave the host launching every kernel, which is what the mode removes)."""
+    with the fixed-capacity gather block gives the default mode's losses and weights, inductor recorded
+    graphs and skipped none (a skip would leave the host launching every kernel, which the mode removes)."""
     from torch._dynamo.utils import counters
+    from torch._inductor import cudagraph_trees
     from fastv2c.train.trainer import train
-    kw = dict(store=str(tiny_store), test_subject=0, grid=32, epochs=1, progress=False, eval_frames=0,
-              max_steps=6, num_workers=0, **dict(fast_profile(1, 8, device="cuda"), voxelize="loader"))
+    settings = dict(fast_profile(1, 8, device="cuda"), voxelize="loader", num_workers=0, warmup_steps=0)
+    kw = dict(store=str(tiny_store), test_subject=0, grid=32, epochs=1, progress=False, eval_frames=0, max_steps=6,
+              **settings)
     plain = train(TrainConfig(out=str(tmp_path / "plain"), **kw))
     skips = counters["inductor"]["cudagraph_skips"]
     graphed = train(TrainConfig(out=str(tmp_path / "graphed"), compile_mode="reduce-overhead", **kw))
     assert counters["inductor"]["cudagraph_skips"] == skips
+    manager = cudagraph_trees.get_manager(torch.cuda.current_device(), create_if_none_exists=False)
+    assert manager is not None and sum(len(nodes) for nodes in manager.roots.values()) > 0, "no graph recorded"
     np.testing.assert_allclose([l for _, l in graphed.losses], [l for _, l in plain.losses], rtol=1e-4)
+    torch.manual_seed(0)  # the runs' initial weights (the trainer seeds with cfg.seed = 0 before building)
+    start = FastV2CNet(grid=32, dropout=settings["dropout"],
+                       gather_block=settings["gather_block"]).state_dict()
     a, _ = load_model(tmp_path / "plain" / "model.safetensors")
     b, _ = load_model(tmp_path / "graphed" / "model.safetensors")
+    moved = 0
     for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
         torch.testing.assert_close(x.float(), y.float(), rtol=1e-3, atol=1e-5, msg=name)
+        moved += not torch.equal(x.float(), start[name].float())
+    assert moved > len(start) // 2, "the runs barely trained: the comparison would prove nothing"
 
 
 def test_sigkilled_cli_run_resumes_exactly(tmp_path, tiny_store):
@@ -724,6 +735,17 @@ def test_compiled_network_trains_and_saves_the_plain_weights(tmp_path, hands):
     assert any(not torch.equal(before[k], after[k]) for k in before)
     saved = load_checkpoint(tmp_path / "checkpoint.pt")
     assert set(saved["model"]) == set(before) and saved["config"]["train"]["compile"] is True
+
+
+def test_graphed_compile_is_refused_under_ddp(tmp_path, hands):
+    """compile_mode='reduce-overhead' is for one process: a distributed rank refuses it before wrapping."""
+    from fastv2c.train.distributed import DistInfo
+    g = VoxelGrid(grid=8)
+    batches = TinyBatches(hands, np.arange(8), 4, grid=g, voxelize="cpu")
+    cfg = TrainConfig(store="in-memory", test_subject=0, out=str(tmp_path), grid=8, compile=True,
+                      compile_mode="reduce-overhead", progress=False)
+    with pytest.raises(ValueError, match="one process only; leave it out under torchrun"):
+        Trainer(cfg, batches, None, info=DistInfo(0, 2, 0, torch.device("cpu")))
 
 
 def test_gather_block_training_matches_the_dense_run(tmp_path, hands):

@@ -232,7 +232,6 @@ class Trainer:
         self.config = model_config(cfg, self.geometry, dataset)
         if store_identity is not None:  # what --resume compares: the store's arrays, not its path
             self.config["store_identity"] = str(store_identity)
-
         if self.device.type == "cuda" and cfg.profile == "fast":
             torch.backends.cudnn.benchmark = True  # fixed input shapes (the gather block buckets its own): let cuDNN pick
         torch.manual_seed(cfg.seed)  # identical init on every rank
@@ -243,8 +242,9 @@ class Trainer:
         if cfg.channels_last:
             model = model.to(memory_format=torch.channels_last_3d)
         self._fit_tiles = self._tile_fitter(model, train_batches)
-        self.model = model
-        self.net = model
+        self.model = self.net = model
+        if self.info.distributed and cfg.compile_mode == "reduce-overhead":  # DDP's hooks untried inside the graphs
+            raise ValueError("compile_mode='reduce-overhead' runs in one process only; leave it out under torchrun")
         if self.info.distributed:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
@@ -579,8 +579,9 @@ class Trainer:
             self.train_batches.set_epoch(self.epoch)
             self.train_batches.set_start_batch(self.batch)
             pin = cfg.pin_memory and self.device.type == "cuda"
-            for batch in self._first_step_timed(self.make_loader(self.train_batches, cfg.num_workers, pin)):
-                loss, pred = self.train_step(batch)
+            asked = time.perf_counter()
+            for batch in self.make_loader(self.train_batches, cfg.num_workers, pin):
+                loss, pred = self.train_step(batch) if self._startup is not None else self._timed_step(batch, asked)
                 self.step += 1
                 self.batch += 1
                 frames += int(batch["target"].shape[0]) * self.info.world_size
@@ -628,23 +629,15 @@ class Trainer:
                     raise RuntimeError(f"the training batches of epoch {self.epoch} ended after batch {self.batch}, "
                                        f"but len() promised {self.steps_per_epoch}")
 
-    def _first_step_timed(self, batches):
-        """``batches`` as they come; the first of this process's run also sets ``_startup``: the seconds until
-        it came (loader workers starting) and those of its step (compiling, on a GPU synchronised)."""
-        if self._startup is not None:
-            yield from batches
-            return
-        t0 = time.perf_counter()
-        batches = iter(batches)
-        first = next(batches, None)
-        if first is None:
-            return
-        t1 = time.perf_counter()
-        yield first
+    def _timed_step(self, batch: dict, asked: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The run's first step in this process, timed into ``_startup``: the seconds since the loader was
+        asked for its first batch (its workers starting) and those of the step (compiling; synchronised)."""
+        came = time.perf_counter()
+        out = self.train_step(batch)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
-        self._startup = {"first_batch_s": t1 - t0, "first_step_s": time.perf_counter() - t1}
-        yield from batches
+        self._startup = {"first_batch_s": came - asked, "first_step_s": time.perf_counter() - came}
+        return out
 
     def _check_finite(self, window: list) -> None:
         """Stop (on every rank alike) when a loss of the steps not yet logged is not finite."""
