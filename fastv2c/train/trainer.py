@@ -480,7 +480,7 @@ class Trainer:
         return x
 
     def train_step(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.cfg.compile and self.cfg.compile_mode == "reduce-overhead":
+        if self.cfg.compile_mode == "reduce-overhead":  # (TrainConfig allows it only with compile)
             torch.compiler.cudagraph_mark_step_begin()  # a new step: the last step's graph outputs are done with
         x = self.inputs(batch)
         if self._fit_tiles is not None:  # the loader's count when it made one: no host sync
