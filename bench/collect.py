@@ -5,8 +5,9 @@
 
 Each argument is a phase's folder or its ``.tgz`` (from ``bench/gpu_suite.sh``). Benchmark JSONs keep
 their names (``inference.json``, ``bench_train.json``, ...); a training run's ``eval-TAG/fold{K}.json``
-becomes ``eval_fold{K}_TAG.json`` and its ``train-TAG-metrics.jsonl`` becomes
-``train_fold{K}_TAG_metrics.jsonl`` (TAG with ``-`` as ``_``). A file that exists is replaced only
+becomes ``eval_fold{K}_TAG.json``, its ``fold{K}-train-TAG-metrics.jsonl`` becomes
+``train_fold{K}_TAG_metrics.jsonl`` and its ``fold{K}-localize.log`` ``eval_fold{K}_TAG_localize.log``
+(TAG with ``-`` as ``_``). A file that exists is replaced only
 with ``--force``, so a partial re-run never silently overwrites a full result. Then run
 ``python bench/report.py``.
 """
@@ -37,9 +38,15 @@ def plan(phase_dir: Path) -> list[tuple[Path, str]]:
             continue
         slug = tag.replace("-", "_")
         out.append((fold_json, f"eval_fold{k.group(1)}_{slug}.json"))
-        metrics = phase_dir / f"train-{tag}-metrics.jsonl"
-        if metrics.is_file():
-            out.append((metrics, f"train_fold{k.group(1)}_{slug}_metrics.jsonl"))
+        fold = k.group(1)
+        # bench/gpu_train.sh names its files foldK-...; train-TAG-metrics.jsonl is its older, one-fold name
+        for metrics in (phase_dir / f"fold{fold}-train-{tag}-metrics.jsonl", phase_dir / f"train-{tag}-metrics.jsonl"):
+            if metrics.is_file():
+                out.append((metrics, f"train_fold{fold}_{slug}_metrics.jsonl"))
+                break
+        localize = phase_dir / f"fold{fold}-localize.log"
+        if localize.is_file():
+            out.append((localize, f"eval_fold{fold}_{slug}_localize.log"))
     return out
 
 

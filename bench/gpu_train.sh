@@ -8,6 +8,8 @@
 # FASTV2C_VOXELIZE=loader: C++ voxelization in loader workers instead of Warp in the step; =compact: the
 # workers list the occupied voxels and the step sets them in a grid.
 # LOCALIZE_ARGS: more `fastv2c localize` options (e.g. "--no-cuda-graph").
+# Every file it leaves in OUT_DIR starts with foldK- (evaluations go to OUT_DIR/eval-TAG/foldK.json), so
+# several folds can share one OUT_DIR.
 set -euo pipefail
 out=$1; k=${2:-3}; head=${3:-dense}; tag=${4:-$head}; shift 4 || true
 root=/tmp/fastv2c-data
@@ -16,8 +18,8 @@ mkdir -p "$out"
 if ! python3 -c "from fastv2c.store.frame_store import FrameStore; FrameStore.open('$root/store', refs='loc-fold$k')" 2>/dev/null; then
   t=$SECONDS
   shipped=fastv2c/weights/loc-fold$k.safetensors; wts=""; [ -f "$shipped" ] && wts="--weights $shipped"
-  python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts ${LOCALIZE_ARGS:-} 2>&1 | tail -4 | tee "$out/localize.log"
-  echo "localize_s $((SECONDS - t))" | tee -a "$out/localize.log"
+  python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts ${LOCALIZE_ARGS:-} 2>&1 | tail -4 | tee "$out/fold$k-localize.log"
+  echo "localize_s $((SECONDS - t))" | tee -a "$out/fold$k-localize.log"
 fi
 run=$root/runs/fold$k-$tag
 vox=""; evb=""
@@ -30,19 +32,19 @@ t=$SECONDS
 smi=""
 if command -v nvidia-smi >/dev/null; then
   nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.mem,power.draw,temperature.gpu,utilization.gpu \
-    --format=csv -l 1 > "$out/gpu-$tag.csv" 2>/dev/null & smi=$!
+    --format=csv -l 1 > "$out/fold$k-gpu-$tag.csv" 2>/dev/null & smi=$!
   # (a field name that this driver lacks empties only this second file)
-  nvidia-smi --query-gpu=timestamp,clocks_throttle_reasons.active --format=csv -l 1 > "$out/gpu-$tag-reasons.csv" \
+  nvidia-smi --query-gpu=timestamp,clocks_throttle_reasons.active --format=csv -l 1 > "$out/fold$k-gpu-$tag-reasons.csv" \
     2>/dev/null & smi="$smi $!"
 fi
 resume=""; [ -f "$run/checkpoint.pt" ] && resume="--resume"
 python3 -m fastv2c train "$root/store" --test-subject "$k" --fast --head "$head" --refs "loc-fold$k" --out "$run" \
-  --checkpoint-every 500 --no-progress $resume $vox "$@" 2>&1 | tail -15 | tee "$out/train-$tag.log"
-echo "train_s $((SECONDS - t))" | tee -a "$out/train-$tag.log"
+  --checkpoint-every 500 --no-progress $resume $vox "$@" 2>&1 | tail -15 | tee "$out/fold$k-train-$tag.log"
+echo "train_s $((SECONDS - t))" | tee -a "$out/fold$k-train-$tag.log"
 if [ -n "$smi" ]; then kill $smi 2>/dev/null || true; fi
 t=$SECONDS
 python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$tag" --no-progress $evb \
-  2>&1 | tail -8 | tee "$out/eval-$tag.log"
-echo "eval_s $((SECONDS - t))" | tee -a "$out/eval-$tag.log"
-cp "$run/model.safetensors" "$out/model-$tag.safetensors"
-cp "$run/metrics.jsonl" "$out/train-$tag-metrics.jsonl" 2>/dev/null || true
+  2>&1 | tail -8 | tee "$out/fold$k-eval-$tag.log"
+echo "eval_s $((SECONDS - t))" | tee -a "$out/fold$k-eval-$tag.log"
+cp "$run/model.safetensors" "$out/fold$k-model-$tag.safetensors"
+cp "$run/metrics.jsonl" "$out/fold$k-train-$tag-metrics.jsonl" 2>/dev/null || true

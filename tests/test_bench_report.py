@@ -269,13 +269,25 @@ def test_collect_names_phase_results_and_never_overwrites_silently(tmp_path, cap
     (phase / "eval-fast-gather-block" / "fold3.json").write_text('{"mean_error_mm": 5.6}')
     (phase / "train-fast-gather-block-metrics.jsonl").write_text('{"event": "start"}\n')
     (phase / "train_fast.log").write_text("not a result")
+    # Two folds of one tag in one phase: bench/gpu_train.sh's foldK- names keep their logs apart.
+    (phase / "eval-fast").mkdir()
+    for k in (5, 6):
+        (phase / "eval-fast" / f"fold{k}.json").write_text(f'{{"test_subject": {k}}}')
+        (phase / f"fold{k}-train-fast-metrics.jsonl").write_text(f'{{"event": "start", "fold": {k}}}\n')
+        (phase / f"fold{k}-localize.log").write_text(f"localize_s {20 + k}\n")
     tgz = tmp_path / "train-e2e.tgz"
     with tarfile.open(tgz, "w:gz") as tar:
         tar.add(phase, arcname="train-e2e")
     results = tmp_path / "results"
     assert _collect(tgz, "--machine", "h100", "--results", results) == 0
     got = sorted(p.name for p in (results / "h100").iterdir())
-    assert got == ["bench_e2e.json", "eval_fold3_fast_gather_block.json", "train_fold3_fast_gather_block_metrics.jsonl"]
+    assert got == ["bench_e2e.json", "eval_fold3_fast_gather_block.json", "eval_fold5_fast.json",
+                   "eval_fold5_fast_localize.log", "eval_fold6_fast.json", "eval_fold6_fast_localize.log",
+                   "train_fold3_fast_gather_block_metrics.jsonl", "train_fold5_fast_metrics.jsonl",
+                   "train_fold6_fast_metrics.jsonl"]
+    for k in (5, 6):
+        assert json.loads((results / "h100" / f"train_fold{k}_fast_metrics.jsonl").read_text())["fold"] == k
+        assert (results / "h100" / f"eval_fold{k}_fast_localize.log").read_text() == f"localize_s {20 + k}\n"
     (phase / "bench_e2e.json").write_text('{"a": 2}')
     assert _collect(phase, "--machine", "h100", "--results", results) == 0
     assert json.loads((results / "h100" / "bench_e2e.json").read_text()) == {"a": 1}, "replaced without --force"
