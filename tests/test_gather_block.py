@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fastv2c.nn.gather import GatherFirstBlock, gather_first_block, tiles_needed
+from fastv2c.nn.gather import GatherFirstBlock, capacity_rung, gather_first_block, tiles_needed
 from fastv2c.nn.model import FastV2CNet
 
 
@@ -258,10 +258,43 @@ def test_fit_capacity_grows_with_headroom_and_never_shrinks():
         block.capacity = -1
 
 
+@settings(max_examples=200, deadline=None)
+@given(tiles=st.integers(0, 10**7), step=st.sampled_from([1, 64, 1024]), rungs=st.sampled_from([1, 2, 8, 16]))
+def test_capacity_rung_is_the_next_rung_of_its_ladder(tiles, step, rungs):
+    c = capacity_rung(tiles, step, rungs)
+    assert c >= max(tiles, step) and c % step == 0
+    m = c
+    while m >= 2 * rungs and m % 2 == 0:
+        m //= 2
+    if tiles >= rungs:
+        assert rungs <= m < 2 * rungs, "not of the form m * 2**e"
+    else:  # below the ladder's first rung: the count itself, a multiple of the step
+        assert c == max(step, -(-tiles // step) * step)
+    if tiles >= 16 * step * rungs:  # far above the step: at most one rung over
+        assert c <= tiles * (1 + 1 / rungs)
+    assert capacity_rung(c, step, rungs) == c, "a rung is its own rung"
+
+
+def test_capacity_rung_gives_nearby_counts_one_shape():
+    # Two folds' first batches (54,000 and 56,500 tiles with the block's headroom) once got 68,608
+    # and 70,656, two compiles; on the ladder they share one.
+    block = GatherFirstBlock.HEADROOM
+    assert capacity_rung(int(54000 * (1 + block))) == capacity_rung(int(56500 * (1 + block))) == 73728
+    assert capacity_rung(65536) == 65536 and capacity_rung(65537) == 73728
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="tiles"):
+            capacity_rung(bad)
+    with pytest.raises(ValueError, match="power of two"):
+        capacity_rung(100, 1, 3)
+    with pytest.raises(ValueError, match="step"):
+        capacity_rung(100, 0)
+
+
 def test_fit_capacity_takes_a_count_made_elsewhere_without_counting():
     block = FastV2CNet(grid=16, gather_block=True).stem
     x = _grids(2, 16, seed=3)
     assert block.fit_capacity(x, needed=5000) == 5000 and block.capacity >= 5000 * (1 + block.HEADROOM)
+    assert block.capacity == capacity_rung(int(5000 * (1 + block.HEADROOM)), block.CAPACITY_STEP, block.RUNGS_PER_OCTAVE)
     for bad in (-1, 2.0, True, "3"):
         with pytest.raises(ValueError, match="needed"):
             block.fit_capacity(x, needed=bad)

@@ -104,6 +104,20 @@ def default_capacity(grid: int, frames: int = 1, tile: int = 2) -> int:
     return frames * -(-per_side ** 3 // 5)
 
 
+def capacity_rung(tiles: int, step: int = 1024, rungs_per_octave: int = 8) -> int:
+    """The smallest capacity >= ``tiles`` of the form ``m * 2**e`` with ``rungs_per_octave <= m <
+    2 * rungs_per_octave`` (a power of two) that is also a multiple of ``step`` (at least ``step``):
+    at most ``1 / rungs_per_octave`` above ``tiles`` once ``tiles`` is large against ``step``."""
+    for name, v in (("tiles", tiles), ("step", step), ("rungs_per_octave", rungs_per_octave)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "tiles" else 1):
+            raise ValueError(f"{name} must be a{' non-negative' if name == 'tiles' else ' positive'} int, got {v!r}")
+    if rungs_per_octave & (rungs_per_octave - 1):
+        raise ValueError(f"rungs_per_octave must be a power of two, got {rungs_per_octave}")
+    shift = max(0, tiles.bit_length() - rungs_per_octave.bit_length())
+    rung = -(-tiles >> shift) << shift  # tiles rounded up to a multiple of 2**shift
+    return max(step, -(-rung // step) * step)
+
+
 def check_capacity(value) -> int | None:
     """``value`` as a fixed tile capacity: ``None`` or a positive int (ValueError otherwise)."""
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
@@ -668,8 +682,12 @@ class GatherFirstBlock(_TileCapacity, nn.Sequential):
     #: Spare room :meth:`fit_capacity` leaves above a batch's tile count, so later batches seldom
     #: need more (each new capacity is a new shape: a recompile under ``torch.compile``).
     HEADROOM = 0.25
-    #: Capacities are multiples of this many tiles.
+    #: Capacities are multiples of this many tiles ...
     CAPACITY_STEP = 1024
+    #: ... on a ladder of this many rungs a doubling (:func:`capacity_rung`): runs whose first
+    #: batches differ by a few per cent (the folds of a protocol) get one shape, so one compile in
+    #: torch.compile's on-disk cache serves them all.
+    RUNGS_PER_OCTAVE = 8
 
     def __init__(self, block: nn.Sequential, tile: int = 2, first: str = "conv", capacity: int | None = None):
         super().__init__(OrderedDict(block._modules))
@@ -691,8 +709,7 @@ class GatherFirstBlock(_TileCapacity, nn.Sequential):
         elif isinstance(needed, bool) or not isinstance(needed, int) or needed < 0:
             raise ValueError(f"needed must be None or a tile count (an int >= 0), got {needed!r}")
         if self.capacity is None or needed > self.capacity:
-            step = self.CAPACITY_STEP
-            self.capacity = max(step, -(-int(needed * (1 + self.HEADROOM)) // step) * step)
+            self.capacity = capacity_rung(int(needed * (1 + self.HEADROOM)), self.CAPACITY_STEP, self.RUNGS_PER_OCTAVE)
         return needed
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
