@@ -1051,6 +1051,9 @@ HEADLINES = (
     Headline("Two folds of the protocol in a row on one machine, every part timed",
              ("h200/eval_fold0_counted.json", "h200/train_fold0_counted_metrics.jsonl", "h200/eval_fold1_counted.json",
               "h200/train_fold1_counted_metrics.jsonl"), _whole_folds, sources=True),
+    Headline("Three of four folds of the protocol run one after another on one machine, every part timed",
+             tuple(f"h200/{kind}_fold{k}_fast{end}" for k in (5, 6, 8)
+                   for kind, end in (("eval", ".json"), ("train", "_metrics.jsonl"))), _whole_folds, sources=True),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
              ("h100/train_fold3_fast_gather_block_metrics.jsonl",), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
