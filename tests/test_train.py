@@ -52,6 +52,10 @@ def test_loss_falls_and_mm_error_drops(tmp_path, hands):
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     steps = [r for r in records if "loss" in r]
     assert steps and all(r["frames_per_s"] > 0 and math.isfinite(r["loss"]) for r in steps)
+    # Each record's wait for the loader is part of its window: frames / frames_per_s seconds.
+    window_s = [6 * 4 / r["frames_per_s"] for r in steps]
+    assert all(0 <= r["data_wait_s"] <= w for r, w in zip(steps, window_s)), [r["data_wait_s"] for r in steps]
+    assert all(r["data_wait_s"] > 0 for r in steps), "the batches are made in this process: the loop waits for each"
     # The first step's wait for data and its own time (compiling, on a GPU) are in the first record, once.
     timed = [r for r in steps if "first_step_s" in r]
     assert [r["step"] for r in timed] == [6] and timed[0]["first_batch_s"] >= 0 and timed[0]["first_step_s"] > 0

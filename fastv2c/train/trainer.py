@@ -573,14 +573,14 @@ class Trainer:
     def _train_until(self, limit: int, bar, interrupt: StopOnInterrupt) -> None:
         """The epochs' steps up to step ``limit``, or until a Ctrl-C (after the step it came in)."""
         cfg = self.cfg
-        frames, t0, window = 0, time.perf_counter(), []
+        frames, t0, window, self._data_wait_s = 0, time.perf_counter(), [], 0.0
         stop = self.step >= limit
         while self.epoch < cfg.epochs and not stop:
             self.train_batches.set_epoch(self.epoch)
             self.train_batches.set_start_batch(self.batch)
             pin = cfg.pin_memory and self.device.type == "cuda"
             asked = time.perf_counter()
-            for batch in self.make_loader(self.train_batches, cfg.num_workers, pin):
+            for batch in self._waited(self.make_loader(self.train_batches, cfg.num_workers, pin)):
                 loss, pred = self.train_step(batch) if self._startup is not None else self._timed_step(batch, asked)
                 self.step += 1
                 self.batch += 1
@@ -597,21 +597,13 @@ class Trainer:
                         self._stop_not_finite(losses)
                     self.result.losses.extend((self.step - len(window) + i + 1, float(v)) for i, v in enumerate(losses))
                     window = []
-                    dt = time.perf_counter() - t0
-                    rec = {"step": self.step, "epoch": self.epoch, "batch": self.batch, "loss": mean_loss,
-                           "train_mm": float(joint_error_mm(pred, batch, self.grid).mean()),
-                           "lr": self.scheduler.get_last_lr()[0], "frames_per_s": frames / dt if dt > 0 else None}
-                    if self._fit_tiles is not None:  # a new capacity is a new shape: when it grew shows here
-                        rec["tile_capacity"] = self.model.stem.capacity
-                    if self._startup:
-                        rec.update(self._startup)
-                        self._startup = {}
+                    rec = self._step_record(mean_loss, pred, batch, frames, time.perf_counter() - t0)
                     self.log(rec)
                     if bar is not None:
                         # drawn with the next update, so a log gets no line per record
                         bar.set_postfix(loss=f"{mean_loss:.4g}", mm=f"{rec['train_mm']:.1f}",
                                         fps=f"{rec['frames_per_s'] or 0:.1f}", refresh=False)
-                    frames, t0 = 0, time.perf_counter()
+                    frames, t0, self._data_wait_s = 0, time.perf_counter(), 0.0
                 if bar is not None:
                     bar.update(1)
                 if at_end:
@@ -628,6 +620,33 @@ class Trainer:
                 if not stop:
                     raise RuntimeError(f"the training batches of epoch {self.epoch} ended after batch {self.batch}, "
                                        f"but len() promised {self.steps_per_epoch}")
+
+    def _waited(self, loader):
+        """``loader``'s batches, adding the seconds spent waiting for each to ``_data_wait_s`` (the host
+        waited for the data, not for the device)."""
+        batches = iter(loader)
+        while True:
+            asked = time.perf_counter()
+            try:
+                batch = next(batches)
+            except StopIteration:
+                return
+            self._data_wait_s += time.perf_counter() - asked
+            yield batch
+
+    def _step_record(self, mean_loss: float, pred: torch.Tensor, batch: dict, frames: int, dt: float) -> dict:
+        """The log record of the steps since the last one: ``frames`` frames in ``dt`` seconds, of which
+        ``data_wait_s`` were spent waiting for the loader."""
+        rec = {"step": self.step, "epoch": self.epoch, "batch": self.batch, "loss": mean_loss,
+               "train_mm": float(joint_error_mm(pred, batch, self.grid).mean()),
+               "lr": self.scheduler.get_last_lr()[0], "frames_per_s": frames / dt if dt > 0 else None,
+               "data_wait_s": self._data_wait_s}
+        if self._fit_tiles is not None:  # a new capacity is a new shape: when it grew shows here
+            rec["tile_capacity"] = self.model.stem.capacity
+        if self._startup:
+            rec.update(self._startup)
+            self._startup = {}
+        return rec
 
     def _timed_step(self, batch: dict, asked: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The run's first step in this process, timed into ``_startup``: the seconds since the loader was
