@@ -5,8 +5,10 @@ eager fp32 -> + folded BatchNorm -> + bf16 -> + channels_last_3d -> + cuDNN auto
 (``cudnn.benchmark``) -> + CUDA graph; and
 ``torch.compile(mode="max-autotune")`` at batch 64 only, with its compile time. On CUDA also the
 gather stem (``FastPredictor(gather_stem=True)``: the first block only on the tiles near the hand),
-and at batch 64 the gather stem (conv and matmul first conv) with the rest of the network compiled;
-on the CPU the gather stem as ``FastPredictor.fastest`` runs it. (The Warp sparse stem is an
+the gather front after it (``gather_front=True``: the first residual block and its pool only on the
+tiles the hand changes), and at batch 64 the gather stem (conv and matmul first conv) with the rest of
+the network compiled, with and without the front; on the CPU the gather stem as
+``FastPredictor.fastest`` runs it, and the front after it. (The Warp sparse stem is an
 experiment now: ``bench/experiments/warp_stem/bench_warp_stem.py``.)
 
     python bench/bench_inference.py --out DIR            # on the GPU machine
@@ -35,6 +37,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from fastv2c import spec  # noqa: E402
 from fastv2c.runtime.predictor import FastPredictor, cpu_has_bf16, flops_per_frame  # noqa: E402
 from fastv2c.nn.gather import default_capacity  # noqa: E402
+from fastv2c.nn.gather_front import default_front_capacity  # noqa: E402
 from fastv2c.nn.model import FastV2CNet  # noqa: E402
 from frames import add_workload_argument, make_workload, summary_line  # noqa: E402  (bench/frames.py)
 
@@ -45,6 +48,8 @@ PEAK_TFLOPS = {"H100": {"bf16": 989.0, "tf32": 494.0, "fp32": 67.0},
 
 #: A step's tile capacity: a fifth of each frame's tiles (set per batch size).
 FIFTH_OF_THE_TILES = "a fifth of the tiles"
+#: The gather front's: half of each frame's tiles.
+HALF_OF_THE_FRONT_TILES = "half of the front's tiles"
 
 def card_name(device: torch.device) -> str:
     if device.type != "cuda":
@@ -111,6 +116,9 @@ def main() -> int:
                     help="batch 64: the eager fp32 baseline, the bf16 + channels_last + cudnn.benchmark row, and the "
                          "torch.compile rows (whole network; the gather stem with the rest compiled); "
                          "writes inference_compile.json")
+    ap.add_argument("--match", default=None,
+                    help="comma-separated parts of row names: run only the rows whose name holds one (the eager "
+                         "fp32 baseline of each batch runs first all the same)")
     add_workload_argument(ap)
     args = ap.parse_args()
     device = torch.device(args.device)
@@ -139,6 +147,8 @@ def main() -> int:
         steps.append(("+ CUDA graph", dict(fast, cuda_graph=True)))
         # The first block as cuDNN convs on the gathered patches near the hand (fastv2c.nn.gather.GatherStem).
         steps.append(("+ gather stem (torch)", dict(fast, gather_stem=True)))
+        # The first residual block and its pool too on the tiles the hand changes (fastv2c.nn.gather_front).
+        steps.append(("+ gather front (torch)", dict(fast, gather_stem=True, gather_front=True)))
         # The same with a fixed tile count (a fifth of each frame's tiles), so a CUDA graph holds it.
         steps.append(("+ gather stem, fixed tiles + CUDA graph", dict(fast, gather_stem=True, cuda_graph=True,
                                                                       tile_capacity=FIFTH_OF_THE_TILES)))
@@ -146,6 +156,8 @@ def main() -> int:
         dtype = torch.bfloat16 if cpu_has_bf16() else torch.float32
         steps.append((f"+ gather stem (FastPredictor.fastest, {'bf16' if dtype == torch.bfloat16 else 'fp32'})",
                       dict(fold_bn=True, dtype=dtype, channels_last=True, gather_stem=True)))
+        steps.append(("+ gather front", dict(fold_bn=True, dtype=dtype, channels_last=True, gather_stem=True,
+                                             gather_front=True)))
     rows = []
     workloads = {}
 
@@ -182,9 +194,20 @@ def main() -> int:
                              dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
                                   gather_stem=True, first="matmul", compile_mode="max-autotune", cuda_graph=True,
                                   tile_capacity=FIFTH_OF_THE_TILES)))
+            # The same with the first residual block and its pool on the tiles the hand changes too.
+            variants.append(("gather stem (matmul) + gather front, fixed tiles + torch.compile max-autotune + CUDA graph",
+                             dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True, cudnn_benchmark=True,
+                                  gather_stem=True, first="matmul", compile_mode="max-autotune", cuda_graph=True,
+                                  tile_capacity=FIFTH_OF_THE_TILES, gather_front=True,
+                                  front_capacity=HALF_OF_THE_FRONT_TILES)))
+        if args.match:
+            wanted = [w for w in args.match.split(",") if w]
+            variants = variants[:1] + [v for v in variants[1:] if any(w in v[0] for w in wanted)]
         for name, opts in variants:
             if opts.get("tile_capacity") == FIFTH_OF_THE_TILES:
                 opts = dict(opts, tile_capacity=default_capacity(args.grid, batch))
+            if opts.get("front_capacity") == HALF_OF_THE_FRONT_TILES:
+                opts = dict(opts, front_capacity=default_front_capacity(args.grid, batch))
             try:
                 pred = FastPredictor(model, device=device, **opts)
                 t0 = time.perf_counter()

@@ -15,6 +15,7 @@
 #   bash bench/gpu_suite.sh train-graphs    # (no Warp, no data set) the --fast step compiled, and from CUDA graphs
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path: defaults, device centre of mass, gather stem
 #   bash bench/gpu_suite.sh e2e-compiled    # the one-frame path with the network compiled; batch 64 compiled
+#   bash bench/gpu_suite.sh front           # (no Warp, no C++) batch 64 with and without the gather front
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -29,7 +30,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
+case "$phase" in torch|front|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -51,7 +52,7 @@ fi
 # Warp: already importable (a warm device machine, or a GPU box with warp-lang installed), else the
 # second call of a remote runner unpacks it.
 [ "$needs_warp" = 1 ] && ! python3 -c "import warp" 2>/dev/null && { bash .device/install.sh finish >/dev/null || exit $?; }
-if [ "$phase" != torch ] && ! python3 -c "import fastv2c.voxel._core" 2>/dev/null; then
+if [ "$phase" != torch ] && [ "$phase" != front ] && ! python3 -c "import fastv2c.voxel._core" 2>/dev/null; then
   # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
   ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
   python3 -m pip install -q --no-build-isolation --no-deps -e . 2>&1 | tail -3
@@ -88,6 +89,14 @@ case "$phase" in
     step profile_forward 100 python3 bench/profile_forward.py --out "$res"
     step bench_inference 200 python3 bench/bench_inference.py --out "$res" --no-compile --repeats 20
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
+    ;;
+  front)
+    # No Warp, no C++ core: the gather front's CUDA test, then batch 64 with the fixed-tile gather stem
+    # compiled into the predictor's CUDA graph, without and with the gather front (the first residual
+    # block and its pool on the tiles the hand changes), beside the eager fp32 baseline.
+    step tests_front 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_front.py -k cuda
+    step bench_front "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
+      --repeats 20 --workload generator --match "cudnn.benchmark,fixed tiles"
     ;;
   profile-train)
     # No Warp: the device crops of the localizer checked on CUDA, its phases timed, then the --fast

@@ -148,9 +148,13 @@ def _bucketed(idx: torch.Tensor) -> torch.Tensor:
     return torch.cat([idx, idx[:1].expand(padded - b, 4)]) if padded > b else idx
 
 
-def _gather(padded: torch.Tensor, idx: torch.Tensor, side: int, step: int) -> torch.Tensor:
-    """Cubes of ``side`` at ``step * (tz, ty, tx)`` of ``padded`` (N, S, S, S[, C]) -> (B, [C,] side, side, side)."""
+def _gather(padded: torch.Tensor, idx: torch.Tensor, side: int, step: int, channels_last: bool = False) -> torch.Tensor:
+    """Cubes of ``side`` at ``step * (tz, ty, tx)`` of ``padded`` (N, S, S, S[, C]) -> (B, [C,] side, side, side);
+    ``channels_last``: (N, S, S, S, C) -> (B, C, side, side, side) with channels_last_3d strides (what
+    channels-last conv weights want, with no reorder)."""
     windows = padded.unfold(1, side, step).unfold(2, side, step).unfold(3, side, step)
+    if channels_last:  # (N, nz, ny, nx, C, s, s, s) -> gather (B, s, s, s, C) -> view as (B, C, s, s, s)
+        return windows.permute(0, 1, 2, 3, 5, 6, 7, 4)[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]].permute(0, 4, 1, 2, 3)
     return windows[idx[:, 0], idx[:, 1], idx[:, 2], idx[:, 3]]
 
 
@@ -335,44 +339,50 @@ class GatherStem(_TileCapacity, nn.Module):
         return x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = self._forward_fixed(x) if self.capacity is not None else self.forward_with_near(x)[0]
+        n = x.shape[0]
+        out = self.forward_fixed(x)[0][:n] if self.capacity is not None else self.forward_with_near(x)[0]
         return out.permute(0, 4, 1, 2, 3)  # (N, 16, h, h, h), channels_last_3d strides
 
-    def _forward_fixed(self, x: torch.Tensor) -> torch.Tensor:
-        """The output ``(N, h, h, h, 16)`` from :attr:`capacity` tiles, with no host synchronisation.
+    def forward_fixed(self, x: torch.Tensor, halo: int = 0):
+        """``(output, near)`` from :attr:`capacity` tiles, with no host synchronisation: the output
+        ``(N + 1, h + 2 halo, ..., 16)`` as :meth:`forward_with_near`'s, plus a scratch frame N.
 
-        The unused rows of the tile list point at tile 0 of a scratch frame (an empty one appended to
-        the input, its output cut off), and every tile is masked at the grid faces, so nothing the
-        rows compute depends on how many there are.
+        The unused rows of the tile list point at tile 0 of the scratch frame (an empty one appended
+        to the input: cut it off), and every tile is masked at the grid faces, so nothing the rows
+        compute depends on how many there are.
         """
         x = self._frames(x)
-        h, n, t = self.grid // 2, x.shape[0], self.tile
-        idx, _ = _fixed_tiles(self.near(x), t, self.capacity, self.overflow)
-        out = torch.empty((n + 1, h, h, h, 16), dtype=self.conv1.weight.dtype, device=x.device)
-        out.copy_(self.background.expand(n + 1, h, h, h, 16))
-        _scatter(out, idx, self._tiles(x, idx, None, scratch=True), t)
-        return out[:n]
+        near = self.near(x)
+        idx, _ = _fixed_tiles(near, self.tile, self.capacity, self.overflow)
+        out = self._background_buffer(x.shape[0] + 1, halo, x.device)
+        _scatter(out, idx, self._tiles(x, idx, None, scratch=True), self.tile, offset=halo)
+        return out, near
 
     @torch.compiler.disable  # a data-dependent tile count: tracing it would recompile for every count
     def forward_with_near(self, x: torch.Tensor, halo: int = 0):
         """``(output, near)``: the output ``(N, h + 2 halo, ..., 16)`` (channels last, zero in the
         ``halo`` positions around the grid, so a next gather needs no padded copy) and :meth:`near`."""
         x = self._frames(x)
-        h, n = self.grid // 2, x.shape[0]
-        s = h + 2 * halo
-        out = torch.empty((n, s, s, s, 16), dtype=self.conv1.weight.dtype, device=x.device)  # always a fresh tensor
-        if halo:
-            for a in (1, 2, 3):
-                out.narrow(a, 0, halo).zero_()
-                out.narrow(a, s - halo, halo).zero_()
-        inner = out[:, halo:s - halo, halo:s - halo, halo:s - halo] if halo else out
-        inner.copy_(self.background.expand(n, h, h, h, 16))
+        out = self._background_buffer(x.shape[0], halo, x.device)
         near = self.near(x)
         idx = _tiles_of(near, self.tile)
         if idx.shape[0]:
             rows = _face_rows(idx, self.grid // (2 * self.tile))
             _scatter(out, idx, self._tiles(x, idx, rows), self.tile, offset=halo)
         return out, near
+
+    def _background_buffer(self, frames: int, halo: int, device) -> torch.Tensor:
+        """A fresh ``(frames, h + 2 halo, ..., 16)`` tensor: the background inside, zero in the halo."""
+        h = self.grid // 2
+        s = h + 2 * halo
+        out = torch.empty((frames, s, s, s, 16), dtype=self.conv1.weight.dtype, device=device)
+        if halo:
+            for a in (1, 2, 3):
+                out.narrow(a, 0, halo).zero_()
+                out.narrow(a, s - halo, halo).zero_()
+        inner = out[:, halo:s - halo, halo:s - halo, halo:s - halo] if halo else out
+        inner.copy_(self.background.expand(frames, h, h, h, 16))
+        return out
 
     def _tiles(self, x: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor, scratch: bool = False) -> torch.Tensor:
         t = self.tile

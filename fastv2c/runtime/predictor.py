@@ -15,6 +15,7 @@ from torch import nn
 
 from fastv2c.nn.folding import fold_batchnorm
 from fastv2c.nn.gather import GatherStem, default_capacity, listing_every_tile
+from fastv2c.nn.gather_front import GatherFront
 
 
 @contextlib.contextmanager
@@ -81,6 +82,9 @@ class FastPredictor:
             :class:`~fastv2c.nn.gather.GatherStem`), so that a CUDA graph can hold it; a call with more
             tiles near the hand than that is run again without the graph (a host synchronisation
             per call checks).
+        gather_front: also run the first residual block and its pool only on the tiles the hand
+            changes (:class:`fastv2c.nn.gather_front.GatherFront`); needs ``gather_stem``, and
+            ``front_capacity`` (its fixed number of tiles per call) exactly when ``tile_capacity`` is given.
         cudnn_benchmark: let cuDNN time its 3D-conv algorithms on the first call of each shape
             (``torch.backends.cudnn.benchmark``, only for this predictor's calls; the shapes are fixed,
             and the gather stem rounds its conv batch sizes to a few buckets).
@@ -92,7 +96,7 @@ class FastPredictor:
     def __init__(self, model: nn.Module, device="cpu", dtype=torch.float32, channels_last: bool = False,
                  fold_bn: bool = True, compile_mode: str | None = None, cuda_graph: bool = False,
                  cudnn_benchmark: bool = False, gather_stem: bool = False, tile: int = 2, first: str = "conv",
-                 tile_capacity: int | None = None):
+                 tile_capacity: int | None = None, gather_front: bool = False, front_capacity: int | None = None):
         if dtype not in (torch.float32, torch.bfloat16):
             raise ValueError(f"dtype must be torch.float32 or torch.bfloat16, got {dtype}")
         self.device = torch.device(device)
@@ -105,12 +109,22 @@ class FastPredictor:
             raise ValueError("tile_capacity is the gather stem's: pass gather_stem=True with it")
         if gather_stem and not fold_bn:
             raise ValueError("gather_stem=True needs fold_bn=True (the stem takes folded convolutions)")
+        if gather_front and not gather_stem:
+            raise ValueError("gather_front=True needs gather_stem=True (it reads the gather stem's output)")
+        if gather_front and (front_capacity is None) != (tile_capacity is None):
+            raise ValueError("gather_front=True takes a front_capacity exactly when a tile_capacity is given "
+                             f"(got tile_capacity={tile_capacity}, front_capacity={front_capacity})")
+        if front_capacity is not None and not gather_front:
+            raise ValueError("front_capacity is the gather front's: pass gather_front=True with it")
         net = fold_batchnorm(model) if fold_bn else copy.deepcopy(model).eval()
         self.grid = getattr(model, "grid", None)
         self.memory_format = torch.channels_last_3d if channels_last else torch.contiguous_format
         self.gather_stem = bool(gather_stem)
         if self.gather_stem:
             net.stem = GatherStem.from_block(net.stem, net.grid, tile=tile, first=first, capacity=tile_capacity)
+        if gather_front:  # the first residual block and its pool move into the stem
+            net.stem = GatherFront(net.stem, net.trunk[0], capacity=front_capacity)
+            net.trunk = net.trunk[2:]
         self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
         self.dtype = dtype
         # The listing gather stem is not traced (torch.compiler.disable): compiling the net compiles what
@@ -190,16 +204,24 @@ class FastPredictor:
         with self.all_tiles():
             return self.net(x)  # eager: compiled code would recompile for the listing stem
 
-    def tiles_left_out(self) -> int:
-        """How many tiles near the hands the last call's fixed-capacity gather stem left out (0 without
-        one; a host synchronisation)."""
+    def _gathers(self) -> list[nn.Module]:
+        """The gather modules in front of the network (the stem, and the front around it)."""
         stem = self.net.stem
-        return int(stem.overflow) if isinstance(stem, GatherStem) and stem.capacity is not None else 0
+        if isinstance(stem, GatherFront):
+            return [stem.stem, stem]
+        return [stem] if isinstance(stem, GatherStem) else []
+
+    def tiles_left_out(self) -> int:
+        """How many tiles near the hands the last call's fixed-capacity gather modules left out (0 without
+        one; a host synchronisation)."""
+        return sum(int(m.overflow) for m in self._gathers() if m.capacity is not None)
 
     def all_tiles(self):
-        """A context: within it the gather stem lists every tile near the hands (no fixed capacity)."""
-        stem = self.net.stem
-        return listing_every_tile(stem) if isinstance(stem, GatherStem) else contextlib.nullcontext()
+        """A context: within it the gather modules list every tile near the hands (no fixed capacity)."""
+        stack = contextlib.ExitStack()
+        for m in self._gathers():
+            stack.enter_context(listing_every_tile(m))
+        return stack
 
     def _capture(self, x: torch.Tensor):
         static_in = self._prepare(x).clone()
