@@ -116,6 +116,9 @@ def main() -> int:
                     help="batch 64: the eager fp32 baseline, the bf16 + channels_last + cudnn.benchmark row, and the "
                          "torch.compile rows (whole network; the gather stem with the rest compiled); "
                          "writes inference_compile.json")
+    ap.add_argument("--out-name", default=None,
+                    help="the result file's name in --out (default inference.json, with --only-compile "
+                         "inference_compile.json)")
     ap.add_argument("--match", default=None,
                     help="comma-separated parts of row names: run only the rows whose name holds one (the eager "
                          "fp32 baseline of each batch runs first all the same)")
@@ -168,7 +171,8 @@ def main() -> int:
                       cudnn_tf32=torch.backends.cudnn.allow_tf32, grid=args.grid, flops_per_frame=flops,
                       repeats=repeats, workload=args.workload, workloads=workloads, rows=rows)
         os.makedirs(args.out, exist_ok=True)
-        path = os.path.join(args.out, "inference_compile.json" if args.only_compile else "inference.json")
+        name = args.out_name or ("inference_compile.json" if args.only_compile else "inference.json")
+        path = os.path.join(args.out, name)
         with open(path + ".tmp", "w") as f:
             json.dump(result, f, indent=1)
         os.replace(path + ".tmp", path)
@@ -177,7 +181,10 @@ def main() -> int:
         inputs, workloads[str(batch)] = real_inputs(batch, args.grid, 3, device, args.workload)
         print(f"batch {batch:4d}  inputs: {summary_line(workloads[str(batch)])}", flush=True)
         base = None
-        variants = [steps[0], steps[4 if len(steps) > 4 else -1]] if args.only_compile else list(steps)
+        # --only-compile: the eager baseline and the fastest uncompiled row (cuDNN autotuning on a GPU,
+        # the gather stem as FastPredictor.fastest runs it on a CPU)
+        fastest = next(s for s in steps if s[0] == "+ cudnn.benchmark" or "FastPredictor.fastest" in s[0])
+        variants = [steps[0], fastest] if args.only_compile else list(steps)
         if batch == 64 and not args.no_compile and device.type == "cuda":
             variants.append(("torch.compile max-autotune", dict(fold_bn=True, dtype=torch.bfloat16, channels_last=True,
                                                                  cudnn_benchmark=True, compile_mode="max-autotune")))

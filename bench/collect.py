@@ -23,7 +23,7 @@ import tempfile
 from pathlib import Path
 
 #: Benchmark outputs copied under their own names.
-BENCH_FILES = ("inference.json", "inference_compile.json", "profile_forward.json", "bench_train.json",
+BENCH_FILES = ("inference.json", "inference_compile.json", "inference_front.json", "profile_forward.json", "bench_train.json",
                "bench_train_rows.json", "bench_e2e.json", "bench_voxelize_gpu.json", "bench_voxelize_cpu.json",
                "bench_preprocess.json")
 

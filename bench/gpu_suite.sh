@@ -96,7 +96,7 @@ case "$phase" in
     # block and its pool on the tiles the hand changes), beside the eager fp32 baseline.
     step tests_front 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_front.py -k cuda
     step bench_front "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
-      --repeats 20 --workload generator --match "cudnn.benchmark,fixed tiles"
+      --repeats 20 --workload generator --match "cudnn.benchmark,fixed tiles" --out-name inference_front.json
     ;;
   profile-train)
     # No Warp: the device crops of the localizer checked on CUDA, its phases timed, then the --fast

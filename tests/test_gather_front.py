@@ -35,7 +35,8 @@ def _dense(folded, x):
         return folded.trunk[1](folded.trunk[0](folded.stem(x)))
 
 
-@pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (16, 1), (16, 2), (16, 4), (24, 2), (24, 3), (32, 2)])
+@pytest.mark.parametrize("grid,tile", [(8, 1), (8, 2), (16, 1), (16, 2), (16, 4), (24, 2), (24, 3), (32, 2),
+                                       (40, 5), (48, 2), (48, 6)])  # from 40 on the background comes from 16^3
 def test_matches_the_dense_layers_in_float64(grid, tile):
     folded = random_folded_net(grid).double()
     x = _grids(4, grid, seed=grid + tile)
@@ -137,6 +138,35 @@ def test_the_predictor_runs_a_call_again_when_the_fronts_tiles_overflow():
     assert pred.net.stem.capacity == 1 and pred.net.stem.stem.capacity == 3 * 4 ** 3  # restored after it
 
 
+def test_the_predictor_runs_a_call_again_when_only_the_stems_tiles_overflow():
+    folded = random_folded_net(16)
+    x = _grids(3, 16, seed=6, density=0.03).float()
+    want = FastPredictor(folded, gather_stem=True)(x)
+    pred = FastPredictor(folded, gather_stem=True, gather_front=True, tile_capacity=2, front_capacity=3 * 2 ** 3)
+    got = pred(x)
+    front = pred.net.stem
+    assert int(front.stem.overflow) > 0 and int(front.overflow) == 0
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+    assert (front.capacity, front.stem.capacity) == (3 * 2 ** 3, 2)
+    ctx = pred.all_tiles()  # a context does its work when entered, not when made
+    assert front.capacity is not None
+    with ctx:
+        assert front.capacity is None and front.stem.capacity is None
+    assert (front.capacity, front.stem.capacity) == (3 * 2 ** 3, 2)
+
+
+def test_fixed_path_with_an_empty_batch_and_other_stem_tiles():
+    for stem_tile in (1, 4):
+        folded = random_folded_net(16).double()
+        stem = GatherStem.from_block(folded.stem, 16, tile=stem_tile, capacity=2 * (8 // stem_tile) ** 3)  # every tile
+        front = GatherFront(stem, folded.trunk[0], capacity=2 * 2 ** 3).double()
+        x = _grids(2, 16, seed=stem_tile, density=0.02)
+        with torch.no_grad():
+            assert front(x[:0]).shape == (0, 32, 4, 4, 4)
+            torch.testing.assert_close(front(x), _dense(folded, x), rtol=1e-12, atol=1e-12)
+        assert int(front.overflow) == 0 and int(stem.overflow) == 0
+
+
 def test_predictor_refuses_inconsistent_front_options():
     folded = random_folded_net(8)
     with pytest.raises(ValueError, match="needs gather_stem=True"):
@@ -147,11 +177,14 @@ def test_predictor_refuses_inconsistent_front_options():
         FastPredictor(folded, gather_stem=True, gather_front=True, front_capacity=64)
     with pytest.raises(ValueError, match="front_capacity is the gather front's"):
         FastPredictor(folded, gather_stem=True, front_capacity=64)
+    folded.trunk[1] = torch.nn.Identity()  # no pool after the residual block: not FastV2CNet's trunk
+    with pytest.raises(ValueError, match="a residual block, then MaxPool3d"):
+        FastPredictor(folded, gather_stem=True, gather_front=True)
 
 
-def test_default_front_capacity_is_half_of_the_tiles():
-    assert default_front_capacity(88) == -(-11 ** 3 // 2) and default_front_capacity(88, 64) == 64 * 666
-    assert default_front_capacity(88, 4, tile=1) == 4 * 22 ** 3 // 2
+def test_default_front_capacity_is_three_eighths_of_the_tiles():
+    assert default_front_capacity(88) == -(-3 * 11 ** 3 // 8) and default_front_capacity(88, 64) == 64 * 500
+    assert default_front_capacity(88, 4, tile=1) == 4 * 3 * 22 ** 3 // 8
 
 
 @pytest.mark.cuda
@@ -162,11 +195,13 @@ def test_cuda_compiled_fixed_front_in_the_predictors_graph_matches_eager():
     x = _grids(4, 24, seed=9).float()
     with torch.no_grad():
         want = folded(x)
+    # every tile of both: the batch's dense frame changes them all, and the graphed path must be the one timed
     pred = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True, gather_stem=True,
-                         gather_front=True, tile_capacity=4 * 6 ** 3, front_capacity=default_front_capacity(24, 4),
+                         gather_front=True, tile_capacity=4 * 6 ** 3, front_capacity=4 * 3 ** 3,
                          compile_mode="max-autotune", cuda_graph=True)
     got = pred(x.cuda().to(torch.uint8)).cpu()
-    got_again = pred(x.cuda().to(torch.uint8)).cpu()
+    assert pred.tiles_left_out() == 0, "the fixed path left tiles out: the answer came from the eager re-run"
+    got_again = pred(x.cuda().to(torch.uint8)).cpu()  # replayed from the graph
     dense = FastPredictor(folded, device="cuda", dtype=torch.bfloat16, channels_last=True)(x.cuda()).cpu()
-    assert torch.equal(got, got_again) and pred.tiles_left_out() == 0
+    assert torch.equal(got, got_again)
     assert (got - want).abs().max() <= 2 * (dense - want).abs().max() + 0.02

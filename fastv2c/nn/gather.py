@@ -106,13 +106,14 @@ def default_capacity(grid: int, frames: int = 1, tile: int = 2) -> int:
 
 def capacity_rung(tiles: int, step: int = 1024, rungs_per_octave: int = 8) -> int:
     """The smallest capacity >= ``tiles`` of the form ``m * 2**e`` with ``rungs_per_octave <= m <
-    2 * rungs_per_octave`` (a power of two) that is also a multiple of ``step`` (at least ``step``):
+    2 * rungs_per_octave`` that is also a multiple of ``step`` (at least ``step``; both powers of two):
     at most ``1 / rungs_per_octave`` above ``tiles`` once ``tiles`` is large against ``step``."""
     for name, v in (("tiles", tiles), ("step", step), ("rungs_per_octave", rungs_per_octave)):
         if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "tiles" else 1):
             raise ValueError(f"{name} must be a{' non-negative' if name == 'tiles' else ' positive'} int, got {v!r}")
-    if rungs_per_octave & (rungs_per_octave - 1):
-        raise ValueError(f"rungs_per_octave must be a power of two, got {rungs_per_octave}")
+    for name, v in (("step", step), ("rungs_per_octave", rungs_per_octave)):
+        if v & (v - 1):  # else a multiple of the step may fall between two rungs
+            raise ValueError(f"{name} must be a power of two, got {v}")
     shift = max(0, tiles.bit_length() - rungs_per_octave.bit_length())
     rung = -(-tiles >> shift) << shift  # tiles rounded up to a multiple of 2**shift
     return max(step, -(-rung // step) * step)

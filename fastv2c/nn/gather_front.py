@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fastv2c.nn.gather import (GatherStem, _edge_mask, _face_rows, _fixed_tiles, _gather, _scatter, _tiles_of,
-                               _TileCapacity, _zero_outside_)
+from fastv2c.nn.gather import (GatherStem, _by_class, _classes, _face_rows, _fixed_tiles, _gather, _scatter,
+                               _tiles_of, _TileCapacity, _zero_outside_)
 
 #: Positions by which the block's two 3x3x3 convolutions widen the region its input changed.
 REACH = 2
@@ -38,9 +38,10 @@ REACH = 2
 
 def default_front_capacity(grid: int, frames: int = 1, tile: int = 2) -> int:
     """A fixed tile capacity of :class:`GatherFront` for calls of ``frames`` frames at grid side ``grid``:
-    half of each frame's ``tile``-sided tiles (a generator frame changes about a third of them)."""
+    three eighths of each frame's ``tile``-sided tiles. A generator frame at 88^3 changes about 31% of
+    its 2-sided tiles, and a fixed capacity is computed whole, so more room costs work on every call."""
     per_side = grid // (4 * tile)
-    return frames * -(-per_side ** 3 // 2)
+    return frames * -(-3 * per_side ** 3 // 8)
 
 
 def _folded_residual(residual: nn.Module) -> tuple[nn.Conv3d, nn.Conv3d, nn.Conv3d]:
@@ -93,11 +94,23 @@ class GatherFront(_TileCapacity, nn.Module):
 
     @torch.no_grad()
     def _background(self) -> torch.Tensor:
-        """``(1, G/4, G/4, G/4, 32)`` float64: the block and pool's output on the empty grid's stem output."""
+        """``(1, G/4, G/4, G/4, 32)`` float64: the block and pool's output on the empty grid's stem output.
+
+        The stem's background has three kinds of position along each axis (at the low face, inside,
+        at the high face), so after two convolutions and the pool only the two pooled outputs nearest
+        each face differ from the inside one: the block runs on a 16^3 field of those kinds (pooled
+        8^3) and each axis index of the full output is mapped to its kind.
+        """
         a, b, s = (copy.deepcopy(c).double().cpu() for c in (self.conv_a, self.conv_b, self.skip))
-        x = self.stem._background().permute(0, 4, 1, 2, 3)  # (1, 16, h, h, h)
-        out = F.max_pool3d(torch.relu(b(torch.relu(a(x))) + s(x)), 2)
-        return out.permute(0, 2, 3, 4, 1).contiguous()
+        field = self.stem._background().permute(0, 4, 1, 2, 3)  # (1, 16, h, h, h)
+        small = 16
+        if field.shape[2] > small:
+            kind = _classes(small, 1, field.shape[2])  # low face, inside, high face
+            field = field[:, :, kind][:, :, :, kind][:, :, :, :, kind]
+        out = F.max_pool3d(torch.relu(b(torch.relu(a(field))) + s(field)), 2)[0]  # (32, p, p, p)
+        if out.shape[1] < self.side:
+            out = _by_class(out, _classes(self.side, 2, out.shape[1]))
+        return out.permute(1, 2, 3, 0).unsqueeze(0).contiguous()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         fixed = self.capacity is not None

@@ -123,6 +123,11 @@ class FastPredictor:
         if self.gather_stem:
             net.stem = GatherStem.from_block(net.stem, net.grid, tile=tile, first=first, capacity=tile_capacity)
         if gather_front:  # the first residual block and its pool move into the stem
+            pool = net.trunk[1]
+            if not (isinstance(pool, nn.MaxPool3d) and pool.kernel_size in (2, (2, 2, 2))
+                    and pool.stride in (2, (2, 2, 2))):
+                raise ValueError(f"gather_front=True needs FastV2CNet's trunk (a residual block, then MaxPool3d(2)); "
+                                 f"its second layer is {pool}")
             net.stem = GatherFront(net.stem, net.trunk[0], capacity=front_capacity)
             net.trunk = net.trunk[2:]
         self.net = net.to(self.device, dtype=dtype, memory_format=self.memory_format).eval()
@@ -214,14 +219,16 @@ class FastPredictor:
     def tiles_left_out(self) -> int:
         """How many tiles near the hands the last call's fixed-capacity gather modules left out (0 without
         one; a host synchronisation)."""
-        return sum(int(m.overflow) for m in self._gathers() if m.capacity is not None)
+        counts = [m.overflow for m in self._gathers() if m.capacity is not None]
+        return int(torch.stack(counts).sum()) if counts else 0
 
+    @contextlib.contextmanager
     def all_tiles(self):
         """A context: within it the gather modules list every tile near the hands (no fixed capacity)."""
-        stack = contextlib.ExitStack()
-        for m in self._gathers():
-            stack.enter_context(listing_every_tile(m))
-        return stack
+        with contextlib.ExitStack() as stack:
+            for m in self._gathers():
+                stack.enter_context(listing_every_tile(m))
+            yield
 
     def _capture(self, x: torch.Tensor):
         static_in = self._prepare(x).clone()
