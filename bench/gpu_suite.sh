@@ -2,7 +2,8 @@
 # The GPU machine's runs, one phase per device call (each well under the 10-minute limit).
 # Run from the repo root on a GPU box (Warp and Eigen installed; on a machine reached through a tool that packs
 # them into .device/, after `bash .device/install.sh stash`):
-#   FOLD=K bash bench/gpu_suite.sh fold     # (no Warp) one fold of the protocol, every part timed (FOLD_ARGS, FOLD_TAG)
+#   FOLD=K bash bench/gpu_suite.sh fold     # (no Warp) one fold of the protocol, every part timed (FOLD_ARGS, FOLD_TAG;
+#                                           # FOLDS="K L": several, each while 240 s of the call are left)
 #   bash bench/gpu_suite.sh train-integral  # (with the stash call) full synthetic set, fold-3 refs, integral head, eval
 #   bash bench/gpu_suite.sh bench           # GPU tests, Warp voxelizer, layer profile, inference, e2e, training step
 #   bash bench/gpu_suite.sh torch           # gather-stem tests, layer profile, inference incl. compile (no Warp, no C++)
@@ -183,12 +184,18 @@ case "$phase" in
     # unless FASTV2C_VOXELIZE says compact; FOLD_ARGS: more `fastv2c train` flags (e.g. "--compile-mode
     # reduce-overhead"), FOLD_TAG: the run's name. A warm machine's next call keeps the data set.
     # Other flags need their own run folder: gpu_train.sh resumes a run folder that holds a checkpoint.
+    # FOLDS="K L ...": those folds one after the other in the call, each started only while at least
+    # FOLD_MIN_S seconds (default 240, a warm fold on an H200 took 155-197) of the call are left, so
+    # that no fold's timing is split over two calls.
     [ -n "${FOLD_ARGS:-}" ] && [ -z "${FOLD_TAG:-}" ] && { echo "FOLD_ARGS needs a FOLD_TAG of its own" >&2; exit 2; }
     export FASTV2C_VOXELIZE=${FASTV2C_VOXELIZE:-loader}
     step prepare 250 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json "$res/" 2>/dev/null
-    # shellcheck disable=SC2086  # FOLD_ARGS is a list of flags
-    step "fold${FOLD:-0}" "$(left 5)" bash bench/gpu_train.sh "$res" "${FOLD:-0}" integral "${FOLD_TAG:-fast}" ${FOLD_ARGS:-}
+    for k in ${FOLDS:-${FOLD:-0}}; do
+      if [ "$(left)" -lt "${FOLD_MIN_S:-240}" ]; then echo "=== fold$k not started: $(left) s of the call left"; break; fi
+      # shellcheck disable=SC2086  # FOLD_ARGS is a list of flags
+      step "fold$k" "$(left 5)" bash bench/gpu_train.sh "$res" "$k" integral "${FOLD_TAG:-fast}" ${FOLD_ARGS:-}
+    done
     ;;
   train-integral)
     # C++ voxelization in the loader (the Warp kernels are tested on CUDA in the bench phase).
