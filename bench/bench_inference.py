@@ -238,6 +238,8 @@ def main() -> int:
                        peak_fraction=(tflops / peak) if peak else None)
             if "compile" in name:
                 row["compile_s"] = first_call
+            if opts.get("tile_capacity") is not None:  # > 0: the last call ran again with every tile (slow)
+                row["tiles_left_out"] = pred.tiles_left_out()
             rows.append(row)
             save()
             print(f"batch {batch:4d}  {name:28s} {row['ms_per_frame']:9.4f} ms/frame  x{row['speedup_vs_eager']:5.2f}"
