@@ -13,7 +13,8 @@ Variants (:data:`VARIANTS`): ``defaults``, ``host-centre`` (the C++ centre of ma
 ``device-centre`` (the centre of mass in the device stages), ``gather-host-centre`` and
 ``gather-device-centre`` (the fixed-tile gather stem in the graph),
 ``compiled-device-centre`` and ``gather-compiled-device-centre`` (the network under ``torch.compile``
-max-autotune too, dense or with the gather stem).
+max-autotune too, dense or with the gather stem), ``front-compiled-device-centre`` (and the gather
+front after the stem: the first residual block on the tiles the hand changes).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ VARIANTS = {
     "gather-device-centre": {"gather_stem": True, "centre": "device"},
     "compiled-device-centre": {"centre": "device", "compile_mode": "max-autotune"},
     "gather-compiled-device-centre": {"gather_stem": True, "centre": "device", "compile_mode": "max-autotune"},
+    "front-compiled-device-centre": {"gather_stem": True, "gather_front": True, "centre": "device",
+                                     "compile_mode": "max-autotune"},
 }
 
 

@@ -17,6 +17,7 @@
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path: defaults, device centre of mass, gather stem
 #   bash bench/gpu_suite.sh e2e-compiled    # the one-frame path with the network compiled; batch 64 compiled
 #   bash bench/gpu_suite.sh front           # (no Warp, no C++) batch 64 with and without the gather front
+#   bash bench/gpu_suite.sh e2e-front       # the one-frame path compiled, with and without the gather front
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -177,6 +178,14 @@ case "$phase" in
       -k "cuda_graph_path or identity_inverse"
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile --batches 64 \
       --repeats 20 --workload generator
+    ;;
+  e2e-front)
+    # The one-frame path with the gather stem compiled, without and with the gather front, side by side;
+    # then the front's CUDA tests (in the stages' graphs; batch 64 compiled in the predictor's graph).
+    step bench_e2e_front 400 python3 bench/bench_e2e_variants.py --checkpoint fastv2c/weights/model.safetensors \
+      --variants gather-compiled-device-centre,front-compiled-device-centre --out "$res"
+    step tests_front "$(left 5)" python3 -m pytest -q -rs -p no:cacheprovider tests/test_realtime.py \
+      tests/test_gather_front.py -k "cuda_gather_front or cuda_compiled_fixed_front"
     ;;
   fold)
     # One fold of the protocol (FOLD=K, default 0): LocalizationNet, 3 epochs of `fastv2c train --fast`

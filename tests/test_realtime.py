@@ -184,6 +184,27 @@ def test_a_fixed_tile_capacity_gives_the_listed_stems_joints(images, model_cfg):
         RealtimeEstimator(model, cfg, device="cpu", gather_stem=False, tile_capacity=8)
 
 
+def test_the_gather_front_gives_the_gather_stems_joints(images, model_cfg):
+    """gather_front: the first residual block on the tiles the hand changes, listed and on fixed
+    capacities (the form a CUDA graph holds); a frame that needs more tiles runs its stage again."""
+    model, cfg = model_cfg
+    stem = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True)
+    listed = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, gather_front=True)
+    fixed = RealtimeEstimator(model, cfg, device="cpu", dtype=torch.float32, gather_stem=True, gather_front=True,
+                              tile_capacity=216)
+    front = fixed.predictor.net.stem
+    assert front.capacity == -(-(cfg["grid"] // 8) ** 3 // 2)  # half of the front's tiles
+    for img in images:
+        want = stem.predict(img)
+        # float32 summed in another order: joints of ~100 mm agree to ~1e-6 of their size
+        np.testing.assert_allclose(listed.predict(img), want, atol=1e-3)
+        np.testing.assert_allclose(fixed.predict(img), want, atol=1e-3)
+        # the fixed stage's counters say what it left out; the result came from all tiles either way
+        assert fixed._res_left_out.item() == 0 and int(front.stem.overflow) == 0
+    with pytest.raises(ValueError, match="needs gather_stem=True"):
+        RealtimeEstimator(model, cfg, device="cpu", gather_stem=False, gather_front=True)
+
+
 def test_a_compiled_network_stage_gives_the_eager_joints_and_reruns_eagerly(images, model_cfg):
     """compile_mode: the network stage compiled gives the eager joints (tiles that fit); a frame whose
     tiles overflow the fixed capacity runs the stage again with the eager network, compiling nothing
@@ -230,6 +251,20 @@ def test_the_centre_on_the_device_gives_the_hosts_bits(images, model_cfg):
         RealtimeEstimator(model, cfg, device="cpu", voxelizer="cpp", centre="device")
     with pytest.raises(ValueError, match="centre must be"):
         RealtimeEstimator(model, cfg, device="cpu", centre="gpu")
+
+
+@pytest.mark.cuda
+def test_cuda_gather_front_in_the_graphs_matches(images):
+    """The gather front on fixed capacities in the device stages' CUDA graphs: the float32 path's bound."""
+    model = trained_like()
+    cfg = dict(tiny_config(0), grid=24)
+    general = HandPoseEstimator(model, cfg, device="cpu")
+    front = RealtimeEstimator(model, cfg, device="cuda", dtype=torch.bfloat16, cuda_graph=True, gather_stem=True,
+                              gather_front=True)
+    assert front.graphs, "the gather front with fixed tile counts must be captured"
+    errs = np.concatenate([np.linalg.norm(front.predict(img) - general.predict(img)[0], axis=-1)
+                           for img in images + images])
+    assert errs.max() < 2.0 and errs.mean() < 0.5, (errs.max(), errs.mean())
 
 
 @pytest.mark.cuda

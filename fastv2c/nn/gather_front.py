@@ -36,12 +36,13 @@ from fastv2c.nn.gather import (GatherStem, _by_class, _classes, _face_rows, _fix
 REACH = 2
 
 
-def default_front_capacity(grid: int, frames: int = 1, tile: int = 2) -> int:
+def default_front_capacity(grid: int, frames: int = 1, tile: int = 2, eighths: int = 3) -> int:
     """A fixed tile capacity of :class:`GatherFront` for calls of ``frames`` frames at grid side ``grid``:
-    three eighths of each frame's ``tile``-sided tiles. A generator frame at 88^3 changes about 31% of
-    its 2-sided tiles, and a fixed capacity is computed whole, so more room costs work on every call."""
+    ``eighths`` eighths of each frame's ``tile``-sided tiles. A generator frame at 88^3 changes about
+    31% of its 2-sided tiles (a batch's share varies less than one frame's), and a fixed capacity is
+    computed whole, so more room costs work on every call."""
     per_side = grid // (4 * tile)
-    return frames * -(-3 * per_side ** 3 // 8)
+    return frames * -(-eighths * per_side ** 3 // 8)
 
 
 def _folded_residual(residual: nn.Module) -> tuple[nn.Conv3d, nn.Conv3d, nn.Conv3d]:

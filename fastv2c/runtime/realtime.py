@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from fastv2c import checks as check
-from fastv2c.nn.gather import GatherStem, default_capacity
+from fastv2c.nn.gather import default_capacity
 from fastv2c.nn.localization import localization_crops_unchecked
 from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
@@ -127,6 +127,10 @@ class RealtimeEstimator:
             time within the ``"network"`` timing). One estimator serves one thread at a time.
         tile_capacity: that number, for ``gather_stem`` with CUDA graphs; ``None``: a fifth of the
             grid's tiles (a hand inside its cube is near far fewer).
+        gather_front: after the gather stem, the first residual block and its pool only on the tiles
+            the hand changes (:class:`fastv2c.nn.gather_front.GatherFront`); needs ``gather_stem``. With
+            CUDA graphs it computes half of the grid's front tiles (a frame changes about a third);
+            a frame that needs more runs its network stage again, as for the stem.
         compile_mode: ``None`` (the torch network eager) or a ``torch.compile`` mode for it (compiled
             during the warm-up; inductor makes no CUDA graphs of its own inside the stages' graphs); on
             CUDA LocalizationNet's stage (crop and network) is compiled too, its point then equal to the
@@ -154,7 +158,7 @@ class RealtimeEstimator:
                  cuda_graph: bool = True, *, voxelizer: str | None = None, channels_last: bool | None = None,
                  threads: int = 1, network: str = "torch", gather_stem: bool | None = None,
                  network_threads: int | None = None, calibration_frames: int = 64, tile_capacity: int | None = None,
-                 compile_mode: str | None = None, centre: str | None = None):
+                 compile_mode: str | None = None, centre: str | None = None, gather_front: bool = False):
         self.device = _checked_device(device)
         on_cuda = self.device.type == "cuda"
         self.config = dict(config)
@@ -170,7 +174,8 @@ class RealtimeEstimator:
         self._set_localizer(config, localizer)
         if compile_mode and network != "torch" and not on_cuda:
             raise ValueError(f"compile_mode is the torch network's: pass network='torch' with it, not {network!r}")
-        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity, compile_mode)
+        self._make_predictor(model, on_cuda, cuda_graph, gather_stem, channels_last, tile_capacity, compile_mode,
+                             gather_front)
         # With compile_mode, LocalizationNet's stage is compiled on CUDA too (its crop and small network
         # are dozens of short kernels at one frame).
         self._localize_refs = self._localizer_refs
@@ -207,8 +212,9 @@ class RealtimeEstimator:
         self.crop = 0 if localizer is None else int(localizer.crop)
 
     def _make_predictor(self, model, on_cuda: bool, cuda_graph: bool, gather_stem, channels_last,
-                        tile_capacity, compile_mode) -> None:
+                        tile_capacity, compile_mode, gather_front: bool = False) -> None:
         """The torch network (:class:`FastPredictor`, folded BatchNorm) with the constructor's stem and layout."""
+        from fastv2c.nn.gather_front import default_front_capacity
         from fastv2c.runtime.predictor import FastPredictor, graph_safe_compile_mode
 
         if gather_stem is None:
@@ -221,9 +227,12 @@ class RealtimeEstimator:
             channels_last = on_cuda or bool(gather_stem)
         if on_cuda and cuda_graph:
             compile_mode = graph_safe_compile_mode(compile_mode)
+        front_capacity = default_front_capacity(self.grid.grid, 1, eighths=4) \
+            if gather_front and tile_capacity is not None else None
         self.predictor = FastPredictor(model, device=self.device, dtype=self.dtype, channels_last=channels_last,
                                        fold_bn=True, cudnn_benchmark=on_cuda, gather_stem=bool(gather_stem),
-                                       tile_capacity=tile_capacity, compile_mode=compile_mode)
+                                       tile_capacity=tile_capacity, compile_mode=compile_mode,
+                                       gather_front=bool(gather_front), front_capacity=front_capacity)
 
     # ------------------------------------------------------------------------------ construction
 
@@ -377,10 +386,11 @@ class RealtimeEstimator:
             y = identity_inverse_torch(y.reshape(1, -1, 3), self._refs, self.grid)
         self._res_joints.copy_(y.reshape(-1))
         self._res_refs.copy_(self._refs.reshape(-1))
-        stem = self.predictor.net.stem
-        if isinstance(stem, GatherStem) and stem.capacity is not None:
-            self._res_left_out.copy_(stem.overflow)
-        elif isinstance(stem, GatherStem):  # listing every tile (a re-run): none left out
+        gathers = self.predictor._gathers()
+        fixed = [m.overflow for m in gathers if m.capacity is not None]
+        if fixed:  # a device sum: no host sync inside the graph
+            self._res_left_out.copy_(torch.stack(fixed).sum(0))
+        elif gathers:  # listing every tile (a re-run): none left out
             self._res_left_out.zero_()
 
     def _device_stages(self) -> dict:
