@@ -589,14 +589,18 @@ def _second_layer(a1: torch.Tensor, e1: torch.Tensor, conv2: nn.Conv3d, bn2: nn.
     return tiles, torch.relu(bg2 * scale2.view(-1, 1, 1, 1) + shift2.view(-1, 1, 1, 1))
 
 
-def _pooled_background(a2_bg: torch.Tensor, h: int) -> torch.Tensor:
-    """``(h, h, h, 16)``: the block's output away from the hand, from the empty positions'
-    activations ``a2_bg`` (16, 3, 3, 3) by voxel face class."""
-    dev = a2_bg.device
-    # Pooled background per pooled class: a 6-voxel axis (low, inside x4, high) pooled to 3 blocks.
-    six = _classes(6, 1, 3).to(dev)  # (0, 1, 1, 1, 1, 2)
-    pooled = F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]  # (16, 3, 3, 3)
-    return _by_class(pooled, _classes(h, 1, 3).to(dev)).permute(1, 2, 3, 0)
+def _pooled_classes(a2_bg: torch.Tensor) -> torch.Tensor:
+    """``(16, 3, 3, 3)``: the block's output away from the hand by pooled face class (low face, inside,
+    high face along each axis), from the empty positions' activations ``a2_bg`` (16, 3, 3, 3) by voxel
+    face class."""
+    # a 6-voxel axis (low, inside x4, high) pooled to 3 blocks
+    six = _classes(6, 1, 3).to(a2_bg.device)  # (0, 1, 1, 1, 1, 2)
+    return F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]
+
+
+def _pooled_background(pooled: torch.Tensor, h: int) -> torch.Tensor:
+    """``(h, h, h, 16)``: the block's output away from the hand, from :func:`_pooled_classes`."""
+    return _by_class(pooled, _classes(h, 1, 3).to(pooled.device)).permute(1, 2, 3, 0)
 
 
 def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
@@ -616,6 +620,16 @@ def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, c
     with the model; tiles past it are left out (a wrong output), their count written to
     ``overflow`` (a device tensor): size it with :func:`tiles_needed` first.
     """
+    return gather_first_block_parts(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflow)[0]
+
+
+def gather_first_block_parts(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
+                             bn2: nn.BatchNorm3d, tile: int = 2, first: str = "conv", capacity: int | None = None,
+                             overflow: torch.Tensor | None = None):
+    """``(output, background, near)``: :func:`gather_first_block`'s output, its value away from the
+    hand by pooled face class ``(16, 3, 3, 3)`` (in the autograd graph: the next layers' gathered
+    form reads it, :func:`fastv2c.nn.gather_front_train.gather_front_block`), and ``near``
+    ``(N, 1, G/2, G/2, G/2)``, nonzero where the output may differ from that background."""
     _check_block_input(x, tile)
     if check_capacity(capacity) is None:
         return _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first)
@@ -629,7 +643,8 @@ def _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first):
     """The block on the tiles listed with a host synchronisation (see :func:`gather_first_block`)."""
     n, g = x.shape[0], x.shape[2]
     h, xs = g // 2, x[:, 0]
-    idx = _tiles_of(_near_occupied(xs), tile, bucket=False)  # each tile once: sums and the scatter
+    near = _near_occupied(xs)
+    idx = _tiles_of(near, tile, bucket=False)  # each tile once: sums and the scatter
     b, nt, count = idx.shape[0], h // tile, float(n) * g ** 3
     # Only tiles at a grid face have conv1 outputs outside the grid to mask; a hand inside its cube
     # lists none, so the mask pass is usually skipped (checked here, right after the tile list's sync).
@@ -645,12 +660,13 @@ def _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first):
         a1 = a1 * _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
     empty = (_class_counts(g).to(x.device) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
     tiles_out, a2_bg = _second_layer(a1, e1, conv2, bn2, empty, b, count, acc)
-    out = _pooled_background(a2_bg, h).unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
+    pooled = _pooled_classes(a2_bg)
+    out = _pooled_background(pooled, h).unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
     if b:
         _scatter(out, idx, tiles_out, tile)  # in place on the clone: autograd sees through it
     else:  # no tile: conv1's weight still gets its (zero) gradient, as DDP wants every one
         out = out + 0.0 * a1.sum()
-    return out.permute(0, 4, 1, 2, 3)
+    return out.permute(0, 4, 1, 2, 3), pooled, near
 
 
 def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflow):
@@ -661,16 +677,18 @@ def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflo
     h, xs = g // 2, x[:, 0]
     nt, count = h // tile, float(n) * g ** 3
     cap = min(capacity, n * nt ** 3)
-    idx, valid = _fixed_tiles(_near_occupied(xs), tile, cap, overflow)
+    near = _near_occupied(xs)
+    idx, valid = _fixed_tiles(near, tile, cap, overflow)
     patches = _input_patches(xs, idx, tile, scratch=True).unsqueeze(1)  # (cap, 1, (2t+4)^3)
     acc = torch.promote_types(conv1.weight.dtype, torch.float32)
     a1, e1 = _first_layer(patches, conv1, bn1, cap, tile, count, acc, first)
     a1 = a1 * _edge_mask(idx, tile, nt, a1.dtype).unsqueeze(1)
     empty = (_class_counts(g).to(x.device) * n - _face_counts(idx, tile, nt, valid)).to(acc)
     tiles_out, a2_bg = _second_layer(a1, e1, conv2, bn2, empty, cap, count, acc, valid)
-    out = _pooled_background(a2_bg, h).unsqueeze(0).expand(n + 1, h, h, h, 16).to(a1.dtype).clone()
+    pooled = _pooled_classes(a2_bg)
+    out = _pooled_background(pooled, h).unsqueeze(0).expand(n + 1, h, h, h, 16).to(a1.dtype).clone()
     _scatter(out, idx, tiles_out, tile)
-    return out[:n].permute(0, 4, 1, 2, 3)
+    return out[:n].permute(0, 4, 1, 2, 3), pooled, near
 
 
 class GatherFirstBlock(_TileCapacity, nn.Sequential):
