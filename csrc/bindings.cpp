@@ -490,27 +490,29 @@ py::array_t<std::int64_t> flat_nonzero(const py::array& x) {
 }
 
 template <class T>
-py::array_t<std::int64_t> near_tiles_typed(const py::array& grids, std::int64_t n, int grid, int tile, unsigned t) {
+py::array_t<std::int64_t> near_tiles_typed(const py::array& grids, std::int64_t n, int grid, int tile, int reach,
+                                           unsigned t) {
   py::array_t<std::int64_t> counts(static_cast<py::ssize_t>(n));
   auto* c = counts.mutable_data();
   const T* g = static_cast<const T*>(grids.data());
   {
     py::gil_scoped_release release;
-    fastv2c::near_tile_counts<T>(g, n, grid, tile, c, t);
+    fastv2c::near_tile_counts<T>(g, n, grid, tile, reach, c, t);
   }
   return counts;
 }
 
 // The gather block's tiles of a grid of side `grid`: grid even, tile a positive divisor of grid / 2.
-void check_tile(std::int64_t grid, int tile) {
+void check_tile(std::int64_t grid, int tile, int reach) {
   if (grid < 2 || grid % 2) throw std::invalid_argument("grids must be cubes of an even side, got " + std::to_string(grid));
+  if (reach < 0) throw std::invalid_argument("reach must be >= 0, got " + std::to_string(reach));
   if (tile < 1 || (grid / 2) % tile)
     throw std::invalid_argument("tile must be a positive divisor of G / 2 = " + std::to_string(grid / 2) + ", got " +
                                 std::to_string(tile));
 }
 
 // grids (N, 1, G, G, G) or (N, G, G, G), uint8 or float32, C-contiguous; G even, tile dividing G / 2.
-py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int threads) {
+py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int reach, int threads) {
   const unsigned t = thread_count(threads);
   if (!(grids.flags() & py::array::c_style)) throw std::invalid_argument("grids must be C-contiguous");
   const py::ssize_t d = grids.ndim();
@@ -519,29 +521,30 @@ py::array_t<std::int64_t> near_tile_counts(const py::array& grids, int tile, int
   const py::ssize_t g = grids.shape(d - 1);
   if (grids.shape(d - 2) != g || grids.shape(d - 3) != g)
     throw std::invalid_argument("grids must be cubes of an even side, got " + shape_str(grids));
-  check_tile(g, tile);
+  check_tile(g, tile, reach);
   const std::int64_t n = grids.shape(0);
-  if (py::isinstance<py::array_t<float>>(grids)) return near_tiles_typed<float>(grids, n, int(g), tile, t);
-  if (py::isinstance<py::array_t<std::uint8_t>>(grids)) return near_tiles_typed<std::uint8_t>(grids, n, int(g), tile, t);
+  if (py::isinstance<py::array_t<float>>(grids)) return near_tiles_typed<float>(grids, n, int(g), tile, reach, t);
+  if (py::isinstance<py::array_t<std::uint8_t>>(grids))
+    return near_tiles_typed<std::uint8_t>(grids, n, int(g), tile, reach, t);
   throw py::type_error("grids must be float32 or uint8, got " + std::string(py::str(grids.dtype())));
 }
 
 // indices (K,) int32 and offsets (N + 1,) int64 (0 = offsets[0] <= ... <= offsets[N] = K) of compact grids of side
 // `grid` (even; tile dividing grid / 2).
 py::array_t<std::int64_t> near_tile_counts_compact(const py::array& indices, const py::array& offsets, int grid,
-                                                   int tile, int threads) {
+                                                   int tile, int reach, int threads) {
   const unsigned t = thread_count(threads);
   const auto* idx = input<std::int32_t>(indices, "indices", {-1});
   const auto* off = input<std::int64_t>(offsets, "index_offsets", {-1});
   if (offsets.shape(0) < 1) throw std::invalid_argument("index_offsets must have shape (N + 1,), got (0,)");
   const std::int64_t n = offsets.shape(0) - 1;
   fastv2c::check_point_offsets(indices.shape(0), off, n);
-  check_tile(grid, tile);
+  check_tile(grid, tile, reach);
   py::array_t<std::int64_t> counts(static_cast<py::ssize_t>(n));
   std::int64_t bad;
   {
     py::gil_scoped_release release;
-    bad = fastv2c::near_tile_counts_compact(idx, off, n, grid, tile, counts.mutable_data(), t);
+    bad = fastv2c::near_tile_counts_compact(idx, off, n, grid, tile, reach, counts.mutable_data(), t);
   }
   if (bad >= 0)
     throw std::invalid_argument("indices[" + std::to_string(bad) + "] = " + std::to_string(idx[bad]) +
@@ -558,10 +561,10 @@ PYBIND11_MODULE(_core, m) {
   m.def("max_rows", &max_rows, py::arg("src"), py::arg("rows"), py::arg("group"), py::arg("dst"), py::arg("dst_rows"),
         "dst[dst_rows[i]] = max of src[rows[group i + j]] (fastv2c.voxel.sparse_conv)");
   m.def("copy_rows", &copy_rows, py::arg("src"), py::arg("dst"), py::arg("rows"), "dst[rows] = src[rows]");
-  m.def("near_tile_counts", &near_tile_counts, py::arg("grids"), py::arg("tile"), py::arg("threads"),
+  m.def("near_tile_counts", &near_tile_counts, py::arg("grids"), py::arg("tile"), py::arg("reach"), py::arg("threads"),
         "Per grid, the first block's tiles near occupied voxels (fastv2c.nn.gather.tiles_needed of each frame)");
   m.def("near_tile_counts_compact", &near_tile_counts_compact, py::arg("indices"), py::arg("index_offsets"),
-        py::arg("grid"), py::arg("tile"), py::arg("threads"), "near_tile_counts of compact grids");
+        py::arg("grid"), py::arg("tile"), py::arg("reach"), py::arg("threads"), "near_tile_counts of compact grids");
   m.def("flat_nonzero", &flat_nonzero, py::arg("x"), "Flat indices of x's nonzero values (float32 or uint8)");
   m.def("sparse_conv_vectorized", &fastv2c::sparse_conv_vectorized, "Whether sparse_conv uses AVX2+FMA here");
   m.def("hardware_threads", &fastv2c::hardware_threads, "Number of hardware threads");

@@ -12,12 +12,12 @@ namespace fastv2c {
 
 namespace {
 
-// One frame's pooled outputs holding an occupied voxel, then the tiles their 3^3 neighbourhoods touch
-// (at most two a side), counted.
+// One frame's pooled outputs holding an occupied voxel, then the tiles within `reach` of them (their
+// (2 reach + 1)^3 neighbourhoods, clipped to the grid), counted.
 class NearTiles {
  public:
-  NearTiles(int grid, int tile)
-      : s_(grid / 2), tile_(tile), t_(s_ / tile), pooled_(static_cast<std::size_t>(s_) * s_ * s_),
+  NearTiles(int grid, int tile, int reach)
+      : s_(grid / 2), tile_(tile), t_(s_ / tile), reach_(reach), pooled_(static_cast<std::size_t>(s_) * s_ * s_),
         tiles_(static_cast<std::size_t>(t_) * t_ * t_) {}
 
   void reset() { std::fill(pooled_.begin(), pooled_.end(), std::uint8_t{0}); }
@@ -51,15 +51,16 @@ class NearTiles {
 
  private:
   void mark(int z, int y, int x) {
-    const int z0 = std::max(z - 1, 0) / tile_, z1 = std::min(z + 1, s_ - 1) / tile_;
-    const int y0 = std::max(y - 1, 0) / tile_, y1 = std::min(y + 1, s_ - 1) / tile_;
-    const int x0 = std::max(x - 1, 0) / tile_, x1 = std::min(x + 1, s_ - 1) / tile_;
+    const int r = reach_;
+    const int z0 = std::max(z - r, 0) / tile_, z1 = std::min(z + r, s_ - 1) / tile_;
+    const int y0 = std::max(y - r, 0) / tile_, y1 = std::min(y + r, s_ - 1) / tile_;
+    const int x0 = std::max(x - r, 0) / tile_, x1 = std::min(x + r, s_ - 1) / tile_;
     for (int tz = z0; tz <= z1; ++tz)
       for (int ty = y0; ty <= y1; ++ty)
         for (int tx = x0; tx <= x1; ++tx) tiles_[(static_cast<std::int64_t>(tz) * t_ + ty) * t_ + tx] = 1;
   }
 
-  int s_, tile_, t_;
+  int s_, tile_, t_, reach_;
   std::vector<std::uint8_t> pooled_, tiles_;
 };
 
@@ -86,10 +87,11 @@ void add_grid(const D* g, int grid, NearTiles& near) {
 }  // namespace
 
 template <class D>
-void near_tile_counts(const D* grids, std::int64_t n, int grid, int tile, std::int64_t* counts, unsigned threads) {
+void near_tile_counts(const D* grids, std::int64_t n, int grid, int tile, int reach, std::int64_t* counts,
+                      unsigned threads) {
   const std::int64_t voxels = static_cast<std::int64_t>(grid) * grid * grid;
   parallel_slices(static_cast<std::size_t>(n), threads, [&](std::size_t begin, std::size_t end, unsigned) {
-    NearTiles near(grid, tile);
+    NearTiles near(grid, tile, reach);
     for (std::size_t i = begin; i < end; ++i) {
       near.reset();
       add_grid(grids + static_cast<std::int64_t>(i) * voxels, grid, near);
@@ -99,11 +101,11 @@ void near_tile_counts(const D* grids, std::int64_t n, int grid, int tile, std::i
 }
 
 std::int64_t near_tile_counts_compact(const std::int32_t* indices, const std::int64_t* offsets, std::int64_t n,
-                                      int grid, int tile, std::int64_t* counts, unsigned threads) {
+                                      int grid, int tile, int reach, std::int64_t* counts, unsigned threads) {
   const std::int64_t plane = static_cast<std::int64_t>(grid) * grid, voxels = plane * grid;
   std::atomic<std::int64_t> bad{-1};
   parallel_slices(static_cast<std::size_t>(n), threads, [&](std::size_t begin, std::size_t end, unsigned) {
-    NearTiles near(grid, tile);
+    NearTiles near(grid, tile, reach);
     for (std::size_t i = begin; i < end; ++i) {
       near.reset();
       for (std::int64_t k = offsets[i]; k < offsets[i + 1]; ++k) {
@@ -121,7 +123,8 @@ std::int64_t near_tile_counts_compact(const std::int32_t* indices, const std::in
   return bad.load();
 }
 
-template void near_tile_counts<std::uint8_t>(const std::uint8_t*, std::int64_t, int, int, std::int64_t*, unsigned);
-template void near_tile_counts<float>(const float*, std::int64_t, int, int, std::int64_t*, unsigned);
+template void near_tile_counts<std::uint8_t>(const std::uint8_t*, std::int64_t, int, int, int, std::int64_t*,
+                                             unsigned);
+template void near_tile_counts<float>(const float*, std::int64_t, int, int, int, std::int64_t*, unsigned);
 
 }  // namespace fastv2c

@@ -327,6 +327,33 @@ def test_host_tile_counts_equal_the_devices(seed, half, n, density, dtype, chann
         assert got.dtype == np.int64 and got.tolist() == want, ("compact", backend)
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2 ** 31), grid=st.sampled_from([8, 16, 24, 40, 48]), n=st.integers(1, 3),
+       density=st.sampled_from([0.0, 0.002, 0.02]), data=st.data())
+def test_host_front_tile_counts_equal_the_fronts(seed, grid, n, density, data):
+    """near_tile_counts with reach 3 and tiles of 2 t stem outputs is GatherFront.tiles_needed (t-sided
+    tiles of the block's pooled output) of each frame, so a loader can size the front's capacity."""
+    from fastv2c.nn.gather import GatherStem
+    from fastv2c.nn.gather_front import GatherFront
+    from fastv2c.testing import random_folded_net
+    from fastv2c.voxel import near_tile_counts, near_tile_counts_compact
+    side = grid // 4
+    tile = data.draw(st.sampled_from([t for t in range(1, side + 1) if side % t == 0]))
+    rng = np.random.default_rng(seed)
+    g = (rng.random((n, 1, grid, grid, grid)) < density).astype(np.uint8)
+    if n > 1:
+        g[1, 0, 0, 0, 0] = g[1, 0, -1, -1, -1] = g[1, 0, 5, -2, 1] = 1
+    folded = random_folded_net(grid)
+    front = GatherFront(GatherStem.from_block(folded.stem, grid), folded.trunk[0], tile=tile)
+    want = [int(front.tiles_needed(torch.from_numpy(g[i:i + 1]).float())) for i in range(n)]
+    flat = g.reshape(n, -1)
+    indices = np.concatenate([np.flatnonzero(f) for f in flat]).astype(np.int32)
+    offsets = np.concatenate([[0], np.cumsum([np.count_nonzero(f) for f in flat])]).astype(np.int64)
+    for backend in ("cpp", "numpy"):
+        assert near_tile_counts(g, 2 * tile, reach=3, backend=backend).tolist() == want, backend
+        assert near_tile_counts_compact(indices, offsets, grid, 2 * tile, reach=3, backend=backend).tolist() == want
+
+
 def test_host_tile_counts_refuse_what_they_cannot_count():
     from fastv2c.voxel import near_tile_counts
     from fastv2c.voxel._core import near_tile_counts as native
@@ -343,16 +370,21 @@ def test_host_tile_counts_refuse_what_they_cannot_count():
             near_tile_counts(g, tile)
     with pytest.raises(ValueError, match="backend"):
         near_tile_counts(g, backend="warp")
+    for reach in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="reach must be a non-negative integer"):
+            near_tile_counts(g, reach=reach)
+    with pytest.raises(ValueError, match="reach must be >= 0"):
+        native(g, 2, -1, 1)
     assert near_tile_counts(np.zeros((0, 8, 8, 8), np.float32)).tolist() == []
     # The native function guards itself too (a direct caller gets an exception, not a crash).
     for bad, match in ((np.zeros((2, 7, 7, 7), np.uint8), "even"), (g[:, :, ::2], "C-contiguous"),
                        (np.zeros((2, 3), np.uint8), "shape")):
         with pytest.raises(ValueError, match=match):
-            native(bad, 2, 1)
+            native(bad, 2, 1, 1)
     with pytest.raises(ValueError, match="tile"):
-        native(g, 3, 1)
+        native(g, 3, 1, 1)
     with pytest.raises(TypeError, match="uint8"):
-        native(g.astype(np.float64), 2, 1)
+        native(g.astype(np.float64), 2, 1, 1)
     # The compact form: indices in the grid, offsets from 0 to len(indices), never decreasing.
     from fastv2c.voxel import near_tile_counts_compact
     from fastv2c.voxel._core import near_tile_counts_compact as native_compact
@@ -374,9 +406,9 @@ def test_host_tile_counts_refuse_what_they_cannot_count():
                                     (idx, np.array([0, 2], np.int64), "offsets\\[-1\\] must equal"),
                                     (idx, np.zeros(0, np.int64), "N \\+ 1")):
         with pytest.raises(ValueError, match=match):
-            native_compact(bad_idx, bad_off, 8, 2, 1)
+            native_compact(bad_idx, bad_off, 8, 2, 1, 1)
     with pytest.raises(TypeError, match="int32"):
-        native_compact(idx.astype(np.int64), off, 8, 2, 1)
+        native_compact(idx.astype(np.int64), off, 8, 2, 1, 1)
 
 
 def test_compiled_model_traces_the_fixed_block_in_one_graph():

@@ -296,10 +296,13 @@ def occupied_indices(depth, *args, grid: VoxelGrid = DEFAULT_GRID, intrinsics: I
     return mod.occupied_indices(depth, *args, **named, **kwargs, intrinsics=_camera(intrinsics))
 
 
-def near_tile_counts(grids, tile: int = 2, *, backend: str | None = None, threads: int | None = None) -> np.ndarray:
+def near_tile_counts(grids, tile: int = 2, *, reach: int = 1, backend: str | None = None,
+                     threads: int | None = None) -> np.ndarray:
     """``(N,)`` int64: per occupancy grid of ``grids`` ``(N, 1, G, G, G)`` or ``(N, G, G, G)`` (uint8 or
     float32, nonzero = occupied), the ``tile``-sided tiles near the hand that FastV2CNet's gather block
-    computes (:func:`fastv2c.nn.gather.tiles_needed` of each frame, counted on the host).
+    computes (:func:`fastv2c.nn.gather.tiles_needed` of each frame, counted on the host). ``reach``:
+    how many pooled outputs from an occupied one a tile may start (1 for the gather block; 3, with
+    ``tile`` twice the front's, for :class:`fastv2c.nn.gather_front.GatherFront`'s tiles).
 
     A loader worker counts its batch so the training step can size the block's fixed tile capacity
     without asking the device. ``backend``: ``"cpp"`` or ``"numpy"`` (the reference); default
@@ -315,12 +318,19 @@ def near_tile_counts(grids, tile: int = 2, *, backend: str | None = None, thread
             or len(set(grids.shape[-3:])) != 1 or grids.shape[-1] < 2 or grids.shape[-1] % 2:
         raise ValueError(f"grids must have shape (N, 1, G, G, G) or (N, G, G, G) with G even, got {grids.shape}")
     tile = check.check_tile(tile, grids.shape[-1])
+    reach = _checked_reach(reach)
     options = _thread_options(backend, threads)
-    return backend_module(backend).near_tile_counts(grids, tile, **options)
+    return backend_module(backend).near_tile_counts(grids, tile, reach=reach, **options)
 
 
-def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, *, backend: str | None = None,
-                             threads: int | None = None) -> np.ndarray:
+def _checked_reach(reach) -> int:
+    if isinstance(reach, bool) or not isinstance(reach, (int, np.integer)) or reach < 0:
+        raise ValueError(f"reach must be a non-negative integer, got {reach!r}")
+    return int(reach)
+
+
+def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, *, reach: int = 1,
+                             backend: str | None = None, threads: int | None = None) -> np.ndarray:
     """:func:`near_tile_counts` of compact grids of side ``grid``: frame i's occupied voxels are the
     linear indices ``(iz*G + iy)*G + ix`` in ``indices[index_offsets[i]:index_offsets[i + 1]]`` (the
     form :func:`occupied_indices` gives). ``backend="numpy"`` expands them and counts the dense grids."""
@@ -330,10 +340,11 @@ def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, *
     if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2 or grid % 2:
         raise ValueError(f"grid must be an even side of at least 2, got {grid!r}")
     tile = check.check_tile(tile, grid)
+    reach = _checked_reach(reach)
     options = _thread_options(backend, threads)
     if backend == "numpy":
         from fastv2c.voxel.compact import expand_indices
-        return near_tile_counts(expand_indices(indices, index_offsets, int(grid)), tile, backend="numpy")
+        return near_tile_counts(expand_indices(indices, index_offsets, int(grid)), tile, reach=reach, backend="numpy")
     from fastv2c.voxel.compact import checked_compact
     idx, off = checked_compact(indices, index_offsets, int(grid))
-    return backend_module("cpp").near_tile_counts_compact(idx, off, int(grid), tile, **options)
+    return backend_module("cpp").near_tile_counts_compact(idx, off, int(grid), tile, reach=reach, **options)

@@ -282,11 +282,13 @@ def segment_hand(image, cube_mm: float = DEFAULT_GRID.cube_mm):
     return flat.reshape(bottom - top, right - left), boxes[0].copy()
 
 
-def near_tile_counts(grids, tile: int = 2, threads: int | None = None) -> np.ndarray:
+def near_tile_counts(grids, tile: int = 2, threads: int | None = None, reach: int = 1) -> np.ndarray:
     """:func:`fastv2c.voxel.reference.near_tile_counts` natively (``grids`` uint8 or float32)."""
-    return _core.near_tile_counts(np.ascontiguousarray(grids), int(tile), check.check_threads(threads))
+    return _core.near_tile_counts(np.ascontiguousarray(grids), int(tile), int(reach), check.check_threads(threads))
 
 
-def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, threads: int | None = None) -> np.ndarray:
+def near_tile_counts_compact(indices, index_offsets, grid: int, tile: int = 2, threads: int | None = None,
+                             reach: int = 1) -> np.ndarray:
     """:func:`fastv2c.voxel.near_tile_counts_compact` natively (``indices`` int32, ``index_offsets`` int64)."""
-    return _core.near_tile_counts_compact(indices, index_offsets, int(grid), int(tile), check.check_threads(threads))
+    return _core.near_tile_counts_compact(indices, index_offsets, int(grid), int(tile), int(reach),
+                                          check.check_threads(threads))

@@ -298,14 +298,15 @@ def target_to_joints(target, refs, aug=None, *, grid: VoxelGrid = DEFAULT_GRID) 
     return np.einsum("nij,nkj->nki", np.linalg.inv(A.astype(np.float64)), w)
 
 
-def near_tile_counts(grids, tile: int = 2) -> np.ndarray:
+def near_tile_counts(grids, tile: int = 2, reach: int = 1) -> np.ndarray:
     """``(N,)`` int64: per grid of ``(N, 1, G, G, G)`` (or ``(N, G, G, G)``), the ``tile``-sided tiles of
     the first block's pooled outputs (``G/2`` a side) that hold an output with an occupied voxel in its
-    3^3 pooled neighbourhood (clipped to the grid): the definition, written plainly."""
+    ``(2 reach + 1)^3`` pooled neighbourhood (clipped to the grid): the definition, written plainly.
+    ``reach`` 1: the first block's tiles; 3 with ``2 t``-sided tiles: the gather front's ``t``-sided ones."""
     g = np.asarray(grids)
     g = g.reshape(g.shape[0], *g.shape[-3:]) != 0
     n, s = g.shape[0], g.shape[-1] // 2
-    near = dilate(g.reshape(n, s, 2, s, 2, s, 2).any(axis=(2, 4, 6)))  # Chebyshev distance 1
+    near = dilate(g.reshape(n, s, 2, s, 2, s, 2).any(axis=(2, 4, 6)), reach)  # Chebyshev distance reach
     t = s // tile
     return near.reshape(n, t, tile, t, tile, t, tile).any(axis=(2, 4, 6)).reshape(n, -1).sum(axis=1).astype(np.int64)
 
