@@ -152,3 +152,47 @@ def test_under_bf16_autocast_it_stays_as_close_as_the_dense_block():
             dense = F.max_pool3d(copy.deepcopy(res32)(stem), 2).float()
     assert torch.isfinite(got).all()
     assert (got - exact).abs().max() <= 2 * (dense - exact).abs().max() + 1e-2
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+@pytest.mark.parametrize("train", [True, False])
+def test_fastv2cnet_with_the_gather_front_is_the_dense_network(fixed, train):
+    """FastV2CNet(gather_block=True, gather_front=True): the dense network's output, running statistics
+    and gradients (float64, one state dict for both), listed and on capacities fitted to the batch."""
+    from fastv2c.nn.model import FastV2CNet
+    from fastv2c.testing import random_folded_net
+
+    grid = 16
+    dense = random_folded_net(grid, head="integral", fold=False).double().train(train)
+    net = FastV2CNet(grid=grid, head="integral", gather_block=True, gather_front=True).double()
+    net.load_state_dict(dense.state_dict())
+    net.train(train)
+    assert net.front is not None and set(net.state_dict()) == set(dense.state_dict())
+    rng = np.random.default_rng(4)
+    x = torch.from_numpy((rng.random((3, 1, grid, grid, grid)) < 0.02).astype(np.float64))
+    x[1, 0, -1, 0, 7] = 1
+    if fixed:
+        assert net.stem.fit_capacity(x) > 0 and net.front.fit_capacity(x) > 0
+    got, want = net(x), dense(x)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+    for (name, a), b in zip(net.state_dict().items(), dense.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10, msg=name)
+    w = torch.randn_like(want)
+    got_g = torch.autograd.grad((got * w).sum(), list(net.parameters()))
+    want_g = torch.autograd.grad((want * w).sum(), list(dense.parameters()))
+    scale = max(float(b.abs().max()) for b in want_g)
+    for (name, _), a, b in zip(net.named_parameters(), got_g, want_g):
+        assert (a - b).abs().max() <= 1e-10 * max(1.0, scale), name
+    if fixed:
+        assert int(net.stem.overflow) == 0 and int(net.front.overflow) == 0
+    with pytest.raises(ValueError, match="needs gather_block=True"):
+        FastV2CNet(grid=grid, gather_front=True)
+
+
+def test_the_loaders_front_count_is_the_modules():
+    from fastv2c.nn.gather_front_train import GatherFrontTiles
+    from fastv2c.voxel import near_tile_counts
+    rng = np.random.default_rng(5)
+    g = (rng.random((4, 1, 24, 24, 24)) < 0.01).astype(np.uint8)
+    front = GatherFrontTiles()
+    assert int(front.tiles_needed(torch.from_numpy(g).float())) == int(near_tile_counts(g, 4, reach=3).sum())

@@ -250,6 +250,34 @@ class _TileCapacity:
         self._capacity = check_capacity(value)
 
 
+class _FittedCapacity(_TileCapacity):
+    """A training module's capacity, grown to each batch's tile count (:meth:`fit_capacity`)."""
+
+    #: Spare room :meth:`fit_capacity` leaves above a batch's tile count, so later batches seldom
+    #: need more (each new capacity is a new shape: a recompile under ``torch.compile``).
+    HEADROOM = 0.25
+    #: Capacities are multiples of this many tiles ...
+    CAPACITY_STEP = 1024
+    #: ... on a ladder of this many rungs a doubling (:func:`capacity_rung`): runs whose first
+    #: batches differ by a few per cent (the folds of a protocol) get one shape, so one compile in
+    #: torch.compile's on-disk cache serves them all.
+    RUNGS_PER_OCTAVE = 8
+
+    def fit_capacity(self, x: torch.Tensor, needed: int | None = None) -> int:
+        """Make :attr:`capacity` hold every tile of the batch ``x`` (N, 1, G, G, G), growing it to
+        the batch's count plus :attr:`HEADROOM` when it is ``None`` or too small; returns the count.
+        ``needed``: the batch's count made elsewhere (the loader's
+        :func:`fastv2c.voxel.near_tile_counts`, summed); ``None`` counts on ``x``'s device
+        (:meth:`tiles_needed`), one host synchronisation (it waits for the work queued before it)."""
+        if needed is None:
+            needed = int(self.tiles_needed(x))
+        elif isinstance(needed, bool) or not isinstance(needed, int) or needed < 0:
+            raise ValueError(f"needed must be None or a tile count (an int >= 0), got {needed!r}")
+        if self.capacity is None or needed > self.capacity:
+            self.capacity = capacity_rung(int(needed * (1 + self.HEADROOM)), self.CAPACITY_STEP, self.RUNGS_PER_OCTAVE)
+        return needed
+
+
 class GatherStem(_TileCapacity, nn.Module):
     """The first block on gathered tiles: ``(N, 1, G, G, G)`` occupancy -> ``(N, 16, G/2, G/2, G/2)``.
 
@@ -691,7 +719,7 @@ def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflo
     return out[:n].permute(0, 4, 1, 2, 3), pooled, near
 
 
-class GatherFirstBlock(_TileCapacity, nn.Sequential):
+class GatherFirstBlock(_FittedCapacity, nn.Sequential):
     """FastV2CNet's first block (``conv1 bn1 relu1 conv2 bn2 relu2 pool``, the same children and
     state-dict keys as the dense one) whose forward is :func:`gather_first_block`: the same function,
     computed on the tiles near occupied voxels, in training (batch statistics) and eval mode alike.
@@ -708,16 +736,6 @@ class GatherFirstBlock(_TileCapacity, nn.Sequential):
             model (see :func:`gather_first_block`); :meth:`fit_capacity` sizes it for a batch.
     """
 
-    #: Spare room :meth:`fit_capacity` leaves above a batch's tile count, so later batches seldom
-    #: need more (each new capacity is a new shape: a recompile under ``torch.compile``).
-    HEADROOM = 0.25
-    #: Capacities are multiples of this many tiles ...
-    CAPACITY_STEP = 1024
-    #: ... on a ladder of this many rungs a doubling (:func:`capacity_rung`): runs whose first
-    #: batches differ by a few per cent (the folds of a protocol) get one shape, so one compile in
-    #: torch.compile's on-disk cache serves them all.
-    RUNGS_PER_OCTAVE = 8
-
     def __init__(self, block: nn.Sequential, tile: int = 2, first: str = "conv", capacity: int | None = None):
         super().__init__(OrderedDict(block._modules))
         if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
@@ -727,19 +745,9 @@ class GatherFirstBlock(_TileCapacity, nn.Sequential):
         self.tile, self.first = tile, first
         self._init_capacity(capacity)
 
-    def fit_capacity(self, x: torch.Tensor, needed: int | None = None) -> int:
-        """Make :attr:`capacity` hold every tile of the batch ``x`` (N, 1, G, G, G), growing it to
-        the batch's count plus :attr:`HEADROOM` when it is ``None`` or too small; returns the count.
-        ``needed``: the batch's count made elsewhere (the loader's
-        :func:`fastv2c.voxel.near_tile_counts`, summed); ``None`` counts on ``x``'s device, one host
-        synchronisation (it waits for the work queued before it)."""
-        if needed is None:
-            needed = int(tiles_needed(x, self.tile))  # checks x
-        elif isinstance(needed, bool) or not isinstance(needed, int) or needed < 0:
-            raise ValueError(f"needed must be None or a tile count (an int >= 0), got {needed!r}")
-        if self.capacity is None or needed > self.capacity:
-            self.capacity = capacity_rung(int(needed * (1 + self.HEADROOM)), self.CAPACITY_STEP, self.RUNGS_PER_OCTAVE)
-        return needed
+    def tiles_needed(self, x: torch.Tensor) -> torch.Tensor:
+        """The tiles near the hand in ``x`` (a 0-d tensor on its device): :func:`tiles_needed`."""
+        return tiles_needed(x, self.tile)  # checks x
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return gather_first_block(x, self.conv1, self.bn1, self.conv2, self.bn2, self.tile, self.first,

@@ -25,43 +25,48 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fastv2c.nn.gather import (_by_class, _channels, _classes, _edge_mask, _fixed_tiles, _gather, _scale_shift,
-                               _scatter, _stats_with_background, _tiles_of, _uses_batch_stats)
+from fastv2c.nn.gather import (_by_class, _channels, _check_block_input, _classes, _edge_mask, _fixed_tiles,
+                               _FittedCapacity, _gather, _near_occupied, _scale_shift, _scatter,
+                               _stats_with_background, _tiles_of, _uses_batch_stats)
 from fastv2c.nn.gather_front import REACH
 
 #: The side of the background field: three positions at each face that the faces reach, and
 #: inside positions between them that they do not.
 FIELD = 12
-#: Along an axis of the block's ``h`` positions: the field position that holds each of the 7 kinds.
-_KIND_IN_FIELD = (0, 1, 2, 3, FIELD - 3, FIELD - 2, FIELD - 1)
 
 
-def _kinds(h: int) -> torch.Tensor:
-    """``(h,)``: the kind (0-6) of each position along an axis of the ``h``-sided map."""
-    kind = torch.full((h,), 3, dtype=torch.long)
-    kind[:3] = torch.arange(3)
-    kind[h - 3:] = torch.arange(4, 7)
+def _kinds(h: int, device) -> torch.Tensor:
+    """``(h,)``: the kind (0-6) of each position along an axis of the ``h``-sided map (made on
+    ``device``: no host-to-device copy a step)."""
+    kind = torch.full((h,), 3, dtype=torch.long, device=device)
+    kind[:3] = torch.arange(3, device=device)
+    kind[h - 3:] = torch.arange(4, 7, device=device)
     return kind
 
 
 def _kind_counts(idx: torch.Tensor, tile: int, h: int, valid: torch.Tensor | None) -> torch.Tensor:
     """``(7, 7, 7)`` float64: how many core positions of the tiles ``idx`` (rows ``valid``) are of each kind."""
-    per_tile = F.one_hot(_kinds(h).view(-1, 2 * tile), 7).sum(1).double().to(idx.device)  # (h / 2t, 7)
+    per_tile = F.one_hot(_kinds(h, idx.device).view(-1, 2 * tile), 7).sum(1).double()  # (h / 2t, 7)
     cz, cy, cx = (per_tile[idx[:, a]] for a in (1, 2, 3))  # (B, 7) each
     if valid is not None:
         cz = cz * valid.to(cz.dtype)[:, None]
     return (cz[:, :, None, None] * cy[:, None, :, None] * cx[:, None, None, :]).sum(0)
 
 
-def _all_kinds(h: int, frames: int) -> torch.Tensor:
-    axis = torch.bincount(_kinds(h), minlength=7).double()
+def _all_kinds(h: int, frames: int, device) -> torch.Tensor:
+    """``(7, 7, 7)`` float64: the positions of each kind in ``frames`` frames."""
+    axis = torch.ones(7, dtype=torch.float64, device=device)
+    axis[3] = h - 6
     return axis[:, None, None] * axis[None, :, None] * axis[None, None, :] * frames
 
 
 def _at_kinds(field: torch.Tensor) -> torch.Tensor:
-    """``(C, 7, 7, 7)``: the value of each kind in a ``(1, C, FIELD, FIELD, FIELD)`` field."""
-    sel = torch.tensor(_KIND_IN_FIELD, device=field.device)
-    return field[0][:, sel][:, :, sel][:, :, :, sel]
+    """``(C, 7, 7, 7)``: the value of each kind in a ``(1, C, FIELD, FIELD, FIELD)`` field (slices, so
+    nothing is copied to the device)."""
+    v = field[0]
+    for axis in (1, 2, 3):
+        v = torch.cat([v.narrow(axis, 0, 4), v.narrow(axis, FIELD - 3, 3)], dim=axis)
+    return v
 
 
 def _conv(x: torch.Tensor, conv: nn.Conv3d, batch: bool) -> torch.Tensor:
@@ -94,7 +99,7 @@ def gather_front_block(stem_out: torch.Tensor, stem_bg: torch.Tensor, near: torc
     side, t = h // 2, tile
     if side % t:
         raise ValueError(f"tile must divide h / 2 = {side}, got {t}")
-    changed = F.max_pool3d(near, 2 * t + 2 * REACH, 2 * t, REACH)
+    changed = _changed_tiles(near, t)
     if capacity is None:
         idx, valid = _tiles_of(changed, 1, bucket=False), None
     else:
@@ -104,7 +109,7 @@ def gather_front_block(stem_out: torch.Tensor, stem_bg: torch.Tensor, near: torc
     patches = _gather(padded, idx, 2 * t + 2 * REACH, 2 * t, channels_last=True)  # (B, 16, 2t+4, ...)
     acc = torch.promote_types(stem_out.dtype, torch.float32)
     count = float(n) * h ** 3
-    empty = (_all_kinds(h, n) - _kind_counts(idx, t, h, valid)).to(device=stem_out.device, dtype=acc)
+    empty = (_all_kinds(h, n, idx.device) - _kind_counts(idx, t, h, valid)).to(acc)
     kind = _classes(FIELD, 1, 3).to(stem_bg.device)  # the field's positions: low face, inside, high face
     field = _by_class(stem_bg.to(acc), kind).unsqueeze(0)  # (1, 16, FIELD, FIELD, FIELD)
 
@@ -136,3 +141,27 @@ def gather_front_block(stem_out: torch.Tensor, stem_bg: torch.Tensor, near: torc
     else:  # no tile: the convs' weights still get their (zero) gradients, as DDP wants every one
         out = out + 0.0 * (b.sum() + s.sum())
     return out[:n].permute(0, 4, 1, 2, 3)
+
+
+def _changed_tiles(near: torch.Tensor, tile: int) -> torch.Tensor:
+    """``(N, 1, s/t, s/t, s/t)``: nonzero at the tiles with a near stem output within :data:`REACH`."""
+    return F.max_pool3d(near, 2 * tile + 2 * REACH, 2 * tile, REACH)
+
+
+class GatherFrontTiles(_FittedCapacity, nn.Module):
+    """The tiles of ``FastV2CNet(gather_front=True)``'s first residual block in training: their side
+    and fixed capacity (:meth:`fit_capacity`, as :class:`fastv2c.nn.gather.GatherFirstBlock`'s). No
+    parameters: the block is the trunk's own, so the state dict is the dense network's."""
+
+    def __init__(self, tile: int = 2, capacity: int | None = None):
+        super().__init__()
+        if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
+            raise ValueError(f"tile must be a positive integer, got {tile!r}")
+        self.tile = tile
+        self._init_capacity(capacity)
+
+    def tiles_needed(self, x: torch.Tensor) -> torch.Tensor:
+        """The front's tiles the hand changes in ``x`` (N, 1, G, G, G): a 0-d tensor on its device (the
+        loader's count: :func:`fastv2c.voxel.near_tile_counts` with ``reach=3`` and tiles of ``2 tile``)."""
+        _check_block_input(x, 2 * self.tile)
+        return (_changed_tiles(_near_occupied(x[:, 0]), self.tile) != 0).sum()

@@ -93,13 +93,16 @@ class FastV2CNet(nn.Module):
         gather_block: compute the first block only on the tiles near occupied voxels
             (:class:`fastv2c.nn.gather.GatherFirstBlock`; same function, same parameters and keys).
         gather_tile: the tile side (pooled voxels) of ``gather_block``; must divide G/2.
+        gather_front: (with ``gather_block``) the first residual block and its pool too only on the
+            tiles the hand changes (:func:`fastv2c.nn.gather_front_train.gather_front_block`; the
+            same function, BatchNorm live; its capacity in :attr:`front`). The state dict is the same.
 
     ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` float -> ``(N, F, 3)`` normalised ``(x, y, z)``.
     Raises ``ValueError``/``TypeError`` for another shape or an integer grid.
     """
 
     def __init__(self, grid: int = GRID, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
-                 gather_block: bool = False, gather_tile: int = GATHER_TILE):
+                 gather_block: bool = False, gather_tile: int = GATHER_TILE, gather_front: bool = False):
         super().__init__()
         if isinstance(grid, bool) or not isinstance(grid, int) or grid < 8 or grid % 8:
             raise ValueError(f"grid must be a positive multiple of 8 (three 2x max-pools), got {grid!r}")
@@ -128,6 +131,12 @@ class FastV2CNet(nn.Module):
             nn.Conv3d(32, joints, 1),                             # F x (G/4)^3, no activation
         )
         self.head = DenseHead((grid // 4) ** 3, dropout) if head == "dense" else IntegralHead(grid)
+        self.front = None
+        if gather_front:
+            if not gather_block:
+                raise ValueError("gather_front=True needs gather_block=True (it reads the gather block's tiles)")
+            from fastv2c.nn.gather_front_train import GatherFrontTiles
+            self.front = GatherFrontTiles()
         self.reset_parameters()
 
     @property
@@ -153,7 +162,18 @@ class FastV2CNet(nn.Module):
         if not (x.is_floating_point() or getattr(self.stem, "reads_occupancy", False)):
             raise TypeError(f"FastV2CNet expects a floating-point occupancy grid (float32/bfloat16), got {x.dtype}; "
                             "convert uint8 grids with .float()")
+        if self.front is not None and self.gather_block:
+            return self.head(self.trunk[2:](self._gathered_front(x)))
         return self.head(self.trunk(self.stem(x)))
+
+    def _gathered_front(self, x: torch.Tensor) -> torch.Tensor:
+        """The first block, first residual block and pool on their tiles (``gather_front``)."""
+        from fastv2c.nn.gather import gather_first_block_parts
+        from fastv2c.nn.gather_front_train import gather_front_block
+        s, f = self.stem, self.front
+        out, bg, near = gather_first_block_parts(x, s.conv1, s.bn1, s.conv2, s.bn2, s.tile, s.first, s.capacity,
+                                                 s.overflow)
+        return gather_front_block(out, bg, near, self.trunk[0], f.tile, f.capacity, f.overflow)
 
 
 def soft_argmax3d(volume: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
