@@ -19,7 +19,8 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
   matmul (``TrainConfig(gather_first="matmul")``); ``*_gather_fixed*``: the block on a fixed tile
   capacity, traced with the network (``--gather-tiles fixed``), sized from the loader's tile counts
   (``*_sync``: counted on the device, one host sync a step; ``*_graphs``: the forward and backward
-  replayed from CUDA graphs, ``--compile-mode reduce-overhead``). ``fastv2c train --fast`` on a GPU runs
+  replayed from CUDA graphs, ``--compile-mode reduce-overhead``; ``*_front``: the first residual block
+  and its pool on their tiles too, ``--gather-front``). ``fastv2c train --fast`` on a GPU runs
   ``pipeline_compiled_gather_fixed_matmul``.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
@@ -85,12 +86,12 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
                 compile: bool = False, gather_block: bool = False, first: str = "conv",
-                gather_tiles: str = "listed", compile_mode: str = "default") -> Trainer:
+                gather_tiles: str = "listed", compile_mode: str = "default", gather_front: bool = False) -> Trainer:
     device = torch.device(args.device)
     settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
                     pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block,
-                    gather_tiles=gather_tiles, gather_first=first, compile_mode=compile_mode)
+                    gather_tiles=gather_tiles, gather_first=first, compile_mode=compile_mode, gather_front=gather_front)
     cfg = TrainConfig(store=str(store.path), test_subject=0, out=str(out), grid=args.grid, device=args.device,
                       progress=False, eval_frames=0, verify=False, **settings)
     # The batches `fastv2c train` makes (loader grids as uint8: float32 ones cost the loader twins half their rate).
@@ -144,7 +145,7 @@ def time_premade_steps(trainer: Trainer, warmup: int, steps: int, profile: Path 
     sets = []
     for k, batch in zip(range(4), batches):
         x = trainer.inputs(batch).detach().clone()
-        counts = {} if count_on_device or "near_tiles" not in batch else {"near_tiles": batch["near_tiles"]}
+        counts = {} if count_on_device else {k: batch[k] for k in ("near_tiles", "near_front_tiles") if k in batch}
         sets.append({"voxels": x, "target": batch["target"].to(device), **counts})
     voxelizer, trainer.voxelizer = trainer.voxelizer, None
     try:
@@ -266,6 +267,7 @@ def main(argv=None) -> int:
              "premade_compiled_gather_block_autotune", "premade_compiled_gather_block_matmul",
              "premade_compiled_gather_fixed", "premade_compiled_gather_fixed_matmul",
              "premade_compiled_gather_fixed_matmul_sync", "premade_compiled_gather_fixed_matmul_graphs",
+             "premade_compiled_gather_fixed_matmul_front",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -357,6 +359,9 @@ def main(argv=None) -> int:
         # The same, its tiles counted on the device each step (a host sync) instead of by the loader.
         premade_row("premade_compiled_gather_fixed_matmul_sync", "compiled_gather_fixed_matmul_sync", amp, on_cuda,
                     warm, count_on_device=True, compile=True, gather_block=True, gather_tiles="fixed", first="matmul")
+        # The same with the first residual block and its pool on their tiles too (`--gather-front`).
+        premade_row("premade_compiled_gather_fixed_matmul_front", "compiled_gather_fixed_matmul_front", amp, on_cuda,
+                    warm, compile=True, gather_block=True, gather_tiles="fixed", first="matmul", gather_front=True)
         # The same step with its forward and backward replayed from CUDA graphs (`--compile-mode reduce-overhead`).
         premade_row("premade_compiled_gather_fixed_matmul_graphs", "compiled_gather_fixed_matmul_graphs", amp, on_cuda,
                     warm, compile=True, compile_mode="reduce-overhead", gather_block=True, gather_tiles="fixed",
@@ -380,7 +385,10 @@ def main(argv=None) -> int:
                      ("premade_compiled_gather_fixed_matmul", "premade_compiled_gather_fixed_matmul_sync"),
                      ("premade_compiled_gather_fixed_matmul_graphs", "premade_compiled_gather_fixed_matmul"),
                      ("pipeline_compiled_gather_fixed_matmul_graphs", "pipeline_compiled_gather_fixed_matmul"),
-                     ("pipeline_compiled_gather_fixed_matmul_graphs", "premade_compiled_gather_fixed_matmul")):
+                     ("pipeline_compiled_gather_fixed_matmul_graphs", "premade_compiled_gather_fixed_matmul"),
+                     ("premade_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul"),
+                     ("pipeline_compiled_gather_fixed_matmul_front", "pipeline_compiled_gather_fixed_matmul"),
+                     ("pipeline_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul_front")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

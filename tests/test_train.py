@@ -566,6 +566,48 @@ def test_data_path_target_agrees_with_its_voxels(tiny_store):
     assert len(near) > 100 and np.mean(near) > 0.9
 
 
+def test_the_gather_front_trains_as_the_gather_block_alone(tmp_path, tiny_store, monkeypatch):
+    """gather_front=True with fixed tiles: the loader counts the front's tiles too (the module's own
+    count), the step asks the device for neither, and 3 steps give the gather block's losses and
+    weights (the same function, summed in another order)."""
+    from fastv2c.nn import gather_front_train
+    from fastv2c.store.frame_store import FrameStore
+    from fastv2c.store.torch_dataset import StoreBatches, make_loader
+    from fastv2c.train.distributed import DistInfo
+    from fastv2c.train.trainer import open_data
+    store = FrameStore.open(tiny_store)
+    g = VoxelGrid(grid=32)
+    batch = next(iter(StoreBatches(store, np.arange(8), 8, seed=4, grid=g, voxelize="cpu", front_tiles=2)))
+    front = gather_front_train.GatherFrontTiles(2)
+    assert batch["near_front_tiles"].tolist() == [int(front.tiles_needed(batch["voxels"][i:i + 1].float()))
+                                                  for i in range(8)]
+    with pytest.raises(ValueError, match="divisor of G / 4 = 8"):
+        StoreBatches(store, np.arange(8), 8, grid=g, front_tiles=3)
+    with pytest.raises(ValueError, match="gather_block=True too"):
+        TrainConfig(store=str(tiny_store), test_subject=0, out=str(tmp_path / "x"), grid=32, gather_front=True)
+    runs = {}
+    for name, extra in (("block", {}), ("front", {"gather_front": True})):
+        cfg = TrainConfig(store=str(tiny_store), test_subject=0, out=str(tmp_path / name), grid=32, batch_size=4,
+                          epochs=1, max_steps=3, gather_block=True, gather_tiles="fixed", eval_frames=8,
+                          progress=False, **extra)
+        _, batches, evals, _ = open_data(cfg, DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu")))
+        if extra:
+            def counted_on_the_device(*args, **kwargs):
+                raise AssertionError("the step counted the front's tiles on the device")
+            monkeypatch.setattr(gather_front_train.GatherFrontTiles, "tiles_needed", counted_on_the_device)
+        trainer = Trainer(cfg, batches, evals, intrinsics=store.intrinsics, cube_mm=store.cube_mm,
+                          make_loader=make_loader)
+        runs[name] = (trainer.run(), trainer)
+    (block, _), (front_run, trainer) = runs["block"], runs["front"]
+    np.testing.assert_allclose([l for _, l in front_run.losses], [l for _, l in block.losses], rtol=1e-4)
+    np.testing.assert_allclose([m for _, m in front_run.eval_mm], [m for _, m in block.eval_mm], rtol=1e-4)
+    for a, b in zip(trainer.model.state_dict().values(), runs["block"][1].model.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-5)
+    assert trainer.model.front.capacity is not None and int(trainer.model.front.overflow) == 0
+    logged = [json.loads(line) for line in (tmp_path / "front" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["front_capacity"] for r in logged if "loss" in r][-1] == trainer.model.front.capacity
+
+
 def test_loader_counts_the_fixed_blocks_tiles_so_the_step_asks_the_device_nothing(tmp_path, tiny_store, monkeypatch):
     """StoreBatches(near_tiles=...) counts each grid's gather tiles in the worker (tiles_needed's
     numbers), and a fixed-capacity run from open_data sizes its block from them, never on the device."""

@@ -72,6 +72,9 @@ def _add_speed(parser) -> None:
                         help="the gather block's first convolution on the tiles: conv (F.conv3d) or matmul (the "
                              "voxels' 27-tap patches times one matrix; the same function) (default: conv; matmul "
                              "with --fast on a GPU)")
+    parser.add_argument("--gather-front", action=argparse.BooleanOptionalAction, default=None,
+                        help="with --gather-block, also compute the first residual block and its pool only on the "
+                             "tiles the hand changes (same function and weights) (default: off)")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
@@ -134,7 +137,8 @@ def config_from_args(args) -> TrainConfig:
               "amp": args.amp, "channels_last": args.channels_last, "voxelize": args.voxelize,
               "num_workers": args.workers, "dropout": args.dropout, "compile": args.compile,
               "compile_mode": args.compile_mode,
-              "gather_block": args.gather_block, "gather_tiles": args.gather_tiles, "gather_first": args.gather_first}
+              "gather_block": args.gather_block, "gather_tiles": args.gather_tiles, "gather_first": args.gather_first,
+              "gather_front": args.gather_front}
     settings = fast_profile(world, args.batch_size, device=args.device, grid=args.grid) if args.fast else {}
     settings.update({k: v for k, v in chosen.items() if v is not None})
     for name in ("gather_tiles", "gather_first"):  # the profile's block choices go with its gather block

@@ -28,6 +28,8 @@ JOINTS = 21
 INIT_STD = 0.005
 #: The gather block's tile side (pooled voxels) unless one is given.
 GATHER_TILE = 2
+#: The gather front's tile side (pooled outputs of the first residual block; ``gather_front``).
+FRONT_TILE = 2
 
 
 def _conv_bn_relu(cin: int, cout: int) -> list[nn.Module]:
@@ -136,7 +138,7 @@ class FastV2CNet(nn.Module):
             if not gather_block:
                 raise ValueError("gather_front=True needs gather_block=True (it reads the gather block's tiles)")
             from fastv2c.nn.gather_front_train import GatherFrontTiles
-            self.front = GatherFrontTiles()
+            self.front = GatherFrontTiles(FRONT_TILE)
         self.reset_parameters()
 
     @property

@@ -75,6 +75,8 @@ class StoreBatches(IterableDataset):
         near_tiles: a tile side: with ``voxelize="cpu"`` or ``"compact"`` each batch also holds ``"near_tiles"`` (B,)
             int64, the tiles of that side that FastV2CNet's gather block computes for each grid
             (:func:`fastv2c.voxel.near_tile_counts`), counted in the worker; ``None``: not counted.
+        front_tiles: a tile side of FastV2CNet's gather front (``gather_front=True``): each batch also holds
+            ``"near_front_tiles"`` (B,) int64, the front's tiles the hand changes in each grid; ``None``: not counted.
         shuffle, drop_last: as for a DataLoader; DDP needs ``drop_last=True`` or the wrap padding.
         rank, world_size: this process's shard.
         threads: C++ threads per batch (default: 1 inside a loader worker, all cores otherwise).
@@ -89,7 +91,8 @@ class StoreBatches(IterableDataset):
     def __init__(self, store, indices, batch_size: int, *, seed: int = 0,
                  augment: AugmentRanges | None = PAPER_AUGMENTATION, grid: VoxelGrid = DEFAULT_GRID,
                  voxelize: str = "cpu", dtype=torch.float32, shuffle: bool = True, drop_last: bool = True,
-                 rank: int = 0, world_size: int = 1, threads: int | None = None, near_tiles: int | None = None):
+                 rank: int = 0, world_size: int = 1, threads: int | None = None, near_tiles: int | None = None,
+                 front_tiles: int | None = None):
         super().__init__()
         if not isinstance(store, FrameStore):
             store = FrameStore.open(store)
@@ -118,11 +121,7 @@ class StoreBatches(IterableDataset):
         self.batch_size, self.rank, self.world_size = int(batch_size), int(rank), int(world_size)
         self.seed, self.augment, self.grid, self.voxelize = int(seed), augment, grid, voxelize
         self.dtype = _torch_dtype(dtype)
-        if near_tiles is not None:
-            near_tiles = check.check_tile(near_tiles, grid.grid, "near_tiles")
-            if voxelize == "none":
-                raise ValueError("near_tiles counts the worker's grids: it needs voxelize='cpu' or 'compact'")
-        self.near_tiles = near_tiles
+        self.near_tiles, self.front_tiles = _checked_counts(near_tiles, front_tiles, grid, voxelize)
         self.shuffle, self.drop_last, self.threads = bool(shuffle), bool(drop_last), threads
         self.epoch, self.start_batch = 0, 0
 
@@ -187,6 +186,9 @@ class StoreBatches(IterableDataset):
         if self.near_tiles is not None:
             out["near_tiles"] = torch.from_numpy(near_tile_counts_compact(
                 indices, offsets, self.grid.grid, self.near_tiles, backend="cpp", threads=threads))
+        if self.front_tiles is not None:  # the front's t-sided tiles: 2t stem outputs, the stem's reach and two convs'
+            out["near_front_tiles"] = torch.from_numpy(near_tile_counts_compact(
+                indices, offsets, self.grid.grid, 2 * self.front_tiles, reach=3, backend="cpp", threads=threads))
         return out
 
     def _voxels(self, b: dict, aug: np.ndarray) -> dict:
@@ -200,6 +202,9 @@ class StoreBatches(IterableDataset):
         out = {"voxels": t if t.dtype == self.dtype else t.to(self.dtype)}
         if self.near_tiles is not None:
             out["near_tiles"] = torch.from_numpy(near_tile_counts(grids, self.near_tiles, backend="cpp", threads=threads))
+        if self.front_tiles is not None:
+            out["near_front_tiles"] = torch.from_numpy(near_tile_counts(grids, 2 * self.front_tiles, reach=3,
+                                                                        backend="cpp", threads=threads))
         return out
 
     def __iter__(self):
@@ -210,6 +215,22 @@ class StoreBatches(IterableDataset):
         # Worker w makes batches start + w, start + w + nw, ...; the DataLoader takes them round-robin.
         for k in range(self.start_batch + wid, len(self), nw):
             yield self.make_batch(mine[k * b:(k + 1) * b])
+
+
+def _checked_counts(near_tiles, front_tiles, grid: VoxelGrid, voxelize: str) -> tuple[int | None, int | None]:
+    """``(near_tiles, front_tiles)`` checked: tile sides that divide the grid's, counted by a worker that voxelizes."""
+    if near_tiles is not None:
+        near_tiles = check.check_tile(near_tiles, grid.grid, "near_tiles")
+    if front_tiles is not None:
+        quarter = grid.grid // 4
+        if isinstance(front_tiles, bool) or not isinstance(front_tiles, (int, np.integer)) or front_tiles < 1 \
+                or quarter % front_tiles:
+            raise ValueError(f"front_tiles must be a positive divisor of G / 4 = {quarter}, got {front_tiles!r}")
+        front_tiles = int(front_tiles)
+    for name, value in (("near_tiles", near_tiles), ("front_tiles", front_tiles)):
+        if value is not None and voxelize == "none":
+            raise ValueError(f"{name} counts the worker's grids: it needs voxelize='cpu' or 'compact'")
+    return near_tiles, front_tiles
 
 
 def make_loader(batches: StoreBatches, num_workers: int = 0, pin_memory: bool = False, **kwargs) -> DataLoader:

@@ -73,6 +73,7 @@ class TrainConfig:
     gather_tiles: str = "listed"        # "listed" (each batch's own count, a host sync, not compiled) or "fixed" (a
                                         # capacity sized from the batches: one small sync a step, compiled with the model)
     gather_first: str = "conv"          # the gather block's first conv: "conv" (F.conv3d) or "matmul" (same function)
+    gather_front: bool = False          # the first residual block on its tiles too (gather_front_block; same function)
     voxelize: str = "loader"
     num_workers: int = 0
     pin_memory: bool = False
@@ -108,6 +109,8 @@ class TrainConfig:
         if self.gather_tiles == "fixed" and not self.gather_block:
             raise ValueError("gather_tiles='fixed' is the gather block's: train with gather_block=True too, or "
                              "pass gather_tiles='listed' (fast_profile() on a GPU sets 'fixed' with its gather block)")
+        if self.gather_front and not self.gather_block:
+            raise ValueError("gather_front=True reads the gather block's tiles: train with gather_block=True too")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         for name in ("epochs", "batch_size", "checkpoint_every", "log_every"):

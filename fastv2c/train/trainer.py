@@ -43,7 +43,7 @@ from fastv2c.files import check_writable, remove_stale_temps, replaced_path, wri
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.gather import listing_every_tile
-from fastv2c.nn.model import GATHER_TILE, FastV2CNet, parameter_count, upgrade_state_dict
+from fastv2c.nn.model import FRONT_TILE, GATHER_TILE, FastV2CNet, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
 from fastv2c.errors import Hint, with_hints
 from fastv2c.train.config import NEW_RUN, ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
@@ -236,7 +236,7 @@ class Trainer:
             torch.backends.cudnn.benchmark = True  # fixed input shapes (the gather block buckets its own): let cuDNN pick
         torch.manual_seed(cfg.seed)  # identical init on every rank
         model = FastV2CNet(grid=cfg.grid, joints=dataset.joints, head=cfg.head, dropout=cfg.dropout,
-                           gather_block=cfg.gather_block).to(self.device)
+                           gather_block=cfg.gather_block, gather_front=cfg.gather_front).to(self.device)
         if cfg.gather_block:
             model.stem.first = cfg.gather_first
         if cfg.channels_last:
@@ -459,7 +459,17 @@ class Trainer:
         counted = getattr(train_batches, "near_tiles", None)
         if counted is not None and counted != model.stem.tile:
             raise ValueError(f"the batches count tiles of side {counted}, the model's gather block has {model.stem.tile}")
-        return model.stem.fit_capacity
+        front = model.front
+        if front is None:
+            return lambda x, needed, front_needed: model.stem.fit_capacity(x, needed)
+        counted = getattr(train_batches, "front_tiles", None)
+        if counted is not None and counted != front.tile:
+            raise ValueError(f"the batches count front tiles of side {counted}, the model's front has {front.tile}")
+
+        def fit_both(x: torch.Tensor, needed: int | None, front_needed: int | None) -> None:
+            model.stem.fit_capacity(x, needed)
+            front.fit_capacity(x, front_needed)
+        return fit_both
 
     def inputs(self, batch: dict) -> torch.Tensor:
         if self.voxelizer is not None:
@@ -483,9 +493,9 @@ class Trainer:
         if self.cfg.compile_mode == "reduce-overhead":  # (TrainConfig allows it only with compile)
             torch.compiler.cudagraph_mark_step_begin()  # a new step: the last step's graph outputs are done with
         x = self.inputs(batch)
-        if self._fit_tiles is not None:  # the loader's count when it made one: no host sync
-            counted = batch.get("near_tiles")
-            self._fit_tiles(x, None if counted is None else int(counted.sum()))
+        if self._fit_tiles is not None:  # the loader's counts when it made them: no host sync
+            counted, front = batch.get("near_tiles"), batch.get("near_front_tiles")
+            self._fit_tiles(x, None if counted is None else int(counted.sum()), None if front is None else int(front.sum()))
         target = batch["target"].to(self.device, non_blocking=True).float()
         self.net.train()
         # The named ranges cost nothing without a profiler; under one they split the step's time.
@@ -510,8 +520,11 @@ class Trainer:
         self.model.eval()
         errors = []
         # The eager model lists its tiles: a capacity fitted to the held-out batches would stay for training.
-        listing = listing_every_tile(self.model.stem) if self._fit_tiles is not None else contextlib.nullcontext()
-        with listing:
+        with contextlib.ExitStack() as listing:
+            if self._fit_tiles is not None:
+                for module in (self.model.stem, self.model.front):
+                    if module is not None:
+                        listing.enter_context(listing_every_tile(module))
             for batch in self.make_loader(self.eval_batches, 0, False):
                 with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
                                     enabled=self.amp_dtype is not None):
@@ -643,6 +656,8 @@ class Trainer:
                "data_wait_s": self._data_wait_s}
         if self._fit_tiles is not None:  # a new capacity is a new shape: when it grew shows here
             rec["tile_capacity"] = self.model.stem.capacity
+            if self.model.front is not None:
+                rec["front_capacity"] = self.model.front.capacity
         if self._startup:
             rec.update(self._startup)
             self._startup = {}
@@ -729,9 +744,10 @@ def open_data(cfg: TrainConfig, info: dd.DistInfo):
     # Loader grids travel as uint8 (a quarter of float32 through worker IPC and PCIe); inputs() casts on the device.
     # A fixed-capacity gather block is sized from the workers' tile counts (no host sync a step).
     counted = GATHER_TILE if mode != "none" and cfg.gather_block and cfg.gather_tiles == "fixed" else None
+    front = FRONT_TILE if counted is not None and cfg.gather_front else None
     train_batches = StoreBatches(store, train_idx, cfg.batch_size, seed=cfg.seed, augment=cfg.augment, grid=grid,
                                  voxelize=mode, dtype=np.uint8, shuffle=True, drop_last=True, rank=info.rank,
-                                 world_size=info.world_size, near_tiles=counted)
+                                 world_size=info.world_size, near_tiles=counted, front_tiles=front)
     eval_batches = None
     if cfg.eval_frames and len(test_idx):
         # An evenly spaced subset, so a short evaluation still covers every gesture.
