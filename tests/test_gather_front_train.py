@@ -99,11 +99,27 @@ def test_a_batch_without_a_hand_gives_every_parameter_a_gradient():
     torch.testing.assert_close(out, F.max_pool3d(_block()(_stem(bg, delta, near)), 2), rtol=1e-10, atol=1e-10)
 
 
-def test_a_tile_that_does_not_divide_is_named():
+def test_a_tile_that_does_not_divide_and_a_map_too_small_are_named():
     res = _block()
     bg, delta, near = _case(12)
     with pytest.raises(ValueError, match="tile must divide h / 2 = 6"):
         gather_front_block(_stem(bg, delta, near), bg, near, res, 4)
+    bg, delta, near = _case(4)  # grid 8: the faces' kinds of position overlap
+    with pytest.raises(ValueError, match="at least 8 a side"):
+        gather_front_block(_stem(bg, delta, near), bg, near, res, 1)
+    from fastv2c.nn.model import FastV2CNet
+    with pytest.raises(ValueError, match="grid of at least 16"):
+        FastV2CNet(grid=8, gather_block=True, gather_front=True)
+
+
+def test_the_listed_front_is_left_out_of_torch_compile():
+    """As the gather block's listed path: its tile count is data-dependent, so dynamo must not trace it."""
+    import torch._dynamo as dynamo
+    res = _block()
+    bg, delta, near = _case(8)
+    stem = _stem(bg, delta, near).detach()
+    explained = dynamo.explain(lambda s: gather_front_block(s, bg.detach(), near, res, 2))(stem)
+    assert explained.graph_count <= 1 and explained.graph_break_count <= 1, explained
 
 
 @pytest.mark.parametrize("fixed", [False, True])

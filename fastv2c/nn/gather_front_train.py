@@ -33,6 +33,9 @@ from fastv2c.nn.gather_front import REACH
 #: The side of the background field: three positions at each face that the faces reach, and
 #: inside positions between them that they do not.
 FIELD = 12
+#: The smallest map side (``G/2``) whose seven kinds of position are distinct: three at each face
+#: and one inside that neither face reaches (a map of 4 has no such inside, and its faces meet).
+MIN_SIDE = 8
 
 
 def _kinds(h: int, device) -> torch.Tensor:
@@ -93,17 +96,34 @@ def gather_front_block(stem_out: torch.Tensor, stem_bg: torch.Tensor, near: torc
     ``capacity``: ``None`` lists the tiles with a host synchronisation; a number computes that many with
     none (tiles past it are left out, a wrong output, their count written to ``overflow``).
     """
+    h = stem_out.shape[2]
+    if h < MIN_SIDE:
+        raise ValueError(f"gather_front_block needs a map of at least {MIN_SIDE} a side (grid {2 * MIN_SIDE}): "
+                         f"on {h} the two faces' kinds of position overlap")
+    if (h // 2) % tile:
+        raise ValueError(f"tile must divide h / 2 = {h // 2}, got {tile}")
+    if capacity is None:
+        return _listed_front(stem_out, stem_bg, near, residual, tile)
+    return _front(stem_out, stem_bg, near, residual, tile, capacity, overflow)
+
+
+# Not traced by torch.compile: the listed tile count is data-dependent (as the gather block's).
+@torch.compiler.disable
+def _listed_front(stem_out, stem_bg, near, residual, tile):
+    return _front(stem_out, stem_bg, near, residual, tile, None, None)
+
+
+def _front(stem_out, stem_bg, near, residual, tile, capacity, overflow):
+    """:func:`gather_front_block`, its arguments checked."""
     body, skip = residual.body, residual.skip
     conv_a, bn_a, conv_b, bn_b, conv_s, bn_s = body[0], body[1], body[3], body[4], skip[0], skip[1]
     n, h = stem_out.shape[0], stem_out.shape[2]
     side, t = h // 2, tile
-    if side % t:
-        raise ValueError(f"tile must divide h / 2 = {side}, got {t}")
     changed = _changed_tiles(near, t)
     if capacity is None:
         idx, valid = _tiles_of(changed, 1, bucket=False), None
-    else:
-        idx, valid = _fixed_tiles(changed, 1, capacity, overflow)
+    else:  # no more rows than there are tiles (the stem's block does the same)
+        idx, valid = _fixed_tiles(changed, 1, min(capacity, n * (side // t) ** 3), overflow)
     # the input channels last with a zero halo of REACH and a zero scratch frame N (the unused rows' target)
     padded = F.pad(stem_out, (REACH,) * 6 + (0, 0, 0, 1)).permute(0, 2, 3, 4, 1)
     patches = _gather(padded, idx, 2 * t + 2 * REACH, 2 * t, channels_last=True)  # (B, 16, 2t+4, ...)

@@ -137,6 +137,8 @@ class FastV2CNet(nn.Module):
         if gather_front:
             if not gather_block:
                 raise ValueError("gather_front=True needs gather_block=True (it reads the gather block's tiles)")
+            if grid < 16:
+                raise ValueError(f"gather_front=True needs a grid of at least 16, got {grid}")
             from fastv2c.nn.gather_front_train import GatherFrontTiles
             self.front = GatherFrontTiles(FRONT_TILE)
         self.reset_parameters()

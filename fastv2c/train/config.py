@@ -111,6 +111,8 @@ class TrainConfig:
                              "pass gather_tiles='listed' (fast_profile() on a GPU sets 'fixed' with its gather block)")
         if self.gather_front and not self.gather_block:
             raise ValueError("gather_front=True reads the gather block's tiles: train with gather_block=True too")
+        if self.gather_front and self.grid < 16:
+            raise ValueError(f"gather_front=True needs a grid of at least 16, got {self.grid}")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         for name in ("epochs", "batch_size", "checkpoint_every", "log_every"):
