@@ -94,8 +94,10 @@ case "$phase" in
     step bench_compile "$(left 5)" python3 bench/bench_inference.py --out "$res" --only-compile
     ;;
   train-front)
-    # No Warp, no data set: the --fast step (fixed tiles, conv1 as a matmul) without and with the gather
-    # front in training (`--gather-front`), each on pre-made input and on the real data path.
+    # No Warp, no data set: the training front's CUDA test (bf16, compiled, against the dense step), then
+    # the --fast step (fixed tiles, conv1 as a matmul) without and with the gather front in training
+    # (`--gather-front`), each on pre-made input and on the real data path.
+    step tests_front 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_front_train.py -k cuda
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
       --no-inference --steps 30 --workers 12 --voxelize loader \
       --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_front

@@ -212,3 +212,41 @@ def test_the_loaders_front_count_is_the_modules():
     g = (rng.random((4, 1, 24, 24, 24)) < 0.01).astype(np.uint8)
     front = GatherFrontTiles()
     assert int(front.tiles_needed(torch.from_numpy(g).float())) == int(near_tile_counts(g, 4, reach=3).sum())
+
+
+@pytest.mark.cuda
+def test_cuda_gather_front_step_matches_the_dense_one():
+    """On the GPU, under bf16 autocast and torch.compile as `fastv2c train --fast --gather-front` runs it:
+    the loss and the gradients of one training step as close to the dense network's float32 ones as the
+    gather block's own step is."""
+    from fastv2c.nn.model import FastV2CNet
+    from fastv2c.testing import random_folded_net
+
+    grid, dev = 24, torch.device("cuda")
+    dense = random_folded_net(grid, head="integral", fold=False).train().to(dev)
+    rng = np.random.default_rng(6)
+    x = torch.from_numpy((rng.random((4, 1, grid, grid, grid)) < 0.02).astype(np.float32)).to(dev)
+    target = torch.rand(4, 21, 3, device=dev)
+
+    def step(net, autocast=True):
+        net.zero_grad(set_to_none=True)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=autocast):
+            loss = F.mse_loss(net(x).float(), target)
+        loss.backward()
+        return float(loss.detach()), torch.cat([p.grad.flatten().float() for p in net.parameters()])
+
+    exact_loss, exact = step(copy.deepcopy(dense), autocast=False)
+    errors = {}
+    for front in (False, True):
+        net = FastV2CNet(grid=grid, head="integral", gather_block=True, gather_front=front).to(dev)
+        net.load_state_dict(dense.state_dict())
+        net.train()
+        net.stem.fit_capacity(x)
+        if front:
+            net.front.fit_capacity(x)
+        loss, grads = step(torch.compile(net))
+        errors[front] = (abs(loss - exact_loss), float((grads - exact).norm() / exact.norm()))
+        if front:
+            assert int(net.front.overflow) == 0 and int(net.stem.overflow) == 0
+    assert errors[True][0] <= 2 * errors[False][0] + 1e-3, errors
+    assert errors[True][1] <= 2 * errors[False][1] + 1e-2, errors
