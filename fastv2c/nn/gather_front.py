@@ -36,6 +36,13 @@ from fastv2c.nn.gather import (GatherStem, _by_class, _classes, _face_rows, _fix
 REACH = 2
 
 
+def changed_tiles(near: torch.Tensor, tile: int) -> torch.Tensor:
+    """``(N, 1, s/t, s/t, s/t)`` from the stem's ``near`` ``(N, 1, h, h, h)``: nonzero at the ``tile``-sided
+    tiles whose block outputs may differ from the empty grid's, those with a near stem output within
+    :data:`REACH` of them (one pooling: each window is a tile's 2t positions and REACH either side)."""
+    return F.max_pool3d(near, 2 * tile + 2 * REACH, 2 * tile, REACH)
+
+
 def default_front_capacity(grid: int, frames: int = 1, tile: int = 2, eighths: int = 3) -> int:
     """A fixed tile capacity of :class:`GatherFront` for calls of ``frames`` frames at grid side ``grid``:
     ``eighths`` eighths of each frame's ``tile``-sided tiles. A generator frame at 88^3 changes about
@@ -125,7 +132,7 @@ class GatherFront(_TileCapacity, nn.Module):
     def _forward_fixed(self, x: torch.Tensor) -> torch.Tensor:
         """``(N + 1, s, s, s, 32)`` from :attr:`capacity` tiles (the stem's scratch frame N last), no host sync."""
         stem_out, near = self.stem.forward_fixed(x, halo=REACH)
-        idx, _ = _fixed_tiles(self._changed_tiles(near), 1, self.capacity, self.overflow)
+        idx, _ = _fixed_tiles(changed_tiles(near, self.tile), 1, self.capacity, self.overflow)
         out = self._background_buffer(stem_out.shape[0], x.device)
         _scatter(out, idx, self._tiles(stem_out, idx, None), self.tile)
         return out
@@ -133,23 +140,17 @@ class GatherFront(_TileCapacity, nn.Module):
     @torch.compiler.disable  # a data-dependent tile count: tracing it would recompile for every count
     def _forward_listed(self, x: torch.Tensor) -> torch.Tensor:
         stem_out, near = self.stem.forward_with_near(x, halo=REACH)
-        idx = _tiles_of(self._changed_tiles(near), 1)
+        idx = _tiles_of(changed_tiles(near, self.tile), 1)
         out = self._background_buffer(stem_out.shape[0], x.device)
         if idx.shape[0]:
             _scatter(out, idx, self._tiles(stem_out, idx, _face_rows(idx, self.side // self.tile)), self.tile)
         return out
 
-    def _changed_tiles(self, near: torch.Tensor) -> torch.Tensor:
-        """``(N, 1, s/t, s/t, s/t)``: nonzero at the tiles whose block outputs may differ from the empty
-        grid's, those with a near position of the stem within :data:`REACH` of them (one pooling:
-        each window is a tile's 2t positions and REACH either side)."""
-        t = self.tile
-        return F.max_pool3d(near, 2 * t + 2 * REACH, 2 * t, REACH)
 
     def tiles_needed(self, x: torch.Tensor) -> torch.Tensor:
         """The number (a 0-d tensor on ``x``'s device) of tiles the hand changes in ``x`` (N, 1, G, G, G):
         the ``capacity`` that computes all of them."""
-        return (self._changed_tiles(self.stem.near(self.stem._frames(x))) != 0).sum()
+        return (changed_tiles(self.stem.near(self.stem._frames(x)), self.tile) != 0).sum()
 
     def _background_buffer(self, frames: int, device) -> torch.Tensor:
         s = self.side

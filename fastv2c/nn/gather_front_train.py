@@ -28,7 +28,7 @@ from torch import nn
 from fastv2c.nn.gather import (_by_class, _channels, _check_block_input, _classes, _edge_mask, _fixed_tiles,
                                _FittedCapacity, _gather, _near_occupied, _scale_shift, _scatter,
                                _stats_with_background, _tiles_of, _uses_batch_stats)
-from fastv2c.nn.gather_front import REACH
+from fastv2c.nn.gather_front import REACH, changed_tiles
 
 #: The side of the background field: three positions at each face that the faces reach, and
 #: inside positions between them that they do not.
@@ -119,7 +119,7 @@ def _front(stem_out, stem_bg, near, residual, tile, capacity, overflow):
     conv_a, bn_a, conv_b, bn_b, conv_s, bn_s = body[0], body[1], body[3], body[4], skip[0], skip[1]
     n, h = stem_out.shape[0], stem_out.shape[2]
     side, t = h // 2, tile
-    changed = _changed_tiles(near, t)
+    changed = changed_tiles(near, t)
     if capacity is None:
         idx, valid = _tiles_of(changed, 1, bucket=False), None
     else:  # no more rows than there are tiles (the stem's block does the same)
@@ -134,24 +134,23 @@ def _front(stem_out, stem_bg, near, residual, tile, capacity, overflow):
     field = _by_class(stem_bg.to(acc), kind).unsqueeze(0)  # (1, 16, FIELD, FIELD, FIELD)
 
     def normalised(bn, conv, tiles_z, field_z, core):
-        batch = _uses_batch_stats(bn)
         scale, shift = _scale_shift(bn, conv, lambda: _stats_with_background(
             core(tiles_z).to(acc), _at_kinds(field_z), empty, count, valid), count, acc)
         return (torch.addcmul(_channels(shift).to(tiles_z.dtype), tiles_z, _channels(scale).to(tiles_z.dtype)),
-                field_z * _channels(scale) + _channels(shift), batch)
+                field_z * _channels(scale) + _channels(shift))
 
     inner = lambda z: z[:, :, 1:-1, 1:-1, 1:-1]  # noqa: E731  (the tiles' cores of a (2t+2)-sided patch)
     whole = lambda z: z  # noqa: E731
     batch_a = _uses_batch_stats(bn_a)
-    a, a_field, _ = normalised(bn_a, conv_a, _conv(patches, conv_a, batch_a), _conv_field(field, conv_a, batch_a),
+    a, a_field = normalised(bn_a, conv_a, _conv(patches, conv_a, batch_a), _conv_field(field, conv_a, batch_a),
                                inner)
     # outside the grid the dense second conv reads zeros (out of place: ReLU's backward reads its output)
     a = a.relu() * _edge_mask(idx, t, side // t, a.dtype).unsqueeze(1)
     a_field = a_field.relu()
     batch_b, batch_s = _uses_batch_stats(bn_b), _uses_batch_stats(bn_s)
-    b, b_field, _ = normalised(bn_b, conv_b, _conv(a, conv_b, batch_b), _conv_field(a_field, conv_b, batch_b), whole)
+    b, b_field = normalised(bn_b, conv_b, _conv(a, conv_b, batch_b), _conv_field(a_field, conv_b, batch_b), whole)
     core = patches[:, :, REACH:-REACH, REACH:-REACH, REACH:-REACH]
-    s, s_field, _ = normalised(bn_s, conv_s, _conv(core, conv_s, batch_s), _conv_field(field, conv_s, batch_s), whole)
+    s, s_field = normalised(bn_s, conv_s, _conv(core, conv_s, batch_s), _conv_field(field, conv_s, batch_s), whole)
     tiles_out = F.max_pool3d((b + s).relu(), 2)  # (B, 32, t, t, t)
     bg = F.max_pool3d((b_field + s_field).relu(), 2)[0]  # (32, FIELD/2, ...): 2 kinds at each face
     out = _by_class(bg, _classes(side, 2, FIELD // 2)).permute(1, 2, 3, 0)
@@ -161,11 +160,6 @@ def _front(stem_out, stem_bg, near, residual, tile, capacity, overflow):
     else:  # no tile: the convs' weights still get their (zero) gradients, as DDP wants every one
         out = out + 0.0 * (b.sum() + s.sum())
     return out[:n].permute(0, 4, 1, 2, 3)
-
-
-def _changed_tiles(near: torch.Tensor, tile: int) -> torch.Tensor:
-    """``(N, 1, s/t, s/t, s/t)``: nonzero at the tiles with a near stem output within :data:`REACH`."""
-    return F.max_pool3d(near, 2 * tile + 2 * REACH, 2 * tile, REACH)
 
 
 class GatherFrontTiles(_FittedCapacity, nn.Module):
@@ -184,4 +178,4 @@ class GatherFrontTiles(_FittedCapacity, nn.Module):
         """The front's tiles the hand changes in ``x`` (N, 1, G, G, G): a 0-d tensor on its device (the
         loader's count: :func:`fastv2c.voxel.near_tile_counts` with ``reach=3`` and tiles of ``2 tile``)."""
         _check_block_input(x, 2 * self.tile)
-        return (_changed_tiles(_near_occupied(x[:, 0]), self.tile) != 0).sum()
+        return (changed_tiles(_near_occupied(x[:, 0]), self.tile) != 0).sum()
