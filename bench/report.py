@@ -1039,6 +1039,8 @@ HEADLINES = (
              _e2e_variants),
     Headline("One frame, depth image on the host -> 21 joints in mm on the host, compiled (`bench_e2e_variants`)",
              ("h200/bench_e2e_variants_inverse_compiled.json",), _e2e_compiled),
+    Headline("One frame, depth image on the host -> 21 joints in mm on the host, compiled (`bench_e2e_variants`)",
+             ("h100/bench_e2e_variants_inverse_compiled.json",), _e2e_compiled),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
              tuple(f"h100/folds-v2/fold{k}_train_metrics.jsonl" for k in (0, 1, 2, 4)), _training),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the shipped recipe",
@@ -1053,6 +1055,9 @@ HEADLINES = (
               "h200/train_fold1_counted_metrics.jsonl"), _whole_folds, sources=True),
     Headline("Three of four folds of the protocol run one after another on one machine, every part timed",
              tuple(f"h200/{kind}_fold{k}_fast{end}" for k in (5, 6, 8)
+                   for kind, end in (("eval", ".json"), ("train", "_metrics.jsonl"))), _whole_folds, sources=True),
+    Headline("Three folds of the protocol run one after another on one H100, every part timed",
+             tuple(f"h100/{kind}_fold{k}_fast{end}" for k in (0, 1, 2)
                    for kind, end in (("eval", ".json"), ("train", "_metrics.jsonl"))), _whole_folds, sources=True),
     Headline("3 training epochs of a fold (`fastv2c train --fast`), the paper's dense head",
              ("h100/train_fold3_fast_gather_block_metrics.jsonl",), _training),
