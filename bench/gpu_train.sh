@@ -38,9 +38,16 @@ if command -v nvidia-smi >/dev/null; then
     2>/dev/null & smi="$smi $!"
 fi
 resume=""; [ -f "$run/checkpoint.pt" ] && resume="--resume"
+began=$(date +%s.%N)
 python3 -m fastv2c train "$root/store" --test-subject "$k" --fast --head "$head" --refs "loc-fold$k" --out "$run" \
   --checkpoint-every 500 --no-progress $resume $vox "$@" 2>&1 | tail -15 | tee "$out/fold$k-train-$tag.log"
 echo "train_s $((SECONDS - t))" | tee -a "$out/fold$k-train-$tag.log"
+# The command's time outside the log's start-to-final span: start-up before it, saving and exit after.
+python3 - "$run/metrics.jsonl" "$began" "$(date +%s.%N)" <<'PY' 2>/dev/null | tee -a "$out/fold$k-train-$tag.log" || true
+import json, sys
+events = {r["event"]: float(r["time"]) for r in map(json.loads, open(sys.argv[1])) if r.get("event") in ("start", "final")}
+print(f"train_setup_s {events['start'] - float(sys.argv[2]):.1f} train_teardown_s {float(sys.argv[3]) - events['final']:.1f}")
+PY
 if [ -n "$smi" ]; then kill $smi 2>/dev/null || true; fi
 t=$SECONDS
 python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$tag" --no-progress $evb \

@@ -185,6 +185,26 @@ def test_cuda_matches_cpu(ckpt, frames):
     cpu = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
     # TF32 convolutions and FMA in the Warp kernel: agreement to a fraction of a millimetre.
     np.testing.assert_allclose(gpu.predict(images), cpu.predict(images), atol=0.5)
+    # The C++ voxelizer's grids go to the card as uint8: the same grids as Warp's, so the same joints.
+    cpp = HandPoseEstimator.from_checkpoint(ckpt, device="cuda", backend="cpp")
+    np.testing.assert_allclose(cpp.predict(images), gpu.predict(images), atol=1e-4)
+
+
+@pytest.mark.parametrize("batch_size", [1, 2, 3, 4])
+def test_predict_crops_batches_land_in_their_rows(ckpt, batch_size):
+    """Each batch is voxelized while the one before may still run: every frame's joints, the last
+    partial batch's too, are those of predicting it alone (to float32 noise: batch sizes pick
+    different convolution kernels; a frame in the wrong row is millimetres off)."""
+    from fastv2c.runtime.estimator import predict_crops
+    from fastv2c.runtime.pipeline import grid_from_config
+
+    est = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
+    b = msra_like_batch(7, seed=5)
+    refs = reference_points(b.depth, b.boxes, b.offsets)
+    grid = grid_from_config(est.config)
+    alone = np.concatenate([predict_crops(est.model, b[i:i + 1], refs[i:i + 1], grid=grid) for i in range(7)])
+    np.testing.assert_allclose(predict_crops(est.model, b, refs, grid=grid, batch_size=batch_size), alone,
+                               rtol=0, atol=1e-3)
 
 
 # ---- one batch of crops, checked once ------------------------------------------------------------

@@ -77,6 +77,7 @@ def test_every_test_frame_is_evaluated_in_exact_mm(store, checkpoint, tmp_path):
     saved = json.loads((tmp_path / "fold2.json").read_text())
     assert saved["mean_error_mm"] == pytest.approx(r["mean_error_mm"])
     assert saved["ref_source"] == "com" and saved["grid"] == GRID
+    assert all(saved[key] > 0 for key in ("load_s", "seconds", "write_s"))  # where a fold's time went
     assert len(saved["success_fraction"]) == 81 and len(saved["per_joint_error_mm"]) == 21
     for name in ("fold2_per_joint.png", "fold2_success.png"):
         assert (tmp_path / name).stat().st_size > 1000

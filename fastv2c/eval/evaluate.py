@@ -278,6 +278,7 @@ def _fold_result(pred: np.ndarray, gt: np.ndarray, auc_max_mm: float, timing: di
 def _write_fold(out: Path, result: dict, pred: np.ndarray, gt: np.ndarray, errors: np.ndarray, store,
                 chosen: np.ndarray, *, skeletons: int, auc_max_mm: float, results_out, results_gt) -> None:
     """The fold's files into ``out`` (their paths into ``result["files"]``), the JSON last."""
+    t0 = time.perf_counter()
     k, source, grid = result["test_subject"], result["ref_source"], result["grid"]
     out.mkdir(parents=True, exist_ok=True)
     label = f"subject {k}, {chosen.size} frames, refs {source}, grid {grid}"
@@ -298,6 +299,7 @@ def _write_fold(out: Path, result: dict, pred: np.ndarray, gt: np.ndarray, error
         write_results(results_out, pred, store.dataset)
         result["files"].update(results_txt=str(results_out), results_gt_txt=str(results_gt))
         result["results_camera"] = list(store.dataset.results_camera)
+    result["write_s"] = time.perf_counter() - t0
     write_json_atomic(out / f"fold{k}.json", result)  # last: its presence marks the fold as done
 
 
@@ -318,7 +320,9 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
             (then the "held-out" frames were training data; the JSON says so).
         fast: the fastest inference path (:meth:`fastv2c.runtime.predictor.FastPredictor.fastest`; bf16 on CUDA
             and on CPUs with bf16 instructions, so the errors move by a fraction of a mm); the JSON records it as ``"fast"``, and the
-            predictor's first call (compilation) as ``"warmup_s"``, outside ``seconds``.
+            predictor's first call (compilation) as ``"warmup_s"``, outside ``seconds``. The JSON's
+            ``"load_s"`` is the time to load the network and open (and verify) the store, ``"write_s"``
+            the time to write the plots and files.
         results_out: also write the predictions to this file in the field's ``u v d`` results format
             (:func:`fastv2c.eval.results.write_results`, the store's data set's camera), and the
             ground truth of the same frames to :func:`results_gt_path` of it.
@@ -336,6 +340,7 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
     """
     import torch
 
+    t0 = time.perf_counter()
     checkpoint, store_path, k = Path(checkpoint), Path(getattr(store, "path", store)), int(test_subject)
     auc_max_mm = metrics.check_max_mm(auc_max_mm)  # bad arguments are named before the network runs
     results_gt = _check_outputs(skeletons, results_out, out_dir)
@@ -344,8 +349,10 @@ def evaluate_fold(checkpoint, store, test_subject: int, *, out_dir="runs/eval", 
     store = _open_with_refs(store_path, source, checkpoint, refs is not None, verify)
     frames = _fold_frames(store, test_subject, source, max_frames)
     dev = torch.device(device if device else ("cuda" if torch.cuda.is_available() else "cpu"))
+    load_s = time.perf_counter() - t0
     pred, timing = _predict_fold(model, config, store, frames.chosen, dev, backend=backend, batch_size=batch_size,
                                  progress=progress, fast=fast)
+    timing["load_s"] = load_s
     gt = np.asarray(store.joints[frames.chosen], dtype=np.float64)
     result, errors = _fold_result(pred, gt, auc_max_mm, timing, store=store, config=config, checkpoint=checkpoint,
                                   k=k, frames=frames)

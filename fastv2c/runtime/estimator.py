@@ -35,8 +35,11 @@ def _voxelize(crops: CropBatch, refs, grid: VoxelGrid, device: torch.device, bac
 
     if backend == "warp":
         return voxelize_depth(crops.to(device), refs, None, grid=grid, dtype=torch.float32, backend="warp")
-    out = voxelize_depth(crops, refs, None, grid=grid, dtype=np.float32, backend=backend)
-    return torch.from_numpy(out).to(device, non_blocking=True)
+    if device.type == "cpu":
+        return torch.from_numpy(voxelize_depth(crops, refs, None, grid=grid, dtype=np.float32, backend=backend))
+    # To another device as uint8, a quarter of float32's bytes; the 0/1 values convert there exactly.
+    out = voxelize_depth(crops, refs, None, grid=grid, dtype=np.uint8, backend=backend)
+    return torch.from_numpy(out).to(device).float()
 
 
 @torch.no_grad()
@@ -73,11 +76,23 @@ def predict_crops(model: torch.nn.Module, depth, *args, grid: VoxelGrid, intrins
     model = model.eval().to(device)
     forward = model if predictor is None else predictor
     out = np.empty((n, int(getattr(model, "joints", 21)), 3), dtype=np.float64)
+    pending = None  # (start, end, output on the device) of the batch the device may still be computing
+
+    def collect():
+        s, e, y = pending
+        out[s:e] = pipeline.to_millimetres(y.double().cpu().numpy(), refs[s:e], grid)
+
     for s in tqdm(range(0, n, batch_size), desc="predict", unit="batch", dynamic_ncols=True,
                   **bar_options(progress)):
         e = min(s + batch_size, n)
-        y = forward(_voxelize(crops[s:e], refs[s:e], grid, device, backend)).double().cpu().numpy()
-        out[s:e] = pipeline.to_millimetres(y, refs[s:e], grid)
+        # This batch is voxelized on the host while the device runs the one before: its result is
+        # collected (a sync) only after.
+        x = _voxelize(crops[s:e], refs[s:e], grid, device, backend)
+        if pending is not None:
+            collect()
+        pending = (s, e, forward(x))
+    if pending is not None:
+        collect()
     return out
 
 
