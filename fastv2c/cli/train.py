@@ -10,8 +10,9 @@ from fastv2c.spec import GRID, PAPER_AUGMENTATION, AugmentRanges
 from fastv2c.cli.flag_hints import in_flags
 from fastv2c.cli.progress import add_progress_flag
 from fastv2c.cli.store_flags import add_no_verify_flag, unverifiable_hint
+from fastv2c.nn.gather import GatherStem
 from fastv2c.store import StoreUnverifiable
-from fastv2c.train.config import (AMP_MODES, COMPILE_MODES, GATHER_FIRST, GATHER_TILES, NEW_RUN, RESUME_FIXED,
+from fastv2c.train.config import (AMP_MODES, COMPILE_MODES, GATHER_TILES, NEW_RUN, RESUME_FIXED,
                                   RESUME_FREE, SAME_VALUES, VOXELIZE_MODES, ResumeMismatch, TrainConfig, fast_profile)
 from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
 
@@ -68,7 +69,7 @@ def _add_speed(parser) -> None:
                         help="the gather block's tiles: listed (each batch's own count; the block runs outside "
                              "torch.compile) or fixed (a capacity sized from the batches, compiled with the "
                              "network) (default: listed; fixed with --fast on a GPU)")
-    parser.add_argument("--gather-first", choices=GATHER_FIRST, default=None,
+    parser.add_argument("--gather-first", choices=GatherStem.FIRST, default=None,
                         help="the gather block's first convolution on the tiles: conv (F.conv3d) or matmul (the "
                              "voxels' 27-tap patches times one matrix; the same function) (default: conv; matmul "
                              "with --fast on a GPU)")

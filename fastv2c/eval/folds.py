@@ -16,7 +16,7 @@ from fastv2c.eval.evaluate import TABLE_THRESHOLDS, evaluate_fold
 from fastv2c.files import remove_stale_temps, write_json_atomic
 from fastv2c.jobs import ArgumentRefused, ResumableJob
 from fastv2c.nn.localization import ref_source_name
-from fastv2c.train import TrainConfig, train
+from fastv2c.train.config import TrainConfig
 
 
 
@@ -83,6 +83,8 @@ def train_fold(config: TrainConfig, k: int, checkpoint: Path, *, localize: bool 
     # Without a checkpoint there is nothing to resume: a killed run's log alone is started afresh. A
     # folder with weights but no checkpoint is not this protocol's, and train refuses it.
     fresh_over_log = not resume and not (out / "model.safetensors").exists()
+    from fastv2c.train.trainer import train
+
     result = train(dataclasses.replace(config, **changes), overwrite=fresh_over_log)
     if Path(result.weights) != checkpoint and not checkpoint.is_file():
         raise FileNotFoundError(f"training fold {k} wrote {result.weights}, not the expected {checkpoint}")

@@ -19,7 +19,6 @@ import torch
 from fastv2c.checks import check_threads
 from fastv2c.datasets import MSRA, DatasetInfo
 from fastv2c.errors import Hint, with_hints
-from fastv2c.nn.gather import GatherStem
 from fastv2c.nn.model import HEADS, LAYOUT
 from fastv2c.spec import GRID, MARGIN, PAPER_AUGMENTATION, AugmentRanges, Geometry
 
@@ -28,9 +27,6 @@ PAPER_BATCH = 4
 AMP_MODES = ("none", "bf16", "fp16")
 VOXELIZE_MODES = ("loader", "compact", "step")
 GATHER_TILES = ("listed", "fixed")
-#: How the gather block computes its first convolution on the tiles: ``F.conv3d``, or one matmul of the
-#: 27-voxel patches by a 27 x 16 matrix (the same function).
-GATHER_FIRST = GatherStem.FIRST
 #: ``torch.compile`` modes a run may ask for: inductor's own (``"default"``), or the same kernels with the
 #: forward and backward replayed from CUDA graphs (``"reduce-overhead"``: the host launches one graph
 #: a pass instead of each kernel; on a CPU it is the default mode).
@@ -101,8 +97,12 @@ class TrainConfig:
             raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         if self.compile_mode != "default" and not self.compile:
             raise ValueError(f"compile_mode={self.compile_mode!r} is torch.compile's: train with compile=True too")
-        if self.gather_first not in GATHER_FIRST:
-            raise ValueError(f"gather_first must be one of {GATHER_FIRST}, got {self.gather_first!r}")
+        # GatherStem.FIRST: how the gather block computes its first convolution on the tiles (F.conv3d,
+        # or one matmul of the 27-voxel patches). Imported here: the module brings torch.compile's machinery.
+        from fastv2c.nn.gather import GatherStem
+
+        if self.gather_first not in GatherStem.FIRST:
+            raise ValueError(f"gather_first must be one of {GatherStem.FIRST}, got {self.gather_first!r}")
         if self.gather_first == "matmul" and not self.gather_block:
             raise ValueError("gather_first='matmul' is the gather block's: train with gather_block=True too, or "
                              "pass gather_first='conv' (fast_profile() on a GPU sets 'matmul' with its gather block)")
