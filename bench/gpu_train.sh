@@ -18,7 +18,7 @@ mkdir -p "$out"
 if ! python3 -c "from fastv2c.store.frame_store import FrameStore; FrameStore.open('$root/store', refs='loc-fold$k')" 2>/dev/null; then
   t=$SECONDS
   shipped=fastv2c/weights/loc-fold$k.safetensors; wts=""; [ -f "$shipped" ] && wts="--weights $shipped"
-  python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts ${LOCALIZE_ARGS:-} 2>&1 | tail -4 | tee "$out/fold$k-localize.log"
+  python3 -m fastv2c localize "$root/store" --test-subject "$k" $wts ${LOCALIZE_ARGS:-} 2>&1 | tail -5 | tee "$out/fold$k-localize.log"
   echo "localize_s $((SECONDS - t))" | tee -a "$out/fold$k-localize.log"
 fi
 run=$root/runs/fold$k-$tag

@@ -220,7 +220,11 @@ def test_localize_cli(tiny_store, tmp_path, capsys):
     local = tmp_path / "store"
     shutil.copytree(tiny_store, local)
     assert main(["localize", str(local), "--test-subject", "0", "--epochs", "1", "--crop", "16"]) == 0
-    assert "loc-fold0" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "loc-fold0" in out
+    # Where the command's time went, part by part.
+    seconds = next(line for line in out.splitlines() if line.strip().startswith("seconds:"))
+    assert [part.split()[0] for part in seconds.split(":", 1)[1].split(",")] == ["open", "gather", "fit", "refine", "save"]
 
 
 def test_localize_cli_applies_existing_weights(tiny_store, tmp_path, capsys):

@@ -44,6 +44,8 @@ def run(args) -> int:
     for split in ("train", "test"):
         print(f"  {split}: mean |ref - joint-box centre| centre of mass {result.com_error_mm[split]:.2f} mm -> "
               f"LocalizationNet {result.loc_error_mm[split]:.2f} mm")
+    if result.seconds:
+        print("  seconds: " + ", ".join(f"{part} {s:.1f}" for part, s in result.seconds.items()))
     if result.weights_path:
         print(f"  weights: {result.weights_path}")
     return 0

@@ -32,6 +32,7 @@ class LocalizerResult:
     com_error_mm: dict = field(default_factory=dict)    # {"train": ..., "test": ...}: |com - box centre|
     loc_error_mm: dict = field(default_factory=dict)    # the same for the refined refs
     weights_path: Path | None = None
+    seconds: dict = field(default_factory=dict)         # train_localizer's parts: open, gather, fit, refine, save
 
 
 def fit_localizer(depth, boxes, offsets, centres, joints, *, crop: int = CROP_SIZE, epochs: int = 10,
@@ -174,6 +175,12 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
         :class:`LocalizerResult` with refs ``(len(store), 3)`` float64 mm and the mean distance from
         the joint-box centre before (centre of mass) and after (LocalizationNet), per split.
     """
+    clock, seconds = time.perf_counter(), {}
+
+    def lap(part: str) -> None:
+        nonlocal clock
+        seconds[part], clock = time.perf_counter() - clock, time.perf_counter()
+
     store = _open_com_store(store, verify)
     train_idx, test_idx = store.split(test_subject)
     if len(train_idx) == 0:
@@ -182,12 +189,16 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
         _check_outputs_writable(store, weights_path)
     cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
     intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
+    lap("open")
     batch = store.gather(np.asarray(train_idx))
+    lap("gather")
     model, losses = fit_localizer(batch["depth"], batch["boxes"], batch["offsets"], batch["refs"], batch["joints"],
                                   crop=crop, epochs=epochs, batch_size=batch_size, lr=lr, jitter_mm=jitter_mm,
                                   seed=seed, cube_mm=cube_mm, intrinsics=intrinsics, device=device, progress=progress,
                                   cuda_graph=cuda_graph)
-    result = _refine_store(model, store, test_subject, device=device, losses=losses)
+    lap("fit")
+    result = _refine_store(model, store, test_subject, device=device, losses=losses, seconds=seconds)
+    lap("refine")
     source, refs = result.source, result.refs
     if save:
         note = (f"LocalizationNet (Fig. 2) trained on every subject except {test_subject} for {epochs} epochs "
@@ -201,6 +212,7 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
             result.weights_path = save_localizer(weights_path, model, {
                 "cube_mm": cube_mm, "test_subject": int(test_subject), "source": source,
                 "target": "joint bounding-box centre", "epochs": int(epochs), "seed": int(seed)})
+        lap("save")
     return result
 
 
