@@ -183,7 +183,7 @@ def test_cuda_matches_cpu(ckpt, frames):
     gpu = HandPoseEstimator.from_checkpoint(ckpt, device="cuda")
     assert gpu.backend == "warp"
     cpu = HandPoseEstimator.from_checkpoint(ckpt, device="cpu")
-    # TF32 convolutions and FMA in the Warp kernel: agreement to a fraction of a millimetre.
+    # TF32 convolutions on the card: agreement to a fraction of a millimetre.
     np.testing.assert_allclose(gpu.predict(images), cpu.predict(images), atol=0.5)
     # The C++ voxelizer's grids go to the card as uint8: the same grids as Warp's, so the same joints.
     cpp = HandPoseEstimator.from_checkpoint(ckpt, device="cuda", backend="cpp")
