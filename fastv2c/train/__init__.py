@@ -6,7 +6,7 @@ __all__ = ["TrainConfig", "TrainResult", "Trainer", "fast_profile", "train"]
 
 def __getattr__(name: str):
     # Imported on first use: the trainer brings in torch.compile's machinery (seconds of start-up),
-    # which the commands that only use the localizer or the recipe (localize, evaluate) never need.
+    # which commands that use only the localizer or the recipe (localize, evaluate) need not import.
     if name in ("TrainConfig", "fast_profile"):
         from fastv2c.train import config as home
     elif name in ("Trainer", "TrainResult", "train"):
