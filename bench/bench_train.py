@@ -86,9 +86,10 @@ def make_store(work: Path, frames_per_sequence: int, workers: int) -> Path:
 
 def trainer_for(args, store: FrameStore, out: Path, voxelize: str, amp: str, channels_last: bool,
                 compile: bool = False, gather_block: bool = False, first: str = "conv",
-                gather_tiles: str = "listed", compile_mode: str = "default", gather_front: bool = False) -> Trainer:
+                gather_tiles: str = "listed", compile_mode: str = "default", gather_front: bool = False,
+                batch: int | None = None) -> Trainer:
     device = torch.device(args.device)
-    settings = fast_profile(1, args.batch, device=args.device, grid=args.grid)
+    settings = fast_profile(1, batch or args.batch, device=args.device, grid=args.grid)
     settings.update(amp=amp, channels_last=channels_last, voxelize=voxelize, num_workers=args.workers,
                     pin_memory=device.type == "cuda", warmup_steps=0, compile=compile, gather_block=gather_block,
                     gather_tiles=gather_tiles, gather_first=first, compile_mode=compile_mode, gather_front=gather_front)
@@ -267,7 +268,7 @@ def main(argv=None) -> int:
              "premade_compiled_gather_block_autotune", "premade_compiled_gather_block_matmul",
              "premade_compiled_gather_fixed", "premade_compiled_gather_fixed_matmul",
              "premade_compiled_gather_fixed_matmul_sync", "premade_compiled_gather_fixed_matmul_graphs",
-             "premade_compiled_gather_fixed_matmul_front",
+             "premade_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul_b2x",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -362,6 +363,9 @@ def main(argv=None) -> int:
         # The same with the first residual block and its pool on their tiles too (`--gather-front`).
         premade_row("premade_compiled_gather_fixed_matmul_front", "compiled_gather_fixed_matmul_front", amp, on_cuda,
                     warm, compile=True, gather_block=True, gather_tiles="fixed", first="matmul", gather_front=True)
+        # The same step at twice the batch (`--batch-size 128` with `--fast`): fewer, larger steps an epoch.
+        premade_row("premade_compiled_gather_fixed_matmul_b2x", "compiled_gather_fixed_matmul_b2x", amp, on_cuda,
+                    warm, compile=True, gather_block=True, gather_tiles="fixed", first="matmul", batch=2 * args.batch)
         # The same step with its forward and backward replayed from CUDA graphs (`--compile-mode reduce-overhead`).
         premade_row("premade_compiled_gather_fixed_matmul_graphs", "compiled_gather_fixed_matmul_graphs", amp, on_cuda,
                     warm, compile=True, compile_mode="reduce-overhead", gather_block=True, gather_tiles="fixed",
@@ -388,7 +392,10 @@ def main(argv=None) -> int:
                      ("pipeline_compiled_gather_fixed_matmul_graphs", "premade_compiled_gather_fixed_matmul"),
                      ("premade_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul"),
                      ("pipeline_compiled_gather_fixed_matmul_front", "pipeline_compiled_gather_fixed_matmul"),
-                     ("pipeline_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul_front")):
+                     ("pipeline_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul_front"),
+                     ("premade_compiled_gather_fixed_matmul_b2x", "premade_compiled_gather_fixed_matmul"),
+                     ("pipeline_compiled_gather_fixed_matmul_b2x", "pipeline_compiled_gather_fixed_matmul"),
+                     ("pipeline_compiled_gather_fixed_matmul_b2x", "premade_compiled_gather_fixed_matmul_b2x")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

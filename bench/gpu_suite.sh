@@ -19,6 +19,7 @@
 #   bash bench/gpu_suite.sh front           # (no Warp, no C++) batch 64 with and without the gather front
 #   bash bench/gpu_suite.sh e2e-front       # the one-frame path compiled, with and without the gather front
 #   bash bench/gpu_suite.sh train-front     # (no Warp, no data set) the --fast step without and with --gather-front
+#   bash bench/gpu_suite.sh train-batch     # (no Warp, no data set) the --fast step at batch 64 and at 128
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -33,7 +34,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|front|train-front|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
+case "$phase" in torch|front|train-front|train-batch|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -101,6 +102,13 @@ case "$phase" in
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
       --no-inference --steps 30 --workers 12 --voxelize loader \
       --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_front
+    ;;
+  train-batch)
+    # No Warp, no data set: the --fast step (fixed tiles, conv1 as a matmul) at batch 64 and at twice
+    # that, each on pre-made input and on the real data path: do larger steps move more frames a second?
+    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
+      --no-inference --steps 30 --workers 12 --voxelize loader \
+      --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_b2x
     ;;
   front)
     # No Warp, no C++ core: the gather front's CUDA test, then batch 64 with the fixed-tile gather stem

@@ -432,6 +432,41 @@ def test_compiled_model_traces_the_fixed_block_in_one_graph():
         torch.testing.assert_close(q.grad, p.grad, rtol=1e-3, atol=1e-5, msg=name)
 
 
+_TWO_BATCH_SIZES = """
+import sys, copy, torch
+sys.path.insert(0, {tests!r})
+from test_gather_block import _grids
+from fastv2c.nn.model import FastV2CNet, compile_static
+torch.manual_seed(0)
+eager = FastV2CNet(grid=16, dropout=0.0, gather_block=True).train()
+net = copy.deepcopy(eager)
+x = _grids(4, 16, seed=3).float()
+net.stem.fit_capacity(x)
+compiled = compile_static(net)
+for n in (2, 4):
+    got, want = compiled(x[:n]), eager(x[:n])
+    got.sum().backward()
+    assert int(net.stem.overflow) == 0
+    print(n, float((got - want).abs().max() / want.abs().max()))
+"""
+
+
+def test_compiled_fixed_block_takes_a_second_batch_size():
+    """The fixed block compiled as the trainer and the predictor compile it (``compile_static``), fed
+    a second batch size: a graph of its own, the eager values. (With a symbolic batch, inductor's CPU
+    code for this block corrupted the heap and glibc aborted the process: hence a child process.)"""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = _TWO_BATCH_SIZES.format(tests=str(Path(__file__).parent))
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    sizes = [line.split() for line in run.stdout.splitlines()]
+    assert [n for n, _ in sizes] == ["2", "4"]
+    assert all(float(error) < 1e-4 for _, error in sizes), sizes
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("first", ["conv", "matmul"])
 @pytest.mark.parametrize("fixed", [False, True])

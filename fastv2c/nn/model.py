@@ -196,6 +196,14 @@ def soft_argmax3d(volume: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
         return torch.stack([px @ coords, py @ coords, pz @ coords], dim=-1)
 
 
+def compile_static(fn, mode: str | None = None):
+    """``torch.compile(fn, mode=mode)`` with static shapes: a new batch size compiles a graph of its
+    own instead of one with a symbolic batch. With the batch symbolic, inductor's CPU code for the
+    fixed-capacity gather block wrote out of bounds (glibc aborted on a second batch size); every
+    fixed-shape kernel this package compiles is meant for one size anyway."""
+    return torch.compile(fn, mode=mode, dynamic=False)
+
+
 def parameter_count(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)

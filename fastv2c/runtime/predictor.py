@@ -16,6 +16,7 @@ from torch import nn
 from fastv2c.nn.folding import fold_batchnorm
 from fastv2c.nn.gather import GatherStem, default_capacity, listing_every_tile
 from fastv2c.nn.gather_front import GatherFront
+from fastv2c.nn.model import compile_static
 
 
 @contextlib.contextmanager
@@ -136,7 +137,7 @@ class FastPredictor:
         # follows it. With a tile_capacity the stem has no data-dependent shape and is traced with the rest.
         if cuda_graph:
             compile_mode = graph_safe_compile_mode(compile_mode)
-        self.forward = torch.compile(self.net, mode=compile_mode) if compile_mode else self.net
+        self.forward = compile_static(self.net, compile_mode) if compile_mode else self.net
         self.compile_mode = compile_mode  # the mode the forward was compiled with (None: eager)
         self.cuda_graph = cuda_graph
         self.cudnn_benchmark = bool(cudnn_benchmark)

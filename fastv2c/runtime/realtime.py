@@ -39,6 +39,7 @@ import torch
 from fastv2c import checks as check
 from fastv2c.nn.gather import default_capacity
 from fastv2c.nn.localization import localization_crops_unchecked
+from fastv2c.nn.model import compile_static
 from fastv2c.runtime import pipeline
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
 from fastv2c.runtime.predictor import cudnn_autotune
@@ -180,7 +181,7 @@ class RealtimeEstimator:
         # are dozens of short kernels at one frame).
         self._localize_refs = self._localizer_refs
         if compile_mode and on_cuda and self.localizer is not None:
-            self._localize_refs = torch.compile(self._localizer_refs, mode=self.predictor.compile_mode)
+            self._localize_refs = compile_static(self._localizer_refs, self.predictor.compile_mode)
         self.joints = int(getattr(model, "joints", 21))
         self.engine = None
         network_threads = _checked_network(network, network_threads, self.voxelizer, on_cuda)

@@ -43,7 +43,7 @@ from fastv2c.files import check_writable, remove_stale_temps, replaced_path, wri
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.gather import listing_every_tile
-from fastv2c.nn.model import FRONT_TILE, GATHER_TILE, FastV2CNet, parameter_count, upgrade_state_dict
+from fastv2c.nn.model import FRONT_TILE, GATHER_TILE, FastV2CNet, compile_static, parameter_count, upgrade_state_dict
 from fastv2c.nn.weights import load_checkpoint, save_safetensors
 from fastv2c.errors import Hint, with_hints
 from fastv2c.train.config import NEW_RUN, ResumeMismatch, TrainConfig, amp_dtype, model_config, resume_changes
@@ -249,7 +249,7 @@ class Trainer:
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
         if cfg.compile:  # the wrapper only: state_dict, checkpoints and weights stay those of `model`
-            self.net = torch.compile(self.net, mode=cfg.compile_mode)
+            self.net = compile_static(self.net, cfg.compile_mode)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.steps_per_epoch = len(train_batches)
         if self.steps_per_epoch < 1:
