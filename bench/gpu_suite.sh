@@ -106,7 +106,8 @@ case "$phase" in
   train-batch)
     # No Warp, no data set: the --fast step (fixed tiles, conv1 as a matmul) at batch 64 and at twice
     # that, each on pre-made input and on the real data path: do larger steps move more frames a second?
-    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
+    # (60 frames a sequence: the real-data-path rows need 54 batches of 128, 24 of them warm-up.)
+    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 60 \
       --no-inference --steps 30 --workers 12 --voxelize loader \
       --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_b2x
     ;;
