@@ -198,7 +198,7 @@ def soft_argmax3d(volume: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
 
 def compile_static(fn, mode: str | None = None):
     """``torch.compile(fn, mode=mode)`` with static shapes: a new batch size compiles a graph of its
-    own instead of one with a symbolic batch. With the batch symbolic, inductor's CPU code for the
+    own instead of one with a symbolic batch. With the batch symbolic, inductor's CPU backward of the
     fixed-capacity gather block wrote out of bounds (glibc aborted on a second batch size); every
     fixed-shape kernel this package compiles is meant for one size anyway."""
     return torch.compile(fn, mode=mode, dynamic=False)
