@@ -53,5 +53,7 @@ t=$SECONDS
 python3 -m fastv2c evaluate "$run/model.safetensors" "$root/store" --test-subject "$k" --out "$out/eval-$tag" --no-progress $evb \
   2>&1 | tail -8 | tee "$out/fold$k-eval-$tag.log"
 echo "eval_s $((SECONDS - t))" | tee -a "$out/fold$k-eval-$tag.log"
+python3 -c "import json, sys; d = json.load(open(sys.argv[1])); print(' '.join(f'eval_{k} {d[k]:.1f}' for k in ('load_s', 'seconds', 'write_s') if k in d))" \
+  "$out/eval-$tag/fold$k.json" 2>/dev/null | tee -a "$out/fold$k-eval-$tag.log" || true
 cp "$run/model.safetensors" "$out/fold$k-model-$tag.safetensors"
 cp "$run/metrics.jsonl" "$out/fold$k-train-$tag-metrics.jsonl" 2>/dev/null || true
