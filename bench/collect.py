@@ -25,7 +25,7 @@ from pathlib import Path
 #: Benchmark outputs copied under their own names.
 BENCH_FILES = ("inference.json", "inference_compile.json", "inference_front.json", "profile_forward.json", "bench_train.json",
                "bench_train_rows.json", "bench_e2e.json", "bench_voxelize_gpu.json", "bench_voxelize_cpu.json",
-               "bench_preprocess.json")
+               "bench_preprocess.json", "bench_predict_crops.json")
 
 
 def plan(phase_dir: Path) -> list[tuple[Path, str]]:

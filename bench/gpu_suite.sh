@@ -19,7 +19,8 @@
 #   bash bench/gpu_suite.sh front           # (no Warp, no C++) batch 64 with and without the gather front
 #   bash bench/gpu_suite.sh e2e-front       # the one-frame path compiled, with and without the gather front
 #   bash bench/gpu_suite.sh train-front     # (no Warp, no data set) the --fast step without and with --gather-front
-#   bash bench/gpu_suite.sh train-batch     # (no Warp, no data set) the --fast step at batch 64 and at 128
+#   bash bench/gpu_suite.sh train-batch     # (no Warp, no data set) the --fast step at batch 64 and at 128;
+#                                           # the evaluation's loop against the serial one
 #   bash bench/gpu_suite.sh cpu             # CPU voxelizer and preprocessing (against the NumPy loader) on all cores
 #   bash bench/gpu_suite.sh realism-integral  # (with the stash call) the full v2 set, old shipped pair on it, new
 #                                           # LocalizationNet, integral head; then realism-dense (the finish call)
@@ -107,6 +108,8 @@ case "$phase" in
     # No Warp, no data set: the --fast step (fixed tiles, conv1 as a matmul) at batch 64 and at twice
     # that, each on pre-made input and on the real data path: do larger steps move more frames a second?
     # (60 frames a sequence: the real-data-path rows need 54 batches of 128, 24 of them warm-up.)
+    # First the evaluation's loop (C++ voxels, as the folds evaluate) against the serial loop it replaced.
+    step bench_predict_crops 120 python3 bench/bench_predict_crops.py --out "$res"
     step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 60 \
       --no-inference --steps 30 --workers 12 --voxelize loader \
       --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_b2x
