@@ -83,6 +83,11 @@ left() {  # never below 1 s: `timeout 0` would mean no limit at all
   local v=$(( ${CALL_BUDGET:-585} - ($(date +%s) - call_start) - ${1:-0} ))
   echo $(( v < 1 ? 1 : v ))
 }
+fast_step_beside() {  # fast_step_beside ROW [FRAMES_PER_SEQUENCE]: the --fast step (fixed tiles, conv1 as a
+  # matmul) and bench_train's ROW, each pre-made and on the real data path, on a synthetic store
+  step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence "${2:-30}" \
+    --no-inference --steps 30 --workers 12 --voxelize loader --rows "premade_compiled_gather_fixed_matmul,$1"
+}
 case "$phase" in
   torch)
     # Needs neither Warp nor the C++ core, so it can share a fresh machine's stash call: the gather
@@ -100,9 +105,7 @@ case "$phase" in
     # the --fast step (fixed tiles, conv1 as a matmul) without and with the gather front in training
     # (`--gather-front`), each on pre-made input and on the real data path.
     step tests_front 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_gather_front_train.py -k cuda
-    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
-      --no-inference --steps 30 --workers 12 --voxelize loader \
-      --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_front
+    fast_step_beside premade_compiled_gather_fixed_matmul_front
     ;;
   train-batch)
     # No Warp, no data set: the --fast step (fixed tiles, conv1 as a matmul) at batch 64 and at twice
@@ -110,9 +113,7 @@ case "$phase" in
     # (60 frames a sequence: the real-data-path rows need 54 batches of 128, 24 of them warm-up.)
     # First the evaluation's loop (C++ voxels, as the folds evaluate) against the serial loop it replaced.
     step bench_predict_crops 120 python3 bench/bench_predict_crops.py --out "$res"
-    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 60 \
-      --no-inference --steps 30 --workers 12 --voxelize loader \
-      --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_b2x
+    fast_step_beside premade_compiled_gather_fixed_matmul_b2x 60
     ;;
   front)
     # No Warp, no C++ core: the gather front's CUDA test, then batch 64 with the fixed-tile gather stem
@@ -166,9 +167,7 @@ case "$phase" in
     # default mode and with its forward and backward replayed from CUDA graphs (`--compile-mode
     # reduce-overhead`), each on pre-made input and on the real data path, after the mode's CUDA test.
     step tests_graphed 150 python3 -m pytest -q -rs -p no:cacheprovider tests/test_train.py -k cuda_graphed
-    step bench_train "$(left 5)" python3 bench/bench_train.py --out "$res" --frames-per-sequence 30 \
-      --no-inference --steps 30 --workers 12 --voxelize loader \
-      --rows premade_compiled_gather_fixed_matmul,premade_compiled_gather_fixed_matmul_graphs
+    fast_step_beside premade_compiled_gather_fixed_matmul_graphs
     ;;
   e2e-gather)
     # The one-frame path side by side in one process (bench_e2e_variants: the variants take turns): the
