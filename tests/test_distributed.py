@@ -80,3 +80,47 @@ def test_two_gloo_ranks_with_the_fast_gpu_step_on_the_cpu(tmp_path, tiny_store):
     assert final["param_digests"][0] == final["param_digests"][1]
     model, config = load_model(tmp_path / "fast" / "model.safetensors")
     assert config["train"]["compile"] and config["train"]["gather_block"] and config["train"]["profile"] == "fast"
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
+def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, monkeypatch, compiled):
+    """A DDP reducer freed after destroy_process_group destroys the group itself, joining gloo's threads
+    with the GIL held; a gloo thread dropping a finished barrier's tensors then waits for the GIL and
+    `fastv2c train` hangs at exit (seen once in 38 torchrun runs). train() must let go of every DDP
+    wrapper (inside torch.compile's too) before the group is destroyed. One real gloo rank."""
+    import weakref
+
+    import torch.distributed as dist
+    from torch import nn
+
+    from fastv2c.train.config import TrainConfig
+    from fastv2c.train.trainer import train
+
+    wrappers = []
+
+    class Recorded(nn.parallel.DistributedDataParallel):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            wrappers.append(weakref.ref(self))
+
+    alive_at_destroy = []
+    destroy = dist.destroy_process_group
+
+    def recording_destroy(*args, **kwargs):
+        alive_at_destroy.append(sum(ref() is not None for ref in wrappers))
+        destroy(*args, **kwargs)
+
+    monkeypatch.setattr(nn.parallel, "DistributedDataParallel", Recorded)
+    monkeypatch.setattr(dist, "destroy_process_group", recording_destroy)
+    # DistInfo says two ranks so that the trainer wraps DDP; the group has the one real rank.
+    monkeypatch.setattr(dd, "setup", lambda device="auto", backend=None: dd.DistInfo(0, 2, 0, torch.device("cpu")))
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{_free_port()}", rank=0, world_size=1)
+    try:
+        cfg = TrainConfig(store=tiny_store, test_subject=2, out=tmp_path / "run", grid=16, epochs=1, batch_size=2,
+                          max_steps=2, threads=1, eval_frames=0, progress=False, compile=compiled)
+        result = train(cfg)
+    finally:
+        if dist.is_initialized():
+            destroy()
+    assert result.steps == 2 and len(wrappers) == 1
+    assert alive_at_destroy == [0]

@@ -6,6 +6,7 @@ Outside torchrun (no ``WORLD_SIZE`` in the environment) everything degrades to o
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import os
 from dataclasses import dataclass
@@ -71,8 +72,14 @@ def setup(device: str = "auto", backend: str | None = None) -> DistInfo:
 
 
 def teardown() -> None:
-    """Leave the process group (safe to call when none was joined)."""
+    """Leave the process group (safe to call when none was joined).
+
+    Whatever still holds the group from a reference cycle (a DDP wrapper's reducer) is collected
+    first, while the group lives: freed later, it would destroy the group with the GIL held (see
+    :meth:`fastv2c.train.trainer.Trainer.close`).
+    """
     if dist.is_available() and dist.is_initialized():
+        gc.collect()
         dist.barrier()
         dist.destroy_process_group()
 

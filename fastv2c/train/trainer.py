@@ -695,6 +695,16 @@ class Trainer:
                             "weights written. Check the store's joints (a label far out of range) or lower the "
                             f"learning rate{kept}")
 
+    def close(self) -> None:
+        """Let go of the DDP wrapper and the compiled one around it; :attr:`model` stays usable.
+
+        DDP's reducer holds the process group. A reducer freed after the group is destroyed destroys
+        the group itself, joining gloo's threads while it holds the GIL; a gloo thread still dropping a
+        finished collective's tensors waits for the GIL, and the process hangs at exit. :func:`train`
+        calls this before :func:`fastv2c.train.distributed.teardown`.
+        """
+        self.net = self.model
+
     def _already_finished(self) -> TrainResult:
         """A resumed run that had reached its last step: nothing to train, so nothing is written either."""
         self.result.finished = True
@@ -773,6 +783,7 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
     if config.threads:
         torch.set_num_threads(int(config.threads))
     info = dd.setup(config.device)
+    trainer = None
     try:
         lock, replaced = _lock_run_folder(config, info, overwrite)
         with lock:
@@ -784,6 +795,8 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             trainer.replaced_run = replaced
             return trainer.run()
     finally:
+        if trainer is not None:
+            trainer.close()  # before the process group goes: see Trainer.close
         dd.teardown()
 
 
