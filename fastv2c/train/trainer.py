@@ -234,6 +234,10 @@ class Trainer:
             self.config["store_identity"] = str(store_identity)
         if self.device.type == "cuda" and cfg.profile == "fast":
             torch.backends.cudnn.benchmark = True  # fixed input shapes (the gather block buckets its own): let cuDNN pick
+        self.steps_per_epoch = len(train_batches)  # checked before DDP holds the process group
+        if self.steps_per_epoch < 1:
+            raise ValueError(f"no training batches: the training split has fewer frames than one batch "
+                             f"({cfg.batch_size} per rank x {self.info.world_size} ranks)")
         torch.manual_seed(cfg.seed)  # identical init on every rank
         model = FastV2CNet(grid=cfg.grid, joints=dataset.joints, head=cfg.head, dropout=cfg.dropout,
                            gather_block=cfg.gather_block, gather_front=cfg.gather_front).to(self.device)
@@ -251,10 +255,6 @@ class Trainer:
         if cfg.compile:  # the wrapper only: state_dict, checkpoints and weights stay those of `model`
             self.net = compile_static(self.net, cfg.compile_mode)
         self.optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        self.steps_per_epoch = len(train_batches)
-        if self.steps_per_epoch < 1:
-            raise ValueError(f"no training batches: the training split has fewer frames than one batch "
-                             f"({cfg.batch_size} per rank x {self.info.world_size} ranks)")
         self.total_steps = cfg.epochs * self.steps_per_epoch
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(cfg, self.total_steps))
         self.amp_dtype = amp_dtype(cfg.amp, self.device, cfg.grid)
