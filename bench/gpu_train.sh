@@ -45,8 +45,12 @@ echo "train_s $((SECONDS - t))" | tee -a "$out/fold$k-train-$tag.log"
 # The command's time outside the log's start-to-final span: start-up before it, saving and exit after.
 python3 - "$run/metrics.jsonl" "$began" "$(date +%s.%N)" <<'PY' 2>/dev/null | tee -a "$out/fold$k-train-$tag.log" || true
 import json, sys
-events = {r["event"]: float(r["time"]) for r in map(json.loads, open(sys.argv[1])) if r.get("event") in ("start", "final")}
-print(f"train_setup_s {events['start'] - float(sys.argv[2]):.1f} train_teardown_s {float(sys.argv[3]) - events['final']:.1f}")
+began, ended = float(sys.argv[2]), float(sys.argv[3])
+# This command's own events only: a run that had already finished logs none, and the log's are an earlier command's.
+events = {r["event"]: float(r["time"]) for r in map(json.loads, open(sys.argv[1]))
+          if r.get("event") in ("start", "final") and float(r["time"]) >= began}
+if len(events) == 2:
+    print(f"train_setup_s {events['start'] - began:.1f} train_teardown_s {ended - events['final']:.1f}")
 PY
 if [ -n "$smi" ]; then kill $smi 2>/dev/null || true; fi
 t=$SECONDS
