@@ -538,3 +538,38 @@ def test_cuda_compiled_fixed_block_matches_eager_float32():
     assert error <= max(0.1, 2 * dense_error) and joints > 0.99
     for name, got, floor in zip(("conv1", "conv2"), grads, dense_grads):
         assert got > min(0.8, float(floor) - 0.05), (name, float(got), float(floor))
+
+
+@pytest.mark.parametrize("training", [True, False], ids=["train", "eval"])
+def test_the_fixed_block_makes_no_host_tensor(monkeypatch, training):
+    """The fixed-capacity block (what --fast trains on a GPU) builds every tensor on its input's device:
+    a host tensor copied to a GPU inside the step makes the host wait for the stream. Run on the meta
+    device, where any op that returns a CPU tensor is a host tensor made inside the step (autocast,
+    which has no meta dtype, is left out)."""
+    import contextlib
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class HostTensors(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.ops = set()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in out if isinstance(out, (tuple, list)) else (out,):
+                if isinstance(t, torch.Tensor) and t.device.type == "cpu":
+                    self.ops.add(str(func))
+            return out
+
+    monkeypatch.setattr(torch, "autocast", lambda *args, **kwargs: contextlib.nullcontext())
+    torch.manual_seed(0)
+    net = FastV2CNet(grid=16, gather_block=True).train(training)
+    x = (torch.rand(2, 1, 16, 16, 16) > 0.9).float()
+    net.stem.fit_capacity(x)
+    net = net.to("meta")
+    with HostTensors() as host:
+        y = net(x.to("meta"))
+        if training:
+            y.sum().backward()
+    assert y.device.type == "meta" and host.ops == set()

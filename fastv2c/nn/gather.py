@@ -205,12 +205,13 @@ def _zero_outside_(y: torch.Tensor, idx: torch.Tensor, rows: torch.Tensor | None
     return y
 
 
-def _classes(size: int, low: int, small: int) -> torch.Tensor:
+def _classes(size: int, low: int, small: int, device=None) -> torch.Tensor:
     """Index into a ``small``-sized background of each of ``size`` positions: the ``low`` positions at
-    either face keep their own index (face effects reach them), every other one the first inner one."""
-    kind = torch.full((size,), low, dtype=torch.long)
-    kind[:low] = torch.arange(low)
-    kind[size - low:] = torch.arange(small - low, small)
+    either face keep their own index (face effects reach them), every other one the first inner one.
+    Built on ``device``: a host tensor copied to a GPU inside a step would wait for the stream."""
+    kind = torch.full((size,), low, dtype=torch.long, device=device)
+    kind[:low] = torch.arange(low, device=device)
+    kind[size - low:] = torch.arange(small - low, small, device=device)
     return kind
 
 
@@ -466,9 +467,10 @@ def _face_counts(idx: torch.Tensor, tile: int, tiles: int, valid: torch.Tensor |
     return (cz[:, :, None, None] * cy[:, None, :, None] * cx[:, None, None, :]).sum(0)
 
 
-def _class_counts(grid: int) -> torch.Tensor:
-    """``(3, 3, 3)``: positions of one ``grid^3`` frame in each face class."""
-    axis = torch.tensor([1.0, grid - 2.0, 1.0], dtype=torch.float64)
+def _class_counts(grid: int, device=None) -> torch.Tensor:
+    """``(3, 3, 3)``: positions of one ``grid^3`` frame in each face class (built on ``device``)."""
+    axis = torch.ones(3, dtype=torch.float64, device=device)
+    axis[1] = grid - 2.0
     return axis[:, None, None] * axis[None, :, None] * axis[None, None, :]
 
 
@@ -622,13 +624,13 @@ def _pooled_classes(a2_bg: torch.Tensor) -> torch.Tensor:
     high face along each axis), from the empty positions' activations ``a2_bg`` (16, 3, 3, 3) by voxel
     face class."""
     # a 6-voxel axis (low, inside x4, high) pooled to 3 blocks
-    six = _classes(6, 1, 3).to(a2_bg.device)  # (0, 1, 1, 1, 1, 2)
+    six = _classes(6, 1, 3, a2_bg.device)  # (0, 1, 1, 1, 1, 2)
     return F.max_pool3d(_by_class(a2_bg, six).unsqueeze(0), 2)[0]
 
 
 def _pooled_background(pooled: torch.Tensor, h: int) -> torch.Tensor:
     """``(h, h, h, 16)``: the block's output away from the hand, from :func:`_pooled_classes`."""
-    return _by_class(pooled, _classes(h, 1, 3).to(pooled.device)).permute(1, 2, 3, 0)
+    return _by_class(pooled, _classes(h, 1, 3, pooled.device)).permute(1, 2, 3, 0)
 
 
 def gather_first_block(x: torch.Tensor, conv1: nn.Conv3d, bn1: nn.BatchNorm3d, conv2: nn.Conv3d,
@@ -686,7 +688,7 @@ def _listed_first_block(x, conv1, bn1, conv2, bn2, tile, first):
     dtype = a1.dtype
     if at_face:
         a1 = a1 * _edge_mask(padded, tile, nt, dtype).unsqueeze(1)
-    empty = (_class_counts(g).to(x.device) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
+    empty = (_class_counts(g, x.device) * n - _face_counts(idx, tile, nt)).to(acc)  # (3, 3, 3) empty positions
     tiles_out, a2_bg = _second_layer(a1, e1, conv2, bn2, empty, b, count, acc)
     pooled = _pooled_classes(a2_bg)
     out = _pooled_background(pooled, h).unsqueeze(0).expand(n, h, h, h, 16).to(dtype).clone()
@@ -711,7 +713,7 @@ def _fixed_first_block(x, conv1, bn1, conv2, bn2, tile, first, capacity, overflo
     acc = torch.promote_types(conv1.weight.dtype, torch.float32)
     a1, e1 = _first_layer(patches, conv1, bn1, cap, tile, count, acc, first)
     a1 = a1 * _edge_mask(idx, tile, nt, a1.dtype).unsqueeze(1)
-    empty = (_class_counts(g).to(x.device) * n - _face_counts(idx, tile, nt, valid)).to(acc)
+    empty = (_class_counts(g, x.device) * n - _face_counts(idx, tile, nt, valid)).to(acc)
     tiles_out, a2_bg = _second_layer(a1, e1, conv2, bn2, empty, cap, count, acc, valid)
     pooled = _pooled_classes(a2_bg)
     out = _pooled_background(pooled, h).unsqueeze(0).expand(n + 1, h, h, h, 16).to(a1.dtype).clone()

@@ -130,7 +130,7 @@ def _front(stem_out, stem_bg, near, residual, tile, capacity, overflow):
     acc = torch.promote_types(stem_out.dtype, torch.float32)
     count = float(n) * h ** 3
     empty = (_all_kinds(h, n, idx.device) - _kind_counts(idx, t, h, valid)).to(acc)
-    kind = _classes(FIELD, 1, 3).to(stem_bg.device)  # the field's positions: low face, inside, high face
+    kind = _classes(FIELD, 1, 3, stem_bg.device)  # the field's positions: low face, inside, high face
     field = _by_class(stem_bg.to(acc), kind).unsqueeze(0)  # (1, 16, FIELD, FIELD, FIELD)
 
     def normalised(bn, conv, tiles_z, field_z, core):
@@ -153,7 +153,7 @@ def _front(stem_out, stem_bg, near, residual, tile, capacity, overflow):
     s, s_field = normalised(bn_s, conv_s, _conv(core, conv_s, batch_s), _conv_field(field, conv_s, batch_s), whole)
     tiles_out = F.max_pool3d((b + s).relu(), 2)  # (B, 32, t, t, t)
     bg = F.max_pool3d((b_field + s_field).relu(), 2)[0]  # (32, FIELD/2, ...): 2 kinds at each face
-    out = _by_class(bg, _classes(side, 2, FIELD // 2)).permute(1, 2, 3, 0)
+    out = _by_class(bg, _classes(side, 2, FIELD // 2, bg.device)).permute(1, 2, 3, 0)
     out = out.unsqueeze(0).expand(n + 1, side, side, side, 32).to(tiles_out.dtype).clone()
     if idx.shape[0]:
         _scatter(out, idx, tiles_out, t)
