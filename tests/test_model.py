@@ -30,6 +30,19 @@ def test_output_shape(grid, head):
     assert y.shape == (3, 21, 3) and y.dtype == torch.float32 and torch.isfinite(y).all()
 
 
+@pytest.mark.parametrize("gather_block", [False, True], ids=["dense", "gather"])
+@pytest.mark.parametrize("head", ["dense", "integral"])
+def test_an_empty_batch(head, gather_block):
+    """N = 0: an empty result in eval mode (as torch's layers give); in training a ValueError naming it
+    (BatchNorm has nothing to learn from), not a reshape error or a division by zero."""
+    net = FastV2CNet(grid=16, head=head, gather_block=gather_block).eval()
+    with torch.no_grad():
+        out = net(torch.zeros(0, 1, 16, 16, 16))
+    assert out.shape == (0, 21, 3) and out.dtype == torch.float32
+    with pytest.raises(ValueError, match="empty batch"):
+        net.train()(torch.zeros(0, 1, 16, 16, 16))
+
+
 def test_init_is_normal_0005_with_zero_biases():
     torch.manual_seed(0)
     model = FastV2CNet(24)

@@ -100,7 +100,8 @@ class FastV2CNet(nn.Module):
             same function, BatchNorm live; its capacity in :attr:`front`). The state dict is the same.
 
     ``forward(x)``: ``x`` ``(N, 1, G, G, G)`` float -> ``(N, F, 3)`` normalised ``(x, y, z)``.
-    Raises ``ValueError``/``TypeError`` for another shape or an integer grid.
+    Raises ``ValueError``/``TypeError`` for another shape or an integer grid. An empty batch
+    (N = 0) gives an empty ``(0, F, 3)`` in eval mode and a ``ValueError`` in training mode.
     """
 
     def __init__(self, grid: int = GRID, joints: int = JOINTS, head: str = "dense", dropout: float = 0.5,
@@ -166,6 +167,11 @@ class FastV2CNet(nn.Module):
         if not (x.is_floating_point() or getattr(self.stem, "reads_occupancy", False)):
             raise TypeError(f"FastV2CNet expects a floating-point occupancy grid (float32/bfloat16), got {x.dtype}; "
                             "convert uint8 grids with .float()")
+        if x.shape[0] == 0:
+            if self.training:
+                raise ValueError("FastV2CNet got an empty batch (N=0) in training mode: BatchNorm has no "
+                                 "statistics to learn from; pass at least one grid")
+            return torch.zeros((0, self.joints, 3), dtype=next(self.parameters()).dtype, device=x.device)
         if self.front is not None and self.gather_block:
             return self.head(self.trunk[2:](self._gathered_front(x)))
         return self.head(self.trunk(self.stem(x)))
