@@ -82,12 +82,14 @@ def test_two_gloo_ranks_with_the_fast_gpu_step_on_the_cpu(tmp_path, tiny_store):
     assert config["train"]["compile"] and config["train"]["gather_block"] and config["train"]["profile"] == "fast"
 
 
-@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled"])
-def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, monkeypatch, compiled):
+@pytest.mark.parametrize("compiled,failing", [(False, False), (True, False), (False, True)],
+                         ids=["eager", "compiled", "failing-step"])
+def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, monkeypatch, compiled, failing):
     """A DDP reducer freed after destroy_process_group destroys the group itself, joining gloo's threads
     with the GIL held; a gloo thread dropping a finished barrier's tensors then waits for the GIL and
     `fastv2c train` hangs at exit (seen once in 38 torchrun runs). train() must let go of every DDP
-    wrapper (inside torch.compile's too) before the group is destroyed. One real gloo rank."""
+    wrapper (inside torch.compile's too, and when a step fails inside DDP's forward, whose frame holds
+    the wrapper) before the group is destroyed. One real gloo rank."""
     import weakref
 
     import torch.distributed as dist
@@ -102,6 +104,11 @@ def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, mon
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             wrappers.append(weakref.ref(self))
+
+        def forward(self, *args, **kwargs):
+            if failing:
+                raise MemoryError("out of memory in the step")
+            return super().forward(*args, **kwargs)
 
     alive_at_destroy = []
     destroy = dist.destroy_process_group
@@ -118,9 +125,12 @@ def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, mon
     try:
         cfg = TrainConfig(store=tiny_store, test_subject=2, out=tmp_path / "run", grid=16, epochs=1, batch_size=2,
                           max_steps=2, threads=1, eval_frames=0, progress=False, compile=compiled)
-        result = train(cfg)
+        if failing:
+            with pytest.raises(MemoryError, match="out of memory"):
+                train(cfg)
+        else:
+            assert train(cfg).steps == 2
     finally:
         if dist.is_initialized():
             destroy()
-    assert result.steps == 2 and len(wrappers) == 1
-    assert alive_at_destroy == [0]
+    assert len(wrappers) == 1 and alive_at_destroy == [0]

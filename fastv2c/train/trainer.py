@@ -31,6 +31,7 @@ import shutil
 import signal
 import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -794,6 +795,10 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
                               info=info, dataset=store.dataset, store_identity=store.identity)
             trainer.replaced_run = replaced
             return trainer.run()
+    except BaseException as exc:
+        if info.distributed:  # a step that failed inside DDP keeps the wrapper in its frames' locals
+            traceback.clear_frames(exc.__traceback__)
+        raise
     finally:
         if trainer is not None:
             trainer.close()  # before the process group goes: see Trainer.close
