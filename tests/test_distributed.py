@@ -89,7 +89,7 @@ def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, mon
     with the GIL held; a gloo thread dropping a finished barrier's tensors then waits for the GIL and
     `fastv2c train` hangs at exit (seen once in 38 torchrun runs). train() must let go of every DDP
     wrapper (inside torch.compile's too, and when a step fails inside DDP's forward, whose frame holds
-    the wrapper) before the group is destroyed. One real gloo rank."""
+    the wrapper) before the group is destroyed; a failed rank leaves without a barrier. One real gloo rank."""
     import weakref
 
     import torch.distributed as dist
@@ -107,18 +107,25 @@ def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, mon
 
         def forward(self, *args, **kwargs):
             if failing:
+                events.append("failed")
                 raise MemoryError("out of memory in the step")
             return super().forward(*args, **kwargs)
 
-    alive_at_destroy = []
-    destroy = dist.destroy_process_group
+    alive_at_destroy, events = [], []
+    destroy, barrier = dist.destroy_process_group, dist.barrier
 
     def recording_destroy(*args, **kwargs):
         alive_at_destroy.append(sum(ref() is not None for ref in wrappers))
+        events.append("destroy")
         destroy(*args, **kwargs)
+
+    def recording_barrier(*args, **kwargs):
+        events.append("barrier")
+        return barrier(*args, **kwargs)
 
     monkeypatch.setattr(nn.parallel, "DistributedDataParallel", Recorded)
     monkeypatch.setattr(dist, "destroy_process_group", recording_destroy)
+    monkeypatch.setattr(dist, "barrier", recording_barrier)
     # DistInfo says two ranks so that the trainer wraps DDP; the group has the one real rank.
     monkeypatch.setattr(dd, "setup", lambda device="auto", backend=None: dd.DistInfo(0, 2, 0, torch.device("cpu")))
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{_free_port()}", rank=0, world_size=1)
@@ -134,3 +141,31 @@ def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, mon
         if dist.is_initialized():
             destroy()
     assert len(wrappers) == 1 and alive_at_destroy == [0]
+    # A failed rank leaves without a barrier: the others may be in another collective (torchrun stops them).
+    assert events[-2:] == (["failed", "destroy"] if failing else ["barrier", "destroy"])
+
+
+def test_a_rank_that_fails_mid_run_ends_the_run(tmp_path, tiny_store):
+    """Rank 1 fails in its third step while rank 0 goes on into DDP's gradient exchange: rank 1 must
+    leave the group without a barrier (one would be matched against rank 0's exchange and wait), so
+    that rank 0's collective fails and torchrun ends the run with rank 1's error, instead of hanging."""
+    script = tmp_path / "failing_rank.py"
+    script.write_text(
+        "import os, sys\n"
+        "from fastv2c.train import trainer\n"
+        "step = trainer.Trainer.train_step\n"
+        "def failing(self, batch):\n"
+        "    if os.environ['RANK'] == '1' and self.step == 2:\n"
+        "        raise MemoryError('rank 1 ran out of memory in its step')\n"
+        "    return step(self, batch)\n"
+        "trainer.Trainer.train_step = failing\n"
+        "from fastv2c.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), str(script), "train", str(tiny_store), "--test-subject", "2",
+           "--out", str(tmp_path / "run"), "--grid", "16", "--epochs", "1", "--batch-size", "2", "--threads", "1",
+           "--eval-frames", "0", "--no-progress", "--max-steps", "6"]
+    # No timeout, as in torchrun() above: the old barrier made this hang, which fails CI by its limit.
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode != 0
+    assert "rank 1 ran out of memory in its step" in proc.stdout + proc.stderr

@@ -71,16 +71,19 @@ def setup(device: str = "auto", backend: str | None = None) -> DistInfo:
     return DistInfo(rank=rank, world_size=world, local_rank=local, device=dev)
 
 
-def teardown() -> None:
-    """Leave the process group (safe to call when none was joined).
+def teardown(wait: bool = True) -> None:
+    """Leave the process group (safe to call when none was joined); with ``wait``, after a barrier.
 
+    A rank that failed passes ``wait=False``: the others may be inside another collective, which a
+    barrier would be matched against; leaving at once lets torchrun see the failure and stop them.
     Whatever still holds the group from a reference cycle (a DDP wrapper's reducer) is collected
     first, while the group lives: freed later, it would destroy the group with the GIL held (see
     :meth:`fastv2c.train.trainer.Trainer.close`).
     """
     if dist.is_available() and dist.is_initialized():
         gc.collect()
-        dist.barrier()
+        if wait:
+            dist.barrier()
         dist.destroy_process_group()
 
 

@@ -784,7 +784,7 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
     if config.threads:
         torch.set_num_threads(int(config.threads))
     info = dd.setup(config.device)
-    trainer = None
+    trainer, failed = None, False
     try:
         lock, replaced = _lock_run_folder(config, info, overwrite)
         with lock:
@@ -796,13 +796,14 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             trainer.replaced_run = replaced
             return trainer.run()
     except BaseException as exc:
+        failed = True
         if info.distributed:  # a step that failed inside DDP keeps the wrapper in its frames' locals
             traceback.clear_frames(exc.__traceback__)
         raise
     finally:
         if trainer is not None:
             trainer.close()  # before the process group goes: see Trainer.close
-        dd.teardown()
+        dd.teardown(wait=not failed)
 
 
 #: Files that make a folder a training run's.
