@@ -87,7 +87,7 @@ def test_two_gloo_ranks_with_the_fast_gpu_step_on_the_cpu(tmp_path, tiny_store):
 def test_train_lets_go_of_ddp_before_the_process_group(tmp_path, tiny_store, monkeypatch, compiled, failing):
     """A DDP reducer freed after destroy_process_group destroys the group itself, joining gloo's threads
     with the GIL held; a gloo thread dropping a finished barrier's tensors then waits for the GIL and
-    `fastv2c train` hangs at exit (seen once in 38 torchrun runs). train() must let go of every DDP
+    `fastv2c train` hangs at exit. train() must let go of every DDP
     wrapper (inside torch.compile's too, and when a step fails inside DDP's forward, whose frame holds
     the wrapper) before the group is destroyed; a failed rank leaves without a barrier. One real gloo rank."""
     import weakref
@@ -156,6 +156,7 @@ def test_a_rank_that_fails_mid_run_ends_the_run(tmp_path, tiny_store):
         "step = trainer.Trainer.train_step\n"
         "def failing(self, batch):\n"
         "    if os.environ['RANK'] == '1' and self.step == 2:\n"
+        "        print('rank 1 fails now', flush=True)\n"
         "        raise MemoryError('rank 1 ran out of memory in its step')\n"
         "    return step(self, batch)\n"
         "trainer.Trainer.train_step = failing\n"
@@ -165,7 +166,7 @@ def test_a_rank_that_fails_mid_run_ends_the_run(tmp_path, tiny_store):
            "--master_port", str(_free_port()), str(script), "train", str(tiny_store), "--test-subject", "2",
            "--out", str(tmp_path / "run"), "--grid", "16", "--epochs", "1", "--batch-size", "2", "--threads", "1",
            "--eval-frames", "0", "--no-progress", "--max-steps", "6"]
-    # No timeout, as in torchrun() above: the old barrier made this hang, which fails CI by its limit.
+    # No timeout, as in torchrun() above: a hang fails CI by its limit.
     proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
-    assert proc.returncode != 0
-    assert "rank 1 ran out of memory in its step" in proc.stdout + proc.stderr
+    # (the marker is printed before the raise: torchrun may stop rank 1 before its traceback is out)
+    assert proc.returncode != 0 and "rank 1 fails now" in proc.stdout + proc.stderr

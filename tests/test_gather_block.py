@@ -540,12 +540,14 @@ def test_cuda_compiled_fixed_block_matches_eager_float32():
         assert got > min(0.8, float(floor) - 0.05), (name, float(got), float(floor))
 
 
+@pytest.mark.parametrize("front", [False, True], ids=["block", "block+front"])
+@pytest.mark.parametrize("first", ["conv", "matmul"])
 @pytest.mark.parametrize("training", [True, False], ids=["train", "eval"])
-def test_the_fixed_block_makes_no_host_tensor(monkeypatch, training):
-    """The fixed-capacity block (what --fast trains on a GPU) builds every tensor on its input's device:
-    a host tensor copied to a GPU inside the step makes the host wait for the stream. Run on the meta
-    device, where any op that returns a CPU tensor is a host tensor made inside the step (autocast,
-    which has no meta dtype, is left out)."""
+def test_the_fixed_block_makes_no_host_tensor(monkeypatch, training, first, front):
+    """The fixed-capacity block (with --fast's matmul first layer, and with the training front) builds
+    every tensor on its input's device: a host tensor copied to a GPU inside the step makes the host
+    wait for the stream. Run on the meta device, where any op that returns a CPU tensor is a host
+    tensor made inside the step (autocast, which has no meta dtype, is left out)."""
     import contextlib
 
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -563,10 +565,14 @@ def test_the_fixed_block_makes_no_host_tensor(monkeypatch, training):
             return out
 
     monkeypatch.setattr(torch, "autocast", lambda *args, **kwargs: contextlib.nullcontext())
+    monkeypatch.setattr(torch, "is_autocast_enabled", lambda *args: False)
     torch.manual_seed(0)
-    net = FastV2CNet(grid=16, gather_block=True).train(training)
+    net = FastV2CNet(grid=16, gather_block=True, gather_front=front).train(training)
+    net.stem.first = first
     x = (torch.rand(2, 1, 16, 16, 16) > 0.9).float()
     net.stem.fit_capacity(x)
+    if front:
+        net.front.fit_capacity(x)
     net = net.to("meta")
     with HostTensors() as host:
         y = net(x.to("meta"))

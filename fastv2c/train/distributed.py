@@ -82,9 +82,11 @@ def teardown(wait: bool = True) -> None:
     """
     if dist.is_available() and dist.is_initialized():
         gc.collect()
-        if wait:
-            dist.barrier()
-        dist.destroy_process_group()
+        try:
+            if wait:
+                dist.barrier()
+        finally:  # a barrier that fails (a peer gone) still leaves the group
+            dist.destroy_process_group()
 
 
 def barrier() -> None:

@@ -697,7 +697,8 @@ class Trainer:
                             f"learning rate{kept}")
 
     def close(self) -> None:
-        """Let go of the DDP wrapper and the compiled one around it; :attr:`model` stays usable.
+        """Drop this trainer's references to the DDP wrapper and the compiled one around it; :attr:`model`
+        stays usable, but the trainer is not to be run again.
 
         DDP's reducer holds the process group. A reducer freed after the group is destroyed destroys
         the group itself, joining gloo's threads while it holds the GIL; a gloo thread still dropping a
@@ -780,6 +781,9 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
     its first checkpoint), and otherwise refused (:class:`RunFolderInUse`) before anything is read.
     A stop before the end (``max_steps``, Ctrl-C) leaves ``checkpoint.pt`` at the step reached; a
     Ctrl-C then raises :class:`TrainingInterrupted` (a KeyboardInterrupt) naming it.
+
+    Under torchrun, an exception leaves with its frames' local variables cleared (a post-mortem
+    debugger sees none), and a rank that failed leaves the process group without waiting for the others.
     """
     if config.threads:
         torch.set_num_threads(int(config.threads))
@@ -797,7 +801,7 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
             return trainer.run()
     except BaseException as exc:
         failed = True
-        if info.distributed:  # a step that failed inside DDP keeps the wrapper in its frames' locals
+        if info.distributed:  # an eager step that failed inside DDP keeps the wrapper in its frames' locals
             traceback.clear_frames(exc.__traceback__)
         raise
     finally:
