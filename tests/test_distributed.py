@@ -20,14 +20,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def torchrun(store, out, *extra, nproc=2):
+def launch(store, out, *extra, nproc=2, entry=("-m", "fastv2c")) -> subprocess.CompletedProcess:
+    """torchrun of `fastv2c train` (or of ``entry``, a script taking the same arguments) on a tiny run."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(nproc), "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), "-m", "fastv2c", "train", str(store), "--test-subject", "2",
+           "--master_port", str(_free_port()), *entry, "train", str(store), "--test-subject", "2",
            "--out", str(out), "--grid", "16", "--epochs", "1", "--batch-size", "2", "--threads", "1",
            "--eval-frames", "0", "--no-progress", *extra]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     # No timeout: the run takes tens of seconds idle and minutes on a loaded machine; a hang fails CI by its limit.
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    return subprocess.run(cmd, capture_output=True, text=True, env=env)
+
+
+def torchrun(store, out, *extra, nproc=2):
+    proc = launch(store, out, *extra, nproc=nproc)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
@@ -162,11 +167,6 @@ def test_a_rank_that_fails_mid_run_ends_the_run(tmp_path, tiny_store):
         "trainer.Trainer.train_step = failing\n"
         "from fastv2c.cli import main\n"
         "sys.exit(main(sys.argv[1:]))\n")
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), str(script), "train", str(tiny_store), "--test-subject", "2",
-           "--out", str(tmp_path / "run"), "--grid", "16", "--epochs", "1", "--batch-size", "2", "--threads", "1",
-           "--eval-frames", "0", "--no-progress", "--max-steps", "6"]
-    # No timeout, as in torchrun() above: a hang fails CI by its limit.
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    proc = launch(tiny_store, tmp_path / "run", "--max-steps", "6", entry=(str(script),))
     # (the marker is printed before the raise: torchrun may stop rank 1 before its traceback is out)
     assert proc.returncode != 0 and "rank 1 fails now" in proc.stdout + proc.stderr
