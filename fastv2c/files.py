@@ -118,6 +118,8 @@ def check_writable(folder) -> Path:
     probe = Path(folder).absolute()
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
+    if not probe.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a folder", str(probe))
     with writing(probe, rename=True):
         fd, name = tempfile.mkstemp(prefix=".fastv2c-write-test.", dir=probe)
         try:
@@ -349,6 +351,11 @@ def _remove(path: Path) -> None:
 _TEMP_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
 
 
+def is_atomic_temp(name: str) -> bool:
+    """Whether a file name is that of an :func:`atomic_write` temp file (``.<name>.<random>.tmp``)."""
+    return bool(_TEMP_NAME.match(name))
+
+
 def remove_stale_temps(folder) -> list[Path]:
     """Delete the temp files a killed :func:`atomic_write` left in ``folder`` (not below it); returns them.
 
@@ -363,7 +370,7 @@ def remove_stale_temps(folder) -> list[Path]:
     except (FileNotFoundError, NotADirectoryError):
         return removed
     for entry in entries:
-        if _TEMP_NAME.match(entry.name) and entry.is_file(follow_symlinks=False):
+        if is_atomic_temp(entry.name) and entry.is_file(follow_symlinks=False):
             try:
                 os.unlink(entry.path)
             except FileNotFoundError:

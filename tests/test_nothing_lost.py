@@ -295,6 +295,54 @@ def test_an_overwrite_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tiny_
     assert load_checkpoint(out / "checkpoint.pt")["position"]["step"] == 2
     assert not replaced_path(out).exists()
 
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_train_refuses_a_folder_that_holds_a_users_files(overwrite, tiny_store, tmp_path):
+    """Before: a new run was written beside the user's files, and --overwrite then deleted them all."""
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("precious\n")
+    if overwrite:  # a run already there too: --overwrite used to replace the folder whole
+        assert _train_cli(tiny_store, tmp_path / "run", "--max-steps", "2")[0] == 0
+        for name in ("metrics.jsonl", "checkpoint.pt", "model.safetensors"):
+            os.replace(tmp_path / "run" / name, out / name)
+    before = sorted(os.listdir(out))
+    rc, _, err = _train_cli(tiny_store, out, "--max-steps", "2", *(["--overwrite"] if overwrite else []))
+    assert rc == 2
+    line = one_line_error(err, "train")
+    assert "notes.txt" in line and "not a training run's" in line and "new or empty --out" in line
+    assert sorted(os.listdir(out)) == before and (out / "notes.txt").read_text() == "precious\n"
+    assert not replaced_path(out).exists()
+
+
+def test_train_into_the_store_itself_is_refused(tiny_store, tmp_path):
+    """Before: --out STORE trained beside the arrays, and a second call with --overwrite deleted the store."""
+    store = tmp_path / "store"
+    shutil.copytree(tiny_store, store)
+    for extra in ([], ["--overwrite"]):
+        rc, _, err = _train_cli(store, store, "--max-steps", "2", *extra)
+        assert rc == 2 and "depth.npy" in one_line_error(err, "train")
+    assert run_cli("check", store).returncode == 0
+
+
+def test_a_prefix_of_overwrite_is_not_taken_for_it(tiny_store, tmp_path, capsys):
+    """Before: argparse took --over for --overwrite and replaced the run."""
+    out = tmp_path / "run"
+    assert _train_cli(tiny_store, out, "--max-steps", "2")[0] == 0
+    before = _run_state(out)
+    with pytest.raises(SystemExit) as stop:
+        main(["train", str(tiny_store), "--test-subject", "4", "--out", str(out), *TRAIN, "--max-steps", "3", "--over"])
+    assert stop.value.code == 2 and "unrecognized arguments: --over" in capsys.readouterr().err
+    assert _run_state(out) == before
+
+
+def test_train_into_a_file_is_a_one_line_error(tiny_store, tmp_path):
+    target = tmp_path / "lib.py"
+    target.write_text("x = 1\n")
+    rc, _, err = _train_cli(tiny_store, target, "--max-steps", "2")
+    assert rc == 2 and "is a file, not a run folder" in one_line_error(err, "train")
+    assert ".fastv2c-write-test" not in err and target.read_text() == "x = 1\n"
+
+
 
 # --- item 4: a deleted or replaced lock file -------------------------------------------------------
 

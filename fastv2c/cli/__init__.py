@@ -71,14 +71,16 @@ def _build(command: str | None) -> tuple[argparse.ArgumentParser, dict]:
     """The top-level parser and its sub-parsers by name (only ``command``'s options are added)."""
     from fastv2c import __version__
 
-    parser = argparse.ArgumentParser(prog="fastv2c", description=DESCRIPTION, formatter_class=HelpWithDefaults)
+    # allow_abbrev=False: a prefix such as --over must not be taken for --overwrite (it replaces a user's run).
+    parser = argparse.ArgumentParser(prog="fastv2c", description=DESCRIPTION, formatter_class=HelpWithDefaults,
+                                     allow_abbrev=False)
     parser.add_argument("--version", action="version", version=f"fastv2c {__version__}",
                         help="print the package version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     parsers = {}
     for name, (module, help_text) in COMMANDS.items():
         parsers[name] = p = sub.add_parser(name, help=help_text, description=help_text,
-                                           formatter_class=HelpWithDefaults)
+                                           formatter_class=HelpWithDefaults, allow_abbrev=False)
         if name == command:
             importlib.import_module(module).add_arguments(p)
     return parser, parsers

@@ -63,7 +63,7 @@ def _train_config(args):
     import shlex
 
     from fastv2c.cli import train as train_cli
-    parser = argparse.ArgumentParser(prog="fastv2c evaluate --train-args")
+    parser = argparse.ArgumentParser(prog="fastv2c evaluate --train-args", allow_abbrev=False)
     train_cli.add_arguments(parser)
     extra = shlex.split(args.train_args)
     if args.device and "--device" not in extra:

@@ -14,7 +14,7 @@ from fastv2c.nn.gather import GatherStem
 from fastv2c.store import StoreUnverifiable
 from fastv2c.train.config import (AMP_MODES, COMPILE_MODES, GATHER_TILES, NEW_RUN, RESUME_FIXED,
                                   RESUME_FREE, SAME_VALUES, VOXELIZE_MODES, ResumeMismatch, TrainConfig, fast_profile)
-from fastv2c.train.trainer import RunFolderInUse, TrainingInterrupted, train
+from fastv2c.train.trainer import RunFolderInUse, RunFolderNotEmpty, TrainingInterrupted, train
 
 
 def add_arguments(parser) -> None:
@@ -212,6 +212,10 @@ def run(args) -> int:
     except RunFolderInUse as exc:
         print(f"fastv2c train: error: --out {exc.out} holds a run ({', '.join(exc.found)}); pass --resume to "
               "continue it, --overwrite to replace it, or another --out", file=sys.stderr)
+        return 2
+    except RunFolderNotEmpty as exc:
+        print(f"fastv2c train: error: --out {exc.out} holds files that are not a training run's ({exc.shown}); "
+              "train into a new or empty --out", file=sys.stderr)
         return 2
     except TrainingInterrupted as exc:
         print(f"fastv2c train: interrupted at step {exc.step}; rerun with --resume to continue exactly",

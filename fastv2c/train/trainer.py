@@ -24,6 +24,7 @@ reading its own shard of every epoch's batches.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -40,7 +41,7 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
-from fastv2c.files import check_writable, remove_stale_temps, replaced_path, write_text_atomic, writing
+from fastv2c.files import check_writable, is_atomic_temp, remove_stale_temps, replaced_path, write_text_atomic, writing
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.gather import listing_every_tile
@@ -812,6 +813,8 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
 
 #: Files that make a folder a training run's.
 RUN_FILES = ("metrics.jsonl", "checkpoint.pt", "model.safetensors")
+#: All that a run writes in its folder (besides the temp files of a killed write): its files and TensorBoard's.
+RUN_CONTENTS = RUN_FILES + ("tb",)
 
 
 class RunFolderInUse(FileExistsError):
@@ -823,10 +826,36 @@ class RunFolderInUse(FileExistsError):
                          "replace it with overwrite=True, or train into another out folder")
 
 
+class RunFolderNotEmpty(FileExistsError):
+    """The run folder ``out`` holds files that are not a training run's (``foreign``: their names), so a new
+    run, or an overwrite (which replaces the folder whole), could mix with or delete them."""
+
+    def __init__(self, out: Path, foreign: list):
+        self.out, self.foreign = Path(out), list(foreign)
+        #: the first few names, for a message
+        self.shown = ", ".join(self.foreign[:5]) + (f" and {len(self.foreign) - 5} more" if len(self.foreign) > 5 else "")
+        super().__init__(f"{self.out} holds files that are not a training run's ({self.shown}); train into a new or "
+                         "empty folder")
+
+
+def foreign_entries(out) -> list[str]:
+    """The names in the folder ``out`` that no training run writes (sorted; [] for a missing folder).
+
+    NotADirectoryError when ``out`` is a file."""
+    out = Path(out)
+    if not out.exists():
+        return []
+    if not out.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", str(out))
+    return sorted(name for name in os.listdir(out) if name not in RUN_CONTENTS and not is_atomic_temp(name))
+
+
 def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
     """Check the run folder ``out`` before training; returns where an overwritten run was moved (else None).
 
-    A fresh folder, or one holding no run, is used as it is; ``resume`` continues what is there.
+    A new or empty folder is used as it is; ``resume`` continues what is there. A folder holding
+    anything a run does not write (:data:`RUN_CONTENTS`) is refused for a new run and for an
+    overwrite (:class:`RunFolderNotEmpty`): a user's files are never trained over or deleted.
     A run without either flag: :class:`RunFolderInUse`. With ``overwrite`` the folder is renamed to
     :func:`fastv2c.files.replaced_path` (atomic; the new run then starts in an empty folder) and
     :meth:`Trainer.save` deletes it with the first checkpoint. If an earlier overwrite left a moved run
@@ -837,7 +866,10 @@ def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other: resume continues the run in out, "
                          "overwrite replaces it")
+    foreign = foreign_entries(out)
     check_writable(out)
+    if foreign and not resume:
+        raise RunFolderNotEmpty(out, foreign)
     found = [name for name in RUN_FILES if (out / name).exists()]
     if resume or not found:
         return None
