@@ -14,6 +14,12 @@ from typing import TypeVar
 E = TypeVar("E", bound=BaseException)
 
 
+class Unavailable(RuntimeError):
+    """Something the job needs outside the program is not there or went away: a camera that is not
+    connected or stopped delivering frames, no display for a window. The command line reports it in
+    one line, as it does bad input."""
+
+
 class Hint:
     """Arguments that a message names; ``str(hint)`` spells them as Python does.
 

@@ -20,6 +20,7 @@ import warnings
 
 from fastv2c.cli.flag_hints import in_flags
 from fastv2c.workers import WorkerDied
+from fastv2c.errors import Unavailable
 from fastv2c.files import WRITE_ERRNOS, FolderLocked
 
 DESCRIPTION = "fastv2c: 3D hand pose from one depth image; one sub-command per job"
@@ -41,8 +42,9 @@ COMMANDS = {
     "demo": ("fastv2c.cli.demo", "the whole pipeline end to end on a small built-in default"),
 }
 
-#: What the commands' own code raises for bad input or a busy folder: one line, exit status 2.
-USER_ERRORS = (OSError, ValueError, TypeError, ImportError, FolderLocked, WorkerDied)
+#: What the commands' own code raises for bad input, a busy folder or a missing camera or display:
+#: one line, exit status 2.
+USER_ERRORS = (OSError, ValueError, TypeError, ImportError, FolderLocked, WorkerDied, Unavailable)
 
 
 class HelpWithDefaults(argparse.HelpFormatter):

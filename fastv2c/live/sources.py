@@ -23,13 +23,14 @@ from typing import Iterator
 
 import numpy as np
 
+from fastv2c.errors import Unavailable
 from fastv2c.spec import MSRA_INTRINSICS, Intrinsics
 
 #: ``intrinsics.json`` of a PNG folder: fx, fy, cx, cy, width, height, and depth_unit_mm (default 1).
 INTRINSICS_FILE = "intrinsics.json"
 
 
-class CameraLost(RuntimeError):
+class CameraLost(Unavailable):
     """The source's camera stopped delivering frames (unplugged, timed out). A source that can start
     again has a ``reconnect()`` method; :func:`fastv2c.live.loop.run_live` calls it and goes on."""
 

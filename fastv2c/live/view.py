@@ -7,12 +7,15 @@ so the same view works on a desktop and on a headless machine. OpenCV is optiona
 
 from __future__ import annotations
 
+import os
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from fastv2c.datasets import MSRA
+from fastv2c.errors import Unavailable
 
 _COLOURS = ((60, 60, 230), (40, 160, 250), (60, 200, 60), (230, 140, 40), (200, 60, 200))  # BGR per chain
 
@@ -75,15 +78,40 @@ def draw(frame, result, edges=MSRA.edges, fps: float | None = None) -> np.ndarra
     return bgr
 
 
+class NoWindow(Unavailable):
+    """``window=True`` cannot open a window: no display, or an OpenCV build without a GUI back end
+    (``opencv-python-headless``, the ``live`` extra's)."""
+
+
+def open_window(cv2, title: str) -> None:
+    """Open the window ``title`` now, or raise :class:`NoWindow` saying why (before any frame is read)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise NoWindow("--window needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set; "
+                       "--record FILE.mp4 or --out joints.jsonl work without one")
+    try:
+        cv2.namedWindow(title, cv2.WINDOW_AUTOSIZE)
+    except cv2.error as exc:
+        text = " ".join(str(exc).split())
+        why = "it was built without a GUI back end" if "not implemented" in text else text[:160]
+        raise NoWindow(f"--window: this OpenCV ({cv2.__version__}) cannot open a window: {why}. "
+                       "opencv-python-headless (the live extra) only records videos; pip install opencv-python "
+                       "for windows") from None
+
+
 class LiveView:
     """A window (``window=True``; needs a display) and/or a video file ``record`` (``.mp4`` or ``.avi``)
     of :func:`draw`'s pictures. The video keeps the first frame's size (later frames of another size
-    are scaled to it) and ``fps`` frames a second. :meth:`close` finishes the file."""
+    are scaled to it) and ``fps`` frames a second. :meth:`close` finishes the file.
+
+    ``window=True`` opens the window at once: :class:`NoWindow` when there is no display or OpenCV
+    has no GUI back end (``opencv-python-headless`` records videos but shows no windows)."""
 
     def __init__(self, *, window: bool = False, record=None, fps: float = 30.0, edges=MSRA.edges,
                  title: str = "fastv2c live"):
         self.cv2 = _cv2()
         self.window, self.title, self.edges, self.fps = bool(window), title, tuple(edges), float(fps)
+        if self.window:
+            open_window(self.cv2, title)
         self.record = None if record is None else Path(record)
         self._writer = None
         self._size = None

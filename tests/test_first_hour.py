@@ -1,0 +1,65 @@
+"""What a new user meets in the first hour, from a fresh clone: each mistake or missing device gets
+one line naming it, and the library's entry points agree with the command line."""
+
+from __future__ import annotations
+
+import sys
+import types
+
+import pytest
+
+from fastv2c.cli import main
+from fastv2c.live.sources import CameraLost
+from fastv2c.live.view import NoWindow, open_window
+
+
+def one_line(capsys, argv, command: str) -> str:
+    """Run ``fastv2c ARGV``: exit status 2 and a single ``fastv2c COMMAND: error:`` line, returned."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert "Traceback" not in err and len(lines) == 1 and lines[0].startswith(f"fastv2c {command}: error: "), err
+    return lines[0]
+
+
+# ---- live: no camera, no display ----------------------------------------------------------------
+
+def test_a_camera_that_is_not_there_is_one_line(capsys, monkeypatch):
+    """Before: `fastv2c live --source realsense` without a camera ended in a 25-line traceback."""
+    import fastv2c.live.source_spec as source_spec
+
+    def no_camera(spec, **kwargs):
+        raise CameraLost("could not start a RealSense camera with depth 848x480 @ 30 fps: No device connected")
+
+    monkeypatch.setattr(source_spec, "open_source", no_camera)
+    line = one_line(capsys, ["live", "--source", "realsense", "--frames", "1"], "live")
+    assert "No device connected" in line
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is Linux's (DISPLAY, WAYLAND_DISPLAY)")
+def test_a_window_without_a_display_is_one_line_before_any_frame(capsys, monkeypatch):
+    pytest.importorskip("cv2", reason="--window needs OpenCV (the test extra has opencv-python-headless)")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    line = one_line(capsys, ["live", "--source", "synthetic", "--frames", "2", "--window"], "live")
+    assert "needs a display" in line and "--record" in line
+
+
+def test_an_opencv_without_a_gui_is_named_with_the_package_that_has_one(monkeypatch):
+    """Before: the live extra's opencv-python-headless failed in the first frame's imshow with a cv2.error."""
+    class Cv2Error(Exception):
+        pass
+
+    def named_window(title, flags):
+        raise Cv2Error("OpenCV(5.1.0) window.cpp:1241: error: (-2:Unspecified error) The function is not "
+                       "implemented. Rebuild the library with Windows, GTK+ 2.x or Cocoa support.")
+
+    headless = types.SimpleNamespace(error=Cv2Error, WINDOW_AUTOSIZE=1, __version__="5.1.0", namedWindow=named_window)
+    monkeypatch.setenv("DISPLAY", ":0")
+    with pytest.raises(NoWindow, match="built without a GUI back end.*pip install opencv-python"):
+        open_window(headless, "fastv2c live")
+    shown = []
+    working = types.SimpleNamespace(error=Cv2Error, WINDOW_AUTOSIZE=1, __version__="5.1.0",
+                                    namedWindow=lambda title, flags: shown.append(title))
+    open_window(working, "fastv2c live")
+    assert shown == ["fastv2c live"]
