@@ -42,7 +42,7 @@ def test_a_window_without_a_display_is_one_line_before_any_frame(capsys, monkeyp
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     line = one_line(capsys, ["live", "--source", "synthetic", "--frames", "2", "--window"], "live")
-    assert "needs a display" in line and "--record" in line
+    assert "--window needs a display" in line and "(--record)" in line
 
 
 def test_an_opencv_without_a_gui_is_named_with_the_package_that_has_one(monkeypatch):

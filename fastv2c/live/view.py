@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from fastv2c.datasets import MSRA
-from fastv2c.errors import Unavailable
+from fastv2c.errors import Hint, Unavailable, with_hints
 
 _COLOURS = ((60, 60, 230), (40, 160, 250), (60, 200, 60), (230, 140, 40), (200, 60, 200))  # BGR per chain
 
@@ -85,17 +85,18 @@ class NoWindow(Unavailable):
 
 def open_window(cv2, title: str) -> None:
     """Open the window ``title`` now, or raise :class:`NoWindow` saying why (before any frame is read)."""
+    window, record = Hint(window=True), Hint("record")
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise NoWindow("--window needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set; "
-                       "--record FILE.mp4 or --out joints.jsonl work without one")
+        raise with_hints(NoWindow(f"{window} needs a display, and neither DISPLAY nor WAYLAND_DISPLAY is set; a "
+                                  f"video file ({record}) works without one"), window, record)
     try:
         cv2.namedWindow(title, cv2.WINDOW_AUTOSIZE)
     except cv2.error as exc:
         text = " ".join(str(exc).split())
         why = "it was built without a GUI back end" if "not implemented" in text else text[:160]
-        raise NoWindow(f"--window: this OpenCV ({cv2.__version__}) cannot open a window: {why}. "
-                       "opencv-python-headless (the live extra) only records videos; pip install opencv-python "
-                       "for windows") from None
+        raise with_hints(NoWindow(f"{window}: this OpenCV ({cv2.__version__}) cannot open a window: {why}. "
+                                  "opencv-python-headless (the live extra) only records videos; pip install "
+                                  "opencv-python for windows"), window) from None
 
 
 class LiveView:
