@@ -20,8 +20,7 @@ channels_last_3d on CUDA) of :class:`fastv2c.train.trainer.Trainer`:
   capacity, traced with the network (``--gather-tiles fixed``), sized from the loader's tile counts
   (``*_sync``: counted on the device, one host sync a step; ``*_graphs``: the forward and backward
   replayed from CUDA graphs, ``--compile-mode reduce-overhead``; ``*_front``: the first residual block
-  and its pool on their tiles too, ``--gather-front``; ``*_b2x``: twice the batch; ``*_max_autotune``:
-  ``--compile-mode max-autotune-no-cudagraphs``). ``fastv2c train --fast`` on a GPU runs
+  and its pool on their tiles too, ``--gather-front``). ``fastv2c train --fast`` on a GPU runs
   ``pipeline_compiled_gather_fixed_matmul``.
 
 ``pipeline / premade`` is the ratio that says how much the data path costs. Also eager fp32
@@ -270,7 +269,6 @@ def main(argv=None) -> int:
              "premade_compiled_gather_fixed", "premade_compiled_gather_fixed_matmul",
              "premade_compiled_gather_fixed_matmul_sync", "premade_compiled_gather_fixed_matmul_graphs",
              "premade_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul_b2x",
-             "premade_compiled_gather_fixed_matmul_max_autotune",
              "premade_cpu_bf16", "premade_cpu_bf16_gather_block"}
     if only and only - known:
         p.error(f"--rows: unknown row(s) {sorted(only - known)}; choose from {sorted(known)}")
@@ -368,11 +366,6 @@ def main(argv=None) -> int:
         # The same step at twice the batch (`--batch-size 128` with `--fast`): fewer, larger steps an epoch.
         premade_row("premade_compiled_gather_fixed_matmul_b2x", "compiled_gather_fixed_matmul_b2x", amp, on_cuda,
                     warm, compile=True, gather_block=True, gather_tiles="fixed", first="matmul", batch=2 * args.batch)
-        # The same step with inductor's own kernels timed against cuDNN's and cuBLAS's per shape
-        # (`--compile-mode max-autotune-no-cudagraphs`).
-        premade_row("premade_compiled_gather_fixed_matmul_max_autotune", "compiled_gather_fixed_matmul_max_autotune",
-                    amp, on_cuda, warm, compile=True, compile_mode="max-autotune-no-cudagraphs", gather_block=True,
-                    gather_tiles="fixed", first="matmul")
         # The same step with its forward and backward replayed from CUDA graphs (`--compile-mode reduce-overhead`).
         premade_row("premade_compiled_gather_fixed_matmul_graphs", "compiled_gather_fixed_matmul_graphs", amp, on_cuda,
                     warm, compile=True, compile_mode="reduce-overhead", gather_block=True, gather_tiles="fixed",
@@ -402,9 +395,7 @@ def main(argv=None) -> int:
                      ("pipeline_compiled_gather_fixed_matmul_front", "premade_compiled_gather_fixed_matmul_front"),
                      ("premade_compiled_gather_fixed_matmul_b2x", "premade_compiled_gather_fixed_matmul"),
                      ("pipeline_compiled_gather_fixed_matmul_b2x", "pipeline_compiled_gather_fixed_matmul"),
-                     ("pipeline_compiled_gather_fixed_matmul_b2x", "premade_compiled_gather_fixed_matmul_b2x"),
-                     ("premade_compiled_gather_fixed_matmul_max_autotune", "premade_compiled_gather_fixed_matmul"),
-                     ("pipeline_compiled_gather_fixed_matmul_max_autotune", "pipeline_compiled_gather_fixed_matmul")):
+                     ("pipeline_compiled_gather_fixed_matmul_b2x", "premade_compiled_gather_fixed_matmul_b2x")):
         if fps(num) and fps(den):
             ratios[f"{num}_over_{den}"] = fps(num) / fps(den)
     if not fps("premade") and fps("premade_fp32"):  # a --rows run: the fp32 step is the denominator

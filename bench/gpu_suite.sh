@@ -14,7 +14,6 @@
 #   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's step eager and graphed; conv1 as a matmul
 #   bash bench/gpu_suite.sh train-fixed     # (no Warp, no data set) the --fast step profiled, conv1 as conv and matmul
 #   bash bench/gpu_suite.sh train-graphs    # (no Warp, no data set) the --fast step compiled, and from CUDA graphs
-#   bash bench/gpu_suite.sh train-autotune  # (no Warp, no data set) the --fast step compiled, and with max-autotune
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path: defaults, device centre of mass, gather stem
 #   bash bench/gpu_suite.sh e2e-compiled    # the one-frame path with the network compiled; batch 64 compiled
 #   bash bench/gpu_suite.sh front           # (no Warp, no C++) batch 64 with and without the gather front
@@ -36,7 +35,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|front|train-front|train-batch|train-autotune|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
+case "$phase" in torch|front|train-front|train-batch|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -162,12 +161,6 @@ case "$phase" in
     # The same step fed the occupied voxels' indices instead of dense grids (`--voxelize compact`).
     step bench_train_compact "$(left 5)" python3 bench/bench_train.py --out "$res/compact" --frames-per-sequence 30 \
       --no-inference --steps 20 --workers 12 --voxelize compact --rows premade_compiled_gather_fixed_matmul
-    ;;
-  train-autotune)
-    # No Warp, no data set: the --fast step (fixed tiles, conv1 as a matmul) compiled in inductor's default
-    # mode and with max-autotune (its Triton matmuls and forward convolutions timed against cuBLAS's and
-    # cuDNN's per shape; no CUDA graphs), each on pre-made input and on the real data path.
-    fast_step_beside premade_compiled_gather_fixed_matmul_max_autotune
     ;;
   train-graphs)
     # No Warp, no data set: the --fast step (fixed tile capacity, conv1 as a matmul) compiled in inductor's

@@ -514,9 +514,6 @@ def test_fast_profile_and_cli_config():
         TrainConfig(store="s", test_subject=0, compile_mode="reduce-overhead")
     with pytest.raises(ValueError, match="compile_mode must be one of"):
         TrainConfig(store="s", test_subject=0, compile=True, compile_mode="max-autotune")
-    tuned = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--device", "cuda",
-                                                "--compile-mode", "max-autotune-no-cudagraphs"]))
-    assert tuned.compile and tuned.compile_mode == "max-autotune-no-cudagraphs"
     mixed = config_from_args(parser.parse_args(["s", "--test-subject", "0", "--fast", "--batch-size", "16",
                                                 "--no-channels-last", "--no-augment"]))
     assert mixed.batch_size == 16 and mixed.lr == pytest.approx(6e-4) and not mixed.channels_last and mixed.augment is None

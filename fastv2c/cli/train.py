@@ -80,10 +80,8 @@ def _add_speed(parser) -> None:
                         help="torch.compile the network (fuses the BatchNorm/ReLU passes; the first steps compile) "
                              "(default: off; on with --fast on a GPU)")
     parser.add_argument("--compile-mode", choices=COMPILE_MODES, default=None,
-                        help="torch.compile's mode: default; reduce-overhead (the same kernels, the forward "
-                             "and backward replayed from CUDA graphs; for a host slower than its GPU); or "
-                             "max-autotune-no-cudagraphs (inductor times its own Triton kernels for the matmuls "
-                             "and forward convolutions against cuDNN's, per shape: minutes more compiling) "
+                        help="torch.compile's mode: default, or reduce-overhead (the same kernels, the forward "
+                             "and backward replayed from CUDA graphs; for a host slower than its GPU) "
                              "(default: default)")
     parser.add_argument("--voxelize", choices=VOXELIZE_MODES, default=None,
                         help="loader: dense grids built on the CPU; compact: their occupied voxels listed on the "

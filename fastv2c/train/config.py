@@ -30,7 +30,7 @@ GATHER_TILES = ("listed", "fixed")
 #: ``torch.compile`` modes a run may ask for: inductor's own (``"default"``), or the same kernels with the
 #: forward and backward replayed from CUDA graphs (``"reduce-overhead"``: the host launches one graph
 #: a pass instead of each kernel; on a CPU it is the default mode).
-COMPILE_MODES = ("default", "reduce-overhead", "max-autotune-no-cudagraphs")
+COMPILE_MODES = ("default", "reduce-overhead")
 
 
 @dataclass
