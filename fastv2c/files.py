@@ -51,9 +51,9 @@ def atomic_write(path, write: Callable[[str], object]) -> Path:
     The file gets the mode the umask gives a new file (0644 under umask 022), whatever ``write`` made.
 
     The folder is created when missing; on any error the temp file is removed and the error re-raised.
-    Returns ``path``.
+    IsADirectoryError when ``path`` is a folder. Returns ``path``.
     """
-    path = Path(path)
+    path = check_file_target(path)
     with writing(path, rename=True):
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -72,6 +72,15 @@ def atomic_write(path, write: Callable[[str], object]) -> Path:
             os.unlink(tmp)
         raise
     _fsync_dir(path.parent)
+    return path
+
+
+def check_file_target(path) -> Path:
+    """``path`` as a Path, or IsADirectoryError naming it when it is a folder: a writer that renames its
+    temp file onto a folder fails naming the temp file, and only after all its work."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder; give the name of a file to write")
     return path
 
 
@@ -119,7 +128,7 @@ def check_writable(folder) -> Path:
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
     if not probe.is_dir():
-        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a folder", str(probe))
+        raise NotADirectoryError(f"{probe} is a file, not a folder")
     with writing(probe, rename=True):
         fd, name = tempfile.mkstemp(prefix=".fastv2c-write-test.", dir=probe)
         try:

@@ -63,3 +63,33 @@ def test_an_opencv_without_a_gui_is_named_with_the_package_that_has_one(monkeypa
                                     namedWindow=lambda title, flags: shown.append(title))
     open_window(working, "fastv2c live")
     assert shown == ["fastv2c live"]
+
+
+# ---- an output path that is a folder ------------------------------------------------------------
+
+def test_writing_onto_a_folder_names_the_folder_not_a_temp_file(tmp_path):
+    from fastv2c.files import write_text_atomic
+    with pytest.raises(IsADirectoryError, match=f"{tmp_path} is a folder; give the name of a file"):
+        write_text_atomic(tmp_path, "x")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_predict_and_live_refuse_a_folder_as_out_before_any_work(capsys, tmp_path, monkeypatch):
+    """Before: predict ran the network (and wrote --plot's PNGs), then failed naming '.OUT.xxxx.tmp'."""
+    import numpy as np
+
+    import fastv2c.runtime.estimator as estimator
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("the model was loaded before --out was checked")
+
+    monkeypatch.setattr(estimator.HandPoseEstimator, "from_checkpoint", no_model)
+    frame = tmp_path / "frame.npy"
+    np.save(frame, np.zeros((240, 320), np.float32))
+    folder = tmp_path / "results"
+    folder.mkdir()
+    line = one_line(capsys, ["predict", str(frame), "--out", str(folder)], "predict")
+    assert f"{folder} is a folder" in line
+    line = one_line(capsys, ["live", "--source", "synthetic", "--frames", "1", "--out", str(folder)], "live")
+    assert f"{folder} is a folder" in line
+    assert list(folder.iterdir()) == []

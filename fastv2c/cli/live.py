@@ -45,6 +45,11 @@ def run(args) -> int:
     from fastv2c.live.loop import LivePipeline, run_live
     from fastv2c.live.source_spec import open_source
 
+    from fastv2c.files import check_file_target
+
+    for written in (args.out, args.record):  # before the camera and the model start
+        if written is not None:
+            check_file_target(written)
     checkpoint, localizer = args.checkpoint, "auto"
     if checkpoint is None:
         from fastv2c.nn.weights import shipped_weights

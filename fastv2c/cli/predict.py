@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fastv2c.files import write_json_atomic
+from fastv2c.files import check_file_target, write_json_atomic
 from fastv2c.spec import GRID
 
 #: What ``confidence`` means, written once at the top of ``joints.json`` (with the tracker's threshold).
@@ -195,7 +195,7 @@ def predict_files(estimator, files, *, out, plot: bool = False, plot_dir=None, o
     files = [Path(f) for f in files]
     if not files:
         raise ValueError("no input files given")
-    out = Path(out)
+    out = check_file_target(out)  # before any work, not when the JSON is written at the end
     pngs = plot_paths(files, Path(plot_dir) if plot_dir else out.parent) if plot else []
     if not overwrite:
         refuse_existing(pngs)
@@ -280,6 +280,7 @@ def split_checkpoint(paths: list[str]) -> tuple[str | None, list[str]]:
 def run(args) -> int:
     from fastv2c.runtime.estimator import HandPoseEstimator
 
+    check_file_target(args.out)  # before the model loads
     checkpoint, files = split_checkpoint(args.files)
     localizer = None if args.localizer == "none" else args.localizer
     if checkpoint is None:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fastv2c.files import writing
+from fastv2c.files import check_file_target, writing
 
 MIN_OPSET = 17
 INPUT_NAME = "voxels"
@@ -48,7 +48,7 @@ def export_onnx(model: torch.nn.Module, path, *, grid: int | None = None, opset:
     if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
         raise ValueError(f"opset must be an integer >= {MIN_OPSET}, got {opset!r}")
     g = int(grid if grid is not None else getattr(model, "grid"))
-    path = Path(path)
+    path = check_file_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     model = model.eval().cpu()

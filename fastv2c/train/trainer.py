@@ -24,7 +24,6 @@ reading its own shard of every epoch's batches.
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import math
 import os
@@ -846,7 +845,7 @@ def foreign_entries(out) -> list[str]:
     if not out.exists():
         return []
     if not out.is_dir():
-        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a run folder", str(out))
+        raise NotADirectoryError(f"{out} is a file, not a run folder")
     return sorted(name for name in os.listdir(out) if name not in RUN_CONTENTS and not is_atomic_temp(name))
 
 
