@@ -55,7 +55,7 @@ class OutputExists(FileExistsError):
 
     def __init__(self, path: Path, noun: str):
         self.path, self.noun = Path(path), noun
-        super().__init__(f"{noun} {path} already exists and overwrite is False")
+        super().__init__(f"{noun} {path} already exists (overwrite=True replaces it)")
 
 
 class NotAnOutput(FileExistsError):

@@ -93,3 +93,51 @@ def test_predict_and_live_refuse_a_folder_as_out_before_any_work(capsys, tmp_pat
     line = one_line(capsys, ["live", "--source", "synthetic", "--frames", "1", "--out", str(folder)], "live")
     assert f"{folder} is a folder" in line
     assert list(folder.iterdir()) == []
+
+
+# ---- wrong names, swapped arguments, damaged shipped weights ------------------------------------
+
+def test_a_mistyped_checkpoint_is_named_as_itself(capsys, tmp_path):
+    """Before: `predict runs/x/model.safetensor frame.npy` said 'depth file not found' of the checkpoint."""
+    line = one_line(capsys, ["predict", str(tmp_path / "model.safetensor"), str(tmp_path / "f.npy")], "predict")
+    assert "model.safetensor does not exist" in line and ".safetensors" in line
+
+
+def test_a_folder_given_as_the_model_says_so(capsys, tmp_path):
+    """Before: `evaluate STORE MODEL` (swapped) said the store folder 'does not exist'."""
+    line = one_line(capsys, ["evaluate", str(tmp_path), str(tmp_path), "--test-subject", "0"], "evaluate")
+    assert f"{tmp_path} is a folder, not a model file" in line
+
+
+def test_a_file_given_as_the_store_says_so(capsys, tmp_path):
+    lib = tmp_path / "lib.py"
+    lib.write_text("x = 1\n")
+    line = one_line(capsys, ["train", str(lib), "--test-subject", "0", "--out", str(tmp_path / "run")], "train")
+    assert f"{lib} is a file, not a store" in line
+
+
+def test_synth_takes_subject_indices_as_its_message_says(tmp_path):
+    from fastv2c.datasets.msra_format import GESTURES, SUBJECTS
+    from fastv2c.synth.generator import _indices
+
+    assert _indices(["3", "P5"], SUBJECTS, "subjects") == [3, 5]
+    assert _indices(["1"], GESTURES, "gestures") == [GESTURES.index("1")]  # a gesture's name, not index 1
+    with pytest.raises(ValueError, match="indices 0..8"):
+        _indices(["9"], SUBJECTS, "subjects")
+
+
+def test_the_demo_checks_its_shipped_weights_before_the_first_step(capsys, tmp_path, monkeypatch):
+    """Before: a damaged shipped model ran steps 1-4 (minutes) and then failed in step 5 without saying
+    what was wrong; a missing --checkpoint was skipped with exit status 0."""
+    import fastv2c.nn.weights as weights
+
+    model = tmp_path / "model.safetensors"
+    model.write_bytes(weights.SHIPPED_MODEL.read_bytes()[:1000])
+    monkeypatch.setattr(weights, "SHIPPED_MODEL", model)
+    import fastv2c.cli.demo as demo
+    monkeypatch.setattr(demo, "DEFAULT_CHECKPOINT", model)
+    out = tmp_path / "demo"
+    line = one_line(capsys, ["demo", "--out", str(out), "--checkpoint", str(model)], "demo")
+    assert "damaged" in line and "reinstall fastv2c" in line and not out.exists()
+    line = one_line(capsys, ["demo", "--out", str(out), "--checkpoint", str(tmp_path / "none.safetensors")], "demo")
+    assert "none.safetensors does not exist" in line and not out.exists()

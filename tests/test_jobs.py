@@ -219,7 +219,7 @@ def test_a_refused_resume_keeps_the_run_it_refused(tree, tmp_path):
 def test_library_refusals_are_in_argument_words(tree, store, tmp_path, capsys):
     """The flags are the command line's: the library names its arguments, the command adds the flag."""
     store = Path(shutil.copytree(store, tmp_path / "store"))
-    with pytest.raises(jobs.OutputExists, match="already exists and overwrite is False") as exc:
+    with pytest.raises(jobs.OutputExists, match=r"already exists \(overwrite=True replaces it\)") as exc:
         preprocess(tree, store, **QUIET)
     assert "--" not in str(exc.value)
     assert one_error(capsys, ["preprocess", tree, store], "preprocess").endswith("pass --overwrite to replace it")

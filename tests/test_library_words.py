@@ -245,4 +245,4 @@ def test_a_refused_resume(tiny_store, tmp_path, capsys, quiet_debug, monkeypatch
     assert not FLAG.findall(str(exc.value).replace(str(tmp_path), ""))
     assert cli.main(["train", *common, "--max-steps", "4", "--amp", "fp16", "--resume", "--seed", "1"]) == 2
     err = capsys.readouterr().err
-    assert "seed make the run what it is: pass --seed 0 to continue it, or train a new run in another --out." in err
+    assert "seed makes the run what it is: pass --seed 0 to continue it, or train a new run in another --out." in err

@@ -12,6 +12,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fastv2c.cli import command_options
+from fastv2c.cli.flag_hints import in_flags
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("store", metavar="STORE", help="store made by `fastv2c preprocess`")
@@ -59,5 +62,5 @@ def _structure_problem(path, manifest: dict) -> str | None:
         for source in sorted(manifest["ref_sources"]):
             FrameStore(Path(path), manifest, source).close()  # the caller holds the lock
     except (FileNotFoundError, ValueError, KeyError, TypeError) as exc:
-        return str(exc)
+        return in_flags(exc, "check", command_options)  # its hints (preprocess(..., overwrite=True)) as flags
     return None

@@ -135,6 +135,7 @@ def run(args) -> int:
     import torch
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
+    ckpt = full_size_checkpoint(args.checkpoint)  # before the first step, not in the fifth
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -146,15 +147,24 @@ def run(args) -> int:
     _say("3 voxelize", f"{GRID}^3 uint8 grids, frames/s: " + ", ".join(f"{k} {v:,.0f}" for k, v in rates.items()))
     weights = train_small(store_dir, out / f"train_grid{args.grid}", args, progress)
     res = evaluate_small(weights, store_dir, out / "eval", args)
-    ckpt = Path(args.checkpoint)
-    full = compare_full_size(ckpt, store_dir, res, args, out / "eval") if ckpt.is_file() else None
-    if ckpt.is_file():
-        predict_full_size(ckpt, store, data, out / "predict" / "joints.json", args.test_subject)
-    else:
-        _say("6 predict", f"no full-size checkpoint at {ckpt}; skipped")
+    full = compare_full_size(ckpt, store_dir, res, args, out / "eval")
+    predict_full_size(ckpt, store, data, out / "predict" / "joints.json", args.test_subject)
     write_summary(out / "demo.json", rates, res, full)
     _say("done", f"{time.perf_counter() - t_start:.0f} s; everything is under {out}/")
     return 0
+
+
+def full_size_checkpoint(checkpoint) -> Path:
+    """The checkpoint of steps 5 and 6: the shipped one checked against its sha256
+    (:class:`fastv2c.nn.weights.DamagedWeights`), another one that must exist (FileNotFoundError)."""
+    from fastv2c.nn.weights import shipped_weights
+
+    path = Path(checkpoint)
+    if path == DEFAULT_CHECKPOINT:
+        return shipped_weights()[0]
+    if not path.is_file():
+        raise FileNotFoundError(f"full-size checkpoint {path} does not exist")
+    return path
 
 
 def synthesize(data: Path, args, progress: bool) -> Path:

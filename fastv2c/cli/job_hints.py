@@ -44,7 +44,7 @@ def with_job_hints(command: str, flags: dict[str, str], out: str, *, restart: st
     except SettingsMismatch as exc:
         raise ValueError(f"{exc}; {resume_hint(exc, flags, restart)}") from None
     except OutputExists as exc:
-        raise FileExistsError(f"{exc}; pass --overwrite to replace it") from None
+        raise FileExistsError(f"{exc.noun} {exc.path} already exists; pass --overwrite to replace it") from None
     except NotAnOutput as exc:
         raise FileExistsError(f"{exc}; remove it or pick another {out} path") from None
     except UnreadableSettings as exc:

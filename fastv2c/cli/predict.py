@@ -268,8 +268,18 @@ def add_arguments(parser) -> None:
 MODEL_SUFFIXES = (".pt", ".safetensors")
 
 
+#: What a depth file is called.
+DEPTH_SUFFIXES = (".bin", ".npy", ".png")
+
+
 def split_checkpoint(paths: list[str]) -> tuple[str | None, list[str]]:
-    """``(checkpoint or None, depth files)``: the first path is the checkpoint when it names a model file."""
+    """``(checkpoint or None, depth files)``: the first path is the checkpoint when it names a model file.
+
+    A first path that does not exist and is named neither as a model nor as a depth file is reported
+    as the missing file it is (a checkpoint's name mistyped, say), not as a missing depth file."""
+    if paths and not Path(paths[0]).exists() and Path(paths[0]).suffix.lower() not in MODEL_SUFFIXES + DEPTH_SUFFIXES:
+        raise FileNotFoundError(f"{paths[0]} does not exist (a checkpoint ends in {' or '.join(MODEL_SUFFIXES)}, "
+                                f"a depth file in {', '.join(DEPTH_SUFFIXES)})")
     if paths and Path(paths[0]).suffix.lower() in MODEL_SUFFIXES:
         if len(paths) == 1:
             raise ValueError(f"no depth files given after the checkpoint {paths[0]}")

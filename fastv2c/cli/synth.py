@@ -46,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="depth noise (mm) at 320 mm (default %(default)s)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     parser.add_argument("--subjects", nargs="+", default=None, metavar="P",
-                        help="only these subjects (e.g. P0 P3; default: all)")
+                        help="only these subjects, by name or index (e.g. P0 P3, or 0 3; default: all)")
     parser.add_argument("--gestures", nargs="+", default=None, metavar="G",
                         help="only these gestures (e.g. 1 TIP; default: all)")
     add_progress_flag(parser)

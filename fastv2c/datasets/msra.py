@@ -64,7 +64,8 @@ def sequences(root) -> list[Sequence]:
     """
     root = Path(root)
     if not root.is_dir():
-        raise FileNotFoundError(f"MSRA root {root} is not a folder (expected P0..P8 inside)")
+        what = "is not a folder" if root.exists() else "does not exist"
+        raise FileNotFoundError(f"MSRA root {root} {what} (expected P0..P8 inside)")
     out = []
     for s, subject in enumerate(SUBJECTS):
         if not (root / subject).is_dir():

@@ -147,6 +147,8 @@ def load_model(path, device="cpu"):
     ranges or None), seed).
     """
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not a model file (a .safetensors or .pt)")
     if not path.is_file():
         raise FileNotFoundError(f"model file {path} does not exist")
     with open(path, "rb") as fh:

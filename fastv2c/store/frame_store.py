@@ -88,6 +88,8 @@ def read_manifest(path) -> dict:
             hint += f"; {files.replaced_path(path)} holds the store an interrupted rebuild was replacing"
         if path.is_dir():
             raise with_hints(FileNotFoundError(f"{path} is not a complete store: no {MANIFEST}{hint}"), rerun)
+        if path.exists():
+            raise NotADirectoryError(f"{path} is a file, not a store (a store is a folder that `preprocess` writes)")
         raise with_hints(FileNotFoundError(f"store {path} not found{hint}"), rerun)
     try:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))

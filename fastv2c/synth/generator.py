@@ -461,9 +461,12 @@ def _indices(values, names: tuple, what: str) -> list[int]:
     if values is None:
         return list(range(len(names)))
     out = []
+    digits_are_indices = not any(n.isdigit() for n in names)  # gestures have digit names ("1".."9"), subjects not
     for v in values:
         if isinstance(v, str) and v in names:
             out.append(names.index(v))
+        elif isinstance(v, str) and digits_are_indices and v.isdigit() and int(v) < len(names):
+            out.append(int(v))  # the command line's "3" for subject index 3
         elif isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= v < len(names):
             out.append(int(v))
         else:

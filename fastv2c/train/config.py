@@ -323,7 +323,8 @@ def _mismatch_message(checkpoint, changes: list, profile_was: str | None) -> str
     fixed = [c.field for c in changes if c.kind == "fixed"]
     hints = _mismatch_hints(changes, profile_was)
     if fixed:
-        text += f"{', '.join(fixed)} make the run what it is: pass {SAME_VALUES} to continue it, or {NEW_RUN}"
+        verb = "makes" if len(fixed) == 1 else "make"
+        text += f"{', '.join(fixed)} {verb} the run what it is: pass {SAME_VALUES} to continue it, or {NEW_RUN}"
     else:
         text += (f"Pass {SAME_VALUES} to continue it exactly, or {hints[0]} to accept the change "
                  "(recorded in the checkpoint's config and metrics.jsonl)")
