@@ -230,7 +230,10 @@ def uniform_stream(seed: int, epoch: int, frame_index, count: int) -> np.ndarray
 def augmentation_params(seed: int, epoch: int, frame_index, ranges: AugmentRanges | None = PAPER_AUGMENTATION) -> np.ndarray:
     """Per-frame augmentation rows ``(scale, theta_rad, tx, ty, tz)``, float64 ``(N, 5)``.
 
-    A pure function of ``(seed, epoch, frame_index)``; ``ranges=None`` gives identity rows.
+    ``scale`` and ``theta_rad`` scale and rotate the voxel coordinates about the grid's centre (about
+    z, in radians: step 3 of the module docstring), and ``tx, ty, tz`` shift them by that many voxels. ``frame_index``: an int or any array of ints (flattened,
+    N = its size), the frames' indices in the store. A pure function of ``(seed, epoch,
+    frame_index)``; ``ranges=None`` gives identity rows.
     """
     idx = np.asarray(frame_index, dtype=np.int64).reshape(-1)
     if ranges is None:

@@ -25,7 +25,7 @@ def test_unknown_command_is_refused(capsys):
 @pytest.mark.parametrize("argv, message", [
     (["predict", str(DEFAULT_CHECKPOINT), "/nonexistent/000000_depth.bin"], "depth file not found"),
     (["evaluate", "/nonexistent/model.safetensors", "/nonexistent/store", "--test-subject", "3"], "does not exist"),
-    (["preprocess", "/nonexistent/msra", "/tmp/never-written-store"], "is not a folder"),
+    (["preprocess", "/nonexistent/msra", "/tmp/never-written-store"], "does not exist"),
 ])
 def test_bad_input_gives_one_line_and_exit_code_2(argv, message, capsys, monkeypatch):
     monkeypatch.delenv("FASTV2C_DEBUG", raising=False)

@@ -141,3 +141,40 @@ def test_the_demo_checks_its_shipped_weights_before_the_first_step(capsys, tmp_p
     assert "damaged" in line and "reinstall fastv2c" in line and not out.exists()
     line = one_line(capsys, ["demo", "--out", str(out), "--checkpoint", str(tmp_path / "none.safetensors")], "demo")
     assert "none.safetensors does not exist" in line and not out.exists()
+
+
+# ---- the library's entry points agree with the command line --------------------------------------
+
+@pytest.fixture(scope="module")
+def pretrained():
+    from fastv2c.runtime.estimator import HandPoseEstimator
+    return HandPoseEstimator.from_pretrained(device="cpu")
+
+
+@pytest.fixture(scope="module")
+def a_frame(pretrained):
+    """One synthetic full frame of the shipped model's camera, with a hand."""
+    from fastv2c.live.sources import SyntheticSource
+    frame = next(iter(SyntheticSource(pretrained.intrinsics, gestures=[0], frames_per_gesture=1)))
+    return (frame.depth.astype("float32") * frame.depth_unit_mm).astype("float32")
+
+
+def test_depth_in_metres_is_refused_by_the_library_too(pretrained, a_frame):
+    """Before: est.predict(depth / 1000) gave joints 56 mm from the camera, without a word."""
+    assert pretrained.predict(a_frame).shape == (1, 21, 3)
+    with pytest.raises(ValueError, match="depth must be in millimetres"):
+        pretrained.predict(a_frame / 1000)
+
+
+def test_predict_file_reads_what_fastv2c_predict_reads(pretrained, a_frame, tmp_path):
+    """Before: predict_file read every file as an MSRA .bin ('header gives a 1297436307 x 88400 image')."""
+    import numpy as np
+    from fastv2c.datasets.depth_png import write_depth_png
+
+    np.save(tmp_path / "frame.npy", a_frame)
+    write_depth_png(tmp_path / "frame.png", np.round(a_frame).astype(np.uint16), "gray16")
+    want = pretrained.predict(a_frame)
+    np.testing.assert_allclose(pretrained.predict_file(tmp_path / "frame.npy"), want, atol=1e-3)
+    np.testing.assert_allclose(pretrained.predict_file(tmp_path / "frame.png"), want, atol=2.0)  # whole mm
+    with pytest.raises(ValueError, match="read_file reads MSRA"):
+        pretrained.read_file(tmp_path / "frame.npy")

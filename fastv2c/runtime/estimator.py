@@ -24,6 +24,7 @@ import torch
 from fastv2c import checks as check
 from fastv2c.crops import CropBatch, bind_crops
 from fastv2c.runtime import pipeline
+from fastv2c.runtime.depth_files import read_depth_file
 from fastv2c.runtime.pipeline import grid_from_config, intrinsics_from_config
 from fastv2c.voxel import default_backend
 from fastv2c.spec import VoxelGrid
@@ -96,14 +97,43 @@ def predict_crops(model: torch.nn.Module, depth, *args, grid: VoxelGrid, intrins
     return out
 
 
+#: No depth camera sees a hand nearer than this (mm): a frame whose every depth lies below it is in metres.
+NEAREST_HAND_MM = 10.0
+
+
+def _in_millimetres(crops: CropBatch) -> CropBatch:
+    """``crops``, or ValueError naming the first frame whose depths all lie below :data:`NEAREST_HAND_MM`."""
+    sizes = np.diff(crops.offsets)
+    starts = crops.offsets[:-1][sizes > 0]
+    if starts.size == 0:
+        return crops
+    nearest_far = np.maximum.reduceat(crops.depth, starts)  # each non-empty frame's largest depth
+    low = np.flatnonzero(nearest_far < NEAREST_HAND_MM)
+    if low.size:
+        frame = int(np.flatnonzero(sizes > 0)[low[0]])
+        raise ValueError(f"depth frame {frame}: its largest depth is {float(nearest_far[low[0]]):g}, under "
+                         f"{NEAREST_HAND_MM:g} mm: depth must be in millimetres (metres x 1000)")
+    return crops
+
+
 class HandPoseEstimator:
     """21 hand joints (mm, camera coordinates) from depth images with a trained FastV2CNet.
 
-    Build with :meth:`from_checkpoint`. :meth:`predict` accepts one full ``(H, W)`` image, an
+    Build with :meth:`from_pretrained` (the pair shipped in the package) or :meth:`from_checkpoint`
+    (a trained ``.safetensors`` / ``.pt``). :meth:`predict` accepts one full ``(H, W)`` image, an
     ``(N, H, W)`` batch of full images, an MSRA crop with its ``box``, a list of crops with
     ``(N, 4)`` boxes, or a :class:`fastv2c.CropBatch`; it returns ``(N, 21, 3)`` float32 mm (N = 1 for a
     single frame). Every form becomes one CropBatch (:meth:`crop_batch`), checked once; the centre of
-    mass, LocalizationNet and the voxelizer take it as it is.
+    mass, LocalizationNet and the voxelizer take it as it is. :meth:`predict_file` reads a depth file.
+
+    Attributes:
+        config: the checkpoint's config dict (grid, cube_mm, intrinsics, ref_source, test_subject, ...).
+        grid: the network's :class:`fastv2c.spec.VoxelGrid` (side G, cube edge in mm).
+        intrinsics: the camera the network was trained for (:class:`fastv2c.spec.Intrinsics`); full
+            images must be of its ``width`` x ``height``.
+        ref_source: where reference points come from: ``"com"`` (centre of mass) or the localizer's
+            ``"loc-fold{k}"``.
+        device, backend, batch_size, fast: as given to the constructor.
     """
 
     def __init__(self, model: torch.nn.Module, config: dict, *, device=None, localizer=None,
@@ -131,6 +161,10 @@ class HandPoseEstimator:
                         batch_size: int = 32, fast: bool = False) -> "HandPoseEstimator":
         """Load a trained network (``.pt`` or ``.safetensors``; see :func:`fastv2c.nn.weights.load_model`).
 
+        ``device``: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or a :class:`torch.device` (default: CUDA when
+        available). ``backend``: the voxelizer (``"cpp"``, ``"numpy"``, ``"warp"``; default: Warp on
+        CUDA, else the fastest installed). ``batch_size``: frames per network call.
+
         ``fast``: run the network through :meth:`fastv2c.runtime.predictor.FastPredictor.fastest` without
         torch.compile (bf16 on CUDA and on CPUs with bf16 instructions, the gather stem; joints move
         by a fraction of a mm). For large batches on a GPU, ``FastPredictor.fastest`` itself compiles.
@@ -138,6 +172,9 @@ class HandPoseEstimator:
         ``localizer``: a LocalizationNet weights file, ``None`` (centre of mass), or ``"auto"``: when
         the network was trained with ``"loc-fold{k}"`` refs, look for ``loc-fold{k}.safetensors`` at the
         config's ``localizer`` path, beside the checkpoint, or in the training store's folder.
+
+        Raises FileNotFoundError (no such file), IsADirectoryError (a folder), ValueError (not a
+        readable checkpoint, or one without the config a prediction needs).
         """
         model, config, loc = pipeline.load_trained(path, localizer)
         return cls(model, config, device=device, localizer=loc, backend=backend, batch_size=batch_size, fast=fast)
@@ -199,7 +236,12 @@ class HandPoseEstimator:
 
     def crop_batch(self, depth, box=None) -> CropBatch:
         """Any accepted input form of :meth:`predict` -> one :class:`fastv2c.CropBatch` of segmented
-        crops, checked once (a CropBatch itself is taken as it is, if of the model's camera)."""
+        crops, checked once (a CropBatch itself is taken as it is, if of the model's camera).
+
+        ValueError for a frame whose every depth lies below :data:`NEAREST_HAND_MM` (metres, not mm)."""
+        return _in_millimetres(self._crop_batch(depth, box))
+
+    def _crop_batch(self, depth, box=None) -> CropBatch:
         if isinstance(depth, CropBatch):
             if box is not None:
                 raise ValueError("box= goes with crops given as arrays; a CropBatch holds its own boxes")
@@ -247,6 +289,14 @@ class HandPoseEstimator:
             box: ``(4,)`` or ``(N, 4)`` ``(left, top, right, bottom)`` of the crop(s), half-open.
             refs: optional ``(N, 3)`` user reference points (mm, e.g. from center files) instead of
                 the centre of mass / LocalizationNet.
+
+        Every frame gets joints: nothing here decides whether a frame shows a hand at all (a wall
+        gets 21 joints too). ``fastv2c predict`` and the live loop look first
+        (:meth:`fastv2c.live.tracking.HandTracker.look`) and report frames without one.
+
+        Raises TypeError (a dtype other than float32 / uint16, or float64 that float32 cannot hold),
+        ValueError (a wrong shape or image size, NaN, negative or all-zero frames, depths that are
+        all under :data:`NEAREST_HAND_MM`, i.e. metres).
         """
         crops = self.crop_batch(depth, box)
         if refs is None:
@@ -261,20 +311,18 @@ class HandPoseEstimator:
                                batch_size=self.batch_size, predictor=self._predictor)
         return joints.astype(np.float32)
 
-    def predict_file(self, bin_path) -> np.ndarray:
-        """Joints ``(1, 21, 3)`` float32 mm of one MSRA ``*_depth.bin`` file."""
-        crop, box, _ = self.read_file(bin_path)
-        return self.predict(crop, box)
+    def predict_file(self, path) -> np.ndarray:
+        """Joints ``(1, 21, 3)`` float32 mm of one depth file, as ``fastv2c predict`` reads it: an MSRA
+        ``*_depth.bin`` crop, or a full ``.npy`` or ``.png`` depth image (segmented here), each checked
+        against this network's camera (:func:`fastv2c.runtime.depth_files.read_depth_file`).
+        Like :meth:`predict`, it looks for no hand: a frame without one still gets joints."""
+        frame = read_depth_file(self, path)
+        return self.predict(frame.crop, frame.box) if frame.crop is not None else self.predict(frame.image)
 
     def read_file(self, bin_path):
         """``(crop, box, (width, height))`` of an MSRA ``*_depth.bin``, checked against this camera."""
-        from fastv2c.datasets import read_depth_bin
-
         path = Path(bin_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"depth file not found: {path}")
-        crop, box, (w, h) = read_depth_bin(path)
-        if (w, h) != (self.intrinsics.width, self.intrinsics.height):
-            raise ValueError(f"{path}: image size {w} x {h} differs from the model's camera "
-                             f"{self.intrinsics.width} x {self.intrinsics.height}")
-        return crop, box, (w, h)
+        if path.suffix.lower() in (".npy", ".png"):
+            raise ValueError(f"{path}: read_file reads MSRA *_depth.bin crops; predict_file takes .npy and .png too")
+        frame = read_depth_file(self, path)
+        return frame.crop, frame.box, (frame.image.shape[1], frame.image.shape[0])
