@@ -593,6 +593,31 @@ def test_localize_asks_its_folders_before_it_trains(code, store, monkeypatch, ca
     assert f"error: {store}: " in line and f"({errno.errorcode[code]})" in line
 
 
+def test_localize_never_replaces_a_folds_refs_unasked(store, monkeypatch, capsys):
+    """Before: a second `fastv2c localize` (a 1-epoch try, say) silently replaced a trained fold's refs
+    and weights."""
+    from fastv2c.train import localizer
+
+    assert main(["localize", str(store), "--test-subject", "4", "--epochs", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    manifest, weights = store / "manifest.json", store / "loc-fold4.safetensors"
+    before = (manifest.read_bytes(), file_checksum(weights))
+
+    def never(*args, **kwargs):
+        raise AssertionError("trained before refusing to replace the refs")
+
+    monkeypatch.setattr(localizer, "fit_localizer", never)
+    for extra in ([], ["--weights", str(weights)]):
+        assert main(["localize", str(store), "--test-subject", "4", "--epochs", "1", "--no-progress", *extra]) == 2
+        line = one_line_error(capsys.readouterr().err, "localize")
+        assert "already holds reference source 'loc-fold4'" in line and "--overwrite replaces them" in line
+    assert (manifest.read_bytes(), file_checksum(weights)) == before
+    monkeypatch.undo()
+    assert main(["localize", str(store), "--test-subject", "4", "--epochs", "1", "--seed", "1", "--no-progress",
+                 "--overwrite"]) == 0
+    assert file_checksum(weights) != before[1]
+
+
 # --- item 8: loader workers die with train --------------------------------------------------------
 
 def _children(pid: int) -> set:

@@ -26,6 +26,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--cuda-graph", action=argparse.BooleanOptionalAction, default=True,
                         help="on CUDA, replay each training step from a CUDA graph (the same math, fewer launches; "
                              "default on; --no-cuda-graph runs every step eagerly)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the fold's refs (loc-foldK) and weights when the store holds them already")
     add_no_verify_flag(parser)
     add_progress_flag(parser)
 
@@ -34,12 +36,13 @@ def run(args) -> int:
     with with_unverifiable_hint():
         if args.weights is not None:
             result = apply_localizer(args.store, args.weights, test_subject=args.test_subject, device=args.device,
-                                     verify=not args.no_verify)
+                                     verify=not args.no_verify, overwrite=args.overwrite)
         else:
             result = train_localizer(args.store, args.test_subject, crop=args.crop, epochs=args.epochs,
                                      batch_size=args.batch_size, lr=args.lr, jitter_mm=args.jitter_mm,
                                      seed=args.seed, device=args.device, progress=not args.no_progress,
-                                     verify=not args.no_verify, cuda_graph=args.cuda_graph)
+                                     verify=not args.no_verify, cuda_graph=args.cuda_graph,
+                                     overwrite=args.overwrite)
     print(f"reference source {result.source!r} written to {args.store} (all {len(result.refs)} frames)")
     for split in ("train", "test"):
         print(f"  {split}: mean |ref - joint-box centre| centre of mass {result.com_error_mm[split]:.2f} mm -> "

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from fastv2c.crops import CropBatch
+from fastv2c.errors import Hint, with_hints
 from fastv2c.nn.localization import (CROP_SIZE, LocalizationNet, check_centres, default_device,
                                      joint_box_centres, load_localizer, localization_crops, ref_source_name,
                                      refine_refs, save_localizer)
@@ -157,10 +158,28 @@ def _check_outputs_writable(store, weights_path) -> None:
         check_writable(folder)
 
 
+class RefsExist(FileExistsError):
+    """The store already holds the reference source a localizer would write (or its weights file
+    exists), and ``overwrite`` was not asked: a trained LocalizationNet's refs are never replaced unasked."""
+
+
+def _refuse_replacing(store, source: str, weights_path, overwrite: bool) -> None:
+    """:class:`RefsExist` unless ``overwrite``, when ``store`` holds ``source`` or ``weights_path`` exists."""
+    if overwrite:
+        return
+    held = [f"reference source {source!r}"] if source in getattr(store, "ref_sources", ()) else []
+    if weights_path is not None and Path(weights_path).exists():
+        held.append(f"the weights {weights_path}")
+    if held:
+        where = getattr(store, "path", None) or "the store"
+        hint = Hint(overwrite=True)
+        raise with_hints(RefsExist(f"{where} already holds {' and '.join(held)}; {hint} replaces them"), hint)
+
+
 def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,
                     lr: float = 1e-3, jitter_mm: float = 10.0, seed: int = 0, device=None, save: bool = True,
                     weights_path=None, progress: bool = True, verify: bool = True,
-                    cuda_graph: bool = True) -> LocalizerResult:
+                    cuda_graph: bool = True, overwrite: bool = False) -> LocalizerResult:
     """Train LocalizationNet on fold ``test_subject``'s training subjects; refine and store every frame's ref.
 
     Args:
@@ -170,6 +189,8 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
         save: write the refs with ``store.save_refs("loc-fold{k}", refs, note)`` and the weights to
             ``weights_path`` (default ``<store>/loc-fold{k}.safetensors`` when the store has a ``path``).
         cuda_graph: see :func:`fit_localizer`.
+        overwrite: replace refs ``loc-fold{k}`` (and weights) the store already holds; otherwise
+            :class:`RefsExist` before any training.
 
     Returns:
         :class:`LocalizerResult` with refs ``(len(store), 3)`` float64 mm and the mean distance from
@@ -186,6 +207,9 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
     if len(train_idx) == 0:
         raise ValueError(f"fold {test_subject}: no training frames (every frame belongs to subject {test_subject})")
     if save:
+        if weights_path is None and getattr(store, "path", None) is not None:
+            weights_path = Path(store.path) / f"{ref_source_name(test_subject)}.safetensors"
+        _refuse_replacing(store, ref_source_name(test_subject), weights_path, overwrite)
         _check_outputs_writable(store, weights_path)
     cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
     intrinsics = getattr(store, "intrinsics", MSRA_INTRINSICS)
@@ -206,8 +230,6 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
                 f"mean |ref - box centre| train {result.loc_error_mm['train']:.2f} mm, test {result.loc_error_mm['test']:.2f} mm "
                 f"(centre of mass: {result.com_error_mm['train']:.2f} / {result.com_error_mm['test']:.2f} mm)")
         store.save_refs(source, refs, note)
-        if weights_path is None and getattr(store, "path", None) is not None:
-            weights_path = Path(store.path) / f"{source}.safetensors"
         if weights_path is not None:
             result.weights_path = save_localizer(weights_path, model, {
                 "cube_mm": cube_mm, "test_subject": int(test_subject), "source": source,
@@ -217,14 +239,15 @@ def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: 
 
 
 def apply_localizer(store, weights_path, *, test_subject: int | None = None, device=None,
-                    verify: bool = True) -> LocalizerResult:
+                    verify: bool = True, overwrite: bool = False) -> LocalizerResult:
     """Refine and store every frame's ref with an already trained localizer (no training).
 
     The refs are saved under the source name of the fold the weights were trained for
     (``loc-fold{k}``, from the file's metadata), so training and testing use the same source.
     A store whose frames differ from the ones the weights saw gives refs that are only as good
     as the network generalises; the printed errors say how good. A store path is checked against its
-    checksums first unless ``verify`` is False.
+    checksums first unless ``verify`` is False. Refs of that name already in the store are replaced
+    only with ``overwrite`` (else :class:`RefsExist`).
     """
     model, meta = load_localizer(weights_path, device=device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if "test_subject" not in meta:
@@ -234,6 +257,7 @@ def apply_localizer(store, weights_path, *, test_subject: int | None = None, dev
                          f"{meta['test_subject']} held out), not for test subject {test_subject}")
     test_subject = int(meta["test_subject"])
     store = _open_com_store(store, verify)
+    _refuse_replacing(store, ref_source_name(test_subject), None, overwrite)
     cube_mm = float(getattr(store, "cube_mm", CUBE_MM))
     if abs(float(meta.get("cube_mm", cube_mm)) - cube_mm) > 1e-9:
         raise ValueError(f"{weights_path} was trained with cube {meta['cube_mm']} mm, the store uses {cube_mm} mm")
