@@ -324,6 +324,14 @@ def test_train_into_the_store_itself_is_refused(tiny_store, tmp_path):
     assert run_cli("check", store).returncode == 0
 
 
+def test_resume_into_a_missing_folder_makes_no_folder(tiny_store, tmp_path):
+    """Before: the refusal ('no checkpoint') came after the run folder had been made, empty."""
+    out = tmp_path / "runs" / "nothere"
+    rc, _, err = _train_cli(tiny_store, out, "--max-steps", "2", "--resume")
+    assert rc == 2 and f"no checkpoint at {out / 'checkpoint.pt'}" in one_line_error(err, "train")
+    assert not out.exists()
+
+
 def test_a_prefix_of_overwrite_is_not_taken_for_it(tiny_store, tmp_path, capsys):
     """Before: argparse took --over for --overwrite and replaced the run."""
     out = tmp_path / "run"

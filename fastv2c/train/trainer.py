@@ -866,6 +866,8 @@ def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
         raise ValueError("resume and overwrite exclude each other: resume continues the run in out, "
                          "overwrite replaces it")
     foreign = foreign_entries(out)
+    if resume and not (out / "checkpoint.pt").is_file():  # before the data opens, and no folder made
+        raise FileNotFoundError(f"resume: no checkpoint at {out / 'checkpoint.pt'}")
     check_writable(out)
     if foreign and not resume:
         raise RunFolderNotEmpty(out, foreign)
