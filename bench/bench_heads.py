@@ -79,7 +79,8 @@ def run_one(name: str, settings: dict, args, work: Path) -> dict:
     losses = np.array([v for _, v in res.losses], dtype=np.float64)
     tail = losses[-args.loss_tail:]
     t1 = time.perf_counter()
-    ev = evaluate_fold(res.weights, args.store, args.test_subject, out_dir=str(work / name / "eval"), refs=args.refs,
+    # beside the run folder, not in it: a rerun's overwrite replaces only a folder that holds a run alone
+    ev = evaluate_fold(res.weights, args.store, args.test_subject, out_dir=str(work / f"{name}-eval"), refs=args.refs,
                        device="cpu", progress=False)
     eval_s = time.perf_counter() - t1
     return {

@@ -242,7 +242,7 @@ case "$phase" in
     step prepare 250 bash bench/gpu_prepare.sh
     cp /tmp/fastv2c-data/prepare.json /tmp/fastv2c-data/msra/synth.json "$res/" 2>/dev/null
     st=/tmp/fastv2c-data/store
-    step localize 200 python3 -m fastv2c localize "$st" --test-subject 3 --no-progress
+    step localize 200 python3 -m fastv2c localize "$st" --test-subject 3 --no-progress --overwrite  # retrain it here
     cp "$st/loc-fold3.safetensors" "$res/" 2>/dev/null
     step train_integral "$(left 5)" bash bench/gpu_train.sh "$res" 3 integral integral
     ;;

@@ -178,3 +178,22 @@ def test_predict_file_reads_what_fastv2c_predict_reads(pretrained, a_frame, tmp_
     np.testing.assert_allclose(pretrained.predict_file(tmp_path / "frame.png"), want, atol=2.0)  # whole mm
     with pytest.raises(ValueError, match="read_file reads MSRA"):
         pretrained.read_file(tmp_path / "frame.npy")
+
+
+@pytest.mark.parametrize("on_torch", [False, True])
+def test_the_metres_check_names_the_frame_and_leaves_empty_frames_to_their_own_check(on_torch):
+    import numpy as np
+    import torch
+
+    from fastv2c.crops import CropBatch
+    from fastv2c.runtime.estimator import _in_millimetres
+    from fastv2c.spec import MSRA_INTRINSICS
+
+    depth = np.array([500, 600, 0.5, 0.9, 0.2, 0, 0], np.float32)
+    boxes, offsets = np.array([[0, 0, 2, 1], [0, 0, 3, 1], [0, 0, 2, 1]]), np.array([0, 2, 5, 7])
+    as_given = torch.from_numpy if on_torch else np.asarray
+    with pytest.raises(ValueError, match="depth frame 1: its largest depth is 0.9"):
+        _in_millimetres(CropBatch(as_given(depth), boxes, offsets, MSRA_INTRINSICS))
+    fine = CropBatch(as_given(np.array([500, 600, 0, 0], np.float32)), boxes[[0, 2]], np.array([0, 2, 4]),
+                     MSRA_INTRINSICS)
+    assert _in_millimetres(fine) is fine  # frame 1 is all zeros: "no valid depth" is said where it is checked

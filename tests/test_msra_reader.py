@@ -80,7 +80,7 @@ def test_missing_folder(tree, tmp_path):
     shutil.rmtree(root / "P4" / "TIP")
     with pytest.raises(FileNotFoundError, match=r"P4[/\\]TIP"):
         msra.read_msra(root)
-    with pytest.raises(FileNotFoundError, match="not a folder"):
+    with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
         msra.read_msra(tmp_path / "nowhere")
 
 

@@ -295,6 +295,27 @@ def test_an_overwrite_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tiny_
     assert load_checkpoint(out / "checkpoint.pt")["position"]["step"] == 2
     assert not replaced_path(out).exists()
 
+def test_an_overwrite_keeps_the_folds_localizer_weights(tiny_store, tmp_path, monkeypatch):
+    """evaluate's protocol trains loc-foldK.safetensors into the run folder; replacing the run whole
+    used to delete it with the old run, even when the replacement failed twice."""
+    import fastv2c.train.checkpoint as ckpt
+    out = tmp_path / "run"
+    assert _train_cli(tiny_store, out, "--max-steps", "2")[0] == 0
+    (out / "loc-fold4.safetensors").write_bytes(b"localizer")
+
+    def disk_full(path, state):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    monkeypatch.setattr(ckpt, "save_checkpoint", disk_full)
+    for _ in range(2):
+        assert _train_cli(tiny_store, out, "--max-steps", "2", "--overwrite")[0] == 2
+        assert b"localizer" in [(folder / "loc-fold4.safetensors").read_bytes() for folder in (out, replaced_path(out))
+                                if (folder / "loc-fold4.safetensors").exists()]
+    monkeypatch.undo()
+    assert _train_cli(tiny_store, out, "--max-steps", "2", "--overwrite")[0] == 0
+    assert (out / "loc-fold4.safetensors").read_bytes() == b"localizer" and not replaced_path(out).exists()
+
+
 @pytest.mark.parametrize("overwrite", [False, True])
 def test_train_refuses_a_folder_that_holds_a_users_files(overwrite, tiny_store, tmp_path):
     """Before: a new run was written beside the user's files, and --overwrite then deleted them all."""
@@ -624,6 +645,16 @@ def test_localize_never_replaces_a_folds_refs_unasked(store, monkeypatch, capsys
     assert main(["localize", str(store), "--test-subject", "4", "--epochs", "1", "--seed", "1", "--no-progress",
                  "--overwrite"]) == 0
     assert file_checksum(weights) != before[1]
+
+
+def test_localize_points_at_weights_it_would_replace(store, capsys):
+    """Weights at the default path but no refs from them: applying them is offered before retraining."""
+    weights = store / "loc-fold4.safetensors"
+    weights.write_bytes(b"someone's trained localizer")
+    assert main(["localize", str(store), "--test-subject", "4", "--epochs", "1", "--no-progress"]) == 2
+    line = one_line_error(capsys.readouterr().err, "localize")
+    assert f"apply them with --weights {weights}" in line and "replace them with --overwrite" in line
+    assert weights.read_bytes() == b"someone's trained localizer"
 
 
 # --- item 8: loader workers die with train --------------------------------------------------------

@@ -155,7 +155,7 @@ def test_centers(tree, tmp_path):
 
 def test_cli_missing_folder(tmp_path, capsys):
     assert main(["preprocess", str(tmp_path / "nope"), str(tmp_path / "store"), "--quiet"]) == 2
-    assert "not a folder" in capsys.readouterr().err
+    assert "nope does not exist" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------

@@ -54,8 +54,6 @@ def run(args) -> int:
     if checkpoint is None:
         from fastv2c.nn.weights import shipped_weights
         checkpoint, localizer = shipped_weights()
-    kwargs = {"fps": args.fps} if args.source.startswith(("pngs:", "synthetic")) else {}
-    source = open_source(args.source, **kwargs)
     pipeline = LivePipeline.from_checkpoint(checkpoint, localizer=localizer, device=args.device, hand=args.hand,
                                             smooth=not args.no_smooth, min_cutoff=args.min_cutoff, beta=args.beta,
                                             cut_forearm=not args.no_forearm_cut, network=args.network)
@@ -68,6 +66,8 @@ def run(args) -> int:
                             edges=dataset_of(pipeline.config).edges)
         except ImportError as exc:  # OpenCV missing: say which flags need it and what works without
             raise ImportError(f"--window and --record: {exc}; --out joints.jsonl works without it") from None
+    kwargs = {"fps": args.fps} if args.source.startswith(("pngs:", "synthetic")) else {}
+    source = open_source(args.source, **kwargs)  # last: the window (or its refusal) comes before the camera
     print(f"fastv2c live: {source.describe()}; model {checkpoint}; hand {args.hand}; device {args.device}",
           file=sys.stderr)
     summary = run_live(source, pipeline, out_jsonl=args.out, view=view, max_frames=args.frames)

@@ -95,8 +95,9 @@ def open_window(cv2, title: str) -> None:
         text = " ".join(str(exc).split())
         why = "it was built without a GUI back end" if "not implemented" in text else text[:160]
         raise with_hints(NoWindow(f"{window}: this OpenCV ({cv2.__version__}) cannot open a window: {why}. "
-                                  "opencv-python-headless (the live extra) only records videos; pip install "
-                                  "opencv-python for windows"), window) from None
+                                  "opencv-python-headless (the live extra) only records videos: pip uninstall "
+                                  "opencv-python-headless, then pip install opencv-python (both provide cv2)"),
+                         window) from None
 
 
 class LiveView:

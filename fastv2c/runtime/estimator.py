@@ -102,16 +102,21 @@ NEAREST_HAND_MM = 10.0
 
 
 def _in_millimetres(crops: CropBatch) -> CropBatch:
-    """``crops``, or ValueError naming the first frame whose depths all lie below :data:`NEAREST_HAND_MM`."""
-    sizes = np.diff(crops.offsets)
-    starts = crops.offsets[:-1][sizes > 0]
-    if starts.size == 0:
+    """``crops``, or ValueError naming the first frame whose depths all lie below :data:`NEAREST_HAND_MM`
+    (an all-zero frame is left to the check that names it)."""
+    if len(crops) == 0:
         return crops
-    nearest_far = np.maximum.reduceat(crops.depth, starts)  # each non-empty frame's largest depth
-    low = np.flatnonzero(nearest_far < NEAREST_HAND_MM)
+    depth = crops.depth
+    if isinstance(depth, np.ndarray):
+        largest = np.maximum.reduceat(depth, crops.offsets[:-1]).astype(np.float64)  # CropBatch: no empty crop
+    else:  # a batch on a device: each frame's largest depth there, one small copy back
+        sizes = torch.as_tensor(np.diff(crops.offsets), device=depth.device)
+        frame_of = torch.repeat_interleave(torch.arange(len(crops), device=depth.device), sizes)
+        largest = torch.zeros(len(crops), device=depth.device).scatter_reduce_(
+            0, frame_of, depth.float(), "amax", include_self=False).double().cpu().numpy()
+    low = np.flatnonzero((largest > 0) & (largest < NEAREST_HAND_MM))
     if low.size:
-        frame = int(np.flatnonzero(sizes > 0)[low[0]])
-        raise ValueError(f"depth frame {frame}: its largest depth is {float(nearest_far[low[0]]):g}, under "
+        raise ValueError(f"depth frame {int(low[0])}: its largest depth is {largest[low[0]]:g}, under "
                          f"{NEAREST_HAND_MM:g} mm: depth must be in millimetres (metres x 1000)")
     return crops
 

@@ -170,10 +170,15 @@ def _refuse_replacing(store, source: str, weights_path, overwrite: bool) -> None
     held = [f"reference source {source!r}"] if source in getattr(store, "ref_sources", ()) else []
     if weights_path is not None and Path(weights_path).exists():
         held.append(f"the weights {weights_path}")
-    if held:
-        where = getattr(store, "path", None) or "the store"
-        hint = Hint(overwrite=True)
-        raise with_hints(RefsExist(f"{where} already holds {' and '.join(held)}; {hint} replaces them"), hint)
+    if not held:
+        return
+    where = getattr(store, "path", None) or "the store"
+    hint = Hint(overwrite=True)
+    if len(held) == 1 and weights_path is not None and Path(weights_path).exists():  # weights, no refs from them
+        apply = Hint(weights=str(weights_path))
+        raise with_hints(RefsExist(f"{where}: {held[0]} exist already; apply them with {apply}, or retrain and "
+                                   f"replace them with {hint}"), apply, hint)
+    raise with_hints(RefsExist(f"{where} already holds {' and '.join(held)}; {hint} replaces them"), hint)
 
 
 def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,

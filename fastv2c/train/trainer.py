@@ -27,6 +27,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import threading
@@ -779,6 +780,7 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
     A folder that holds a run (:data:`RUN_FILES`) is continued with ``config.resume``, replaced
     whole with ``overwrite`` (the old run is moved aside at once and deleted when the new one writes
     its first checkpoint), and otherwise refused (:class:`RunFolderInUse`) before anything is read.
+    A folder that holds files no run writes is refused either way (:class:`RunFolderNotEmpty`).
     A stop before the end (``max_steps``, Ctrl-C) leaves ``checkpoint.pt`` at the step reached; a
     Ctrl-C then raises :class:`TrainingInterrupted` (a KeyboardInterrupt) naming it.
 
@@ -814,6 +816,11 @@ def train(config: TrainConfig, *, overwrite: bool = False) -> TrainResult:
 RUN_FILES = ("metrics.jsonl", "checkpoint.pt", "model.safetensors")
 #: All that a run writes in its folder (besides the temp files of a killed write): its files and TensorBoard's.
 RUN_CONTENTS = RUN_FILES + ("tb",)
+#: What else belongs in a run folder: the fold's LocalizationNet weights, which evaluate's protocol
+#: trains there and the estimator looks for beside the checkpoint. An overwrite keeps them.
+RUN_COMPANIONS = re.compile(r"^loc-fold\d+\.safetensors$")
+#: check_writable's probe (deleted at once, unless the process died in between).
+_WRITE_PROBE = ".fastv2c-write-test."
 
 
 class RunFolderInUse(FileExistsError):
@@ -846,15 +853,17 @@ def foreign_entries(out) -> list[str]:
         return []
     if not out.is_dir():
         raise NotADirectoryError(f"{out} is a file, not a run folder")
-    return sorted(name for name in os.listdir(out) if name not in RUN_CONTENTS and not is_atomic_temp(name))
+    return sorted(name for name in os.listdir(out) if not (
+        name in RUN_CONTENTS or RUN_COMPANIONS.match(name) or is_atomic_temp(name) or name.startswith(_WRITE_PROBE)))
 
 
 def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
     """Check the run folder ``out`` before training; returns where an overwritten run was moved (else None).
 
     A new or empty folder is used as it is; ``resume`` continues what is there. A folder holding
-    anything a run does not write (:data:`RUN_CONTENTS`) is refused for a new run and for an
-    overwrite (:class:`RunFolderNotEmpty`): a user's files are never trained over or deleted.
+    anything a run does not write (:data:`RUN_CONTENTS`, beside the fold's localizer weights
+    :data:`RUN_COMPANIONS`, which an overwrite keeps) is refused for a new run and for an overwrite
+    (:class:`RunFolderNotEmpty`): a user's files are never trained over or deleted.
     A run without either flag: :class:`RunFolderInUse`. With ``overwrite`` the folder is renamed to
     :func:`fastv2c.files.replaced_path` (atomic; the new run then starts in an empty folder) and
     :meth:`Trainer.save` deletes it with the first checkpoint. If an earlier overwrite left a moved run
@@ -879,13 +888,24 @@ def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
     aside = replaced_path(out)
     with writing(out):
         if aside.exists() and not ({"checkpoint.pt", "model.safetensors"} & set(found)):
-            shutil.rmtree(out)  # the leftovers of a replacement that never checkpointed: keep the run it replaced
+            # the leftovers of a replacement that never checkpointed: keep the run it replaced (and
+            # give it back the localizer weights that replacement took over)
+            _move_companions(out, aside)
+            shutil.rmtree(out)
         else:
             if aside.exists():
                 shutil.rmtree(aside)
             os.rename(out, aside)
         out.mkdir(parents=True)
+        _move_companions(aside, out)  # the fold's localizer is not the run's to delete with it
     return aside
+
+
+def _move_companions(source: Path, target: Path) -> None:
+    """Rename the :data:`RUN_COMPANIONS` of folder ``source`` into ``target`` (one already there stays)."""
+    for name in os.listdir(source):
+        if RUN_COMPANIONS.match(name) and not (target / name).exists():
+            os.rename(source / name, target / name)
 
 
 def _lock_run_folder(config: TrainConfig, info: dd.DistInfo, overwrite: bool = False):
