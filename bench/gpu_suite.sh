@@ -14,6 +14,7 @@
 #   bash bench/gpu_suite.sh localize-graph  # (no Warp) the localizer's step eager and graphed; conv1 as a matmul
 #   bash bench/gpu_suite.sh train-fixed     # (no Warp, no data set) the --fast step profiled, conv1 as conv and matmul
 #   bash bench/gpu_suite.sh train-graphs    # (no Warp, no data set) the --fast step compiled, and from CUDA graphs
+#   bash bench/gpu_suite.sh dgrad           # (no Warp, no C++) the trunk's convolutions, input gradient as a forward conv
 #   bash bench/gpu_suite.sh e2e-gather      # the one-frame path: defaults, device centre of mass, gather stem
 #   bash bench/gpu_suite.sh e2e-compiled    # the one-frame path with the network compiled; batch 64 compiled
 #   bash bench/gpu_suite.sh front           # (no Warp, no C++) batch 64 with and without the gather front
@@ -35,7 +36,7 @@ export PYTHONPATH=/tmp/site PYTHONUNBUFFERED=1 FASTV2C_CACHE=/tmp/fastv2c-cache
 # torch and train-integral need no Warp, so they can share the stash call (torch needs no C++ core either).
 # train-dense too when FASTV2C_VOXELIZE=loader (C++ voxels in the loader workers).
 needs_warp=1
-case "$phase" in torch|front|train-front|train-batch|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
+case "$phase" in torch|front|dgrad|train-front|train-batch|fold|train-integral|realism-integral|profile-train|localize-graph|train-fixed|train-graphs) needs_warp=0 ;; train-dense) case "${FASTV2C_VOXELIZE:-}" in loader|compact) needs_warp=0 ;; esac ;; esac
 if [ "$phase" = all ]; then
   : "${MACHINE:?set MACHINE, the docs/results folder name, e.g. MACHINE=h100}"
   # Each phase in its own process, with no per-call budget, from a clean results folder (a failed
@@ -57,7 +58,7 @@ fi
 # Warp: already importable (a warm device machine, or a GPU box with warp-lang installed), else the
 # second call of a remote runner unpacks it.
 [ "$needs_warp" = 1 ] && ! python3 -c "import warp" 2>/dev/null && { bash .device/install.sh finish >/dev/null || exit $?; }
-if [ "$phase" != torch ] && [ "$phase" != front ] && ! python3 -c "import fastv2c.voxel._core" 2>/dev/null; then
+if [ "$phase" != torch ] && [ "$phase" != front ] && [ "$phase" != dgrad ] && ! python3 -c "import fastv2c.voxel._core" 2>/dev/null; then
   # Eigen for the C++ build (install.sh finish does this too; the stash call must do it itself).
   ls .device/wheels/*.whl >/dev/null 2>&1 && python3 -m pip install -q --no-index --no-deps .device/wheels/*.whl
   python3 -m pip install -q --no-build-isolation --no-deps -e . 2>&1 | tail -3
@@ -161,6 +162,13 @@ case "$phase" in
     # The same step fed the occupied voxels' indices instead of dense grids (`--voxelize compact`).
     step bench_train_compact "$(left 5)" python3 bench/bench_train.py --out "$res/compact" --frames-per-sequence 30 \
       --no-inference --steps 20 --workers 12 --voxelize compact --rows premade_compiled_gather_fixed_matmul
+    ;;
+  dgrad)
+    # No Warp, no C++, no data set: the trunk's 3^3 convolutions with their input gradient computed as a
+    # forward convolution (bench/experiments/fprop_dgrad), checked against F.conv3d in bf16 on CUDA, then
+    # timed layer by layer at the --fast step's shapes beside nn.Conv3d (the forms take turns).
+    step tests_dgrad 120 python3 -m pytest -q -rs -p no:cacheprovider bench/experiments/fprop_dgrad
+    step bench_dgrad "$(left 5)" python3 bench/experiments/fprop_dgrad/bench_fprop_dgrad.py --out "$res"
     ;;
   train-graphs)
     # No Warp, no data set: the --fast step (fixed tile capacity, conv1 as a matmul) compiled in inductor's
