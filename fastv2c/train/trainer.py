@@ -894,6 +894,7 @@ def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
             shutil.rmtree(out)
         else:
             if aside.exists():
+                _move_companions(aside, out)  # an older replaced run's localizer, unless out has its own
                 shutil.rmtree(aside)
             os.rename(out, aside)
         out.mkdir(parents=True)
