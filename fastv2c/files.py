@@ -116,6 +116,10 @@ def write_all(fh, data) -> None:
     fh.write(data)
 
 
+#: The name prefix of :func:`check_writable`'s one-byte probe file (removed at once; left only by a kill).
+WRITE_PROBE_PREFIX = ".fastv2c-write-test."
+
+
 def check_writable(folder) -> Path:
     """OSError (``EROFS``, ``EACCES``, ``ENOSPC``, ...) naming the place, unless a file can be made in ``folder``.
 
@@ -130,7 +134,7 @@ def check_writable(folder) -> Path:
     if not probe.is_dir():
         raise NotADirectoryError(f"{probe} is a file, not a folder")
     with writing(probe, rename=True):
-        fd, name = tempfile.mkstemp(prefix=".fastv2c-write-test.", dir=probe)
+        fd, name = tempfile.mkstemp(prefix=WRITE_PROBE_PREFIX, dir=probe)
         try:
             os.write(fd, b"\0")  # one byte, kept to the disk: a full disk says so here too
             os.fsync(fd)

@@ -167,18 +167,17 @@ def _refuse_replacing(store, source: str, weights_path, overwrite: bool) -> None
     """:class:`RefsExist` unless ``overwrite``, when ``store`` holds ``source`` or ``weights_path`` exists."""
     if overwrite:
         return
-    held = [f"reference source {source!r}"] if source in getattr(store, "ref_sources", ()) else []
-    if weights_path is not None and Path(weights_path).exists():
-        held.append(f"the weights {weights_path}")
-    if not held:
-        return
+    has_refs = source in getattr(store, "ref_sources", ())
+    has_weights = weights_path is not None and Path(weights_path).exists()
     where = getattr(store, "path", None) or "the store"
     hint = Hint(overwrite=True)
-    if len(held) == 1 and weights_path is not None and Path(weights_path).exists():  # weights, no refs from them
+    if has_weights and not has_refs:  # weights that gave the store no refs yet: applying them is the likelier wish
         apply = Hint(weights=str(weights_path))
-        raise with_hints(RefsExist(f"{where}: {held[0]} exist already; apply them with {apply}, or retrain and "
-                                   f"replace them with {hint}"), apply, hint)
-    raise with_hints(RefsExist(f"{where} already holds {' and '.join(held)}; {hint} replaces them"), hint)
+        raise with_hints(RefsExist(f"{where}: the weights {weights_path} exist already; apply them with {apply}, "
+                                   f"or retrain and replace them with {hint}"), apply, hint)
+    if has_refs:
+        held = f"reference source {source!r}" + (f" and the weights {weights_path}" if has_weights else "")
+        raise with_hints(RefsExist(f"{where} already holds {held}; {hint} replaces them"), hint)
 
 
 def train_localizer(store, test_subject: int, *, crop: int = CROP_SIZE, epochs: int = 10, batch_size: int = 64,

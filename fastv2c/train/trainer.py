@@ -41,7 +41,8 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
-from fastv2c.files import check_writable, is_atomic_temp, remove_stale_temps, replaced_path, write_text_atomic, writing
+from fastv2c.files import (WRITE_PROBE_PREFIX, check_writable, is_atomic_temp, remove_stale_temps, replaced_path,
+                           write_text_atomic, writing)
 from fastv2c.train import checkpoint as ckpt
 from fastv2c.train import distributed as dd
 from fastv2c.nn.gather import listing_every_tile
@@ -819,8 +820,6 @@ RUN_CONTENTS = RUN_FILES + ("tb",)
 #: What else belongs in a run folder: the fold's LocalizationNet weights, which evaluate's protocol
 #: trains there and the estimator looks for beside the checkpoint. An overwrite keeps them.
 RUN_COMPANIONS = re.compile(r"^loc-fold\d+\.safetensors$")
-#: check_writable's probe (deleted at once, unless the process died in between).
-_WRITE_PROBE = ".fastv2c-write-test."
 
 
 class RunFolderInUse(FileExistsError):
@@ -854,7 +853,7 @@ def foreign_entries(out) -> list[str]:
     if not out.is_dir():
         raise NotADirectoryError(f"{out} is a file, not a run folder")
     return sorted(name for name in os.listdir(out) if not (
-        name in RUN_CONTENTS or RUN_COMPANIONS.match(name) or is_atomic_temp(name) or name.startswith(_WRITE_PROBE)))
+        name in RUN_CONTENTS or RUN_COMPANIONS.match(name) or is_atomic_temp(name) or name.startswith(WRITE_PROBE_PREFIX)))
 
 
 def prepare_run_folder(out, *, resume: bool, overwrite: bool) -> Path | None:
