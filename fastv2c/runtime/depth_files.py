@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fastv2c import checks as check
+
 
 @dataclass
 class InputFrame:
@@ -87,8 +89,6 @@ def read_depth_file(estimator, path) -> InputFrame:
     """One file read and checked for ``estimator`` (a :class:`~fastv2c.runtime.estimator.HandPoseEstimator`):
     its size against the checkpoint's camera first, then its values."""
     path = Path(path)
-    from fastv2c import checks as check
-
     check_input_file(path)
     if path.suffix.lower() in (".npy", ".png"):
         image = _read_image(estimator, path)
